@@ -1,0 +1,32 @@
+"""jaxmpc: linear MPC and LQG in JAX — batched, jitted and differentiable.
+
+Every function works on one problem (no batch axis) and is batched with ``jax.vmap``.
+The library never changes global JAX configuration: for float64, call
+``jax.config.update("jax_enable_x64", True)`` yourself.
+"""
+
+from importlib.metadata import PackageNotFoundError, version
+
+from ._checks import Status, status_name
+from ._linalg import spectral_radius
+from .kalman import (KalmanFilterSolution, KalmanSolution, kalman_filter, kalman_predictor,
+                     kalman_predictor_finite, lqg_closed_loop, solve_kalman_filter,
+                     solve_kalman_predictor)
+from .model import (AugmentedModel, LinearModel, Noise, augment, c2d, disturbance_bias,
+                    input_bias, noise_from_disturbance, noise_from_innovations, output_bias)
+from .riccati import (LQRSolution, RiccatiSolution, dare, dlyap, lqr, lqr_finite, solve_dare,
+                      solve_lqr)
+
+try:
+    __version__ = version("jaxmpc")
+except PackageNotFoundError:  # pragma: no cover - running from a source tree
+    __version__ = "0.0.0+unknown"
+
+__all__ = [
+    "AugmentedModel", "KalmanFilterSolution", "KalmanSolution", "LQRSolution", "LinearModel",
+    "Noise", "RiccatiSolution", "Status", "augment", "c2d", "dare", "disturbance_bias", "dlyap",
+    "input_bias", "kalman_filter", "kalman_predictor", "kalman_predictor_finite",
+    "lqg_closed_loop", "lqr", "lqr_finite", "noise_from_disturbance", "noise_from_innovations",
+    "output_bias", "solve_dare", "solve_kalman_filter", "solve_kalman_predictor", "solve_lqr",
+    "spectral_radius", "status_name",
+]

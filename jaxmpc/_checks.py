@@ -1,0 +1,115 @@
+"""Eager input validation and the status codes shared by every solver.
+
+Two tiers, as in DESIGN.md: shapes and dtypes are checked on every call (they are
+static, so this works on tracers too); values (finiteness, symmetry) are checked
+only when the inputs are concrete, i.e. before tracing. Inside ``jit`` nothing
+raises: failures are reported through the integer codes of :class:`Status`.
+"""
+
+from __future__ import annotations
+
+import enum
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+class Status(enum.IntEnum):
+    """Integer status codes carried by every solution pytree (0 means success)."""
+
+    SOLVED = 0
+    SOLVED_INACCURATE = 1
+    MAX_ITERATIONS = 2
+    PRIMAL_INFEASIBLE = 3
+    DUAL_INFEASIBLE = 4
+    NON_FINITE = 5
+    NOT_STABILIZABLE = 6
+    SINGULAR = 7
+
+
+def status_name(code) -> str:
+    """Name of a status code, e.g. ``status_name(0) == "SOLVED"``."""
+    return Status(int(code)).name
+
+
+_x64_warned = False
+
+
+def _is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _warn_if_x64_disabled(x) -> None:
+    global _x64_warned
+    if _x64_warned or jax.config.jax_enable_x64:
+        return
+    if getattr(x, "dtype", None) == np.float64:
+        _x64_warned = True
+        warnings.warn(
+            "jaxmpc received float64 arrays but JAX's x64 mode is off, so the work "
+            "runs in float32. Call jax.config.update('jax_enable_x64', True) at "
+            "start-up for float64.",
+            stacklevel=4,
+        )
+
+
+def common_dtype(*arrays):
+    """The floating dtype that the inputs promote to (at least float32)."""
+    present = [a for a in arrays if a is not None]
+    for a in present:
+        _warn_if_x64_disabled(a)
+    return jnp.result_type(*present, jnp.float32)
+
+
+def as_array(name: str, x, dtype, ndim: int | None = None):
+    """Convert ``x`` to a JAX array of ``dtype``; check its rank and, if concrete, finiteness."""
+    if x is None:
+        raise ValueError(f"{name} is required")
+    if not isinstance(x, jax.Array | np.ndarray):
+        try:
+            x = np.asarray(x)
+        except Exception as exc:  # pragma: no cover - exotic inputs
+            raise ValueError(f"{name} could not be converted to an array: {exc}") from exc
+    if not (jnp.issubdtype(x.dtype, jnp.floating) or jnp.issubdtype(x.dtype, jnp.integer)
+            or x.dtype == bool):
+        raise ValueError(f"{name} must be real numeric, got dtype {x.dtype}")
+    if ndim is not None and x.ndim != ndim:
+        raise ValueError(f"{name} must have {ndim} dimensions, got shape {tuple(x.shape)}")
+    if _is_concrete(x) and not bool(np.all(np.isfinite(np.asarray(x)))):
+        raise ValueError(f"{name} has non-finite entries (NaN or inf)")
+    return jnp.asarray(x, dtype=dtype)
+
+
+def check_shape(name: str, x, shape: tuple[int, ...]) -> None:
+    if tuple(x.shape) != tuple(shape):
+        raise ValueError(f"{name} must have shape {tuple(shape)}, got {tuple(x.shape)}")
+
+
+def check_square(name: str, x) -> int:
+    if x.ndim != 2 or x.shape[0] != x.shape[1]:
+        raise ValueError(f"{name} must be a square matrix, got shape {tuple(x.shape)}")
+    return x.shape[0]
+
+
+def check_symmetric(name: str, x, rtol: float | None = None) -> None:
+    """Raise if concrete ``x`` is not symmetric to a relative tolerance (dtype-based default)."""
+    if not _is_concrete(x):
+        return
+    a = np.asarray(x)
+    if rtol is None:
+        rtol = 1e3 * float(np.finfo(a.dtype).eps) if np.issubdtype(a.dtype, np.floating) else 0.0
+    scale = max(float(np.max(np.abs(a), initial=0.0)), np.finfo(np.float64).tiny)
+    asym = float(np.max(np.abs(a - a.T), initial=0.0))
+    if asym > rtol * scale:
+        raise ValueError(
+            f"{name} must be symmetric: max |{name} - {name}^T| = {asym:.3g} exceeds "
+            f"{rtol:.1g} x max |{name}| = {rtol * scale:.3g}"
+        )
+
+
+def check_positive_int(name: str, value, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)

@@ -1,0 +1,96 @@
+"""Small dense linear-algebra kernels shared by the design code (one problem, no batch axis)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+HIGHEST = lax.Precision.HIGHEST
+
+
+_UNROLL_MAX = 16
+
+
+def mm(a, b):
+    """Matrix product at full precision (no TF32 on GPUs).
+
+    For small inner dimensions it is written as a sum of outer products, which XLA
+    fuses into one elementwise loop; under ``vmap`` that runs 2–7x faster on CPU than
+    a batch of tiny ``dot`` calls (measured for n = 4 and 10, float64).
+    """
+    if a.ndim == 2 and b.ndim == 2 and a.shape[1] <= _UNROLL_MAX:
+        acc = a[:, 0, None] * b[None, 0, :]
+        for j in range(1, a.shape[1]):
+            acc = acc + a[:, j, None] * b[None, j, :]
+        return acc
+    return jnp.matmul(a, b, precision=HIGHEST)
+
+
+def symmetrize(x):
+    return 0.5 * (x + x.T)
+
+
+def eps(dtype) -> float:
+    return float(jnp.finfo(dtype).eps)
+
+
+def default_tol(dtype, float64: float, float32: float) -> float:
+    return float64 if jnp.dtype(dtype) == jnp.float64 else float32
+
+
+def fro(x):
+    return jnp.sqrt(jnp.sum(x * x))
+
+
+def spectral_radius(M, squarings: int = 30):
+    """Spectral radius ρ(M) from ‖M^(2^j)‖^(1/2^j), by repeated squaring with rescaling.
+
+    Works on every backend (no non-symmetric eigensolver) and under ``vmap``; with 30
+    squarings the estimate is within about 1e-8 relative of ρ(M), Jordan blocks
+    included, which is what stability tests need.
+    """
+    dtype = M.dtype
+    tiny = jnp.finfo(dtype).tiny
+
+    def body(_, carry):
+        P, log_scale = carry
+        P2 = mm(P, P)
+        s = jnp.maximum(fro(P2), tiny)
+        return P2 / s, 2.0 * log_scale + jnp.log(s)
+
+    s0 = jnp.maximum(fro(M), tiny)
+    _, log_scale = lax.fori_loop(0, squarings, body, (M / s0, jnp.log(s0)))
+    return jnp.exp(log_scale / 2.0**squarings)
+
+
+def stein_doubling(A, Q, max_iter: int = 60):
+    """Solve X = A X Aᵀ + Q (Q symmetric) for stable A by Smith's doubling.
+
+    X = Σ_k A^k Q (Aᵀ)^k; step j adds the next 2^j terms, so it converges
+    quadratically in ρ(A). Returns (X, converged); ``converged`` is False when A is not
+    stable (the sum does not settle) and X is then not meaningful.
+    """
+    tol = 10.0 * eps(Q.dtype)
+
+    def cond(carry):
+        j, _, _, done = carry
+        return (j < max_iter) & ~done
+
+    def body(carry):
+        j, X, Ak, _ = carry
+        X_new = X + mm(mm(Ak, X), Ak.T)
+        Ak_new = mm(Ak, Ak)
+        step = fro(X_new - X)
+        done = (step <= tol * fro(X_new)) | ~jnp.all(jnp.isfinite(X_new))
+        return j + 1, X_new, Ak_new, done
+
+    init = (jnp.int32(0), Q, A, jnp.array(False))
+    _, X, _, _ = lax.while_loop(cond, body, init)
+    converged = jnp.all(jnp.isfinite(X)) & (spectral_radius(A) < 1.0)
+    return symmetrize(X), converged
+
+
+def masked(ok, x):
+    """``x`` where ``ok`` else zeros: keeps NaN/inf of failed members out of results."""
+    return jax.tree_util.tree_map(lambda a: jnp.where(ok, a, jnp.zeros_like(a)), x)

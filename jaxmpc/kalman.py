@@ -1,0 +1,172 @@
+"""Kalman predictor and filter gains (notes §3.4.1, eqs. 44–57) and LQG closed-loop
+analysis (§3.4.2, eqs. 62–64).
+
+The steady-state predictor is the dual of the LQ problem: P∞ solves the DARE with
+(A, B, Q, R, S) = (Φᵀ, Cᵀ, R1, R2, R12), and L = Kᵀ of that solve.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from . import _checks
+from ._linalg import mm, symmetrize
+from .riccati import _iteration_settings, _solve_dare_jit, _validate_dare, raise_if_failed
+
+
+class KalmanSolution(NamedTuple):
+    """Result of :func:`solve_kalman_predictor`: gain L, covariance P = P(k|k−1) and
+    diagnostics; ``closed_loop_radius`` is ρ(Φ − L C)."""
+
+    L: jax.Array
+    P: jax.Array
+    status: jax.Array
+    iterations: jax.Array
+    residual: jax.Array
+    closed_loop_radius: jax.Array
+
+
+class KalmanFilterSolution(NamedTuple):
+    """Result of :func:`solve_kalman_filter`: Lc, P1 = P(k|k−1), P0 = P(k|k), and the
+    predictor gain L = Φ Lc + R12 V⁻¹ implied by the same design."""
+
+    Lc: jax.Array
+    P1: jax.Array
+    P0: jax.Array
+    L: jax.Array
+    status: jax.Array
+    iterations: jax.Array
+    residual: jax.Array
+    closed_loop_radius: jax.Array
+
+
+def _transpose(name, M):
+    if M is None:
+        raise ValueError(f"{name} is required")
+    M = M if isinstance(M, jax.Array | np.ndarray) else np.asarray(M)
+    if M.ndim != 2:
+        raise ValueError(f"{name} must have 2 dimensions, got shape {tuple(M.shape)}")
+    return M.T
+
+
+def _validate_kalman(Phi, C, R1, R2, R12):
+    """Validate and return the estimation DARE in its dual variables A = Φᵀ, B = Cᵀ."""
+    return _validate_dare(_transpose("Phi", Phi), _transpose("C", C), R1, R2, R12,
+                          names=("Phi^T", "C^T", "R1", "R2", "R12"))
+
+
+def solve_kalman_predictor(Phi, C, R1, R2, R12=None, *, max_iter=None, tol=None) -> KalmanSolution:
+    """Steady-state Kalman predictor, eqs. 46–47 (with the cross covariance R12):
+
+    L = (Φ P Cᵀ + R12)(C P Cᵀ + R2)⁻¹,
+    P = Φ P Φᵀ + R1 − L (C P Cᵀ + R2) Lᵀ,
+
+    for x̂(k+1|k) = Φ x̂(k|k−1) + Γ u(k) + L e(k), e(k) = y(k) − C x̂(k|k−1) (eqs. 44–45).
+    ``status`` is ``NOT_STABILIZABLE`` when (Φ, C) is not detectable or (Φ, R1^½) has an
+    unreachable mode on the unit circle (Thm 3–4 with the ERRATA's (Φ, √R1)).
+    """
+    A, B, Q, R, S = _validate_kalman(Phi, C, R1, R2, R12)
+    max_iter, tol = _iteration_settings(A.dtype, max_iter, tol)
+    sol = _solve_dare_jit(A, B, Q, R, S, max_iter=max_iter, tol=tol)
+    return KalmanSolution(sol.K.T, sol.X, sol.status, sol.iterations, sol.residual,
+                          sol.closed_loop_radius)
+
+
+def kalman_predictor(Phi, C, R1, R2, R12=None, *, max_iter=None, tol=None):
+    """(L, P) of the steady-state predictor, eqs. 46–47; see :func:`solve_kalman_predictor`.
+
+    Called eagerly, a failed design raises ``LinAlgError``.
+    """
+    sol = solve_kalman_predictor(Phi, C, R1, R2, R12, max_iter=max_iter, tol=tol)
+    raise_if_failed("kalman_predictor", sol.status)
+    return sol.L, sol.P
+
+
+def _filter_from_predictor(Phi, C, R2, R12, sol: KalmanSolution) -> KalmanFilterSolution:
+    P1 = sol.P
+    V = mm(mm(C, P1), C.T) + R2
+    Lc = jnp.linalg.solve(V, mm(C, P1)).T
+    P0 = symmetrize(P1 - mm(mm(Lc, C), P1))
+    L = mm(Phi, Lc) + jnp.linalg.solve(V, R12.T).T
+    return KalmanFilterSolution(Lc, P1, P0, L, sol.status, sol.iterations, sol.residual,
+                                sol.closed_loop_radius)
+
+
+_filter_from_predictor_jit = jax.jit(_filter_from_predictor)
+
+
+def solve_kalman_filter(Phi, C, R1, R2, R12=None, *, max_iter=None, tol=None) -> KalmanFilterSolution:
+    """Steady-state current-state Kalman filter, eqs. 51–56 as corrected in ERRATA:
+
+    P1 = P(k|k−1) of the predictor DARE,  Lc = P1 Cᵀ (C P1 Cᵀ + R2)⁻¹   (55, no Φ),
+    P0 = (I − Lc C) P1   (56),  and with R12 = 0, P1 = Φ P0 Φᵀ + R1   (54),
+
+    for x̂(k|k) = x̂(k|k−1) + Lc e(k) (53). The measurement update does not involve R12;
+    with R12 ≠ 0 the time update becomes x̂(k+1|k) = Φ x̂(k|k) + Γ u(k) + R12 V⁻¹ e(k)
+    (V = C P1 Cᵀ + R2), so the predictor gain is L = Φ Lc + R12 V⁻¹, also returned.
+    """
+    A, B, Q, R, S = _validate_kalman(Phi, C, R1, R2, R12)
+    max_iter, tol = _iteration_settings(A.dtype, max_iter, tol)
+    sol = _solve_dare_jit(A, B, Q, R, S, max_iter=max_iter, tol=tol)
+    pred = KalmanSolution(sol.K.T, sol.X, sol.status, sol.iterations, sol.residual,
+                          sol.closed_loop_radius)
+    return _filter_from_predictor_jit(A.T, B.T, R, S, pred)
+
+
+def kalman_filter(Phi, C, R1, R2, R12=None, *, max_iter=None, tol=None):
+    """(Lc, P1, P0) of the steady-state filter, eqs. 54–56 (corrected); see
+    :func:`solve_kalman_filter`. Called eagerly, a failed design raises ``LinAlgError``."""
+    sol = solve_kalman_filter(Phi, C, R1, R2, R12, max_iter=max_iter, tol=tol)
+    raise_if_failed("kalman_filter", sol.status)
+    return sol.Lc, sol.P1, sol.P0
+
+
+def _kalman_predictor_finite(Phi, C, R1, R2, R12, P_init, N):
+    def step(P, _):
+        V = mm(mm(C, P), C.T) + R2
+        L = jnp.linalg.solve(V, mm(mm(C, P), Phi.T) + R12.T).T
+        P_next = symmetrize(mm(mm(Phi, P), Phi.T) + R1 - mm(mm(L, V), L.T))
+        return P_next, (L, P_next)
+
+    _, (L, P) = lax.scan(step, P_init, None, length=N)
+    return L, jnp.concatenate([P_init[None], P], axis=0)
+
+
+_kalman_predictor_finite_jit = jax.jit(_kalman_predictor_finite, static_argnames=("N",))
+
+
+def kalman_predictor_finite(Phi, C, R1, R2, P_init, N, R12=None):
+    """Time-varying Kalman predictor gains, eqs. 49–50 (corrected, ERRATA):
+
+    L(k) = (Φ P(k|k−1) Cᵀ + R12)(C P(k|k−1) Cᵀ + R2)⁻¹,
+    P(k+1|k) = Φ P(k|k−1) Φᵀ + R1 − L(k)(C P(k|k−1) Cᵀ + R2) L(k)ᵀ,
+
+    from P(0|−1) = ``P_init``, as one ``lax.scan``. Returns L with shape (N, n, r) and
+    P with shape (N + 1, n, n); P(k) tends to P∞ of :func:`kalman_predictor`.
+    """
+    A, B, Q, R, S = _validate_kalman(Phi, C, R1, R2, R12)
+    P_init = _checks.as_array("P_init", P_init, A.dtype, ndim=2)
+    _checks.check_shape("P_init", P_init, A.shape)
+    _checks.check_symmetric("P_init", P_init)
+    N = _checks.check_positive_int("N", N)
+    return _kalman_predictor_finite_jit(A.T, B.T, Q, R, S, P_init, N=N)
+
+
+def lqg_closed_loop(Phi, Gamma, C, G, L):
+    """Closed-loop matrix of plant + LQ gain + Kalman predictor in (x, ε) coordinates, eq. 63:
+
+    Φc = [[Φ − Γ G, Γ G], [0, Φ − L C]],  ε = x − x̂(k|k−1).
+
+    Its eigenvalues are those of Φ − Γ G and Φ − L C (separation principle, eq. 64).
+    """
+    Phi, Gamma, C, G, L = (jnp.asarray(M) for M in (Phi, Gamma, C, G, L))
+    n = Phi.shape[0]
+    top = jnp.concatenate([Phi - mm(Gamma, G), mm(Gamma, G)], axis=1)
+    bottom = jnp.concatenate([jnp.zeros((n, n), Phi.dtype), Phi - mm(L, C)], axis=1)
+    return jnp.concatenate([top, bottom], axis=0)
+

@@ -1,0 +1,259 @@
+"""Linear models and noise descriptions (notes §2, eqs. 1–16), zero-order-hold
+discretisation, and the disturbance augmentation of §3.5.2 (eqs. 104–109)."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import _checks
+from ._linalg import mm
+
+
+class LinearModel(NamedTuple):
+    """x(k+1) = Φ x(k) + Γ u(k) + Γd d(k),  y(k) = C x(k) + v(k)  (eqs. 1–2, 6–7).
+
+    ``Cr`` is the matrix of controlled outputs y_r = Cr x (§2.1, Example 1); ``None``
+    means the controlled outputs are the measured ones. ``Gamma_d`` is ``None`` when
+    the model has no disturbance input.
+    """
+
+    Phi: jax.Array
+    Gamma: jax.Array
+    C: jax.Array
+    Gamma_d: jax.Array | None = None
+    Cr: jax.Array | None = None
+
+    @property
+    def n(self) -> int:
+        return self.Phi.shape[-1]
+
+    @property
+    def m(self) -> int:
+        return self.Gamma.shape[-1]
+
+    @property
+    def r(self) -> int:
+        return self.C.shape[-2]
+
+    @property
+    def controlled(self) -> jax.Array:
+        """The controlled-output matrix: ``Cr`` if given, else ``C``."""
+        return self.C if self.Cr is None else self.Cr
+
+
+class Noise(NamedTuple):
+    """Covariances R1 = E[w wᵀ], R2 = E[v vᵀ], R12 = E[w vᵀ] (eqs. 3–5); R12 = None means 0."""
+
+    R1: jax.Array
+    R2: jax.Array
+    R12: jax.Array | None = None
+
+
+def validate_model(model: LinearModel, name: str = "model") -> LinearModel:
+    """Check shapes and finiteness of a :class:`LinearModel`; return it as JAX arrays."""
+    if not isinstance(model, LinearModel):
+        raise ValueError(f"{name} must be a LinearModel, got {type(model).__name__}")
+    dtype = _checks.common_dtype(*model)
+    Phi = _checks.as_array(f"{name}.Phi", model.Phi, dtype, ndim=2)
+    n = _checks.check_square(f"{name}.Phi", Phi)
+    Gamma = _checks.as_array(f"{name}.Gamma", model.Gamma, dtype, ndim=2)
+    if Gamma.shape[0] != n:
+        raise ValueError(f"{name}.Gamma must have {n} rows (Phi is {n}x{n}), got shape {Gamma.shape}")
+    C = _checks.as_array(f"{name}.C", model.C, dtype, ndim=2)
+    if C.shape[1] != n:
+        raise ValueError(f"{name}.C must have {n} columns (Phi is {n}x{n}), got shape {C.shape}")
+    Gamma_d = Cr = None
+    if model.Gamma_d is not None:
+        Gamma_d = _checks.as_array(f"{name}.Gamma_d", model.Gamma_d, dtype, ndim=2)
+        if Gamma_d.shape[0] != n:
+            raise ValueError(f"{name}.Gamma_d must have {n} rows, got shape {Gamma_d.shape}")
+    if model.Cr is not None:
+        Cr = _checks.as_array(f"{name}.Cr", model.Cr, dtype, ndim=2)
+        if Cr.shape[1] != n:
+            raise ValueError(f"{name}.Cr must have {n} columns, got shape {Cr.shape}")
+    return LinearModel(Phi, Gamma, C, Gamma_d, Cr)
+
+
+def validate_noise(noise: Noise, n: int, r: int, name: str = "noise") -> Noise:
+    """Check that R1 (n×n) and R2 (r×r) are symmetric and R12 is n×r."""
+    if not isinstance(noise, Noise):
+        raise ValueError(f"{name} must be a Noise, got {type(noise).__name__}")
+    dtype = _checks.common_dtype(*noise)
+    R1 = _checks.as_array(f"{name}.R1", noise.R1, dtype, ndim=2)
+    _checks.check_shape(f"{name}.R1", R1, (n, n))
+    _checks.check_symmetric(f"{name}.R1", R1)
+    R2 = _checks.as_array(f"{name}.R2", noise.R2, dtype, ndim=2)
+    _checks.check_shape(f"{name}.R2", R2, (r, r))
+    _checks.check_symmetric(f"{name}.R2", R2)
+    R12 = None
+    if noise.R12 is not None:
+        R12 = _checks.as_array(f"{name}.R12", noise.R12, dtype, ndim=2)
+        _checks.check_shape(f"{name}.R12", R12, (n, r))
+    return Noise(R1, R2, R12)
+
+
+def noise_from_disturbance(Gamma_d, Qd, R2) -> Noise:
+    """w = Γd d with Cov[d] = Qd: R1 = Γd Qd Γdᵀ, R12 = 0 (eqs. 8–9)."""
+    Gamma_d, Qd, R2 = (jnp.asarray(a) for a in (Gamma_d, Qd, R2))
+    return Noise(mm(mm(Gamma_d, Qd), Gamma_d.T), R2, None)
+
+
+def noise_from_innovations(L, Ve) -> Noise:
+    """Noise of the innovations form (10–11): R1 = L Ve Lᵀ, R12 = L Ve, R2 = Ve.
+
+    Eqs. 14–16, with eq. 14 as corrected in ERRATA (printed: L Veᵀ L).
+    """
+    L, Ve = jnp.asarray(L), jnp.asarray(Ve)
+    return Noise(mm(mm(L, Ve), L.T), Ve, mm(L, Ve))
+
+
+def c2d(A, B, C, dt, Bd=None, Cr=None) -> LinearModel:
+    """Zero-order-hold discretisation of dx/dt = A x + B u + Bd d, y = C x.
+
+    [[Φ, Γ, Γd], [0, I, 0], [0, 0, I]] = expm([[A, B, Bd], [0, 0, 0], [0, 0, 0]]·dt),
+    the same result as ``scipy.signal.cont2discrete(..., method='zoh')``.
+    """
+    dtype = _checks.common_dtype(A, B, C, Bd, Cr)
+    A = _checks.as_array("A", A, dtype, ndim=2)
+    n = _checks.check_square("A", A)
+    B = _checks.as_array("B", B, dtype, ndim=2)
+    if B.shape[0] != n:
+        raise ValueError(f"B must have {n} rows (A is {n}x{n}), got shape {B.shape}")
+    C = _checks.as_array("C", C, dtype, ndim=2)
+    if C.shape[1] != n:
+        raise ValueError(f"C must have {n} columns (A is {n}x{n}), got shape {C.shape}")
+    if _checks._is_concrete(dt) and not float(dt) > 0:
+        raise ValueError(f"dt must be positive, got {dt}")
+    inputs = B if Bd is None else jnp.concatenate(
+        [B, _checks.as_array("Bd", Bd, dtype, ndim=2)], axis=1)
+    if inputs.shape[0] != n:
+        raise ValueError(f"Bd must have {n} rows, got shape {Bd.shape}")
+    k = inputs.shape[1]
+    block = jnp.zeros((n + k, n + k), dtype).at[:n, :n].set(A).at[:n, n:].set(inputs)
+    E = jax.scipy.linalg.expm(block * jnp.asarray(dt, dtype))
+    m = B.shape[1]
+    Gamma_d = None if Bd is None else E[:n, n + m:]
+    Cr = None if Cr is None else _checks.as_array("Cr", Cr, dtype, ndim=2)
+    return LinearModel(E[:n, :n], E[:n, n:n + m], C, Gamma_d, Cr)
+
+
+class AugmentedModel(NamedTuple):
+    """The model (104–107) augmented with integrated disturbances, as (108–109).
+
+    x_a = [x; β; η],  Φa = [[Φ, Γβ, 0], [0, I, 0], [0, 0, I]],  Γua = [Γ; 0],
+    Ca = [C, 0, Cη],  R1a = blkdiag(R1, Qβ, Qη),  R12a = [R12; 0],  R2a = R2.
+    ``Gamma_beta`` (n×s) and ``C_eta`` (r×t) are kept for the targets of eqs. 114–115;
+    s and t are read from their shapes.
+    """
+
+    model: LinearModel
+    noise: Noise
+    Gamma_beta: jax.Array
+    C_eta: jax.Array
+
+    @property
+    def sizes(self) -> tuple[int, int, int]:
+        """(n, s, t): the numbers of plant states, input and output disturbance states."""
+        s, t = self.Gamma_beta.shape[-1], self.C_eta.shape[-1]
+        return self.model.n - s - t, s, t
+
+    def split_state(self, xa):
+        """(x, β, η) from an augmented state vector."""
+        n, s, _ = self.sizes
+        return xa[..., :n], xa[..., n:n + s], xa[..., n + s:]
+
+
+def augment(model: LinearModel, noise: Noise, Gamma_beta, C_eta, Q_beta, Q_eta) -> AugmentedModel:
+    """Augment ``model`` with s input-side (β) and t output-side (η) random-walk
+    disturbances (eqs. 104–109). Pass a matrix with zero columns to omit either kind.
+
+    The extra states must be observable, so s + t may not exceed the number of
+    measured outputs r (notes, after eq. 107).
+    """
+    model = validate_model(model)
+    n, m, r = model.n, model.m, model.r
+    noise = validate_noise(noise, n, r)
+    dtype = model.Phi.dtype
+    Gamma_beta = _checks.as_array("Gamma_beta", Gamma_beta, dtype, ndim=2)
+    C_eta = _checks.as_array("C_eta", C_eta, dtype, ndim=2)
+    s, t = Gamma_beta.shape[1], C_eta.shape[1]
+    if Gamma_beta.shape[0] != n:
+        raise ValueError(f"Gamma_beta must have {n} rows, got shape {Gamma_beta.shape}")
+    if C_eta.shape[0] != r:
+        raise ValueError(f"C_eta must have {r} rows, got shape {C_eta.shape}")
+    if s + t > r:
+        raise ValueError(
+            f"the augmented disturbance states ({s} input-side + {t} output-side = {s + t}) "
+            f"may not outnumber the measured outputs ({r}): they would not be observable"
+        )
+    Q_beta = _checks.as_array("Q_beta", Q_beta, dtype, ndim=2)
+    _checks.check_shape("Q_beta", Q_beta, (s, s))
+    _checks.check_symmetric("Q_beta", Q_beta)
+    Q_eta = _checks.as_array("Q_eta", Q_eta, dtype, ndim=2)
+    _checks.check_shape("Q_eta", Q_eta, (t, t))
+    _checks.check_symmetric("Q_eta", Q_eta)
+
+    na = n + s + t
+    Phi_a = jnp.eye(na, dtype=dtype).at[:n, :n].set(model.Phi).at[:n, n:n + s].set(Gamma_beta)
+    Gamma_a = jnp.zeros((na, m), dtype).at[:n].set(model.Gamma)
+    C_a = jnp.concatenate([model.C, jnp.zeros((r, s), dtype), C_eta], axis=1)
+    pad = lambda M: None if M is None else jnp.zeros((na, M.shape[1]), dtype).at[:n].set(M)  # noqa: E731
+    Cr_a = None if model.Cr is None else jnp.concatenate(
+        [model.Cr, jnp.zeros((model.Cr.shape[0], s + t), dtype)], axis=1)
+    R1_a = jax.scipy.linalg.block_diag(noise.R1, Q_beta, Q_eta)
+    aug_model = LinearModel(Phi_a, Gamma_a, C_a, pad(model.Gamma_d), Cr_a)
+    aug_noise = Noise(R1_a, noise.R2, pad(noise.R12))
+    return AugmentedModel(aug_model, aug_noise, Gamma_beta, C_eta)
+
+
+def _variance_matrix(name, sigma2, size, dtype):
+    sigma2 = jnp.asarray(sigma2, dtype)
+    if sigma2.ndim == 0:
+        return sigma2 * jnp.eye(size, dtype=dtype)
+    if sigma2.shape != (size,):
+        raise ValueError(f"{name} must be a scalar or a vector of length {size}, got shape {sigma2.shape}")
+    return jnp.diag(sigma2)
+
+
+def _select_columns(name, M, columns, r):
+    if columns is None:
+        if M.shape[1] > r:
+            raise ValueError(
+                f"{name} has {M.shape[1]} columns but only {r} outputs are measured: pass "
+                f"`columns` to choose at most {r} linearly independent columns"
+            )
+        return M
+    return M[:, list(columns)]
+
+
+def output_bias(model: LinearModel, noise: Noise, sigma2) -> AugmentedModel:
+    """Output-bias model: Γβ = 0, Cη = I, Qη = σ² I (§3.5.2)."""
+    model = validate_model(model)
+    dtype, n, r = model.Phi.dtype, model.n, model.r
+    return augment(model, noise, jnp.zeros((n, 0), dtype), jnp.eye(r, dtype=dtype),
+                   jnp.zeros((0, 0), dtype), _variance_matrix("sigma2", sigma2, r, dtype))
+
+
+def input_bias(model: LinearModel, noise: Noise, sigma2, columns=None) -> AugmentedModel:
+    """Input-bias model: Γβ = Γ (or chosen columns of it), Qβ = σ² I, Cη = 0 (§3.5.2)."""
+    model = validate_model(model)
+    Gamma_beta = _select_columns("Gamma", model.Gamma, columns, model.r)
+    return _state_bias(model, noise, sigma2, Gamma_beta)
+
+
+def disturbance_bias(model: LinearModel, noise: Noise, sigma2, columns=None) -> AugmentedModel:
+    """Disturbance-bias model: Γβ = Γd (or chosen columns of it), Qβ = σ² I (§3.5.2)."""
+    model = validate_model(model)
+    if model.Gamma_d is None:
+        raise ValueError("model.Gamma_d is required for the disturbance-bias model")
+    Gamma_beta = _select_columns("Gamma_d", model.Gamma_d, columns, model.r)
+    return _state_bias(model, noise, sigma2, Gamma_beta)
+
+
+def _state_bias(model, noise, sigma2, Gamma_beta):
+    dtype, r, s = model.Phi.dtype, model.r, Gamma_beta.shape[1]
+    return augment(model, noise, Gamma_beta, jnp.zeros((r, 0), dtype),
+                   _variance_matrix("sigma2", sigma2, s, dtype), jnp.zeros((0, 0), dtype))

@@ -1,0 +1,327 @@
+"""Riccati and Lyapunov equations of LQ design (notes §3.1–§3.3, eqs. 37–40).
+
+``dare`` solves the discrete algebraic Riccati equation in scipy's form
+
+    X = Aᵀ X A − (Aᵀ X B + S)(R + Bᵀ X B)⁻¹(Bᵀ X A + Sᵀ) + Q,
+
+by the structure-preserving doubling algorithm (SDA; Chu, Fan, Lin and Wang, 2004),
+which converges quadratically, needs no eigen- or Schur decomposition and so runs
+under ``jit``/``vmap`` on any backend with a bounded iteration count. Its gradient is
+implicit: the adjoint of the DARE at the stabilising solution is a Stein equation in
+the closed-loop matrix A − B K, solved by doubling too.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from . import _checks
+from ._checks import Status
+from ._linalg import default_tol, eps, fro, masked, mm, spectral_radius, stein_doubling, symmetrize
+
+
+class RiccatiSolution(NamedTuple):
+    """Result of :func:`solve_dare`.
+
+    X: the solution; K = (R + Bᵀ X B)⁻¹(Bᵀ X A + Sᵀ), the gain of u = −K x;
+    status: a :class:`~jaxmpc.Status` code; iterations: doubling steps taken;
+    residual: ‖DARE residual‖_F / (‖X‖_F + ‖Q‖_F); closed_loop_radius: ρ(A − B K).
+    """
+
+    X: jax.Array
+    K: jax.Array
+    status: jax.Array
+    iterations: jax.Array
+    residual: jax.Array
+    closed_loop_radius: jax.Array
+
+
+class LQRSolution(NamedTuple):
+    """Result of :func:`solve_lqr`: gain G and cost matrix S of eqs. 39–40, with diagnostics."""
+
+    G: jax.Array
+    S: jax.Array
+    status: jax.Array
+    iterations: jax.Array
+    residual: jax.Array
+    closed_loop_radius: jax.Array
+
+
+# ---------------------------------------------------------------------------------
+# Doubling iteration and its implicit gradient
+
+
+def _sda(A, B, Q, R, S, max_iter, tol):
+    """SDA for the DARE; returns (X, iterations, converged, blew_up, singular_R)."""
+    n = A.shape[0]
+    R_inv_BS = jnp.linalg.solve(R, jnp.concatenate([B.T, S.T], axis=1))
+    R_inv_BT, R_inv_ST = R_inv_BS[:, :n], R_inv_BS[:, n:]
+    A0 = A - mm(B, R_inv_ST)
+    H0 = symmetrize(Q - mm(S, R_inv_ST))
+    G0 = symmetrize(mm(B, R_inv_BT))
+    singular_R = ~(jnp.all(jnp.isfinite(A0)) & jnp.all(jnp.isfinite(H0)) & jnp.all(jnp.isfinite(G0)))
+    tiny = jnp.finfo(A.dtype).tiny
+    eye = jnp.eye(n, dtype=A.dtype)
+
+    def cond(c):
+        k, _, _, _, converged, blew_up = c
+        return (k < max_iter) & ~converged & ~blew_up
+
+    def body(c):
+        k, Ak, Gk, Hk, _, _ = c
+        V = jnp.linalg.solve(eye + mm(Gk, Hk), jnp.concatenate([Ak, Gk], axis=1))
+        V1, V2 = V[:, :n], V[:, n:]
+        A1 = mm(Ak, V1)
+        G1 = symmetrize(Gk + mm(mm(Ak, V2), Ak.T))
+        H1 = symmetrize(Hk + mm(mm(Ak.T, Hk), V1))
+        finite = jnp.all(jnp.isfinite(A1)) & jnp.all(jnp.isfinite(G1)) & jnp.all(jnp.isfinite(H1))
+        converged = fro(H1 - Hk) <= tol * jnp.maximum(fro(H1), tiny)
+        keep = lambda new, old: jnp.where(finite, new, old)  # noqa: E731
+        return k + 1, keep(A1, Ak), keep(G1, Gk), keep(H1, Hk), converged & finite, ~finite
+
+    init = (jnp.int32(0), A0, G0, H0, jnp.array(False), singular_R)
+    k, _, _, X, converged, blew_up = lax.while_loop(cond, body, init)
+    return X, k, converged, blew_up & ~singular_R, singular_R
+
+
+def _gain(A, B, R, S, X):
+    """K = (R + Bᵀ X B)⁻¹ (Bᵀ X A + Sᵀ)."""
+    XB = mm(X, B)
+    return jnp.linalg.solve(R + mm(B.T, XB), mm(XB.T, A) + S.T)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(5, 6))
+def _dare_core(A, B, Q, R, S, max_iter, tol):
+    return _sda(A, B, Q, R, S, max_iter, tol)
+
+
+def _dare_core_fwd(A, B, Q, R, S, max_iter, tol):
+    out = _sda(A, B, Q, R, S, max_iter, tol)
+    return out, (A, B, R, S, out[0])
+
+
+def _dare_core_bwd(max_iter, tol, saved, cotangents):
+    """Adjoint of the DARE at its stabilising solution.
+
+    With K the optimal gain and A_c = A − B K, the DARE reads
+    X = A_cᵀ X A_c + Q + Kᵀ R K − S K − Kᵀ Sᵀ, stationary in K, so
+    dX = A_cᵀ dX A_c + E(dA, dB, dQ, dR, dS). For a cotangent X̄ solve the Stein
+    equation Y = A_c Y A_cᵀ + X̄; then Ā = 2 X A_c Y, B̄ = −2 X A_c Y Kᵀ, Q̄ = Y,
+    R̄ = K Y Kᵀ, S̄ = −2 Y Kᵀ. Where A_c is not stable (a failed solve) the
+    cotangents are zero, never NaN.
+    """
+    A, B, R, S, X = saved
+    X_bar = symmetrize(cotangents[0])
+    K = _gain(A, B, R, S, X)
+    A_cl = A - mm(B, K)
+    Y, ok = stein_doubling(A_cl, X_bar)
+    ok = ok & jnp.all(jnp.isfinite(K))
+    Y = masked(ok, Y)
+    K = masked(ok, K)
+    Z = 2.0 * mm(mm(X, A_cl), Y)
+    Z = masked(ok, Z)
+    return Z, -mm(Z, K.T), Y, mm(mm(K, Y), K.T), -2.0 * mm(Y, K.T)
+
+
+_dare_core.defvjp(_dare_core_fwd, _dare_core_bwd)
+
+
+def _solve_dare(A, B, Q, R, S, max_iter, tol):
+    dtype = A.dtype
+    finite_in = jnp.all(jnp.array([jnp.all(jnp.isfinite(M)) for M in (A, B, Q, R, S)]))
+    clean = lambda M: jnp.where(finite_in, M, jnp.zeros_like(M))  # noqa: E731
+    eye_m = jnp.eye(R.shape[0], dtype=dtype)
+    A, B, Q, S = clean(A), clean(B), clean(Q), clean(S)
+    R = jnp.where(finite_in, R, eye_m)
+    Q, R = symmetrize(Q), symmetrize(R)
+
+    X, iterations, converged, blew_up, singular_R = _dare_core(A, B, Q, R, S, max_iter, tol)
+    K = _gain(A, B, R, S, X)
+    ok_K = jnp.all(jnp.isfinite(K))
+    K = masked(ok_K, K)
+
+    Xs, Ks = lax.stop_gradient(X), lax.stop_gradient(K)
+    A_cl = A - mm(B, Ks)
+    radius = spectral_radius(A_cl)
+    res = mm(mm(A.T, Xs), A) - Xs - mm(mm(mm(A.T, Xs), B) + S, Ks) + Q
+    residual = fro(res) / jnp.maximum(fro(Xs) + fro(Q), jnp.finfo(dtype).tiny)
+
+    stable = radius < 1.0 - jnp.sqrt(eps(dtype))
+    accurate = residual <= jnp.sqrt(eps(dtype))
+    status = jnp.select(
+        [~finite_in, singular_R | ~ok_K, blew_up, ~converged, ~stable, ~accurate],
+        [Status.NON_FINITE, Status.SINGULAR, Status.NOT_STABILIZABLE, Status.MAX_ITERATIONS,
+         Status.NOT_STABILIZABLE, Status.SOLVED_INACCURATE],
+        Status.SOLVED,
+    ).astype(jnp.int32)
+    return RiccatiSolution(X, K, status, iterations, residual, radius)
+
+
+_solve_dare_jit = jax.jit(_solve_dare, static_argnames=("max_iter", "tol"))
+
+
+# ---------------------------------------------------------------------------------
+# Validation and public entry points
+
+
+def _validate_dare(A, B, Q, R, S, names=("A", "B", "Q", "R", "S")):
+    nA, nB, nQ, nR, nS = names
+    dtype = _checks.common_dtype(A, B, Q, R, S)
+    A = _checks.as_array(nA, A, dtype, ndim=2)
+    n = _checks.check_square(nA, A)
+    B = _checks.as_array(nB, B, dtype, ndim=2)
+    if B.shape[0] != n:
+        raise ValueError(f"{nB} must have {n} rows ({nA} is {n}x{n}), got shape {B.shape}")
+    m = B.shape[1]
+    Q = _checks.as_array(nQ, Q, dtype, ndim=2)
+    _checks.check_shape(nQ, Q, (n, n))
+    _checks.check_symmetric(nQ, Q)
+    R = _checks.as_array(nR, R, dtype, ndim=2)
+    _checks.check_shape(nR, R, (m, m))
+    _checks.check_symmetric(nR, R)
+    if S is None:
+        S = jnp.zeros((n, m), dtype)
+    else:
+        S = _checks.as_array(nS, S, dtype, ndim=2)
+        _checks.check_shape(nS, S, (n, m))
+    return A, B, Q, R, S
+
+
+def _iteration_settings(dtype, max_iter, tol):
+    max_iter = 50 if max_iter is None else _checks.check_positive_int("max_iter", max_iter)
+    tol = default_tol(dtype, 1e-10, 1e-4) if tol is None else float(tol)
+    if not tol > 0:
+        raise ValueError(f"tol must be positive, got {tol}")
+    return max_iter, tol
+
+
+def raise_if_failed(func: str, status) -> None:
+    """Raise ``LinAlgError`` (a ``ValueError``) for a concrete failed status; no-op under tracing."""
+    if isinstance(status, jax.core.Tracer):
+        return
+    code = int(status)
+    if code not in (Status.SOLVED, Status.SOLVED_INACCURATE):
+        raise np.linalg.LinAlgError(
+            f"{func} failed with status {Status(code).name}; call the solve_* form to "
+            f"inspect the status inside jit")
+
+
+def solve_dare(A, B, Q, R, S=None, *, max_iter=None, tol=None) -> RiccatiSolution:
+    """Solve the DARE of ``scipy.linalg.solve_discrete_are(A, B, Q, R, s=S)``.
+
+    X = Aᵀ X A − (Aᵀ X B + S)(R + Bᵀ X B)⁻¹(Bᵀ X A + Sᵀ) + Q  (eq. 40 with a cross term).
+
+    Returns a :class:`RiccatiSolution`. ``status`` is ``NOT_STABILIZABLE`` when no
+    stabilising solution exists ((A, B) not stabilisable, or a mode on the unit circle
+    invisible to Q), ``MAX_ITERATIONS`` when the doubling did not settle within
+    ``max_iter`` steps (default 50, i.e. powers up to 2^50 of the closed loop),
+    ``NON_FINITE`` for NaN/inf input and ``SINGULAR`` when R or R + Bᵀ X B is singular.
+    ``tol`` is the relative change of X that stops the doubling (default 1e-10 in
+    float64, 1e-4 in float32; convergence is quadratic, so X is then accurate to
+    rounding). Differentiable in all matrix arguments (implicit gradient).
+
+    >>> import numpy as np
+    >>> sol = solve_dare(np.array([[1.1]]), np.array([[1.0]]), np.eye(1), np.eye(1))
+    >>> int(sol.status), round(float(sol.X[0, 0]), 4)
+    (0, 1.6753)
+    """
+    A, B, Q, R, S = _validate_dare(A, B, Q, R, S)
+    max_iter, tol = _iteration_settings(A.dtype, max_iter, tol)
+    return _solve_dare_jit(A, B, Q, R, S, max_iter=max_iter, tol=tol)
+
+
+def dare(A, B, Q, R, S=None, *, max_iter=None, tol=None) -> jax.Array:
+    """Stabilising solution X of the DARE; a drop-in for ``scipy.linalg.solve_discrete_are``.
+
+    Called eagerly, a failed solve raises ``numpy.linalg.LinAlgError``; inside ``jit`` or
+    ``vmap`` use :func:`solve_dare`, whose ``status`` says whether X is valid.
+    """
+    sol = solve_dare(A, B, Q, R, S, max_iter=max_iter, tol=tol)
+    raise_if_failed("dare", sol.status)
+    return sol.X
+
+
+def solve_lqr(Phi, Gamma, Wx, Wu, *, max_iter=None, tol=None) -> LQRSolution:
+    """Infinite-horizon LQ regulator (eqs. 39–40) with diagnostics.
+
+    G∞ = (Wu + Γᵀ S∞ Γ)⁻¹ Γᵀ S∞ Φ for u = −G∞ x, where S∞ solves the ARE (40).
+    Wx may be semi-definite provided (Φ, Wx^½) is detectable (ERRATA, Thm 2).
+    """
+    A, B, Q, R, S = _validate_dare(Phi, Gamma, Wx, Wu, None, names=("Phi", "Gamma", "Wx", "Wu", "S"))
+    max_iter, tol = _iteration_settings(A.dtype, max_iter, tol)
+    sol = _solve_dare_jit(A, B, Q, R, S, max_iter=max_iter, tol=tol)
+    return LQRSolution(sol.K, sol.X, sol.status, sol.iterations, sol.residual, sol.closed_loop_radius)
+
+
+def lqr(Phi, Gamma, Wx, Wu, *, max_iter=None, tol=None):
+    """(G∞, S∞) of eqs. 39–40; the state feedback is u = −G∞ x (eq. 41).
+
+    Matches ``control.dlqr(Phi, Gamma, Wx, Wu)[:2]``. Eager failures raise
+    ``LinAlgError``; inside ``jit`` use :func:`solve_lqr`.
+    """
+    sol = solve_lqr(Phi, Gamma, Wx, Wu, max_iter=max_iter, tol=tol)
+    raise_if_failed("lqr", sol.status)
+    return sol.G, sol.S
+
+
+def _lqr_finite(Phi, Gamma, Wx, Wu, WN, N):
+    def step(S_next, _):
+        GtS = mm(Gamma.T, S_next)
+        G = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(Wu + mm(GtS, Gamma)), mm(GtS, Phi))
+        A_cl = Phi - mm(Gamma, G)
+        S = symmetrize(mm(mm(A_cl.T, S_next), A_cl) + Wx + mm(mm(G.T, Wu), G))
+        return S, (G, S)
+
+    _, (G, S) = lax.scan(step, WN, None, length=N, reverse=True)
+    return G, jnp.concatenate([S, WN[None]], axis=0)
+
+
+_lqr_finite_jit = jax.jit(_lqr_finite, static_argnames=("N",))
+
+
+def lqr_finite(Phi, Gamma, Wx, Wu, WN, N):
+    """Finite-horizon LQ gains by the backward Riccati recursion, eqs. 37–38.
+
+    G(k) = (Wu + Γᵀ S(k+1) Γ)⁻¹ Γᵀ S(k+1) Φ,
+    S(k) = (Φ − Γ G(k))ᵀ S(k+1) (Φ − Γ G(k)) + Wx + G(k)ᵀ Wu G(k),  S(N) = W_N,
+
+    as one reverse ``lax.scan``. Returns G with shape (N, m, n) (G[k] = G(k), for
+    u(k) = −G(k) x(k)) and S with shape (N + 1, n, n).
+    """
+    Phi, Gamma, Wx, Wu, _ = _validate_dare(Phi, Gamma, Wx, Wu, None,
+                                           names=("Phi", "Gamma", "Wx", "Wu", "S"))
+    WN = _checks.as_array("WN", WN, Phi.dtype, ndim=2)
+    _checks.check_shape("WN", WN, Phi.shape)
+    _checks.check_symmetric("WN", WN)
+    N = _checks.check_positive_int("N", N)
+    return _lqr_finite_jit(Phi, Gamma, Wx, Wu, WN, N=N)
+
+
+def _dlyap(A, Q):
+    n = A.shape[0]
+    lhs = jnp.eye(n * n, dtype=A.dtype) - jnp.kron(A, A)
+    return jnp.linalg.solve(lhs, Q.reshape(-1)).reshape(n, n)
+
+
+_dlyap_jit = jax.jit(_dlyap)
+
+
+def dlyap(A, Q):
+    """Solve A X Aᵀ − X + Q = 0, as ``scipy.linalg.solve_discrete_lyapunov(A, Q)``.
+
+    Solved directly as (I − A ⊗ A) vec X = vec Q, so any A without eigenvalue pairs
+    λᵢλⱼ = 1 works (sizes up to a few tens of states). The terminal weight of
+    eqs. 155/206, X = Φᵀ X Φ + Q, is ``dlyap(Phi.T, Q)``.
+    """
+    dtype = _checks.common_dtype(A, Q)
+    A = _checks.as_array("A", A, dtype, ndim=2)
+    n = _checks.check_square("A", A)
+    Q = _checks.as_array("Q", Q, dtype, ndim=2)
+    _checks.check_shape("Q", Q, (n, n))
+    return _dlyap_jit(A, Q)

@@ -1,0 +1,45 @@
+"""Test set-up: float64 available (tests may set global config; the library never does),
+per-dtype tolerances in one table, and generators of random design problems."""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+# One table of tolerances per dtype (relative errors against an independent reference).
+TOL = {
+    np.float64: {"design": 1e-8, "grad": 1e-6, "loose": 1e-6},
+    np.float32: {"design": 2e-3, "grad": 5e-2, "loose": 1e-2},
+}
+
+
+@pytest.fixture(params=[np.float64, np.float32], ids=["float64", "float32"])
+def dtype(request):
+    return request.param
+
+
+def rel_err(a, b):
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return float(np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-300))
+
+
+def random_dare_problem(rng, n, m, *, unstable=False, rank_q=None, cross=False):
+    """A well-posed DARE (stabilisable, detectable): (A, B, Q, R, S)."""
+    A = rng.normal(size=(n, n))
+    radius = np.max(np.abs(np.linalg.eigvals(A)))
+    A *= (rng.uniform(1.05, 1.6) if unstable else rng.uniform(0.3, 0.95)) / radius
+    B = rng.normal(size=(n, m))
+    k = n if rank_q is None else rank_q
+    F = rng.normal(size=(k, n))
+    Q = F.T @ F + (0.0 if rank_q is not None else 0.1 * np.eye(n))
+    Rf = rng.normal(size=(m, m))
+    R = Rf @ Rf.T + m * np.eye(m)
+    S = None
+    if cross:
+        # Keep Q - S R^-1 S^T positive semi-definite: S = F^T T with a small T.
+        T = 0.3 * rng.normal(size=(k, m))
+        S = F.T @ T
+        Q = Q + S @ np.linalg.solve(R, S.T)
+    return A, B, Q, R, S
