@@ -43,12 +43,14 @@ def fro(x):
     return jnp.sqrt(jnp.sum(x * x))
 
 
-def spectral_radius(M, squarings: int = 30):
+def spectral_radius(M, squarings: int = 24):
     """Spectral radius ρ(M) from ‖M^(2^j)‖^(1/2^j), by repeated squaring with rescaling.
 
-    Works on every backend (no non-symmetric eigensolver) and under ``vmap``; with 30
-    squarings the estimate is within about 1e-8 relative of ρ(M), Jordan blocks
-    included, which is what stability tests need.
+    Works on every backend (no non-symmetric eigensolver) and under ``vmap``. The
+    estimate never falls below ρ(M) (up to rounding) and exceeds it by a factor
+    c^(2^-squarings), c the conditioning of M's eigenvectors (Jordan blocks included):
+    with 24 squarings about 1e-6 relative for c = 1e7, so ρ(M) = 1 is never taken for
+    stable, while only loops slower than about 0.999999 can be taken for unstable.
     """
     dtype = M.dtype
     tiny = jnp.finfo(dtype).tiny

@@ -195,7 +195,7 @@ def _validate_dare(A, B, Q, R, S, names=("A", "B", "Q", "R", "S")):
 
 def _iteration_settings(dtype, max_iter, tol):
     max_iter = 50 if max_iter is None else _checks.check_positive_int("max_iter", max_iter)
-    tol = default_tol(dtype, 1e-10, 1e-4) if tol is None else float(tol)
+    tol = default_tol(dtype, 1e-8, 1e-4) if tol is None else float(tol)
     if not tol > 0:
         raise ValueError(f"tol must be positive, got {tol}")
     return max_iter, tol
@@ -222,7 +222,7 @@ def solve_dare(A, B, Q, R, S=None, *, max_iter=None, tol=None) -> RiccatiSolutio
     invisible to Q), ``MAX_ITERATIONS`` when the doubling did not settle within
     ``max_iter`` steps (default 50, i.e. powers up to 2^50 of the closed loop),
     ``NON_FINITE`` for NaN/inf input and ``SINGULAR`` when R or R + Bᵀ X B is singular.
-    ``tol`` is the relative change of X that stops the doubling (default 1e-10 in
+    ``tol`` is the relative change of X that stops the doubling (default 1e-8 in
     float64, 1e-4 in float32; convergence is quadratic, so X is then accurate to
     rounding). Differentiable in all matrix arguments (implicit gradient).
 
