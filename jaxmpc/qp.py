@@ -1,0 +1,446 @@
+"""Dense convex QP:  min ½ xᵀH x + fᵀx  subject to  lower ≤ A x ≤ upper.
+
+Algorithm: the operator-splitting ADMM of OSQP (Stellato et al., 2020), dense, with
+  * modified Ruiz equilibration of the KKT matrix and cost scaling, done at set-up;
+  * step sizes ρ per row (×1e3 on equality rows, ρ_min on free rows) and the inverse
+    of H + σI + Aᵀ diag(ρ) A computed once at set-up (:func:`qp_setup`), so a closed
+    loop that only changes (f, lower, upper) reuses it; ρ is adapted at termination
+    checks (every ``check_every`` iterations), refactoring only when it moves by 5×;
+  * primal and dual infeasibility certificates from successive differences (δy, δx);
+  * an active-set polish: the equality-constrained QP on the guessed active rows is
+    solved by a proximal method of multipliers (a few n×n Cholesky solves), and kept
+    when it is primal/dual feasible to tolerance — this is what brings the answer from
+    ADMM accuracy to near rounding.
+Work under ``vmap`` is bounded: the outer ``while_loop`` stops at ``max_iter``, and
+members that finished are frozen, so a batch member's result equals its solo solve.
+
+Gradients (:func:`solve_qp`) are implicit: the KKT system on the active set at the
+solution, never the unrolled iterations; members that did not solve get zero
+cotangents.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from . import _checks
+from ._checks import Status
+from ._linalg import masked
+
+RHO_EQ_SCALE = 1e3
+RHO_MIN, RHO_MAX = 1e-6, 1e6
+ALPHA = 1.6
+
+
+class QPSetup(NamedTuple):
+    """What depends only on (H, A) and the row types: scaled data, step sizes, factor.
+
+    H and A are the scaled matrices c·D H D and E A D; ``D`` (n,) and ``E`` (m,) the
+    Ruiz scalings, ``cost_scale`` c; ``rho`` (m,) and ``sigma`` the ADMM step sizes;
+    ``K_inv`` the inverse of H + σI + Aᵀ diag(ρ) A.
+    """
+
+    H: jax.Array
+    A: jax.Array
+    D: jax.Array
+    E: jax.Array
+    cost_scale: jax.Array
+    rho: jax.Array
+    sigma: jax.Array
+    K_inv: jax.Array
+
+
+class QPSolution(NamedTuple):
+    """x, the constraint duals y (y < 0 at an active lower bound, > 0 at an upper), the
+    constraint values z = A x projected on the bounds, ``status`` (a
+    :class:`~jaxmpc.Status`), ADMM iterations, and ∞-norm primal/dual residuals."""
+
+    x: jax.Array
+    y: jax.Array
+    z: jax.Array
+    status: jax.Array
+    iterations: jax.Array
+    primal_residual: jax.Array
+    dual_residual: jax.Array
+
+
+def _inf_norm(v):
+    return jnp.max(jnp.abs(v), initial=0.0)
+
+
+def _spd_inverse(M):
+    factor = jax.scipy.linalg.cho_factor(M, lower=True)
+    return jax.scipy.linalg.cho_solve(factor, jnp.eye(M.shape[0], dtype=M.dtype))
+
+
+def _row_rho(rho, lower, upper):
+    free = jnp.isinf(lower) & jnp.isinf(upper)
+    equality = lower == upper
+    return jnp.where(free, RHO_MIN, jnp.where(equality, RHO_EQ_SCALE * rho, rho))
+
+
+def _kkt_inverse(H, A, rho, sigma):
+    n = H.shape[0]
+    return _spd_inverse(H + sigma * jnp.eye(n, dtype=H.dtype) + (A.T * rho) @ A)
+
+
+def _ruiz(H, A, iters):
+    """Modified Ruiz equilibration of [[H, Aᵀ], [A, 0]] (OSQP §5.1)."""
+    n, m = H.shape[0], A.shape[0]
+    dtype = H.dtype
+    tiny = 1e-4
+
+    def body(_, carry):
+        D, E, Hs, As = carry
+        col = jnp.maximum(jnp.max(jnp.abs(Hs), axis=0), jnp.max(jnp.abs(As), axis=0, initial=0.0))
+        row = jnp.max(jnp.abs(As), axis=1, initial=0.0)
+        d = 1.0 / jnp.sqrt(jnp.clip(col, tiny, 1e4))
+        e = 1.0 / jnp.sqrt(jnp.clip(row, tiny, 1e4))
+        return D * d, E * e, d[:, None] * Hs * d[None, :], e[:, None] * As * d[None, :]
+
+    init = (jnp.ones(n, dtype), jnp.ones(m, dtype), H, A)
+    D, E, Hs, As = lax.fori_loop(0, iters, body, init)
+    mean_col = jnp.mean(jnp.max(jnp.abs(Hs), axis=0))
+    c = 1.0 / jnp.clip(mean_col, tiny, 1e4)
+    return D, E, c, c * Hs, As
+
+
+def _setup(H, A, lower, upper, rho, sigma, scaling_iters):
+    H = 0.5 * (H + H.T)
+    D, E, c, Hs, As = _ruiz(H, A, scaling_iters)
+    rho_vec = _row_rho(jnp.asarray(rho, H.dtype), lower, upper)
+    sigma = jnp.asarray(sigma, H.dtype)
+    return QPSetup(Hs, As, D, E, c, rho_vec, sigma, _kkt_inverse(Hs, As, rho_vec, sigma))
+
+
+class _State(NamedTuple):
+    x: jax.Array
+    z: jax.Array
+    y: jax.Array
+    dx: jax.Array
+    dy: jax.Array
+    rho: jax.Array
+    K_inv: jax.Array
+
+
+def _admm_step(s: QPSetup, f, lower, upper, st: _State) -> _State:
+    rhs = s.sigma * st.x - f + s.A.T @ (st.rho * st.z - st.y)
+    x_tilde = st.K_inv @ rhs
+    z_tilde = s.A @ x_tilde
+    x_new = ALPHA * x_tilde + (1.0 - ALPHA) * st.x
+    z_relax = ALPHA * z_tilde + (1.0 - ALPHA) * st.z
+    z_new = jnp.clip(z_relax + st.y / st.rho, lower, upper)
+    y_new = st.y + st.rho * (z_relax - z_new)
+    return _State(x_new, z_new, y_new, x_new - st.x, y_new - st.y, st.rho, st.K_inv)
+
+
+def _residuals(s: QPSetup, f, x, z, y):
+    """Unscaled ∞-norm residuals and their tolerance scales (OSQP §3.4)."""
+    Ax, Hx, ATy = s.A @ x, s.H @ x, s.A.T @ y
+    E_inv, D_inv = 1.0 / s.E, 1.0 / s.D
+    r_prim = _inf_norm(E_inv * (Ax - z))
+    r_dual = _inf_norm(D_inv * (Hx + f + ATy)) / s.cost_scale
+    prim_scale = jnp.maximum(_inf_norm(E_inv * Ax), _inf_norm(E_inv * z))
+    dual_scale = jnp.maximum(jnp.maximum(_inf_norm(D_inv * Hx), _inf_norm(D_inv * ATy)),
+                             _inf_norm(D_inv * f)) / s.cost_scale
+    return r_prim, r_dual, prim_scale, dual_scale
+
+
+def _primal_infeasible(s, lower, upper, dy, eps):
+    """δy certifies infeasibility: Aᵀδy ≈ 0 and uᵀδy₊ + lᵀδy₋ < 0 (OSQP §3.3)."""
+    dy_unscaled = s.E * dy
+    norm = _inf_norm(dy_unscaled)
+    support = jnp.sum(jnp.where(dy > 0, upper * dy, 0.0) + jnp.where(dy < 0, lower * dy, 0.0))
+    support = jnp.where(jnp.isfinite(support), support, jnp.inf)
+    return (norm > 0) & (_inf_norm((s.A.T @ dy) / s.D) <= eps * norm) & (support <= -eps * norm)
+
+
+def _dual_infeasible(s, f, lower, upper, dx, eps):
+    """δx certifies unboundedness: Hδx ≈ 0, fᵀδx < 0 and Aδx within the recession cone."""
+    norm = _inf_norm(s.D * dx)
+    Adx = s.A @ dx / s.E
+    in_cone = jnp.all(jnp.where(jnp.isinf(upper), True, Adx <= eps * norm)
+                      & jnp.where(jnp.isinf(lower), True, Adx >= -eps * norm))
+    return ((norm > 0) & (_inf_norm((s.H @ dx) / s.D) <= s.cost_scale * eps * norm)
+            & (f @ dx < -s.cost_scale * eps * norm) & in_cone)
+
+
+def _equality_qp(H, g, A, b, active, x0, iters=25):
+    """min ½xᵀHx + gᵀx s.t. A_i x = b_i on ``active`` rows, by the proximal method of
+    multipliers: (H + δI + Aᵀ M A/δ) x = δ x_j − g − Aᵀ y + Aᵀ M b/δ, y += M (A x − b)/δ.
+    δ = 10·√eps balances the conditioning of the factor against the contraction per
+    step. Returns (x, y), y zero on inactive rows."""
+    n = H.shape[0]
+    delta = 10.0 * jnp.sqrt(jnp.finfo(H.dtype).eps)
+    mask = active.astype(H.dtype)
+    factor = jax.scipy.linalg.cho_factor(
+        H + delta * jnp.eye(n, dtype=H.dtype) + (A.T * (mask / delta)) @ A, lower=True)
+
+    def body(_, carry):
+        x, y = carry
+        x = jax.scipy.linalg.cho_solve(factor, delta * x - g - A.T @ y + A.T @ (mask * b / delta))
+        return x, y + mask * (A @ x - b) / delta
+
+    return lax.fori_loop(0, iters, body, (x0, jnp.zeros_like(b)))
+
+
+def _polish(s, f, lower, upper, x, z, y, tol):
+    """Active-set refinement of an ADMM point; returns (x, z, y, accepted)."""
+    lower_active = (z - lower < -y) | (lower == upper)
+    upper_active = (upper - z < y) & ~(lower == upper)
+    active = lower_active | upper_active
+    b = jnp.where(lower_active, lower, jnp.where(upper_active, upper, 0.0))
+    b = jnp.where(active, b, 0.0)
+    xp, yp = _equality_qp(s.H, f, s.A, b, active, x)
+    Axp = s.A @ xp
+    zp = jnp.clip(Axp, lower, upper)
+    sign_ok = jnp.all(jnp.where(upper_active & (yp < 0), -yp <= tol, True)
+                      & jnp.where(lower_active & ~(lower == upper) & (yp > 0), yp <= tol, True))
+    yp = jnp.where(lower_active & ~(lower == upper), jnp.minimum(yp, 0.0),
+                   jnp.where(upper_active, jnp.maximum(yp, 0.0), yp))
+    rp, rd, _, _ = _residuals(s, f, xp, zp, yp)
+    r0p, r0d, _, _ = _residuals(s, f, x, z, y)
+    finite = jnp.all(jnp.isfinite(xp)) & jnp.all(jnp.isfinite(yp))
+    accept = finite & sign_ok & (jnp.maximum(rp, rd) <= jnp.maximum(jnp.maximum(r0p, r0d), tol))
+    keep = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
+    return keep(xp, x), keep(zp, z), keep(yp, y), accept
+
+
+class _Loop(NamedTuple):
+    k: jax.Array
+    state: _State
+    status: jax.Array
+
+
+def _solve(setup: QPSetup, f, lower, upper, x0, y0, *, max_iter, check_every, eps_abs, eps_rel,
+           eps_infeasible, adaptive_rho, polish):
+    dtype = setup.H.dtype
+    finite_in = (jnp.all(jnp.isfinite(f)) & ~jnp.any(jnp.isnan(lower)) & ~jnp.any(jnp.isnan(upper))
+                 & jnp.all(jnp.isfinite(setup.K_inv))
+                 & jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(y0)))
+    crossed = jnp.any(lower > upper)
+    s = setup
+    # Scaled vectors: f̃ = c D f, l̃ = E l, ũ = E u, x̃ = D⁻¹ x, ỹ = c E⁻¹ y.
+    fs = jnp.where(finite_in, s.cost_scale * s.D * f, 0.0)
+    ls = jnp.where(finite_in, s.E * lower, -jnp.inf)
+    us = jnp.where(finite_in, s.E * upper, jnp.inf)
+    xs = jnp.where(finite_in, x0 / s.D, 0.0)
+    ys = jnp.where(finite_in, s.cost_scale * y0 / s.E, 0.0)
+    zs = jnp.clip(s.A @ xs, ls, us)
+    zero_x, zero_y = jnp.zeros_like(xs), jnp.zeros_like(ys)
+    state = _State(xs, zs, ys, zero_x, zero_y, s.rho, s.K_inv)
+    base_rho = s.rho
+
+    def check(st: _State):
+        r_prim, r_dual, p_scale, d_scale = _residuals(s, fs, st.x, st.z, st.y)
+        solved = (r_prim <= eps_abs + eps_rel * p_scale) & (r_dual <= eps_abs + eps_rel * d_scale)
+        p_inf = _primal_infeasible(s, ls, us, st.dy, eps_infeasible)
+        d_inf = _dual_infeasible(s, fs, ls, us, st.dx, eps_infeasible)
+        status = jnp.select([solved, p_inf, d_inf], [Status.SOLVED, Status.PRIMAL_INFEASIBLE,
+                                                    Status.DUAL_INFEASIBLE], -1)
+        if adaptive_rho:
+            ratio = jnp.sqrt((r_prim / jnp.maximum(p_scale, 1e-30))
+                             / jnp.maximum(r_dual / jnp.maximum(d_scale, 1e-30), 1e-30))
+            ratio = jnp.clip(ratio, 1e-3, 1e3)
+            move = (ratio > 5.0) | (ratio < 0.2)
+            rho = jnp.clip(st.rho * jnp.where(move, ratio, 1.0), RHO_MIN, RHO_MAX)
+            rho = jnp.where(base_rho == RHO_MIN, RHO_MIN, rho)
+            K_inv = lax.cond(move, lambda: _kkt_inverse(s.H, s.A, rho, s.sigma), lambda: st.K_inv)
+            # Keep the scaled multiplier consistent: ỹ does not depend on ρ.
+            st = st._replace(rho=rho, K_inv=jnp.where(jnp.all(jnp.isfinite(K_inv)), K_inv, st.K_inv))
+        return st, status.astype(jnp.int32)
+
+    def cond(loop: _Loop):
+        return (loop.k < max_iter) & (loop.status < 0)
+
+    def body(loop: _Loop):
+        st = lax.fori_loop(0, check_every, lambda _, st: _admm_step(s, fs, ls, us, st), loop.state)
+        st, status = check(st)
+        return _Loop(loop.k + check_every, st, status)
+
+    init_status = jnp.where(finite_in, jnp.where(crossed, Status.PRIMAL_INFEASIBLE, -1),
+                            Status.NON_FINITE).astype(jnp.int32)
+    loop = lax.while_loop(cond, body, _Loop(jnp.int32(0), state, init_status))
+    st = loop.state
+    r_prim, r_dual, p_scale, d_scale = _residuals(s, fs, st.x, st.z, st.y)
+    near = (r_prim <= 10 * (eps_abs + eps_rel * p_scale)) & (r_dual <= 10 * (eps_abs + eps_rel * d_scale))
+    status = jnp.where(loop.status >= 0, loop.status,
+                       jnp.where(near, Status.SOLVED_INACCURATE, Status.MAX_ITERATIONS))
+    x, z, y = st.x, st.z, st.y
+    if polish:
+        tol = eps_abs + eps_rel * jnp.maximum(p_scale, d_scale)
+        xp, zp, yp, accepted = _polish(s, fs, ls, us, x, z, y, tol)
+        use = (status == Status.SOLVED) | (status == Status.SOLVED_INACCURATE) | (status == Status.MAX_ITERATIONS)
+        x, z, y = (jnp.where(use, a, b) for a, b in ((xp, x), (zp, z), (yp, y)))
+        r_prim, r_dual, p_scale, d_scale = _residuals(s, fs, x, z, y)
+        now_solved = use & accepted & (r_prim <= eps_abs + eps_rel * p_scale) & (
+            r_dual <= eps_abs + eps_rel * d_scale)
+        status = jnp.where(now_solved, Status.SOLVED, status)
+    x_out, y_out, z_out = s.D * x, s.E * y / s.cost_scale, z / s.E
+    ok = status != Status.NON_FINITE
+    x_out, y_out, z_out = masked(ok, (x_out, y_out, z_out))
+    return QPSolution(x_out, y_out, jnp.where(jnp.isfinite(z_out), z_out, 0.0),
+                      status.astype(jnp.int32), loop.k, r_prim, r_dual)
+
+
+# ---------------------------------------------------------------------------------
+# Implicit differentiation on the active set
+
+
+def _kkt_vjp(H, A, lower, upper, sol: QPSolution, x_bar):
+    """Cotangents of (H, f, A, lower, upper) for x̄, from the KKT system on the active set.
+
+    With active rows 𝒜: H x + f + A_𝒜ᵀ y_𝒜 = 0, A_𝒜 x = b_𝒜. Solve
+    H w + A_𝒜ᵀ v = x̄, A_𝒜 w = 0; then f̄ = −w, H̄ = −½(w xᵀ + x wᵀ),
+    Ā = −(y wᵀ + v xᵀ), and b̄ = v goes to lower or upper by the sign of y.
+    """
+    x, y = sol.x, sol.y
+    scale = jnp.maximum(_inf_norm(y), 1.0)
+    tiny = jnp.sqrt(jnp.finfo(x.dtype).eps) * scale
+    lower_active = y < -tiny
+    upper_active = y > tiny
+    active = lower_active | upper_active
+    w, v = _equality_qp(H, -x_bar, A, jnp.zeros_like(y), active, jnp.zeros_like(x))
+    H_bar = -0.5 * (jnp.outer(w, x) + jnp.outer(x, w))
+    A_bar = -(jnp.outer(y, w) + jnp.outer(v, x))
+    return H_bar, -w, A_bar, jnp.where(lower_active, v, 0.0), jnp.where(upper_active, v, 0.0)
+
+
+def _validate_qp(H, f, A, lower, upper):
+    dtype = _checks.common_dtype(H, f, A)
+    H = _checks.as_array("H", H, dtype, ndim=2)
+    n = _checks.check_square("H", H)
+    _checks.check_symmetric("H", H)
+    f = _checks.as_array("f", f, dtype, ndim=1)
+    _checks.check_shape("f", f, (n,))
+    A = _checks.as_array("A", A, dtype, ndim=2)
+    if A.shape[1] != n:
+        raise ValueError(f"A must have {n} columns (H is {n}x{n}), got shape {A.shape}")
+    m = A.shape[0]
+    lower = _bound("lower", lower, dtype, m, -jnp.inf)
+    upper = _bound("upper", upper, dtype, m, jnp.inf)
+    if _checks._is_concrete(lower) and _checks._is_concrete(upper) and bool(jnp.any(lower > upper)):
+        i = int(jnp.argmax(lower > upper))
+        raise ValueError(f"lower must not exceed upper: lower[{i}] = {float(lower[i])} > "
+                         f"upper[{i}] = {float(upper[i])}")
+    return H, f, A, lower, upper
+
+
+def _bound(name, value, dtype, m, default):
+    if value is None:
+        return jnp.full((m,), default, dtype)
+    b = jnp.asarray(value, dtype)
+    if b.ndim != 1 or b.shape[0] != m:
+        raise ValueError(f"{name} must have shape ({m},), got {tuple(b.shape)}")
+    if _checks._is_concrete(b) and bool(jnp.any(jnp.isnan(b))):
+        raise ValueError(f"{name} has NaN entries (use ±inf for absent bounds)")
+    return b
+
+
+def _options(dtype, max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish):
+    f64 = jnp.dtype(dtype) == jnp.float64
+    eps_abs = (1e-7 if f64 else 1e-4) if eps_abs is None else float(eps_abs)
+    eps_rel = (1e-7 if f64 else 1e-4) if eps_rel is None else float(eps_rel)
+    eps_infeasible = (1e-6 if f64 else 1e-4) if eps_infeasible is None else float(eps_infeasible)
+    return dict(max_iter=_checks.check_positive_int("max_iter", max_iter),
+                check_every=_checks.check_positive_int("check_every", check_every),
+                eps_abs=eps_abs, eps_rel=eps_rel, eps_infeasible=eps_infeasible,
+                adaptive_rho=bool(adaptive_rho), polish=bool(polish))
+
+
+_setup_jit = jax.jit(_setup, static_argnames=("scaling_iters",))
+_solve_jit = jax.jit(_solve, static_argnames=("max_iter", "check_every", "eps_abs", "eps_rel",
+                                              "eps_infeasible", "adaptive_rho", "polish"))
+
+
+def qp_setup(H, A, lower=None, upper=None, *, rho=0.1, sigma=1e-6, scaling_iters=10) -> QPSetup:
+    """Factor-once data for :func:`qp_solve`: scalings, step sizes and the KKT inverse.
+
+    ``lower``/``upper`` only set the row types (equality rows, free rows) for the step
+    sizes; later solves may use any bounds.
+    """
+    H, f, A, lower, upper = _validate_qp(H, jnp.zeros(jnp.shape(H)[0]), A, lower, upper)
+    return _setup_jit(H, A, lower, upper, rho, sigma, scaling_iters=scaling_iters)
+
+
+def qp_solve(setup: QPSetup, f, lower, upper, x0=None, y0=None, *, max_iter=4000, check_every=25,
+             eps_abs=None, eps_rel=None, eps_infeasible=None, adaptive_rho=True,
+             polish=True) -> QPSolution:
+    """Solve the QP of ``setup`` for new (f, lower, upper), warm-started from (x0, y0).
+
+    Tolerances default to 1e-7 (float64) and 1e-4 (float32), absolute and relative,
+    on the ∞-norm residuals of OSQP §3.4. Not differentiable in the set-up; use
+    :func:`solve_qp` for gradients.
+    """
+    n, m = setup.H.shape[0], setup.A.shape[0]
+    dtype = setup.H.dtype
+    f = _checks.as_array("f", f, dtype, ndim=1)
+    _checks.check_shape("f", f, (n,))
+    lower = _bound("lower", lower, dtype, m, -jnp.inf)
+    upper = _bound("upper", upper, dtype, m, jnp.inf)
+    x0 = jnp.zeros(n, dtype) if x0 is None else jnp.asarray(x0, dtype)
+    y0 = jnp.zeros(m, dtype) if y0 is None else jnp.asarray(y0, dtype)
+    _checks.check_shape("x0", x0, (n,))
+    _checks.check_shape("y0", y0, (m,))
+    opts = _options(dtype, max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
+    return _solve_jit(setup, f, lower, upper, x0, y0, **opts)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(7,))
+def _solve_qp_diff(H, f, A, lower, upper, x0, y0, options):
+    setup = _setup(H, A, lower, upper, 0.1, 1e-6, 10)
+    return _solve(setup, f, lower, upper, x0, y0, **dict(options))
+
+
+def _solve_qp_fwd(H, f, A, lower, upper, x0, y0, options):
+    sol = _solve_qp_diff(H, f, A, lower, upper, x0, y0, options)
+    return sol, (H, A, lower, upper, sol)
+
+
+def _solve_qp_bwd(options, saved, cotangents):
+    H, A, lower, upper, sol = saved
+    ok = (sol.status == Status.SOLVED) | (sol.status == Status.SOLVED_INACCURATE)
+    x_bar = jnp.where(ok, cotangents.x, 0.0)
+    grads = masked(ok, _kkt_vjp(0.5 * (H + H.T), A, lower, upper, sol, x_bar))
+    grads = jax.tree_util.tree_map(lambda g: jnp.where(jnp.isfinite(g), g, 0.0), grads)
+    return (*grads, jnp.zeros_like(sol.x), jnp.zeros_like(sol.y))
+
+
+_solve_qp_diff.defvjp(_solve_qp_fwd, _solve_qp_bwd)
+_solve_qp_diff_jit = jax.jit(_solve_qp_diff, static_argnums=(7,))
+
+
+def solve_qp(H, f, A, lower=None, upper=None, x0=None, y0=None, *, max_iter=4000, check_every=25,
+             eps_abs=None, eps_rel=None, eps_infeasible=None, adaptive_rho=True,
+             polish=True) -> QPSolution:
+    """Solve min ½ xᵀHx + fᵀx s.t. lower ≤ A x ≤ upper (H positive semi-definite).
+
+    Bounds may be ±inf (``None`` means no bound) and rows with lower = upper are
+    equalities. Returns a :class:`QPSolution`; ``status`` says SOLVED,
+    SOLVED_INACCURATE, MAX_ITERATIONS, PRIMAL_INFEASIBLE, DUAL_INFEASIBLE or
+    NON_FINITE. Differentiable in H, f, A, lower and upper through the solution ``x``
+    (implicit differentiation on the active set).
+
+    >>> import numpy as np
+    >>> sol = solve_qp(np.eye(2), np.array([-1.0, -1.0]), np.eye(2), upper=np.array([0.5, 2.0]))
+    >>> np.round(np.asarray(sol.x), 6).tolist(), int(sol.status)
+    ([0.5, 1.0], 0)
+    """
+    H, f, A, lower, upper = _validate_qp(H, f, A, lower, upper)
+    n, m = H.shape[0], A.shape[0]
+    x0 = jnp.zeros(n, H.dtype) if x0 is None else jnp.asarray(x0, H.dtype)
+    y0 = jnp.zeros(m, H.dtype) if y0 is None else jnp.asarray(y0, H.dtype)
+    opts = _options(H.dtype, max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
+    return _solve_qp_diff_jit(H, f, A, lower, upper, x0, y0, tuple(sorted(opts.items())))
+
+
+def solve_box_qp(H, f, lower=None, upper=None, x0=None, y0=None, **options) -> QPSolution:
+    """min ½ xᵀHx + fᵀx s.t. lower ≤ x ≤ upper: :func:`solve_qp` with A = I."""
+    n = jnp.shape(f)[0]
+    dtype = _checks.common_dtype(H, f)
+    return solve_qp(H, f, jnp.eye(n, dtype=dtype), lower, upper, x0, y0, **options)

@@ -1,0 +1,181 @@
+"""QP solver against Clarabel (through cvxpy), infeasibility certificates, batch
+isolation, the set-up/solve split and implicit gradients against finite differences."""
+
+import cvxpy as cp
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxmpc as jm
+from jaxmpc import qp
+
+from conftest import TOL
+
+
+def random_qp(rng, n, m, *, singular=False, kinds=True):
+    M = rng.normal(size=(n, n))
+    H = M @ M.T / n + (0.0 if singular else 0.1) * np.eye(n)
+    if singular:
+        H[:, 0] = H[0, :] = 0.0  # a direction with no curvature, bounded by constraints
+    f = 3.0 * rng.normal(size=n)
+    A = rng.normal(size=(m, n))
+    if singular:
+        A[0] = np.eye(n)[0]
+    if kinds and m > 3:
+        A[-1] = A[-2]  # a redundant row
+    centre = A @ rng.normal(size=n)
+    lower = centre - rng.uniform(0.1, 1.0, m)
+    upper = centre + rng.uniform(0.1, 1.0, m)
+    if kinds:
+        one_sided = rng.uniform(size=m) < 0.3
+        lower[one_sided & (rng.uniform(size=m) < 0.5)] = -np.inf
+        upper[one_sided & ~np.isinf(lower)] = np.inf
+        equality = (rng.uniform(size=m) < 0.1) & ~one_sided
+        equality[0] = False if singular else equality[0]
+        lower[equality] = upper[equality] = centre[equality]
+    return H, f, A, lower, upper
+
+
+def clarabel(H, f, A, lower, upper):
+    x = cp.Variable(H.shape[0])
+    cons = []
+    lo, up = np.isfinite(lower), np.isfinite(upper)
+    if lo.any():
+        cons.append(A[lo] @ x >= lower[lo])
+    if up.any():
+        cons.append(A[up] @ x <= upper[up])
+    prob = cp.Problem(cp.Minimize(0.5 * cp.quad_form(x, cp.psd_wrap(H)) + f @ x), cons)
+    prob.solve(solver="CLARABEL", tol_gap_abs=1e-11, tol_gap_rel=1e-11, tol_feas=1e-11)
+    return prob.value
+
+
+batched_qp = jax.jit(jax.vmap(lambda H, f, A, l, u: qp.solve_qp(H, f, A, l, u)))
+
+
+@pytest.mark.parametrize("n,m", [(4, 8), (10, 30), (20, 60)])
+def test_random_qps_match_clarabel(n, m):
+    rng = np.random.default_rng(n * 100 + m)
+    problems = [random_qp(rng, n, m, singular=i % 4 == 3) for i in range(24)]
+    stacked = [np.stack(p) for p in zip(*problems)]
+    sol = batched_qp(*stacked)
+    assert np.all(np.asarray(sol.status) == jm.Status.SOLVED)
+    for i, (H, f, A, lower, upper) in enumerate(problems):
+        x = np.asarray(sol.x[i])
+        value = 0.5 * x @ H @ x + f @ x
+        ref = clarabel(H, f, A, lower, upper)
+        assert abs(value - ref) <= 1e-6 * max(1.0, abs(ref)), i
+        violation = np.max(np.maximum(lower - A @ x, A @ x - upper))
+        assert violation <= 1e-6, i
+
+
+def test_float32_well_conditioned():
+    rng = np.random.default_rng(3)
+    for _ in range(6):
+        H, f, A, lower, upper = random_qp(rng, 6, 10, kinds=False)
+        sol = qp.solve_qp(*(v.astype(np.float32) for v in (H, f, A, lower, upper)))
+        assert sol.x.dtype == jnp.float32
+        assert int(sol.status) in (jm.Status.SOLVED, jm.Status.SOLVED_INACCURATE)
+        x = np.asarray(sol.x, np.float64)
+        ref = clarabel(H, f, A, lower, upper)
+        assert abs(0.5 * x @ H @ x + f @ x - ref) <= TOL[np.float32]["loose"] * max(1.0, abs(ref))
+        assert np.max(np.maximum(lower - A @ x, A @ x - upper)) <= 1e-3
+
+
+def test_primal_infeasible_duplicated_row():
+    """As OSQP's tests build it: one row duplicated with disjoint bounds."""
+    rng = np.random.default_rng(4)
+    H, f, A, lower, upper = random_qp(rng, 5, 6, kinds=False)
+    A = np.vstack([A, A[:1]])
+    lower = np.append(lower, upper[0] + 1.0)
+    upper = np.append(upper, upper[0] + 2.0)
+    assert int(qp.solve_qp(H, f, A, lower, upper).status) == jm.Status.PRIMAL_INFEASIBLE
+
+
+def test_unbounded_is_dual_infeasible():
+    H = np.diag([1.0, 0.0])
+    f = np.array([0.0, -1.0])
+    A = np.array([[1.0, 0.0], [0.0, 1.0]])
+    sol = qp.solve_qp(H, f, A, np.array([-1.0, 0.0]), np.array([1.0, np.inf]))
+    assert int(sol.status) == jm.Status.DUAL_INFEASIBLE
+
+
+def test_batch_isolation_with_infeasible_and_nan_members():
+    rng = np.random.default_rng(5)
+    problems = [random_qp(rng, 4, 6, kinds=False) for _ in range(5)]
+    H, f, A, lower, upper = (np.stack(p) for p in zip(*problems))
+    f[1, 0] = np.nan
+    A[3, 5] = A[3, 0]
+    lower[3, 5], upper[3, 5] = upper[3, 0] + 1.0, upper[3, 0] + 2.0
+    A[3, 4] = A[3, 0]
+    lower[3, 4], upper[3, 4] = lower[3, 0], upper[3, 0]
+    sol = batched_qp(H, f, A, lower, upper)
+    status = np.asarray(sol.status)
+    assert status[1] == jm.Status.NON_FINITE and status[3] == jm.Status.PRIMAL_INFEASIBLE
+    assert np.all(np.isfinite(sol.x)) and np.all(np.isfinite(sol.y))
+    for i in (0, 2, 4):
+        assert status[i] == jm.Status.SOLVED
+        solo = qp.solve_qp(H[i], f[i], A[i], lower[i], upper[i])
+        np.testing.assert_allclose(sol.x[i], solo.x, rtol=1e-9, atol=1e-10)
+
+
+def test_setup_solve_split_and_warm_start():
+    rng = np.random.default_rng(6)
+    H, f, A, lower, upper = random_qp(rng, 8, 20, kinds=False)
+    setup = qp.qp_setup(H, A, lower, upper)
+    cold = qp.qp_solve(setup, f, lower, upper)
+    direct = qp.solve_qp(H, f, A, lower, upper)
+    np.testing.assert_allclose(cold.x, direct.x, rtol=1e-9, atol=1e-10)
+    f2 = f + 0.01 * rng.normal(size=8)
+    warm = qp.qp_solve(setup, f2, lower, upper, x0=cold.x, y0=cold.y)
+    again = qp.qp_solve(setup, f2, lower, upper)
+    assert int(warm.iterations) < int(again.iterations)
+    np.testing.assert_allclose(warm.x, again.x, rtol=1e-7, atol=1e-8)
+
+
+def test_gradients_match_finite_differences():
+    rng = np.random.default_rng(7)
+    H, f, A, lower, upper = random_qp(rng, 5, 8, kinds=False)
+    w = rng.normal(size=5)
+
+    def loss(H, f, A, lower, upper):
+        return jnp.dot(w, qp.solve_qp(H, f, A, lower, upper).x)
+
+    args = (H, f, A, lower, upper)
+    sol = qp.solve_qp(*args)
+    assert np.sum(np.abs(np.asarray(sol.y)) > 1e-6) >= 1  # some constraints active
+    grads = jax.grad(loss, argnums=(0, 1, 2, 3, 4))(*args)
+    h = 1e-6
+    for i, g in enumerate(grads):
+        D = rng.normal(size=args[i].shape)
+        if i == 0:
+            D = D + D.T
+        plus = list(args)
+        minus = list(args)
+        plus[i] = args[i] + h * D
+        minus[i] = args[i] - h * D
+        fd = float((loss(*plus) - loss(*minus)) / (2 * h))
+        assert abs(float(jnp.sum(g * D)) - fd) <= 1e-5 * max(1.0, abs(fd)), i
+
+
+def test_gradient_of_infeasible_member_is_zero_not_nan():
+    H = np.eye(2)
+    A = np.array([[1.0, 1.0], [1.0, 1.0]])
+    g = jax.grad(lambda f: jnp.sum(qp.solve_qp(H, f, A, np.array([0.0, 2.0]),
+                                               np.array([1.0, 3.0])).x))(np.ones(2))
+    assert np.all(np.isfinite(g)) and np.all(np.asarray(g) == 0)
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(H=np.ones((2, 3))), "H must be a square"),
+    (dict(f=np.ones(3)), r"f must have shape \(2,\)"),
+    (dict(A=np.ones((3, 3))), "A must have 2 columns"),
+    (dict(lower=np.ones(2)), r"lower must have shape \(3,\)"),
+    (dict(lower=np.full(3, 2.0), upper=np.ones(3)), "lower must not exceed upper"),
+    (dict(H=np.array([[1.0, 1.0], [0.0, 1.0]])), "H must be symmetric"),
+])
+def test_bad_qp_input(kwargs, match):
+    args = dict(H=np.eye(2), f=np.ones(2), A=np.ones((3, 2)), lower=-np.ones(3), upper=np.ones(3))
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        qp.solve_qp(**args)
