@@ -228,8 +228,8 @@ def solve_dare(A, B, Q, R, S=None, *, max_iter=None, tol=None) -> RiccatiSolutio
 
     >>> import numpy as np
     >>> sol = solve_dare(np.array([[1.1]]), np.array([[1.0]]), np.eye(1), np.eye(1))
-    >>> int(sol.status), round(float(sol.X[0, 0]), 4)
-    (0, 1.6753)
+    >>> int(sol.status), round(float(sol.X[0, 0]), 4)  # closed form (1.21 + √5.4641) / 2
+    (0, 1.7738)
     """
     A, B, Q, R, S = _validate_dare(A, B, Q, R, S)
     max_iter, tol = _iteration_settings(A.dtype, max_iter, tol)
