@@ -25,6 +25,14 @@ def rel_err(a, b):
     return float(np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-300))
 
 
+def central_fd(f, args, i, direction, h=1e-6):
+    """Central finite difference of f(*args) along ``direction`` in argument i."""
+    plus, minus = list(args), list(args)
+    plus[i] = args[i] + h * direction
+    minus[i] = args[i] - h * direction
+    return float((f(*plus) - f(*minus)) / (2 * h))
+
+
 def random_dare_problem(rng, n, m, *, unstable=False, rank_q=None, cross=False):
     """A well-posed DARE (stabilisable, detectable): (A, B, Q, R, S)."""
     A = rng.normal(size=(n, n))

@@ -10,7 +10,7 @@ import scipy.linalg as sla
 
 import jaxmpc as jm
 
-from conftest import TOL, random_dare_problem, rel_err
+from conftest import TOL, central_fd, random_dare_problem, rel_err
 
 
 def _estimation_problem(rng, n, r, *, correlated=False, unstable=None):
@@ -113,16 +113,11 @@ def test_kalman_gain_gradient_matches_finite_differences():
 
     args = (Phi, R1, R2)
     grads = jax.grad(loss, argnums=(0, 1, 2))(*args)
-    h = 1e-6
     for i, g in enumerate(grads):
         D = rng.normal(size=args[i].shape)
         if i > 0:
             D = D + D.T
-        plus = list(args)
-        minus = list(args)
-        plus[i] = args[i] + h * D
-        minus[i] = args[i] - h * D
-        fd = float((loss(*plus) - loss(*minus)) / (2 * h))
+        fd = central_fd(loss, args, i, D)
         assert abs(float(jnp.sum(g * D)) - fd) <= TOL[np.float64]["grad"] * max(abs(fd), 1.0)
 
 

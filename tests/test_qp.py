@@ -10,7 +10,7 @@ import pytest
 import jaxmpc as jm
 from jaxmpc import qp
 
-from conftest import TOL
+from conftest import TOL, central_fd
 
 
 def random_qp(rng, n, m, *, singular=False, kinds=True):
@@ -145,16 +145,11 @@ def test_gradients_match_finite_differences():
     sol = qp.solve_qp(*args)
     assert np.sum(np.abs(np.asarray(sol.y)) > 1e-6) >= 1  # some constraints active
     grads = jax.grad(loss, argnums=(0, 1, 2, 3, 4))(*args)
-    h = 1e-6
     for i, g in enumerate(grads):
         D = rng.normal(size=args[i].shape)
         if i == 0:
             D = D + D.T
-        plus = list(args)
-        minus = list(args)
-        plus[i] = args[i] + h * D
-        minus[i] = args[i] - h * D
-        fd = float((loss(*plus) - loss(*minus)) / (2 * h))
+        fd = central_fd(loss, args, i, D)
         assert abs(float(jnp.sum(g * D)) - fd) <= 1e-5 * max(1.0, abs(fd)), i
 
 

@@ -11,7 +11,7 @@ import scipy.linalg as sla
 import jaxmpc as jm
 from jaxmpc import riccati
 
-from conftest import TOL, random_dare_problem, rel_err
+from conftest import TOL, central_fd, random_dare_problem, rel_err
 
 SHAPES = [(1, 1), (2, 1), (3, 2), (4, 2), (6, 3), (8, 2), (10, 3), (12, 4)]
 KINDS = [dict(), dict(unstable=True), dict(rank_q=1), dict(cross=True),
@@ -156,14 +156,6 @@ def _loss_dare(A, B, Q, R, S, W):
     return jnp.sum(W * jm.solve_dare(A, B, Q, R, S).X)
 
 
-def _central_fd(f, args, i, direction, h=1e-6):
-    plus = list(args)
-    minus = list(args)
-    plus[i] = args[i] + h * direction
-    minus[i] = args[i] - h * direction
-    return (f(*plus) - f(*minus)) / (2 * h)
-
-
 @pytest.mark.parametrize("seed", range(4))
 def test_dare_gradient_matches_finite_differences(seed):
     rng = np.random.default_rng(10 + seed)
@@ -176,7 +168,7 @@ def test_dare_gradient_matches_finite_differences(seed):
         D = rng.normal(size=args[i].shape)
         if i in (2, 3):
             D = D + D.T  # weights stay symmetric
-        fd = float(_central_fd(_loss_dare, args, i, D))
+        fd = float(central_fd(_loss_dare, args, i, D))
         assert abs(float(jnp.sum(g * D)) - fd) <= TOL[np.float64]["grad"] * max(abs(fd), 1.0), i
 
 
@@ -208,7 +200,7 @@ def test_lqr_gain_gradient_matches_finite_differences():
     for i, (g, M) in enumerate([(gQ, Q), (gR, R)]):
         D = rng.normal(size=M.shape)
         D = D + D.T
-        fd = float(_central_fd(loss, (Q, R), i, D))
+        fd = float(central_fd(loss, (Q, R), i, D))
         assert abs(float(jnp.sum(g * D)) - fd) <= 1e-6 * max(abs(fd), 1.0)
 
 
