@@ -1,8 +1,8 @@
 """jaxmpc: linear MPC and LQG in JAX — batched, jitted and differentiable.
 
 Every function works on one problem (no batch axis) and is batched with ``jax.vmap``.
-The library never changes global JAX configuration: for float64, call
-``jax.config.update("jax_enable_x64", True)`` yourself.
+The library never changes global JAX configuration: for float64, turn on JAX's
+64-bit mode yourself at start-up (the README shows how).
 """
 
 from importlib.metadata import PackageNotFoundError, version

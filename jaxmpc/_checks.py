@@ -43,14 +43,14 @@ def _is_concrete(x) -> bool:
 
 def _warn_if_x64_disabled(x) -> None:
     global _x64_warned
-    if _x64_warned or jax.config.jax_enable_x64:
+    if _x64_warned or jax.dtypes.canonicalize_dtype(np.float64) == np.float64:
         return
     if getattr(x, "dtype", None) == np.float64:
         _x64_warned = True
         warnings.warn(
-            "jaxmpc received float64 arrays but JAX's x64 mode is off, so the work "
-            "runs in float32. Call jax.config.update('jax_enable_x64', True) at "
-            "start-up for float64.",
+            "jaxmpc received float64 arrays but JAX's 64-bit mode is off, so the work "
+            "runs in float32. Turn the 64-bit mode on at start-up for float64 (the "
+            "README shows how).",
             stacklevel=4,
         )
 

@@ -117,6 +117,6 @@ def test_float64_warning_when_x64_is_off():
             "with warnings.catch_warnings(record=True) as w:\n"
             "    warnings.simplefilter('always')\n"
             "    jm.dlyap(0.5 * np.eye(2), np.eye(2)); jm.dlyap(0.5 * np.eye(2), np.eye(2))\n"
-            "print(sum('x64' in str(x.message) for x in w))\n")
+            "print(sum('64-bit mode' in str(x.message) for x in w))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "1"
