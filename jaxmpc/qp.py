@@ -219,7 +219,6 @@ class _Loop(NamedTuple):
 
 def _solve(setup: QPSetup, f, lower, upper, x0, y0, *, max_iter, check_every, eps_abs, eps_rel,
            eps_infeasible, adaptive_rho, polish):
-    dtype = setup.H.dtype
     finite_in = (jnp.all(jnp.isfinite(f)) & ~jnp.any(jnp.isnan(lower)) & ~jnp.any(jnp.isnan(upper))
                  & jnp.all(jnp.isfinite(setup.K_inv))
                  & jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(y0)))
