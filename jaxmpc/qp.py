@@ -250,7 +250,6 @@ def _solve(setup: QPSetup, f, lower, upper, x0, y0, *, max_iter, check_every, ep
             rho = jnp.clip(st.rho * jnp.where(move, ratio, 1.0), RHO_MIN, RHO_MAX)
             rho = jnp.where(base_rho == RHO_MIN, RHO_MIN, rho)
             K_inv = lax.cond(move, lambda: _kkt_inverse(s.H, s.A, rho, s.sigma), lambda: st.K_inv)
-            # Keep the scaled multiplier consistent: ỹ does not depend on ρ.
             st = st._replace(rho=rho, K_inv=jnp.where(jnp.all(jnp.isfinite(K_inv)), K_inv, st.K_inv))
         return st, status.astype(jnp.int32)
 
@@ -291,7 +290,7 @@ def _solve(setup: QPSetup, f, lower, upper, x0, y0, *, max_iter, check_every, ep
 # Implicit differentiation on the active set
 
 
-def _kkt_vjp(H, A, lower, upper, sol: QPSolution, x_bar):
+def _kkt_vjp(H, A, sol: QPSolution, x_bar):
     """Cotangents of (H, f, A, lower, upper) for x̄, from the KKT system on the active set.
 
     With active rows 𝒜: H x + f + A_𝒜ᵀ y_𝒜 = 0, A_𝒜 x = b_𝒜. Solve
@@ -398,14 +397,14 @@ def _solve_qp_diff(H, f, A, lower, upper, x0, y0, options):
 
 def _solve_qp_fwd(H, f, A, lower, upper, x0, y0, options):
     sol = _solve_qp_diff(H, f, A, lower, upper, x0, y0, options)
-    return sol, (H, A, lower, upper, sol)
+    return sol, (H, A, sol)
 
 
 def _solve_qp_bwd(options, saved, cotangents):
-    H, A, lower, upper, sol = saved
+    H, A, sol = saved
     ok = (sol.status == Status.SOLVED) | (sol.status == Status.SOLVED_INACCURATE)
     x_bar = jnp.where(ok, cotangents.x, 0.0)
-    grads = masked(ok, _kkt_vjp(0.5 * (H + H.T), A, lower, upper, sol, x_bar))
+    grads = masked(ok, _kkt_vjp(0.5 * (H + H.T), A, sol, x_bar))
     grads = jax.tree_util.tree_map(lambda g: jnp.where(jnp.isfinite(g), g, 0.0), grads)
     return (*grads, jnp.zeros_like(sol.x), jnp.zeros_like(sol.y))
 

@@ -102,8 +102,7 @@ def test_dlyap_matches_scipy(dtype):
             F = rng.normal(size=(n, n))
             Q = F @ F.T
             X = jm.dlyap(A.astype(dtype), Q.astype(dtype))
-            assert rel_err(X, sla.solve_discrete_lyapunov(A, Q)) <= TOL[dtype]["loose"] * (
-                1 if scale < 1 else 100)
+            assert rel_err(X, sla.solve_discrete_lyapunov(A, Q)) <= TOL[dtype]["design"]
 
 
 # --- failures carry a status, never a hang or a silent answer -------------------------
