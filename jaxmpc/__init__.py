@@ -14,6 +14,9 @@ from .kalman import (KalmanFilterSolution, KalmanSolution, kalman_filter, kalman
                      solve_kalman_predictor)
 from .model import (AugmentedModel, LinearModel, Noise, augment, c2d, disturbance_bias,
                     input_bias, noise_from_disturbance, noise_from_innovations, output_bias)
+from .prediction import (MPCWeights, Prediction, augmented_prediction, control_horizon_blocks,
+                         innovation_bias_prediction, mpc_constraint_bounds, mpc_constraint_matrix,
+                         mpc_hessian, mpc_linear_term, mpc_weights)
 from .qp import QPSetup, QPSolution, qp_setup, qp_solve, solve_box_qp, solve_qp
 from .riccati import (LQRSolution, RiccatiSolution, dare, dlyap, lqr, lqr_finite, solve_dare,
                       solve_lqr)
@@ -25,9 +28,10 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
 
 __all__ = [
     "AugmentedModel", "KalmanFilterSolution", "KalmanSolution", "LQRSolution", "LinearModel",
-    "Noise", "QPSetup", "QPSolution", "RiccatiSolution", "Status", "augment", "c2d", "dare", "disturbance_bias", "dlyap",
-    "input_bias", "kalman_filter", "kalman_predictor", "kalman_predictor_finite",
-    "lqg_closed_loop", "lqr", "lqr_finite", "noise_from_disturbance", "noise_from_innovations",
+    "MPCWeights", "Noise", "Prediction", "QPSetup", "QPSolution", "RiccatiSolution", "Status", "augment", "augmented_prediction", "c2d", "control_horizon_blocks", "dare", "disturbance_bias", "dlyap",
+    "innovation_bias_prediction", "input_bias", "kalman_filter", "kalman_predictor", "kalman_predictor_finite",
+    "lqg_closed_loop", "lqr", "lqr_finite", "mpc_constraint_bounds", "mpc_constraint_matrix",
+    "mpc_hessian", "mpc_linear_term", "mpc_weights", "noise_from_disturbance", "noise_from_innovations",
     "output_bias", "qp_setup", "qp_solve", "solve_box_qp", "solve_dare", "solve_kalman_filter", "solve_kalman_predictor", "solve_lqr",
     "solve_qp", "spectral_radius", "status_name",
 ]

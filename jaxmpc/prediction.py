@@ -1,0 +1,222 @@
+"""MPC prediction matrices and the condensed QP (notes §4.1–§4.2.3, eqs. 120–194).
+
+Predictions over p steps, with the future inputs parametrised by q decision moves
+U_f = [u(k|k); …] through input blocks (eqs. 146–150): block i holds its move for
+``blocks[i]`` steps, so a control horizon q is ``blocks = (1,)*(q-1) + (p-q+1,)``
+(eq. 146/171). Then
+
+    Ŷ = S_x x̂(k|k−1) + S_u U_f + S_d d(k)                                  (172)
+
+where d(k) is the filtered innovation e_f(k) (innovation bias, eq. 173: S_η) or the
+augmented-model innovation e_a(k) (eqs. 142–145: the first step carries L_a e_a).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from . import _checks
+from ._linalg import mm
+
+
+class Prediction(NamedTuple):
+    """Ŷ = S_x x̂ + S_u U_f + S_d d (eq. 172), ΔU = Λ U_f − Λ0 u(k−1) (eq. 180).
+
+    Shapes: S_x (p·r, n), S_u (p·r, q·m), S_d (p·r, r), Lambda (q·m, q·m),
+    Lambda0 (q·m, m), and ``expand`` (p·m, q·m) maps U_f to the p per-step inputs.
+    """
+
+    S_x: jax.Array
+    S_u: jax.Array
+    S_d: jax.Array
+    Lambda: jax.Array
+    Lambda0: jax.Array
+    expand: jax.Array
+
+
+def control_horizon_blocks(p: int, q: int) -> tuple[int, ...]:
+    """Blocks of a control horizon q over p steps: moves free for q−1 steps, then held (eq. 146)."""
+    p = _checks.check_positive_int("p", p)
+    q = _checks.check_positive_int("q", q)
+    if q > p:
+        raise ValueError(f"the control horizon q = {q} may not exceed the prediction horizon p = {p}")
+    return (1,) * (q - 1) + (p - q + 1,)
+
+
+def _validate_blocks(p, q, blocks):
+    if blocks is None:
+        return control_horizon_blocks(p, p if q is None else q)
+    if q is not None:
+        raise ValueError("give either q (control horizon) or blocks (input blocking), not both")
+    blocks = tuple(int(b) for b in blocks)
+    if not blocks or min(blocks) < 1 or sum(blocks) != p:
+        raise ValueError(f"blocks must be positive integers summing to p = {p}, got {blocks}")
+    return blocks
+
+
+def _expansion(blocks, m, dtype):
+    """(p·m × q·m) 0/1 matrix: step j takes the move of the block it falls in (eqs. 147–149)."""
+    owner = np.repeat(np.arange(len(blocks)), blocks)
+    E = (owner[:, None] == np.arange(len(blocks))[None, :]).astype(np.float64)
+    return jnp.asarray(np.kron(E, np.eye(m)), dtype)
+
+
+def _differencing(q, m, dtype):
+    """Λ and Λ0 of eq. 181 (moves between block starts, Remark 7)."""
+    Lam = np.eye(q * m) - np.eye(q * m, k=-m)
+    Lam0 = np.zeros((q * m, m))
+    Lam0[:m] = np.eye(m)
+    return jnp.asarray(Lam, dtype), jnp.asarray(Lam0, dtype)
+
+
+def _markov(Phi, Gamma, C, p):
+    """[CΦʲ] for j = 1…p and [CΦʲΓ] for j = 0…p−1, by one scan."""
+    def step(P, _):  # P = Φʲ
+        return mm(Phi, P), (mm(C, mm(Phi, P)), mm(C, mm(P, Gamma)), P)
+
+    n = Phi.shape[0]
+    _, (CPhi, CPhiG, powers) = lax.scan(step, jnp.eye(n, dtype=Phi.dtype), None, length=p)
+    return CPhi, CPhiG, powers
+
+
+def _build(Phi, Gamma, C, first_step, p, blocks, offset_identity):
+    r, m = C.shape[0], Gamma.shape[1]
+    CPhi, CPhiG, powers = _markov(Phi, Gamma, C, p)
+    S_x = CPhi.reshape(p * r, -1)
+    j = np.arange(p)
+    lag = j[:, None] - j[None, :]  # block (j, i): C Φ^(j−i) Γ for j ≥ i
+    full = jnp.where((lag >= 0)[:, :, None, None], CPhiG[np.clip(lag, 0, p - 1)], 0.0)
+    full = full.transpose(0, 2, 1, 3).reshape(p * r, p * m)
+    expand = _expansion(blocks, m, Phi.dtype)
+    S_u = mm(full, expand)
+    # Disturbance term: Σ_{i<j} C Φ^i · first_step (+ I for the innovation-bias output offset).
+    cumulative = jnp.cumsum(powers, axis=0)  # I + Φ + … + Φ^(j−1) for j = 1…p
+    S_d = jnp.einsum("ri,jik->jrk", C, jnp.einsum("jik,kl->jil", cumulative, first_step)) \
+        if offset_identity else jnp.einsum("ri,jik,kl->jrl", C, powers, first_step)
+    if offset_identity:
+        S_d = S_d + jnp.eye(r, dtype=Phi.dtype)
+    Lam, Lam0 = _differencing(len(blocks), m, Phi.dtype)
+    return Prediction(S_x, S_u, S_d.reshape(p * r, -1), Lam, Lam0, expand)
+
+
+_build_jit = jax.jit(_build, static_argnames=("p", "blocks", "offset_identity"))
+
+
+def _validate_system(Phi, Gamma, C, gain, gain_name):
+    dtype = _checks.common_dtype(Phi, Gamma, C, gain)
+    Phi = _checks.as_array("Phi", Phi, dtype, ndim=2)
+    n = _checks.check_square("Phi", Phi)
+    Gamma = _checks.as_array("Gamma", Gamma, dtype, ndim=2)
+    if Gamma.shape[0] != n:
+        raise ValueError(f"Gamma must have {n} rows (Phi is {n}x{n}), got shape {Gamma.shape}")
+    C = _checks.as_array("C", C, dtype, ndim=2)
+    if C.shape[1] != n:
+        raise ValueError(f"C must have {n} columns (Phi is {n}x{n}), got shape {C.shape}")
+    r = C.shape[0]
+    gain = jnp.zeros((n, r), dtype) if gain is None else _checks.as_array(gain_name, gain, dtype, ndim=2)
+    _checks.check_shape(gain_name, gain, (n, r))
+    return Phi, Gamma, C, gain
+
+
+def innovation_bias_prediction(Phi, Gamma, C, p, q=None, *, blocks=None, L=None) -> Prediction:
+    """Predictions of the innovation-bias formulation, eqs. 129–135 and 172–174.
+
+    ŷ(k+j|k) = CΦʲ x̂(k|k−1) + Σ CΦ^(j−1−i) Γ u(k+i|k) + [C(Φ^(j−1)+…+I)L + I] e_f(k),
+
+    so ``S_d`` is S_η of eq. 173. ``L = None`` is the open-loop observer of Remark 5
+    (S_η = [I; …; I], eqs. 136–139). ``q`` is the control horizon (default p) or
+    ``blocks`` the input-blocking lengths m_i (eqs. 147–150).
+    """
+    Phi, Gamma, C, L = _validate_system(Phi, Gamma, C, L, "L")
+    p = _checks.check_positive_int("p", p)
+    return _build_jit(Phi, Gamma, C, L, p=p, blocks=_validate_blocks(p, q, blocks),
+                      offset_identity=True)
+
+
+def augmented_prediction(Phi_a, Gamma_a, C_a, L_a, p, q=None, *, blocks=None) -> Prediction:
+    """Predictions of the state-augmentation formulation, eqs. 142–145:
+
+    x̂a(k+1|k) = Φa x̂a(k|k−1) + Γua u(k|k) + La e_a(k), later steps without La, so
+    ŷ(k+j|k) = Ca Φaʲ x̂a(k|k−1) + Σ Ca Φa^(j−1−i) Γua u(k+i|k) + Ca Φa^(j−1) La e_a(k).
+    ``S_d`` multiplies e_a(k).
+    """
+    Phi_a, Gamma_a, C_a, L_a = _validate_system(Phi_a, Gamma_a, C_a, L_a, "L_a")
+    p = _checks.check_positive_int("p", p)
+    return _build_jit(Phi_a, Gamma_a, C_a, L_a, p=p, blocks=_validate_blocks(p, q, blocks),
+                      offset_identity=False)
+
+
+class MPCWeights(NamedTuple):
+    """Block weights W_E = blkdiag(w_e, …, w_e, w∞) and W_U = blkdiag(w_Δu, …) (eqs. 178–179)."""
+
+    W_E: jax.Array
+    W_U: jax.Array
+
+
+def mpc_weights(w_e, w_du, w_inf, p: int, q: int) -> MPCWeights:
+    """W_E = blkdiag(w_e, …, w_e, w∞) over p output blocks (eq. 178; w∞ is an r×r weight on
+    the last predicted error) and W_U = blkdiag(w_Δu, …) over q move blocks (eq. 179)."""
+    w_e, w_du, w_inf = (jnp.asarray(w) for w in (w_e, w_du, w_inf))
+    blocks_e = [w_e] * (p - 1) + [w_inf]
+    return MPCWeights(jax.scipy.linalg.block_diag(*blocks_e), jax.scipy.linalg.block_diag(*[w_du] * q))
+
+
+def mpc_hessian(pred: Prediction, weights: MPCWeights):
+    """H = 2 (S_uᵀ W_E S_u + Λᵀ W_U Λ), eq. 183."""
+    return 2.0 * (mm(mm(pred.S_u.T, weights.W_E), pred.S_u)
+                  + mm(mm(pred.Lambda.T, weights.W_U), pred.Lambda))
+
+
+def mpc_linear_term(pred: Prediction, weights: MPCWeights, x_hat, d, u_prev, R):
+    """F(k) = −2 [S_uᵀ W_E (R − S_x x̂ − S_d d) + Λᵀ W_U Λ0 u(k−1)], eq. 184 (with S_η e_f,
+    ERRATA); the unconstrained optimum is U_f = −H⁻¹ F (eq. 185, corrected)."""
+    free = R - pred.S_x @ x_hat - pred.S_d @ d
+    return -2.0 * (pred.S_u.T @ (weights.W_E @ free)
+                   + pred.Lambda.T @ (weights.W_U @ (pred.Lambda0 @ u_prev)))
+
+
+def mpc_constraint_matrix(pred: Prediction, output_rows=None):
+    """Rows of eq. 194 as two-sided constraints: A = [I; Λ; S_u(window)].
+
+    ``output_rows`` (an index array into the p·r predicted outputs, e.g. the window
+    p1…p of eq. 159) selects the output rows; default all.
+    """
+    n_u = pred.S_u.shape[1]
+    S_y = pred.S_u if output_rows is None else pred.S_u[jnp.asarray(output_rows)]
+    return jnp.concatenate([jnp.eye(n_u, dtype=pred.S_u.dtype), pred.Lambda, S_y], axis=0)
+
+
+def _repeat(name, v, total):
+    """A per-step bound vector tiled over the horizon (or an already stacked one)."""
+    if total % v.shape[-1]:
+        raise ValueError(f"{name} has {v.shape[-1]} entries, which does not divide {total}")
+    return jnp.tile(v, total // v.shape[-1])
+
+
+def mpc_constraint_bounds(pred: Prediction, x_hat, d, u_prev, u_bounds, du_bounds, y_bounds,
+                          output_rows=None):
+    """(lower, upper) of eq. 194 (corrected): U^L ≤ U ≤ U^H,
+    ΔU^L + Λ0 u(k−1) ≤ Λ U ≤ ΔU^H + Λ0 u(k−1),
+    Y^L − S_x x̂ − S_d d ≤ S_u U ≤ Y^H − S_x x̂ − S_d d  (Y^L, not Y^H, in the last block).
+
+    Each bounds argument is a pair (low, high) of per-step vectors (m or r entries,
+    repeated over the horizon) or of stacked vectors; ±inf means unbounded.
+    """
+    dtype = pred.S_u.dtype
+    q_m, p_r = pred.S_u.shape[1], pred.S_x.shape[0]
+    (uL, uH), (duL, duH), (yL, yH) = (
+        tuple(_repeat(name, jnp.asarray(b, dtype), total) for b in bounds)
+        for name, bounds, total in (("u_bounds", u_bounds, q_m), ("du_bounds", du_bounds, q_m),
+                                    ("y_bounds", y_bounds, p_r)))
+    shift = pred.Lambda0 @ u_prev
+    free = pred.S_x @ x_hat + pred.S_d @ d
+    yL, yH = yL - free, yH - free
+    if output_rows is not None:
+        rows = jnp.asarray(output_rows)
+        yL, yH = yL[rows], yH[rows]
+    return jnp.concatenate([uL, duL + shift, yL]), jnp.concatenate([uH, duH + shift, yH])
