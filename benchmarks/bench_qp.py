@@ -1,13 +1,14 @@
-"""Batched QP throughput against OSQP looped from Python (a first, partial benchmark).
+"""Batched QP throughput against OSQP looped from Python.
 
-    python benchmarks/bench_qp.py [--batch 1000]
+    python benchmarks/bench_qp.py [--runs 5] [--steps 200]
 
-Problems: 10 variables and 60 two-sided rows (the size of the condensed MPC QP of the
-QP issue), one shared (H, A) with many (f, lower, upper) — the closed-loop / Monte
-Carlo case — with about a third of the rows active. jaxmpc: ``qp_setup`` once, then a
-vmapped ``qp_solve`` (float64). OSQP: set up once, ``update(q, l, u)`` and solve per
-problem, at eps 1e-4 and 1e-6, warm start on. Accuracy: max relative objective gap to
-OSQP at eps 1e-9 with polishing. Compile time is reported apart.
+Problems: condensed MPC QPs from closed-loop runs (``_mpc_problems``: quadruple tank,
+p = 20, q = 5, u, Δu and y rows: 10 variables, 60 two-sided rows), one shared (H, A)
+with many (F, lower, upper) — the closed-loop / Monte Carlo case. jaxmpc: ``qp_setup``
+once, then a vmapped ``qp_solve`` (float64) at its default tolerance and at 1e-4
+without polish. OSQP: set up once, ``update(q, l, u)`` and solve per problem, at eps
+1e-4 and 1e-6, warm start on. Accuracy: max relative objective gap to OSQP at eps
+1e-10 with polishing. Compile time is reported apart.
 """
 
 import argparse
@@ -22,17 +23,8 @@ import osqp  # noqa: E402
 import scipy.sparse as sp  # noqa: E402
 
 import jaxmpc as jm  # noqa: E402
+from _mpc_problems import closed_loop_qps  # noqa: E402
 from _util import time_compiled  # noqa: E402
-
-
-def problems(rng, batch, n=10, m=60):
-    M = rng.normal(size=(n, n))
-    H = M @ M.T / n + 0.1 * np.eye(n)
-    A = rng.normal(size=(m, n))
-    F = 3.0 * rng.normal(size=(batch, n))
-    centre = rng.normal(size=(batch, n)) @ A.T * 0.3
-    width = rng.uniform(0.2, 1.0, size=(batch, m))
-    return H, A, F, centre - width, centre + width
 
 
 def osqp_loop(H, A, F, L, U, eps, polish=False):
@@ -49,26 +41,32 @@ def osqp_loop(H, A, F, L, U, eps, polish=False):
 
 def main():
     parser = argparse.ArgumentParser()
-    parser.add_argument("--batch", type=int, default=1000)
+    parser.add_argument("--runs", type=int, default=5)
+    parser.add_argument("--steps", type=int, default=200)
     args = parser.parse_args()
-    rng = np.random.default_rng(0)
-    H, A, F, L, U = problems(rng, args.batch)
+    H, A, F, L, U = closed_loop_qps(args.runs, args.steps)
+    batch = len(F)
     objective = lambda X: 0.5 * np.einsum("bi,ij,bj->b", X, H, X) + np.einsum("bi,bi->b", F, X)  # noqa: E731
-    _, X_ref = osqp_loop(H, A, F, L, U, 1e-9, polish=True)
+    _, X_ref = osqp_loop(H, A, F, L, U, 1e-10, polish=True)
     ref = objective(X_ref)
+    gap_of = lambda X: np.max(np.abs(objective(X) - ref) / np.maximum(1, np.abs(ref)))  # noqa: E731
 
     setup = jm.qp_setup(H, A, L[0], U[0])
-    solve = jax.jit(jax.vmap(lambda f, lo, up: jm.qp_solve(setup, f, lo, up)))
-    compile_s, run_s = time_compiled(solve, F, L, U, repeats=3)
-    sol = solve(F, L, U)
-    gap = np.max(np.abs(objective(np.asarray(sol.x)) - ref) / np.maximum(1, np.abs(ref)))
-    rows = [("jaxmpc qp_solve (vmap)", run_s / args.batch, gap,
-             f"compile {compile_s:.1f} s, {int(np.sum(np.asarray(sol.status) == 0))} solved, "
-             f"iterations median {np.median(sol.iterations):.0f} max {np.max(sol.iterations)}")]
+    rows = []
+    for label, options in [("jaxmpc default", {}),
+                           ("jaxmpc eps 1e-4", dict(eps_abs=1e-4, eps_rel=1e-4, polish=False))]:
+        solve = jax.jit(jax.vmap(lambda f, lo, up: jm.qp_solve(setup, f, lo, up, **options)))
+        compile_s, run_s = time_compiled(solve, F, L, U, repeats=3)
+        sol = solve(F, L, U)
+        rows.append((label, run_s / batch, gap_of(np.asarray(sol.x)),
+                     f"compile {compile_s:.1f} s, {int(np.sum(np.asarray(sol.status) == 0))}/{batch} "
+                     f"solved, iterations median {np.median(sol.iterations):.0f} max "
+                     f"{np.max(sol.iterations)}"))
     for eps in (1e-4, 1e-6):
         per, X = osqp_loop(H, A, F, L, U, eps)
-        rows.append((f"OSQP loop eps {eps:g}", per, np.max(np.abs(objective(X) - ref) / np.maximum(1, np.abs(ref))), ""))
+        rows.append((f"OSQP loop eps {eps:g}", per, gap_of(X), ""))
     base = rows[0][1]
+    print(f"{batch} closed-loop MPC QPs, {H.shape[0]} variables, {A.shape[0]} rows, float64")
     print(f"{'solver':<26}{'QPs/s':>10}{'us/QP':>9}{'vs jaxmpc':>11}{'max obj gap':>13}")
     for name, per, gap, note in rows:
         print(f"{name:<26}{1 / per:>10.0f}{per * 1e6:>9.1f}{per / base:>10.2f}x{gap:>13.1e}  {note}")

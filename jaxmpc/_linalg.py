@@ -93,6 +93,30 @@ def stein_doubling(A, Q, max_iter: int = 60):
     return symmetrize(X), converged
 
 
+def spd_inverse(K):
+    """Inverse of a symmetric positive-definite K by Gauss–Jordan without pivoting.
+
+    Pivots of an SPD matrix stay positive, so no pivoting is needed. Written in plain
+    array operations, with no LAPACK custom call, so it can run inside loops under
+    ``vmap``: with jaxlib 0.10 on CPU, batched LAPACK calls (``cho_factor``,
+    ``linalg.inv``) nested in ``while_loop``/``fori_loop`` under ``vmap`` were seen to
+    deadlock in the FFI's parallel batch map for batches of about 800 and more.
+    """
+    n = K.shape[0]
+    index = jnp.arange(n)
+
+    def eliminate(k, M):
+        e = (index == k).astype(M.dtype)
+        row_k = e @ M
+        pivot = row_k @ e
+        row = jnp.where(index == k, 1.0, row_k) / pivot
+        factor = (M @ e) * (1.0 - e)
+        M = jnp.where((index == k)[None, :], 0.0, M) - jnp.outer(factor, row)
+        return jnp.where((index == k)[:, None], row[None, :], M)
+
+    return symmetrize(lax.fori_loop(0, n, eliminate, K))
+
+
 def masked(ok, x):
     """``x`` where ``ok`` else zeros: keeps NaN/inf of failed members out of results."""
     return jax.tree_util.tree_map(lambda a: jnp.where(ok, a, jnp.zeros_like(a)), x)

@@ -4,13 +4,18 @@ Algorithm: the operator-splitting ADMM of OSQP (Stellato et al., 2020), dense, w
   * modified Ruiz equilibration of the KKT matrix and cost scaling, done at set-up;
   * step sizes ρ per row (×1e3 on equality rows, ρ_min on free rows) and the inverse
     of H + σI + Aᵀ diag(ρ) A computed once at set-up (:func:`qp_setup`), so a closed
-    loop that only changes (f, lower, upper) reuses it; ρ is adapted at termination
-    checks (every ``check_every`` iterations), refactoring only when it moves by 5×;
+    loop that only changes (f, lower, upper) reuses it; ρ is adapted per problem at
+    termination checks (every ``check_every`` iterations), refactoring when it moves
+    by 5× (which makes that member's inverse its own);
   * primal and dual infeasibility certificates from successive differences (δy, δx);
-  * an active-set polish: the equality-constrained QP on the guessed active rows is
-    solved by a proximal method of multipliers (a few n×n Cholesky solves), and kept
-    when it is primal/dual feasible to tolerance — this is what brings the answer from
-    ADMM accuracy to near rounding.
+  * an active-set polish at every check: the equality-constrained QP on the guessed
+    active rows is solved by a proximal method of multipliers, the guess is updated as
+    in a primal-dual active-set method and the QP solved again; a member stops as soon
+    as its polished point meets the tolerances. On closed-loop MPC QPs this ends most
+    solves at the first check (25 iterations) and brings the answer from ADMM
+    accuracy to near rounding.
+  * inverses by :func:`~jaxmpc._linalg.spd_inverse` (no LAPACK call inside the loops;
+    see there for the jaxlib deadlock this avoids).
 Work under ``vmap`` is bounded: the outer ``while_loop`` stops at ``max_iter``, and
 members that finished are frozen, so a batch member's result equals its solo solve.
 
@@ -30,11 +35,13 @@ from jax import lax
 
 from . import _checks
 from ._checks import Status
-from ._linalg import masked
+from ._linalg import masked, spd_inverse
 
 RHO_EQ_SCALE = 1e3
 RHO_MIN, RHO_MAX = 1e-6, 1e6
 ALPHA = 1.6
+POLISH_ROUNDS = 2
+EQ_QP_ITERS = 10
 
 
 class QPSetup(NamedTuple):
@@ -73,11 +80,6 @@ def _inf_norm(v):
     return jnp.max(jnp.abs(v), initial=0.0)
 
 
-def _spd_inverse(M):
-    factor = jax.scipy.linalg.cho_factor(M, lower=True)
-    return jax.scipy.linalg.cho_solve(factor, jnp.eye(M.shape[0], dtype=M.dtype))
-
-
 def _row_rho(rho, lower, upper):
     free = jnp.isinf(lower) & jnp.isinf(upper)
     equality = lower == upper
@@ -86,7 +88,7 @@ def _row_rho(rho, lower, upper):
 
 def _kkt_inverse(H, A, rho, sigma):
     n = H.shape[0]
-    return _spd_inverse(H + sigma * jnp.eye(n, dtype=H.dtype) + (A.T * rho) @ A)
+    return spd_inverse(H + sigma * jnp.eye(n, dtype=H.dtype) + (A.T * rho) @ A)
 
 
 def _ruiz(H, A, iters):
@@ -170,45 +172,56 @@ def _dual_infeasible(s, f, lower, upper, dx, eps):
             & (f @ dx < -s.cost_scale * eps * norm) & in_cone)
 
 
-def _equality_qp(H, g, A, b, active, x0, iters=25):
+def _equality_qp(H, g, A, b, active, x0, iters=EQ_QP_ITERS):
     """min ½xᵀHx + gᵀx s.t. A_i x = b_i on ``active`` rows, by the proximal method of
-    multipliers: (H + δI + Aᵀ M A/δ) x = δ x_j − g − Aᵀ y + Aᵀ M b/δ, y += M (A x − b)/δ.
-    δ = 10·√eps balances the conditioning of the factor against the contraction per
-    step. Returns (x, y), y zero on inactive rows."""
+    multipliers in correction form: with K = H + δI + Aᵀ M A/δ (M the active mask),
+
+        x ← x − K⁻¹ (H x + g + Aᵀ (y + M (A x − b)/δ)),   y ← y + M (A x − b)/δ.
+
+    The correction form keeps an explicit, inexact K⁻¹ harmless (it only scales the
+    step), so each step is two mat-vecs. δ = 10·√eps balances the conditioning of K
+    against the contraction per step. Returns (x, y), y zero on inactive rows; for an
+    inconsistent active set the multipliers grow and the caller's residual test fails.
+    """
     n = H.shape[0]
     delta = 10.0 * jnp.sqrt(jnp.finfo(H.dtype).eps)
     mask = active.astype(H.dtype)
-    factor = jax.scipy.linalg.cho_factor(
-        H + delta * jnp.eye(n, dtype=H.dtype) + (A.T * (mask / delta)) @ A, lower=True)
+    K_inv = spd_inverse(H + delta * jnp.eye(n, dtype=H.dtype) + (A.T * (mask / delta)) @ A)
 
     def body(_, carry):
         x, y = carry
-        x = jax.scipy.linalg.cho_solve(factor, delta * x - g - A.T @ y + A.T @ (mask * b / delta))
+        x = x - K_inv @ (H @ x + g + A.T @ (y + mask * (A @ x - b) / delta))
         return x, y + mask * (A @ x - b) / delta
 
     return lax.fori_loop(0, iters, body, (x0, jnp.zeros_like(b)))
 
 
-def _polish(s, f, lower, upper, x, z, y, tol):
-    """Active-set refinement of an ADMM point; returns (x, z, y, accepted)."""
-    lower_active = (z - lower < -y) | (lower == upper)
-    upper_active = (upper - z < y) & ~(lower == upper)
-    active = lower_active | upper_active
-    b = jnp.where(lower_active, lower, jnp.where(upper_active, upper, 0.0))
-    b = jnp.where(active, b, 0.0)
-    xp, yp = _equality_qp(s.H, f, s.A, b, active, x)
-    Axp = s.A @ xp
-    zp = jnp.clip(Axp, lower, upper)
-    sign_ok = jnp.all(jnp.where(upper_active & (yp < 0), -yp <= tol, True)
-                      & jnp.where(lower_active & ~(lower == upper) & (yp > 0), yp <= tol, True))
-    yp = jnp.where(lower_active & ~(lower == upper), jnp.minimum(yp, 0.0),
-                   jnp.where(upper_active, jnp.maximum(yp, 0.0), yp))
-    rp, rd, _, _ = _residuals(s, f, xp, zp, yp)
-    r0p, r0d, _, _ = _residuals(s, f, x, z, y)
-    finite = jnp.all(jnp.isfinite(xp)) & jnp.all(jnp.isfinite(yp))
-    accept = finite & sign_ok & (jnp.maximum(rp, rd) <= jnp.maximum(jnp.maximum(r0p, r0d), tol))
-    keep = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
-    return keep(xp, x), keep(zp, z), keep(yp, y), accept
+def _active_sets(Ax, y, lower, upper):
+    """Guessed active rows: lower if A x − l < −y, upper if u − A x < y, equalities always.
+
+    Applied to an ADMM point this is OSQP's polish guess; applied to an equality-QP
+    solution it is the primal-dual active-set update (violated rows enter, rows with
+    a multiplier of the wrong sign leave).
+    """
+    equality = lower == upper
+    return equality | (Ax - lower < -y), ~equality & (upper - Ax < y)
+
+
+def _polish(s, f, lower, upper, x, z, y, rounds):
+    """Solve the equality QP on the guessed active set, re-guess and repeat ``rounds``
+    times; returns (x, z, y) with z = clip(A x) and y projected on its sign cone."""
+    lower_active, upper_active = _active_sets(z, y, lower, upper)
+    for _ in range(rounds):
+        used = (lower_active, upper_active)
+        b = jnp.where(lower_active, lower, jnp.where(upper_active, upper, 0.0))
+        x, y = _equality_qp(s.H, f, s.A, b, lower_active | upper_active, x)
+        Ax = s.A @ x
+        lower_active, upper_active = _active_sets(Ax, y, lower, upper)
+    lower_used, upper_used = used
+    equality = lower == upper
+    y = jnp.where(equality, y, jnp.where(lower_used, jnp.minimum(y, 0.0),
+                                         jnp.where(upper_used, jnp.maximum(y, 0.0), 0.0)))
+    return x, jnp.clip(Ax, lower, upper), y
 
 
 class _Loop(NamedTuple):
@@ -238,6 +251,14 @@ def _solve(setup: QPSetup, f, lower, upper, x0, y0, *, max_iter, check_every, ep
     def check(st: _State):
         r_prim, r_dual, p_scale, d_scale = _residuals(s, fs, st.x, st.z, st.y)
         solved = (r_prim <= eps_abs + eps_rel * p_scale) & (r_dual <= eps_abs + eps_rel * d_scale)
+        if polish:
+            xp, zp, yp = _polish(s, fs, ls, us, st.x, st.z, st.y, POLISH_ROUNDS)
+            rpp, rdp, pps, dps = _residuals(s, fs, xp, zp, yp)
+            polished = (jnp.all(jnp.isfinite(xp)) & jnp.all(jnp.isfinite(yp))
+                        & (rpp <= eps_abs + eps_rel * pps) & (rdp <= eps_abs + eps_rel * dps))
+            keep = lambda new, old: jnp.where(polished, new, old)  # noqa: E731
+            st = st._replace(x=keep(xp, st.x), z=keep(zp, st.z), y=keep(yp, st.y))
+            solved = solved | polished
         p_inf = _primal_infeasible(s, ls, us, st.dy, eps_infeasible)
         d_inf = _dual_infeasible(s, fs, ls, us, st.dx, eps_infeasible)
         status = jnp.select([solved, p_inf, d_inf], [Status.SOLVED, Status.PRIMAL_INFEASIBLE,
@@ -270,15 +291,6 @@ def _solve(setup: QPSetup, f, lower, upper, x0, y0, *, max_iter, check_every, ep
     status = jnp.where(loop.status >= 0, loop.status,
                        jnp.where(near, Status.SOLVED_INACCURATE, Status.MAX_ITERATIONS))
     x, z, y = st.x, st.z, st.y
-    if polish:
-        tol = eps_abs + eps_rel * jnp.maximum(p_scale, d_scale)
-        xp, zp, yp, accepted = _polish(s, fs, ls, us, x, z, y, tol)
-        use = (status == Status.SOLVED) | (status == Status.SOLVED_INACCURATE) | (status == Status.MAX_ITERATIONS)
-        x, z, y = (jnp.where(use, a, b) for a, b in ((xp, x), (zp, z), (yp, y)))
-        r_prim, r_dual, p_scale, d_scale = _residuals(s, fs, x, z, y)
-        now_solved = use & accepted & (r_prim <= eps_abs + eps_rel * p_scale) & (
-            r_dual <= eps_abs + eps_rel * d_scale)
-        status = jnp.where(now_solved, Status.SOLVED, status)
     x_out, y_out, z_out = s.D * x, s.E * y / s.cost_scale, z / s.E
     ok = status != Status.NON_FINITE
     x_out, y_out, z_out = masked(ok, (x_out, y_out, z_out))
