@@ -40,7 +40,7 @@ def test_innovation_bias_prediction_matches_recursion(p, q, blocks, dtype):
         Y.append(C @ z + e_f)
     predicted = np.asarray(pred.S_x) @ x_hat + np.asarray(pred.S_u) @ U + np.asarray(pred.S_d) @ e_f
     assert pred.S_u.shape == (2 * p, 2 * n_moves)
-    assert rel_err(predicted, np.concatenate(Y)) <= TOL[dtype]["design"] * 100
+    assert rel_err(predicted, np.concatenate(Y)) <= TOL[dtype]["design"]
 
 
 def test_open_loop_observer_prediction_is_remark_5():
