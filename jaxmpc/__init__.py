@@ -9,6 +9,7 @@ from importlib.metadata import PackageNotFoundError, version
 
 from ._checks import Status, status_name
 from ._linalg import spectral_radius
+from .controllers import LQGInfo, LQGParams, LQGState, lqg_design, lqg_init, lqg_step
 from .kalman import (KalmanFilterSolution, KalmanSolution, kalman_filter, kalman_predictor,
                      kalman_predictor_finite, lqg_closed_loop, solve_kalman_filter,
                      solve_kalman_predictor)
@@ -20,6 +21,8 @@ from .prediction import (MPCWeights, Prediction, augmented_prediction, control_h
 from .qp import QPSetup, QPSolution, qp_setup, qp_solve, solve_box_qp, solve_qp
 from .riccati import (LQRSolution, RiccatiSolution, dare, dlyap, lqr, lqr_finite, solve_dare,
                       solve_lqr)
+from .simulate import Trajectory, closed_loop, covariance_sqrt, draw_noise
+from .targets import TargetDesign, innovation_bias_target, steady_state_target, target_design
 
 try:
     __version__ = version("jaxmpc")
@@ -27,11 +30,14 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
     __version__ = "0.0.0+unknown"
 
 __all__ = [
-    "AugmentedModel", "KalmanFilterSolution", "KalmanSolution", "LQRSolution", "LinearModel",
-    "MPCWeights", "Noise", "Prediction", "QPSetup", "QPSolution", "RiccatiSolution", "Status", "augment", "augmented_prediction", "c2d", "control_horizon_blocks", "dare", "disturbance_bias", "dlyap",
-    "innovation_bias_prediction", "input_bias", "kalman_filter", "kalman_predictor", "kalman_predictor_finite",
-    "lqg_closed_loop", "lqr", "lqr_finite", "mpc_constraint_bounds", "mpc_constraint_matrix",
+    "AugmentedModel", "KalmanFilterSolution", "LQGInfo", "LQGParams", "LQGState", "KalmanSolution", "LQRSolution", "LinearModel",
+    "MPCWeights", "Noise", "Prediction", "QPSetup", "QPSolution", "RiccatiSolution", "Status",
+    "TargetDesign", "Trajectory", "augment", "augmented_prediction", "c2d", "closed_loop",
+    "control_horizon_blocks", "covariance_sqrt", "draw_noise", "dare", "disturbance_bias", "dlyap",
+    "innovation_bias_prediction", "innovation_bias_target", "input_bias", "kalman_filter", "kalman_predictor", "kalman_predictor_finite",
+    "lqg_closed_loop", "lqg_design", "lqg_init", "lqg_step", "lqr", "lqr_finite", "mpc_constraint_bounds", "mpc_constraint_matrix",
     "mpc_hessian", "mpc_linear_term", "mpc_weights", "noise_from_disturbance", "noise_from_innovations",
     "output_bias", "qp_setup", "qp_solve", "solve_box_qp", "solve_dare", "solve_kalman_filter", "solve_kalman_predictor", "solve_lqr",
-    "solve_qp", "spectral_radius", "status_name",
+    "solve_qp", "spectral_radius", "status_name", "steady_state_target",
+    "target_design",
 ]
