@@ -12,8 +12,12 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ._checks import Status
 from .kalman import solve_kalman_predictor
 from .model import LinearModel, Noise, validate_model, validate_noise
+from .prediction import (MPCWeights, Prediction, innovation_bias_prediction, mpc_constraint_bounds,
+                         mpc_constraint_matrix, mpc_hessian, mpc_linear_term, mpc_weights)
+from .qp import QPSetup, qp_setup, qp_solve
 from .riccati import solve_lqr
 from .targets import TargetDesign, innovation_bias_target, target_design
 
@@ -88,3 +92,104 @@ def lqg_step(params: LQGParams, state: LQGState, y, r):
     u = u_s - p.G @ (state.x_hat - x_s)
     x_hat = p.Phi @ state.x_hat + p.Gamma @ u + p.L @ e
     return u, LQGState(x_hat, e_f), LQGInfo(e, x_s, u_s)
+
+
+class MPCParams(NamedTuple):
+    """Conventional MPC with innovation-bias predictions (§4.2, eqs. 151–194).
+
+    ``bounds`` holds the stacked (lower, upper) pairs for U, ΔU and Ŷ; the QP set-up
+    (scalings, step sizes, factor) is computed once here and carried through the loop.
+    """
+
+    Phi: jax.Array
+    Gamma: jax.Array
+    C: jax.Array
+    L: jax.Array
+    alpha: jax.Array
+    prediction: Prediction
+    weights: MPCWeights
+    qp: QPSetup
+    u_bounds: tuple
+    du_bounds: tuple
+    y_bounds: tuple
+    status: jax.Array
+
+
+class MPCState(NamedTuple):
+    """x̂(k|k−1), e_f(k−1), u(k−1), and the previous move plan and duals (warm start)."""
+
+    x_hat: jax.Array
+    e_f: jax.Array
+    u_prev: jax.Array
+    plan: jax.Array
+    duals: jax.Array
+
+
+class MPCInfo(NamedTuple):
+    e: jax.Array
+    qp_status: jax.Array
+    qp_iterations: jax.Array
+    fallback: jax.Array
+
+
+def mpc_design(model: LinearModel, noise: Noise, p: int, q: int, w_e, w_du, w_inf, alpha,
+               u_bounds, du_bounds, y_bounds) -> MPCParams:
+    """Design conventional MPC: Kalman predictor gain L (eqs. 46–47), predictions with
+    the innovation bias (eqs. 172–174), weights (178–179), the QP Hessian (183) and
+    constraint rows (194, corrected) with its set-up. Bounds are (low, high) pairs per
+    step (m, m and r entries; ±inf for none), repeated over the horizons."""
+    model = validate_model(model)
+    noise = validate_noise(noise, model.n, model.r)
+    kf = solve_kalman_predictor(model.Phi, model.C, noise.R1, noise.R2, noise.R12)
+    pred = innovation_bias_prediction(model.Phi, model.Gamma, model.C, p, q, L=kf.L)
+    weights = mpc_weights(w_e, w_du, w_inf, p, q)
+    H = mpc_hessian(pred, weights)
+    A = mpc_constraint_matrix(pred)
+    dtype = model.Phi.dtype
+    u_bounds, du_bounds, y_bounds = (tuple(jnp.asarray(b, dtype) for b in pair)
+                                     for pair in (u_bounds, du_bounds, y_bounds))
+    zeros_x, zeros_r, zeros_m = jnp.zeros(model.n, dtype), jnp.zeros(model.r, dtype), jnp.zeros(model.m, dtype)
+    lower, upper = mpc_constraint_bounds(pred, zeros_x, zeros_r, zeros_m, u_bounds, du_bounds, y_bounds)
+    setup = qp_setup(H, A, lower, upper)
+    alpha = jnp.broadcast_to(jnp.asarray(alpha, dtype), (model.r,))
+    return MPCParams(model.Phi, model.Gamma, model.C, kf.L, alpha, pred, weights, setup,
+                     u_bounds, du_bounds, y_bounds, kf.status)
+
+
+def mpc_init(params: MPCParams, x_hat0=None, u_prev=None) -> MPCState:
+    dtype = params.Phi.dtype
+    n, m, r = params.Phi.shape[0], params.Gamma.shape[1], params.C.shape[0]
+    n_u, n_rows = params.qp.A.shape[1], params.qp.A.shape[0]
+    x_hat0 = jnp.zeros(n, dtype) if x_hat0 is None else jnp.asarray(x_hat0, dtype)
+    u_prev = jnp.zeros(m, dtype) if u_prev is None else jnp.asarray(u_prev, dtype)
+    return MPCState(x_hat0, jnp.zeros(r, dtype), u_prev, jnp.tile(u_prev, n_u // m),
+                    jnp.zeros(n_rows, dtype))
+
+
+def mpc_step(params: MPCParams, state: MPCState, y, r):
+    """One sample of conventional MPC:
+
+    e(k) = y(k) − C x̂(k|k−1);  e_f(k) = α e_f(k−1) + (1 − α) e(k)        (44, 95)
+    U_f = argmin ½ Uᵀ H U + F(k)ᵀ U  s.t. the rows of eq. 194            (182–194)
+    u(k) = first move of U_f;  x̂(k+1|k) = Φ x̂ + Γ u(k) + L e(k)           (45)
+
+    with R(k) = r(k) over the horizon. The QP is warm-started from the previous plan
+    shifted by one move. If it fails, the previous plan, shifted, is applied (clipped to
+    the input bounds) and ``info.fallback`` is set; u(k) is never NaN.
+    """
+    p = params
+    m = p.Gamma.shape[1]
+    e = y - p.C @ state.x_hat
+    e_f = p.alpha * state.e_f + (1.0 - p.alpha) * e
+    R = jnp.tile(r, p.prediction.S_x.shape[0] // r.shape[0])
+    F = mpc_linear_term(p.prediction, p.weights, state.x_hat, e_f, state.u_prev, R)
+    lower, upper = mpc_constraint_bounds(p.prediction, state.x_hat, e_f, state.u_prev,
+                                         p.u_bounds, p.du_bounds, p.y_bounds)
+    shifted = jnp.concatenate([state.plan[m:], state.plan[-m:]])
+    sol = qp_solve(p.qp, F, lower, upper, x0=shifted, y0=state.duals)
+    ok = (sol.status == Status.SOLVED) | (sol.status == Status.SOLVED_INACCURATE)
+    plan = jnp.where(ok, sol.x, shifted)
+    u = jnp.where(ok, plan[:m], jnp.clip(plan[:m], p.u_bounds[0], p.u_bounds[1]))
+    duals = jnp.where(ok, sol.y, jnp.zeros_like(sol.y))
+    x_hat = p.Phi @ state.x_hat + p.Gamma @ u + p.L @ e
+    return u, MPCState(x_hat, e_f, u, plan, duals), MPCInfo(e, sol.status, sol.iterations, ~ok)

@@ -1,0 +1,100 @@
+"""Conventional MPC in closed loop: with loose bounds it is the unconstrained law
+U = −H⁻¹F; with active bounds its moves match OSQP solving the same QP at every step;
+under mismatch and a step disturbance it is offset-free and never violates input bounds."""
+
+import jax.numpy as jnp
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+import jaxmpc as jm
+from jaxmpc import controllers, simulate
+from jaxmpc.plants import quadruple_tank
+
+P, Q = 12, 3
+NOISE = jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2))
+W_E, W_DU, W_INF = np.eye(2), 0.1 * np.eye(2), np.eye(2)
+INF = (np.full(2, -np.inf), np.full(2, np.inf))
+
+
+def _params(u_bounds=INF, du_bounds=INF, y_bounds=INF, alpha=0.9):
+    return controllers.mpc_design(quadruple_tank(), NOISE, P, Q, W_E, W_DU, W_INF, alpha,
+                                  u_bounds, du_bounds, y_bounds)
+
+
+def _run(params, plant=None, steps=80, setpoint=(0.5, -0.3), disturbances=None):
+    plant = plant or quadruple_tank()
+    setpoints = jnp.where(jnp.arange(steps)[:, None] >= 5, jnp.array(setpoint), 0.0)
+    return simulate.closed_loop(plant, controllers.mpc_step, params, controllers.mpc_init(params),
+                                jnp.zeros(4), setpoints, disturbances=disturbances)
+
+
+def _reference_loop(params, steps, setpoint, solve):
+    """The same closed loop in NumPy: predictions from the definitions (eqs. 172–184)."""
+    Phi, Gamma, C, L = (np.asarray(M) for M in (params.Phi, params.Gamma, params.C, params.L))
+    S_x, S_u, S_d, Lam, Lam0 = (np.asarray(M) for M in params.prediction[:5])
+    W_E_blk, W_U_blk = (np.asarray(M) for M in params.weights)
+    H = 2 * (S_u.T @ W_E_blk @ S_u + Lam.T @ W_U_blk @ Lam)
+    x, x_hat, e_f, u_prev = np.zeros(4), np.zeros(4), np.zeros(2), np.zeros(2)
+    us = []
+    for k in range(steps):
+        r = np.array(setpoint) if k >= 5 else np.zeros(2)
+        y = C @ x
+        e = y - C @ x_hat
+        e_f = 0.9 * e_f + 0.1 * e
+        free = S_x @ x_hat + S_d @ e_f
+        F = -2 * (S_u.T @ W_E_blk @ (np.tile(r, P) - free) + Lam.T @ W_U_blk @ Lam0 @ u_prev)
+        U = solve(H, F, free, u_prev)
+        u = U[:2]
+        us.append(u)
+        x_hat = Phi @ x_hat + Gamma @ u + L @ e
+        x = Phi @ x + Gamma @ u
+        u_prev = u
+    return np.array(us)
+
+
+def test_loose_bounds_give_the_unconstrained_law():
+    params = _params()
+    traj = _run(params, steps=40)
+    ref = _reference_loop(params, 40, (0.5, -0.3), lambda H, F, free, u_prev: -np.linalg.solve(H, F))
+    np.testing.assert_allclose(traj.u, ref, rtol=1e-6, atol=1e-8)
+    assert not np.any(np.asarray(traj.info.fallback))
+
+
+def test_constrained_moves_match_osqp_closed_loop():
+    u_b, du_b, y_b = (-0.4 * np.ones(2), 0.4 * np.ones(2)), (-0.1 * np.ones(2), 0.1 * np.ones(2)), \
+        (np.array([-np.inf, -0.35]), np.array([0.55, np.inf]))
+    params = _params(u_b, du_b, y_b)
+    steps = 60
+    traj = _run(params, steps=steps)
+    S_u, Lam, Lam0 = (np.asarray(params.prediction[i]) for i in (1, 3, 4))
+    A = np.vstack([np.eye(2 * Q), Lam, S_u])
+
+    def osqp_solve(H, F, free, u_prev):
+        lo = np.concatenate([np.tile(u_b[0], Q), np.tile(du_b[0], Q) + Lam0 @ u_prev,
+                             np.tile(y_b[0], P) - free])
+        hi = np.concatenate([np.tile(u_b[1], Q), np.tile(du_b[1], Q) + Lam0 @ u_prev,
+                             np.tile(y_b[1], P) - free])
+        solver = osqp.OSQP()
+        solver.setup(sp.csc_matrix(np.triu(H)), F, sp.csc_matrix(A), lo, hi, eps_abs=1e-10,
+                     eps_rel=1e-10, verbose=False, polishing=True, max_iter=100000)
+        return solver.solve(raise_error=False).x
+
+    ref = _reference_loop(params, steps, (0.5, -0.3), osqp_solve)
+    np.testing.assert_allclose(traj.u, ref, atol=1e-6)
+    u = np.asarray(traj.u)
+    assert np.all(np.abs(u) <= 0.4 + 1e-9)
+    assert np.any(np.isclose(np.abs(np.diff(u, axis=0)), 0.1, atol=1e-9))  # rate bounds active
+    assert not np.any(np.asarray(traj.info.fallback))
+
+
+def test_mpc_is_offset_free_under_mismatch_and_disturbance():
+    model = quadruple_tank()
+    plant = model._replace(Phi=jnp.eye(4) + 0.9 * (model.Phi - jnp.eye(4)), Gamma=0.85 * model.Gamma,
+                           Gamma_d=model.Gamma)
+    steps = 400
+    d = jnp.where(jnp.arange(steps)[:, None] >= 150, jnp.array([0.2, -0.1]), 0.0)
+    params = _params(u_bounds=(-3 * np.ones(2), 3 * np.ones(2)))
+    traj = _run(params, plant=plant, steps=steps, disturbances=d)
+    assert np.max(np.abs(np.asarray(traj.y[-1] - traj.r[-1]))) <= 1e-6 * 0.5
+    assert np.all(np.abs(np.asarray(traj.u)) <= 3 + 1e-9)
