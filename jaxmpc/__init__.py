@@ -9,8 +9,9 @@ from importlib.metadata import PackageNotFoundError, version
 
 from ._checks import Status, status_name
 from ._linalg import spectral_radius
-from .controllers import (LQGInfo, LQGParams, LQGState, MPCInfo, MPCParams, MPCState, lqg_design,
-                          lqg_init, lqg_step, mpc_design, mpc_init, mpc_step)
+from .controllers import (LQGInfo, LQGParams, LQGState, MPCGains, MPCInfo, MPCParams, MPCState,
+                          lqg_design, lqg_init, lqg_step, mpc_design, mpc_init, mpc_step,
+                          mpc_unconstrained_gains, mpc_unconstrained_step)
 from .kalman import (KalmanFilterSolution, KalmanSolution, kalman_filter, kalman_predictor,
                      kalman_predictor_finite, lqg_closed_loop, solve_kalman_filter,
                      solve_kalman_predictor)
@@ -32,11 +33,12 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
 
 __all__ = [
     "AugmentedModel", "KalmanFilterSolution", "LQGInfo", "LQGParams", "LQGState", "KalmanSolution", "LQRSolution", "LinearModel",
-    "MPCInfo", "MPCParams", "MPCState", "MPCWeights", "Noise", "Prediction", "QPSetup", "QPSolution", "RiccatiSolution", "Status",
+    "MPCGains", "MPCInfo", "MPCParams", "MPCState", "MPCWeights", "Noise", "Prediction", "QPSetup", "QPSolution", "RiccatiSolution", "Status",
     "TargetDesign", "Trajectory", "augment", "augmented_prediction", "c2d", "closed_loop",
     "control_horizon_blocks", "covariance_sqrt", "draw_noise", "dare", "disturbance_bias", "dlyap",
     "innovation_bias_prediction", "innovation_bias_target", "input_bias", "kalman_filter", "kalman_predictor", "kalman_predictor_finite",
-    "lqg_closed_loop", "lqg_design", "lqg_init", "lqg_step", "lqr", "lqr_finite", "mpc_constraint_bounds", "mpc_design", "mpc_init", "mpc_step", "mpc_constraint_matrix",
+    "lqg_closed_loop", "lqg_design", "lqg_init", "lqg_step", "lqr", "lqr_finite", "mpc_constraint_bounds", "mpc_design", "mpc_init", "mpc_step",
+    "mpc_unconstrained_gains", "mpc_unconstrained_step", "mpc_constraint_matrix",
     "mpc_hessian", "mpc_linear_term", "mpc_weights", "noise_from_disturbance", "noise_from_innovations",
     "output_bias", "qp_setup", "qp_solve", "solve_box_qp", "solve_dare", "solve_kalman_filter", "solve_kalman_predictor", "solve_lqr",
     "solve_qp", "spectral_radius", "status_name", "steady_state_target",

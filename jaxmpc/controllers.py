@@ -193,3 +193,37 @@ def mpc_step(params: MPCParams, state: MPCState, y, r):
     duals = jnp.where(ok, sol.y, jnp.zeros_like(sol.y))
     x_hat = p.Phi @ state.x_hat + p.Gamma @ u + p.L @ e
     return u, MPCState(x_hat, e_f, u, plan, duals), MPCInfo(e, sol.status, sol.iterations, ~ok)
+
+
+class MPCGains(NamedTuple):
+    """Unconstrained MPC as linear feedback, eq. 187:
+    u(k) = G_u u(k−1) − G_x x̂(k|k−1) + G_η e_f(k) + G_r R(k)."""
+
+    G_u: jax.Array
+    G_x: jax.Array
+    G_eta: jax.Array
+    G_r: jax.Array
+
+
+def mpc_unconstrained_gains(params: MPCParams) -> MPCGains:
+    """Gains of eq. 187 from eqs. 183–186 (with U_f = −H⁻¹F, ERRATA eq. 185):
+    with K = 2 Λ0ᵀ H⁻¹ (first move), G_r = K S_uᵀ W_E, G_x = G_r S_x, G_η = −G_r S_η,
+    G_u = K Λᵀ W_U Λ0."""
+    pred, W = params.prediction, params.weights
+    H = mpc_hessian(pred, W)
+    m = pred.Lambda0.shape[1]
+    K = 2.0 * jnp.linalg.solve(H, jnp.eye(H.shape[0], dtype=H.dtype))[:m]
+    G_r = K @ pred.S_u.T @ W.W_E
+    return MPCGains(K @ pred.Lambda.T @ W.W_U @ pred.Lambda0, G_r @ pred.S_x, -G_r @ pred.S_d, G_r)
+
+
+def mpc_unconstrained_step(params: tuple[MPCParams, MPCGains], state: MPCState, y, r):
+    """:func:`mpc_step` without constraints: the closed-form law of eq. 187."""
+    p, g = params
+    e = y - p.C @ state.x_hat
+    e_f = p.alpha * state.e_f + (1.0 - p.alpha) * e
+    R = jnp.tile(r, p.prediction.S_x.shape[0] // r.shape[0])
+    u = g.G_u @ state.u_prev - g.G_x @ state.x_hat + g.G_eta @ e_f + g.G_r @ R
+    x_hat = p.Phi @ state.x_hat + p.Gamma @ u + p.L @ e
+    info = MPCInfo(e, jnp.int32(Status.SOLVED), jnp.int32(0), jnp.array(False))
+    return u, state._replace(x_hat=x_hat, e_f=e_f, u_prev=u), info

@@ -98,3 +98,14 @@ def test_mpc_is_offset_free_under_mismatch_and_disturbance():
     traj = _run(params, plant=plant, steps=steps, disturbances=d)
     assert np.max(np.abs(np.asarray(traj.y[-1] - traj.r[-1]))) <= 1e-6 * 0.5
     assert np.all(np.abs(np.asarray(traj.u)) <= 3 + 1e-9)
+
+
+def test_unconstrained_gains_reproduce_the_unconstrained_law():
+    params = _params()
+    gains = controllers.mpc_unconstrained_gains(params)
+    assert gains.G_x.shape == (2, 4) and gains.G_r.shape == (2, 2 * P)
+    setpoints = jnp.where(jnp.arange(40)[:, None] >= 5, jnp.array((0.5, -0.3)), 0.0)
+    traj = simulate.closed_loop(quadruple_tank(), controllers.mpc_unconstrained_step, (params, gains),
+                                controllers.mpc_init(params), jnp.zeros(4), setpoints)
+    ref = _reference_loop(params, 40, (0.5, -0.3), lambda H, F, free, u_prev: -np.linalg.solve(H, F))
+    np.testing.assert_allclose(traj.u, ref, rtol=1e-6, atol=1e-8)

@@ -1,0 +1,129 @@
+"""Constrained MPC closed loop: OSQP in a Python loop against the jaxmpc batched loop.
+
+    python benchmarks/bench_closed_loop.py [--runs 100] [--steps 100]
+
+Quadruple tank, n = 4, m = 2, r = 2, p = 20, q = 5, bounds on u, Δu and y, Kalman
+predictor, process and measurement noise, setpoint changes. The OSQP loop is what a
+user would write: one OSQP set-up, vectors updated each step, warm start (eps 1e-6).
+jaxmpc runs all runs at once as ``vmap`` of one ``lax.scan`` (float64), and the
+unconstrained closed-form law (eq. 187) in the same loop gives the floor. Printed:
+time per run-step, ratios, compile time apart, and the mean closed-loop cost of each.
+"""
+
+import argparse
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import osqp  # noqa: E402
+import scipy.sparse as sp  # noqa: E402
+
+import jaxmpc as jm  # noqa: E402
+from jaxmpc import controllers, simulate  # noqa: E402
+from jaxmpc.plants import quadruple_tank  # noqa: E402
+from _util import time_compiled  # noqa: E402
+
+P, Q = 20, 5
+U_B = (-1.5 * np.ones(2), 1.5 * np.ones(2))
+DU_B = (-0.3 * np.ones(2), 0.3 * np.ones(2))
+Y_B = (-2.5 * np.ones(2), 2.5 * np.ones(2))
+NOISE = jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2))
+
+
+def scenario(runs, steps, seed=0):
+    rng = np.random.default_rng(seed)
+    change = np.arange(steps) // 50
+    levels = rng.uniform(-2.0, 2.0, size=(runs, change.max() + 1, 2))
+    setpoints = levels[:, change]
+    keys = jax.random.split(jax.random.PRNGKey(seed), runs)
+    w, v = jax.vmap(lambda k: simulate.draw_noise(k, steps, 1e-4 * jnp.eye(4), 1e-4 * jnp.eye(2)))(keys)
+    return setpoints, np.asarray(w), np.asarray(v)
+
+
+def cost(y, u, r):
+    return np.mean(np.sum((y - r) ** 2, axis=(-1, -2)) + 0.1 * np.sum(np.diff(u, axis=-2) ** 2, axis=(-1, -2)))
+
+
+def osqp_loop(params, setpoints, w, v):
+    Phi, Gamma, C, L = (np.asarray(M) for M in (params.Phi, params.Gamma, params.C, params.L))
+    S_x, S_u, S_d, Lam, Lam0 = (np.asarray(M) for M in params.prediction[:5])
+    W_E, W_U = (np.asarray(M) for M in params.weights)
+    H = 2 * (S_u.T @ W_E @ S_u + Lam.T @ W_U @ Lam)
+    A = np.vstack([np.eye(2 * Q), Lam, S_u])
+    lo_u, hi_u = np.tile(U_B[0], Q), np.tile(U_B[1], Q)
+    lo_du, hi_du = np.tile(DU_B[0], Q), np.tile(DU_B[1], Q)
+    lo_y, hi_y = np.tile(Y_B[0], P), np.tile(Y_B[1], P)
+    solver = osqp.OSQP()
+    solver.setup(sp.csc_matrix(np.triu(H)), np.zeros(2 * Q), sp.csc_matrix(A),
+                 np.concatenate([lo_u, lo_du, lo_y]), np.concatenate([hi_u, hi_du, hi_y]),
+                 eps_abs=1e-6, eps_rel=1e-6, verbose=False, polishing=False, warm_starting=True)
+    runs, steps = setpoints.shape[:2]
+    Y, U = np.zeros((runs, steps, 2)), np.zeros((runs, steps, 2))
+    statuses = {}
+    t0 = time.perf_counter()
+    for i in range(runs):
+        x, x_hat, e_f, u_prev = np.zeros(4), np.zeros(4), np.zeros(2), np.zeros(2)
+        for k in range(steps):
+            y = C @ x + v[i, k]
+            e = y - C @ x_hat
+            e_f = 0.9 * e_f + 0.1 * e
+            free = S_x @ x_hat + S_d @ e_f
+            F = -2 * (S_u.T @ W_E @ (np.tile(setpoints[i, k], P) - free) + Lam.T @ W_U @ Lam0 @ u_prev)
+            shift = Lam0 @ u_prev
+            solver.update(q=F, l=np.concatenate([lo_u, lo_du + shift, lo_y - free]),
+                          u=np.concatenate([hi_u, hi_du + shift, hi_y - free]))
+            res = solver.solve(raise_error=False)
+            statuses[res.info.status] = statuses.get(res.info.status, 0) + 1
+            # Use OSQP's iterate unless it certified infeasibility (as a user would).
+            u = u_prev if res.info.status_val in (-3, -4, 3, 4) else res.x[:2]
+            Y[i, k], U[i, k] = y, u
+            x_hat = Phi @ x_hat + Gamma @ u + L @ e
+            x = Phi @ x + Gamma @ u + w[i, k]
+            u_prev = u
+    return (time.perf_counter() - t0) / (runs * steps), Y, U, statuses
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--runs", type=int, default=100)
+    parser.add_argument("--steps", type=int, default=100)
+    args = parser.parse_args()
+    setpoints, w, v = scenario(args.runs, args.steps)
+    params = controllers.mpc_design(quadruple_tank(), NOISE, P, Q, np.eye(2), 0.1 * np.eye(2),
+                                    np.eye(2), 0.9, U_B, DU_B, Y_B)
+    gains = controllers.mpc_unconstrained_gains(params)
+    plant = quadruple_tank()
+
+    def batched(step, ctrl_params):
+        def run(r, w_i, v_i):
+            return simulate.closed_loop(plant, step, ctrl_params, controllers.mpc_init(params),
+                                        jnp.zeros(4), r, w=w_i, v=v_i)
+        return jax.jit(jax.vmap(run))
+
+    rows = []
+    n = args.runs * args.steps
+    for label, step, ctrl in [("jaxmpc constrained", controllers.mpc_step, params),
+                              ("jaxmpc unconstrained", controllers.mpc_unconstrained_step, (params, gains))]:
+        fn = batched(step, ctrl)
+        compile_s, run_s = time_compiled(fn, setpoints, w, v, repeats=3)
+        traj = fn(setpoints, w, v)
+        fallbacks = int(np.sum(np.asarray(traj.info.fallback)))
+        rows.append((label, run_s / n, cost(np.asarray(traj.y), np.asarray(traj.u), setpoints),
+                     f"compile {compile_s:.1f} s, fallbacks {fallbacks}"))
+    per, Y, U, statuses = osqp_loop(params, setpoints, w, v)
+    rows.append(("OSQP Python loop", per, cost(Y, U, setpoints), f"eps 1e-6, warm start, {statuses}"))
+    base = rows[-1][1]
+    print(f"{args.runs} runs x {args.steps} steps, float64")
+    print(f"{'loop':<24}{'us/run-step':>13}{'OSQP / this':>13}{'mean cost':>12}")
+    for label, t, c, note in rows:
+        print(f"{label:<24}{t * 1e6:>13.2f}{base / t:>12.1f}x{c:>12.5f}  {note}")
+    print(f"constrained / unconstrained: {rows[0][1] / rows[1][1]:.0f}x; "
+          f"cost gap jaxmpc vs OSQP: {abs(rows[0][2] - rows[2][2]) / rows[2][2]:.1e} relative")
+
+
+if __name__ == "__main__":
+    main()
