@@ -113,3 +113,18 @@ def test_noise_square_root_reproduces_covariance():
     R = F @ F.T  # rank-deficient
     S = np.asarray(simulate.covariance_sqrt(jnp.asarray(R)))
     np.testing.assert_allclose(S @ S.T, R, atol=1e-12)
+
+
+def test_plant_of_another_order_is_tracked_without_offset():
+    """Eqs. 91–92: the plant has an extra fast actuator lag state the model lacks."""
+    model = quadruple_tank()
+    params = _design(model, 0.9)
+    Phi = jnp.zeros((6, 6)).at[:4, :4].set(model.Phi).at[:4, 4:].set(model.Gamma).at[4:, 4:].set(
+        0.3 * jnp.eye(2))
+    Gamma = jnp.zeros((6, 2)).at[4:].set(0.7 * jnp.eye(2))
+    plant = jm.LinearModel(Phi, Gamma, jnp.hstack([model.C, jnp.zeros((2, 2))]))
+    setpoints = jnp.tile(jnp.array([0.4, 0.2]), (400, 1))
+    traj = simulate.closed_loop(plant, controllers.lqg_step, params, controllers.lqg_init(params),
+                                jnp.zeros(6), setpoints)
+    assert traj.x.shape == (400, 6)
+    assert np.max(np.abs(np.asarray(traj.y[-1] - traj.r[-1]))) <= 1e-6 * 0.4
