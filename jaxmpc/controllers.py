@@ -16,7 +16,8 @@ from ._checks import Status
 from .kalman import solve_kalman_predictor
 from .model import LinearModel, Noise, validate_model, validate_noise
 from .prediction import (MPCWeights, Prediction, innovation_bias_prediction, mpc_constraint_bounds,
-                         mpc_constraint_matrix, mpc_hessian, mpc_linear_term, mpc_weights)
+                         mpc_constraint_matrix, mpc_hessian, mpc_linear_term, mpc_weights,
+                         soften_output_bounds, soften_output_rows)
 from .qp import QPSetup, qp_setup, qp_solve
 from .riccati import solve_lqr
 from .targets import TargetDesign, innovation_bias_target, target_design
@@ -112,7 +113,13 @@ class MPCParams(NamedTuple):
     u_bounds: tuple
     du_bounds: tuple
     y_bounds: tuple
+    f_slack: jax.Array
     status: jax.Array
+
+    @property
+    def soft(self) -> bool:
+        """Whether the output constraints are soft (the QP has the slack ε)."""
+        return self.qp.A.shape[1] > self.prediction.S_u.shape[1]
 
 
 class MPCState(NamedTuple):
@@ -126,18 +133,26 @@ class MPCState(NamedTuple):
 
 
 class MPCInfo(NamedTuple):
+    """Innovation, QP status and iterations, whether the fallback plan was applied, and
+    the output-constraint slack ε (0 with hard outputs)."""
+
     e: jax.Array
     qp_status: jax.Array
     qp_iterations: jax.Array
     fallback: jax.Array
+    slack: jax.Array
 
 
 def mpc_design(model: LinearModel, noise: Noise, p: int, q: int, w_e, w_du, w_inf, alpha,
-               u_bounds, du_bounds, y_bounds) -> MPCParams:
+               u_bounds, du_bounds, y_bounds, *, soft_outputs=True, slack_weight=1e5) -> MPCParams:
     """Design conventional MPC: Kalman predictor gain L (eqs. 46–47), predictions with
     the innovation bias (eqs. 172–174), weights (178–179), the QP Hessian (183) and
     constraint rows (194, corrected) with its set-up. Bounds are (low, high) pairs per
-    step (m, m and r entries; ±inf for none), repeated over the horizons."""
+    step (m, m and r entries; ±inf for none), repeated over the horizons.
+
+    Output bounds are soft by default (:func:`~jaxmpc.prediction.soften_output_rows`,
+    penalty ``slack_weight``), so noise or mismatch never makes the QP infeasible;
+    input and rate bounds are always hard."""
     model = validate_model(model)
     noise = validate_noise(noise, model.n, model.r)
     kf = solve_kalman_predictor(model.Phi, model.C, noise.R1, noise.R2, noise.R12)
@@ -150,10 +165,15 @@ def mpc_design(model: LinearModel, noise: Noise, p: int, q: int, w_e, w_du, w_in
                                      for pair in (u_bounds, du_bounds, y_bounds))
     zeros_x, zeros_r, zeros_m = jnp.zeros(model.n, dtype), jnp.zeros(model.r, dtype), jnp.zeros(model.m, dtype)
     lower, upper = mpc_constraint_bounds(pred, zeros_x, zeros_r, zeros_m, u_bounds, du_bounds, y_bounds)
+    n_y = pred.S_x.shape[0]
+    f_slack = jnp.zeros(H.shape[0], dtype)
+    if soft_outputs:
+        H, A, f_slack = soften_output_rows(H, A, n_y, jnp.asarray(slack_weight, dtype))
+        lower, upper = soften_output_bounds(lower, upper, n_y)
     setup = qp_setup(H, A, lower, upper)
     alpha = jnp.broadcast_to(jnp.asarray(alpha, dtype), (model.r,))
     return MPCParams(model.Phi, model.Gamma, model.C, kf.L, alpha, pred, weights, setup,
-                     u_bounds, du_bounds, y_bounds, kf.status)
+                     u_bounds, du_bounds, y_bounds, f_slack, kf.status)
 
 
 def mpc_init(params: MPCParams, x_hat0=None, u_prev=None) -> MPCState:
@@ -162,8 +182,9 @@ def mpc_init(params: MPCParams, x_hat0=None, u_prev=None) -> MPCState:
     n_u, n_rows = params.qp.A.shape[1], params.qp.A.shape[0]
     x_hat0 = jnp.zeros(n, dtype) if x_hat0 is None else jnp.asarray(x_hat0, dtype)
     u_prev = jnp.zeros(m, dtype) if u_prev is None else jnp.asarray(u_prev, dtype)
-    return MPCState(x_hat0, jnp.zeros(r, dtype), u_prev, jnp.tile(u_prev, n_u // m),
-                    jnp.zeros(n_rows, dtype))
+    n_moves = params.prediction.S_u.shape[1] // m
+    plan = jnp.concatenate([jnp.tile(u_prev, n_moves), jnp.zeros(n_u - n_moves * m, dtype)])
+    return MPCState(x_hat0, jnp.zeros(r, dtype), u_prev, plan, jnp.zeros(n_rows, dtype))
 
 
 def mpc_step(params: MPCParams, state: MPCState, y, r):
@@ -185,14 +206,20 @@ def mpc_step(params: MPCParams, state: MPCState, y, r):
     F = mpc_linear_term(p.prediction, p.weights, state.x_hat, e_f, state.u_prev, R)
     lower, upper = mpc_constraint_bounds(p.prediction, state.x_hat, e_f, state.u_prev,
                                          p.u_bounds, p.du_bounds, p.y_bounds)
-    shifted = jnp.concatenate([state.plan[m:], state.plan[-m:]])
+    n_u = p.prediction.S_u.shape[1]
+    if p.soft:
+        F = jnp.concatenate([F, jnp.zeros(1, F.dtype)]) + p.f_slack
+        lower, upper = soften_output_bounds(lower, upper, p.prediction.S_x.shape[0])
+    moves = state.plan[:n_u]
+    shifted = jnp.concatenate([moves[m:], moves[-m:], state.plan[n_u:]])
     sol = qp_solve(p.qp, F, lower, upper, x0=shifted, y0=state.duals)
     ok = (sol.status == Status.SOLVED) | (sol.status == Status.SOLVED_INACCURATE)
     plan = jnp.where(ok, sol.x, shifted)
     u = jnp.where(ok, plan[:m], jnp.clip(plan[:m], p.u_bounds[0], p.u_bounds[1]))
     duals = jnp.where(ok, sol.y, jnp.zeros_like(sol.y))
     x_hat = p.Phi @ state.x_hat + p.Gamma @ u + p.L @ e
-    return u, MPCState(x_hat, e_f, u, plan, duals), MPCInfo(e, sol.status, sol.iterations, ~ok)
+    slack = plan[n_u] if p.soft else jnp.zeros((), plan.dtype)
+    return u, MPCState(x_hat, e_f, u, plan, duals), MPCInfo(e, sol.status, sol.iterations, ~ok, slack)
 
 
 class MPCGains(NamedTuple):
@@ -225,5 +252,5 @@ def mpc_unconstrained_step(params: tuple[MPCParams, MPCGains], state: MPCState, 
     R = jnp.tile(r, p.prediction.S_x.shape[0] // r.shape[0])
     u = g.G_u @ state.u_prev - g.G_x @ state.x_hat + g.G_eta @ e_f + g.G_r @ R
     x_hat = p.Phi @ state.x_hat + p.Gamma @ u + p.L @ e
-    info = MPCInfo(e, jnp.int32(Status.SOLVED), jnp.int32(0), jnp.array(False))
+    info = MPCInfo(e, jnp.int32(Status.SOLVED), jnp.int32(0), jnp.array(False), jnp.zeros((), u.dtype))
     return u, state._replace(x_hat=x_hat, e_f=e_f, u_prev=u), info

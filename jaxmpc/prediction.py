@@ -220,3 +220,37 @@ def mpc_constraint_bounds(pred: Prediction, x_hat, d, u_prev, u_bounds, du_bound
         rows = jnp.asarray(output_rows)
         yL, yH = yL[rows], yH[rows]
     return jnp.concatenate([uL, duL + shift, yL]), jnp.concatenate([uH, duH + shift, yH])
+
+
+def soften_output_rows(H, A, n_outputs: int, slack_weight):
+    """Soft output constraints with one slack ε ≥ 0 (MATLAB's equal concern for relaxation).
+
+    The output rows Y^L ≤ S_u U ≤ Y^H (the last ``n_outputs`` rows of A, eq. 194) become
+    S_u U + ε ≥ Y^L and S_u U − ε ≤ Y^H, and the cost gains ρ ε + ρ ε² (ρ =
+    ``slack_weight``). The linear term is an exact penalty: when the hard problem is
+    feasible and ρ exceeds its output multipliers, the soft solution equals the hard one;
+    otherwise the QP stays feasible. Returns (H, A, f_slack) for [U; ε]; bounds come from
+    :func:`soften_output_bounds`.
+    """
+    n_u = H.shape[0]
+    hard, S_y = A[:-n_outputs], A[-n_outputs:]
+    dtype = H.dtype
+    H_soft = jnp.zeros((n_u + 1, n_u + 1), dtype).at[:n_u, :n_u].set(H).at[n_u, n_u].set(2.0 * slack_weight)
+    col = lambda value, rows: jnp.full((rows, 1), value, dtype)  # noqa: E731
+    A_soft = jnp.concatenate([
+        jnp.concatenate([hard, col(0.0, hard.shape[0])], axis=1),
+        jnp.concatenate([S_y, col(1.0, n_outputs)], axis=1),
+        jnp.concatenate([S_y, col(-1.0, n_outputs)], axis=1),
+        jnp.concatenate([jnp.zeros((1, n_u), dtype), col(1.0, 1)], axis=1),
+    ], axis=0)
+    f_slack = jnp.zeros(n_u + 1, dtype).at[n_u].set(slack_weight)
+    return H_soft, A_soft, f_slack
+
+
+def soften_output_bounds(lower, upper, n_outputs: int):
+    """Bounds for the rows of :func:`soften_output_rows` from the hard (lower, upper)."""
+    inf = jnp.full((n_outputs,), jnp.inf, lower.dtype)
+    yL, yH = lower[-n_outputs:], upper[-n_outputs:]
+    lower = jnp.concatenate([lower[:-n_outputs], yL, -inf, jnp.zeros(1, lower.dtype)])
+    upper = jnp.concatenate([upper[:-n_outputs], inf, yH, jnp.full((1,), jnp.inf, upper.dtype)])
+    return lower, upper

@@ -62,6 +62,8 @@ def test_loose_bounds_give_the_unconstrained_law():
 
 
 def test_constrained_moves_match_osqp_closed_loop():
+    """jaxmpc's default soft outputs against OSQP's hard QP: the hard problems are
+    feasible here, so the exact penalty must give the same moves."""
     u_b, du_b, y_b = (-0.4 * np.ones(2), 0.4 * np.ones(2)), (-0.1 * np.ones(2), 0.1 * np.ones(2)), \
         (np.array([-np.inf, -0.35]), np.array([0.55, np.inf]))
     params = _params(u_b, du_b, y_b)
@@ -109,3 +111,25 @@ def test_unconstrained_gains_reproduce_the_unconstrained_law():
                                 controllers.mpc_init(params), jnp.zeros(4), setpoints)
     ref = _reference_loop(params, 40, (0.5, -0.3), lambda H, F, free, u_prev: -np.linalg.solve(H, F))
     np.testing.assert_allclose(traj.u, ref, rtol=1e-6, atol=1e-8)
+
+
+def test_soft_outputs_keep_the_qp_feasible_where_hard_bounds_cannot_be_met():
+    """Start far above an output bound that tight rate bounds cannot reach in time: the
+    hard QP is infeasible (fallbacks), the soft one solves with a positive slack."""
+    u_b, du_b, y_b = (-2 * np.ones(2), 2 * np.ones(2)), (-0.02 * np.ones(2), 0.02 * np.ones(2)), \
+        (np.full(2, -np.inf), np.full(2, 0.2))
+    x0 = jnp.array([4.0, 4.0, 0.0, 0.0])
+    setpoints = jnp.zeros((5, 2))
+    runs = {}
+    for soft in (True, False):
+        params = controllers.mpc_design(quadruple_tank(), NOISE, P, Q, W_E, W_DU, W_INF, 0.9,
+                                        u_b, du_b, y_b, soft_outputs=soft)
+        runs[soft] = simulate.closed_loop(quadruple_tank(), controllers.mpc_step, params,
+                                          controllers.mpc_init(params, x_hat0=x0), x0, setpoints)
+    soft, hard = runs[True], runs[False]
+    assert not np.any(np.asarray(soft.info.fallback))
+    assert np.all(np.asarray(soft.info.qp_status) == jm.Status.SOLVED)
+    assert np.all(np.asarray(soft.info.slack) > 1e-3)
+    assert np.all(np.asarray(hard.info.qp_status) == jm.Status.PRIMAL_INFEASIBLE)
+    assert np.all(np.asarray(hard.info.fallback))
+    assert np.all(np.isfinite(np.asarray(hard.u))) and np.all(np.abs(np.asarray(hard.u)) <= 2)
