@@ -6,7 +6,8 @@ Quadruple tank, n = 4, m = 2, r = 2, p = 20, q = 5, bounds on u, Δu and y, Kalm
 predictor, process and measurement noise, setpoint changes. The OSQP loop is what a
 user would write: one OSQP set-up, vectors updated each step, warm start (eps 1e-6).
 jaxmpc runs all runs at once as ``vmap`` of one ``lax.scan`` (float64), and the
-unconstrained closed-form law (eq. 187) in the same loop gives the floor. Printed:
+unconstrained closed-form law (eq. 187) in the same loop gives the floor, and the
+default soft-output controller is timed too. Printed:
 time per run-step, ratios, compile time apart, and the mean closed-loop cost of each.
 """
 
@@ -93,22 +94,26 @@ def main():
     parser.add_argument("--steps", type=int, default=100)
     args = parser.parse_args()
     setpoints, w, v = scenario(args.runs, args.steps)
-    params = controllers.mpc_design(quadruple_tank(), NOISE, P, Q, np.eye(2), 0.1 * np.eye(2),
-                                    np.eye(2), 0.9, U_B, DU_B, Y_B)
+    design = lambda soft: controllers.mpc_design(  # noqa: E731
+        quadruple_tank(), NOISE, P, Q, np.eye(2), 0.1 * np.eye(2), np.eye(2), 0.9, U_B, DU_B, Y_B,
+        soft_outputs=soft)
+    params, soft_params = design(False), design(True)
     gains = controllers.mpc_unconstrained_gains(params)
     plant = quadruple_tank()
 
-    def batched(step, ctrl_params):
+    def batched(step, ctrl_params, init_params):
         def run(r, w_i, v_i):
-            return simulate.closed_loop(plant, step, ctrl_params, controllers.mpc_init(params),
+            return simulate.closed_loop(plant, step, ctrl_params, controllers.mpc_init(init_params),
                                         jnp.zeros(4), r, w=w_i, v=v_i)
         return jax.jit(jax.vmap(run))
 
     rows = []
     n = args.runs * args.steps
-    for label, step, ctrl in [("jaxmpc constrained", controllers.mpc_step, params),
-                              ("jaxmpc unconstrained", controllers.mpc_unconstrained_step, (params, gains))]:
-        fn = batched(step, ctrl)
+    for label, step, ctrl, init in [
+            ("jaxmpc hard outputs", controllers.mpc_step, params, params),
+            ("jaxmpc unconstrained", controllers.mpc_unconstrained_step, (params, gains), params),
+            ("jaxmpc soft outputs", controllers.mpc_step, soft_params, soft_params)]:
+        fn = batched(step, ctrl, init)
         compile_s, run_s = time_compiled(fn, setpoints, w, v, repeats=3)
         traj = fn(setpoints, w, v)
         fallbacks = int(np.sum(np.asarray(traj.info.fallback)))
@@ -117,12 +122,13 @@ def main():
     per, Y, U, statuses = osqp_loop(params, setpoints, w, v)
     rows.append(("OSQP Python loop", per, cost(Y, U, setpoints), f"eps 1e-6, warm start, {statuses}"))
     base = rows[-1][1]
+    print("OSQP and 'hard outputs' solve the same QPs; 'soft outputs' (the jaxmpc default) adds a slack")
     print(f"{args.runs} runs x {args.steps} steps, float64")
     print(f"{'loop':<24}{'us/run-step':>13}{'OSQP / this':>13}{'mean cost':>12}")
     for label, t, c, note in rows:
         print(f"{label:<24}{t * 1e6:>13.2f}{base / t:>12.1f}x{c:>12.5f}  {note}")
-    print(f"constrained / unconstrained: {rows[0][1] / rows[1][1]:.0f}x; "
-          f"cost gap jaxmpc vs OSQP: {abs(rows[0][2] - rows[2][2]) / rows[2][2]:.1e} relative")
+    print(f"hard-output step / unconstrained step: {rows[0][1] / rows[1][1]:.0f}x; "
+          f"cost gap jaxmpc (hard) vs OSQP: {abs(rows[0][2] - rows[3][2]) / rows[3][2]:.1e} relative")
 
 
 if __name__ == "__main__":

@@ -144,7 +144,7 @@ class MPCInfo(NamedTuple):
 
 
 def mpc_design(model: LinearModel, noise: Noise, p: int, q: int, w_e, w_du, w_inf, alpha,
-               u_bounds, du_bounds, y_bounds, *, soft_outputs=True, slack_weight=1e5) -> MPCParams:
+               u_bounds, du_bounds, y_bounds, *, soft_outputs=True, slack_weight=1e2) -> MPCParams:
     """Design conventional MPC: Kalman predictor gain L (eqs. 46–47), predictions with
     the innovation bias (eqs. 172–174), weights (178–179), the QP Hessian (183) and
     constraint rows (194, corrected) with its set-up. Bounds are (low, high) pairs per
@@ -152,7 +152,11 @@ def mpc_design(model: LinearModel, noise: Noise, p: int, q: int, w_e, w_du, w_in
 
     Output bounds are soft by default (:func:`~jaxmpc.prediction.soften_output_rows`,
     penalty ``slack_weight``), so noise or mismatch never makes the QP infeasible;
-    input and rate bounds are always hard."""
+    input and rate bounds are always hard. The penalty is exact (soft = hard when the
+    hard problem is feasible) once it exceeds the output multipliers; raise it if
+    ``info.slack`` is positive where the bounds could be met. Much larger values than
+    needed slow the ADMM solver (measured on the quadruple tank: 1e2 costs 2x the hard
+    QP, 1e3–1e4 hit the iteration cap)."""
     model = validate_model(model)
     noise = validate_noise(noise, model.n, model.r)
     kf = solve_kalman_predictor(model.Phi, model.C, noise.R1, noise.R2, noise.R12)
