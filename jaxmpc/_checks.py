@@ -113,3 +113,17 @@ def check_positive_int(name: str, value, minimum: int = 1) -> int:
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
     return int(value)
+
+
+def state_space(names: tuple[str, str, str], Phi, Gamma, C, dtype):
+    """Validate a (Φ, Γ, C) triple: Φ square n×n, Γ with n rows, C with n columns."""
+    nP, nG, nC = names
+    Phi = as_array(nP, Phi, dtype, ndim=2)
+    n = check_square(nP, Phi)
+    Gamma = as_array(nG, Gamma, dtype, ndim=2)
+    if Gamma.shape[0] != n:
+        raise ValueError(f"{nG} must have {n} rows ({nP} is {n}x{n}), got shape {tuple(Gamma.shape)}")
+    C = as_array(nC, C, dtype, ndim=2)
+    if C.shape[1] != n:
+        raise ValueError(f"{nC} must have {n} columns ({nP} is {n}x{n}), got shape {tuple(C.shape)}")
+    return Phi, Gamma, C

@@ -57,14 +57,9 @@ def validate_model(model: LinearModel, name: str = "model") -> LinearModel:
     if not isinstance(model, LinearModel):
         raise ValueError(f"{name} must be a LinearModel, got {type(model).__name__}")
     dtype = _checks.common_dtype(*model)
-    Phi = _checks.as_array(f"{name}.Phi", model.Phi, dtype, ndim=2)
-    n = _checks.check_square(f"{name}.Phi", Phi)
-    Gamma = _checks.as_array(f"{name}.Gamma", model.Gamma, dtype, ndim=2)
-    if Gamma.shape[0] != n:
-        raise ValueError(f"{name}.Gamma must have {n} rows (Phi is {n}x{n}), got shape {Gamma.shape}")
-    C = _checks.as_array(f"{name}.C", model.C, dtype, ndim=2)
-    if C.shape[1] != n:
-        raise ValueError(f"{name}.C must have {n} columns (Phi is {n}x{n}), got shape {C.shape}")
+    Phi, Gamma, C = _checks.state_space((f"{name}.Phi", f"{name}.Gamma", f"{name}.C"),
+                                        model.Phi, model.Gamma, model.C, dtype)
+    n = Phi.shape[0]
     Gamma_d = Cr = None
     if model.Gamma_d is not None:
         Gamma_d = _checks.as_array(f"{name}.Gamma_d", model.Gamma_d, dtype, ndim=2)
@@ -117,14 +112,8 @@ def c2d(A, B, C, dt, Bd=None, Cr=None) -> LinearModel:
     the same result as ``scipy.signal.cont2discrete(..., method='zoh')``.
     """
     dtype = _checks.common_dtype(A, B, C, Bd, Cr)
-    A = _checks.as_array("A", A, dtype, ndim=2)
-    n = _checks.check_square("A", A)
-    B = _checks.as_array("B", B, dtype, ndim=2)
-    if B.shape[0] != n:
-        raise ValueError(f"B must have {n} rows (A is {n}x{n}), got shape {B.shape}")
-    C = _checks.as_array("C", C, dtype, ndim=2)
-    if C.shape[1] != n:
-        raise ValueError(f"C must have {n} columns (A is {n}x{n}), got shape {C.shape}")
+    A, B, C = _checks.state_space(("A", "B", "C"), A, B, C, dtype)
+    n = A.shape[0]
     if _checks._is_concrete(dt) and not float(dt) > 0:
         raise ValueError(f"dt must be positive, got {dt}")
     inputs = B if Bd is None else jnp.concatenate(

@@ -109,15 +109,8 @@ _build_jit = jax.jit(_build, static_argnames=("p", "blocks", "offset_identity"))
 
 def _validate_system(Phi, Gamma, C, gain, gain_name):
     dtype = _checks.common_dtype(Phi, Gamma, C, gain)
-    Phi = _checks.as_array("Phi", Phi, dtype, ndim=2)
-    n = _checks.check_square("Phi", Phi)
-    Gamma = _checks.as_array("Gamma", Gamma, dtype, ndim=2)
-    if Gamma.shape[0] != n:
-        raise ValueError(f"Gamma must have {n} rows (Phi is {n}x{n}), got shape {Gamma.shape}")
-    C = _checks.as_array("C", C, dtype, ndim=2)
-    if C.shape[1] != n:
-        raise ValueError(f"C must have {n} columns (Phi is {n}x{n}), got shape {C.shape}")
-    r = C.shape[0]
+    Phi, Gamma, C = _checks.state_space(("Phi", "Gamma", "C"), Phi, Gamma, C, dtype)
+    n, r = Phi.shape[0], C.shape[0]
     gain = jnp.zeros((n, r), dtype) if gain is None else _checks.as_array(gain_name, gain, dtype, ndim=2)
     _checks.check_shape(gain_name, gain, (n, r))
     return Phi, Gamma, C, gain
