@@ -219,7 +219,7 @@ def mpc_step(params: MPCParams, state: MPCState, y, r):
     sol = qp_solve(p.qp, F, lower, upper, x0=shifted, y0=state.duals)
     ok = (sol.status == Status.SOLVED) | (sol.status == Status.SOLVED_INACCURATE)
     plan = jnp.where(ok, sol.x, shifted)
-    u = jnp.where(ok, plan[:m], jnp.clip(plan[:m], p.u_bounds[0], p.u_bounds[1]))
+    u = jnp.where(ok, plan[:m], jnp.clip(plan[:m], p.u_bounds[0][:m], p.u_bounds[1][:m]))
     duals = jnp.where(ok, sol.y, jnp.zeros_like(sol.y))
     x_hat = p.Phi @ state.x_hat + p.Gamma @ u + p.L @ e
     slack = plan[n_u] if p.soft else jnp.zeros((), plan.dtype)
