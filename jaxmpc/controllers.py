@@ -143,12 +143,15 @@ class MPCInfo(NamedTuple):
     slack: jax.Array
 
 
-def mpc_design(model: LinearModel, noise: Noise, p: int, q: int, w_e, w_du, w_inf, alpha,
-               u_bounds, du_bounds, y_bounds, *, soft_outputs=True, slack_weight=1e2) -> MPCParams:
+def mpc_design(model: LinearModel, noise: Noise, p: int, q: int | None, w_e, w_du, w_inf, alpha,
+               u_bounds, du_bounds, y_bounds, *, blocks=None, soft_outputs=True,
+               slack_weight=1e2) -> MPCParams:
     """Design conventional MPC: Kalman predictor gain L (eqs. 46–47), predictions with
     the innovation bias (eqs. 172–174), weights (178–179), the QP Hessian (183) and
     constraint rows (194, corrected) with its set-up. Bounds are (low, high) pairs per
-    step (m, m and r entries; ±inf for none), repeated over the horizons.
+    step (m, m and r entries; ±inf for none), repeated over the horizons. Give the
+    control horizon ``q`` or, with ``q=None``, input ``blocks`` (eqs. 147–150, Remark 7:
+    u and Δu bounds then apply to the block moves).
 
     Output bounds are soft by default (:func:`~jaxmpc.prediction.soften_output_rows`,
     penalty ``slack_weight``), so noise or mismatch never makes the QP infeasible;
@@ -160,8 +163,8 @@ def mpc_design(model: LinearModel, noise: Noise, p: int, q: int, w_e, w_du, w_in
     model = validate_model(model)
     noise = validate_noise(noise, model.n, model.r)
     kf = solve_kalman_predictor(model.Phi, model.C, noise.R1, noise.R2, noise.R12)
-    pred = innovation_bias_prediction(model.Phi, model.Gamma, model.C, p, q, L=kf.L)
-    weights = mpc_weights(w_e, w_du, w_inf, p, q)
+    pred = innovation_bias_prediction(model.Phi, model.Gamma, model.C, p, q, blocks=blocks, L=kf.L)
+    weights = mpc_weights(w_e, w_du, w_inf, p, pred.S_u.shape[1] // model.m)
     H = mpc_hessian(pred, weights)
     A = mpc_constraint_matrix(pred)
     dtype = model.Phi.dtype

@@ -133,3 +133,30 @@ def test_soft_outputs_keep_the_qp_feasible_where_hard_bounds_cannot_be_met():
     assert np.all(np.asarray(hard.info.qp_status) == jm.Status.PRIMAL_INFEASIBLE)
     assert np.all(np.asarray(hard.info.fallback))
     assert np.all(np.isfinite(np.asarray(hard.u))) and np.all(np.abs(np.asarray(hard.u)) <= 2)
+
+
+def test_input_blocking_shrinks_the_plan_and_matches_osqp():
+    """Blocks (2, 4, 6) over p = 12: three moves, u/Δu bounds on the block moves
+    (Remark 7), against OSQP solving the same condensed QP each step."""
+    u_b, du_b = (-0.4 * np.ones(2), 0.4 * np.ones(2)), (-0.1 * np.ones(2), 0.1 * np.ones(2))
+    params = controllers.mpc_design(quadruple_tank(), NOISE, P, None, W_E, W_DU, W_INF, 0.9,
+                                    u_b, du_b, INF, blocks=(2, 4, 6), soft_outputs=False)
+    assert params.prediction.S_u.shape == (2 * P, 6)
+    np.testing.assert_array_equal(np.asarray(params.prediction.expand).sum(axis=0), [2, 2, 4, 4, 6, 6])
+    steps = 40
+    traj = _run(params, steps=steps)
+    Lam = np.asarray(params.prediction.Lambda)
+    Lam0 = np.asarray(params.prediction.Lambda0)
+    A = np.vstack([np.eye(6), Lam])
+
+    def osqp_solve(H, F, free, u_prev):
+        lo = np.concatenate([np.tile(u_b[0], 3), np.tile(du_b[0], 3) + Lam0 @ u_prev])
+        hi = np.concatenate([np.tile(u_b[1], 3), np.tile(du_b[1], 3) + Lam0 @ u_prev])
+        solver = osqp.OSQP()
+        solver.setup(sp.csc_matrix(np.triu(H)), F, sp.csc_matrix(A), lo, hi, eps_abs=1e-10,
+                     eps_rel=1e-10, verbose=False, polishing=True, max_iter=100000)
+        return solver.solve(raise_error=False).x
+
+    ref = _reference_loop(params, steps, (0.5, -0.3), osqp_solve)
+    np.testing.assert_allclose(traj.u, ref, atol=1e-6)
+    assert np.any(np.isclose(np.abs(np.asarray(traj.u)), 0.4, atol=1e-9))  # input bounds active
