@@ -5,8 +5,8 @@
 Problems: condensed MPC QPs from closed-loop runs (``_mpc_problems``: quadruple tank,
 p = 20, q = 5, u, Δu and y rows: 10 variables, 60 two-sided rows), one shared (H, A)
 with many (F, lower, upper) — the closed-loop / Monte Carlo case. jaxmpc: ``qp_setup``
-once, then a vmapped ``qp_solve`` (float64) at its default tolerance and at 1e-4
-without polish. OSQP: set up once, ``update(q, l, u)`` and solve per problem, at eps
+once, then a vmapped ``qp_solve`` (float64) at its default tolerance, with the
+interior point (default) and with ADMM. OSQP: set up once, ``update(q, l, u)`` and solve per problem, at eps
 1e-4 and 1e-6, warm start on. Accuracy: max relative objective gap to OSQP at eps
 1e-10 with polishing. Compile time is reported apart.
 """
@@ -53,8 +53,7 @@ def main():
 
     setup = jm.qp_setup(H, A, L[0], U[0])
     rows = []
-    for label, options in [("jaxmpc default", {}),
-                           ("jaxmpc eps 1e-4", dict(eps_abs=1e-4, eps_rel=1e-4, polish=False))]:
+    for label, options in [("jaxmpc ipm (default)", {}), ("jaxmpc admm", dict(method="admm"))]:
         solve = jax.jit(jax.vmap(lambda f, lo, up: jm.qp_solve(setup, f, lo, up, **options)))
         compile_s, run_s = time_compiled(solve, F, L, U, repeats=3)
         sol = solve(F, L, U)

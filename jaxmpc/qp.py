@@ -1,23 +1,41 @@
 """Dense convex QP:  min ½ xᵀH x + fᵀx  subject to  lower ≤ A x ≤ upper.
 
-Algorithm: the operator-splitting ADMM of OSQP (Stellato et al., 2020), dense, with
-  * modified Ruiz equilibration of the KKT matrix and cost scaling, done at set-up;
+Set-up (:func:`qp_setup`, once per (H, A)): modified Ruiz equilibration of the KKT
+matrix and cost scaling (OSQP §5.1), ADMM step sizes and factor. A closed loop that
+only changes (f, lower, upper) reuses it. Two methods solve on the scaled problem:
+
+``method="ipm"`` (default): a Mehrotra predictor–corrector interior point. Each row
+with a finite bound gets a slack and a multiplier; equality rows a free multiplier
+through a regularised KKT row. A step solves one n×n SPD system
+H + δI + Aᵀ diag(λ/s) A twice (predictor, corrector), by Jacobi-scaled Gauss–Jordan
+with one refinement step. Its iteration count hardly depends on the data: 6–14 on
+random and closed-loop MPC QPs, which matters under ``vmap``, where a batch runs until
+its slowest member is done. It stops at the tolerances (∞-norm residuals of OSQP §3.4
+plus the complementarity gap), or when rounding stalls it near the solution (it keeps
+the best iterate). An active-set polish on its active set then lands on the bounds.
+Members it leaves unsolved (MAX_ITERATIONS, e.g. infeasible problems) continue in
+ADMM from its point. When no member needs it, that loop costs nothing.
+
+``method="admm"``: the operator-splitting ADMM of OSQP (Stellato et al., 2020), with
   * step sizes ρ per row (×1e3 on equality rows, ρ_min on free rows) and the inverse
-    of H + σI + Aᵀ diag(ρ) A computed once at set-up (:func:`qp_setup`), so a closed
-    loop that only changes (f, lower, upper) reuses it; ρ is adapted per problem at
+    of H + σI + Aᵀ diag(ρ) A from the set-up; ρ is adapted per problem at
     termination checks (every ``check_every`` iterations), refactoring when it moves
     by 5× (which makes that member's inverse its own);
   * primal and dual infeasibility certificates from successive differences (δy, δx);
   * an active-set polish at every check: the equality-constrained QP on the guessed
     active rows is solved by a proximal method of multipliers, the guess is updated as
     in a primal-dual active-set method and the QP solved again; a member stops as soon
-    as its polished point meets the tolerances. On closed-loop MPC QPs this ends most
-    solves at the first check (25 iterations) and brings the answer from ADMM
-    accuracy to near rounding.
-  * inverses by :func:`~jaxmpc._linalg.spd_inverse` (no LAPACK call inside the loops;
-    see there for the jaxlib deadlock this avoids).
-Work under ``vmap`` is bounded: the outer ``while_loop`` stops at ``max_iter``, and
-members that finished are frozen, so a batch member's result equals its solo solve.
+    as its polished point meets the tolerances.
+ADMM warm-starts well but has a long tail: on closed-loop MPC QPs most solves end at
+the first check (25 iterations), but a few after the setpoint changes take 1,000 or
+more, and under ``vmap`` that tail sets the time of the whole batch (measured: about
+4x slower than the interior point in the closed loop).
+
+Inverses use :func:`~jaxmpc._linalg.spd_inverse` (no LAPACK call inside the loops;
+see there for the jaxlib deadlock this avoids). Work under ``vmap`` is bounded by
+``max_iter`` (default 50 interior-point steps, then 4,000 ADMM iterations for members
+left unsolved). Members that finished are frozen, so a batch member's result equals its
+solo solve.
 
 Gradients (:func:`solve_qp`) are implicit: the KKT system on the active set at the
 solution, never the unrolled iterations; members that did not solve get zero
@@ -42,6 +60,10 @@ RHO_MIN, RHO_MAX = 1e-6, 1e6
 ALPHA = 1.6
 POLISH_ROUNDS = 2
 EQ_QP_ITERS = 10
+METHODS = {"ipm": 50, "admm": 4000}  # method: default iteration cap
+IPM_STALL = 4
+IPM_STALL_MERIT = 1e4  # stalls count once the best merit is within 1e4x the tolerances
+STALLED = -2  # internal loop status: no progress, leave with the best iterate
 
 
 class QPSetup(NamedTuple):
@@ -230,8 +252,8 @@ class _Loop(NamedTuple):
     status: jax.Array
 
 
-def _solve(setup: QPSetup, f, lower, upper, x0, y0, *, max_iter, check_every, eps_abs, eps_rel,
-           eps_infeasible, adaptive_rho, polish):
+def _admm(setup: QPSetup, f, lower, upper, x0, y0, *, max_iter, check_every, eps_abs, eps_rel,
+          eps_infeasible, adaptive_rho, polish, skip=False):
     finite_in = (jnp.all(jnp.isfinite(f)) & ~jnp.any(jnp.isnan(lower)) & ~jnp.any(jnp.isnan(upper))
                  & jnp.all(jnp.isfinite(setup.K_inv))
                  & jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(y0)))
@@ -284,19 +306,190 @@ def _solve(setup: QPSetup, f, lower, upper, x0, y0, *, max_iter, check_every, ep
 
     init_status = jnp.where(finite_in, jnp.where(crossed, Status.PRIMAL_INFEASIBLE, -1),
                             Status.NON_FINITE).astype(jnp.int32)
+    init_status = jnp.where(skip, Status.SOLVED, init_status).astype(jnp.int32)
     loop = lax.while_loop(cond, body, _Loop(jnp.int32(0), state, init_status))
     st = loop.state
-    r_prim, r_dual, p_scale, d_scale = _residuals(s, fs, st.x, st.z, st.y)
-    near = (r_prim <= 10 * (eps_abs + eps_rel * p_scale)) & (r_dual <= 10 * (eps_abs + eps_rel * d_scale))
-    status = jnp.where(loop.status >= 0, loop.status,
-                       jnp.where(near, Status.SOLVED_INACCURATE, Status.MAX_ITERATIONS))
-    x, z, y = st.x, st.z, st.y
-    x_out, y_out, z_out = s.D * x, s.E * y / s.cost_scale, z / s.E
-    ok = status != Status.NON_FINITE
-    x_out, y_out, z_out = masked(ok, (x_out, y_out, z_out))
-    return QPSolution(x_out, y_out, jnp.where(jnp.isfinite(z_out), z_out, 0.0),
-                      status.astype(jnp.int32), loop.k, r_prim, r_dual)
+    return _finish(s, fs, st.x, st.z, st.y, loop.status, loop.k, eps_abs, eps_rel)
 
+
+class _IPMState(NamedTuple):
+    x: jax.Array
+    s_u: jax.Array
+    s_l: jax.Array
+    lam_u: jax.Array
+    lam_l: jax.Array
+    nu: jax.Array
+    dx: jax.Array
+    dy: jax.Array
+
+
+def _ipm(setup: QPSetup, f, lower, upper, x0, *, max_iter, eps_abs, eps_rel, eps_infeasible):
+    """Mehrotra predictor–corrector interior point on the scaled QP (see the module
+    docstring): rows with a finite upper (lower) bound get a slack s_u (s_l) and a
+    multiplier λ_u (λ_l) ≥ 0; equality rows a free multiplier ν through the
+    regularised KKT row A_i Δx − δ Δν_i = −(A_i x − b_i). Each step solves one n×n
+    system (H + δI + Aᵀ diag(w) A) Δx = rhs, w = λ_u/s_u + λ_l/s_l (+ 1/δ on equality
+    rows), twice (predictor and corrector)."""
+    s = setup
+    dtype = s.H.dtype
+    finite_in = (jnp.all(jnp.isfinite(f)) & ~jnp.any(jnp.isnan(lower)) & ~jnp.any(jnp.isnan(upper))
+                 & jnp.all(jnp.isfinite(s.H)) & jnp.all(jnp.isfinite(s.A))
+                 & jnp.all(jnp.isfinite(x0)))
+    crossed = jnp.any(lower > upper)
+    fs = jnp.where(finite_in, s.cost_scale * s.D * f, 0.0)
+    ls = jnp.where(finite_in, s.E * lower, -jnp.inf)
+    us = jnp.where(finite_in, s.E * upper, jnp.inf)
+    equality = ls == us
+    on_u = jnp.isfinite(us) & ~equality
+    on_l = jnp.isfinite(ls) & ~equality
+    one = jnp.ones_like(ls)
+    u_fin = jnp.where(on_u, us, 0.0)
+    l_fin = jnp.where(on_l, ls, 0.0)
+    b_eq = jnp.where(equality, ls, 0.0)
+    n_ineq = jnp.maximum(jnp.sum(on_u) + jnp.sum(on_l), 1).astype(dtype)
+    delta = jnp.sqrt(jnp.finfo(dtype).eps)
+    eye = jnp.eye(s.H.shape[0], dtype=dtype)
+
+    x = jnp.where(finite_in, x0 / s.D, 0.0)
+    Ax = s.A @ x
+    s_u = jnp.where(on_u, jnp.maximum(u_fin - Ax, 1.0), 1.0)
+    s_l = jnp.where(on_l, jnp.maximum(Ax - l_fin, 1.0), 1.0)
+    lam_u, lam_l = jnp.where(on_u, 1.0, 0.0), jnp.where(on_l, 1.0, 0.0)
+    zero_y = jnp.zeros_like(ls)
+    state = _IPMState(x, s_u, s_l, lam_u, lam_l, zero_y, jnp.zeros_like(x), zero_y)
+
+    def multipliers(st):
+        return st.lam_u - st.lam_l + st.nu
+
+    def residuals(st):
+        Ax = s.A @ st.x
+        r_d = s.H @ st.x + fs + s.A.T @ multipliers(st)
+        r_u = jnp.where(on_u, Ax + st.s_u - u_fin, 0.0)
+        r_l = jnp.where(on_l, -Ax + st.s_l + l_fin, 0.0)
+        r_e = jnp.where(equality, Ax - b_eq, 0.0)
+        return Ax, r_d, r_u, r_l, r_e
+
+    def direction(st, K, K_inv, r_d, r_u, r_l, r_e, comp_u, comp_l):
+        # comp = target complementarity minus current: σμ − s λ (− Δs_aff Δλ_aff).
+        c_u = jnp.where(on_u, (comp_u + st.lam_u * r_u) / st.s_u, 0.0)
+        c_l = jnp.where(on_l, (comp_l + st.lam_l * r_l) / st.s_l, 0.0)
+        rhs = -r_d - s.A.T @ (c_u - c_l + jnp.where(equality, r_e / delta, 0.0))
+        dx = K_inv @ rhs
+        dx = dx + K_inv @ (rhs - K @ dx)
+        Adx = s.A @ dx
+        ds_u = jnp.where(on_u, -r_u - Adx, 0.0)
+        ds_l = jnp.where(on_l, -r_l + Adx, 0.0)
+        dlam_u = jnp.where(on_u, st.lam_u / st.s_u * Adx + c_u, 0.0)
+        dlam_l = jnp.where(on_l, -st.lam_l / st.s_l * Adx + c_l, 0.0)
+        dnu = jnp.where(equality, (Adx + r_e) / delta, 0.0)
+        return dx, ds_u, ds_l, dlam_u, dlam_l, dnu
+
+    def max_step(v, dv):
+        ratio = jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), jnp.inf)
+        return jnp.minimum(1.0, jnp.min(ratio, initial=jnp.inf))
+
+    def step_length(st, d):
+        _, ds_u, ds_l, dlam_u, dlam_l, _ = d
+        return jnp.minimum(jnp.minimum(max_step(st.s_u, ds_u), max_step(st.s_l, ds_l)),
+                           jnp.minimum(max_step(st.lam_u, dlam_u), max_step(st.lam_l, dlam_l)))
+
+    def check(st):
+        """(status, merit): merit ≤ 1 means solved (the largest residual over its tolerance)."""
+        y = multipliers(st)
+        z = jnp.clip(s.A @ st.x, ls, us)
+        r_prim, r_dual, p_scale, d_scale = _residuals(s, fs, st.x, z, y)
+        gap = (jnp.sum(st.s_u * st.lam_u) + jnp.sum(st.s_l * st.lam_l)) / s.cost_scale
+        objective = jnp.abs(0.5 * st.x @ (s.H @ st.x) + fs @ st.x) / s.cost_scale
+        merit = jnp.maximum(jnp.maximum(r_prim / (eps_abs + eps_rel * p_scale),
+                                        r_dual / (eps_abs + eps_rel * d_scale)),
+                            gap / (eps_abs + eps_rel * jnp.maximum(objective, 1.0)))
+        merit = jnp.where(jnp.isnan(merit), jnp.inf, merit)
+        p_inf = _primal_infeasible(s, ls, us, st.dy, eps_infeasible)
+        d_inf = _dual_infeasible(s, fs, ls, us, st.dx, eps_infeasible)
+        status = jnp.select([merit <= 1.0, p_inf, d_inf], [Status.SOLVED, Status.PRIMAL_INFEASIBLE,
+                            Status.DUAL_INFEASIBLE], -1).astype(jnp.int32)
+        return status, merit
+
+    def body(loop):
+        k, st, _, best, best_merit, stall = loop
+        _, r_d, r_u, r_l, r_e = residuals(st)
+        w = (jnp.where(on_u, st.lam_u / st.s_u, 0.0) + jnp.where(on_l, st.lam_l / st.s_l, 0.0)
+             + jnp.where(equality, 1.0 / delta, 0.0))
+        K = s.H + delta * eye + jnp.einsum("ki,k,kj->ij", s.A, w, s.A)
+        d = 1.0 / jnp.sqrt(jnp.diagonal(K))
+        K_inv = d[:, None] * spd_inverse(d[:, None] * K * d[None, :]) * d[None, :]
+        mu = (jnp.sum(st.s_u * st.lam_u) + jnp.sum(st.s_l * st.lam_l)) / n_ineq
+        aff = direction(st, K, K_inv, r_d, r_u, r_l, r_e, -st.s_u * st.lam_u, -st.s_l * st.lam_l)
+        a = step_length(st, aff)
+        mu_aff = (jnp.sum((st.s_u + a * aff[1]) * (st.lam_u + a * aff[3]))
+                  + jnp.sum((st.s_l + a * aff[2]) * (st.lam_l + a * aff[4]))) / n_ineq
+        sigma = jnp.clip(mu_aff / jnp.maximum(mu, jnp.finfo(dtype).tiny), 0.0, 1.0) ** 3
+        target = sigma * mu
+        comp_u = jnp.where(on_u, target - st.s_u * st.lam_u - aff[1] * aff[3], 0.0)
+        comp_l = jnp.where(on_l, target - st.s_l * st.lam_l - aff[2] * aff[4], 0.0)
+        d = direction(st, K, K_inv, r_d, r_u, r_l, r_e, comp_u, comp_l)
+        a = 0.99 * step_length(st, d)
+        dx, ds_u, ds_l, dlam_u, dlam_l, dnu = (a * v for v in d)
+        new = _IPMState(st.x + dx, jnp.where(on_u, st.s_u + ds_u, 1.0),
+                        jnp.where(on_l, st.s_l + ds_l, 1.0), st.lam_u + dlam_u,
+                        st.lam_l + dlam_l, st.nu + dnu, dx, dlam_u - dlam_l + dnu)
+        status, merit = check(new)
+        better = merit < best_merit
+        best = jax.tree_util.tree_map(lambda a, b: jnp.where(better, a, b), new, best)
+        # Near the solution rounding ends progress (w = λ/s spans many decades): stop
+        # after IPM_STALL steps there without a better iterate, or at a non-finite one.
+        stall = jnp.where(better | (best_merit > IPM_STALL_MERIT), 0, stall + 1)
+        ended = (stall >= IPM_STALL) | ~jnp.all(jnp.isfinite(new.x))
+        status = jnp.where((status < 0) & ended, STALLED, status)
+        return k + 1, new, status, best, jnp.minimum(merit, best_merit), stall
+
+    def cond(loop):
+        k, _, status = loop[:3]
+        return (k < max_iter) & (status < 0) & (status != STALLED)
+
+    status0, merit0 = check(state)
+    init_status = jnp.where(finite_in, jnp.where(crossed, Status.PRIMAL_INFEASIBLE, status0),
+                            Status.NON_FINITE).astype(jnp.int32)
+    k, _, status, st, _, _ = lax.while_loop(
+        cond, body, (jnp.int32(0), state, init_status, state, merit0, jnp.int32(0)))
+    x, y = st.x, multipliers(st)
+    z = jnp.clip(s.A @ x, ls, us)
+    # The interior point stops at the tolerances, strictly inside the active bounds;
+    # the active-set polish on its (by then reliable) active set lands on them.
+    xp, zp, yp = _polish(s, fs, ls, us, x, z, y, 1)
+    rpp, rdp, pps, dps = _residuals(s, fs, xp, zp, yp)
+    polished = ((status == Status.SOLVED) & jnp.all(jnp.isfinite(xp)) & jnp.all(jnp.isfinite(yp))
+                & (rpp <= eps_abs + eps_rel * pps) & (rdp <= eps_abs + eps_rel * dps))
+    x, z, y = (jnp.where(polished, a, b) for a, b in ((xp, x), (zp, z), (yp, y)))
+    return _finish(s, fs, x, z, y, jnp.where(status == STALLED, -1, status), k, eps_abs, eps_rel)
+
+
+def _finish(s: QPSetup, fs, x, z, y, status, iterations, eps_abs, eps_rel) -> QPSolution:
+    """Unscale (x, y, z); an undecided status (−1) becomes SOLVED_INACCURATE when the
+    residuals are within 10× the tolerances, else MAX_ITERATIONS."""
+    r_prim, r_dual, p_scale, d_scale = _residuals(s, fs, x, z, y)
+    near = (r_prim <= 10 * (eps_abs + eps_rel * p_scale)) & (r_dual <= 10 * (eps_abs + eps_rel * d_scale))
+    status = jnp.where(status >= 0, status, jnp.where(near, Status.SOLVED_INACCURATE, Status.MAX_ITERATIONS))
+    ok = status != Status.NON_FINITE
+    x_out, y_out, z_out = masked(ok, (s.D * x, s.E * y / s.cost_scale, z / s.E))
+    return QPSolution(x_out, y_out, jnp.where(jnp.isfinite(z_out), z_out, 0.0),
+                      status.astype(jnp.int32), iterations, r_prim, r_dual)
+
+
+def _solve(setup: QPSetup, f, lower, upper, x0, y0, *, method, max_iter, check_every, eps_abs,
+           eps_rel, eps_infeasible, adaptive_rho, polish):
+    tolerances = dict(eps_abs=eps_abs, eps_rel=eps_rel, eps_infeasible=eps_infeasible)
+    admm = partial(_admm, setup, f, lower, upper, check_every=check_every, adaptive_rho=adaptive_rho,
+                   polish=polish, **tolerances)
+    if method == "admm":
+        return admm(x0, y0, max_iter=max_iter)
+    sol = _ipm(setup, f, lower, upper, x0, max_iter=max_iter, **tolerances)
+    # Members the interior point did not finish continue in ADMM from its point, which
+    # certifies infeasibility; when every member is done that loop runs no iteration.
+    done = (sol.status <= Status.SOLVED_INACCURATE) | (sol.status == Status.NON_FINITE)
+    rescue = admm(sol.x, sol.y, max_iter=METHODS["admm"], skip=done)
+    rescue = rescue._replace(iterations=sol.iterations + rescue.iterations)
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), sol, rescue)
 
 # ---------------------------------------------------------------------------------
 # Implicit differentiation on the active set
@@ -352,19 +545,23 @@ def _bound(name, value, dtype, m, default):
     return b
 
 
-def _options(dtype, max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish):
+def _options(dtype, method, max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho,
+             polish):
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {sorted(METHODS)}, got {method!r}")
+    max_iter = METHODS[method] if max_iter is None else max_iter
     f64 = jnp.dtype(dtype) == jnp.float64
     eps_abs = (1e-7 if f64 else 1e-4) if eps_abs is None else float(eps_abs)
     eps_rel = (1e-7 if f64 else 1e-4) if eps_rel is None else float(eps_rel)
     eps_infeasible = (1e-6 if f64 else 1e-4) if eps_infeasible is None else float(eps_infeasible)
-    return dict(max_iter=_checks.check_positive_int("max_iter", max_iter),
+    return dict(method=method, max_iter=_checks.check_positive_int("max_iter", max_iter),
                 check_every=_checks.check_positive_int("check_every", check_every),
                 eps_abs=eps_abs, eps_rel=eps_rel, eps_infeasible=eps_infeasible,
                 adaptive_rho=bool(adaptive_rho), polish=bool(polish))
 
 
 _setup_jit = jax.jit(_setup, static_argnames=("scaling_iters",))
-_solve_jit = jax.jit(_solve, static_argnames=("max_iter", "check_every", "eps_abs", "eps_rel",
+_solve_jit = jax.jit(_solve, static_argnames=("method", "max_iter", "check_every", "eps_abs", "eps_rel",
                                               "eps_infeasible", "adaptive_rho", "polish"))
 
 
@@ -378,12 +575,14 @@ def qp_setup(H, A, lower=None, upper=None, *, rho=0.1, sigma=1e-6, scaling_iters
     return _setup_jit(H, A, lower, upper, rho, sigma, scaling_iters=scaling_iters)
 
 
-def qp_solve(setup: QPSetup, f, lower, upper, x0=None, y0=None, *, max_iter=4000, check_every=25,
-             eps_abs=None, eps_rel=None, eps_infeasible=None, adaptive_rho=True,
+def qp_solve(setup: QPSetup, f, lower, upper, x0=None, y0=None, *, method="ipm", max_iter=None,
+             check_every=25, eps_abs=None, eps_rel=None, eps_infeasible=None, adaptive_rho=True,
              polish=True) -> QPSolution:
     """Solve the QP of ``setup`` for new (f, lower, upper), warm-started from (x0, y0).
 
-    Tolerances default to 1e-7 (float64) and 1e-4 (float32), absolute and relative,
+    ``method`` is ``"ipm"`` or ``"admm"`` (module docstring); the interior point starts
+    from x0 and ignores y0, ADMM uses both. ``max_iter`` defaults to 50 (ipm) or 4,000
+    (admm); ``check_every``, ``adaptive_rho`` and ``polish`` tune ADMM. Tolerances default to 1e-7 (float64) and 1e-4 (float32), absolute and relative,
     on the ∞-norm residuals of OSQP §3.4. Not differentiable in the set-up; use
     :func:`solve_qp` for gradients.
     """
@@ -397,7 +596,7 @@ def qp_solve(setup: QPSetup, f, lower, upper, x0=None, y0=None, *, max_iter=4000
     y0 = jnp.zeros(m, dtype) if y0 is None else jnp.asarray(y0, dtype)
     _checks.check_shape("x0", x0, (n,))
     _checks.check_shape("y0", y0, (m,))
-    opts = _options(dtype, max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
+    opts = _options(dtype, method, max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
     return _solve_jit(setup, f, lower, upper, x0, y0, **opts)
 
 
@@ -425,8 +624,8 @@ _solve_qp_diff.defvjp(_solve_qp_fwd, _solve_qp_bwd)
 _solve_qp_diff_jit = jax.jit(_solve_qp_diff, static_argnums=(7,))
 
 
-def solve_qp(H, f, A, lower=None, upper=None, x0=None, y0=None, *, max_iter=4000, check_every=25,
-             eps_abs=None, eps_rel=None, eps_infeasible=None, adaptive_rho=True,
+def solve_qp(H, f, A, lower=None, upper=None, x0=None, y0=None, *, method="ipm", max_iter=None,
+             check_every=25, eps_abs=None, eps_rel=None, eps_infeasible=None, adaptive_rho=True,
              polish=True) -> QPSolution:
     """Solve min ½ xᵀHx + fᵀx s.t. lower ≤ A x ≤ upper (H positive semi-definite).
 
@@ -434,7 +633,7 @@ def solve_qp(H, f, A, lower=None, upper=None, x0=None, y0=None, *, max_iter=4000
     equalities. Returns a :class:`QPSolution`; ``status`` says SOLVED,
     SOLVED_INACCURATE, MAX_ITERATIONS, PRIMAL_INFEASIBLE, DUAL_INFEASIBLE or
     NON_FINITE. Differentiable in H, f, A, lower and upper through the solution ``x``
-    (implicit differentiation on the active set).
+    (implicit differentiation on the active set). Options as in :func:`qp_solve`.
 
     >>> import numpy as np
     >>> sol = solve_qp(np.eye(2), np.array([-1.0, -1.0]), np.eye(2), upper=np.array([0.5, 2.0]))
@@ -445,7 +644,7 @@ def solve_qp(H, f, A, lower=None, upper=None, x0=None, y0=None, *, max_iter=4000
     n, m = H.shape[0], A.shape[0]
     x0 = jnp.zeros(n, H.dtype) if x0 is None else jnp.asarray(x0, H.dtype)
     y0 = jnp.zeros(m, H.dtype) if y0 is None else jnp.asarray(y0, H.dtype)
-    opts = _options(H.dtype, max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
+    opts = _options(H.dtype, method, max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
     return _solve_qp_diff_jit(H, f, A, lower, upper, x0, y0, tuple(sorted(opts.items())))
 
 

@@ -51,15 +51,19 @@ def clarabel(H, f, A, lower, upper):
 
 
 batched_qp = jax.jit(jax.vmap(lambda H, f, A, l, u: qp.solve_qp(H, f, A, l, u)))
+batched_admm = jax.jit(jax.vmap(lambda H, f, A, l, u: qp.solve_qp(H, f, A, l, u, method="admm")))
 
 
-@pytest.mark.parametrize("n,m", [(4, 8), (10, 30), (20, 60)])
-def test_random_qps_match_clarabel(n, m):
+@pytest.mark.parametrize("n,m,method", [(4, 8, "ipm"), (10, 30, "ipm"), (20, 60, "ipm"),
+                                        (10, 30, "admm")])
+def test_random_qps_match_clarabel(n, m, method):
     rng = np.random.default_rng(n * 100 + m)
     problems = [random_qp(rng, n, m, singular=i % 4 == 3) for i in range(24)]
     stacked = [np.stack(p) for p in zip(*problems)]
-    sol = batched_qp(*stacked)
+    sol = (batched_qp if method == "ipm" else batched_admm)(*stacked)
     assert np.all(np.asarray(sol.status) == jm.Status.SOLVED)
+    if method == "ipm":  # no member needed the ADMM continuation
+        assert np.max(np.asarray(sol.iterations)) <= qp.METHODS["ipm"]
     for i, (H, f, A, lower, upper) in enumerate(problems):
         x = np.asarray(sol.x[i])
         value = 0.5 * x @ H @ x + f @ x
@@ -168,6 +172,7 @@ def test_gradient_of_infeasible_member_is_zero_not_nan():
     (dict(lower=np.ones(2)), r"lower must have shape \(3,\)"),
     (dict(lower=np.full(3, 2.0), upper=np.ones(3)), "lower must not exceed upper"),
     (dict(H=np.array([[1.0, 1.0], [0.0, 1.0]])), "H must be symmetric"),
+    (dict(method="simplex"), "method must be one of"),
 ])
 def test_bad_qp_input(kwargs, match):
     args = dict(H=np.eye(2), f=np.ones(2), A=np.ones((3, 2)), lower=-np.ones(3), upper=np.ones(3))
