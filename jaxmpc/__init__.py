@@ -23,7 +23,9 @@ from .prediction import (MPCWeights, Prediction, augmented_prediction, control_h
 from .qp import QPSetup, QPSolution, qp_setup, qp_solve, solve_box_qp, solve_qp
 from .riccati import (LQRSolution, RiccatiSolution, dare, dlyap, lqr, lqr_finite, solve_dare,
                       solve_lqr)
-from .simulate import Trajectory, closed_loop, covariance_sqrt, draw_noise
+from .simulate import Metrics, Trajectory, closed_loop, closed_loop_metrics, covariance_sqrt, draw_noise
+from .study import (Controller, StudyResults, Summary, lqg_controller, mpc_controller, run_study,
+                    saturated, summarize)
 from .targets import TargetDesign, innovation_bias_target, steady_state_target, target_design
 
 try:
@@ -32,7 +34,8 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
     __version__ = "0.0.0+unknown"
 
 __all__ = [
-    "AugmentedModel", "KalmanFilterSolution", "LQGInfo", "LQGParams", "LQGState", "KalmanSolution", "LQRSolution", "LinearModel",
+    "AugmentedModel", "Controller", "Metrics", "StudyResults", "Summary", "closed_loop_metrics",
+    "lqg_controller", "mpc_controller", "run_study", "saturated", "summarize", "KalmanFilterSolution", "LQGInfo", "LQGParams", "LQGState", "KalmanSolution", "LQRSolution", "LinearModel",
     "MPCGains", "MPCInfo", "MPCParams", "MPCState", "MPCWeights", "Noise", "Prediction", "QPSetup", "QPSolution", "RiccatiSolution", "Status",
     "TargetDesign", "Trajectory", "augment", "augmented_prediction", "c2d", "closed_loop",
     "control_horizon_blocks", "covariance_sqrt", "draw_noise", "dare", "disturbance_bias", "dlyap",

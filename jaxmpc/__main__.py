@@ -1,19 +1,83 @@
-"""Command line: ``python -m jaxmpc demo`` (also installed as the ``jaxmpc`` script).
+"""Command line (``python -m jaxmpc``, also installed as the ``jaxmpc`` script).
 
-The demo designs LQG controllers (LQ gain + Kalman predictor) for the embedded
-quadruple-tank plant and for a batch of perturbed plants in one vmapped call, prints
-a table of the closed-loop properties and writes a figure of the closed-loop poles.
+``demo`` (the main job): LQG against constrained MPC on the embedded quadruple-tank
+plant, as one Monte Carlo study: ``--runs`` plants drawn with parametric uncertainty
+around the nominal one, each with its own noise seed, a setpoint schedule that drives
+the inputs into their bounds. It prints the comparison table and writes the figures
+and ``summary.csv`` to ``--out``. ``--config FILE.json`` sets the same options
+(``runs``, ``steps``, ``seed``, ``spread``, ``horizon``, ``out``, ``float32``) from a file.
+
+``design``: the batched LQG design demo (LQ gain + Kalman predictor for perturbed
+plants) against scipy.
+
 Float64 is used inside a scoped ``jax.enable_x64`` context, never set globally.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
+import json
 import pathlib
 import time
 
 import jax
 import numpy as np
+
+DEMO_DEFAULTS = dict(runs=1000, steps=100, seed=0, spread=0.05, horizon=20, out="jaxmpc-output",
+                     float32=False)
+
+
+def demo_study(runs: int, steps: int, seed: int, spread: float, horizon: int, trajectories=True):
+    """The main job's study: returns (results, summary)."""
+    import jaxmpc as jm
+    from jaxmpc import plants, study
+
+    case = plants.quadruple_tank_case()
+    model, noise = case.model, case.noise
+    C = np.asarray(model.C)
+    design_noise = jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2))
+    lqg = jm.lqg_design(model, C.T @ C, 0.1 * np.eye(2), design_noise, 0.9)
+    mpc = jm.mpc_design(model, design_noise, horizon, min(5, horizon), np.eye(2), 0.1 * np.eye(2), np.eye(2), 0.9,
+                        case.u_bounds, case.du_bounds, case.y_bounds)
+    k = np.arange(steps)[:, None]
+    setpoints = np.where(k >= steps // 10, np.array([2.0, 1.6]), 0.0)
+    setpoints = np.where(k >= steps // 2, np.array([-1.0, 0.5]), setpoints)
+    controllers = {"LQG (saturated)": study.saturated(study.lqg_controller(lqg), case.u_bounds),
+                   "MPC": study.mpc_controller(mpc)}
+    family = plants.quadruple_tank_family(runs, spread, seed)
+    results = study.run_study(controllers, family, noise, setpoints, seeds=np.arange(runs) + seed,
+                              combine="zip", W_du=0.1 * np.eye(2), u_bounds=case.u_bounds,
+                              y_bounds=case.y_bounds, trajectories=trajectories)
+    return results, study.summarize(results)
+
+
+def run_main_job(options: dict) -> dict:
+    out = pathlib.Path(options["out"])
+    t0 = time.perf_counter()
+    results, summary = demo_study(options["runs"], options["steps"], options["seed"],
+                                  options["spread"], options["horizon"])
+    seconds = time.perf_counter() - t0
+    print(f"LQG vs MPC on the quadruple tank: {options['runs']} runs x {options['steps']} steps, "
+          f"{options['spread']:.0%} parameter spread, noise, u/du/y bounds "
+          f"({'float32' if options['float32'] else 'float64'})")
+    print(summary.table())
+    per = ", ".join(f"{n} {s:.1f} s" for n, s in results.seconds.items())
+    print(f"study time {seconds:.1f} s (compile included; {per})")
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "summary.csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(summary.records()[0]))
+        writer.writeheader()
+        writer.writerows(summary.records())
+    try:
+        from jaxmpc import plots
+
+        figures = plots.write_figures(results, out)
+    except ImportError:
+        print("matplotlib is not installed (pip install 'jaxmpc[plot]'): no figures written")
+        figures = []
+    print(f"written: {', '.join(str(p) for p in [out / 'summary.csv', *figures])}")
+    return {"summary": summary, "figures": figures}
 
 
 def _perturbed_plants(model, runs: int, spread: float, seed: int):
@@ -24,7 +88,7 @@ def _perturbed_plants(model, runs: int, spread: float, seed: int):
     return Phis, Gammas
 
 
-def run_demo(runs: int, seed: int, out: pathlib.Path, spread: float) -> dict:
+def run_design_demo(runs: int, seed: int, out: pathlib.Path, spread: float) -> dict:
     import scipy.linalg as sla
 
     import jaxmpc as jm
@@ -100,20 +164,55 @@ def run_demo(runs: int, seed: int, out: pathlib.Path, spread: float) -> dict:
     return dict(rows)
 
 
+def _demo_options(args) -> dict:
+    options = dict(DEMO_DEFAULTS)
+    if args.config is not None:
+        loaded = json.loads(pathlib.Path(args.config).read_text())
+        unknown = sorted(set(loaded) - set(DEMO_DEFAULTS))
+        if unknown:
+            raise SystemExit(f"jaxmpc demo: unknown option(s) in {args.config}: {', '.join(unknown)} "
+                             f"(known: {', '.join(DEMO_DEFAULTS)})")
+        options.update(loaded)
+    for key in DEMO_DEFAULTS:
+        value = getattr(args, key, None)
+        if value is not None and value is not False:
+            options[key] = value
+    for key in ("runs", "steps", "horizon"):
+        if not isinstance(options[key], int) or options[key] < 1:
+            raise SystemExit(f"jaxmpc demo: {key} must be a positive integer, got {options[key]!r}")
+    if options["steps"] < 10:
+        raise SystemExit("jaxmpc demo: steps must be at least 10 (the setpoint schedule needs them)")
+    return options
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="jaxmpc", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    demo = sub.add_parser("demo", help="LQG design demo on the embedded quadruple-tank plant")
-    demo.add_argument("--runs", type=int, default=1000, help="number of perturbed plants")
-    demo.add_argument("--seed", type=int, default=0)
-    demo.add_argument("--spread", type=float, default=0.05, help="relative parameter spread")
-    demo.add_argument("--out", type=pathlib.Path, default=pathlib.Path("jaxmpc-output"))
-    demo.add_argument("--float32", action="store_true", help="run in float32 instead of float64")
+    demo = sub.add_parser("demo", help="LQG vs MPC Monte Carlo study on the quadruple tank (main job)")
+    demo.add_argument("--runs", type=int, help=f"Monte Carlo runs (default {DEMO_DEFAULTS['runs']})")
+    demo.add_argument("--steps", type=int, help=f"samples per run (default {DEMO_DEFAULTS['steps']})")
+    demo.add_argument("--seed", type=int, help="seed of the plant draws and noise (default 0)")
+    demo.add_argument("--spread", type=float, help="relative parameter spread (default 0.05)")
+    demo.add_argument("--horizon", type=int, help="MPC prediction horizon p (default 20)")
+    demo.add_argument("--out", type=str, help="output folder (default jaxmpc-output)")
+    demo.add_argument("--float32", action="store_true", default=None, help="float32 instead of float64")
+    demo.add_argument("--config", type=pathlib.Path, help="JSON file with any of the options above")
+    design = sub.add_parser("design", help="batched LQG design demo against scipy")
+    design.add_argument("--runs", type=int, default=1000, help="number of perturbed plants")
+    design.add_argument("--seed", type=int, default=0)
+    design.add_argument("--spread", type=float, default=0.05, help="relative parameter spread")
+    design.add_argument("--out", type=pathlib.Path, default=pathlib.Path("jaxmpc-output"))
+    design.add_argument("--float32", action="store_true", help="run in float32 instead of float64")
     args = parser.parse_args(argv)
-    if args.runs < 1:
-        parser.error("--runs must be at least 1")
-    with jax.enable_x64(not args.float32):
-        run_demo(args.runs, args.seed, args.out, args.spread)
+    if args.command == "design":
+        if args.runs < 1:
+            parser.error("--runs must be at least 1")
+        with jax.enable_x64(not args.float32):
+            run_design_demo(args.runs, args.seed, args.out, args.spread)
+        return
+    options = _demo_options(args)
+    with jax.enable_x64(not options["float32"]):
+        run_main_job(options)
 
 
 if __name__ == "__main__":

@@ -1,10 +1,15 @@
-"""Reference plants for examples and tests."""
+"""Reference plants for studies, examples and tests: the quadruple tank (Johansson
+2000) with its limits and a family of perturbed tanks, the CSTR of Example 1, and a
+seeded random-plant generator."""
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
-from .model import LinearModel, c2d
+from . import _checks
+from .model import LinearModel, Noise, c2d
 
 # Johansson (2000), "The quadruple-tank process", IEEE Trans. Control Syst. Technol. 8(3).
 _TANK_AREA = np.array([28.0, 32.0, 28.0, 32.0])  # cm^2
@@ -28,8 +33,12 @@ def quadruple_tank(setting: str = "minimum_phase", dt: float = 5.0) -> LinearMod
     if setting not in _SETTINGS:
         raise ValueError(f"setting must be one of {sorted(_SETTINGS)}, got {setting!r}")
     p = _SETTINGS[setting]
-    h0, (k1, k2), (g1, g2) = np.asarray(p["h0"]), p["k"], p["gamma"]
-    T = _TANK_AREA / _OUTLET_AREA * np.sqrt(2.0 * h0 / _G)
+    return _tank(np.asarray(p["h0"]), p["k"], p["gamma"], _OUTLET_AREA, dt)
+
+
+def _tank(h0, k, gamma, outlet, dt) -> LinearModel:
+    (k1, k2), (g1, g2) = k, gamma
+    T = _TANK_AREA / outlet * np.sqrt(2.0 * h0 / _G)
     a1, a2, a3, a4 = _TANK_AREA
     A = np.array([
         [-1 / T[0], 0, a3 / (a1 * T[2]), 0],
@@ -45,3 +54,104 @@ def quadruple_tank(setting: str = "minimum_phase", dt: float = 5.0) -> LinearMod
     ])
     C = np.array([[_KC, 0, 0, 0], [0, _KC, 0, 0]])
     return c2d(A, B, C, dt)
+
+
+class PlantCase(NamedTuple):
+    """A reference plant with the limits and noise levels its studies use: deviation
+    bounds (low, high) on u, Δu and y per sample, and the plant's process and
+    measurement noise covariances."""
+
+    model: LinearModel
+    u_bounds: tuple
+    du_bounds: tuple
+    y_bounds: tuple
+    noise: Noise
+
+
+def quadruple_tank_case(setting: str = "minimum_phase", dt: float = 5.0) -> PlantCase:
+    """The quadruple tank with pump swings of ±1.5 V, rates ±0.3 V per sample, sensor
+    (level) deviations of ±2.5 V, level noise 0.01 cm² per sample and sensor noise
+    1e-4 V²."""
+    model = quadruple_tank(setting, dt)
+    two = np.ones(2)
+    return PlantCase(model, (-1.5 * two, 1.5 * two), (-0.3 * two, 0.3 * two), (-2.5 * two, 2.5 * two),
+                     Noise(1e-2 * np.eye(4), 1e-4 * np.eye(2)))
+
+
+def quadruple_tank_family(count: int, spread: float = 0.05, seed: int = 0,
+                          setting: str = "minimum_phase", dt: float = 5.0) -> LinearModel:
+    """``count`` quadruple tanks with the pump gains k, valve splits γ and outlet areas
+    drawn with relative standard deviation ``spread`` around ``setting`` (γ kept in
+    (0.05, 0.95)), stacked on a leading axis: the parametric uncertainty of a study."""
+    count = _checks.check_positive_int("count", count)
+    if not 0 <= spread < 1:
+        raise ValueError(f"spread must be in [0, 1), got {spread}")
+    if setting not in _SETTINGS:
+        raise ValueError(f"setting must be one of {sorted(_SETTINGS)}, got {setting!r}")
+    p, rng = _SETTINGS[setting], np.random.default_rng(seed)
+    models = []
+    for _ in range(count):
+        scale = lambda v: np.asarray(v) * (1 + spread * rng.standard_normal(np.shape(v)))  # noqa: E731
+        k, gamma = scale(p["k"]), np.clip(scale(p["gamma"]), 0.05, 0.95)
+        models.append(_tank(np.asarray(p["h0"]), k, gamma, scale(_OUTLET_AREA), dt))
+    return LinearModel(*(np.stack(M) for M in zip(*[(m.Phi, m.Gamma, m.C) for m in models])))
+
+
+def cstr(dt: float = 0.1, measured: str = "temperature") -> LinearModel:
+    """The CSTR of Example 1 (exothermic A → B, the Henson–Seborg parameters: V = 100 L,
+    q = 100 L/min, C_Af = 1 mol/L, T_f = 350 K, k0 = 7.2e10 /min, E/R = 8750 K,
+    ΔH = −5e4 J/mol, ρ C_p = 239 J/(L K), UA = 5e4 J/(min K)), linearised at the
+    steady state C_A ≈ 0.5 mol/L, T ≈ 350 K, T_c = 300 K and discretised with ``dt``
+    minutes. States δC_A, δT; input the coolant temperature δT_c. With
+    ``measured="temperature"`` y = δT (C = [0 1]) and the controlled output is
+    δC_A (C_r = [1 0]), as in Example 1; ``measured="concentration"`` gives C = C_r = [1 0].
+    """
+    if measured not in ("temperature", "concentration"):
+        raise ValueError(f"measured must be 'temperature' or 'concentration', got {measured!r}")
+    V, q, CAf, Tf, k0, ER, dH, rhoCp, UA, Tc = 100.0, 100.0, 1.0, 350.0, 7.2e10, 8750.0, -5e4, 239.0, 5e4, 300.0
+    # Steady state: solve the temperature balance for T with C_A from the mass balance.
+    from scipy.optimize import brentq
+
+    def balance(T):
+        k = k0 * np.exp(-ER / T)
+        CA = q * CAf / (q + V * k)
+        return q * (Tf - T) * rhoCp + (-dH) * V * k * CA + UA * (Tc - T)
+
+    T = brentq(balance, 300.0, 400.0)
+    k = k0 * np.exp(-ER / T)
+    CA = q * CAf / (q + V * k)
+    dk = k * ER / T**2
+    A = np.array([[-q / V - k, -dk * CA],
+                  [(-dH) * k / rhoCp, -q / V + (-dH) * dk * CA / rhoCp - UA / (V * rhoCp)]])
+    B = np.array([[0.0], [UA / (V * rhoCp)]])
+    conc, temp = np.array([[1.0, 0.0]]), np.array([[0.0, 1.0]])
+    if measured == "temperature":
+        return c2d(A, B, temp, dt, Cr=conc)
+    return c2d(A, B, conc, dt)
+
+
+def random_plant(seed: int, n: int, m: int, r: int, radius: float = 0.95) -> LinearModel:
+    """A random stable discrete plant from ``seed``: Φ = T J T⁻¹ with J real poles and
+    complex pairs drawn in the disc of ``radius``, T random; Γ and C standard normal
+    (controllable and observable with probability 1)."""
+    for name, v in (("n", n), ("m", m), ("r", r)):
+        _checks.check_positive_int(name, v)
+    rng = np.random.default_rng(seed)
+    blocks, i = [], 0
+    while i < n:
+        if n - i >= 2 and rng.uniform() < 0.5:
+            mag, ang = radius * np.sqrt(rng.uniform()), rng.uniform(0, np.pi)
+            a, b = mag * np.cos(ang), mag * np.sin(ang)
+            blocks.append(np.array([[a, -b], [b, a]]))
+            i += 2
+        else:
+            blocks.append(np.array([[rng.uniform(-radius, radius)]]))
+            i += 1
+    J = np.zeros((n, n))
+    k = 0
+    for blk in blocks:
+        J[k:k + len(blk), k:k + len(blk)] = blk
+        k += len(blk)
+    T = rng.standard_normal((n, n)) + 2 * np.eye(n)
+    Phi = T @ J @ np.linalg.inv(T)
+    return LinearModel(Phi, rng.standard_normal((n, m)), rng.standard_normal((r, n)))

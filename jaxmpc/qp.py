@@ -342,7 +342,6 @@ def _ipm(setup: QPSetup, f, lower, upper, x0, *, max_iter, eps_abs, eps_rel, eps
     equality = ls == us
     on_u = jnp.isfinite(us) & ~equality
     on_l = jnp.isfinite(ls) & ~equality
-    one = jnp.ones_like(ls)
     u_fin = jnp.where(on_u, us, 0.0)
     l_fin = jnp.where(on_l, ls, 0.0)
     b_eq = jnp.where(equality, ls, 0.0)

@@ -73,3 +73,55 @@ def closed_loop(plant: LinearModel, step: Callable, params, state, x0, setpoints
     _, (x, y, u, info) = lax.scan(sample, (jnp.asarray(x0, dtype), state),
                                   (setpoints, w, v, disturbances))
     return Trajectory(x, y, u, setpoints, info)
+
+
+class Metrics(NamedTuple):
+    """Per-run closed-loop measures (shapes for one run; r outputs, m inputs):
+
+    ``cost`` Σ_k e(k)ᵀ W_e e(k) + Δu(k)ᵀ W_Δu Δu(k) with e = z − r on the controlled
+    outputs z = C_r x (eqs. 19, 151); ``iae``/``ise`` (r,) Σ|e| and Σe²; ``offset`` (r,)
+    the mean e over the settling window (the last ``settle`` steps); ``u_violation`` and
+    ``y_violation`` the largest bound excess of u and of z (0 if none) and
+    ``u_violation_steps``/``y_violation_steps`` the number of samples with an excess;
+    ``qp_failures`` and ``fallbacks`` the samples whose QP did not solve and that used
+    the fallback plan (0 for controllers without a QP).
+    """
+
+    cost: jax.Array
+    iae: jax.Array
+    ise: jax.Array
+    offset: jax.Array
+    u_violation: jax.Array
+    u_violation_steps: jax.Array
+    y_violation: jax.Array
+    y_violation_steps: jax.Array
+    qp_failures: jax.Array
+    fallbacks: jax.Array
+
+
+def _excess(v, bounds):
+    low, high = bounds
+    return jnp.max(jnp.maximum(jnp.maximum(low - v, v - high), 0.0), axis=-1)
+
+
+def closed_loop_metrics(traj: Trajectory, Cr, W_e, W_du, u_bounds, y_bounds, settle: int,
+                        u0=None) -> Metrics:
+    """:class:`Metrics` of one run. ``Cr`` maps plant states to controlled outputs,
+    bounds are (low, high) pairs per sample (±inf for none), ``u0`` is the input before
+    the run (zeros by default) for the first Δu. Excesses below 0.1·√eps (rounding at
+    an active bound) are not counted as violations."""
+    z = traj.x @ Cr.T
+    e = z - traj.r
+    u0 = jnp.zeros_like(traj.u[0]) if u0 is None else u0
+    du = jnp.diff(traj.u, axis=0, prepend=u0[None])
+    cost = jnp.sum(jnp.einsum("ki,ij,kj->k", e, W_e, e) + jnp.einsum("ki,ij,kj->k", du, W_du, du))
+    tol = jnp.sqrt(jnp.finfo(traj.u.dtype).eps) * 1e-1
+    u_exc, y_exc = _excess(traj.u, u_bounds), _excess(z, y_bounds)
+    u_exc, y_exc = jnp.where(u_exc > tol, u_exc, 0.0), jnp.where(y_exc > tol, y_exc, 0.0)
+    status = getattr(traj.info, "qp_status", None)
+    failures = (jnp.sum((status != 0) & (status != 1)) if status is not None else jnp.int32(0))
+    fallback = getattr(traj.info, "fallback", None)
+    return Metrics(cost, jnp.sum(jnp.abs(e), axis=0), jnp.sum(e**2, axis=0),
+                   jnp.mean(e[-settle:], axis=0), jnp.max(u_exc), jnp.sum(u_exc > 0),
+                   jnp.max(y_exc), jnp.sum(y_exc > 0), failures.astype(jnp.int32),
+                   (jnp.sum(fallback) if fallback is not None else jnp.int32(0)).astype(jnp.int32))

@@ -1,0 +1,391 @@
+"""Monte Carlo closed-loop studies as one compiled program.
+
+A study runs every controller on every combination (``combine="product"``) or on
+matched tuples (``combine="zip"``) of the axes
+
+    plants (P) × initial states (X) × setpoint/disturbance scenarios (S) × noise seeds (K)
+
+and, per controller, over its tunings (T, a leading axis of its params). Each run is
+:func:`~jaxmpc.simulate.closed_loop` followed by
+:func:`~jaxmpc.simulate.closed_loop_metrics`; a chunk of runs is ``vmap`` of that,
+compiled once per controller and shape (the last partial chunk is padded), so a study
+larger than memory streams through the same executable and keeps only per-run metrics
+(and trajectories when asked for). The run axis of each chunk is sharded over the
+given devices (``jax.sharding``; every device by default); for several hosts start
+each process with ``jax.distributed.initialize()`` first, then ``jax.devices()``
+spans all hosts and the same call shards over them.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _checks
+from .controllers import lqg_init, lqg_step, mpc_init, mpc_step
+from .model import LinearModel, Noise
+from .simulate import closed_loop, closed_loop_metrics, covariance_sqrt
+
+AXES = ("plant", "x0", "scenario", "seed")
+COMBINE = ("product", "zip")
+
+
+class Controller(NamedTuple):
+    """A controller for a study: ``step(params, state, y, r) -> (u, state, info)``,
+    ``init(params) -> state``, its ``params`` and the number of tunings stacked on a
+    leading axis of ``params`` (0 for a single design)."""
+
+    step: Callable
+    init: Callable
+    params: object
+    tunings: int = 0
+
+
+def lqg_controller(params, tunings: int = 0) -> Controller:
+    """The innovation-bias LQG of :func:`~jaxmpc.lqg_design` (params stacked over
+    ``tunings`` designs if nonzero, e.g. from ``jax.vmap(lqg_design)``)."""
+    return Controller(lqg_step, lqg_init, params, tunings)
+
+
+def mpc_controller(params, tunings: int = 0) -> Controller:
+    """The conventional MPC of :func:`~jaxmpc.mpc_design` (params stacked over
+    ``tunings`` designs if nonzero)."""
+    return Controller(mpc_step, mpc_init, params, tunings)
+
+
+class StudyResults(NamedTuple):
+    """Per controller: :class:`~jaxmpc.simulate.Metrics` with leading run axes named by
+    ``axes[name]`` (``("tuning",)`` first when the controller has tunings, then the
+    study axes for a product, or ``("run",)`` for a zip), and when asked for, the
+    trajectories ``z`` (controlled outputs) and ``u`` with a time axis after the run
+    axes. ``setpoints`` and the bounds are kept for plots and tables."""
+
+    metrics: dict
+    axes: dict
+    z: dict | None
+    u: dict | None
+    setpoints: jax.Array
+    u_bounds: tuple
+    y_bounds: tuple
+    seconds: dict
+
+
+def _batched(model: LinearModel) -> bool:
+    return np.ndim(model.Phi) == 3
+
+
+def _validate_study(controllers, plants, noise, setpoints, x0, disturbances, seeds, combine,
+                    chunk_size):
+    if not isinstance(controllers, dict) or not controllers:
+        raise ValueError("controllers must be a non-empty dict of name -> Controller")
+    for name, c in controllers.items():
+        if not isinstance(c, Controller):
+            raise ValueError(f"controllers[{name!r}] must be a Controller (see lqg_controller, "
+                             f"mpc_controller), got {type(c).__name__}")
+        if not isinstance(c.tunings, int) or c.tunings < 0:
+            raise ValueError(f"controllers[{name!r}].tunings must be a non-negative int, got {c.tunings!r}")
+    if combine not in COMBINE:
+        raise ValueError(f"combine must be one of {COMBINE}, got {combine!r}")
+    if not isinstance(plants, LinearModel):
+        raise ValueError(f"plants must be a LinearModel (stacked on a leading axis for several), "
+                         f"got {type(plants).__name__}")
+    dtype = _checks.common_dtype(plants.Phi, plants.Gamma, plants.C)
+    stacked = _batched(plants)
+    plants = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype) if stacked else jnp.asarray(a, dtype)[None],
+                                    plants)
+    if plants.Phi.shape[0] == 0:
+        raise ValueError("plants must not be empty")
+    n, r = plants.Phi.shape[-1], plants.C.shape[-2]
+    if plants.Phi.shape[1:] != (n, n) or plants.Gamma.shape[1] != n or plants.C.shape[2] != n:
+        raise ValueError(f"plants have inconsistent shapes: Phi {plants.Phi.shape[1:]}, Gamma "
+                         f"{plants.Gamma.shape[1:]}, C {plants.C.shape[1:]}")
+    if not isinstance(noise, Noise):
+        raise ValueError(f"noise must be a Noise for the plants, got {type(noise).__name__}")
+    R1, R2 = jnp.asarray(noise.R1, dtype), jnp.asarray(noise.R2, dtype)
+    if R1.shape != (n, n) or R2.shape != (r, r):
+        raise ValueError(f"noise.R1 must be {n}x{n} and noise.R2 {r}x{r} (the plants' sizes), "
+                         f"got {R1.shape} and {R2.shape}")
+    setpoints = jnp.asarray(setpoints, dtype)
+    setpoints = setpoints[None] if setpoints.ndim == 2 else setpoints
+    if setpoints.ndim != 3 or setpoints.shape[2] != r or 0 in setpoints.shape[:2]:
+        raise ValueError(f"setpoints must have shape (steps, {r}) or (scenarios, steps, {r}) with "
+                         f"steps >= 1, got {tuple(np.shape(setpoints))}")
+    if disturbances is not None:
+        if plants.Gamma_d is None:
+            raise ValueError("disturbances given but the plants have no Gamma_d")
+        disturbances = jnp.asarray(disturbances, dtype)
+        disturbances = disturbances[None] if disturbances.ndim == 2 else disturbances
+        if disturbances.shape[:2] != setpoints.shape[:2] or disturbances.shape[2] != plants.Gamma_d.shape[-1]:
+            raise ValueError(f"disturbances must have shape {setpoints.shape[:2] + (plants.Gamma_d.shape[-1],)}, "
+                             f"got {disturbances.shape}")
+    x0 = jnp.zeros((1, n), dtype) if x0 is None else jnp.asarray(x0, dtype)
+    x0 = x0[None] if x0.ndim == 1 else x0
+    if x0.ndim != 2 or x0.shape[1] != n or x0.shape[0] == 0:
+        raise ValueError(f"x0 must have shape ({n},) or (count, {n}), got {tuple(x0.shape)}")
+    if isinstance(seeds, (int, np.integer)):
+        if seeds < 1:
+            raise ValueError(f"seeds must be a positive count or a list of ints, got {seeds}")
+        seeds = np.arange(int(seeds))
+    seeds = np.asarray(seeds)
+    if seeds.ndim != 1 or seeds.size == 0 or not np.issubdtype(seeds.dtype, np.integer):
+        raise ValueError("seeds must be a positive count or a non-empty 1-D list of ints")
+    if chunk_size is not None and (not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1):
+        raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
+    sizes = (plants.Phi.shape[0], x0.shape[0], setpoints.shape[0], seeds.size)
+    if combine == "zip":
+        lengths = {s for s in sizes if s > 1}
+        if len(lengths) > 1:
+            raise ValueError(f"combine='zip' needs axes of one length (or 1): "
+                             f"{dict(zip(AXES, sizes))}")
+    for name, c in controllers.items():
+        _check_controller(name, c, plants, setpoints, dtype)
+    return plants, Noise(R1, R2), setpoints, disturbances, x0, seeds, sizes, dtype
+
+
+def _check_controller(name, c: Controller, plants, setpoints, dtype):
+    """Trace one step abstractly (no compilation) to check the controller against the
+    plants' input and output sizes."""
+    m, r = plants.Gamma.shape[-1], plants.C.shape[-2]
+    params = jax.tree_util.tree_map(lambda a: a[0], c.params) if c.tunings else c.params
+    y = jax.ShapeDtypeStruct((r,), dtype)
+    try:
+        lead = {np.shape(a)[0] for a in jax.tree_util.tree_leaves(c.params)} if c.tunings else {c.tunings}
+        if c.tunings and lead != {c.tunings}:
+            raise ValueError(f"params must have a leading axis of {c.tunings} tunings, got {sorted(lead)}")
+        u = jax.eval_shape(lambda p, y, s: c.step(p, c.init(p), y, s)[0], params, y, setpoints[0, 0])
+    except (TypeError, ValueError, IndexError) as err:
+        raise ValueError(f"controllers[{name!r}] does not fit the plants ({m} inputs, {r} outputs): "
+                         f"{err}") from None
+    if u.shape != (m,):
+        raise ValueError(f"controllers[{name!r}] returns inputs of shape {u.shape}, the plants take ({m},)")
+
+
+def _bounds(bounds, size, dtype):
+    if bounds is None:
+        return (jnp.full(size, -jnp.inf, dtype), jnp.full(size, jnp.inf, dtype))
+    return tuple(jnp.broadcast_to(jnp.asarray(b, dtype), (size,)) for b in bounds)
+
+
+def _run_indices(flat, sizes, combine, tunings):
+    """Decode flat run numbers into (tuning, plant, x0, scenario, seed) indices."""
+    runs = math.prod(sizes) if combine == "product" else max(sizes)
+    tuning, run = flat // runs, flat % runs
+    if combine == "zip":
+        return (tuning, *[jnp.where(s > 1, run, 0) for s in sizes])
+    index = []
+    for s in reversed(sizes):
+        index.append(run % s)
+        run = run // s
+    return (tuning, *reversed(index))
+
+
+def _chunk(flat, params, plants, noise_sqrt, x0, setpoints, disturbances, seeds, W_e, W_du,
+           u_bounds, y_bounds, *, step, init, sizes, combine, tunings, settle, trajectories):
+    def one(i):
+        t, p, x, s, k = _run_indices(i, sizes, combine, tunings)
+        plant = jax.tree_util.tree_map(lambda a: a[p], plants)
+        ctrl = jax.tree_util.tree_map(lambda a: a[t], params) if tunings else params
+        r = setpoints[s]
+        steps = r.shape[0]
+        kw, kv = jax.random.split(jax.random.PRNGKey(seeds[k]))
+        w = jax.random.normal(kw, (steps, noise_sqrt[0].shape[0]), r.dtype) @ noise_sqrt[0].T
+        v = jax.random.normal(kv, (steps, noise_sqrt[1].shape[0]), r.dtype) @ noise_sqrt[1].T
+        d = None if disturbances is None else disturbances[s]
+        traj = closed_loop(plant, step, ctrl, init(ctrl), x0[x], r, w=w, v=v, disturbances=d)
+        Cr = plant.controlled
+        metrics = closed_loop_metrics(traj, Cr, W_e, W_du, u_bounds, y_bounds, settle)
+        return (metrics, traj.x @ Cr.T, traj.u) if trajectories else (metrics,)
+
+    return jax.vmap(one)(flat)
+
+
+_chunk_jit = jax.jit(_chunk, static_argnames=("step", "init", "sizes", "combine", "tunings", "settle",
+                                              "trajectories"))
+
+
+def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *, x0=None,
+              disturbances=None, seeds=1, combine: str = "product", W_e=None, W_du=None,
+              u_bounds=None, y_bounds=None, settle: int | None = None,
+              chunk_size: int | None = None, trajectories: bool = False, devices=None,
+              progress: bool | None = None) -> StudyResults:
+    """Run every controller over the study axes (module docstring) and return
+    :class:`StudyResults`.
+
+    ``plants`` is a :class:`~jaxmpc.LinearModel` (stacked on a leading axis for several;
+    they may differ from the controllers' models in parameters and order) with
+    ``noise`` its process and measurement covariances (R1 plant-sized); ``setpoints``
+    (steps, r) or (S, steps, r), with ``disturbances`` through the plants' Γd;
+    ``x0`` (n,) or (X, n) plant initial states; ``seeds`` a count or a list of ints
+    (run noise comes from ``jax.random.PRNGKey(seed)``). The evaluation cost uses
+    ``W_e`` (r×r, identity by default) and ``W_du`` (m×m, zero by default) on the
+    controlled outputs; ``u_bounds``/``y_bounds`` ((low, high) per sample) are the
+    limits whose violations are counted; ``settle`` (default: the last tenth) the
+    window of the offset. ``chunk_size`` runs go through one compiled call at a time
+    (default: all), with a progress bar (tqdm, if installed) when there are several
+    chunks, unless ``progress=False``. ``devices`` (default ``jax.devices()``) shard
+    the run axis of each chunk.
+    """
+    plants, noise, setpoints, disturbances, x0, seeds, sizes, dtype = _validate_study(
+        controllers, plants, noise, setpoints, x0, disturbances, seeds, combine, chunk_size)
+    r, m = plants.C.shape[-2], plants.Gamma.shape[-1]
+    steps = setpoints.shape[1]
+    settle = max(1, steps // 10) if settle is None else _checks.check_positive_int("settle", settle)
+    if settle > steps:
+        raise ValueError(f"settle must be at most the number of steps ({steps}), got {settle}")
+    W_e = jnp.eye(r, dtype=dtype) if W_e is None else jnp.asarray(W_e, dtype)
+    W_du = jnp.zeros((m, m), dtype) if W_du is None else jnp.asarray(W_du, dtype)
+    _checks.check_shape("W_e", W_e, (r, r))
+    _checks.check_shape("W_du", W_du, (m, m))
+    u_bounds, y_bounds = _bounds(u_bounds, m, dtype), _bounds(y_bounds, r, dtype)
+    noise_sqrt = (covariance_sqrt(noise.R1), covariance_sqrt(noise.R2))
+    devices = list(jax.devices() if devices is None else devices)
+    runs = math.prod(sizes) if combine == "product" else max(sizes)
+    study_axes = AXES if combine == "product" else ("run",)
+    shape = sizes if combine == "product" else (runs,)
+    seeds_arr = jnp.asarray(seeds, jnp.uint32)
+
+    metrics, axes, zs, us, seconds = {}, {}, {}, {}, {}
+    for name, c in controllers.items():
+        total = max(c.tunings, 1) * runs
+        size = min(chunk_size or total, total)
+        size = -(-size // len(devices)) * len(devices)
+        chunks = -(-total // size)
+        sharding = None
+        if len(devices) > 1:
+            mesh = jax.sharding.Mesh(np.array(devices), ("runs",))
+            sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("runs"))
+        bar = _progress(chunks, name, progress)
+        outputs = []
+        t0 = time.perf_counter()
+        for j in range(chunks):
+            flat = np.arange(j * size, (j + 1) * size) % total  # the last chunk wraps (padding)
+            flat = jnp.asarray(flat, jnp.int32)
+            if sharding is not None:
+                flat = jax.device_put(flat, sharding)
+            out = _chunk_jit(flat, c.params, plants, noise_sqrt, x0, setpoints, disturbances,
+                             seeds_arr, W_e, W_du, u_bounds, y_bounds, step=c.step, init=c.init,
+                             sizes=sizes, combine=combine, tunings=c.tunings, settle=settle,
+                             trajectories=trajectories)
+            outputs.append(jax.tree_util.tree_map(np.asarray, out))
+            if bar is not None:
+                bar.update(1)
+        if bar is not None:
+            bar.close()
+        seconds[name] = time.perf_counter() - t0
+        lead = ((c.tunings,) if c.tunings else ()) + tuple(shape)
+        joined = jax.tree_util.tree_map(
+            lambda *a: np.concatenate(a)[:total].reshape(lead + a[0].shape[1:]), *outputs)
+        metrics[name] = joined[0]
+        axes[name] = (("tuning",) if c.tunings else ()) + study_axes
+        if trajectories:
+            zs[name], us[name] = joined[1], joined[2]
+    return StudyResults(metrics, axes, zs if trajectories else None, us if trajectories else None,
+                        np.asarray(setpoints), tuple(map(np.asarray, u_bounds)),
+                        tuple(map(np.asarray, y_bounds)), seconds)
+
+
+def _progress(chunks, name, progress):
+    if chunks < 2 or progress is False:
+        return None
+    try:
+        from tqdm.auto import tqdm
+    except ImportError:
+        return None
+    return tqdm(total=chunks, desc=f"study {name}", unit="chunk")
+
+
+class Summary(NamedTuple):
+    """Rows ``(controller, measure, mean, p5, p50, p95)`` over the runs of a study.
+
+    ``table()`` formats the controllers side by side; ``records()`` gives dicts and
+    ``to_dataframe()`` a pandas DataFrame (pandas is optional).
+    """
+
+    rows: list
+    controllers: tuple
+
+    def records(self) -> list[dict]:
+        keys = ("controller", "measure", "mean", "p5", "p50", "p95")
+        return [dict(zip(keys, row)) for row in self.rows]
+
+    def to_dataframe(self):
+        import pandas as pd
+
+        return pd.DataFrame.from_records(self.records())
+
+    def table(self) -> str:
+        measures = list(dict.fromkeys(row[1] for row in self.rows))
+        cell = {(row[0], row[1]): row for row in self.rows}
+        width = max(len(m) for m in measures)
+        head = f"{'':<{width}}" + "".join(f"{c:>30}" for c in self.controllers)
+        lines = [head, f"{'':<{width}}" + f"{'mean [p5, p95]':>30}" * len(self.controllers)]
+        for measure in measures:
+            parts = []
+            for c in self.controllers:
+                _, _, mean, p5, _, p95 = cell[(c, measure)]
+                parts.append(f"{_fmt(mean)} [{_fmt(p5)}, {_fmt(p95)}]".rjust(30))
+            lines.append(f"{measure:<{width}}" + "".join(parts))
+        return "\n".join(lines)
+
+
+def _fmt(v) -> str:
+    return f"{v:.4g}" if abs(v) >= 1e-3 or v == 0 else f"{v:.2e}"
+
+
+def summarize(results: StudyResults) -> Summary:
+    """Mean and 5/50/95th percentiles over all runs (and tunings) of each controller:
+    cost, IAE and |offset| per output, the fraction of runs that violate the u and y
+    bounds and the mean worst excess, and QP failures and fallbacks per run."""
+    rows = []
+    for name, met in results.metrics.items():
+        flat = jax.tree_util.tree_map(lambda a: np.reshape(a, (-1,) + a.shape[len(results.axes[name]):]),
+                                      met)
+        measures = [("cost", flat.cost)]
+        for i in range(flat.iae.shape[1]):
+            measures.append((f"IAE y{i + 1}", flat.iae[:, i]))
+        for i in range(flat.offset.shape[1]):
+            measures.append((f"|offset| y{i + 1}", np.abs(flat.offset[:, i])))
+        measures += [("u violated (fraction of runs)", (flat.u_violation_steps > 0).astype(float)),
+                     ("u worst excess", flat.u_violation),
+                     ("y violated (fraction of runs)", (flat.y_violation_steps > 0).astype(float)),
+                     ("y worst excess", flat.y_violation),
+                     ("QP failures per run", flat.qp_failures.astype(float)),
+                     ("fallbacks per run", flat.fallbacks.astype(float))]
+        for measure, values in measures:
+            p5, p50, p95 = np.percentile(values, [5, 50, 95])
+            rows.append((name, measure, float(np.mean(values)), float(p5), float(p50), float(p95)))
+    return Summary(rows, tuple(results.metrics))
+
+
+def _saturated_step(params, state, y, r, *, step):
+    inner, low, high = params
+    u, state, info = step(inner, state, y, r)
+    return jnp.clip(u, low, high), state, info
+
+
+@functools.lru_cache(maxsize=None)
+def _saturating(step):
+    return functools.partial(_saturated_step, step=step)
+
+
+def saturated(controller: Controller, u_bounds) -> Controller:
+    """``controller`` with its inputs clipped to ``u_bounds`` at the actuator (as a
+    physical plant would; the controller's own state update still sees its unclipped
+    input, so an unconstrained design winds up, which is what a study shows)."""
+    low, high = (jnp.asarray(b) for b in u_bounds)
+    if controller.tunings:
+        low, high = (jnp.broadcast_to(b, (controller.tunings,) + b.shape) for b in (low, high))
+    init = controller.init
+    return Controller(_saturating(controller.step), _init_inner(init),
+                      (controller.params, low, high), controller.tunings)
+
+
+@functools.lru_cache(maxsize=None)
+def _init_inner(init):
+    return lambda params: init(params[0])

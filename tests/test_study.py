@@ -1,0 +1,209 @@
+"""Monte Carlo studies: the vmapped study against a Python loop of single runs, chunking,
+sharding over forced host devices (in a subprocess), compile caching, the command
+line, the reference plants, and the errors for bad study inputs."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxmpc as jm
+from jaxmpc import plants, simulate, study
+
+STEPS = 30
+NOISE = jm.Noise(1e-3 * np.eye(4), 1e-4 * np.eye(2))
+U_B = (-1.0 * np.ones(2), 1.0 * np.ones(2))
+Y_B = (-1.5 * np.ones(2), 1.5 * np.ones(2))
+
+
+def _lqg(alpha, model=None):
+    model = plants.quadruple_tank() if model is None else model
+    C = np.asarray(model.C)
+    return jm.lqg_design(model, C.T @ C, 0.1 * np.eye(2), jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2)), alpha)
+
+
+@pytest.fixture(scope="module")
+def setting():
+    tunings = jax.tree_util.tree_map(lambda *a: jnp.stack(a), _lqg(0.9), _lqg(0.6))
+    controllers = {"plain": study.lqg_controller(_lqg(1.0)),
+                   "tuned": study.saturated(study.lqg_controller(tunings, tunings=2), U_B)}
+    family = plants.quadruple_tank_family(2, 0.1, seed=3)
+    x0 = np.array([[0.0, 0.0, 0.0, 0.0], [0.2, -0.1, 0.05, 0.0]])
+    k = np.arange(STEPS)[:, None]
+    setpoints = np.where(k >= 5, np.array([1.2, -0.8]), 0.0)
+    kwargs = dict(x0=x0, seeds=[4, 11], W_du=0.1 * np.eye(2), u_bounds=U_B, y_bounds=Y_B, settle=5)
+    return controllers, family, setpoints, kwargs
+
+
+@pytest.fixture(scope="module")
+def product_results(setting):
+    controllers, family, setpoints, kwargs = setting
+    return study.run_study(controllers, family, NOISE, setpoints, trajectories=True, **kwargs)
+
+
+def test_study_equals_a_python_loop_of_single_runs(setting, product_results):
+    controllers, family, setpoints, kwargs = setting
+    res = product_results
+    assert res.axes["plain"] == ("plant", "x0", "scenario", "seed")
+    assert res.axes["tuned"] == ("tuning", "plant", "x0", "scenario", "seed")
+    assert res.metrics["tuned"].cost.shape == (2, 2, 2, 1, 2)
+    W_e, W_du = jnp.eye(2), jnp.asarray(kwargs["W_du"])
+    bounds = lambda b: tuple(jnp.asarray(v) for v in b)  # noqa: E731
+    for t in range(2):
+        for p in range(2):
+            plant = jm.LinearModel(*(jnp.asarray(M[p]) for M in family[:3]))
+            for x in range(2):
+                for k, seed in enumerate(kwargs["seeds"]):
+                    w, v = simulate.draw_noise(jax.random.PRNGKey(seed), STEPS, NOISE.R1, NOISE.R2)
+                    for name, c in controllers.items():
+                        if name == "plain" and t == 1:
+                            continue
+                        params = jax.tree_util.tree_map(lambda a: a[t], c.params) if c.tunings else c.params
+                        traj = simulate.closed_loop(plant, c.step, params, c.init(params),
+                                                    jnp.asarray(kwargs["x0"][x]), jnp.asarray(setpoints),
+                                                    w=w, v=v)
+                        ref = simulate.closed_loop_metrics(traj, plant.C, W_e, W_du, bounds(U_B),
+                                                           bounds(Y_B), 5)
+                        index = ((t,) if c.tunings else ()) + (p, x, 0, k)
+                        got = jax.tree_util.tree_map(lambda a: a[index], res.metrics[name])
+                        for a, b in zip(got, ref):
+                            np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
+                        np.testing.assert_allclose(res.u[name][index], traj.u, rtol=1e-10, atol=1e-12)
+    # The saturated tunings respect the input bounds; the plain design does not.
+    assert np.all(res.metrics["tuned"].u_violation_steps == 0)
+    assert np.any(res.metrics["plain"].u_violation_steps > 0)
+
+
+def test_metrics_against_numpy(product_results):
+    """Cost, IAE and offset of one run recomputed with NumPy from its trajectory."""
+    res = product_results
+    z, u = res.z["plain"][1, 1, 0, 1], res.u["plain"][1, 1, 0, 1]
+    e = z - res.setpoints[0]
+    du = np.diff(u, axis=0, prepend=np.zeros((1, 2)))
+    met = jax.tree_util.tree_map(lambda a: a[1, 1, 0, 1], res.metrics["plain"])
+    np.testing.assert_allclose(met.cost, np.sum(e**2) + 0.1 * np.sum(du**2), rtol=1e-12)
+    np.testing.assert_allclose(met.iae, np.abs(e).sum(axis=0), rtol=1e-12)
+    np.testing.assert_allclose(met.offset, e[-5:].mean(axis=0), rtol=1e-12)
+    excess = np.maximum(np.maximum(U_B[0] - u, u - U_B[1]), 0).max(axis=1)
+    assert met.u_violation_steps == np.sum(excess > 1e-9)
+    np.testing.assert_allclose(met.u_violation, excess.max(), rtol=1e-12)
+
+
+def test_chunked_and_zipped_studies_equal_the_full_product(setting, product_results):
+    controllers, family, setpoints, kwargs = setting
+    chunked = study.run_study(controllers, family, NOISE, setpoints, chunk_size=3, progress=False, **kwargs)
+    for name in controllers:
+        for a, b in zip(chunked.metrics[name], product_results.metrics[name]):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
+    zipped = study.run_study(controllers, family, NOISE, setpoints, combine="zip",
+                             **dict(kwargs, x0=kwargs["x0"][1]))
+    assert zipped.axes["plain"] == ("run",)
+    for i in range(2):  # run i: plant i, x0 1, seed i
+        np.testing.assert_allclose(zipped.metrics["plain"].cost[i],
+                                   product_results.metrics["plain"].cost[i, 1, 0, i], rtol=1e-12)
+
+
+def test_second_study_call_does_not_recompile(setting):
+    controllers, family, setpoints, kwargs = setting
+    run = lambda: study.run_study(controllers, family, NOISE, setpoints, **kwargs)  # noqa: E731
+    run()
+    before = study._chunk_jit._cache_size()
+    again = run()
+    assert study._chunk_jit._cache_size() == before
+    assert np.all(np.isfinite(again.metrics["plain"].cost))
+
+
+def test_summary_table_and_records(product_results):
+    summary = study.summarize(product_results)
+    table = summary.table()
+    assert "plain" in table and "tuned" in table and "IAE y2" in table
+    records = summary.records()
+    cost = next(r for r in records if r["controller"] == "tuned" and r["measure"] == "cost")
+    values = np.asarray(product_results.metrics["tuned"].cost).ravel()
+    assert cost["mean"] == pytest.approx(values.mean())
+    assert cost["p95"] == pytest.approx(np.percentile(values, 95))
+
+
+SHARDED = textwrap.dedent("""
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+    import jaxmpc as jm
+    from jaxmpc import plants, study
+    assert len(jax.devices()) == 4, jax.devices()
+    model = plants.quadruple_tank()
+    C = np.asarray(model.C)
+    lqg = jm.lqg_design(model, C.T @ C, 0.1 * np.eye(2), jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2)), 0.9)
+    args = ({"lqg": study.lqg_controller(lqg)}, plants.quadruple_tank_family(3, 0.1),
+            jm.Noise(1e-3 * np.eye(4), 1e-4 * np.eye(2)), np.ones((20, 2)))
+    sharded = study.run_study(*args, seeds=5, chunk_size=8, progress=False)
+    single = study.run_study(*args, seeds=5, devices=jax.devices()[:1])
+    for a, b in zip(sharded.metrics["lqg"], single.metrics["lqg"]):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
+    print("SHARDED OK")
+""")
+
+
+def test_sharded_over_four_host_devices_equals_unsharded():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, "-c", SHARDED], env=env, capture_output=True, text=True,
+                         timeout=300)
+    assert "SHARDED OK" in out.stdout, out.stderr[-2000:]
+
+
+def test_command_line_runs_end_to_end(tmp_path):
+    from jaxmpc.__main__ import main
+
+    config = tmp_path / "config.json"
+    config.write_text(json.dumps({"runs": 3, "steps": 12, "horizon": 4}))
+    main(["demo", "--config", str(config), "--out", str(tmp_path / "out")])
+    for name in ("summary.csv", "bands.png", "cost.png", "constraints.png"):
+        assert (tmp_path / "out" / name).stat().st_size > 0
+    config.write_text(json.dumps({"runs": 3, "colour": "red"}))
+    with pytest.raises(SystemExit, match="unknown option"):
+        main(["demo", "--config", str(config)])
+    with pytest.raises(SystemExit, match="runs must be a positive integer"):
+        main(["demo", "--runs", "-2"])
+
+
+def test_reference_plants():
+    nominal = plants.quadruple_tank()
+    same = plants.quadruple_tank_family(2, 0.0)
+    np.testing.assert_allclose(same.Phi[1], nominal.Phi, rtol=1e-14)
+    rand = plants.random_plant(7, 5, 2, 3, radius=0.9)
+    assert np.max(np.abs(np.linalg.eigvals(rand.Phi))) <= 0.9 + 1e-9
+    assert np.linalg.matrix_rank(np.hstack([np.linalg.matrix_power(rand.Phi, i) @ rand.Gamma
+                                            for i in range(5)])) == 5
+    reactor = plants.cstr()
+    assert reactor.C.shape == (1, 2) and reactor.Cr is not None
+    assert np.max(np.abs(np.linalg.eigvals(np.asarray(reactor.Phi)))) < 1.0
+
+
+@pytest.mark.parametrize("change,match", [
+    (dict(plants=plants.random_plant(0, 4, 2, 3)), "does not fit the plants"),
+    (dict(seeds=[]), "seeds must be"),
+    (dict(seeds=-3), "seeds must be a positive count"),
+    (dict(combine="cartesian"), "combine must be one of"),
+    (dict(combine="zip", x0=np.zeros((3, 4)), seeds=2), "combine='zip' needs axes of one length"),
+    (dict(chunk_size=0), "chunk_size must be a positive int"),
+    (dict(controllers={"x": object()}), "must be a Controller"),
+    (dict(controllers={}), "non-empty dict"),
+    (dict(setpoints=np.ones((10, 3))), "setpoints must have shape"),
+    (dict(noise=jm.Noise(np.eye(3), np.eye(2))), "noise.R1 must be 4x4"),
+])
+def test_bad_study_inputs(change, match):
+    args = dict(controllers={"lqg": study.lqg_controller(_lqg(0.9))}, plants=plants.quadruple_tank(),
+                noise=NOISE, setpoints=np.ones((10, 2)))
+    args.update(change)
+    if "plants" in change:  # a 3-output plant needs matching noise to reach the controller check
+        args["noise"] = jm.Noise(np.eye(4), np.eye(3))
+        args["setpoints"] = np.ones((10, 3))
+    with pytest.raises(ValueError, match=match):
+        study.run_study(args.pop("controllers"), args.pop("plants"), args.pop("noise"),
+                        args.pop("setpoints"), **args)
