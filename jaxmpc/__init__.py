@@ -26,6 +26,7 @@ from .riccati import (LQRSolution, RiccatiSolution, dare, dlyap, lqr, lqr_finite
 from .simulate import Metrics, Trajectory, closed_loop, closed_loop_metrics, covariance_sqrt, draw_noise
 from .study import (Controller, StudyResults, Summary, lqg_controller, mpc_controller, run_study,
                     saturated, summarize)
+from .tuning import Knob, TuneResult, closed_loop_objective, to_knobs, to_theta, tune
 from .targets import TargetDesign, innovation_bias_target, steady_state_target, target_design
 
 try:
@@ -35,7 +36,8 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
 
 __all__ = [
     "AugmentedModel", "Controller", "Metrics", "StudyResults", "Summary", "closed_loop_metrics",
-    "lqg_controller", "mpc_controller", "run_study", "saturated", "summarize", "KalmanFilterSolution", "LQGInfo", "LQGParams", "LQGState", "KalmanSolution", "LQRSolution", "LinearModel",
+    "lqg_controller", "mpc_controller", "run_study", "saturated", "summarize", "Knob", "TuneResult",
+    "closed_loop_objective", "to_knobs", "to_theta", "tune", "KalmanFilterSolution", "LQGInfo", "LQGParams", "LQGState", "KalmanSolution", "LQRSolution", "LinearModel",
     "MPCGains", "MPCInfo", "MPCParams", "MPCState", "MPCWeights", "Noise", "Prediction", "QPSetup", "QPSolution", "RiccatiSolution", "Status",
     "TargetDesign", "Trajectory", "augment", "augmented_prediction", "c2d", "closed_loop",
     "control_horizon_blocks", "covariance_sqrt", "draw_noise", "dare", "disturbance_bias", "dlyap",

@@ -194,7 +194,7 @@ def _dual_infeasible(s, f, lower, upper, dx, eps):
             & (f @ dx < -s.cost_scale * eps * norm) & in_cone)
 
 
-def _equality_qp(H, g, A, b, active, x0, iters=EQ_QP_ITERS):
+def _equality_qp(H, g, A, b, active, x0, y0=None, iters=EQ_QP_ITERS):
     """min ½xᵀHx + gᵀx s.t. A_i x = b_i on ``active`` rows, by the proximal method of
     multipliers in correction form: with K = H + δI + Aᵀ M A/δ (M the active mask),
 
@@ -204,6 +204,9 @@ def _equality_qp(H, g, A, b, active, x0, iters=EQ_QP_ITERS):
     step), so each step is two mat-vecs. δ = 10·√eps balances the conditioning of K
     against the contraction per step. Returns (x, y), y zero on inactive rows; for an
     inconsistent active set the multipliers grow and the caller's residual test fails.
+    The multipliers start from ``y0``: with dependent active rows (more than the
+    variables, as when predicted outputs ride a bound) they are not unique, and the
+    iteration stays near the start, so a start of the right signs keeps them so.
     """
     n = H.shape[0]
     delta = 10.0 * jnp.sqrt(jnp.finfo(H.dtype).eps)
@@ -215,7 +218,8 @@ def _equality_qp(H, g, A, b, active, x0, iters=EQ_QP_ITERS):
         x = x - K_inv @ (H @ x + g + A.T @ (y + mask * (A @ x - b) / delta))
         return x, y + mask * (A @ x - b) / delta
 
-    return lax.fori_loop(0, iters, body, (x0, jnp.zeros_like(b)))
+    y0 = jnp.zeros_like(b) if y0 is None else jnp.where(active, y0, 0.0)
+    return lax.fori_loop(0, iters, body, (x0, y0))
 
 
 def _active_sets(Ax, y, lower, upper):
@@ -236,7 +240,7 @@ def _polish(s, f, lower, upper, x, z, y, rounds):
     for _ in range(rounds):
         used = (lower_active, upper_active)
         b = jnp.where(lower_active, lower, jnp.where(upper_active, upper, 0.0))
-        x, y = _equality_qp(s.H, f, s.A, b, lower_active | upper_active, x)
+        x, y = _equality_qp(s.H, f, s.A, b, lower_active | upper_active, x, y)
         Ax = s.A @ x
         lower_active, upper_active = _active_sets(Ax, y, lower, upper)
     lower_used, upper_used = used
@@ -455,7 +459,7 @@ def _ipm(setup: QPSetup, f, lower, upper, x0, *, max_iter, eps_abs, eps_rel, eps
     z = jnp.clip(s.A @ x, ls, us)
     # The interior point stops at the tolerances, strictly inside the active bounds;
     # the active-set polish on its (by then reliable) active set lands on them.
-    xp, zp, yp = _polish(s, fs, ls, us, x, z, y, 1)
+    xp, zp, yp = _polish(s, fs, ls, us, x, z, y, POLISH_ROUNDS)
     rpp, rdp, pps, dps = _residuals(s, fs, xp, zp, yp)
     polished = ((status == Status.SOLVED) & jnp.all(jnp.isfinite(xp)) & jnp.all(jnp.isfinite(yp))
                 & (rpp <= eps_abs + eps_rel * pps) & (rdp <= eps_abs + eps_rel * dps))
@@ -494,18 +498,24 @@ def _solve(setup: QPSetup, f, lower, upper, x0, y0, *, method, max_iter, check_e
 # Implicit differentiation on the active set
 
 
-def _kkt_vjp(H, A, sol: QPSolution, x_bar):
+def _kkt_vjp(H, A, lower, upper, sol: QPSolution, x_bar):
     """Cotangents of (H, f, A, lower, upper) for x̄, from the KKT system on the active set.
 
     With active rows 𝒜: H x + f + A_𝒜ᵀ y_𝒜 = 0, A_𝒜 x = b_𝒜. Solve
     H w + A_𝒜ᵀ v = x̄, A_𝒜 w = 0; then f̄ = −w, H̄ = −½(w xᵀ + x wᵀ),
     Ā = −(y wᵀ + v xᵀ), and b̄ = v goes to lower or upper by the sign of y.
+
+    A row is active when its multiplier has the sign of its bound and exceeds the
+    row's distance to that bound. That is exact at a polished point (zero multipliers
+    off the active set, zero distance on it) and separates the interior point's rows
+    (y s ≈ μ). A threshold relative to the largest multiplier would drop active rows
+    with small multipliers next to a large one (an exact-penalty slack row).
     """
     x, y = sol.x, sol.y
-    scale = jnp.maximum(_inf_norm(y), 1.0)
-    tiny = jnp.sqrt(jnp.finfo(x.dtype).eps) * scale
-    lower_active = y < -tiny
-    upper_active = y > tiny
+    Ax = A @ x
+    equality = lower == upper
+    lower_active = (y < 0) & ((Ax - lower < -y) | equality)
+    upper_active = (y > 0) & ((upper - Ax < y) | equality)
     active = lower_active | upper_active
     w, v = _equality_qp(H, -x_bar, A, jnp.zeros_like(y), active, jnp.zeros_like(x))
     H_bar = -0.5 * (jnp.outer(w, x) + jnp.outer(x, w))
@@ -560,8 +570,6 @@ def _options(dtype, method, max_iter, check_every, eps_abs, eps_rel, eps_infeasi
 
 
 _setup_jit = jax.jit(_setup, static_argnames=("scaling_iters",))
-_solve_jit = jax.jit(_solve, static_argnames=("method", "max_iter", "check_every", "eps_abs", "eps_rel",
-                                              "eps_infeasible", "adaptive_rho", "polish"))
 
 
 def qp_setup(H, A, lower=None, upper=None, *, rho=0.1, sigma=1e-6, scaling_iters=10) -> QPSetup:
@@ -582,8 +590,9 @@ def qp_solve(setup: QPSetup, f, lower, upper, x0=None, y0=None, *, method="ipm",
     ``method`` is ``"ipm"`` or ``"admm"`` (module docstring); the interior point starts
     from x0 and ignores y0, ADMM uses both. ``max_iter`` defaults to 50 (ipm) or 4,000
     (admm); ``check_every``, ``adaptive_rho`` and ``polish`` tune ADMM. Tolerances default to 1e-7 (float64) and 1e-4 (float32), absolute and relative,
-    on the ∞-norm residuals of OSQP §3.4. Not differentiable in the set-up; use
-    :func:`solve_qp` for gradients.
+    on the ∞-norm residuals of OSQP §3.4. Differentiable (implicitly, as
+    :func:`solve_qp`) in f, lower, upper and the set-up, whose H and A carry the
+    gradient back to what built them (e.g. MPC weights through the Hessian).
     """
     n, m = setup.H.shape[0], setup.A.shape[0]
     dtype = setup.H.dtype
@@ -596,7 +605,43 @@ def qp_solve(setup: QPSetup, f, lower, upper, x0=None, y0=None, *, method="ipm",
     _checks.check_shape("x0", x0, (n,))
     _checks.check_shape("y0", y0, (m,))
     opts = _options(dtype, method, max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
-    return _solve_jit(setup, f, lower, upper, x0, y0, **opts)
+    return _qp_solve_diff_jit(setup, f, lower, upper, x0, y0, tuple(sorted(opts.items())))
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(6,))
+def _qp_solve_diff(setup, f, lower, upper, x0, y0, options):
+    return _solve(setup, f, lower, upper, x0, y0, **dict(options))
+
+
+def _qp_solve_fwd(setup, f, lower, upper, x0, y0, options):
+    sol = _qp_solve_diff(setup, f, lower, upper, x0, y0, options)
+    return sol, (setup, lower, upper, sol)
+
+
+def _unscaled(Hs, As, D, E, c):
+    """(H, A) from the scaled set-up matrices: H = H̃ / (c D Dᵀ), A = Ã / (E Dᵀ)."""
+    return Hs / (c * jnp.outer(D, D)), As / jnp.outer(E, D)
+
+
+def _qp_solve_bwd(options, saved, cotangents):
+    setup, lower, upper, sol = saved
+    (H, A), pull = jax.vjp(_unscaled, setup.H, setup.A, setup.D, setup.E, setup.cost_scale)
+    H_bar, f_bar, A_bar, l_bar, u_bar = _masked_kkt_vjp(H, A, lower, upper, sol, cotangents.x)
+    setup_bar = setup._replace(**dict(zip(("H", "A", "D", "E", "cost_scale"), pull((H_bar, A_bar)))),
+                               rho=jnp.zeros_like(setup.rho), sigma=jnp.zeros_like(setup.sigma),
+                               K_inv=jnp.zeros_like(setup.K_inv))
+    return setup_bar, f_bar, l_bar, u_bar, jnp.zeros_like(sol.x), jnp.zeros_like(sol.y)
+
+
+_qp_solve_diff.defvjp(_qp_solve_fwd, _qp_solve_bwd)
+_qp_solve_diff_jit = jax.jit(_qp_solve_diff, static_argnums=(6,))
+
+
+def _masked_kkt_vjp(H, A, lower, upper, sol, x_bar):
+    """:func:`_kkt_vjp` for solved members; zeros (never NaN) for the others."""
+    ok = (sol.status == Status.SOLVED) | (sol.status == Status.SOLVED_INACCURATE)
+    grads = masked(ok, _kkt_vjp(0.5 * (H + H.T), A, lower, upper, sol, jnp.where(ok, x_bar, 0.0)))
+    return jax.tree_util.tree_map(lambda g: jnp.where(jnp.isfinite(g), g, 0.0), grads)
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(7,))
@@ -607,15 +652,12 @@ def _solve_qp_diff(H, f, A, lower, upper, x0, y0, options):
 
 def _solve_qp_fwd(H, f, A, lower, upper, x0, y0, options):
     sol = _solve_qp_diff(H, f, A, lower, upper, x0, y0, options)
-    return sol, (H, A, sol)
+    return sol, (H, A, lower, upper, sol)
 
 
 def _solve_qp_bwd(options, saved, cotangents):
-    H, A, sol = saved
-    ok = (sol.status == Status.SOLVED) | (sol.status == Status.SOLVED_INACCURATE)
-    x_bar = jnp.where(ok, cotangents.x, 0.0)
-    grads = masked(ok, _kkt_vjp(0.5 * (H + H.T), A, sol, x_bar))
-    grads = jax.tree_util.tree_map(lambda g: jnp.where(jnp.isfinite(g), g, 0.0), grads)
+    H, A, lower, upper, sol = saved
+    grads = _masked_kkt_vjp(H, A, lower, upper, sol, cotangents.x)
     return (*grads, jnp.zeros_like(sol.x), jnp.zeros_like(sol.y))
 
 

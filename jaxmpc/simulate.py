@@ -84,7 +84,9 @@ class Metrics(NamedTuple):
     ``y_violation`` the largest bound excess of u and of z (0 if none) and
     ``u_violation_steps``/``y_violation_steps`` the number of samples with an excess;
     ``qp_failures`` and ``fallbacks`` the samples whose QP did not solve and that used
-    the fallback plan (0 for controllers without a QP).
+    the fallback plan, ``qp_iterations`` the solver iterations summed over the run (all
+    0 for controllers without a QP); ``squared_excess`` Σ_k of the squared u and z bound
+    excesses (a smooth violation measure for tuning).
     """
 
     cost: jax.Array
@@ -97,11 +99,14 @@ class Metrics(NamedTuple):
     y_violation_steps: jax.Array
     qp_failures: jax.Array
     fallbacks: jax.Array
+    qp_iterations: jax.Array
+    squared_excess: jax.Array
 
 
 def _excess(v, bounds):
+    """Per-component bound excess (0 inside the bounds)."""
     low, high = bounds
-    return jnp.max(jnp.maximum(jnp.maximum(low - v, v - high), 0.0), axis=-1)
+    return jnp.maximum(jnp.maximum(low - v, v - high), 0.0)
 
 
 def closed_loop_metrics(traj: Trajectory, Cr, W_e, W_du, u_bounds, y_bounds, settle: int,
@@ -116,12 +121,17 @@ def closed_loop_metrics(traj: Trajectory, Cr, W_e, W_du, u_bounds, y_bounds, set
     du = jnp.diff(traj.u, axis=0, prepend=u0[None])
     cost = jnp.sum(jnp.einsum("ki,ij,kj->k", e, W_e, e) + jnp.einsum("ki,ij,kj->k", du, W_du, du))
     tol = jnp.sqrt(jnp.finfo(traj.u.dtype).eps) * 1e-1
-    u_exc, y_exc = _excess(traj.u, u_bounds), _excess(z, y_bounds)
+    u_all, y_all = _excess(traj.u, u_bounds), _excess(z, y_bounds)
+    squared = jnp.sum(u_all**2) + jnp.sum(y_all**2)
+    u_exc, y_exc = jnp.max(u_all, axis=-1), jnp.max(y_all, axis=-1)
     u_exc, y_exc = jnp.where(u_exc > tol, u_exc, 0.0), jnp.where(y_exc > tol, y_exc, 0.0)
     status = getattr(traj.info, "qp_status", None)
     failures = (jnp.sum((status != 0) & (status != 1)) if status is not None else jnp.int32(0))
     fallback = getattr(traj.info, "fallback", None)
+    iterations = getattr(traj.info, "qp_iterations", None)
     return Metrics(cost, jnp.sum(jnp.abs(e), axis=0), jnp.sum(e**2, axis=0),
                    jnp.mean(e[-settle:], axis=0), jnp.max(u_exc), jnp.sum(u_exc > 0),
                    jnp.max(y_exc), jnp.sum(y_exc > 0), failures.astype(jnp.int32),
-                   (jnp.sum(fallback) if fallback is not None else jnp.int32(0)).astype(jnp.int32))
+                   (jnp.sum(fallback) if fallback is not None else jnp.int32(0)).astype(jnp.int32),
+                   (jnp.sum(iterations) if iterations is not None else jnp.int32(0)).astype(jnp.int32),
+                   squared)

@@ -1,0 +1,124 @@
+"""Differentiable tuning: the knob maps, gradients of the closed-loop objective against
+central finite differences (LQG, and MPC with active input and output constraints),
+implicit against unrolled Riccati gradients, masking of failed runs, and ``tune``."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxmpc as jm
+from jaxmpc import plants, tuning
+from jaxmpc.tuning import Knob
+
+CASE = plants.quadruple_tank_case()
+MODEL = CASE.model
+C = np.asarray(MODEL.C)
+SPEC = {"wu": Knob("positive"), "alpha": Knob("unit"), "q": Knob("positive")}
+STEPS = 30
+SETPOINTS = np.where(np.arange(STEPS)[:, None] >= 3, np.array([2.2, 1.8]), 0.0)
+
+
+def lqg(k):
+    noise = jm.Noise(k["q"] * jnp.eye(4), 1e-3 * jnp.eye(2))
+    return jm.lqg_controller(jm.lqg_design(MODEL, C.T @ C, k["wu"] * jnp.eye(2), noise, k["alpha"]))
+
+
+def mpc(k, soft=True):
+    noise = jm.Noise(k["q"] * jnp.eye(4), 1e-3 * jnp.eye(2))
+    return jm.mpc_controller(jm.mpc_design(MODEL, noise, 8, 3, jnp.eye(2), k["wu"] * jnp.eye(2), jnp.eye(2),
+                                           k["alpha"], CASE.u_bounds, CASE.du_bounds,
+                                           (-2.3 * np.ones(2), 2.3 * np.ones(2)), soft_outputs=soft))
+
+
+def objective(design, family=None, **kw):
+    args = dict(seeds=2, W_du=0.1 * np.eye(2), u_bounds=CASE.u_bounds, y_bounds=CASE.y_bounds,
+                violation_weight=10.0)
+    args.update(kw)
+    family = plants.quadruple_tank_family(2, 0.05) if family is None else family
+    return tuning.closed_loop_objective(SPEC, design, family, CASE.noise, SETPOINTS, **args)
+
+
+def test_knob_maps_round_trip():
+    rng = np.random.default_rng(0)
+    M = rng.normal(size=(3, 3))
+    spec = {"w": Knob("positive", (2,)), "a": Knob("unit", (2,)), "P": Knob("pd", (3, 3)), "b": Knob("real")}
+    knobs = {"w": np.array([0.1, 30.0]), "a": np.array([0.2, 0.95]), "P": M @ M.T + np.eye(3), "b": np.array(-1.5)}
+    back = tuning.to_knobs(spec, tuning.to_theta(spec, knobs))
+    for name in spec:
+        np.testing.assert_allclose(back[name], knobs[name], rtol=1e-12)
+    with pytest.raises(ValueError, match=r"knobs\['a'\] must lie in \(0, 1\)"):
+        tuning.to_theta(spec, dict(knobs, a=np.array([0.2, 1.0])))
+    with pytest.raises(ValueError, match="must be a Knob"):
+        tuning.to_theta({"w": ("positive", ())}, knobs)
+
+
+@pytest.mark.parametrize("design", [lqg, mpc], ids=["lqg", "mpc-constrained"])
+def test_objective_gradients_match_finite_differences(design):
+    """Ten random tuning points and directions per controller, all in one vmapped call."""
+    obj = objective(design)
+    rng = np.random.default_rng(1)
+    count = 10
+    theta = {"wu": jnp.asarray(np.log(rng.uniform(0.03, 1.0, count))),
+             "alpha": jnp.asarray(rng.uniform(-1.0, 2.5, count)),
+             "q": jnp.asarray(np.log(rng.uniform(0.003, 0.1, count)))}
+    direction = {k: jnp.asarray(rng.normal(size=count)) for k in theta}
+    values, grads = jax.jit(jax.vmap(jax.value_and_grad(obj)))(theta)
+    h = 1e-5
+    f = jax.jit(jax.vmap(obj))
+    plus = f({k: theta[k] + h * direction[k] for k in theta})
+    minus = f({k: theta[k] - h * direction[k] for k in theta})
+    fd = np.asarray((plus - minus) / (2 * h))
+    ad = np.asarray(sum(grads[k] * direction[k] for k in theta))
+    assert np.all(np.isfinite(values)) and np.all(np.isfinite(ad))
+    np.testing.assert_array_less(np.abs(ad - fd), 1e-4 * np.maximum(np.abs(fd), 1e-2))
+
+
+def test_mpc_tuning_problem_has_active_input_and_output_constraints():
+    res = jm.run_study({"mpc": mpc({"wu": 0.1, "alpha": 0.8, "q": 0.01}, soft=False)},
+                       plants.quadruple_tank_family(2, 0.05), CASE.noise, SETPOINTS, seeds=2,
+                       trajectories=True)
+    u, z = res.u["mpc"], res.z["mpc"]
+    assert np.max(np.abs(u)) >= 1.5 - 1e-6  # an input at its bound
+    assert np.max(z) >= 2.3 - 1e-3  # an output at its (hard) bound
+
+
+def test_implicit_riccati_gradient_equals_unrolled_recursion():
+    """d/dwu of the LQ gain: the DARE's implicit gradient against reverse mode through
+    300 steps of the finite-horizon recursion (eqs. 37-38), which converges to it."""
+    Phi, Gamma = np.asarray(MODEL.Phi), np.asarray(MODEL.Gamma)
+    W = np.random.default_rng(2).normal(size=(2, 4))
+    implicit = jax.grad(lambda wu: jnp.sum(W * jm.solve_lqr(Phi, Gamma, C.T @ C, wu * jnp.eye(2)).G))(0.1)
+    unrolled = jax.grad(lambda wu: jnp.sum(W * jm.lqr_finite(Phi, Gamma, C.T @ C, wu * jnp.eye(2),
+                                                             C.T @ C, 300)[0][0]))(0.1)
+    np.testing.assert_allclose(implicit, unrolled, rtol=1e-8)
+
+
+def test_failed_runs_are_left_out_of_value_and_gradient():
+    """Hard output bounds and a run started far outside them: its QPs are infeasible
+    (fallback), and the objective and gradient equal those of the batch without it."""
+    x_far = np.array([30.0, 30.0, 0.0, 0.0])
+    family = plants.quadruple_tank_family(3, 0.05)
+    three = objective(lambda k: mpc(k, soft=False), family, combine="zip", seeds=[0, 1, 2],
+                      x0=np.stack([np.zeros(4), np.zeros(4), x_far]))
+    two = objective(lambda k: mpc(k, soft=False), jax.tree_util.tree_map(lambda a: a[:2], family),
+                    combine="zip", seeds=[0, 1], x0=np.zeros((2, 4)))
+    theta = tuning.to_theta(SPEC, {"wu": 0.2, "alpha": 0.7, "q": 0.01})
+    v3, g3 = jax.jit(jax.value_and_grad(three))(theta)
+    v2, g2 = jax.jit(jax.value_and_grad(two))(theta)
+    assert np.isfinite(v3) and all(np.isfinite(g) for g in g3.values())
+    np.testing.assert_allclose(v3, v2, rtol=1e-12)
+    for k in SPEC:
+        np.testing.assert_allclose(g3[k], g2[k], rtol=1e-10)
+
+
+def test_tune_lowers_the_objective_from_a_poor_start():
+    obj = objective(lqg)
+    starts = [{"wu": 5.0, "alpha": 0.99, "q": 1e-4}, {"wu": 0.01, "alpha": 0.3, "q": 1.0}]
+    result = tuning.tune(SPEC, obj, starts, steps=6, progress=False)
+    assert result.history.shape == (7, 2)
+    assert np.all(result.history[-1] < result.history[0])
+    assert np.all(result.rejected == 0)
+    assert result.knobs["alpha"].shape == (2,)
+    np.testing.assert_allclose(jax.jit(obj)(jax.tree_util.tree_map(lambda a: a[result.best], result.theta)),
+                               result.history[-1][result.best], rtol=1e-10)
