@@ -235,7 +235,7 @@ def _active_sets(Ax, y, lower, upper):
 
 def _polish(s, f, lower, upper, x, z, y, rounds):
     """Solve the equality QP on the guessed active set, re-guess and repeat ``rounds``
-    times; returns (x, z, y) with z = clip(A x) and y projected on its sign cone."""
+    times; returns (x, z, y) with y projected on its sign cone."""
     lower_active, upper_active = _active_sets(z, y, lower, upper)
     for _ in range(rounds):
         used = (lower_active, upper_active)
@@ -247,7 +247,11 @@ def _polish(s, f, lower, upper, x, z, y, rounds):
     equality = lower == upper
     y = jnp.where(equality, y, jnp.where(lower_used, jnp.minimum(y, 0.0),
                                          jnp.where(upper_used, jnp.maximum(y, 0.0), 0.0)))
-    return x, jnp.clip(Ax, lower, upper), y
+    # z holds the bound on the rows the multipliers were computed for, so the primal
+    # residual ‖Ax − z‖ also measures complementarity there (a row left off its bound
+    # with a multiplier fails the caller's test instead of passing as optimal).
+    z = jnp.where(lower_used, lower, jnp.where(upper_used, upper, jnp.clip(Ax, lower, upper)))
+    return x, z, y
 
 
 class _Loop(NamedTuple):
