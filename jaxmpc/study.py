@@ -92,9 +92,16 @@ def _validate_study(controllers, plants, noise, setpoints, x0, disturbances, see
             raise ValueError(f"controllers[{name!r}].tunings must be a non-negative int, got {c.tunings!r}")
     if combine not in COMBINE:
         raise ValueError(f"combine must be one of {COMBINE}, got {combine!r}")
+    if isinstance(plants, (list, tuple)) and not isinstance(plants, LinearModel):
+        if not plants or not all(isinstance(p, LinearModel) for p in plants):
+            raise ValueError("plants given as a list must be a non-empty list of LinearModel")
+        if any((p.Gamma_d is None) != (plants[0].Gamma_d is None) or (p.Cr is None) != (plants[0].Cr is None)
+               or np.shape(p.Phi) != np.shape(plants[0].Phi) for p in plants):
+            raise ValueError("plants in a list must share their order and which of Gamma_d, Cr they have")
+        plants = jax.tree_util.tree_map(lambda *a: np.stack(a), *plants)
     if not isinstance(plants, LinearModel):
-        raise ValueError(f"plants must be a LinearModel (stacked on a leading axis for several), "
-                         f"got {type(plants).__name__}")
+        raise ValueError(f"plants must be a LinearModel (stacked on a leading axis for several) or a "
+                         f"list of them, got {type(plants).__name__}")
     dtype = _checks.common_dtype(plants.Phi, plants.Gamma, plants.C)
     stacked = _batched(plants)
     plants = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype) if stacked else jnp.asarray(a, dtype)[None],
@@ -217,8 +224,9 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
     """Run every controller over the study axes (module docstring) and return
     :class:`StudyResults`.
 
-    ``plants`` is a :class:`~jaxmpc.LinearModel` (stacked on a leading axis for several;
-    they may differ from the controllers' models in parameters and order) with
+    ``plants`` is a :class:`~jaxmpc.LinearModel` (stacked on a leading axis for several)
+    or a list of them; they may differ from the controllers' models in parameters and
+    order with
     ``noise`` its process and measurement covariances (R1 plant-sized); ``setpoints``
     (steps, r) or (S, steps, r), with ``disturbances`` through the plants' Γd;
     ``x0`` (n,) or (X, n) plant initial states; ``seeds`` a count or a list of ints

@@ -109,6 +109,37 @@ def test_chunked_and_zipped_studies_equal_the_full_product(setting, product_resu
                                    product_results.metrics["plain"].cost[i, 1, 0, i], rtol=1e-12)
 
 
+def test_plants_of_another_order_given_as_a_list():
+    """A fifth-order plant (the tank with a first-order sensor lag on level 1) under a
+    controller designed on the fourth-order model, against a NumPy loop."""
+    nominal = plants.quadruple_tank()
+    Phi = np.zeros((5, 5))
+    Phi[:4, :4] = nominal.Phi
+    Phi[4, 0], Phi[4, 4] = 0.3, 0.7  # sensor state s(k+1) = 0.7 s(k) + 0.3 h1(k)
+    C = np.zeros((2, 5))
+    C[0, 4], C[1, 1] = 0.5, 0.5
+    lag = jm.LinearModel(Phi, np.vstack([nominal.Gamma, np.zeros((1, 2))]), C)
+    params = _lqg(0.9)
+    setpoints = np.ones((25, 2))
+    res = study.run_study({"lqg": study.lqg_controller(params)}, [lag, lag], jm.Noise(np.zeros((5, 5)), np.zeros((2, 2))),
+                          setpoints, trajectories=True)
+    assert res.metrics["lqg"].cost.shape == (2, 1, 1, 1)
+    G, L, Ku = (np.asarray(M) for M in (params.G, params.L, params.targets.Ku_pinv))
+    inv = np.asarray(params.targets.inv_I_minus_Phi)
+    P, Gm, Cm = (np.asarray(M) for M in (params.Phi, params.Gamma, params.C))
+    x, x_hat, e_f, us = np.zeros(5), np.zeros(4), np.zeros(2), []
+    for k in range(25):
+        e = C @ x - Cm @ x_hat
+        e_f = 0.9 * e_f + 0.1 * e
+        u_s = Ku @ (setpoints[k] - e_f - Cm @ inv @ (L @ e_f))
+        x_s = inv @ (Gm @ u_s + L @ e_f)
+        u = u_s - G @ (x_hat - x_s)
+        us.append(u)
+        x_hat = P @ x_hat + Gm @ u + L @ e
+        x = Phi @ x + lag.Gamma @ u
+    np.testing.assert_allclose(res.u["lqg"][1, 0, 0, 0], np.array(us), rtol=1e-9, atol=1e-12)
+
+
 def test_second_study_call_does_not_recompile(setting):
     controllers, family, setpoints, kwargs = setting
     run = lambda: study.run_study(controllers, family, NOISE, setpoints, **kwargs)  # noqa: E731
