@@ -11,7 +11,7 @@ from ._checks import Status, status_name
 from ._linalg import spectral_radius
 from .controllers import (LQGInfo, LQGParams, LQGState, MPCGains, MPCInfo, MPCParams, MPCState,
                           lqg_design, lqg_init, lqg_step, mpc_design, mpc_init, mpc_step,
-                          mpc_unconstrained_gains, mpc_unconstrained_step)
+                          mpc_unconstrained_gains, mpc_unconstrained_step, solve_move_plan)
 from .kalman import (KalmanFilterSolution, KalmanSolution, kalman_filter, kalman_predictor,
                      kalman_predictor_finite, lqg_closed_loop, solve_kalman_filter,
                      solve_kalman_predictor)
@@ -19,15 +19,18 @@ from .model import (AugmentedModel, LinearModel, Noise, augment, c2d, disturbanc
                     input_bias, noise_from_disturbance, noise_from_innovations, output_bias)
 from .prediction import (MPCWeights, Prediction, augmented_prediction, control_horizon_blocks,
                          innovation_bias_prediction, mpc_constraint_bounds, mpc_constraint_matrix,
-                         mpc_hessian, mpc_linear_term, mpc_weights)
+                         mpc_hessian, mpc_linear_term, mpc_weights, reference_trajectory, state_prediction)
 from .qp import QPSetup, QPSolution, qp_setup, qp_solve, solve_box_qp, solve_qp
 from .riccati import (LQRSolution, RiccatiSolution, dare, dlyap, lqr, lqr_finite, solve_dare,
                       solve_lqr)
 from .simulate import Metrics, Trajectory, closed_loop, closed_loop_metrics, covariance_sqrt, draw_noise
+from .state_space_mpc import (StateSpaceMPCInfo, StateSpaceMPCParams, state_space_mpc_design,
+                              state_space_mpc_init, state_space_mpc_step)
 from .study import (Controller, StudyResults, Summary, lqg_controller, mpc_controller, run_study,
                     saturated, summarize)
+from .targets import (ConstrainedTarget, TargetDesign, augmented_target, constrained_target,
+                      constrained_target_design, innovation_bias_target, steady_state_target, target_design)
 from .tuning import Knob, TuneResult, closed_loop_objective, to_knobs, to_theta, tune
-from .targets import TargetDesign, innovation_bias_target, steady_state_target, target_design
 
 try:
     __version__ = version("jaxmpc")
@@ -35,17 +38,23 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
     __version__ = "0.0.0+unknown"
 
 __all__ = [
-    "AugmentedModel", "Controller", "Metrics", "StudyResults", "Summary", "closed_loop_metrics",
-    "lqg_controller", "mpc_controller", "run_study", "saturated", "summarize", "Knob", "TuneResult",
-    "closed_loop_objective", "to_knobs", "to_theta", "tune", "KalmanFilterSolution", "LQGInfo", "LQGParams", "LQGState", "KalmanSolution", "LQRSolution", "LinearModel",
-    "MPCGains", "MPCInfo", "MPCParams", "MPCState", "MPCWeights", "Noise", "Prediction", "QPSetup", "QPSolution", "RiccatiSolution", "Status",
-    "TargetDesign", "Trajectory", "augment", "augmented_prediction", "c2d", "closed_loop",
-    "control_horizon_blocks", "covariance_sqrt", "draw_noise", "dare", "disturbance_bias", "dlyap",
-    "innovation_bias_prediction", "innovation_bias_target", "input_bias", "kalman_filter", "kalman_predictor", "kalman_predictor_finite",
-    "lqg_closed_loop", "lqg_design", "lqg_init", "lqg_step", "lqr", "lqr_finite", "mpc_constraint_bounds", "mpc_design", "mpc_init", "mpc_step",
-    "mpc_unconstrained_gains", "mpc_unconstrained_step", "mpc_constraint_matrix",
-    "mpc_hessian", "mpc_linear_term", "mpc_weights", "noise_from_disturbance", "noise_from_innovations",
-    "output_bias", "qp_setup", "qp_solve", "solve_box_qp", "solve_dare", "solve_kalman_filter", "solve_kalman_predictor", "solve_lqr",
-    "solve_qp", "spectral_radius", "status_name", "steady_state_target",
-    "target_design",
+    "AugmentedModel", "ConstrainedTarget", "Controller", "KalmanFilterSolution", "KalmanSolution",
+    "Knob", "LinearModel", "LQGInfo", "LQGParams", "LQGState", "LQRSolution", "Metrics", "MPCGains",
+    "MPCInfo", "MPCParams", "MPCState", "MPCWeights", "Noise", "Prediction", "QPSetup",
+    "QPSolution", "RiccatiSolution", "StateSpaceMPCInfo", "StateSpaceMPCParams", "Status",
+    "StudyResults", "Summary", "TargetDesign", "Trajectory", "TuneResult", "augment",
+    "augmented_prediction", "augmented_target", "c2d", "closed_loop", "closed_loop_metrics",
+    "closed_loop_objective", "constrained_target", "constrained_target_design",
+    "control_horizon_blocks", "covariance_sqrt", "dare", "disturbance_bias", "dlyap", "draw_noise",
+    "innovation_bias_prediction", "innovation_bias_target", "input_bias", "kalman_filter",
+    "kalman_predictor", "kalman_predictor_finite", "lqg_closed_loop", "lqg_controller",
+    "lqg_design", "lqg_init", "lqg_step", "lqr", "lqr_finite", "mpc_constraint_bounds",
+    "mpc_constraint_matrix", "mpc_controller", "mpc_design", "mpc_hessian", "mpc_init",
+    "mpc_linear_term", "mpc_step", "mpc_unconstrained_gains", "mpc_unconstrained_step",
+    "mpc_weights", "noise_from_disturbance", "noise_from_innovations", "output_bias", "qp_setup",
+    "qp_solve", "reference_trajectory", "run_study", "saturated", "solve_box_qp", "solve_dare",
+    "solve_kalman_filter", "solve_kalman_predictor", "solve_lqr", "solve_move_plan", "solve_qp",
+    "spectral_radius", "state_prediction", "state_space_mpc_design", "state_space_mpc_init",
+    "state_space_mpc_step", "status_name", "steady_state_target", "summarize", "target_design",
+    "to_knobs", "to_theta", "tune",
 ]

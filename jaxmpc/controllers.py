@@ -11,22 +11,28 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from . import _checks
 from ._checks import Status
-from .kalman import solve_kalman_predictor
-from .model import LinearModel, Noise, validate_model, validate_noise
-from .prediction import (MPCWeights, Prediction, innovation_bias_prediction, mpc_constraint_bounds,
+from .kalman import solve_kalman_filter, solve_kalman_predictor
+from .model import AugmentedModel, LinearModel, Noise, validate_model, validate_noise
+from .prediction import (MPCWeights, Prediction, augmented_prediction, innovation_bias_prediction, mpc_constraint_bounds,
                          mpc_constraint_matrix, mpc_hessian, mpc_linear_term, mpc_weights,
-                         soften_output_bounds, soften_output_rows)
+                         reference_trajectory, soften_output_bounds, soften_output_rows)
 from .qp import QPSetup, qp_setup, qp_solve
 from .riccati import solve_lqr
-from .targets import TargetDesign, innovation_bias_target, target_design
+from .targets import TargetDesign, augmented_target, innovation_bias_target, target_design
 
 
 class LQGParams(NamedTuple):
-    """LQ gain G, Kalman predictor gain L, innovation-filter constants α (eq. 95), the
-    target factors, and the design status (the worst of the LQR, Kalman and target
-    statuses; 0 means usable)."""
+    """LQ gain G (on the plant states), the estimator (its model Φ, Γ, C — augmented
+    with the disturbance states when a disturbance model is used — its predictor gain L
+    and, for the current-state filter, its gain Lc; zeros for the predictor), the
+    innovation-filter constants α (eq. 95), the disturbance couplings Γβ and Cη of the
+    targets (eqs. 114–115; zero columns without a disturbance model), the target factors,
+    and the design status (the worst of the LQR, Kalman and target statuses; 0 means
+    usable)."""
 
     Phi: jax.Array
     Gamma: jax.Array
@@ -36,10 +42,14 @@ class LQGParams(NamedTuple):
     alpha: jax.Array
     targets: TargetDesign
     status: jax.Array
+    Lc: jax.Array
+    Gamma_beta: jax.Array
+    C_eta: jax.Array
 
 
 class LQGState(NamedTuple):
-    """x̂(k|k−1), the filtered innovation e_f(k−1)."""
+    """x̂(k|k−1) (augmented with β̂, η̂ under a disturbance model), the filtered
+    innovation e_f(k−1)."""
 
     x_hat: jax.Array
     e_f: jax.Array
@@ -51,55 +61,106 @@ class LQGInfo(NamedTuple):
     u_s: jax.Array
 
 
-def lqg_design(model: LinearModel, Wx, Wu, noise: Noise, alpha) -> LQGParams:
-    """Design the innovation-bias LQG controller of §3.5.2 (eqs. 86–103).
+ESTIMATORS = ("predictor", "filter")
 
-    G from the LQ problem (Wx, Wu) (eqs. 39–40), L the steady-state Kalman predictor
-    gain for ``noise`` (eqs. 46–47), and α (a scalar or one per output, 0 ≤ α < 1)
-    the unity-gain innovation filter e_f(k) = α e_f(k−1) + (1 − α) e(k) (eq. 95).
-    ``alpha = 1`` switches the innovation bias off: e_f stays 0 and the law is plain
-    LQG tracking, which leaves an offset under plant mismatch.
-    """
+
+def _estimator_model(model, noise, alpha, name):
+    """(model, noise, Γβ, Cη) of the estimator for a plain or augmented model.
+
+    An :class:`AugmentedModel` carries its noise, and its disturbance states replace the
+    innovation bias, so ``noise`` and ``alpha`` must then be None."""
+    if isinstance(model, AugmentedModel):
+        if noise is not None or alpha is not None:
+            raise ValueError(f"{name}: an AugmentedModel carries its noise and estimates its "
+                             "disturbances; pass noise=None and alpha=None")
+        return model.model, model.noise, model.Gamma_beta, model.C_eta
+    if noise is None:
+        raise ValueError(f"{name}: noise is required with a LinearModel")
     model = validate_model(model)
-    noise = validate_noise(noise, model.n, model.r)
-    lq = solve_lqr(model.Phi, model.Gamma, Wx, Wu)
-    kf = solve_kalman_predictor(model.Phi, model.C, noise.R1, noise.R2, noise.R12)
-    targets = target_design(model.Phi, model.Gamma, model.C)
-    alpha = jnp.broadcast_to(jnp.asarray(alpha, model.Phi.dtype), (model.r,))
+    dtype = model.Phi.dtype
+    return model, validate_noise(noise, model.n, model.r, dtype=dtype), jnp.zeros((model.n, 0), dtype), \
+        jnp.zeros((model.r, 0), dtype)
+
+
+def lqg_design(model: LinearModel | AugmentedModel, Wx, Wu, noise: Noise | None = None, alpha=None, *,
+               estimator: str = "predictor") -> LQGParams:
+    """Design an offset-free LQG controller of §3.5 (eqs. 44–57, 86–119).
+
+    G from the LQ problem (Wx, Wu) on the plant states (eqs. 39–40) and the
+    steady-state Kalman gains of the estimator for ``noise`` — the predictor L
+    (eqs. 46–47, ``estimator="predictor"``) or the current-state filter Lc (eqs. 51–56,
+    corrected, ``estimator="filter"``). Offset-free action comes from either
+
+    * a :class:`~jaxmpc.LinearModel` with the innovation bias (eqs. 95–103): α (a scalar
+      or one per output, 0 ≤ α < 1) filters the innovation, e_f(k) = α e_f(k−1) +
+      (1 − α) e(k); ``alpha=1`` (the default) switches it off and leaves plain LQG
+      tracking, which has an offset under plant mismatch; or
+    * an :class:`~jaxmpc.AugmentedModel` (output, input or disturbance bias, eqs.
+      104–115; from :func:`~jaxmpc.output_bias` and friends) with ``noise`` and
+      ``alpha`` None: the augmented Kalman gain estimates β and η, and the targets are
+      those of eqs. 114–115.
+    """
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
+    est, est_noise, Gamma_beta, C_eta = _estimator_model(model, noise, alpha, "lqg_design")
+    dtype = est.Phi.dtype
+    n = Gamma_beta.shape[0]
+    Phi, Gamma, C = est.Phi[:n, :n], est.Gamma[:n], est.C[:, :n]
+    lq = solve_lqr(Phi, Gamma, Wx, Wu)
+    if estimator == "filter":
+        kf = solve_kalman_filter(est.Phi, est.C, est_noise.R1, est_noise.R2, est_noise.R12)
+        L, Lc = kf.L, kf.Lc
+    else:
+        kf = solve_kalman_predictor(est.Phi, est.C, est_noise.R1, est_noise.R2, est_noise.R12)
+        L, Lc = kf.L, jnp.zeros_like(kf.L)
+    targets = target_design(Phi, Gamma, C)
+    alpha = jnp.broadcast_to(jnp.asarray(1.0 if alpha is None else alpha, dtype), (est.r,))
     status = jnp.maximum(jnp.maximum(lq.status, kf.status), targets.status)
-    return LQGParams(model.Phi, model.Gamma, model.C, lq.G, kf.L, alpha, targets, status)
+    return LQGParams(est.Phi, est.Gamma, est.C, lq.G, L, alpha, targets, status, Lc, Gamma_beta, C_eta)
 
 
 def lqg_init(params: LQGParams, x_hat0=None) -> LQGState:
-    """Initial state: x̂(0|−1) (zeros by default) and e_f = 0."""
+    """Initial state: x̂(0|−1) (zeros by default; estimator-sized) and e_f = 0."""
     n, r = params.Phi.shape[0], params.C.shape[0]
     x_hat0 = jnp.zeros(n, params.Phi.dtype) if x_hat0 is None else jnp.asarray(x_hat0, params.Phi.dtype)
     return LQGState(x_hat0, jnp.zeros(r, params.Phi.dtype))
 
 
 def lqg_step(params: LQGParams, state: LQGState, y, r):
-    """One sample of the innovation-bias LQG law:
+    """One sample of the offset-free LQG law:
 
-    e(k) = y(k) − C x̂(k|k−1)                          (44)
-    e_f(k) = α e_f(k−1) + (1 − α) e(k)                 (95)
-    x_s, u_s from eqs. 102–103 with e_f(k)
-    u(k) = u_s − G (x̂(k|k−1) − x_s)                    (86, after 99)
-    x̂(k+1|k) = Φ x̂(k|k−1) + Γ u(k) + L e(k)            (45)
+    e(k) = y(k) − C x̂(k|k−1)                                   (44, 110 corrected)
+    e_f(k) = α e_f(k−1) + (1 − α) e(k)                          (95)
+    x̂(k|k) = x̂(k|k−1) + Lc e(k) = [x̂; β̂; η̂]                    (53; Lc = 0: predictor)
+    u_s, x_s from eqs. 102–103 (innovation bias) or 114–115 (β̂, η̂ of x̂(k|k))
+    u(k) = u_s − G (x̂(k|k) − x_s − Lc e_f)                      (86)
+    x̂(k+1|k) = Φ x̂(k|k−1) + Γ u(k) + L e(k)                    (45, 111 corrected)
+
+    The Lc e_f shift puts the target where the filtered estimate settles, so the filter
+    form is offset-free too.
     """
     p = params
+    n, s = p.Gamma_beta.shape
     e = y - p.C @ state.x_hat
     e_f = p.alpha * state.e_f + (1.0 - p.alpha) * e
-    x_s, u_s = innovation_bias_target(p.targets, p.Gamma, p.C, p.L, r, e_f)
-    u = u_s - p.G @ (state.x_hat - x_s)
+    x_now = state.x_hat + p.Lc @ e
+    x, beta, eta = x_now[:n], x_now[n:n + s], x_now[n + s:]
+    Gamma, C = p.Gamma[:n], p.C[:, :n]
+    if s + p.C_eta.shape[1]:
+        x_s, u_s = augmented_target(p.targets, Gamma, C, p.Gamma_beta, p.C_eta, r, beta, eta)
+    else:
+        x_s, u_s = innovation_bias_target(p.targets, Gamma, C, p.L[:n], r, e_f)
+    u = u_s - p.G @ (x - x_s - p.Lc[:n] @ e_f)
     x_hat = p.Phi @ state.x_hat + p.Gamma @ u + p.L @ e
     return u, LQGState(x_hat, e_f), LQGInfo(e, x_s, u_s)
 
 
 class MPCParams(NamedTuple):
-    """Conventional MPC with innovation-bias predictions (§4.2, eqs. 151–194).
+    """Conventional MPC (§4.2, eqs. 151–194) on innovation-bias or augmented-model predictions.
 
-    ``bounds`` holds the stacked (lower, upper) pairs for U, ΔU and Ŷ; the QP set-up
-    (scalings, step sizes, factor) is computed once here and carried through the loop.
+    The bounds are (low, high) pairs for u, Δu and ŷ; the QP set-up (scalings, step
+    sizes, factor) is computed once here and carried through the loop. ``gamma`` holds
+    the reference-filter constants of eq. 163 (0: the setpoint itself).
     """
 
     Phi: jax.Array
@@ -107,6 +168,7 @@ class MPCParams(NamedTuple):
     C: jax.Array
     L: jax.Array
     alpha: jax.Array
+    gamma: jax.Array
     prediction: Prediction
     weights: MPCWeights
     qp: QPSetup
@@ -120,6 +182,27 @@ class MPCParams(NamedTuple):
     def soft(self) -> bool:
         """Whether the output constraints are soft (the QP has the slack ε)."""
         return self.qp.A.shape[1] > self.prediction.S_u.shape[1]
+
+    @property
+    def output_rows(self) -> np.ndarray:
+        """Indices of the bounded predictions ŷ(k+j|k), j = p1…p (eq. 159), in Ŷ."""
+        return _window_rows(self.qp.A.shape[0] - 2 * self.prediction.S_u.shape[1], self.soft,
+                            self.prediction.S_x.shape[0])
+
+
+def _window_rows(rows: int, soft: bool, total: int) -> np.ndarray:
+    """The last rows of a prediction vector of ``total`` entries that carry bounds, read
+    off the number of QP ``rows`` they take (two per row and one slack row when soft)."""
+    count = (rows - 1) // 2 if soft else rows
+    return np.arange(total - count, total)
+
+
+def _window(p: int, p1: int, size: int) -> np.ndarray:
+    """Indices of steps p1…p of a stacked prediction with ``size`` entries per step."""
+    p1 = _checks.check_positive_int("p1", p1)
+    if p1 > p:
+        raise ValueError(f"p1 = {p1} may not exceed the prediction horizon p = {p}")
+    return np.arange((p1 - 1) * size, p * size)
 
 
 class MPCState(NamedTuple):
@@ -143,15 +226,19 @@ class MPCInfo(NamedTuple):
     slack: jax.Array
 
 
-def mpc_design(model: LinearModel, noise: Noise, p: int, q: int | None, w_e, w_du, w_inf, alpha,
-               u_bounds, du_bounds, y_bounds, *, blocks=None, soft_outputs=True,
-               slack_weight=1e2) -> MPCParams:
+def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int, q: int | None, w_e, w_du,
+               w_inf, alpha, u_bounds, du_bounds, y_bounds, *, blocks=None, p1=1, gamma=0.0,
+               soft_outputs=True, slack_weight=1e2) -> MPCParams:
     """Design conventional MPC: Kalman predictor gain L (eqs. 46–47), predictions with
     the innovation bias (eqs. 172–174), weights (178–179), the QP Hessian (183) and
     constraint rows (194, corrected) with its set-up. Bounds are (low, high) pairs per
     step (m, m and r entries; ±inf for none), repeated over the horizons. Give the
     control horizon ``q`` or, with ``q=None``, input ``blocks`` (eqs. 147–150, Remark 7:
-    u and Δu bounds then apply to the block moves).
+    u and Δu bounds then apply to the block moves). Output bounds hold over the window
+    j = ``p1``…p (eq. 159). ``gamma`` (a scalar or one per output, 0 ≤ γ < 1) filters
+    the setpoint trajectory (eq. 163). Zone control (Remark 8): give an output a zero
+    weight in ``w_e`` and ``w_inf`` and bounds in ``y_bounds``, and it is kept in its
+    zone instead of at a setpoint.
 
     Output bounds are soft by default (:func:`~jaxmpc.prediction.soften_output_rows`,
     penalty ``slack_weight``), so noise or mismatch never makes the QP infeasible;
@@ -159,27 +246,37 @@ def mpc_design(model: LinearModel, noise: Noise, p: int, q: int | None, w_e, w_d
     hard problem is feasible) once it exceeds the output multipliers; raise it if
     ``info.slack`` is positive where the bounds could be met. Much larger values than
     needed slow the ADMM solver (measured on the quadruple tank: 1e2 costs 2x the hard
-    QP, 1e3–1e4 hit the iteration cap)."""
-    model = validate_model(model)
-    noise = validate_noise(noise, model.n, model.r)
+    QP, 1e3–1e4 hit the iteration cap).
+
+    With an :class:`~jaxmpc.AugmentedModel` (output, input or disturbance bias) and
+    ``noise`` and ``alpha`` None, the predictions are those of the augmented model
+    (eqs. 142–145) driven by its raw innovation e_a(k) (α = 0), with the augmented
+    Kalman gain (eqs. 110–113, corrected)."""
+    augmented = isinstance(model, AugmentedModel)
+    model, noise, _, _ = _estimator_model(model, noise, alpha, "mpc_design")
     kf = solve_kalman_predictor(model.Phi, model.C, noise.R1, noise.R2, noise.R12)
-    pred = innovation_bias_prediction(model.Phi, model.Gamma, model.C, p, q, blocks=blocks, L=kf.L)
+    if augmented:
+        pred = augmented_prediction(model.Phi, model.Gamma, model.C, kf.L, p, q, blocks=blocks)
+    else:
+        pred = innovation_bias_prediction(model.Phi, model.Gamma, model.C, p, q, blocks=blocks, L=kf.L)
     weights = mpc_weights(w_e, w_du, w_inf, p, pred.S_u.shape[1] // model.m)
     H = mpc_hessian(pred, weights)
-    A = mpc_constraint_matrix(pred)
+    rows = _window(p, p1, model.r)
+    A = mpc_constraint_matrix(pred, rows)
     dtype = model.Phi.dtype
     u_bounds, du_bounds, y_bounds = (tuple(jnp.asarray(b, dtype) for b in pair)
                                      for pair in (u_bounds, du_bounds, y_bounds))
     zeros_x, zeros_r, zeros_m = jnp.zeros(model.n, dtype), jnp.zeros(model.r, dtype), jnp.zeros(model.m, dtype)
-    lower, upper = mpc_constraint_bounds(pred, zeros_x, zeros_r, zeros_m, u_bounds, du_bounds, y_bounds)
-    n_y = pred.S_x.shape[0]
+    lower, upper = mpc_constraint_bounds(pred, zeros_x, zeros_r, zeros_m, u_bounds, du_bounds, y_bounds, rows)
+    n_y = rows.shape[0]
     f_slack = jnp.zeros(H.shape[0], dtype)
     if soft_outputs:
         H, A, f_slack = soften_output_rows(H, A, n_y, jnp.asarray(slack_weight, dtype))
         lower, upper = soften_output_bounds(lower, upper, n_y)
     setup = qp_setup(H, A, lower, upper)
-    alpha = jnp.broadcast_to(jnp.asarray(alpha, dtype), (model.r,))
-    return MPCParams(model.Phi, model.Gamma, model.C, kf.L, alpha, pred, weights, setup,
+    alpha = jnp.broadcast_to(jnp.asarray(0.0 if augmented else 1.0 if alpha is None else alpha, dtype), (model.r,))
+    gamma = jnp.broadcast_to(jnp.asarray(gamma, dtype), (model.r,))
+    return MPCParams(model.Phi, model.Gamma, model.C, kf.L, alpha, gamma, pred, weights, setup,
                      u_bounds, du_bounds, y_bounds, f_slack, kf.status)
 
 
@@ -201,32 +298,43 @@ def mpc_step(params: MPCParams, state: MPCState, y, r):
     U_f = argmin ½ Uᵀ H U + F(k)ᵀ U  s.t. the rows of eq. 194            (182–194)
     u(k) = first move of U_f;  x̂(k+1|k) = Φ x̂ + Γ u(k) + L e(k)           (45)
 
-    with R(k) = r(k) over the horizon. The QP is warm-started from the previous plan
+    with R(k) the reference trajectory of eq. 163 (r(k) itself for γ = 0). The QP is warm-started from the previous plan
     shifted by one move. If it fails, the previous plan, shifted, is applied (clipped to
     the input bounds) and ``info.fallback`` is set; u(k) is never NaN.
     """
     p = params
-    m = p.Gamma.shape[1]
     e = y - p.C @ state.x_hat
     e_f = p.alpha * state.e_f + (1.0 - p.alpha) * e
-    R = jnp.tile(r, p.prediction.S_x.shape[0] // r.shape[0])
+    R = reference_trajectory(r, y, p.gamma, p.prediction.S_x.shape[0] // r.shape[0])
     F = mpc_linear_term(p.prediction, p.weights, state.x_hat, e_f, state.u_prev, R)
+    rows = p.output_rows
     lower, upper = mpc_constraint_bounds(p.prediction, state.x_hat, e_f, state.u_prev,
-                                         p.u_bounds, p.du_bounds, p.y_bounds)
-    n_u = p.prediction.S_u.shape[1]
+                                         p.u_bounds, p.du_bounds, p.y_bounds, rows)
     if p.soft:
         F = jnp.concatenate([F, jnp.zeros(1, F.dtype)]) + p.f_slack
-        lower, upper = soften_output_bounds(lower, upper, p.prediction.S_x.shape[0])
+        lower, upper = soften_output_bounds(lower, upper, rows.shape[0])
+    u, plan, duals, info = solve_move_plan(p, state, e, F, lower, upper)
+    x_hat = p.Phi @ state.x_hat + p.Gamma @ u + p.L @ e
+    return u, MPCState(x_hat, e_f, u, plan, duals), info
+
+
+def solve_move_plan(params, state: MPCState, e, F, lower, upper):
+    """Solve an MPC step's QP warm-started from the previous plan shifted by one move,
+    with the fallback of :func:`mpc_step`: (u, plan, duals, :class:`MPCInfo`).
+
+    ``params`` needs ``qp``, ``prediction``, ``u_bounds`` and ``Gamma``; a soft QP has
+    one slack after the moves."""
+    m, n_u = params.Gamma.shape[1], params.prediction.S_u.shape[1]
     moves = state.plan[:n_u]
     shifted = jnp.concatenate([moves[m:], moves[-m:], state.plan[n_u:]])
-    sol = qp_solve(p.qp, F, lower, upper, x0=shifted, y0=state.duals)
+    sol = qp_solve(params.qp, F, lower, upper, x0=shifted, y0=state.duals)
     ok = (sol.status == Status.SOLVED) | (sol.status == Status.SOLVED_INACCURATE)
     plan = jnp.where(ok, sol.x, shifted)
-    u = jnp.where(ok, plan[:m], jnp.clip(plan[:m], p.u_bounds[0][:m], p.u_bounds[1][:m]))
+    u_low, u_high = params.u_bounds
+    u = jnp.where(ok, plan[:m], jnp.clip(plan[:m], u_low[:m], u_high[:m]))
     duals = jnp.where(ok, sol.y, jnp.zeros_like(sol.y))
-    x_hat = p.Phi @ state.x_hat + p.Gamma @ u + p.L @ e
-    slack = plan[n_u] if p.soft else jnp.zeros((), plan.dtype)
-    return u, MPCState(x_hat, e_f, u, plan, duals), MPCInfo(e, sol.status, sol.iterations, ~ok, slack)
+    slack = plan[n_u] if plan.shape[0] > n_u else jnp.zeros((), plan.dtype)
+    return u, plan, duals, MPCInfo(e, sol.status, sol.iterations, ~ok, slack)
 
 
 class MPCGains(NamedTuple):
@@ -256,7 +364,7 @@ def mpc_unconstrained_step(params: tuple[MPCParams, MPCGains], state: MPCState, 
     p, g = params
     e = y - p.C @ state.x_hat
     e_f = p.alpha * state.e_f + (1.0 - p.alpha) * e
-    R = jnp.tile(r, p.prediction.S_x.shape[0] // r.shape[0])
+    R = reference_trajectory(r, y, p.gamma, p.prediction.S_x.shape[0] // r.shape[0])
     u = g.G_u @ state.u_prev - g.G_x @ state.x_hat + g.G_eta @ e_f + g.G_r @ R
     x_hat = p.Phi @ state.x_hat + p.Gamma @ u + p.L @ e
     info = MPCInfo(e, jnp.int32(Status.SOLVED), jnp.int32(0), jnp.array(False), jnp.zeros((), u.dtype))

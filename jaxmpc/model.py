@@ -72,11 +72,12 @@ def validate_model(model: LinearModel, name: str = "model") -> LinearModel:
     return LinearModel(Phi, Gamma, C, Gamma_d, Cr)
 
 
-def validate_noise(noise: Noise, n: int, r: int, name: str = "noise") -> Noise:
-    """Check that R1 (n×n) and R2 (r×r) are symmetric and R12 is n×r."""
+def validate_noise(noise: Noise, n: int, r: int, name: str = "noise", dtype=None) -> Noise:
+    """Check that R1 (n×n) and R2 (r×r) are symmetric and R12 is n×r; cast to ``dtype``
+    (default: the covariances' common dtype)."""
     if not isinstance(noise, Noise):
         raise ValueError(f"{name} must be a Noise, got {type(noise).__name__}")
-    dtype = _checks.common_dtype(*noise)
+    dtype = _checks.common_dtype(*noise) if dtype is None else dtype
     R1 = _checks.as_array(f"{name}.R1", noise.R1, dtype, ndim=2)
     _checks.check_shape(f"{name}.R1", R1, (n, n))
     _checks.check_symmetric(f"{name}.R1", R1)

@@ -1,11 +1,12 @@
 """Reference plants for studies, examples and tests: the quadruple tank (Johansson
-2000) with its limits and a family of perturbed tanks, the CSTR of Example 1, and a
-seeded random-plant generator."""
+2000) with its limits, a family of perturbed tanks and its nonlinear model, the CSTR of
+Example 1, and a seeded random-plant generator."""
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
+import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
@@ -54,6 +55,67 @@ def _tank(h0, k, gamma, outlet, dt) -> LinearModel:
     ])
     C = np.array([[_KC, 0, 0, 0], [0, _KC, 0, 0]])
     return c2d(A, B, C, dt)
+
+
+class NonlinearPlant(NamedTuple):
+    """A nonlinear plant for :func:`~jaxmpc.closed_loop` in deviation variables:
+    ``step(x, u, d) -> x(k+1)`` and ``output(x) -> y``, with the operating point
+    (``x_eq``, ``u_eq``) that the deviations are taken from."""
+
+    step: Callable
+    output: Callable
+    x_eq: np.ndarray
+    u_eq: np.ndarray
+
+
+def quadruple_tank_nonlinear(setting: str = "minimum_phase", dt: float = 5.0, substeps: int = 10) -> NonlinearPlant:
+    """The nonlinear quadruple tank (Johansson 2000, Torricelli outflows a√(2gh)),
+    integrated over each sample ``dt`` by ``substeps`` fourth-order Runge–Kutta steps:
+
+    A1 ḣ1 = −a1√(2gh1) + a3√(2gh3) + γ1k1v1,   A2 ḣ2 = −a2√(2gh2) + a4√(2gh4) + γ2k2v2,
+    A3 ḣ3 = −a3√(2gh3) + (1−γ2)k2v2 + d1,      A4 ḣ4 = −a4√(2gh4) + (1−γ1)k1v1 + d2,
+
+    with d an optional inflow (cm³/s) into the upper tanks. Deviations are taken from
+    the equilibrium whose upper levels are those of ``setting`` (the pump voltages
+    follow from them, the lower levels from the voltages), so it is the plant that
+    :func:`quadruple_tank` linearises, up to the small difference in lower levels. The
+    outputs are k_c·δh1, k_c·δh2; levels are clipped at 0 in the outflows.
+    """
+    if setting not in _SETTINGS:
+        raise ValueError(f"setting must be one of {sorted(_SETTINGS)}, got {setting!r}")
+    _checks.check_positive_int("substeps", substeps)
+    p = _SETTINGS[setting]
+    (k1, k2), (g1, g2) = p["k"], p["gamma"]
+    a, area, h0 = _OUTLET_AREA, _TANK_AREA, np.asarray(p["h0"])
+    flow = lambda i, h: a[i] * np.sqrt(2 * _G * h)  # noqa: E731
+    v = np.array([flow(3, h0[3]) / ((1 - g1) * k1), flow(2, h0[2]) / ((1 - g2) * k2)])
+    level = lambda q, i: (q / a[i]) ** 2 / (2 * _G)  # noqa: E731
+    h_eq = np.array([level(flow(2, h0[2]) + g1 * k1 * v[0], 0), level(flow(3, h0[3]) + g2 * k2 * v[1], 1),
+                     h0[2], h0[3]])
+
+    def rates(h, volts, inflow):
+        out = jnp.asarray(a) * jnp.sqrt(2 * _G * jnp.maximum(h, 0.0))
+        pump = jnp.stack([g1 * k1 * volts[0], g2 * k2 * volts[1], (1 - g2) * k2 * volts[1],
+                          (1 - g1) * k1 * volts[0]])
+        into = jnp.stack([out[2], out[3], inflow[0], inflow[1]])
+        return (into - out + pump) / jnp.asarray(area)
+
+    def step(x, u, d=None):
+        h, volts = jnp.asarray(h_eq) + x, jnp.asarray(v) + u
+        inflow = jnp.zeros(2, x.dtype) if d is None else d
+        tau = dt / substeps
+        for _ in range(substeps):
+            s1 = rates(h, volts, inflow)
+            s2 = rates(h + 0.5 * tau * s1, volts, inflow)
+            s3 = rates(h + 0.5 * tau * s2, volts, inflow)
+            s4 = rates(h + tau * s3, volts, inflow)
+            h = h + tau / 6 * (s1 + 2 * s2 + 2 * s3 + s4)
+        return h - jnp.asarray(h_eq, x.dtype)
+
+    def output(x):
+        return _KC * x[:2]
+
+    return NonlinearPlant(step, output, h_eq, v)
 
 
 class PlantCase(NamedTuple):

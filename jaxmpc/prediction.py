@@ -8,7 +8,8 @@ U_f = [u(k|k); …] through input blocks (eqs. 146–150): block i holds its mov
     Ŷ = S_x x̂(k|k−1) + S_u U_f + S_d d(k)                                  (172)
 
 where d(k) is the filtered innovation e_f(k) (innovation bias, eq. 173: S_η) or the
-augmented-model innovation e_a(k) (eqs. 142–145: the first step carries L_a e_a).
+augmented-model innovation e_a(k) (eqs. 142–145: the first step carries L_a e_a). The
+state-space MPC predicts states instead (eqs. 195–196: C = I, L e_f at every step).
 """
 
 from __future__ import annotations
@@ -84,7 +85,10 @@ def _markov(Phi, Gamma, C, p):
     return CPhi, CPhiG, powers
 
 
-def _build(Phi, Gamma, C, first_step, p, blocks, offset_identity):
+def _build(Phi, Gamma, C, first_step, p, blocks, disturbance):
+    """Prediction matrices; ``disturbance`` says how d enters: "innovation" (through
+    L at every step plus the output offset I, eq. 173), "augmented" (through L_a at the
+    first step only, eqs. 142–145) or "state" (through L at every step, eq. 195)."""
     r, m = C.shape[0], Gamma.shape[1]
     CPhi, CPhiG, powers = _markov(Phi, Gamma, C, p)
     S_x = CPhi.reshape(p * r, -1)
@@ -94,17 +98,16 @@ def _build(Phi, Gamma, C, first_step, p, blocks, offset_identity):
     full = full.transpose(0, 2, 1, 3).reshape(p * r, p * m)
     expand = _expansion(blocks, m, Phi.dtype)
     S_u = mm(full, expand)
-    # Disturbance term: Σ_{i<j} C Φ^i · first_step (+ I for the innovation-bias output offset).
-    cumulative = jnp.cumsum(powers, axis=0)  # I + Φ + … + Φ^(j−1) for j = 1…p
-    S_d = jnp.einsum("ri,jik->jrk", C, jnp.einsum("jik,kl->jil", cumulative, first_step)) \
-        if offset_identity else jnp.einsum("ri,jik,kl->jrl", C, powers, first_step)
-    if offset_identity:
+    # Disturbance term: C Φ^(j−1) · first_step, or Σ_{i<j} C Φ^i · first_step when it acts every step.
+    acting = powers if disturbance == "augmented" else jnp.cumsum(powers, axis=0)
+    S_d = jnp.einsum("ri,jik,kl->jrl", C, acting, first_step)
+    if disturbance == "innovation":
         S_d = S_d + jnp.eye(r, dtype=Phi.dtype)
     Lam, Lam0 = _differencing(len(blocks), m, Phi.dtype)
     return Prediction(S_x, S_u, S_d.reshape(p * r, -1), Lam, Lam0, expand)
 
 
-_build_jit = jax.jit(_build, static_argnames=("p", "blocks", "offset_identity"))
+_build_jit = jax.jit(_build, static_argnames=("p", "blocks", "disturbance"))
 
 
 def _validate_system(Phi, Gamma, C, gain, gain_name):
@@ -128,7 +131,7 @@ def innovation_bias_prediction(Phi, Gamma, C, p, q=None, *, blocks=None, L=None)
     Phi, Gamma, C, L = _validate_system(Phi, Gamma, C, L, "L")
     p = _checks.check_positive_int("p", p)
     return _build_jit(Phi, Gamma, C, L, p=p, blocks=_validate_blocks(p, q, blocks),
-                      offset_identity=True)
+                      disturbance="innovation")
 
 
 def augmented_prediction(Phi_a, Gamma_a, C_a, L_a, p, q=None, *, blocks=None) -> Prediction:
@@ -141,7 +144,26 @@ def augmented_prediction(Phi_a, Gamma_a, C_a, L_a, p, q=None, *, blocks=None) ->
     Phi_a, Gamma_a, C_a, L_a = _validate_system(Phi_a, Gamma_a, C_a, L_a, "L_a")
     p = _checks.check_positive_int("p", p)
     return _build_jit(Phi_a, Gamma_a, C_a, L_a, p=p, blocks=_validate_blocks(p, q, blocks),
-                      offset_identity=False)
+                      disturbance="augmented")
+
+
+def state_prediction(Phi, Gamma, L, p, q=None, *, blocks=None) -> Prediction:
+    """State predictions of the state-space MPC, eqs. 195–196:
+
+    ẑ(k+j) = Φ ẑ(k+j−1) + Γ u(k+j−1|k) + L e_f(k),  ẑ(k) = x̂(k|k−1),
+
+    stacked as Ẑ = S_x x̂ + S_u U_f + S_d e_f over j = 1…p (the prediction matrices
+    with C = I; ``S_d`` = [(Φ^(j−1) + … + I) L]). ``L = None`` is the open-loop observer.
+    """
+    dtype = _checks.common_dtype(Phi, Gamma, L)
+    Phi = _checks.as_array("Phi", Phi, dtype, ndim=2)
+    n = _checks.check_square("Phi", Phi)
+    Phi, Gamma, C, _ = _validate_system(Phi, Gamma, jnp.eye(n, dtype=dtype), None, "L")
+    L = jnp.zeros((n, 1), dtype) if L is None else _checks.as_array("L", L, dtype, ndim=2)
+    if L.shape[0] != n:
+        raise ValueError(f"L must have {n} rows (Phi is {n}x{n}), got shape {tuple(L.shape)}")
+    p = _checks.check_positive_int("p", p)
+    return _build_jit(Phi, Gamma, C, L, p=p, blocks=_validate_blocks(p, q, blocks), disturbance="state")
 
 
 class MPCWeights(NamedTuple):
@@ -157,6 +179,18 @@ def mpc_weights(w_e, w_du, w_inf, p: int, q: int) -> MPCWeights:
     w_e, w_du, w_inf = (jnp.asarray(w) for w in (w_e, w_du, w_inf))
     blocks_e = [w_e] * (p - 1) + [w_inf]
     return MPCWeights(jax.scipy.linalg.block_diag(*blocks_e), jax.scipy.linalg.block_diag(*[w_du] * q))
+
+
+def reference_trajectory(r, y, gamma, p: int):
+    """The filtered setpoint trajectory of eq. 163, stacked over j = 1…p:
+
+    y_r(k+j|k) = y(k) + (I − Φ_r^j)(r(k) − y(k)) = r − Φ_r^j (r − y),  Φ_r = diag(γ),
+
+    the closed form of x_r(k+j+1|k) = Φ_r x_r(k+j|k) + (I − Φ_r)(r − y), x_r(k|k) = 0.
+    γ = 0 gives r at every step. Powers by cumulative product (a finite gradient at γ = 0).
+    """
+    powers = jnp.cumprod(jnp.broadcast_to(gamma, (p,) + jnp.shape(r)), axis=0)
+    return (r[None, :] - powers * (r - y)[None, :]).reshape(-1)
 
 
 def mpc_hessian(pred: Prediction, weights: MPCWeights):

@@ -49,6 +49,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from . import _checks
@@ -540,7 +541,7 @@ def _validate_qp(H, f, A, lower, upper):
     m = A.shape[0]
     lower = _bound("lower", lower, dtype, m, -jnp.inf)
     upper = _bound("upper", upper, dtype, m, jnp.inf)
-    if _checks._is_concrete(lower) and _checks._is_concrete(upper) and bool(jnp.any(lower > upper)):
+    if _checks._is_concrete(lower) and _checks._is_concrete(upper) and bool(np.any(np.asarray(lower) > np.asarray(upper))):
         i = int(jnp.argmax(lower > upper))
         raise ValueError(f"lower must not exceed upper: lower[{i}] = {float(lower[i])} > "
                          f"upper[{i}] = {float(upper[i])}")
@@ -553,7 +554,7 @@ def _bound(name, value, dtype, m, default):
     b = jnp.asarray(value, dtype)
     if b.ndim != 1 or b.shape[0] != m:
         raise ValueError(f"{name} must have shape ({m},), got {tuple(b.shape)}")
-    if _checks._is_concrete(b) and bool(jnp.any(jnp.isnan(b))):
+    if _checks._is_concrete(b) and bool(np.any(np.isnan(np.asarray(b)))):
         raise ValueError(f"{name} has NaN entries (use ±inf for absent bounds)")
     return b
 
@@ -582,7 +583,7 @@ def qp_setup(H, A, lower=None, upper=None, *, rho=0.1, sigma=1e-6, scaling_iters
     ``lower``/``upper`` only set the row types (equality rows, free rows) for the step
     sizes; later solves may use any bounds.
     """
-    H, f, A, lower, upper = _validate_qp(H, jnp.zeros(jnp.shape(H)[0]), A, lower, upper)
+    H, f, A, lower, upper = _validate_qp(H, jnp.zeros(jnp.shape(H)[0], jnp.result_type(H)), A, lower, upper)
     return _setup_jit(H, A, lower, upper, rho, sigma, scaling_iters=scaling_iters)
 
 

@@ -46,29 +46,38 @@ def draw_noise(key, steps: int, R1, R2):
 
 
 def closed_loop(plant: LinearModel, step: Callable, params, state, x0, setpoints, *, w=None,
-                v=None, disturbances=None) -> Trajectory:
+                v=None, disturbances=None, plant_step: Callable | None = None,
+                plant_output: Callable | None = None) -> Trajectory:
     """Run plant and controller for ``len(setpoints)`` samples:
 
     y(k) = C̃ x(k) + v(k);  u(k), state = step(params, state, y(k), r(k));
     x(k+1) = Φ̃ x(k) + Γ̃ u(k) + Γ̃d d(k) + w(k).
 
-    ``w``, ``v`` and ``disturbances`` default to zero sequences. Pure and traceable:
-    ``vmap`` it over plants, initial states, parameters and noise.
+    ``w``, ``v`` and ``disturbances`` default to zero sequences. A nonlinear plant
+    replaces the linear maps: ``plant_step(x, u, d) -> x(k+1)`` (before w(k) is added;
+    d(k) is None without disturbances) and ``plant_output(x) -> y`` (before v(k)); both
+    must be traceable JAX functions, and ``plant`` still gives the state size, dtype and
+    the linear map where one is not replaced. Pure and traceable: ``vmap`` it over
+    plants, initial states, parameters and noise.
     """
     steps = setpoints.shape[0]
     dtype = plant.Phi.dtype
     w = jnp.zeros((steps, plant.Phi.shape[0]), dtype) if w is None else w
     v = jnp.zeros((steps, plant.C.shape[0]), dtype) if v is None else v
 
+    def linear_step(x, u, d):
+        x_next = plant.Phi @ x + plant.Gamma @ u
+        return x_next if d is None else x_next + plant.Gamma_d @ d
+
+    advance = linear_step if plant_step is None else plant_step
+    output = (lambda x: plant.C @ x) if plant_output is None else plant_output
+
     def sample(carry, inputs):
         x, ctrl = carry
         r, w_k, v_k, d_k = inputs
-        y = plant.C @ x + v_k
+        y = output(x) + v_k
         u, ctrl, info = step(params, ctrl, y, r)
-        x_next = plant.Phi @ x + plant.Gamma @ u + w_k
-        if d_k is not None:
-            x_next = x_next + plant.Gamma_d @ d_k
-        return (x_next, ctrl), (x, y, u, info)
+        return (advance(x, u, d_k) + w_k, ctrl), (x, y, u, info)
 
     _, (x, y, u, info) = lax.scan(sample, (jnp.asarray(x0, dtype), state),
                                   (setpoints, w, v, disturbances))

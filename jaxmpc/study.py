@@ -31,6 +31,7 @@ from . import _checks
 from .controllers import lqg_init, lqg_step, mpc_init, mpc_step
 from .model import LinearModel, Noise
 from .simulate import closed_loop, closed_loop_metrics, covariance_sqrt
+from .state_space_mpc import StateSpaceMPCParams, state_space_mpc_init, state_space_mpc_step
 
 AXES = ("plant", "x0", "scenario", "seed")
 COMBINE = ("product", "zip")
@@ -54,8 +55,11 @@ def lqg_controller(params, tunings: int = 0) -> Controller:
 
 
 def mpc_controller(params, tunings: int = 0) -> Controller:
-    """The conventional MPC of :func:`~jaxmpc.mpc_design` (params stacked over
-    ``tunings`` designs if nonzero)."""
+    """The conventional MPC of :func:`~jaxmpc.mpc_design` or the state-space MPC of
+    :func:`~jaxmpc.state_space_mpc_design` (params stacked over ``tunings`` designs if
+    nonzero)."""
+    if isinstance(params, StateSpaceMPCParams):
+        return Controller(state_space_mpc_step, state_space_mpc_init, params, tunings)
     return Controller(mpc_step, mpc_init, params, tunings)
 
 

@@ -13,6 +13,10 @@ with K_u† the inverse when m = r and the pseudo-inverse otherwise (after eq. 1
 Innovation bias (100–103): w_s = L e_f, v_s = e_f. Known or estimated disturbances
 (84–85, 114–115): w_s = Γβ β, v_s = Cη η. A pole of Φ at 1 makes I − Φ singular: the
 design reports ``Status.SINGULAR`` instead of returning garbage.
+
+The constrained targets of the state-space MPC (eqs. 197–203) keep u_s within the
+input bounds; they are QPs solved by :mod:`jaxmpc.qp` (:func:`constrained_target_design`
+sets one up, :func:`constrained_target` solves it for each r and e_f).
 """
 
 from __future__ import annotations
@@ -22,8 +26,10 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from . import _checks
 from ._checks import Status
 from ._linalg import mm
+from .qp import QPSetup, qp_setup, qp_solve
 
 
 class TargetDesign(NamedTuple):
@@ -73,3 +79,91 @@ def innovation_bias_target(design: TargetDesign, Gamma, C, L, r, e_f):
     """Eqs. 100–103: w_s = L e_f, v_s = e_f, so u_s = K_u† (r − K_e e_f) with
     K_e = C (I − Φ)⁻¹ L + I."""
     return steady_state_target(design, Gamma, C, r, L @ e_f, e_f)
+
+
+def augmented_target(design: TargetDesign, Gamma, C, Gamma_beta, C_eta, r, beta, eta):
+    """Eqs. 114–115 with the estimated disturbances β̂, η̂ of the augmented model:
+
+    u_s = K_u† [r − K_β β̂ − Cη η̂],  K_β = C (I − Φ)⁻¹ Γβ,  x_s = (I − Φ)⁻¹ (Γ u_s + Γβ β̂);
+
+    output bias (Γβ = 0, Cη = I) gives eqs. 116–117, input bias (Γβ = Γ, Cη = 0)
+    eqs. 118–119."""
+    return steady_state_target(design, Gamma, C, r, Gamma_beta @ beta, C_eta @ eta)
+
+
+class ConstrainedTarget(NamedTuple):
+    """The target QP of eqs. 197–203, set up once: the factors of :func:`target_design`,
+    K_e = C (I − Φ)⁻¹ L + I, the map ``f_map`` from b = r − K_e e_f to the QP's linear
+    term, the input bounds, and the QP set-up. With m ≤ r the QP is the box-bounded least
+    squares of eqs. 197–199; with m > r its first r rows are the equalities
+    K_u u_s = b of eqs. 201–202."""
+
+    design: TargetDesign
+    L: jax.Array
+    K_e: jax.Array
+    f_map: jax.Array
+    u_bounds: tuple
+    qp: QPSetup
+
+
+def constrained_target_design(Phi, Gamma, C, L, u_bounds, weight) -> ConstrainedTarget:
+    """Set up the constrained target problem of §4.3.1 for the innovation-bias model
+    (eqs. 197–203), with y_s = K_u u_s + K_e e_f:
+
+    * m ≤ r (eqs. 197–199): min (b − K_u u_s)ᵀ W (b − K_u u_s) s.t. u^L ≤ u_s ≤ u^H,
+      W = ``weight`` (r×r, the w_e of eq. 197);
+    * m > r (eqs. 200–203): min u_sᵀ W u_s s.t. K_u u_s = b, u^L ≤ u_s ≤ u^H,
+      W = ``weight`` (m×m, the w_U of eq. 200);
+
+    with b = r − K_e e_f. ``u_bounds`` is a (low, high) pair of m-vectors.
+    """
+    dtype = _checks.common_dtype(Phi, Gamma, C, L)
+    Phi, Gamma, C = _checks.state_space(("Phi", "Gamma", "C"), Phi, Gamma, C, dtype)
+    (n, m), r = Gamma.shape, C.shape[0]
+    L = _checks.as_array("L", L, dtype, ndim=2)
+    _checks.check_shape("L", L, (n, r))
+    size = m if m > r else r
+    weight = _checks.as_array("weight", weight, dtype, ndim=2)
+    _checks.check_shape("weight", weight, (size, size))
+    _checks.check_symmetric("weight", weight)
+    low, high = (jnp.asarray(b, dtype) for b in u_bounds)
+    if low.shape != (m,) or high.shape != (m,):
+        raise ValueError(f"u_bounds must be a (low, high) pair of {m}-vectors, got shapes "
+                         f"{low.shape}, {high.shape}")
+    return _constrained_target_design(Phi, Gamma, C, L, low, high, weight)
+
+
+@jax.jit
+def _constrained_target_design(Phi, Gamma, C, L, low, high, weight):
+    m, r = Gamma.shape[1], C.shape[0]
+    design = target_design(Phi, Gamma, C)
+    K_e = mm(mm(C, design.inv_I_minus_Phi), L) + jnp.eye(r, dtype=Phi.dtype)
+    Ku = design.Ku
+    eye = jnp.eye(m, dtype=Phi.dtype)
+    if m > r:
+        H, A, f_map = 2.0 * weight, jnp.concatenate([Ku, eye]), jnp.zeros((m, r), Phi.dtype)
+        zeros = jnp.zeros(r, Phi.dtype)
+        lower, upper = jnp.concatenate([zeros, low]), jnp.concatenate([zeros, high])
+    else:
+        H, A, f_map = 2.0 * mm(mm(Ku.T, weight), Ku), eye, -2.0 * mm(Ku.T, weight)
+        lower, upper = low, high
+    return ConstrainedTarget(design, L, K_e, f_map, (low, high), qp_setup(H, A, lower, upper))
+
+
+def constrained_target(target: ConstrainedTarget, Gamma, r, e_f):
+    """(x_s, u_s, status) of eqs. 197–203 for setpoint r and filtered innovation e_f:
+    u_s from the target QP, x_s = (I − Φ)⁻¹ (Γ u_s + L e_f) (eq. 197/201). If the QP
+    fails (e.g. the setpoint is unreachable within the bounds when m > r), u_s is the
+    unconstrained target of eq. 102 clipped to the bounds and ``status`` says why."""
+    b = r - target.K_e @ e_f
+    low, high = target.u_bounds
+    m = low.shape[0]
+    if target.qp.A.shape[0] > m:
+        lower, upper = jnp.concatenate([b, low]), jnp.concatenate([b, high])
+    else:
+        lower, upper = low, high
+    sol = qp_solve(target.qp, target.f_map @ b, lower, upper)
+    ok = (sol.status == Status.SOLVED) | (sol.status == Status.SOLVED_INACCURATE)
+    u_s = jnp.where(ok, sol.x, jnp.clip(target.design.Ku_pinv @ b, low, high))
+    x_s = target.design.inv_I_minus_Phi @ (Gamma @ u_s + target.L @ e_f)
+    return x_s, u_s, sol.status

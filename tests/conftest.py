@@ -15,6 +15,15 @@ TOL = {
 }
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_code():
+    """Drop JAX's compiled executables after each test module. Each one keeps memory
+    mappings, and one process compiling the whole suite otherwise approaches the
+    kernel's limit (vm.max_map_count, 65,530 by default) and XLA crashes compiling."""
+    yield
+    jax.clear_caches()
+
+
 @pytest.fixture(params=[np.float64, np.float32], ids=["float64", "float32"])
 def dtype(request):
     return request.param

@@ -1,13 +1,15 @@
-"""Targets, the innovation-bias LQG controller and the closed-loop scan: steady-state
-targets against the steady-state equations, offset-free tracking under mismatch, and
-the simulator against a NumPy loop of the same equations."""
+"""Targets, the LQG controllers and the closed-loop scan: steady-state targets against
+the steady-state equations, offset-free tracking under mismatch (innovation bias and
+output, input and disturbance bias; predictor and filter forms), and the simulator
+against NumPy loops of the same equations."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import jaxmpc as jm
-from jaxmpc import controllers, simulate, targets
+from jaxmpc import controllers, plants, simulate, targets
 from jaxmpc.plants import quadruple_tank
 
 
@@ -128,3 +130,147 @@ def test_plant_of_another_order_is_tracked_without_offset():
                                 jnp.zeros(6), setpoints)
     assert traj.x.shape == (400, 6)
     assert np.max(np.abs(np.asarray(traj.y[-1] - traj.r[-1]))) <= 1e-6 * 0.4
+
+
+def test_augmented_targets_reduce_to_eqs_116_to_119():
+    model = quadruple_tank()
+    Phi, Gamma, C = (np.asarray(M) for M in model[:3])
+    design = targets.target_design(Phi, Gamma, C)
+    Ku = C @ np.linalg.solve(np.eye(4) - Phi, Gamma)
+    r, d = np.array([0.3, -0.2]), np.array([0.05, 0.1])
+    x_s, u_s = targets.augmented_target(design, Gamma, C, np.zeros((4, 0)), np.eye(2), r, np.zeros(0), d)
+    np.testing.assert_allclose(u_s, np.linalg.solve(Ku, r - d), rtol=1e-10)  # eq. 116
+    np.testing.assert_allclose(x_s, np.linalg.solve(np.eye(4) - Phi, Gamma @ np.linalg.solve(Ku, r - d)),
+                               rtol=1e-10)  # eq. 117
+    x_s, u_s = targets.augmented_target(design, Gamma, C, Gamma, np.zeros((2, 0)), r, d, np.zeros(0))
+    np.testing.assert_allclose(u_s, np.linalg.solve(Ku, r) - d, rtol=1e-10)  # eq. 118
+    np.testing.assert_allclose(x_s, np.linalg.solve(np.eye(4) - Phi, Gamma @ np.linalg.solve(Ku, r)),
+                               rtol=1e-10)  # eq. 119
+
+
+UPPER_TANKS = np.array([[0.0, 0.0], [0.0, 0.0], [0.05, 0.0], [0.0, 0.05]])
+
+
+def _disturbance_model(scheme):
+    """The tank model with Γd on the upper tanks, augmented by ``scheme`` (eqs. 104–109)."""
+    model = quadruple_tank()._replace(Gamma_d=jnp.asarray(UPPER_TANKS))
+    noise = jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2))
+    build = {"output": jm.output_bias, "input": jm.input_bias, "disturbance": jm.disturbance_bias}[scheme]
+    return build(model, noise, 0.1)
+
+
+def _offset_run(step, params, init, steps=500):
+    """Noise-free run under mismatch (slower tanks, weaker pumps) and an unmeasured step
+    disturbance into the upper tanks at k = 150."""
+    model = quadruple_tank()
+    plant = model._replace(Phi=jnp.eye(4) + 0.9 * (model.Phi - jnp.eye(4)), Gamma=0.85 * model.Gamma,
+                           Gamma_d=jnp.asarray(UPPER_TANKS))
+    setpoints = jnp.tile(jnp.array([0.5, -0.3]), (steps, 1))
+    d = jnp.where(jnp.arange(steps)[:, None] >= 150, jnp.array([1.0, -2.0]), 0.0)
+    return simulate.closed_loop(plant, step, params, init, jnp.zeros(4), setpoints, disturbances=d)
+
+
+@pytest.mark.parametrize("estimator", ["predictor", "filter"])
+@pytest.mark.parametrize("scheme", ["output", "input", "disturbance"])
+def test_state_augmentation_lqg_is_offset_free(scheme, estimator):
+    aug = _disturbance_model(scheme)
+    params = controllers.lqg_design(aug, np.asarray(aug.model.C[:, :4]).T @ np.asarray(aug.model.C[:, :4]),
+                                    0.1 * np.eye(2), estimator=estimator)
+    assert int(params.status) == jm.Status.SOLVED
+    traj = _offset_run(controllers.lqg_step, params, controllers.lqg_init(params))
+    assert np.max(np.abs(np.asarray(traj.y[-1] - traj.r[-1]))) <= 1e-6 * 0.5
+    assert np.max(np.abs(np.asarray(traj.y[160] - traj.r[160]))) > 1e-3  # the step did disturb it
+
+
+def test_filter_form_lqg_is_offset_free_with_the_innovation_bias():
+    model = quadruple_tank()
+    C = np.asarray(model.C)
+    params = controllers.lqg_design(model, C.T @ C, 0.1 * np.eye(2), jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2)),
+                                    0.9, estimator="filter")
+    Lc, _, _ = jm.kalman_filter(model.Phi, model.C, 0.01 * np.eye(4), 1e-3 * np.eye(2))
+    np.testing.assert_allclose(params.Lc, Lc, rtol=1e-10)
+    traj = _offset_run(controllers.lqg_step, params, controllers.lqg_init(params))
+    assert np.max(np.abs(np.asarray(traj.y[-1] - traj.r[-1]))) <= 1e-6 * 0.5
+
+
+def test_filter_form_lqg_matches_a_numpy_loop_of_eqs_53_and_86():
+    model = quadruple_tank()
+    C = np.asarray(model.C)
+    noise = jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2))
+    params = controllers.lqg_design(model, C.T @ C, 0.1 * np.eye(2), noise, 0.8, estimator="filter")
+    steps = 40
+    w, v = simulate.draw_noise(jax.random.PRNGKey(3), steps, 1e-3 * jnp.eye(4), 1e-4 * jnp.eye(2))
+    setpoints = jnp.tile(jnp.array([0.4, 0.2]), (steps, 1))
+    traj = simulate.closed_loop(model, controllers.lqg_step, params, controllers.lqg_init(params),
+                                jnp.zeros(4), setpoints, w=w, v=v)
+    Phi, Gamma = np.asarray(model.Phi), np.asarray(model.Gamma)
+    G, _ = jm.lqr(Phi, Gamma, C.T @ C, 0.1 * np.eye(2))
+    Lc, _, _ = jm.kalman_filter(Phi, C, noise.R1, noise.R2)
+    Lc, G = np.asarray(Lc), np.asarray(G)
+    L = Phi @ Lc  # the predictor gain implied by the filter for R12 = 0
+    inv = np.linalg.inv(np.eye(4) - Phi)
+    Ku = C @ inv @ Gamma
+    x, x_pred, e_f = np.zeros(4), np.zeros(4), np.zeros(2)
+    for k in range(steps):
+        y = C @ x + np.asarray(v[k])
+        e = y - C @ x_pred
+        e_f = 0.8 * e_f + 0.2 * e
+        x_filt = x_pred + Lc @ e  # eq. 53
+        u_s = np.linalg.solve(Ku, np.array([0.4, 0.2]) - (C @ inv @ L + np.eye(2)) @ e_f)
+        x_s = inv @ (Gamma @ u_s + L @ e_f) + Lc @ e_f  # where x̂(k|k) settles
+        u = u_s - G @ (x_filt - x_s)
+        np.testing.assert_allclose(traj.u[k], u, rtol=1e-8, atol=1e-11)
+        x_pred = Phi @ x_filt + Gamma @ u
+        x = Phi @ x + Gamma @ u + np.asarray(w[k])
+
+
+def test_an_augmented_model_takes_no_separate_noise_or_alpha():
+    aug = _disturbance_model("output")
+    with pytest.raises(ValueError, match="noise=None and alpha=None"):
+        controllers.lqg_design(aug, np.eye(4), np.eye(2), aug.noise)
+    with pytest.raises(ValueError, match="estimator"):
+        controllers.lqg_design(aug, np.eye(4), np.eye(2), estimator="smoother")
+
+
+@pytest.mark.parametrize("scheme", ["output", "input", "disturbance"])
+def test_state_augmentation_mpc_is_offset_free_within_input_bounds(scheme):
+    """MPC on the augmented predictions (eqs. 142–145) with input and rate bounds."""
+    aug = _disturbance_model(scheme)
+    box = (-3.0 * np.ones(2), 3.0 * np.ones(2))
+    params = controllers.mpc_design(aug, None, 12, 3, np.eye(2), 0.1 * np.eye(2), np.eye(2), None, box,
+                                    (-0.5 * np.ones(2), 0.5 * np.ones(2)), (np.full(2, -np.inf), np.full(2, np.inf)))
+    assert params.prediction.S_x.shape == (24, 4 + 2)
+    traj = _offset_run(controllers.mpc_step, params, controllers.mpc_init(params))
+    assert not np.any(np.asarray(traj.info.fallback))
+    assert np.max(np.abs(np.asarray(traj.y[-1] - traj.r[-1]))) <= 1e-6 * 0.5
+    assert np.all(np.abs(np.asarray(traj.u)) <= 3 + 1e-9)
+
+
+def _tank_rates_numpy(h, volts):
+    """The quadruple-tank ODE (Johansson 2000), written out for the reference loop."""
+    A, a, g, (k1, k2), (g1, g2) = [28.0, 32.0, 28.0, 32.0], [0.071, 0.057, 0.071, 0.057], 981.0, \
+        (3.33, 3.35), (0.70, 0.60)
+    q = [a[i] * np.sqrt(2 * g * max(h[i], 0.0)) for i in range(4)]
+    return np.array([(-q[0] + q[2] + g1 * k1 * volts[0]) / A[0], (-q[1] + q[3] + g2 * k2 * volts[1]) / A[1],
+                     (-q[2] + (1 - g2) * k2 * volts[1]) / A[2], (-q[3] + (1 - g1) * k1 * volts[0]) / A[3]])
+
+
+def test_nonlinear_plant_step_matches_a_numpy_loop_and_innovation_bias_removes_the_offset():
+    tank = plants.quadruple_tank_nonlinear()
+    params = _design(quadruple_tank(), 0.9)
+    steps = 300
+    setpoints = jnp.tile(jnp.array([1.0, 0.6]), (steps, 1))
+    traj = simulate.closed_loop(quadruple_tank(), controllers.lqg_step, params, controllers.lqg_init(params),
+                                jnp.zeros(4), setpoints, plant_step=tank.step, plant_output=tank.output)
+    h = np.asarray(tank.x_eq, float).copy()
+    for k in range(20):
+        np.testing.assert_allclose(traj.x[k], h - tank.x_eq, rtol=1e-9, atol=1e-12)
+        volts = tank.u_eq + np.asarray(traj.u[k])
+        for _ in range(10):  # RK4, ten steps per 5 s sample
+            s1 = _tank_rates_numpy(h, volts)
+            s2 = _tank_rates_numpy(h + 0.25 * s1, volts)
+            s3 = _tank_rates_numpy(h + 0.25 * s2, volts)
+            s4 = _tank_rates_numpy(h + 0.5 * s3, volts)
+            h = h + 0.5 / 6 * (s1 + 2 * s2 + 2 * s3 + s4)
+    np.testing.assert_allclose(traj.y[:20], 0.5 * np.asarray(traj.x[:20, :2]), rtol=1e-12)
+    assert np.max(np.abs(np.asarray(traj.y[-1] - traj.r[-1]))) <= 1e-6

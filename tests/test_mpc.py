@@ -5,6 +5,7 @@ under mismatch and a step disturbance it is offset-free and never violates input
 import jax.numpy as jnp
 import numpy as np
 import osqp
+import pytest
 import scipy.sparse as sp
 
 import jaxmpc as jm
@@ -17,9 +18,9 @@ W_E, W_DU, W_INF = np.eye(2), 0.1 * np.eye(2), np.eye(2)
 INF = (np.full(2, -np.inf), np.full(2, np.inf))
 
 
-def _params(u_bounds=INF, du_bounds=INF, y_bounds=INF, alpha=0.9):
+def _params(u_bounds=INF, du_bounds=INF, y_bounds=INF, alpha=0.9, **options):
     return controllers.mpc_design(quadruple_tank(), NOISE, P, Q, W_E, W_DU, W_INF, alpha,
-                                  u_bounds, du_bounds, y_bounds)
+                                  u_bounds, du_bounds, y_bounds, **options)
 
 
 def _run(params, plant=None, steps=80, setpoint=(0.5, -0.3), disturbances=None):
@@ -29,8 +30,9 @@ def _run(params, plant=None, steps=80, setpoint=(0.5, -0.3), disturbances=None):
                                 jnp.zeros(4), setpoints, disturbances=disturbances)
 
 
-def _reference_loop(params, steps, setpoint, solve):
-    """The same closed loop in NumPy: predictions from the definitions (eqs. 172–184)."""
+def _reference_loop(params, steps, setpoint, solve, gamma=0.0):
+    """The same closed loop in NumPy: predictions from the definitions (eqs. 172–184),
+    the setpoint trajectory from the recursion of eq. 163."""
     Phi, Gamma, C, L = (np.asarray(M) for M in (params.Phi, params.Gamma, params.C, params.L))
     S_x, S_u, S_d, Lam, Lam0 = (np.asarray(M) for M in params.prediction[:5])
     W_E_blk, W_U_blk = (np.asarray(M) for M in params.weights)
@@ -43,7 +45,11 @@ def _reference_loop(params, steps, setpoint, solve):
         e = y - C @ x_hat
         e_f = 0.9 * e_f + 0.1 * e
         free = S_x @ x_hat + S_d @ e_f
-        F = -2 * (S_u.T @ W_E_blk @ (np.tile(r, P) - free) + Lam.T @ W_U_blk @ Lam0 @ u_prev)
+        x_r, R = np.zeros(2), []
+        for _ in range(P):  # eq. 163, x_r(k|k) = 0
+            x_r = gamma * x_r + (1 - gamma) * (r - y)
+            R.append(y + x_r)
+        F = -2 * (S_u.T @ W_E_blk @ (np.concatenate(R) - free) + Lam.T @ W_U_blk @ Lam0 @ u_prev)
         U = solve(H, F, free, u_prev)
         u = U[:2]
         us.append(u)
@@ -61,22 +67,25 @@ def test_loose_bounds_give_the_unconstrained_law():
     assert not np.any(np.asarray(traj.info.fallback))
 
 
-def test_constrained_moves_match_osqp_closed_loop():
+@pytest.mark.parametrize("p1", [1, 4])
+def test_constrained_moves_match_osqp_closed_loop(p1):
     """jaxmpc's default soft outputs against OSQP's hard QP: the hard problems are
-    feasible here, so the exact penalty must give the same moves."""
+    feasible here, so the exact penalty must give the same moves. Output bounds hold
+    over j = p1…p (eq. 159)."""
     u_b, du_b, y_b = (-0.4 * np.ones(2), 0.4 * np.ones(2)), (-0.1 * np.ones(2), 0.1 * np.ones(2)), \
         (np.array([-np.inf, -0.35]), np.array([0.55, np.inf]))
-    params = _params(u_b, du_b, y_b)
+    params = _params(u_b, du_b, y_b, p1=p1)
     steps = 60
     traj = _run(params, steps=steps)
     S_u, Lam, Lam0 = (np.asarray(params.prediction[i]) for i in (1, 3, 4))
-    A = np.vstack([np.eye(2 * Q), Lam, S_u])
+    rows = np.arange(2 * (p1 - 1), 2 * P)
+    A = np.vstack([np.eye(2 * Q), Lam, S_u[rows]])
 
     def osqp_solve(H, F, free, u_prev):
         lo = np.concatenate([np.tile(u_b[0], Q), np.tile(du_b[0], Q) + Lam0 @ u_prev,
-                             np.tile(y_b[0], P) - free])
+                             (np.tile(y_b[0], P) - free)[rows]])
         hi = np.concatenate([np.tile(u_b[1], Q), np.tile(du_b[1], Q) + Lam0 @ u_prev,
-                             np.tile(y_b[1], P) - free])
+                             (np.tile(y_b[1], P) - free)[rows]])
         solver = osqp.OSQP()
         solver.setup(sp.csc_matrix(np.triu(H)), F, sp.csc_matrix(A), lo, hi, eps_abs=1e-10,
                      eps_rel=1e-10, verbose=False, polishing=True, max_iter=100000)
@@ -160,3 +169,26 @@ def test_input_blocking_shrinks_the_plan_and_matches_osqp():
     ref = _reference_loop(params, steps, (0.5, -0.3), osqp_solve)
     np.testing.assert_allclose(traj.u, ref, atol=1e-6)
     assert np.any(np.isclose(np.abs(np.asarray(traj.u)), 0.4, atol=1e-9))  # input bounds active
+
+
+def test_reference_filter_of_eq_163_in_the_unconstrained_law():
+    gamma = np.array([0.8, 0.6])
+    params = _params(gamma=gamma)
+    traj = _run(params, steps=40)
+    ref = _reference_loop(params, 40, (0.5, -0.3), lambda H, F, free, u_prev: -np.linalg.solve(H, F), gamma)
+    np.testing.assert_allclose(traj.u, ref, rtol=1e-6, atol=1e-8)
+    unfiltered = _run(_params(), steps=40)
+    assert np.max(np.abs(np.asarray(unfiltered.u - traj.u))) > 1e-2  # the filter slows the moves
+
+
+def test_zone_control_keeps_an_unweighted_output_in_its_zone():
+    """Remark 8: output 2 has no weight and bounds ±0.1; output 1 tracks its setpoint."""
+    zone = (np.array([-np.inf, -0.1]), np.array([np.inf, 0.1]))
+    w = np.diag([1.0, 0.0])
+    params = controllers.mpc_design(quadruple_tank(), NOISE, P, Q, w, W_DU, w, 0.9, INF, INF, zone)
+    traj = _run(params, steps=200, setpoint=(0.5, 0.0))
+    y = np.asarray(traj.y)
+    assert abs(y[-1, 0] - 0.5) <= 1e-6
+    assert np.all(np.abs(y[20:, 1]) <= 0.1 + 1e-6)
+    free = controllers.mpc_design(quadruple_tank(), NOISE, P, Q, w, W_DU, w, 0.9, INF, INF, INF)
+    assert np.max(np.abs(np.asarray(_run(free, steps=200, setpoint=(0.5, 0.0)).y[20:, 1]))) > 0.12

@@ -1,0 +1,216 @@
+"""State-space MPC (notes §4.3–§4.4, eqs. 195–210) on the innovation-bias model.
+
+At each sample the constrained targets (z_s, u_s) come from the target QP of eqs.
+197–203 (:func:`~jaxmpc.targets.constrained_target`), the states are predicted by
+eqs. 195–196 (:func:`~jaxmpc.prediction.state_prediction`,
+Ẑ = S_x x̂ + S_u U_f + S_d e_f), and the moves minimise
+
+    J = Σ_{j=1}^{p} (ẑ(k+j) − z_s)ᵀ w_j (ẑ(k+j) − z_s) + Σ_{j=0}^{q−1} (u(k+j) − u_s)ᵀ w_u (u(k+j) − u_s)
+        + Σ_{j=0}^{q−1} Δu(k+j)ᵀ w_Δu Δu(k+j)                                   (204–205)
+
+with w_j = w_x for j < p and w_p = w∞ (the last stage carries w∞ in place of w_x:
+eq. 204 as printed counts w_x twice at j = p, and the w∞ of eq. 206 already includes
+it); w_Δu is an optional rate weight (0 in the notes). Constraints: u and Δu bounds
+(207–209), optional state bounds over j = p1…p (210, soft by default like the output
+bounds of the conventional MPC), and optionally the terminal equality ẑ(k+p) = z_s of
+§4.4.1. The state vector carries the conventional MPC's warm start and fallback.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _checks
+from .controllers import MPCState, _estimator_model, _window, _window_rows, mpc_init, solve_move_plan
+from .kalman import solve_kalman_predictor
+from .model import LinearModel, Noise
+from .prediction import (MPCWeights, Prediction, _repeat, mpc_constraint_matrix, mpc_hessian, mpc_linear_term,
+                         mpc_weights, soften_output_bounds, soften_output_rows, state_prediction)
+from .qp import QPSetup, qp_setup
+from .riccati import dlyap, solve_lqr
+from .targets import ConstrainedTarget, constrained_target, constrained_target_design
+
+
+class StateSpaceMPCParams(NamedTuple):
+    """State-space MPC: the innovation-bias estimator (Φ, Γ, C, L, α), state
+    predictions, the block weights (W_E over states with w∞ last, W_U on Δu) and the
+    input-deviation weight ``W_u`` = blkdiag(w_u, …), the QP set-up, the stacked u and
+    Δu bounds and the state bounds of the window rows, the target problem and the
+    design status."""
+
+    Phi: jax.Array
+    Gamma: jax.Array
+    C: jax.Array
+    L: jax.Array
+    alpha: jax.Array
+    prediction: Prediction
+    weights: MPCWeights
+    W_u: jax.Array
+    qp: QPSetup
+    u_bounds: tuple
+    du_bounds: tuple
+    x_bounds: tuple
+    f_slack: jax.Array
+    target: ConstrainedTarget
+    status: jax.Array
+
+    @property
+    def soft(self) -> bool:
+        """Whether the state bounds are soft (the QP has the slack ε)."""
+        return self.qp.A.shape[1] > self.prediction.S_u.shape[1]
+
+    @property
+    def terminal_equality(self) -> bool:
+        """Whether the QP holds the terminal rows ẑ(k+p) = z_s (read off the row count)."""
+        return self.qp.A.shape[0] - 2 * self.prediction.S_u.shape[1] - self._bounded_rows > 0
+
+    @property
+    def _bounded_rows(self) -> int:
+        count = self.x_bounds[0].shape[0]
+        return 2 * count + 1 if self.soft else count
+
+    @property
+    def state_rows(self):
+        """Indices of the bounded predicted states ẑ(k+j), j = p1…p (eq. 210), in Ẑ."""
+        return _window_rows(self._bounded_rows, self.soft, self.prediction.S_x.shape[0])
+
+
+class StateSpaceMPCInfo(NamedTuple):
+    """The conventional MPC's info (innovation, QP status and iterations, fallback,
+    slack) and the sample's targets with the target QP's status."""
+
+    e: jax.Array
+    qp_status: jax.Array
+    qp_iterations: jax.Array
+    fallback: jax.Array
+    slack: jax.Array
+    x_s: jax.Array
+    u_s: jax.Array
+    target_status: jax.Array
+
+
+def _terminal_weight(Phi, Gamma, w_x, w_u):
+    """w∞ of eq. 206 (w∞ = w_x + Φᵀ w∞ Φ) for stable Φ; for unstable Φ the DARE
+    solution, the LQ cost-to-go (Muske and Rawlings 1993; ERRATA)."""
+    stable = jnp.max(jnp.abs(jnp.linalg.eigvals(Phi))) < 1.0
+    lyap = dlyap(jnp.where(stable, Phi, 0.0).T, w_x)
+    riccati = solve_lqr(Phi, Gamma, w_x, w_u).S
+    return jnp.where(stable, lyap, riccati)
+
+
+def state_space_mpc_design(model: LinearModel, noise: Noise, p: int, q: int | None, w_x, w_u, w_inf, alpha,
+                           u_bounds, du_bounds, x_bounds=None, *, blocks=None, p1=1, w_du=None,
+                           terminal_equality=False, target_weight=None, soft_states=True,
+                           slack_weight=1e2) -> StateSpaceMPCParams:
+    """Design the state-space MPC of §4.3–§4.4 (module docstring).
+
+    ``w_x`` (n×n), ``w_u`` (m×m) and ``w_inf`` (n×n; None: eq. 206 for stable Φ, the
+    DARE solution otherwise) weight state and input deviations from the targets; α is
+    the innovation filter of eq. 95. ``u_bounds``, ``du_bounds`` and ``x_bounds``
+    (optional; over j = ``p1``…p) are (low, high) pairs per step. ``target_weight`` is
+    the w_e of eq. 197 (r×r) when m ≤ r or the w_U of eq. 200 (m×m) when m > r
+    (identity by default). ``terminal_equality`` adds ẑ(k+p) = z_s (§4.4.1), which
+    needs enough free moves to reach the target in p steps; when it cannot be met the
+    QP fails and the fallback plan is applied.
+    """
+    model, noise, _, _ = _estimator_model(model, noise, alpha, "state_space_mpc_design")
+    n, m, r = model.n, model.m, model.r
+    dtype = model.Phi.dtype
+    kf = solve_kalman_predictor(model.Phi, model.C, noise.R1, noise.R2, noise.R12)
+    pred = state_prediction(model.Phi, model.Gamma, kf.L, p, q, blocks=blocks)
+    n_moves = pred.S_u.shape[1] // m
+    w_x = _checks.as_array("w_x", w_x, dtype, ndim=2)
+    _checks.check_shape("w_x", w_x, (n, n))
+    w_u = _checks.as_array("w_u", w_u, dtype, ndim=2)
+    _checks.check_shape("w_u", w_u, (m, m))
+    w_inf = _terminal_weight(model.Phi, model.Gamma, w_x, w_u) if w_inf is None else w_inf
+    w_du = jnp.zeros((m, m), dtype) if w_du is None else w_du
+    weights = mpc_weights(w_x, w_du, w_inf, p, n_moves)
+    W_u = jax.scipy.linalg.block_diag(*[w_u] * n_moves)
+    H = mpc_hessian(pred, weights) + 2.0 * W_u
+    u_bounds, du_bounds = (tuple(_repeat(name, jnp.asarray(b, dtype), pred.S_u.shape[1]) for b in pair)
+                           for name, pair in (("u_bounds", u_bounds), ("du_bounds", du_bounds)))
+    rows = _window(p, p1, n) if x_bounds is not None else np.arange(0)
+    x_bounds = tuple(_repeat("x_bounds", jnp.asarray(b, dtype), p * n)[rows]
+                     for b in ((jnp.zeros(n), jnp.zeros(n)) if x_bounds is None else x_bounds))
+    zeros_n = jnp.zeros(n, dtype)
+    A = mpc_constraint_matrix(pred, rows)
+    if terminal_equality:
+        A = _insert_terminal(A, pred.S_u[-n:], pred)
+    lower, upper = _bounds(pred, u_bounds, du_bounds, x_bounds, rows, zeros_n, jnp.zeros(r, dtype),
+                           jnp.zeros(m, dtype), zeros_n if terminal_equality else None)
+    f_slack = jnp.zeros(H.shape[0], dtype)
+    if soft_states and rows.shape[0]:
+        H, A, f_slack = soften_output_rows(H, A, rows.shape[0], jnp.asarray(slack_weight, dtype))
+        lower, upper = soften_output_bounds(lower, upper, rows.shape[0])
+    target_weight = jnp.eye(m if m > r else r, dtype=dtype) if target_weight is None else target_weight
+    target = constrained_target_design(model.Phi, model.Gamma, model.C, kf.L, (u_bounds[0][:m], u_bounds[1][:m]),
+                                       target_weight)
+    alpha = jnp.broadcast_to(jnp.asarray(1.0 if alpha is None else alpha, dtype), (r,))
+    status = jnp.maximum(kf.status, target.design.status)
+    return StateSpaceMPCParams(model.Phi, model.Gamma, model.C, kf.L, alpha, pred, weights, W_u,
+                               qp_setup(H, A, lower, upper), u_bounds, du_bounds, x_bounds, f_slack, target,
+                               status)
+
+
+def _insert_terminal(v, terminal, pred: Prediction):
+    """Put the terminal rows (of A or of a bound vector) after the u and Δu rows; the
+    state rows, which soft bounds expect last, stay last."""
+    split = 2 * pred.S_u.shape[1]
+    return jnp.concatenate([v[:split], terminal, v[split:]])
+
+
+def _bounds(pred: Prediction, u_bounds, du_bounds, x_bounds, rows, x_hat, e_f, u_prev, terminal):
+    """(lower, upper) of the QP rows: U^L ≤ U ≤ U^H, ΔU^L + Λ0 u(k−1) ≤ Λ U ≤ ΔU^H +
+    Λ0 u(k−1), S_u[last n] U = ``terminal`` (if not None), and the windowed state rows
+    x^L − S_x x̂ − S_d e_f ≤ S_u U ≤ x^H − S_x x̂ − S_d e_f (eqs. 207–210)."""
+    shift = pred.Lambda0 @ u_prev
+    free = (pred.S_x @ x_hat + pred.S_d @ e_f)[rows]
+    lower = jnp.concatenate([u_bounds[0], du_bounds[0] + shift, x_bounds[0] - free])
+    upper = jnp.concatenate([u_bounds[1], du_bounds[1] + shift, x_bounds[1] - free])
+    if terminal is not None:
+        lower, upper = _insert_terminal(lower, terminal, pred), _insert_terminal(upper, terminal, pred)
+    return lower, upper
+
+
+def state_space_mpc_init(params: StateSpaceMPCParams, x_hat0=None, u_prev=None) -> MPCState:
+    """Initial state, as :func:`~jaxmpc.mpc_init`."""
+    return mpc_init(params, x_hat0, u_prev)
+
+
+def state_space_mpc_step(params: StateSpaceMPCParams, state: MPCState, y, r):
+    """One sample of the state-space MPC:
+
+    e(k) = y(k) − C x̂(k|k−1);  e_f(k) = α e_f(k−1) + (1 − α) e(k)       (44, 95)
+    (z_s, u_s) from the target QP                                       (197–203)
+    U_f = argmin ½ Uᵀ H U + Fᵀ U s.t. (207–210) [and ẑ(k+p) = z_s],
+      H = 2 (S_uᵀ W_E S_u + Λᵀ W_Δu Λ + W_u),
+      F = −2 [S_uᵀ W_E (Z_s − S_x x̂ − S_d e_f) + Λᵀ W_Δu Λ0 u(k−1) + W_u U_s]  (204–205)
+    u(k) = first move;  x̂(k+1|k) = Φ x̂ + Γ u(k) + L e(k)                 (45)
+
+    with the warm start and fallback of :func:`~jaxmpc.mpc_step`.
+    """
+    p = params
+    n = p.Phi.shape[0]
+    e = y - p.C @ state.x_hat
+    e_f = p.alpha * state.e_f + (1.0 - p.alpha) * e
+    x_s, u_s, target_status = constrained_target(p.target, p.Gamma, r, e_f)
+    horizon, n_moves = p.prediction.S_x.shape[0] // n, p.W_u.shape[0] // u_s.shape[0]
+    F = mpc_linear_term(p.prediction, p.weights, state.x_hat, e_f, state.u_prev, jnp.tile(x_s, horizon)) \
+        - 2.0 * p.W_u @ jnp.tile(u_s, n_moves)
+    rows = p.state_rows
+    terminal = None
+    if p.terminal_equality:
+        terminal = x_s - p.prediction.S_x[-n:] @ state.x_hat - p.prediction.S_d[-n:] @ e_f
+    lower, upper = _bounds(p.prediction, p.u_bounds, p.du_bounds, p.x_bounds, rows, state.x_hat, e_f,
+                           state.u_prev, terminal)
+    if p.soft:
+        F = jnp.concatenate([F, jnp.zeros(1, F.dtype)]) + p.f_slack
+        lower, upper = soften_output_bounds(lower, upper, rows.shape[0])
+    u, plan, duals, info = solve_move_plan(p, state, e, F, lower, upper)
+    x_hat = p.Phi @ state.x_hat + p.Gamma @ u + p.L @ e
+    return u, MPCState(x_hat, e_f, u, plan, duals), StateSpaceMPCInfo(*info, x_s, u_s, target_status)
