@@ -113,8 +113,16 @@ def main():
           f"({t_tune:.1f} s with compile); knobs "
           + ", ".join(f"{n}={float(result.knobs[n][0]):.3g}" for n in SPEC))
     print("  history: " + " ".join(f"{v:.4f}" for v in result.history[:, 0]))
-    print(f"gradient tuning {'reaches' if tuned <= values[best] else 'does not reach'} the best grid point "
-          f"with {evals * ratio / g**3:.1%} of the grid's evaluations")
+    print("  evaluations: " + " ".join(str(e) for e in result.evaluation_history[:, 0]))
+    reached = np.flatnonzero(result.history[:, 0] <= values[best])
+    if reached.size:
+        first = int(reached[0])
+        used = int(result.evaluation_history[first, 0]) * ratio
+        print(f"gradient tuning reaches the best grid point at step {first} after "
+              f"{result.evaluation_history[first, 0]} value-and-gradient evaluations = {used:.1f} "
+              f"forward-equivalents, {used / g**3:.1%} of the grid's {g**3} (goal <= 10%)")
+    else:
+        print("gradient tuning does not reach the best grid point")
 
 
 if __name__ == "__main__":

@@ -272,7 +272,7 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
         if len(devices) > 1:
             mesh = jax.sharding.Mesh(np.array(devices), ("runs",))
             sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("runs"))
-        bar = _progress(chunks, name, progress)
+        bar = _progress(chunks, f"study {name}", progress)
         outputs = []
         t0 = time.perf_counter()
         for j in range(chunks):
@@ -302,14 +302,15 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
                         tuple(map(np.asarray, y_bounds)), seconds)
 
 
-def _progress(chunks, name, progress):
-    if chunks < 2 or progress is False:
+def _progress(total, desc, progress, unit="chunk"):
+    """A tqdm bar over ``total`` units, or None (one unit, ``progress=False``, no tqdm)."""
+    if total < 2 or progress is False:
         return None
     try:
         from tqdm.auto import tqdm
     except ImportError:
         return None
-    return tqdm(total=chunks, desc=f"study {name}", unit="chunk")
+    return tqdm(total=total, desc=desc, unit=unit)
 
 
 class Summary(NamedTuple):

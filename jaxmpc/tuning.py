@@ -147,8 +147,9 @@ def closed_loop_objective(spec: dict, design: Callable, plants, noise, setpoints
 
 class TuneResult(NamedTuple):
     """Per start: the final θ and knobs, the objective history (steps + 1, starts),
-    how many steps were rejected (non-finite objective or gradient), and the number of
-    objective-and-gradient evaluations (line-search trials included)."""
+    how many steps were rejected (non-finite objective or gradient), the number of
+    objective-and-gradient evaluations (line-search trials included), the index of the
+    best start, and the evaluations used up to each entry of ``history``."""
 
     theta: dict
     knobs: dict
@@ -156,6 +157,7 @@ class TuneResult(NamedTuple):
     rejected: np.ndarray
     evaluations: np.ndarray
     best: int
+    evaluation_history: np.ndarray
 
 
 def tune(spec: dict, objective: Callable, starts: list[dict], *, steps: int = 20,
@@ -190,17 +192,19 @@ def tune(spec: dict, objective: Callable, starts: list[dict], *, steps: int = 20
 
     history = [np.asarray(state.value)]
     rejected = np.zeros(len(starts), int)
-    bar = _study._progress(steps + 1, "tune", progress) if steps > 1 else None
+    evaluations = [np.ones(len(starts), int)]
+    bar = _study._progress(steps, "tune", progress, unit="step")
     for _ in range(steps):
         theta, state, bad = update(theta, state)
         rejected += np.asarray(bad)
         history.append(np.asarray(state.value))
+        evaluations.append(np.asarray(state.num_grad_eval) + 1)  # + the initial evaluation
         if bar is not None:
             bar.update(1)
             bar.set_postfix(objective=f"{float(np.min(history[-1])):.5g}")
     if bar is not None:
         bar.close()
-    history = np.stack(history)
+    history, evaluations = np.stack(history), np.stack(evaluations)
     knobs = jax.vmap(lambda t: to_knobs(spec, t))(theta)
-    evaluations = np.asarray(state.num_grad_eval) + 1  # + the initial evaluation
-    return TuneResult(theta, knobs, history, rejected, evaluations, int(np.argmin(history[-1])))
+    return TuneResult(theta, knobs, history, rejected, evaluations[-1], int(np.argmin(history[-1])),
+                      evaluations)
