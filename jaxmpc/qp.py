@@ -4,9 +4,15 @@ Set-up (:func:`qp_setup`, once per (H, A)): modified Ruiz equilibration of the K
 matrix and cost scaling (OSQP §5.1), ADMM step sizes and factor. A closed loop that
 only changes (f, lower, upper) reuses it. Two methods solve on the scaled problem:
 
-``method="ipm"`` (default): a Mehrotra predictor–corrector interior point. Each row
-with a finite bound gets a slack and a multiplier; equality rows a free multiplier
-through a regularised KKT row. A step solves one n×n SPD system
+``method="ipm"`` (default) first tries the warm start: the rows active at (x0, y0)
+(bounds A x0 meets or crosses, rows whose multiplier has its sign) are solved as an
+equality QP and re-guessed, as in the polish below. In a closed loop the previous
+solution mostly has the right active set, and that is the answer (zero iterations;
+measured on the quadruple-tank MPC loop: 87% of QPs, and the whole batch of runs at
+58% of the steps). The others go on to a Mehrotra predictor–corrector interior point
+from x0; under ``vmap`` the interior point costs nothing at a step where no member
+needs it. Each row with a finite bound gets a slack and a multiplier; equality rows a
+free multiplier through a regularised KKT row. A step solves one n×n SPD system
 H + δI + Aᵀ diag(λ/s) A twice (predictor, corrector), by Jacobi-scaled Gauss–Jordan
 with one refinement step. Its iteration count hardly depends on the data: 6–14 on
 random and closed-loop MPC QPs, which matters under ``vmap``, where a batch runs until
@@ -277,7 +283,7 @@ class _Loop(NamedTuple):
 
 
 def _admm(setup: QPSetup, f, lower, upper, x0, y0, *, max_iter, check_every, eps_abs, eps_rel,
-          eps_infeasible, adaptive_rho, polish, skip=False):
+          eps_infeasible, adaptive_rho, polish):
     finite_in = (jnp.all(jnp.isfinite(f)) & ~jnp.any(jnp.isnan(lower)) & ~jnp.any(jnp.isnan(upper))
                  & jnp.all(jnp.isfinite(setup.K_inv))
                  & jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(y0)))
@@ -330,7 +336,6 @@ def _admm(setup: QPSetup, f, lower, upper, x0, y0, *, max_iter, check_every, eps
 
     init_status = jnp.where(finite_in, jnp.where(crossed, Status.PRIMAL_INFEASIBLE, -1),
                             Status.NON_FINITE).astype(jnp.int32)
-    init_status = jnp.where(skip, Status.SOLVED, init_status).astype(jnp.int32)
     loop = lax.while_loop(cond, body, _Loop(jnp.int32(0), state, init_status))
     st = loop.state
     return _finish(s, fs, st.x, st.z, st.y, loop.status, loop.k, eps_abs, eps_rel)
@@ -500,20 +505,60 @@ def _finish(s: QPSetup, fs, x, z, y, status, iterations, eps_abs, eps_rel) -> QP
                       status.astype(jnp.int32), iterations, r_prim, r_dual)
 
 
+def _warm_active_set(s: QPSetup, f, lower, upper, x0, y0, *, eps_abs, eps_rel):
+    """The active-set polish from the warm start: the rows active at (x0, y0) (bounds
+    that A x0 meets or crosses, with multipliers of their sign), solved as an equality QP
+    and re-guessed ``POLISH_ROUNDS`` times. In a closed loop the shifted previous
+    solution mostly has the right active set, and then this is the answer. Returns the
+    solution and whether it meets the tolerances."""
+    finite_in = (jnp.all(jnp.isfinite(f)) & ~jnp.any(jnp.isnan(lower)) & ~jnp.any(jnp.isnan(upper))
+                 & jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(y0)) & ~jnp.any(lower > upper))
+    fs = jnp.where(finite_in, s.cost_scale * s.D * f, 0.0)
+    ls = jnp.where(finite_in, s.E * lower, -jnp.inf)
+    us = jnp.where(finite_in, s.E * upper, jnp.inf)
+    xs = jnp.where(finite_in, x0 / s.D, 0.0)
+    ys = jnp.where(finite_in, s.cost_scale * y0 / s.E, 0.0)
+    Ax = s.A @ xs
+    near = jnp.sqrt(jnp.finfo(xs.dtype).eps) * (1.0 + jnp.abs(Ax))
+    # Rows within ``near`` of a bound count as active there (pseudo-multipliers ±near).
+    ys = jnp.where(ys != 0, ys, jnp.where(Ax - ls <= near, -near, jnp.where(us - Ax <= near, near, 0.0)))
+    x, z, y = _polish(s, fs, ls, us, xs, jnp.clip(Ax, ls, us), ys, POLISH_ROUNDS)
+    r_prim, r_dual, p_scale, d_scale = _residuals(s, fs, x, z, y)
+    solved = (finite_in & jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
+              & (r_prim <= eps_abs + eps_rel * p_scale) & (r_dual <= eps_abs + eps_rel * d_scale))
+    sol = _finish(s, fs, x, z, y, jnp.where(solved, Status.SOLVED, -1), jnp.int32(0), eps_abs, eps_rel)
+    return sol, solved
+
+
+def _unless(done, solve, given, *operands):
+    """``solve(*operands)`` where not ``done``, else ``given``. Under ``vmap`` the solve
+    is a loop of at most one pass that runs only when some member of the batch needs
+    it. The operands ride in the loop state through an optimization barrier with the
+    flag: otherwise XLA hoists the loop-invariant solve out of the loop and always runs
+    it. Pass only per-problem vectors as operands and close over the set-up: the loop
+    state is batched, and a shared matrix in it would become one copy per member."""
+    def body(carry):
+        _, _, ops = carry
+        flag, ops = lax.optimization_barrier((carry[0], ops))
+        return jnp.ones_like(flag), solve(*ops), ops
+
+    return lax.while_loop(lambda c: ~c[0], body, (done, given, operands))[1]
+
+
 def _solve(setup: QPSetup, f, lower, upper, x0, y0, *, method, max_iter, check_every, eps_abs,
            eps_rel, eps_infeasible, adaptive_rho, polish):
     tolerances = dict(eps_abs=eps_abs, eps_rel=eps_rel, eps_infeasible=eps_infeasible)
-    admm = partial(_admm, setup, f, lower, upper, check_every=check_every, adaptive_rho=adaptive_rho,
-                   polish=polish, **tolerances)
+    admm = partial(_admm, check_every=check_every, adaptive_rho=adaptive_rho, polish=polish, **tolerances)
     if method == "admm":
-        return admm(x0, y0, max_iter=max_iter)
-    sol = _ipm(setup, f, lower, upper, x0, max_iter=max_iter, **tolerances)
+        return admm(setup, f, lower, upper, x0, y0, max_iter=max_iter)
+    warm, warm_solved = _warm_active_set(setup, f, lower, upper, x0, y0, eps_abs=eps_abs, eps_rel=eps_rel)
+    sol = _unless(warm_solved, partial(_ipm, setup, max_iter=max_iter, **tolerances), warm,
+                  f, lower, upper, x0)
     # Members the interior point did not finish continue in ADMM from its point, which
     # certifies infeasibility; when every member is done that loop runs no iteration.
     done = (sol.status <= Status.SOLVED_INACCURATE) | (sol.status == Status.NON_FINITE)
-    rescue = admm(sol.x, sol.y, max_iter=METHODS["admm"], skip=done)
-    rescue = rescue._replace(iterations=sol.iterations + rescue.iterations)
-    return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), sol, rescue)
+    rescue = _unless(done, partial(admm, setup, max_iter=METHODS["admm"]), sol, f, lower, upper, sol.x, sol.y)
+    return rescue._replace(iterations=jnp.where(done, sol.iterations, sol.iterations + rescue.iterations))
 
 # ---------------------------------------------------------------------------------
 # Implicit differentiation on the active set
@@ -608,8 +653,8 @@ def qp_solve(setup: QPSetup, f, lower, upper, x0=None, y0=None, *, method="ipm",
              polish=True) -> QPSolution:
     """Solve the QP of ``setup`` for new (f, lower, upper), warm-started from (x0, y0).
 
-    ``method`` is ``"ipm"`` or ``"admm"`` (module docstring); the interior point starts
-    from x0 and ignores y0, ADMM uses both. ``max_iter`` defaults to 50 (ipm) or 4,000
+    ``method`` is ``"ipm"`` or ``"admm"`` (module docstring); both use (x0, y0), the
+    first to guess the active set. ``max_iter`` defaults to 50 (ipm) or 4,000
     (admm); ``check_every``, ``adaptive_rho`` and ``polish`` tune ADMM. Tolerances default to 1e-7 (float64) and 1e-4 (float32), absolute and relative,
     on the ∞-norm residuals of OSQP §3.4. Differentiable (implicitly, as
     :func:`solve_qp`) in f, lower, upper and the set-up, whose H and A carry the

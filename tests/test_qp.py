@@ -137,6 +137,29 @@ def test_setup_solve_split_and_warm_start():
     np.testing.assert_allclose(warm.x, again.x, rtol=1e-7, atol=1e-8)
 
 
+def test_warm_active_set_from_good_and_bad_starts():
+    """Warm starts from the previous solutions finish in the active-set phase (zero
+    interior-point steps); garbage starts fall through to the interior point. Every
+    member matches Clarabel and its own solo solve."""
+    rng = np.random.default_rng(11)
+    problems = [random_qp(rng, 10, 30) for _ in range(8)]
+    H, f, A, lower, upper = (np.stack(p) for p in zip(*problems))
+    first = batched_qp(H, f, A, lower, upper)
+    f2 = f + 1e-3 * rng.normal(size=f.shape)
+    x0, y0 = np.array(first.x), np.array(first.y)
+    x0[1::2], y0[1::2] = 5.0 * rng.normal(size=x0[1::2].shape), rng.normal(size=y0[1::2].shape)
+    warm = jax.jit(jax.vmap(qp.solve_qp))(H, f2, A, lower, upper, x0, y0)
+    assert np.all(np.asarray(warm.status) == jm.Status.SOLVED)
+    assert np.sum(np.asarray(warm.iterations)[::2] == 0) >= 3
+    assert np.all(np.asarray(warm.iterations)[1::2] > 0)
+    for i in range(8):
+        x = np.asarray(warm.x[i])
+        ref = clarabel(H[i], f2[i], A[i], lower[i], upper[i])
+        assert abs(0.5 * x @ H[i] @ x + f2[i] @ x - ref) <= 1e-6 * max(1.0, abs(ref)), i
+        solo = qp.solve_qp(H[i], f2[i], A[i], lower[i], upper[i], x0[i], y0[i])
+        np.testing.assert_allclose(warm.x[i], solo.x, rtol=1e-9, atol=1e-10)
+
+
 def test_gradients_match_finite_differences():
     rng = np.random.default_rng(7)
     H, f, A, lower, upper = random_qp(rng, 5, 8, kinds=False)
