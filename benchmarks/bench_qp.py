@@ -1,4 +1,4 @@
-"""Batched QP throughput against OSQP looped from Python.
+"""Batched QP throughput against OSQP looped from Python and the JAX QP solvers.
 
     python benchmarks/bench_qp.py [--runs 5] [--steps 200]
 
@@ -7,7 +7,7 @@ p = 20, q = 5, u, Δu and y rows: 10 variables, 60 two-sided rows), one shared (
 with many (F, lower, upper) — the closed-loop / Monte Carlo case. jaxmpc: ``qp_setup``
 once, then a vmapped ``qp_solve`` (float64) at its default tolerance, with the
 interior point (default) and with ADMM. OSQP: set up once, ``update(q, l, u)`` and solve per problem, at eps
-1e-4 and 1e-6, warm start on. Accuracy: max relative objective gap to OSQP at eps
+1e-4 and 1e-6, warm start on. jaxopt's BoxOSQP and qpax, vmapped, at ``--peer-tol``. Accuracy: max relative objective gap to OSQP at eps
 1e-10 with polishing. Compile time is reported apart.
 """
 
@@ -18,6 +18,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import osqp  # noqa: E402
 import scipy.sparse as sp  # noqa: E402
@@ -39,10 +40,28 @@ def osqp_loop(H, A, F, L, U, eps, polish=False):
     return (time.perf_counter() - t0) / len(F), np.array(xs)
 
 
+def jax_peers(H, A, tol):
+    """jaxopt's BoxOSQP and qpax's interior point, vmapped over (F, lower, upper)."""
+    from jaxopt import BoxOSQP
+    import qpax
+
+    box = BoxOSQP(tol=tol, maxiter=4000)
+    box_solve = jax.jit(jax.vmap(lambda f, lo, up: box.run(params_obj=(H, f), params_eq=A,
+                                                             params_ineq=(lo, up)).params.primal[0]))
+    G = np.vstack([A, -A])
+    none_A, none_b = np.zeros((0, H.shape[0])), np.zeros(0)
+    qpax_solve = jax.jit(jax.vmap(lambda f, lo, up: qpax.solve_qp(H, f, none_A, none_b, G,
+                                                                   jnp.concatenate([up, -lo]),
+                                                                   solver_tol=tol)[0]))
+    return [("jaxopt BoxOSQP (vmap)", box_solve, f"tol {tol:g}, maxiter 4000"),
+            ("qpax (vmap)", qpax_solve, f"solver_tol {tol:g}")]
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--peer-tol", type=float, default=1e-6, help="tolerance of jaxopt and qpax")
     args = parser.parse_args()
     H, A, F, L, U = closed_loop_qps(args.runs, args.steps)
     batch = len(F)
@@ -64,6 +83,9 @@ def main():
     for eps in (1e-4, 1e-6):
         per, X = osqp_loop(H, A, F, L, U, eps)
         rows.append((f"OSQP loop eps {eps:g}", per, gap_of(X), ""))
+    for label, solve, note in jax_peers(H, A, args.peer_tol):
+        compile_s, run_s = time_compiled(solve, F, L, U, repeats=3)
+        rows.append((label, run_s / batch, gap_of(np.asarray(solve(F, L, U))), f"compile {compile_s:.1f} s, {note}"))
     base = rows[0][1]
     print(f"{batch} closed-loop MPC QPs, {H.shape[0]} variables, {A.shape[0]} rows, float64")
     print(f"{'solver':<26}{'QPs/s':>10}{'us/QP':>9}{'vs jaxmpc':>11}{'max obj gap':>13}")

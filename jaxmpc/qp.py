@@ -4,23 +4,30 @@ Set-up (:func:`qp_setup`, once per (H, A)): modified Ruiz equilibration of the K
 matrix and cost scaling (OSQP §5.1), ADMM step sizes and factor. A closed loop that
 only changes (f, lower, upper) reuses it. Two methods solve on the scaled problem:
 
-``method="ipm"`` (default) first tries the warm start: the rows active at (x0, y0)
-(bounds A x0 meets or crosses, rows whose multiplier has its sign) are solved as an
-equality QP and re-guessed, as in the polish below. In a closed loop the previous
-solution mostly has the right active set, and that is the answer (zero iterations;
-measured on the quadruple-tank MPC loop: 87% of QPs, and the whole batch of runs at
-58% of the steps). The others go on to a Mehrotra predictor–corrector interior point
-from x0; under ``vmap`` the interior point costs nothing at a step where no member
-needs it. Each row with a finite bound gets a slack and a multiplier; equality rows a
-free multiplier through a regularised KKT row. A step solves one n×n SPD system
-H + δI + Aᵀ diag(λ/s) A twice (predictor, corrector), by Jacobi-scaled Gauss–Jordan
-with one refinement step. Its iteration count hardly depends on the data: 6–14 on
-random and closed-loop MPC QPs, which matters under ``vmap``, where a batch runs until
-its slowest member is done. It stops at the tolerances (∞-norm residuals of OSQP §3.4
-plus the complementarity gap), or when rounding stalls it near the solution (it keeps
-the best iterate). An active-set polish on its active set then lands on the bounds.
-Members it leaves unsolved (MAX_ITERATIONS, e.g. infeasible problems) continue in
-ADMM from its point. When no member needs it, that loop costs nothing.
+``method="ipm"`` (default) has three phases:
+
+1. The warm start: the rows active at (x0, y0) (bounds A x0 meets or crosses, rows
+   whose multiplier has its sign) are solved as an equality QP and re-guessed, as in
+   the polish below. In a closed loop the previous solution mostly has the right
+   active set, and then that is the answer, in zero iterations (measured on the
+   quadruple-tank MPC loop: 87% of the QPs).
+2. The others go on to a Mehrotra predictor–corrector interior point from x0. Each
+   row with a finite bound gets a slack and a multiplier; equality rows a free
+   multiplier through a regularised KKT row. A step solves one n×n SPD system
+   H + δI + Aᵀ diag(λ/s) A twice (predictor, corrector), by Jacobi-scaled
+   Gauss–Jordan with one refinement step. Its iteration count hardly depends on the
+   data: 6–14 on random and closed-loop MPC QPs. It stops at the tolerances (∞-norm
+   residuals of OSQP §3.4 plus the complementarity gap), or when rounding stalls it
+   near the solution (it keeps the best iterate). An active-set polish on its active
+   set then lands on the bounds.
+3. Members it leaves unsolved (MAX_ITERATIONS, e.g. infeasible problems) continue in
+   ADMM from its point, which certifies infeasibility.
+
+Under ``vmap`` a loop runs until its slowest member is done, so phases 2 and 3 run
+only on the members that need them, gathered an eighth of the batch at a time (the
+solver's ``vmap`` rule); a step of a Monte Carlo closed loop where a few runs are in a
+transient costs those runs, not the batch (measured: 101 → 24 µs per run-step on the
+quadruple-tank loop, hard output bounds, 300 runs).
 
 ``method="admm"``: the operator-splitting ADMM of OSQP (Stellato et al., 2020), with
   * step sizes ρ per row (×1e3 on equality rows, ρ_min on free rows) and the inverse
@@ -40,8 +47,7 @@ more, and under ``vmap`` that tail sets the time of the whole batch (measured: a
 Inverses use :func:`~jaxmpc._linalg.spd_inverse` (no LAPACK call inside the loops;
 see there for the jaxlib deadlock this avoids). Work under ``vmap`` is bounded by
 ``max_iter`` (default 50 interior-point steps, then 4,000 ADMM iterations for members
-left unsolved). Members that finished are frozen, so a batch member's result equals its
-solo solve.
+left unsolved). A batch member's result equals its solo solve.
 
 Gradients (:func:`solve_qp`) are implicit: the KKT system on the active set at the
 solution, never the unrolled iterations; members that did not solve get zero
@@ -50,7 +56,7 @@ cotangents.
 
 from __future__ import annotations
 
-from functools import partial
+from functools import lru_cache, partial
 from typing import NamedTuple
 
 import jax
@@ -531,12 +537,9 @@ def _warm_active_set(s: QPSetup, f, lower, upper, x0, y0, *, eps_abs, eps_rel):
 
 
 def _unless(done, solve, given, *operands):
-    """``solve(*operands)`` where not ``done``, else ``given``. Under ``vmap`` the solve
-    is a loop of at most one pass that runs only when some member of the batch needs
-    it. The operands ride in the loop state through an optimization barrier with the
-    flag: otherwise XLA hoists the loop-invariant solve out of the loop and always runs
-    it. Pass only per-problem vectors as operands and close over the set-up: the loop
-    state is batched, and a shared matrix in it would become one copy per member."""
+    """``solve(*operands)`` if not ``done``, else ``given``, as a loop of at most one
+    pass. The operands ride in the loop state through an optimization barrier with the
+    flag: otherwise XLA hoists the loop-invariant solve out of the loop and always runs it."""
     def body(carry):
         _, _, ops = carry
         flag, ops = lax.optimization_barrier((carry[0], ops))
@@ -545,20 +548,89 @@ def _unless(done, solve, given, *operands):
     return lax.while_loop(lambda c: ~c[0], body, (done, given, operands))[1]
 
 
-def _solve(setup: QPSetup, f, lower, upper, x0, y0, *, method, max_iter, check_every, eps_abs,
-           eps_rel, eps_infeasible, adaptive_rho, polish):
+class _One(NamedTuple):
+    """Runs the solver's phases on one problem."""
+
+    setup: QPSetup
+
+    def each(self, phase, *vectors):
+        return phase(self.setup, *vectors)
+
+    def unless(self, done, phase, given, *vectors):
+        return _unless(done, partial(phase, self.setup), given, *vectors)
+
+
+class _Batch(NamedTuple):
+    """Runs the phases on a batch (the ``vmap`` rule of the solver): a phase every
+    member needs is vmapped; one that only some need (the interior point after the warm
+    phase, ADMM after the interior point) runs on those alone, gathered ``size`` at a
+    time, so a few slow members no longer make the whole batch pay for the phase.
+    ``setup_axis`` is 0 for a set-up per member, None for one shared."""
+
+    setup: QPSetup
+    setup_axis: int | None
+    size: int
+
+    def each(self, phase, *vectors):
+        return jax.vmap(phase, in_axes=(self.setup_axis,) + (0,) * len(vectors))(self.setup, *vectors)
+
+    def unless(self, done, phase, given, *vectors):
+        members = done.shape[0]
+
+        def body(carry):
+            pending, out = carry
+            index = jnp.nonzero(pending, size=self.size, fill_value=members)[0]
+            take = partial(jnp.take, indices=index, axis=0, mode="clip")
+            setup = self.setup if self.setup_axis is None else jax.tree_util.tree_map(take, self.setup)
+            new = self._replace(setup=setup).each(phase, *map(take, vectors))
+            out = jax.tree_util.tree_map(lambda o, v: o.at[index].set(v, mode="drop"), out, new)
+            return pending.at[index].set(False, mode="drop"), out
+
+        return lax.while_loop(lambda c: jnp.any(c[0]), body, (~done, given))[1]
+
+
+COMPACT_PARTS = 8  # a phase only some members need runs on an eighth of the batch at a time
+
+
+def _solve(runner, f, lower, upper, x0, y0, *, method, max_iter, check_every, eps_abs, eps_rel,
+           eps_infeasible, adaptive_rho, polish):
     tolerances = dict(eps_abs=eps_abs, eps_rel=eps_rel, eps_infeasible=eps_infeasible)
     admm = partial(_admm, check_every=check_every, adaptive_rho=adaptive_rho, polish=polish, **tolerances)
     if method == "admm":
-        return admm(setup, f, lower, upper, x0, y0, max_iter=max_iter)
-    warm, warm_solved = _warm_active_set(setup, f, lower, upper, x0, y0, eps_abs=eps_abs, eps_rel=eps_rel)
-    sol = _unless(warm_solved, partial(_ipm, setup, max_iter=max_iter, **tolerances), warm,
-                  f, lower, upper, x0)
+        return runner.each(partial(admm, max_iter=max_iter), f, lower, upper, x0, y0)
+    warm, warm_solved = runner.each(partial(_warm_active_set, eps_abs=eps_abs, eps_rel=eps_rel),
+                                    f, lower, upper, x0, y0)
+    sol = runner.unless(warm_solved, partial(_ipm, max_iter=max_iter, **tolerances), warm, f, lower, upper, x0)
     # Members the interior point did not finish continue in ADMM from its point, which
-    # certifies infeasibility; when every member is done that loop runs no iteration.
+    # certifies infeasibility.
     done = (sol.status <= Status.SOLVED_INACCURATE) | (sol.status == Status.NON_FINITE)
-    rescue = _unless(done, partial(admm, setup, max_iter=METHODS["admm"]), sol, f, lower, upper, sol.x, sol.y)
+    rescue = runner.unless(done, partial(admm, max_iter=METHODS["admm"]), sol, f, lower, upper, sol.x, sol.y)
     return rescue._replace(iterations=jnp.where(done, sol.iterations, sol.iterations + rescue.iterations))
+
+
+@lru_cache(maxsize=None)
+def _solver(options: tuple):
+    """The solver for one set of options as a function of (setup, f, lower, upper, x0,
+    y0), with a ``vmap`` rule that runs it as a :class:`_Batch`."""
+
+    @jax.custom_batching.custom_vmap
+    def solve(setup, f, lower, upper, x0, y0):
+        return _solve(_One(setup), f, lower, upper, x0, y0, **dict(options))
+
+    @solve.def_vmap
+    def solve_batch(axis_size, in_batched, setup, *vectors):
+        def batched(value, is_batched):
+            return value if is_batched else jnp.broadcast_to(value, (axis_size,) + jnp.shape(value))
+
+        setup_axis = 0 if any(jax.tree_util.tree_leaves(in_batched[0])) else None
+        if setup_axis == 0:
+            setup = jax.tree_util.tree_map(batched, setup, in_batched[0])
+        vectors = [batched(v, b) for v, b in zip(vectors, in_batched[1:])]
+        runner = _Batch(setup, setup_axis, max(1, -(-axis_size // COMPACT_PARTS)))
+        sol = _solve(runner, *vectors, **dict(options))
+        return sol, jax.tree_util.tree_map(lambda _: True, sol)
+
+    return solve
 
 # ---------------------------------------------------------------------------------
 # Implicit differentiation on the active set
@@ -676,7 +748,7 @@ def qp_solve(setup: QPSetup, f, lower, upper, x0=None, y0=None, *, method="ipm",
 
 @partial(jax.custom_vjp, nondiff_argnums=(6,))
 def _qp_solve_diff(setup, f, lower, upper, x0, y0, options):
-    return _solve(setup, f, lower, upper, x0, y0, **dict(options))
+    return _solver(options)(setup, f, lower, upper, x0, y0)
 
 
 def _qp_solve_fwd(setup, f, lower, upper, x0, y0, options):
@@ -713,7 +785,7 @@ def _masked_kkt_vjp(H, A, lower, upper, sol, x_bar):
 @partial(jax.custom_vjp, nondiff_argnums=(7,))
 def _solve_qp_diff(H, f, A, lower, upper, x0, y0, options):
     setup = _setup(H, A, lower, upper, 0.1, 1e-6, 10)
-    return _solve(setup, f, lower, upper, x0, y0, **dict(options))
+    return _solver(options)(setup, f, lower, upper, x0, y0)
 
 
 def _solve_qp_fwd(H, f, A, lower, upper, x0, y0, options):
