@@ -1,14 +1,16 @@
 """Batched QP throughput against OSQP looped from Python and the JAX QP solvers.
 
-    python benchmarks/bench_qp.py [--runs 5] [--steps 200]
+    python benchmarks/bench_qp.py [--runs 5] [--steps 200] [--peer-tol 1e-6] [--skip-peers]
 
 Problems: condensed MPC QPs from closed-loop runs (``_mpc_problems``: quadruple tank,
 p = 20, q = 5, u, Δu and y rows: 10 variables, 60 two-sided rows), one shared (H, A)
-with many (F, lower, upper) — the closed-loop / Monte Carlo case. jaxmpc: ``qp_setup``
-once, then a vmapped ``qp_solve`` (float64) at its default tolerance, with the
-interior point (default) and with ADMM. OSQP: set up once, ``update(q, l, u)`` and solve per problem, at eps
-1e-4 and 1e-6, warm start on. jaxopt's BoxOSQP and qpax, vmapped, at ``--peer-tol``. Accuracy: max relative objective gap to OSQP at eps
-1e-10 with polishing. Compile time is reported apart.
+with many (F, lower, upper), runs × steps of them. jaxmpc: ``qp_setup`` once, then a
+vmapped ``qp_solve`` (float64) at its default tolerance: the interior point (default)
+and ADMM cold, and the interior point warm-started from the previous step's solution
+of the same run (the closed-loop case). OSQP: set up once, ``update(q, l, u)`` and
+solve per problem, at eps 1e-4 and 1e-6, warm start on. jaxopt's BoxOSQP and qpax,
+vmapped, at ``--peer-tol``. Accuracy: max relative objective gap to OSQP at eps 1e-10
+with polishing. Compile time is reported apart.
 """
 
 import argparse
@@ -62,6 +64,7 @@ def main():
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--peer-tol", type=float, default=1e-6, help="tolerance of jaxopt and qpax")
+    parser.add_argument("--skip-peers", action="store_true", help="leave out jaxopt and qpax")
     args = parser.parse_args()
     H, A, F, L, U = closed_loop_qps(args.runs, args.steps)
     batch = len(F)
@@ -80,10 +83,22 @@ def main():
                      f"compile {compile_s:.1f} s, {int(np.sum(np.asarray(sol.status) == 0))}/{batch} "
                      f"solved, iterations median {np.median(sol.iterations):.0f} max "
                      f"{np.max(sol.iterations)}"))
+    # The closed-loop case: each QP warm-started from the previous step's solution of its
+    # run (as OSQP's warm start does in its loop), the first step of a run cold.
+    cold = jax.jit(jax.vmap(lambda f, lo, up: jm.qp_solve(setup, f, lo, up)))(F, L, U)
+    first = np.arange(batch) % args.steps == 0
+    X0 = np.where(first[:, None], 0.0, np.roll(np.asarray(cold.x), 1, axis=0))
+    Y0 = np.where(first[:, None], 0.0, np.roll(np.asarray(cold.y), 1, axis=0))
+    warm = jax.jit(jax.vmap(lambda f, lo, up, x0, y0: jm.qp_solve(setup, f, lo, up, x0, y0)))
+    compile_s, run_s = time_compiled(warm, F, L, U, X0, Y0, repeats=3)
+    sol = warm(F, L, U, X0, Y0)
+    rows.append(("jaxmpc ipm, warm start", run_s / batch, gap_of(np.asarray(sol.x)),
+                 f"compile {compile_s:.1f} s, {int(np.sum(np.asarray(sol.iterations) == 0))}/{batch} "
+                 f"solved by the warm active set"))
     for eps in (1e-4, 1e-6):
         per, X = osqp_loop(H, A, F, L, U, eps)
         rows.append((f"OSQP loop eps {eps:g}", per, gap_of(X), ""))
-    for label, solve, note in jax_peers(H, A, args.peer_tol):
+    for label, solve, note in [] if args.skip_peers else jax_peers(H, A, args.peer_tol):
         compile_s, run_s = time_compiled(solve, F, L, U, repeats=3)
         rows.append((label, run_s / batch, gap_of(np.asarray(solve(F, L, U))), f"compile {compile_s:.1f} s, {note}"))
     base = rows[0][1]
