@@ -73,6 +73,7 @@ RHO_MIN, RHO_MAX = 1e-6, 1e6
 ALPHA = 1.6
 POLISH_ROUNDS = 2
 EQ_QP_ITERS = 10
+WARM_EQ_QP_ITERS = 4  # the warm phase's equality QPs: a member they leave short goes on to the interior point
 METHODS = {"ipm": 50, "admm": 4000}  # method: default iteration cap
 IPM_STALL = 4
 IPM_STALL_MERIT = 1e4  # stalls count once the best merit is within 1e4x the tolerances
@@ -261,14 +262,14 @@ def _active_sets(Ax, y, lower, upper):
     return equality | (Ax - lower < -y), ~equality & (upper - Ax < y)
 
 
-def _polish(s, f, lower, upper, x, z, y, rounds):
-    """Solve the equality QP on the guessed active set, re-guess and repeat ``rounds``
-    times; returns (x, z, y) with y projected on its sign cone."""
+def _polish(s, f, lower, upper, x, z, y, rounds, iters=EQ_QP_ITERS):
+    """Solve the equality QP on the guessed active set (``iters`` steps), re-guess and
+    repeat ``rounds`` times; returns (x, z, y) with y projected on its sign cone."""
     lower_active, upper_active = _active_sets(z, y, lower, upper)
     for _ in range(rounds):
         used = (lower_active, upper_active)
         b = jnp.where(lower_active, lower, jnp.where(upper_active, upper, 0.0))
-        x, y = _equality_qp(s.H, f, s.A, b, lower_active | upper_active, x, y)
+        x, y = _equality_qp(s.H, f, s.A, b, lower_active | upper_active, x, y, iters)
         Ax = s.A @ x
         lower_active, upper_active = _active_sets(Ax, y, lower, upper)
     lower_used, upper_used = used
@@ -528,7 +529,7 @@ def _warm_active_set(s: QPSetup, f, lower, upper, x0, y0, *, eps_abs, eps_rel):
     near = jnp.sqrt(jnp.finfo(xs.dtype).eps) * (1.0 + jnp.abs(Ax))
     # Rows within ``near`` of a bound count as active there (pseudo-multipliers ±near).
     ys = jnp.where(ys != 0, ys, jnp.where(Ax - ls <= near, -near, jnp.where(us - Ax <= near, near, 0.0)))
-    x, z, y = _polish(s, fs, ls, us, xs, jnp.clip(Ax, ls, us), ys, POLISH_ROUNDS)
+    x, z, y = _polish(s, fs, ls, us, xs, jnp.clip(Ax, ls, us), ys, POLISH_ROUNDS, WARM_EQ_QP_ITERS)
     r_prim, r_dual, p_scale, d_scale = _residuals(s, fs, x, z, y)
     solved = (finite_in & jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
               & (r_prim <= eps_abs + eps_rel * p_scale) & (r_dual <= eps_abs + eps_rel * d_scale))
