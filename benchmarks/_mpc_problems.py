@@ -22,20 +22,21 @@ DU_BOUNDS = (-np.array([0.3, 0.3]), np.array([0.3, 0.3]))
 Y_BOUNDS = (-np.array([2.5, 2.5]), np.array([2.5, 2.5]))
 
 
-def design(model=None):
+def design(model=None, p=P, q=Q):
     model = model or quadruple_tank()
     Phi, Gamma, C = (np.asarray(M) for M in model[:3])
     L = np.asarray(jm.kalman_predictor(Phi, C, 0.01 * np.eye(4), 1e-3 * np.eye(2))[0])
-    pred = pr.innovation_bias_prediction(Phi, Gamma, C, P, Q, L=L)
-    weights = pr.mpc_weights(np.eye(2), 0.1 * np.eye(2), np.eye(2), P, Q)
+    pred = pr.innovation_bias_prediction(Phi, Gamma, C, p, q, L=L)
+    weights = pr.mpc_weights(np.eye(2), 0.1 * np.eye(2), np.eye(2), p, q)
     H = np.asarray(pr.mpc_hessian(pred, weights))
     A = np.asarray(pr.mpc_constraint_matrix(pred))
     return (Phi, Gamma, C, L), pred, weights, H, A
 
 
-def closed_loop_qps(runs, steps, seed=0):
-    """(H, A, F, lower, upper) with F, lower, upper of shape (runs·steps, ·)."""
-    (Phi, Gamma, C, L), pred, weights, H, A = design()
+def closed_loop_qps(runs, steps, seed=0, model=None, p=P, q=Q):
+    """(H, A, F, lower, upper) with F, lower, upper of shape (runs·steps, ·), for the
+    MPC of ``model`` (default the nominal quadruple tank) with horizons p and q."""
+    (Phi, Gamma, C, L), pred, weights, H, A = design(model, p, q)
     rng = np.random.default_rng(seed)
     solver = osqp.OSQP()
     F0 = np.zeros(H.shape[0])
@@ -56,7 +57,7 @@ def closed_loop_qps(runs, steps, seed=0):
             y = C @ x + rng.normal(scale=0.03, size=2)
             e = y - C @ x_hat
             e_f = 0.9 * e_f + 0.1 * e
-            R = np.tile(r, P)
+            R = np.tile(r, p)
             F = np.asarray(pr.mpc_linear_term(pred, weights, x_hat, e_f, u_prev, R))
             lo, up = (np.asarray(b) for b in pr.mpc_constraint_bounds(
                 pred, x_hat, e_f, u_prev, U_BOUNDS, DU_BOUNDS, Y_BOUNDS))

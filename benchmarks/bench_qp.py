@@ -1,6 +1,8 @@
 """Batched QP throughput against OSQP looped from Python and the JAX QP solvers.
 
     python benchmarks/bench_qp.py [--runs 5] [--steps 200] [--peer-tol 1e-6] [--skip-peers]
+                                  [--plants 20]
+    python benchmarks/bench_qp.py --scaling [--steps 200]
 
 Problems: condensed MPC QPs from closed-loop runs (``_mpc_problems``: quadruple tank,
 p = 20, q = 5, u, Δu and y rows: 10 variables, 60 two-sided rows), one shared (H, A)
@@ -10,7 +12,10 @@ and ADMM cold, and the interior point warm-started from the previous step's solu
 of the same run (the closed-loop case). OSQP: set up once, ``update(q, l, u)`` and
 solve per problem, at eps 1e-4 and 1e-6, warm start on. jaxopt's BoxOSQP and qpax,
 vmapped, at ``--peer-tol``. Accuracy: max relative objective gap to OSQP at eps 1e-10
-with polishing. Compile time is reported apart.
+with polishing. A batch of ``--plants`` different plants (perturbed tanks, ``--steps``
+QPs each): jaxmpc's ``solve_qp`` with a set-up per QP against OSQP set up once per
+plant (its set-up not timed). ``--scaling``: time per QP as q·m grows from 10 to 100.
+Compile time is reported apart.
 """
 
 import argparse
@@ -26,6 +31,7 @@ import osqp  # noqa: E402
 import scipy.sparse as sp  # noqa: E402
 
 import jaxmpc as jm  # noqa: E402
+from jaxmpc.plants import quadruple_tank_family  # noqa: E402
 from _mpc_problems import closed_loop_qps  # noqa: E402
 from _util import time_compiled  # noqa: E402
 
@@ -59,13 +65,63 @@ def jax_peers(H, A, tol):
             ("qpax (vmap)", qpax_solve, f"solver_tol {tol:g}")]
 
 
+def many_plants(count, steps):
+    """A batch of different plants: ``count`` perturbed quadruple tanks, one run of
+    ``steps`` QPs each; jaxmpc solves each QP with its own (H, A) (``solve_qp``, set-up
+    included), OSQP sets up once per plant and updates the vectors."""
+    family = quadruple_tank_family(count, spread=0.1, seed=1)
+    problems = [closed_loop_qps(1, steps, seed=i, model=jm.LinearModel(*(M[i] for M in family[:3])))
+                for i in range(count)]
+    H = np.concatenate([np.broadcast_to(p[0], (steps,) + p[0].shape) for p in problems])
+    A = np.concatenate([np.broadcast_to(p[1], (steps,) + p[1].shape) for p in problems])
+    F, L, U = (np.concatenate([p[k] for p in problems]) for k in (2, 3, 4))
+
+    def osqp_plants(eps):
+        loops = [osqp_loop(*p, eps, polish=eps < 1e-8) for p in problems]
+        return sum(per for per, _ in loops) / count, np.concatenate([X for _, X in loops])
+
+    value = lambda X: 0.5 * np.einsum("bi,bij,bj->b", X, H, X) + np.einsum("bi,bi->b", F, X)  # noqa: E731
+    ref = value(osqp_plants(1e-10)[1])
+    osqp_per, osqp_X = osqp_plants(1e-6)
+    gap = lambda X: np.max(np.abs(value(X) - ref) / np.maximum(1, np.abs(ref)))  # noqa: E731
+    solve = jax.jit(jax.vmap(lambda H, f, A, lo, up: jm.solve_qp(H, f, A, lo, up)))
+    compile_s, run_s = time_compiled(solve, H, F, A, L, U, repeats=3)
+    sol = solve(H, F, A, L, U)
+    return [(f"jaxmpc, {count} plants", run_s / len(F), gap(np.asarray(sol.x)),
+             f"compile {compile_s:.1f} s, set-up per QP, {int(np.sum(np.asarray(sol.status) == 0))}/{len(F)} solved"),
+            (f"OSQP loop, {count} plants, 1e-6", osqp_per, gap(osqp_X), "set up once per plant")]
+
+
+def scaling(steps):
+    """µs/QP of jaxmpc (cold and warm) and the OSQP loop (eps 1e-6) as q·m grows from
+    10 to 100 (p = max(20, q)), 2 runs of ``steps`` QPs each."""
+    print("scaling with the number of variables q·m (µs/QP; jaxmpc cold, warm, OSQP 1e-6):")
+    for q in (5, 10, 25, 50):
+        H, A, F, L, U = closed_loop_qps(2, steps, p=max(20, q), q=q)
+        setup = jm.qp_setup(H, A, L[0], U[0])
+        solve = jax.jit(jax.vmap(lambda f, lo, up, x0, y0: jm.qp_solve(setup, f, lo, up, x0, y0)))
+        zeros_x, zeros_y = np.zeros((len(F), H.shape[0])), np.zeros((len(F), A.shape[0]))
+        _, cold_s = time_compiled(solve, F, L, U, zeros_x, zeros_y, repeats=3)
+        cold = solve(F, L, U, zeros_x, zeros_y)
+        first = np.arange(len(F)) % steps == 0
+        X0, Y0 = (np.where(first[:, None], 0.0, np.roll(np.asarray(v), 1, axis=0)) for v in (cold.x, cold.y))
+        _, warm_s = time_compiled(solve, F, L, U, X0, Y0, repeats=3)
+        osqp_per, _ = osqp_loop(H, A, F, L, U, 1e-6)
+        print(f"  q·m = {H.shape[0]:>3}, {A.shape[0]:>3} rows: {cold_s / len(F) * 1e6:8.1f} "
+              f"{warm_s / len(F) * 1e6:8.1f} {osqp_per * 1e6:8.1f}")
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--peer-tol", type=float, default=1e-6, help="tolerance of jaxopt and qpax")
     parser.add_argument("--skip-peers", action="store_true", help="leave out jaxopt and qpax")
+    parser.add_argument("--plants", type=int, default=20, help="plants in the many-plants batch (0: skip)")
+    parser.add_argument("--scaling", action="store_true", help="only the q·m scaling")
     args = parser.parse_args()
+    if args.scaling:
+        return scaling(args.steps)
     H, A, F, L, U = closed_loop_qps(args.runs, args.steps)
     batch = len(F)
     objective = lambda X: 0.5 * np.einsum("bi,ij,bj->b", X, H, X) + np.einsum("bi,bi->b", F, X)  # noqa: E731
@@ -101,6 +157,8 @@ def main():
     for label, solve, note in [] if args.skip_peers else jax_peers(H, A, args.peer_tol):
         compile_s, run_s = time_compiled(solve, F, L, U, repeats=3)
         rows.append((label, run_s / batch, gap_of(np.asarray(solve(F, L, U))), f"compile {compile_s:.1f} s, {note}"))
+    if args.plants:
+        rows += many_plants(args.plants, args.steps)
     base = rows[0][1]
     print(f"{batch} closed-loop MPC QPs, {H.shape[0]} variables, {A.shape[0]} rows, float64")
     print(f"{'solver':<26}{'QPs/s':>10}{'us/QP':>9}{'vs jaxmpc':>11}{'max obj gap':>13}")
