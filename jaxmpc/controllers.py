@@ -244,9 +244,9 @@ def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int,
     penalty ``slack_weight``), so noise or mismatch never makes the QP infeasible;
     input and rate bounds are always hard. The penalty is exact (soft = hard when the
     hard problem is feasible) once it exceeds the output multipliers; raise it if
-    ``info.slack`` is positive where the bounds could be met. Much larger values than
-    needed slow the ADMM solver (measured on the quadruple tank: 1e2 costs 2x the hard
-    QP, 1e3–1e4 hit the iteration cap).
+    ``info.slack`` is positive where the bounds could be met. The default interior-point
+    solver does not mind large values (quadruple-tank loop: 1e2 and 1e4 cost the same
+    and never fall back); the ADMM method slows down with them.
 
     With an :class:`~jaxmpc.AugmentedModel` (output, input or disturbance bias) and
     ``noise`` and ``alpha`` None, the predictions are those of the augmented model
