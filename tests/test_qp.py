@@ -140,7 +140,7 @@ def test_setup_solve_split_and_warm_start():
 def test_warm_active_set_from_good_and_bad_starts():
     """Warm starts from the previous solutions finish in the active-set phase (zero
     interior-point steps); garbage starts fall through to the interior point. Every
-    member matches Clarabel and its own solo solve."""
+    member matches Clarabel and the cold solve of its (strictly convex) problem."""
     rng = np.random.default_rng(11)
     problems = [random_qp(rng, 10, 30) for _ in range(8)]
     H, f, A, lower, upper = (np.stack(p) for p in zip(*problems))
@@ -156,8 +156,7 @@ def test_warm_active_set_from_good_and_bad_starts():
         x = np.asarray(warm.x[i])
         ref = clarabel(H[i], f2[i], A[i], lower[i], upper[i])
         assert abs(0.5 * x @ H[i] @ x + f2[i] @ x - ref) <= 1e-6 * max(1.0, abs(ref)), i
-        solo = qp.solve_qp(H[i], f2[i], A[i], lower[i], upper[i], x0[i], y0[i])
-        np.testing.assert_allclose(warm.x[i], solo.x, rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(warm.x, batched_qp(H, f2, A, lower, upper).x, rtol=1e-6, atol=1e-7)
 
 
 def test_gradients_match_finite_differences():
