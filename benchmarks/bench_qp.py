@@ -106,9 +106,12 @@ def scaling(steps):
         first = np.arange(len(F)) % steps == 0
         X0, Y0 = (np.where(first[:, None], 0.0, np.roll(np.asarray(v), 1, axis=0)) for v in (cold.x, cold.y))
         _, warm_s = time_compiled(solve, F, L, U, X0, Y0, repeats=3)
-        osqp_per, _ = osqp_loop(H, A, F, L, U, 1e-6)
+        osqp_per, X = osqp_loop(H, A, F, L, U, 1e-6)
+        value = lambda X: 0.5 * np.einsum("bi,ij,bj->b", X, H, X) + np.einsum("bi,bi->b", F, X)  # noqa: E731
+        gap = np.max((value(np.asarray(cold.x)) - value(X)) / np.maximum(1, np.abs(value(X))))
         print(f"  q·m = {H.shape[0]:>3}, {A.shape[0]:>3} rows: {cold_s / len(F) * 1e6:8.1f} "
-              f"{warm_s / len(F) * 1e6:8.1f} {osqp_per * 1e6:8.1f}")
+              f"{warm_s / len(F) * 1e6:8.1f} {osqp_per * 1e6:8.1f}   jaxmpc objective - OSQP's: "
+              f"{gap:.1e} relative at most, {int(np.sum(np.asarray(cold.status) == 0))}/{len(F)} solved")
 
 
 def main():

@@ -104,29 +104,25 @@ def spd_inverse(K):
     ``vmap``: with jaxlib 0.10 on CPU, batched LAPACK calls (``cho_factor``,
     ``linalg.inv``) nested in ``while_loop``/``fori_loop`` under ``vmap`` were seen to
     deadlock in the FFI's parallel batch map for batches of about 800 and more. Up to
-    ``UNROLL_MAX`` the elimination is unrolled with static indices (about 6x faster
-    batched at n = 10 than the rolled loop, which larger n use).
+    ``UNROLL_MAX`` the elimination is unrolled with static indices; a larger K is split
+    in halves [[A, B], [Bᵀ, D]] and inverted through the Schur complement
+    S = D − Bᵀ A⁻¹ B (SPD too), so most of the work is matrix products (at n = 50 and
+    100 about 10x faster batched than a rolled elimination loop).
     """
     n = K.shape[0]
-    if n <= UNROLL_MAX:
-        M = K
-        for k in range(n):
-            row = (M[k] / M[k, k]).at[k].set(1.0 / M[k, k])
-            M = M.at[:, k].set(0.0) - jnp.outer(M[:, k].at[k].set(0.0), row)
-            M = M.at[k].set(row)
-        return symmetrize(M)
-    index = jnp.arange(n)
-
-    def eliminate(k, M):
-        e = (index == k).astype(M.dtype)
-        row_k = e @ M
-        pivot = row_k @ e
-        row = jnp.where(index == k, 1.0, row_k) / pivot
-        factor = (M @ e) * (1.0 - e)
-        M = jnp.where((index == k)[None, :], 0.0, M) - jnp.outer(factor, row)
-        return jnp.where((index == k)[:, None], row[None, :], M)
-
-    return symmetrize(lax.fori_loop(0, n, eliminate, K))
+    if n > UNROLL_MAX:
+        h = n // 2
+        A_inv = spd_inverse(K[:h, :h])
+        AB = A_inv @ K[:h, h:]
+        S_inv = spd_inverse(K[h:, h:] - K[:h, h:].T @ AB)
+        upper_right = -AB @ S_inv
+        return symmetrize(jnp.block([[A_inv - upper_right @ AB.T, upper_right], [upper_right.T, S_inv]]))
+    M = K
+    for k in range(n):
+        row = (M[k] / M[k, k]).at[k].set(1.0 / M[k, k])
+        M = M.at[:, k].set(0.0) - jnp.outer(M[:, k].at[k].set(0.0), row)
+        M = M.at[k].set(row)
+    return symmetrize(M)
 
 
 def masked(ok, x):

@@ -201,3 +201,17 @@ def test_bad_qp_input(kwargs, match):
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
         qp.solve_qp(**args)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_spd_inverse_by_halves_matches_numpy(dtype):
+    """Above UNROLL_MAX the inverse goes through Schur complements of halves."""
+    from jaxmpc._linalg import UNROLL_MAX, spd_inverse
+
+    n = UNROLL_MAX + 13
+    M = np.random.default_rng(12).normal(size=(4, n, n))
+    K = M @ M.transpose(0, 2, 1) / n + 0.1 * np.eye(n)
+    inv = np.asarray(jax.jit(jax.vmap(spd_inverse))(K.astype(dtype)), np.float64)
+    ref = np.linalg.inv(K)
+    scale = np.max(np.abs(ref), axis=(1, 2), keepdims=True)
+    assert np.max(np.abs(inv - ref) / scale) <= TOL[dtype]["loose"]
