@@ -283,6 +283,17 @@ def _polish(s, f, lower, upper, x, z, y, rounds, iters=EQ_QP_ITERS):
     return x, z, y
 
 
+def _scaled_inputs(s: QPSetup, f, lower, upper, x0, y0, usable):
+    """Whether the inputs are usable (``usable``, the caller's own test, and finite f,
+    x0, y0 and NaN-free bounds), and the scaled vectors f̃ = c D f, l̃ = E l, ũ = E u,
+    x̃ = D⁻¹ x0, ỹ = c E⁻¹ y0 (zeros and open bounds where the inputs are not usable)."""
+    ok = (usable & jnp.all(jnp.isfinite(f)) & ~jnp.any(jnp.isnan(lower)) & ~jnp.any(jnp.isnan(upper))
+          & jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(y0)))
+    return ok, (jnp.where(ok, s.cost_scale * s.D * f, 0.0), jnp.where(ok, s.E * lower, -jnp.inf),
+                jnp.where(ok, s.E * upper, jnp.inf), jnp.where(ok, x0 / s.D, 0.0),
+                jnp.where(ok, s.cost_scale * y0 / s.E, 0.0))
+
+
 class _Loop(NamedTuple):
     k: jax.Array
     state: _State
@@ -291,17 +302,10 @@ class _Loop(NamedTuple):
 
 def _admm(setup: QPSetup, f, lower, upper, x0, y0, *, max_iter, check_every, eps_abs, eps_rel,
           eps_infeasible, adaptive_rho, polish):
-    finite_in = (jnp.all(jnp.isfinite(f)) & ~jnp.any(jnp.isnan(lower)) & ~jnp.any(jnp.isnan(upper))
-                 & jnp.all(jnp.isfinite(setup.K_inv))
-                 & jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(y0)))
-    crossed = jnp.any(lower > upper)
     s = setup
-    # Scaled vectors: f̃ = c D f, l̃ = E l, ũ = E u, x̃ = D⁻¹ x, ỹ = c E⁻¹ y.
-    fs = jnp.where(finite_in, s.cost_scale * s.D * f, 0.0)
-    ls = jnp.where(finite_in, s.E * lower, -jnp.inf)
-    us = jnp.where(finite_in, s.E * upper, jnp.inf)
-    xs = jnp.where(finite_in, x0 / s.D, 0.0)
-    ys = jnp.where(finite_in, s.cost_scale * y0 / s.E, 0.0)
+    crossed = jnp.any(lower > upper)
+    finite_in, (fs, ls, us, xs, ys) = _scaled_inputs(s, f, lower, upper, x0, y0,
+                                                     jnp.all(jnp.isfinite(s.K_inv)))
     zs = jnp.clip(s.A @ xs, ls, us)
     zero_x, zero_y = jnp.zeros_like(xs), jnp.zeros_like(ys)
     state = _State(xs, zs, ys, zero_x, zero_y, s.rho, s.K_inv)
@@ -368,13 +372,9 @@ def _ipm(setup: QPSetup, f, lower, upper, x0, *, max_iter, eps_abs, eps_rel, eps
     rows), twice (predictor and corrector)."""
     s = setup
     dtype = s.H.dtype
-    finite_in = (jnp.all(jnp.isfinite(f)) & ~jnp.any(jnp.isnan(lower)) & ~jnp.any(jnp.isnan(upper))
-                 & jnp.all(jnp.isfinite(s.H)) & jnp.all(jnp.isfinite(s.A))
-                 & jnp.all(jnp.isfinite(x0)))
     crossed = jnp.any(lower > upper)
-    fs = jnp.where(finite_in, s.cost_scale * s.D * f, 0.0)
-    ls = jnp.where(finite_in, s.E * lower, -jnp.inf)
-    us = jnp.where(finite_in, s.E * upper, jnp.inf)
+    finite_in, (fs, ls, us, x, _) = _scaled_inputs(s, f, lower, upper, x0, jnp.zeros_like(lower),
+                                                   jnp.all(jnp.isfinite(s.H)) & jnp.all(jnp.isfinite(s.A)))
     equality = ls == us
     on_u = jnp.isfinite(us) & ~equality
     on_l = jnp.isfinite(ls) & ~equality
@@ -386,7 +386,6 @@ def _ipm(setup: QPSetup, f, lower, upper, x0, *, max_iter, eps_abs, eps_rel, eps
     eye = jnp.eye(s.H.shape[0], dtype=dtype)
     kkt_weighted = _weighted_gram(s.A)
 
-    x = jnp.where(finite_in, x0 / s.D, 0.0)
     Ax = s.A @ x
     s_u = jnp.where(on_u, jnp.maximum(u_fin - Ax, 1.0), 1.0)
     s_l = jnp.where(on_l, jnp.maximum(Ax - l_fin, 1.0), 1.0)
@@ -518,13 +517,7 @@ def _warm_active_set(s: QPSetup, f, lower, upper, x0, y0, *, eps_abs, eps_rel):
     and re-guessed ``POLISH_ROUNDS`` times. In a closed loop the shifted previous
     solution mostly has the right active set, and then this is the answer. Returns the
     solution and whether it meets the tolerances."""
-    finite_in = (jnp.all(jnp.isfinite(f)) & ~jnp.any(jnp.isnan(lower)) & ~jnp.any(jnp.isnan(upper))
-                 & jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(y0)) & ~jnp.any(lower > upper))
-    fs = jnp.where(finite_in, s.cost_scale * s.D * f, 0.0)
-    ls = jnp.where(finite_in, s.E * lower, -jnp.inf)
-    us = jnp.where(finite_in, s.E * upper, jnp.inf)
-    xs = jnp.where(finite_in, x0 / s.D, 0.0)
-    ys = jnp.where(finite_in, s.cost_scale * y0 / s.E, 0.0)
+    finite_in, (fs, ls, us, xs, ys) = _scaled_inputs(s, f, lower, upper, x0, y0, ~jnp.any(lower > upper))
     Ax = s.A @ xs
     near = jnp.sqrt(jnp.finfo(xs.dtype).eps) * (1.0 + jnp.abs(Ax))
     # Rows within ``near`` of a bound count as active there (pseudo-multipliers ±near).
