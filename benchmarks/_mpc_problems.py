@@ -33,15 +33,17 @@ def design(model=None, p=P, q=Q):
     return (Phi, Gamma, C, L), pred, weights, H, A
 
 
-def closed_loop_qps(runs, steps, seed=0, model=None, p=P, q=Q):
+def closed_loop_qps(runs, steps, seed=0, model=None, p=P, q=Q, bounds=(U_BOUNDS, DU_BOUNDS, Y_BOUNDS)):
     """(H, A, F, lower, upper) with F, lower, upper of shape (runs·steps, ·), for the
-    MPC of ``model`` (default the nominal quadruple tank) with horizons p and q."""
+    MPC of ``model`` (default the nominal quadruple tank) with horizons p and q and
+    ``bounds`` on (u, Δu, y), each a (low, high) pair or None (unbounded)."""
     (Phi, Gamma, C, L), pred, weights, H, A = design(model, p, q)
+    bounds = [b if b is not None else (-np.full(2, np.inf), np.full(2, np.inf)) for b in bounds]
     rng = np.random.default_rng(seed)
     solver = osqp.OSQP()
     F0 = np.zeros(H.shape[0])
     lo0, up0 = (np.asarray(b) for b in pr.mpc_constraint_bounds(
-        pred, np.zeros(4), np.zeros(2), np.zeros(2), U_BOUNDS, DU_BOUNDS, Y_BOUNDS))
+        pred, np.zeros(4), np.zeros(2), np.zeros(2), *bounds))
     solver.setup(sp.csc_matrix(np.triu(H)), F0, sp.csc_matrix(A), lo0, up0, eps_abs=1e-8,
                  eps_rel=1e-8, verbose=False, polishing=False, max_iter=20000)
     Fs, los, ups = [], [], []
@@ -60,7 +62,7 @@ def closed_loop_qps(runs, steps, seed=0, model=None, p=P, q=Q):
             R = np.tile(r, p)
             F = np.asarray(pr.mpc_linear_term(pred, weights, x_hat, e_f, u_prev, R))
             lo, up = (np.asarray(b) for b in pr.mpc_constraint_bounds(
-                pred, x_hat, e_f, u_prev, U_BOUNDS, DU_BOUNDS, Y_BOUNDS))
+                pred, x_hat, e_f, u_prev, *bounds))
             Fs.append(F)
             los.append(lo)
             ups.append(up)

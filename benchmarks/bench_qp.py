@@ -3,6 +3,7 @@
     python benchmarks/bench_qp.py [--runs 5] [--steps 200] [--peer-tol 1e-6] [--skip-peers]
                                   [--plants 20]
     python benchmarks/bench_qp.py --scaling [--steps 200]
+    python benchmarks/bench_qp.py --box [--runs 5] [--steps 200]
 
 Problems: condensed MPC QPs from closed-loop runs (``_mpc_problems``: quadruple tank,
 p = 20, q = 5, u, Δu and y rows: 10 variables, 60 two-sided rows), one shared (H, A)
@@ -15,6 +16,7 @@ vmapped, at ``--peer-tol``. Accuracy: max relative objective gap to OSQP at eps 
 with polishing. A batch of ``--plants`` different plants (perturbed tanks, ``--steps``
 QPs each): jaxmpc's ``solve_qp`` with a set-up per QP against OSQP set up once per
 plant (its set-up not timed). ``--scaling``: time per QP as q·m grows from 10 to 100.
+``--box``: the same loop with input bounds alone, a box on U, for ``solve_box_qp``.
 Compile time is reported apart.
 """
 
@@ -114,6 +116,42 @@ def scaling(steps):
               f"{gap:.1e} relative at most, {int(np.sum(np.asarray(cold.status) == 0))}/{len(F)} solved")
 
 
+def box(runs, steps):
+    """Input bounds only (|u| ≤ 0.5, no Δu or y rows): a box on U. ``solve_box_qp``
+    (active set) against the general solver with A = I and the OSQP loop with A = I."""
+    H, A, F, L, U = closed_loop_qps(runs, steps, bounds=((-0.5 * np.ones(2), 0.5 * np.ones(2)), None, None))
+    n = H.shape[0]
+    eye, L, U = np.eye(n), L[:, :n], U[:, :n]
+    objective = lambda X: 0.5 * np.einsum("bi,ij,bj->b", X, H, X) + np.einsum("bi,bi->b", F, X)  # noqa: E731
+    ref = objective(osqp_loop(H, eye, F, L, U, 1e-10, polish=True)[1])
+    gap_of = lambda X: np.max(np.abs(objective(X) - ref) / np.maximum(1, np.abs(ref)))  # noqa: E731
+    first = np.arange(len(F)) % steps == 0
+    shifted = lambda v: np.where(first[:, None], 0.0, np.roll(np.asarray(v), 1, axis=0))  # noqa: E731
+    setup = jm.qp_setup(H, eye, L[0], U[0])
+    solvers = [("jaxmpc solve_box_qp", jax.jit(jax.vmap(lambda f, lo, up, x0, y0: jm.solve_box_qp(H, f, lo, up, x0, y0)))),
+               ("jaxmpc qp_solve, A = I", jax.jit(jax.vmap(lambda f, lo, up, x0, y0: jm.qp_solve(setup, f, lo, up, x0, y0))))]
+    rows = []
+    for label, solve in solvers:
+        zeros = np.zeros_like(F)
+        compile_s, cold_s = time_compiled(solve, F, L, U, zeros, zeros, repeats=3)
+        cold = solve(F, L, U, zeros, zeros)
+        X0, Y0 = shifted(cold.x), shifted(cold.y)
+        _, warm_s = time_compiled(solve, F, L, U, X0, Y0, repeats=3)
+        warm = solve(F, L, U, X0, Y0)
+        for case, run_s, sol in [("cold", cold_s, cold), ("warm", warm_s, warm)]:
+            rows.append((f"{label}, {case}", run_s / len(F), gap_of(np.asarray(sol.x)),
+                         f"compile {compile_s:.1f} s, {int(np.sum(np.asarray(sol.status) == 0))}/{len(F)} solved, "
+                         f"iterations median {np.median(sol.iterations):.0f} max {np.max(sol.iterations)}"))
+    for eps in (1e-4, 1e-6):
+        per, X = osqp_loop(H, eye, F, L, U, eps)
+        rows.append((f"OSQP loop eps {eps:g}", per, gap_of(X), "A = I, warm start"))
+    active = np.mean(np.any((np.asarray(cold.x) <= L + 1e-9) | (np.asarray(cold.x) >= U - 1e-9), axis=1))
+    print(f"{len(F)} box QPs (input bounds only), {n} variables, float64; {active:.0%} with an active bound")
+    print(f"{'solver':<32}{'QPs/s':>10}{'us/QP':>9}{'vs first':>10}{'max obj gap':>13}")
+    for name, per, gap, note in rows:
+        print(f"{name:<32}{1 / per:>10.0f}{per * 1e6:>9.1f}{per / rows[0][1]:>9.2f}x{gap:>13.1e}  {note}")
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--runs", type=int, default=5)
@@ -122,9 +160,12 @@ def main():
     parser.add_argument("--skip-peers", action="store_true", help="leave out jaxopt and qpax")
     parser.add_argument("--plants", type=int, default=20, help="plants in the many-plants batch (0: skip)")
     parser.add_argument("--scaling", action="store_true", help="only the q·m scaling")
+    parser.add_argument("--box", action="store_true", help="only the box QPs (input bounds alone)")
     args = parser.parse_args()
     if args.scaling:
         return scaling(args.steps)
+    if args.box:
+        return box(args.runs, args.steps)
     H, A, F, L, U = closed_loop_qps(args.runs, args.steps)
     batch = len(F)
     objective = lambda X: 0.5 * np.einsum("bi,ij,bj->b", X, H, X) + np.einsum("bi,bi->b", F, X)  # noqa: E731

@@ -27,6 +27,33 @@ def mm(a, b):
     return jnp.matmul(a, b, precision=HIGHEST)
 
 
+SOLVE_UNROLL_MAX = 8  # solve() eliminates in array form up to this size, calls LAPACK above
+
+
+def solve(M, rhs):
+    """M⁻¹ rhs for a general square M (rhs a matrix).
+
+    Up to ``SOLVE_UNROLL_MAX`` by Gauss–Jordan elimination with partial pivoting in
+    array form (a static loop over pivots; the pivot row swapped in by a one-hot
+    update). Under ``vmap`` on CPU that beats LAPACK's batched LU with 2n right-hand
+    sides 2.5x at n = 4 and 1.6x at n = 8 (float64, 10,000 members); the margin
+    shrinks above (1.1–1.3x at n = 12, a loss at 16) while compile time grows with n,
+    so larger systems go to ``jnp.linalg.solve``.
+    """
+    n = M.shape[0]
+    if n > SOLVE_UNROLL_MAX:
+        return jnp.linalg.solve(M, rhs)
+    aug = jnp.concatenate([M, rhs], axis=1)
+    rows = jnp.arange(n)
+    for k in range(n):
+        pivot = jnp.argmax(jnp.where(rows >= k, jnp.abs(aug[:, k]), -1.0))
+        to_k = (rows == k).astype(M.dtype) - (rows == pivot).astype(M.dtype)
+        aug = aug - to_k[:, None] * (aug[k] - aug[pivot])[None, :]  # swap rows k and pivot
+        row = aug[k] / aug[k, k]
+        aug = (aug - aug[:, k, None].at[k].set(0.0) * row[None, :]).at[k].set(row)
+    return aug[:, n:]
+
+
 def symmetrize(x):
     return 0.5 * (x + x.T)
 

@@ -15,7 +15,7 @@ import numpy as np
 from jax import lax
 
 from . import _checks
-from ._linalg import mm, symmetrize
+from ._linalg import mm, solve, symmetrize
 from .riccati import _iteration_settings, _solve_dare_jit, _validate_dare, raise_if_failed
 
 
@@ -90,9 +90,9 @@ def kalman_predictor(Phi, C, R1, R2, R12=None, *, max_iter=None, tol=None):
 def _filter_from_predictor(Phi, C, R2, R12, sol: KalmanSolution) -> KalmanFilterSolution:
     P1 = sol.P
     V = mm(mm(C, P1), C.T) + R2
-    Lc = jnp.linalg.solve(V, mm(C, P1)).T
+    Lc = solve(V, mm(C, P1)).T
     P0 = symmetrize(P1 - mm(mm(Lc, C), P1))
-    L = mm(Phi, Lc) + jnp.linalg.solve(V, R12.T).T
+    L = mm(Phi, Lc) + solve(V, R12.T).T
     return KalmanFilterSolution(Lc, P1, P0, L, sol.status, sol.iterations, sol.residual,
                                 sol.closed_loop_radius)
 
@@ -129,7 +129,7 @@ def kalman_filter(Phi, C, R1, R2, R12=None, *, max_iter=None, tol=None):
 def _kalman_predictor_finite(Phi, C, R1, R2, R12, P_init, N):
     def step(P, _):
         V = mm(mm(C, P), C.T) + R2
-        L = jnp.linalg.solve(V, mm(mm(C, P), Phi.T) + R12.T).T
+        L = solve(V, mm(mm(C, P), Phi.T) + R12.T).T
         P_next = symmetrize(mm(mm(Phi, P), Phi.T) + R1 - mm(mm(L, V), L.T))
         return P_next, (L, P_next)
 

@@ -24,8 +24,8 @@ only changes (f, lower, upper) reuses it. Two methods solve on the scaled proble
    ADMM from its point, which certifies infeasibility.
 
 Under ``vmap`` a loop runs until its slowest member is done, so phases 2 and 3 run
-only on the members that need them, gathered an eighth of the batch at a time (the
-solver's ``vmap`` rule); a step of a Monte Carlo closed loop where a few runs are in a
+only on the members that need them, gathered an eighth of the batch at a time
+(:func:`jaxmpc._batching.unless`); a step of a Monte Carlo closed loop where a few runs are in a
 transient costs those runs, not the batch (measured: 101 → 24 µs per run-step on the
 quadruple-tank loop, hard output bounds, 300 runs).
 
@@ -44,6 +44,12 @@ the first check (25 iterations), but a few after the setpoint changes take 1,000
 more, and under ``vmap`` that tail sets the time of the whole batch (measured: about
 4x slower than the interior point in the closed loop).
 
+:func:`solve_box_qp` (bounds on x alone, e.g. the input bounds of an MPC in the
+inputs) first runs a primal–dual active-set method, one SPD solve per step, which
+settles in 1–5 steps on closed-loop MPC QPs; the members it leaves unsolved go to the
+method above with A = I (measured: 4–5 µs per QP against 7–19 for the general path
+and 32 for the OSQP loop at 1e-6, 10 variables, batch of 1,000).
+
 Inverses use :func:`~jaxmpc._linalg.spd_inverse` (no LAPACK call inside the loops;
 see there for the jaxlib deadlock this avoids). Work under ``vmap`` is bounded by
 ``max_iter`` (default 50 interior-point steps, then 4,000 ADMM iterations for members
@@ -56,7 +62,7 @@ cotangents.
 
 from __future__ import annotations
 
-from functools import lru_cache, partial
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -66,6 +72,7 @@ from jax import lax
 
 from . import _checks
 from ._checks import Status
+from ._batching import unless
 from ._linalg import masked, spd_inverse
 
 RHO_EQ_SCALE = 1e3
@@ -530,101 +537,135 @@ def _warm_active_set(s: QPSetup, f, lower, upper, x0, y0, *, eps_abs, eps_rel):
     return sol, solved
 
 
-def _unless(done, solve, given, *operands):
-    """``solve(*operands)`` if not ``done``, else ``given``, as a loop of at most one
-    pass. The operands ride in the loop state through an optimization barrier with the
-    flag: otherwise XLA hoists the loop-invariant solve out of the loop and always runs it."""
-    def body(carry):
-        _, _, ops = carry
-        flag, ops = lax.optimization_barrier((carry[0], ops))
-        return jnp.ones_like(flag), solve(*ops), ops
-
-    return lax.while_loop(lambda c: ~c[0], body, (done, given, operands))[1]
-
-
-class _One(NamedTuple):
-    """Runs the solver's phases on one problem."""
-
-    setup: QPSetup
-
-    def each(self, phase, *vectors):
-        return phase(self.setup, *vectors)
-
-    def unless(self, done, phase, given, *vectors):
-        return _unless(done, partial(phase, self.setup), given, *vectors)
-
-
-class _Batch(NamedTuple):
-    """Runs the phases on a batch (the ``vmap`` rule of the solver): a phase every
-    member needs is vmapped; one that only some need (the interior point after the warm
-    phase, ADMM after the interior point) runs on those alone, gathered ``size`` at a
-    time, so a few slow members no longer make the whole batch pay for the phase.
-    ``setup_axis`` is 0 for a set-up per member, None for one shared."""
-
-    setup: QPSetup
-    setup_axis: int | None
-    size: int
-
-    def each(self, phase, *vectors):
-        return jax.vmap(phase, in_axes=(self.setup_axis,) + (0,) * len(vectors))(self.setup, *vectors)
-
-    def unless(self, done, phase, given, *vectors):
-        members = done.shape[0]
-
-        def body(carry):
-            pending, out = carry
-            index = jnp.nonzero(pending, size=self.size, fill_value=members)[0]
-            take = partial(jnp.take, indices=index, axis=0, mode="clip")
-            setup = self.setup if self.setup_axis is None else jax.tree_util.tree_map(take, self.setup)
-            new = self._replace(setup=setup).each(phase, *map(take, vectors))
-            out = jax.tree_util.tree_map(lambda o, v: o.at[index].set(v, mode="drop"), out, new)
-            return pending.at[index].set(False, mode="drop"), out
-
-        return lax.while_loop(lambda c: jnp.any(c[0]), body, (~done, given))[1]
-
-
-COMPACT_PARTS = 8  # a phase only some members need runs on an eighth of the batch at a time
-
-
-def _solve(runner, f, lower, upper, x0, y0, *, method, max_iter, check_every, eps_abs, eps_rel,
+def _solve(setup, f, lower, upper, x0, y0, *, method, max_iter, check_every, eps_abs, eps_rel,
            eps_infeasible, adaptive_rho, polish):
     tolerances = dict(eps_abs=eps_abs, eps_rel=eps_rel, eps_infeasible=eps_infeasible)
     admm = partial(_admm, check_every=check_every, adaptive_rho=adaptive_rho, polish=polish, **tolerances)
     if method == "admm":
-        return runner.each(partial(admm, max_iter=max_iter), f, lower, upper, x0, y0)
-    warm, warm_solved = runner.each(partial(_warm_active_set, eps_abs=eps_abs, eps_rel=eps_rel),
-                                    f, lower, upper, x0, y0)
-    sol = runner.unless(warm_solved, partial(_ipm, max_iter=max_iter, **tolerances), warm, f, lower, upper, x0)
+        return admm(setup, f, lower, upper, x0, y0, max_iter=max_iter)
+    warm, warm_solved = _warm_active_set(setup, f, lower, upper, x0, y0, eps_abs=eps_abs, eps_rel=eps_rel)
+    sol = unless(warm_solved, partial(_ipm, max_iter=max_iter, **tolerances), warm, setup, f, lower, upper, x0)
     # Members the interior point did not finish continue in ADMM from its point, which
     # certifies infeasibility.
     done = (sol.status <= Status.SOLVED_INACCURATE) | (sol.status == Status.NON_FINITE)
-    rescue = runner.unless(done, partial(admm, max_iter=METHODS["admm"]), sol, f, lower, upper, sol.x, sol.y)
+    rescue = unless(done, partial(admm, max_iter=METHODS["admm"]), sol, setup, f, lower, upper, sol.x, sol.y)
     return rescue._replace(iterations=jnp.where(done, sol.iterations, sol.iterations + rescue.iterations))
 
 
-@lru_cache(maxsize=None)
-def _solver(options: tuple):
-    """The solver for one set of options as a function of (setup, f, lower, upper, x0,
-    y0), with a ``vmap`` rule that runs it as a :class:`_Batch`."""
+# ---------------------------------------------------------------------------------
+# Box constraints: primal–dual active set
 
-    @jax.custom_batching.custom_vmap
-    def solve(setup, f, lower, upper, x0, y0):
-        return _solve(_One(setup), f, lower, upper, x0, y0, **dict(options))
 
-    @solve.def_vmap
-    def solve_batch(axis_size, in_batched, setup, *vectors):
-        def batched(value, is_batched):
-            return value if is_batched else jnp.broadcast_to(value, (axis_size,) + jnp.shape(value))
+BOX_MAX_STEPS = 50  # active-set steps before a box QP goes to the general solver
+BOX_BATCH_STEPS = 3  # steps a whole batch takes; members still changing then go on compacted
 
-        setup_axis = 0 if any(jax.tree_util.tree_leaves(in_batched[0])) else None
-        if setup_axis == 0:
-            setup = jax.tree_util.tree_map(batched, setup, in_batched[0])
-        vectors = [batched(v, b) for v, b in zip(vectors, in_batched[1:])]
-        runner = _Batch(setup, setup_axis, max(1, -(-axis_size // COMPACT_PARTS)))
-        sol = _solve(runner, *vectors, **dict(options))
-        return sol, jax.tree_util.tree_map(lambda _: True, sol)
 
-    return solve
+def _box_equality_qp(H, f, lower, upper, at_lower, at_upper):
+    """(x, y) with x fixed at the bounds marked and H x + f + y = 0, y = 0 on the rest:
+    the free block solves H_FF x_F = −f_F − H_FA x_A (Jacobi-scaled inverse, one
+    refinement step)."""
+    fixed = at_lower | at_upper
+    x_fixed = jnp.where(at_upper, upper, jnp.where(at_lower, lower, 0.0))
+    free = ~fixed
+    K = jnp.where(free[:, None] & free[None, :], H, 0.0) + jnp.diag(fixed.astype(H.dtype))
+    rhs = jnp.where(free, -f - H @ x_fixed, x_fixed)
+    d = 1.0 / jnp.sqrt(jnp.diagonal(K))
+    K_inv = d[:, None] * spd_inverse(d[:, None] * K * d[None, :]) * d[None, :]
+    x = K_inv @ rhs
+    x = jnp.where(fixed, x_fixed, x + K_inv @ (rhs - K @ x))
+    return x, jnp.where(fixed, -(H @ x + f), 0.0)
+
+
+class _Box(NamedTuple):
+    """A box QP's data as the active-set steps use it (infinite bounds set to 0)."""
+
+    H: jax.Array
+    f: jax.Array
+    lower: jax.Array
+    upper: jax.Array
+    has_lower: jax.Array
+    has_upper: jax.Array
+    equality: jax.Array
+
+    def tolerances(self, x, y, eps_abs, eps_rel):
+        """Primal and dual tolerances at (x, y), on OSQP's scales."""
+        primal = eps_abs + eps_rel * _inf_norm(x)
+        dual = eps_abs + eps_rel * jnp.maximum(jnp.maximum(_inf_norm(self.H @ x), _inf_norm(self.f)),
+                                               _inf_norm(y))
+        return primal, dual
+
+
+def _box_steps(box: _Box, c, *, limit, eps_abs, eps_rel):
+    """Active-set steps from the loop state c = (k, x, y, at_lower, at_upper, settled)
+    until the guess settles or k reaches ``limit``."""
+    def body(c):
+        k, _, _, at_lower, at_upper, _ = c
+        x, y = _box_equality_qp(box.H, box.f, box.lower, box.upper, at_lower, at_upper)
+        primal, dual = box.tolerances(x, y, eps_abs, eps_rel)
+        free = ~(at_lower | at_upper)
+        up = box.has_upper & (box.equality | (free & (x > box.upper + primal)) | (at_upper & (y > -dual)))
+        low = box.has_lower & (box.equality | (free & (x < box.lower - primal)) | (at_lower & (y < dual)))
+        low = low & (box.equality | ~up)
+        finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
+        settled = ~finite | (jnp.all(low == at_lower) & jnp.all(up == at_upper))
+        return k + 1, x, y, low, up, settled
+
+    return lax.while_loop(lambda c: (c[0] < limit) & ~c[5], body, c)
+
+
+def _box_active_set(H, f, lower, upper, x0, y0, *, eps_abs, eps_rel):
+    """Primal–dual active-set method for lower ≤ x ≤ upper (Hintermüller, Ito and
+    Kunisch, 2003; a semismooth Newton method on the KKT conditions).
+
+    A step fixes the bounds guessed active, solves for the rest (one SPD system) and
+    re-guesses: a free variable beyond a bound (by more than the primal tolerance)
+    becomes active there, an active one whose multiplier has the wrong sign (by more
+    than the dual tolerance) is freed. An unchanged guess is the solution. It starts
+    from the bounds active at (x0, y0), so a warm start from the previous closed-loop
+    solution mostly needs one step. Returns (solution, solved); a member that cycles,
+    meets a singular free block or has non-finite data is not solved.
+    """
+    H = 0.5 * (H + H.T)
+    has_lower, has_upper = jnp.isfinite(lower), jnp.isfinite(upper)
+    box = _Box(H, f, jnp.where(has_lower, lower, 0.0), jnp.where(has_upper, upper, 0.0),
+               has_lower, has_upper, lower == upper)
+    x0 = jnp.where(jnp.isfinite(x0), x0, 0.0)
+    y0 = jnp.where(jnp.isfinite(y0), y0, 0.0)
+    at_upper0 = has_upper & (box.equality | (y0 > 0) | (x0 >= box.upper))
+    at_lower0 = has_lower & (box.equality | (y0 < 0) | (x0 <= box.lower)) & (box.equality | ~at_upper0)
+    steps = partial(_box_steps, eps_abs=eps_abs, eps_rel=eps_rel)
+    c = (jnp.int32(0), x0, y0, at_lower0, at_upper0, jnp.array(False))
+    c = steps(box, c, limit=min(BOX_BATCH_STEPS, BOX_MAX_STEPS))
+    k, x, y, at_lower, at_upper, settled = unless(c[5] | (c[0] >= BOX_MAX_STEPS),
+                                                  partial(steps, limit=BOX_MAX_STEPS), c, box, c)
+    # Multipliers of the wrong sign (within the dual tolerance) are dropped, x is put on
+    # its bounds (within the primal tolerance), and the residuals are measured there.
+    r_prim = _inf_norm(x - jnp.clip(x, lower, upper))
+    x = jnp.clip(x, lower, upper)
+    y = jnp.where(box.equality, y, jnp.where(at_upper, jnp.maximum(y, 0.0),
+                                             jnp.where(at_lower, jnp.minimum(y, 0.0), 0.0)))
+    r_dual = _inf_norm(H @ x + f + y)
+    primal, dual = box.tolerances(x, y, eps_abs, eps_rel)
+    finite = (jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y)) & jnp.all(jnp.isfinite(H))
+              & jnp.all(jnp.isfinite(f)))
+    solved = settled & finite & (r_prim <= primal) & (r_dual <= dual)
+    sol = QPSolution(x, y, x, jnp.where(solved, Status.SOLVED, Status.MAX_ITERATIONS).astype(jnp.int32),
+                     k, r_prim, r_dual)
+    return sol, solved
+
+
+def _solve_box(H, f, lower, upper, x0, y0, **options):
+    """The active-set method, then the general solver (A = I) for members it leaves unsolved."""
+    sol, solved = _box_active_set(H, f, lower, upper, x0, y0, eps_abs=options["eps_abs"],
+                                  eps_rel=options["eps_rel"])
+
+    def general(H, f, lower, upper, x0, y0):
+        eye = jnp.eye(H.shape[0], dtype=H.dtype)
+        return _solve(_setup(H, eye, lower, upper, 0.1, 1e-6, 10), f, lower, upper, x0, y0, **options)
+
+    start = [jnp.where(jnp.isfinite(v), v, 0.0) for v in (sol.x, sol.y)]
+    return unless(solved, general, sol, H, f, lower, upper, *start)
+
 
 # ---------------------------------------------------------------------------------
 # Implicit differentiation on the active set
@@ -686,6 +727,15 @@ def _bound(name, value, dtype, m, default):
     return b
 
 
+def _warm_start(x0, y0, n, m, dtype):
+    """(x0, y0) as arrays of shapes (n,) and (m,); zeros where not given."""
+    x0 = jnp.zeros(n, dtype) if x0 is None else jnp.asarray(x0, dtype)
+    y0 = jnp.zeros(m, dtype) if y0 is None else jnp.asarray(y0, dtype)
+    _checks.check_shape("x0", x0, (n,))
+    _checks.check_shape("y0", y0, (m,))
+    return x0, y0
+
+
 def _options(dtype, method, max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho,
              polish):
     if method not in METHODS:
@@ -732,17 +782,14 @@ def qp_solve(setup: QPSetup, f, lower, upper, x0=None, y0=None, *, method="ipm",
     _checks.check_shape("f", f, (n,))
     lower = _bound("lower", lower, dtype, m, -jnp.inf)
     upper = _bound("upper", upper, dtype, m, jnp.inf)
-    x0 = jnp.zeros(n, dtype) if x0 is None else jnp.asarray(x0, dtype)
-    y0 = jnp.zeros(m, dtype) if y0 is None else jnp.asarray(y0, dtype)
-    _checks.check_shape("x0", x0, (n,))
-    _checks.check_shape("y0", y0, (m,))
+    x0, y0 = _warm_start(x0, y0, n, m, dtype)
     opts = _options(dtype, method, max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
     return _qp_solve_diff_jit(setup, f, lower, upper, x0, y0, tuple(sorted(opts.items())))
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(6,))
 def _qp_solve_diff(setup, f, lower, upper, x0, y0, options):
-    return _solver(options)(setup, f, lower, upper, x0, y0)
+    return _solve(setup, f, lower, upper, x0, y0, **dict(options))
 
 
 def _qp_solve_fwd(setup, f, lower, upper, x0, y0, options):
@@ -779,7 +826,7 @@ def _masked_kkt_vjp(H, A, lower, upper, sol, x_bar):
 @partial(jax.custom_vjp, nondiff_argnums=(7,))
 def _solve_qp_diff(H, f, A, lower, upper, x0, y0, options):
     setup = _setup(H, A, lower, upper, 0.1, 1e-6, 10)
-    return _solver(options)(setup, f, lower, upper, x0, y0)
+    return _solve(setup, f, lower, upper, x0, y0, **dict(options))
 
 
 def _solve_qp_fwd(H, f, A, lower, upper, x0, y0, options):
@@ -814,15 +861,55 @@ def solve_qp(H, f, A, lower=None, upper=None, x0=None, y0=None, *, method="ipm",
     ([0.5, 1.0], 0)
     """
     H, f, A, lower, upper = _validate_qp(H, f, A, lower, upper)
-    n, m = H.shape[0], A.shape[0]
-    x0 = jnp.zeros(n, H.dtype) if x0 is None else jnp.asarray(x0, H.dtype)
-    y0 = jnp.zeros(m, H.dtype) if y0 is None else jnp.asarray(y0, H.dtype)
+    x0, y0 = _warm_start(x0, y0, H.shape[0], A.shape[0], H.dtype)
     opts = _options(H.dtype, method, max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
     return _solve_qp_diff_jit(H, f, A, lower, upper, x0, y0, tuple(sorted(opts.items())))
 
 
-def solve_box_qp(H, f, lower=None, upper=None, x0=None, y0=None, **options) -> QPSolution:
-    """min ½ xᵀHx + fᵀx s.t. lower ≤ x ≤ upper: :func:`solve_qp` with A = I."""
-    n = jnp.shape(f)[0]
-    dtype = _checks.common_dtype(H, f)
-    return solve_qp(H, f, jnp.eye(n, dtype=dtype), lower, upper, x0, y0, **options)
+def solve_box_qp(H, f, lower=None, upper=None, x0=None, y0=None, *, method="ipm", max_iter=None,
+                 check_every=25, eps_abs=None, eps_rel=None, eps_infeasible=None, adaptive_rho=True,
+                 polish=True) -> QPSolution:
+    """min ½ xᵀHx + fᵀx s.t. lower ≤ x ≤ upper (bounds may be ±inf; lower = upper fixes x_i).
+
+    The fast path for box constraints (input bounds of an MPC in the inputs): a
+    primal–dual active-set method, one SPD solve per step, that ends when its guess of
+    the active bounds stops changing, usually in one step from a warm start (x0, y0)
+    and a few from cold. Members it leaves unsolved (a cycle, a singular free block of
+    a semi-definite H, non-finite data) go to :func:`solve_qp` with A = I, whose
+    options these are; under ``vmap`` only those members, compacted. The solution's x
+    lies within the bounds and y is the bound multiplier (y < 0 at a lower bound).
+    Differentiable in H, f, lower and upper (implicitly, on the active set).
+
+    >>> import numpy as np
+    >>> sol = solve_box_qp(np.array([[2.0, 1.0], [1.0, 2.0]]), np.array([-4.0, 1.0]), -np.ones(2), np.ones(2))
+    >>> np.round(np.asarray(sol.x), 6).tolist(), int(sol.status)  # x₀ = 1 active, x₁ = −(1 + 1)/2
+    ([1.0, -1.0], 0)
+    """
+    n = jnp.shape(f)[0] if jnp.ndim(f) == 1 else None
+    if n is None:
+        raise ValueError(f"f must have 1 dimension, got shape {tuple(jnp.shape(f))}")
+    H, f, _, lower, upper = _validate_qp(H, f, np.eye(n, dtype=_checks.common_dtype(H, f)), lower, upper)
+    x0, y0 = _warm_start(x0, y0, n, n, H.dtype)
+    opts = _options(H.dtype, method, max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
+    return _solve_box_qp_diff_jit(H, f, lower, upper, x0, y0, tuple(sorted(opts.items())))
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(6,))
+def _solve_box_qp_diff(H, f, lower, upper, x0, y0, options):
+    return _solve_box(H, f, lower, upper, x0, y0, **dict(options))
+
+
+def _solve_box_qp_fwd(H, f, lower, upper, x0, y0, options):
+    sol = _solve_box_qp_diff(H, f, lower, upper, x0, y0, options)
+    return sol, (H, lower, upper, sol)
+
+
+def _solve_box_qp_bwd(options, saved, cotangents):
+    H, lower, upper, sol = saved
+    eye = jnp.eye(H.shape[0], dtype=H.dtype)
+    H_bar, f_bar, _, l_bar, u_bar = _masked_kkt_vjp(H, eye, lower, upper, sol, cotangents.x)
+    return H_bar, f_bar, l_bar, u_bar, jnp.zeros_like(sol.x), jnp.zeros_like(sol.y)
+
+
+_solve_box_qp_diff.defvjp(_solve_box_qp_fwd, _solve_box_qp_bwd)
+_solve_box_qp_diff_jit = jax.jit(_solve_box_qp_diff, static_argnums=(6,))

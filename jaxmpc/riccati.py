@@ -22,8 +22,9 @@ import numpy as np
 from jax import lax
 
 from . import _checks
+from ._batching import unless
 from ._checks import Status
-from ._linalg import default_tol, eps, fro, masked, mm, spectral_radius, stein_doubling, symmetrize
+from ._linalg import default_tol, eps, fro, masked, mm, solve, spectral_radius, stein_doubling, symmetrize
 
 
 class RiccatiSolution(NamedTuple):
@@ -57,25 +58,34 @@ class LQRSolution(NamedTuple):
 # Doubling iteration and its implicit gradient
 
 
+BATCH_STEPS = 6  # doubling steps a whole batch takes; members not converged then go on compacted
+
+
 def _sda(A, B, Q, R, S, max_iter, tol):
-    """SDA for the DARE; returns (X, iterations, converged, blew_up, singular_R)."""
+    """SDA for the DARE; returns (X, iterations, converged, blew_up, singular_R).
+
+    Under ``vmap`` every member takes up to ``BATCH_STEPS`` steps (most converge in
+    4–6); the others continue on their own (:func:`jaxmpc._batching.unless`).
+    """
     n = A.shape[0]
-    R_inv_BS = jnp.linalg.solve(R, jnp.concatenate([B.T, S.T], axis=1))
+    R_inv_BS = solve(R, jnp.concatenate([B.T, S.T], axis=1))
     R_inv_BT, R_inv_ST = R_inv_BS[:, :n], R_inv_BS[:, n:]
     A0 = A - mm(B, R_inv_ST)
     H0 = symmetrize(Q - mm(S, R_inv_ST))
     G0 = symmetrize(mm(B, R_inv_BT))
     singular_R = ~(jnp.all(jnp.isfinite(A0)) & jnp.all(jnp.isfinite(H0)) & jnp.all(jnp.isfinite(G0)))
     tiny = jnp.finfo(A.dtype).tiny
-    eye = jnp.eye(n, dtype=A.dtype)
 
-    def cond(c):
+    def running(c, limit):
         k, _, _, _, converged, blew_up = c
-        return (k < max_iter) & ~converged & ~blew_up
+        return (k < limit) & ~converged & ~blew_up
+
+    def steps(c, limit):
+        return lax.while_loop(partial(running, limit=limit), body, c)
 
     def body(c):
         k, Ak, Gk, Hk, _, _ = c
-        V = jnp.linalg.solve(eye + mm(Gk, Hk), jnp.concatenate([Ak, Gk], axis=1))
+        V = solve(jnp.eye(n, dtype=Ak.dtype) + mm(Gk, Hk), jnp.concatenate([Ak, Gk], axis=1))
         V1, V2 = V[:, :n], V[:, n:]
         A1 = mm(Ak, V1)
         G1 = symmetrize(Gk + mm(mm(Ak, V2), Ak.T))
@@ -86,14 +96,15 @@ def _sda(A, B, Q, R, S, max_iter, tol):
         return k + 1, keep(A1, Ak), keep(G1, Gk), keep(H1, Hk), converged & finite, ~finite
 
     init = (jnp.int32(0), A0, G0, H0, jnp.array(False), singular_R)
-    k, _, _, X, converged, blew_up = lax.while_loop(cond, body, init)
+    c = steps(init, min(BATCH_STEPS, max_iter))
+    k, _, _, X, converged, blew_up = unless(~running(c, max_iter), partial(steps, limit=max_iter), c, c)
     return X, k, converged, blew_up & ~singular_R, singular_R
 
 
 def _gain(A, B, R, S, X):
     """K = (R + Bᵀ X B)⁻¹ (Bᵀ X A + Sᵀ)."""
     XB = mm(X, B)
-    return jnp.linalg.solve(R + mm(B.T, XB), mm(XB.T, A) + S.T)
+    return solve(R + mm(B.T, XB), mm(XB.T, A) + S.T)
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(5, 6))

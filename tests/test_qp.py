@@ -215,3 +215,18 @@ def test_spd_inverse_by_halves_matches_numpy(dtype):
     ref = np.linalg.inv(K)
     scale = np.max(np.abs(ref), axis=(1, 2), keepdims=True)
     assert np.max(np.abs(inv - ref) / scale) <= TOL[dtype]["loose"]
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_pivoted_solve_matches_numpy(dtype):
+    """The array-form Gauss–Jordan solve needs its row swaps (zero leading pivots)."""
+    from jaxmpc._linalg import SOLVE_UNROLL_MAX, solve
+
+    rng = np.random.default_rng(13)
+    for n in (1, 2, 3, SOLVE_UNROLL_MAX, SOLVE_UNROLL_MAX + 1):
+        M = rng.normal(size=(6, n, n)) + 2.0 * np.eye(n)
+        M[:, 0, 0] = 0.0 if n > 1 else 1.0
+        rhs = rng.normal(size=(6, n, 2 * n))
+        x = np.asarray(jax.jit(jax.vmap(solve))(M.astype(dtype), rhs.astype(dtype)), np.float64)
+        ref = np.linalg.solve(M, rhs)
+        assert np.max(np.abs(x - ref)) / np.max(np.abs(ref)) <= TOL[dtype]["loose"], n

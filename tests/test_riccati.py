@@ -143,6 +143,24 @@ def test_batch_isolation_with_failed_and_nonfinite_members():
             np.testing.assert_array_equal(batch.X[i], solo.X)
 
 
+def test_slow_members_of_a_batch_continue_alone_and_equal_their_solo_solves():
+    """Members still doubling after BATCH_STEPS go on compacted; all equal their solo solves."""
+    rng = np.random.default_rng(8)
+    problems = [random_dare_problem(rng, 3, 1) for _ in range(12)]
+    slow = [(np.diag([1.0, 0.999, 0.5]), np.ones((3, 1)), q * np.eye(3), np.eye(1), None)
+            for q in (1e-6, 1e-7, 1e-8)]
+    problems[2], problems[7], problems[11] = slow
+    batch = batched_dare(*_stack(problems, 3, 1))
+    iterations = np.asarray(batch.iterations)
+    assert np.all(np.asarray(batch.status) == jm.Status.SOLVED)
+    assert iterations.min() <= riccati.BATCH_STEPS < iterations.max()
+    for i, (A, B, Q, R, S) in enumerate(problems):
+        solo = jm.solve_dare(A, B, Q, R)
+        assert int(solo.iterations) == iterations[i]
+        np.testing.assert_allclose(batch.X[i], solo.X, rtol=1e-13, atol=1e-15)
+        assert rel_err(batch.X[i], sla.solve_discrete_are(A, B, Q, R)) <= TOL[np.float64]["design"]
+
+
 def test_max_iterations_is_reported():
     rng = np.random.default_rng(6)
     A, B, Q, R, _ = random_dare_problem(rng, 4, 2, unstable=True)
