@@ -59,11 +59,13 @@ def main():
              lambda i: control.dlqe(A[i], np.eye(n), C[i], R1, R2), lambda sol, i: sol.P[i]),
         ]
         for name, fn, fargs, scipy_fn, ctrl_fn, pick in cases:
+            # The Python loops first: XLA's CPU threads keep spinning for a while after a
+            # batched run and slow a loop timed right after it (scipy at n = 10 read 2-3x slow).
+            scipy_us = time_loop(scipy_fn, [(i,) for i in loop]) * 1e6
+            ctrl_us = time_loop(ctrl_fn, [(i,) for i in loop]) * 1e6
             compile_s, run_s = time_compiled(fn, *fargs)
             sol = fn(*fargs)
             per_plant = run_s / args.batch * 1e6
-            scipy_us = time_loop(scipy_fn, [(i,) for i in loop]) * 1e6
-            ctrl_us = time_loop(ctrl_fn, [(i,) for i in loop]) * 1e6
             err = max(float(np.max(np.abs(pick(sol, i) - scipy_fn(i))) / np.max(np.abs(scipy_fn(i))))
                       for i in loop)
             solved = int(np.sum(np.asarray(sol.status) == 0))

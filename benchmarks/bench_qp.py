@@ -50,6 +50,16 @@ def osqp_loop(H, A, F, L, U, eps, polish=False):
     return (time.perf_counter() - t0) / len(F), np.array(xs)
 
 
+def osqp_rows(H, A, F, L, U, gap_of, note=""):
+    """Table rows of the OSQP loop at eps 1e-4 and 1e-6. Call it before any batched run:
+    XLA's CPU threads keep spinning for a while after one and slow a loop timed then."""
+    rows = []
+    for eps in (1e-4, 1e-6):
+        per, X = osqp_loop(H, A, F, L, U, eps)
+        rows.append((f"OSQP loop eps {eps:g}", per, gap_of(X), note))
+    return rows
+
+
 def jax_peers(H, A, tol):
     """jaxopt's BoxOSQP and qpax's interior point, vmapped over (F, lower, upper)."""
     from jaxopt import BoxOSQP
@@ -100,6 +110,7 @@ def scaling(steps):
     print("scaling with the number of variables q·m (µs/QP; jaxmpc cold, warm, OSQP 1e-6):")
     for q in (5, 10, 25, 50):
         H, A, F, L, U = closed_loop_qps(2, steps, p=max(20, q), q=q)
+        osqp_per, X = osqp_loop(H, A, F, L, U, 1e-6)  # before any batched run
         setup = jm.qp_setup(H, A, L[0], U[0])
         solve = jax.jit(jax.vmap(lambda f, lo, up, x0, y0: jm.qp_solve(setup, f, lo, up, x0, y0)))
         zeros_x, zeros_y = np.zeros((len(F), H.shape[0])), np.zeros((len(F), A.shape[0]))
@@ -108,7 +119,6 @@ def scaling(steps):
         first = np.arange(len(F)) % steps == 0
         X0, Y0 = (np.where(first[:, None], 0.0, np.roll(np.asarray(v), 1, axis=0)) for v in (cold.x, cold.y))
         _, warm_s = time_compiled(solve, F, L, U, X0, Y0, repeats=3)
-        osqp_per, X = osqp_loop(H, A, F, L, U, 1e-6)
         value = lambda X: 0.5 * np.einsum("bi,ij,bj->b", X, H, X) + np.einsum("bi,bi->b", F, X)  # noqa: E731
         gap = np.max((value(np.asarray(cold.x)) - value(X)) / np.maximum(1, np.abs(value(X))))
         print(f"  q·m = {H.shape[0]:>3}, {A.shape[0]:>3} rows: {cold_s / len(F) * 1e6:8.1f} "
@@ -127,6 +137,7 @@ def box(runs, steps):
     gap_of = lambda X: np.max(np.abs(objective(X) - ref) / np.maximum(1, np.abs(ref)))  # noqa: E731
     first = np.arange(len(F)) % steps == 0
     shifted = lambda v: np.where(first[:, None], 0.0, np.roll(np.asarray(v), 1, axis=0))  # noqa: E731
+    osqp = osqp_rows(H, eye, F, L, U, gap_of, "A = I, warm start")
     setup = jm.qp_setup(H, eye, L[0], U[0])
     solvers = [("jaxmpc solve_box_qp", jax.jit(jax.vmap(lambda f, lo, up, x0, y0: jm.solve_box_qp(H, f, lo, up, x0, y0)))),
                ("jaxmpc qp_solve, A = I", jax.jit(jax.vmap(lambda f, lo, up, x0, y0: jm.qp_solve(setup, f, lo, up, x0, y0))))]
@@ -142,9 +153,7 @@ def box(runs, steps):
             rows.append((f"{label}, {case}", run_s / len(F), gap_of(np.asarray(sol.x)),
                          f"compile {compile_s:.1f} s, {int(np.sum(np.asarray(sol.status) == 0))}/{len(F)} solved, "
                          f"iterations median {np.median(sol.iterations):.0f} max {np.max(sol.iterations)}"))
-    for eps in (1e-4, 1e-6):
-        per, X = osqp_loop(H, eye, F, L, U, eps)
-        rows.append((f"OSQP loop eps {eps:g}", per, gap_of(X), "A = I, warm start"))
+    rows += osqp
     active = np.mean(np.any((np.asarray(cold.x) <= L + 1e-9) | (np.asarray(cold.x) >= U - 1e-9), axis=1))
     print(f"{len(F)} box QPs (input bounds only), {n} variables, float64; {active:.0%} with an active bound")
     print(f"{'solver':<32}{'QPs/s':>10}{'us/QP':>9}{'vs first':>10}{'max obj gap':>13}")
@@ -173,6 +182,7 @@ def main():
     ref = objective(X_ref)
     gap_of = lambda X: np.max(np.abs(objective(X) - ref) / np.maximum(1, np.abs(ref)))  # noqa: E731
 
+    osqp = osqp_rows(H, A, F, L, U, gap_of)
     setup = jm.qp_setup(H, A, L[0], U[0])
     rows = []
     for label, options in [("jaxmpc ipm (default)", {}), ("jaxmpc admm", dict(method="admm"))]:
@@ -195,9 +205,7 @@ def main():
     rows.append(("jaxmpc ipm, warm start", run_s / batch, gap_of(np.asarray(sol.x)),
                  f"compile {compile_s:.1f} s, {int(np.sum(np.asarray(sol.iterations) == 0))}/{batch} "
                  f"solved by the warm active set"))
-    for eps in (1e-4, 1e-6):
-        per, X = osqp_loop(H, A, F, L, U, eps)
-        rows.append((f"OSQP loop eps {eps:g}", per, gap_of(X), ""))
+    rows += osqp
     for label, solve, note in [] if args.skip_peers else jax_peers(H, A, args.peer_tol):
         compile_s, run_s = time_compiled(solve, F, L, U, repeats=3)
         rows.append((label, run_s / batch, gap_of(np.asarray(solve(F, L, U))), f"compile {compile_s:.1f} s, {note}"))

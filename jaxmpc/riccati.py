@@ -6,7 +6,10 @@
 
 by the structure-preserving doubling algorithm (SDA; Chu, Fan, Lin and Wang, 2004),
 which converges quadratically, needs no eigen- or Schur decomposition and so runs
-under ``jit``/``vmap`` on any backend with a bounded iteration count. Its gradient is
+under ``jit``/``vmap`` on any backend with a bounded iteration count (a singular R
+is regularised; whether X stabilises is read off the doubling's own powers of the
+closed loop). All examples of the DAREX collection with real data
+(Benner, Laub and Mehrmann, 1995, as in scipy's tests) solve to scipy's accuracy. Its gradient is
 implicit: the adjoint of the DARE at the stabilising solution is a Stein equation in
 the closed-loop matrix A − B K, solved by doubling too.
 """
@@ -61,9 +64,25 @@ class LQRSolution(NamedTuple):
 BATCH_STEPS = 6  # doubling steps a whole batch takes; members not converged then go on compacted
 
 
-def _sda(A, B, Q, R, S, max_iter, tol):
-    """SDA for the DARE; returns (X, iterations, converged, blew_up, singular_R).
+class _Doubling(NamedTuple):
+    """What the doubling returns: X, the power S^(2^(k−1)) of the closed loop S that its
+    last step formed, the steps taken k and flags."""
 
+    X: jax.Array
+    power: jax.Array
+    iterations: jax.Array
+    converged: jax.Array
+    blew_up: jax.Array
+    singular_R: jax.Array
+
+
+def _sda(A, B, Q, R, S, max_iter, tol) -> _Doubling:
+    """SDA for the DARE.
+
+    A_(k+1) = A_k (I + G_k H_k)⁻¹ A_k, G_(k+1) = G_k + A_k (I + G_k H_k)⁻¹ G_k A_kᵀ,
+    H_(k+1) = H_k + A_kᵀ H_k (I + G_k H_k)⁻¹ A_k from A_0 = A − B R⁻¹ Sᵀ,
+    G_0 = B R⁻¹ Bᵀ, H_0 = Q − S R⁻¹ Sᵀ; H_k → X and A_k = (I + G_k X) S^(2^k), so
+    the step's (I + G_k H_k)⁻¹ A_k tends to S^(2^k).
     Under ``vmap`` every member takes up to ``BATCH_STEPS`` steps (most converge in
     4–6); the others continue on their own (:func:`jaxmpc._batching.unless`).
     """
@@ -77,14 +96,14 @@ def _sda(A, B, Q, R, S, max_iter, tol):
     tiny = jnp.finfo(A.dtype).tiny
 
     def running(c, limit):
-        k, _, _, _, converged, blew_up = c
+        k, _, _, _, converged, blew_up, _ = c
         return (k < limit) & ~converged & ~blew_up
 
     def steps(c, limit):
         return lax.while_loop(partial(running, limit=limit), body, c)
 
     def body(c):
-        k, Ak, Gk, Hk, _, _ = c
+        k, Ak, Gk, Hk, _, _, _ = c
         V = solve(jnp.eye(n, dtype=Ak.dtype) + mm(Gk, Hk), jnp.concatenate([Ak, Gk], axis=1))
         V1, V2 = V[:, :n], V[:, n:]
         A1 = mm(Ak, V1)
@@ -93,12 +112,23 @@ def _sda(A, B, Q, R, S, max_iter, tol):
         finite = jnp.all(jnp.isfinite(A1)) & jnp.all(jnp.isfinite(G1)) & jnp.all(jnp.isfinite(H1))
         converged = fro(H1 - Hk) <= tol * jnp.maximum(fro(H1), tiny)
         keep = lambda new, old: jnp.where(finite, new, old)  # noqa: E731
-        return k + 1, keep(A1, Ak), keep(G1, Gk), keep(H1, Hk), converged & finite, ~finite
+        return k + 1, keep(A1, Ak), keep(G1, Gk), keep(H1, Hk), converged & finite, ~finite, V1
 
-    init = (jnp.int32(0), A0, G0, H0, jnp.array(False), singular_R)
+    init = (jnp.int32(0), A0, G0, H0, jnp.array(False), singular_R, A0)
     c = steps(init, min(BATCH_STEPS, max_iter))
-    k, _, _, X, converged, blew_up = unless(~running(c, max_iter), partial(steps, limit=max_iter), c, c)
-    return X, k, converged, blew_up & ~singular_R, singular_R
+    k, _, _, X, converged, blew_up, power = unless(~running(c, max_iter), partial(steps, limit=max_iter), c, c)
+    return _Doubling(X, power, k, converged, blew_up & ~singular_R, singular_R)
+
+
+def _doubling(A, B, Q, R, S, max_iter, tol) -> _Doubling:
+    """The doubling, on R + εI where R is singular (no weight on an input, or
+    noise-free measurements in the dual), ε = ε_mach^¾ (‖R‖ + ‖B‖² ‖Q‖): X moves by
+    O(ε) relative (R + Bᵀ X B is regular at the solution), e.g. 5e-13 on DAREX example 3."""
+    dtype = A.dtype
+    singular_R = ~jnp.all(jnp.isfinite(solve(R, jnp.concatenate([B.T, S.T], axis=1))))
+    scale = fro(R) + fro(B) ** 2 * fro(Q) + jnp.finfo(dtype).tiny
+    shift = jnp.where(singular_R, eps(dtype) ** 0.75 * scale, 0.0)
+    return _sda(A, B, Q, R + shift * jnp.eye(R.shape[0], dtype=dtype), S, max_iter, tol)
 
 
 def _gain(A, B, R, S, X):
@@ -109,12 +139,12 @@ def _gain(A, B, R, S, X):
 
 @partial(jax.custom_vjp, nondiff_argnums=(5, 6))
 def _dare_core(A, B, Q, R, S, max_iter, tol):
-    return _sda(A, B, Q, R, S, max_iter, tol)
+    return _doubling(A, B, Q, R, S, max_iter, tol)
 
 
 def _dare_core_fwd(A, B, Q, R, S, max_iter, tol):
-    out = _sda(A, B, Q, R, S, max_iter, tol)
-    return out, (A, B, R, S, out[0])
+    out = _doubling(A, B, Q, R, S, max_iter, tol)
+    return out, (A, B, R, S, out.X)
 
 
 def _dare_core_bwd(max_iter, tol, saved, cotangents):
@@ -152,18 +182,18 @@ def _solve_dare(A, B, Q, R, S, max_iter, tol):
     R = jnp.where(finite_in, R, eye_m)
     Q, R = symmetrize(Q), symmetrize(R)
 
-    X, iterations, converged, blew_up, singular_R = _dare_core(A, B, Q, R, S, max_iter, tol)
+    out = _dare_core(A, B, Q, R, S, max_iter, tol)
+    X = out.X
     K = _gain(A, B, R, S, X)
     ok_K = jnp.all(jnp.isfinite(K))
     K = masked(ok_K, K)
 
     Xs, Ks = lax.stop_gradient(X), lax.stop_gradient(K)
-    A_cl = A - mm(B, Ks)
-    radius = spectral_radius(A_cl)
     res = mm(mm(A.T, Xs), A) - Xs - mm(mm(mm(A.T, Xs), B) + S, Ks) + Q
     residual = fro(res) / jnp.maximum(fro(Xs) + fro(Q), jnp.finfo(dtype).tiny)
-
-    stable = radius < 1.0 - jnp.sqrt(eps(dtype))
+    radius, stable = _closed_loop_stability(A - mm(B, Ks), lax.stop_gradient(out.power),
+                                            jnp.maximum(out.iterations - 1, 0))
+    converged, blew_up, singular_R = out.converged, out.blew_up, out.singular_R
     accurate = residual <= jnp.sqrt(eps(dtype))
     status = jnp.select(
         [~finite_in, singular_R | ~ok_K, blew_up, ~converged, ~stable, ~accurate],
@@ -171,7 +201,23 @@ def _solve_dare(A, B, Q, R, S, max_iter, tol):
          Status.NOT_STABILIZABLE, Status.SOLVED_INACCURATE],
         Status.SOLVED,
     ).astype(jnp.int32)
-    return RiccatiSolution(X, K, status, iterations, residual, radius)
+    return RiccatiSolution(X, K, status, out.iterations, residual, radius)
+
+
+def _closed_loop_stability(A_cl, P, j):
+    """(ρ(A_cl) estimate, whether X is stabilising), read off the doubling's power
+    P = S^(2^j) of the closed loop: stabilising iff ρ(P) < 1 − √ε. Testing the power
+    keeps the test's margin on ρ(S) at about √ε / 2^j, so a slow but stable loop that
+    the doubling resolved in many steps (ρ = 1 − 1e-8, DAREX example 14) is not taken
+    for a unit-circle mode, which keeps ρ(P) = 1. ρ(S) = ρ(P)^(1/2^j); where P has
+    underflowed (fast loops), the estimate is that of A_cl itself.
+    """
+    dtype = A_cl.dtype
+    size = fro(P)
+    use_P = jnp.isfinite(size) & (size > jnp.finfo(dtype).tiny / eps(dtype))
+    estimate = spectral_radius(jnp.where(use_P, P, A_cl))
+    radius = jnp.where(use_P, jnp.exp(jnp.log(estimate) / 2.0 ** j.astype(dtype)), estimate)
+    return radius, estimate < 1.0 - jnp.sqrt(eps(dtype))
 
 
 _solve_dare_jit = jax.jit(_solve_dare, static_argnames=("max_iter", "tol"))
@@ -232,7 +278,9 @@ def solve_dare(A, B, Q, R, S=None, *, max_iter=None, tol=None) -> RiccatiSolutio
     stabilising solution exists ((A, B) not stabilisable, or a mode on the unit circle
     invisible to Q), ``MAX_ITERATIONS`` when the doubling did not settle within
     ``max_iter`` steps (default 50, i.e. powers up to 2^50 of the closed loop),
-    ``NON_FINITE`` for NaN/inf input and ``SINGULAR`` when R or R + Bᵀ X B is singular.
+    ``NON_FINITE`` for NaN/inf input and ``SINGULAR`` when R + Bᵀ X B is singular. A
+    singular R (no weight on some input, noise-free measurements in the dual) is
+    regularised by ε_mach^¾ of the data's scale (DAREX example 3: X within 5e-13).
     ``tol`` is the relative change of X that stops the doubling (default 1e-8 in
     float64, 1e-4 in float32; convergence is quadratic, so X is then accurate to
     rounding). Differentiable in all matrix arguments (implicit gradient).

@@ -161,6 +161,43 @@ def test_slow_members_of_a_batch_continue_alone_and_equal_their_solo_solves():
         assert rel_err(batch.X[i], sla.solve_discrete_are(A, B, Q, R)) <= TOL[np.float64]["design"]
 
 
+# Examples of the DAREX collection (Benner, Laub and Mehrmann, 1995; default parameters).
+DAREX = {
+    "3, R = 0": (np.array([[2.0, -1.0], [1.0, 0.0]]), np.array([[1.0], [0.0]]),
+                 np.diag([0.0, 1.0]), np.zeros((1, 1))),
+    "12, least accurate": (np.array([[0.0, 1e6], [0.0, 0.0]]), np.array([[0.0], [1.0]]), np.eye(2), np.eye(1)),
+    "13, weights 1e6": (np.array([[16.0, 10.0, -2.0], [10.0, 13.0, -8.0], [-2.0, -8.0, 7.0]]) / 9.0,
+                        np.eye(3), 1e6 * np.eye(3), 1e6 * np.eye(3)),
+    "14, pole at 1 - 1e-8": (np.diag(np.ones(3), -1) + np.diag([1.0 - 1e-8, 0.0, 0.0, 0.0]),
+                             np.array([[1e-8], [0.0], [0.0], [0.0]]), np.diag([0.0, 0.0, 0.0, 1.0]),
+                             np.array([[0.25]])),
+}
+
+
+@pytest.mark.parametrize("name", DAREX)
+def test_darex_examples(name):
+    """Singular R (regularised), a loop slower than 1 − 1e-8 (stability read off the
+    doubling's powers) and badly scaled data."""
+    A, B, Q, R = DAREX[name]
+    sol = jm.solve_dare(A, B, Q, R)
+    assert int(sol.status) == jm.Status.SOLVED, jm.Status(int(sol.status)).name
+    X = np.asarray(sol.X)
+    residual = A.T @ X @ A - X - A.T @ X @ B @ np.linalg.solve(R + B.T @ X @ B, B.T @ X @ A) + Q
+    assert np.max(np.abs(residual)) <= 1e-9 * max(np.max(np.abs(X)), 1.0)
+    assert rel_err(X, sla.solve_discrete_are(A, B, Q, R)) <= 1e-6  # scipy's own accuracy on example 14
+    assert float(sol.closed_loop_radius) < 1.0
+
+
+def test_singular_r_member_of_a_batch_leaves_the_others_unchanged():
+    A, B, Q, R = DAREX["3, R = 0"]
+    rng = np.random.default_rng(9)
+    good = random_dare_problem(rng, 2, 1)[:4]
+    batch = jax.vmap(jm.solve_dare)(*(np.stack([a, b]) for a, b in zip((A, B, Q, R), good)))
+    assert list(np.asarray(batch.status)) == [jm.Status.SOLVED, jm.Status.SOLVED]
+    assert rel_err(batch.X[0], sla.solve_discrete_are(A, B, Q, R)) <= 1e-9
+    np.testing.assert_allclose(batch.X[1], jm.solve_dare(*good).X, rtol=1e-13, atol=1e-15)
+
+
 def test_max_iterations_is_reported():
     rng = np.random.default_rng(6)
     A, B, Q, R, _ = random_dare_problem(rng, 4, 2, unstable=True)

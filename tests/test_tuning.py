@@ -63,11 +63,11 @@ def test_objective_gradients_match_finite_differences(design):
              "alpha": jnp.asarray(rng.uniform(-1.0, 2.5, count)),
              "q": jnp.asarray(np.log(rng.uniform(0.003, 0.1, count)))}
     direction = {k: jnp.asarray(rng.normal(size=count)) for k in theta}
-    values, grads = jax.jit(jax.vmap(jax.value_and_grad(obj)))(theta)
+    value_and_grad = jax.jit(jax.vmap(jax.value_and_grad(obj)))  # one compile serves the differences too
+    values, grads = value_and_grad(theta)
     h = 1e-5
-    f = jax.jit(jax.vmap(obj))
-    plus = f({k: theta[k] + h * direction[k] for k in theta})
-    minus = f({k: theta[k] - h * direction[k] for k in theta})
+    plus = value_and_grad({k: theta[k] + h * direction[k] for k in theta})[0]
+    minus = value_and_grad({k: theta[k] - h * direction[k] for k in theta})[0]
     fd = np.asarray((plus - minus) / (2 * h))
     ad = np.asarray(sum(grads[k] * direction[k] for k in theta))
     assert np.all(np.isfinite(values)) and np.all(np.isfinite(ad))
