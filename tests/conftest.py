@@ -1,7 +1,13 @@
 """Test set-up: float64 available (tests may set global config; the library never does),
 per-dtype tolerances in one table, and generators of random design problems."""
 
-import jax
+import os
+
+# The test problems are small, so the suite's time goes mostly to XLA compiling; LLVM
+# at optimisation level 0 cuts that by about a quarter (the benchmarks keep the default).
+os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0")
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 

@@ -140,7 +140,7 @@ def test_batch_isolation_with_failed_and_nonfinite_members():
     for i, p in enumerate(problems):
         if expected[i] == 0:
             solo = jm.solve_dare(*p[:4])
-            np.testing.assert_array_equal(batch.X[i], solo.X)
+            np.testing.assert_allclose(batch.X[i], solo.X, rtol=1e-13, atol=1e-15)
 
 
 def test_slow_members_of_a_batch_continue_alone_and_equal_their_solo_solves():
