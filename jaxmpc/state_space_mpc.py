@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
+from ._linalg import spectral_radius
 from .controllers import MPCState, _estimator_model, _window, _window_rows, mpc_init, solve_move_plan
 from .kalman import solve_kalman_predictor
 from .model import LinearModel, Noise
@@ -95,8 +96,10 @@ class StateSpaceMPCInfo(NamedTuple):
 
 def _terminal_weight(Phi, Gamma, w_x, w_u):
     """w∞ of eq. 206 (w∞ = w_x + Φᵀ w∞ Φ) for stable Φ; for unstable Φ the DARE
-    solution, the LQ cost-to-go (Muske and Rawlings 1993; ERRATA)."""
-    stable = jnp.max(jnp.abs(jnp.linalg.eigvals(Phi))) < 1.0
+    solution, the LQ cost-to-go (Muske and Rawlings 1993; ERRATA). Stability by
+    :func:`~jaxmpc._linalg.spectral_radius` (no non-symmetric eigensolver, which JAX
+    has on CPU only)."""
+    stable = spectral_radius(Phi) < 1.0
     lyap = dlyap(jnp.where(stable, Phi, 0.0).T, w_x)
     riccati = solve_lqr(Phi, Gamma, w_x, w_u).S
     return jnp.where(stable, lyap, riccati)
