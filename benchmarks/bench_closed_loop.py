@@ -107,6 +107,10 @@ def main():
                                         jnp.zeros(4), r, w=w_i, v=v_i)
         return jax.jit(jax.vmap(run))
 
+    # The Python loop first: XLA's CPU threads keep spinning for a while after a batched
+    # run and slow a loop timed right after it.
+    per, Y, U, statuses = osqp_loop(params, setpoints, w, v)
+    osqp_row = ("OSQP Python loop", per, cost(Y, U, setpoints), f"eps 1e-6, warm start, {statuses}")
     rows = []
     n = args.runs * args.steps
     for label, step, ctrl, init in [
@@ -119,8 +123,7 @@ def main():
         fallbacks = int(np.sum(np.asarray(traj.info.fallback)))
         rows.append((label, run_s / n, cost(np.asarray(traj.y), np.asarray(traj.u), setpoints),
                      f"compile {compile_s:.1f} s, fallbacks {fallbacks}"))
-    per, Y, U, statuses = osqp_loop(params, setpoints, w, v)
-    rows.append(("OSQP Python loop", per, cost(Y, U, setpoints), f"eps 1e-6, warm start, {statuses}"))
+    rows.append(osqp_row)
     base = rows[-1][1]
     print("OSQP and 'hard outputs' solve the same QPs; 'soft outputs' (the jaxmpc default) adds a slack")
     print(f"{args.runs} runs x {args.steps} steps, float64")
