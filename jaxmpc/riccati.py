@@ -123,7 +123,7 @@ def _sda(A, B, Q, R, S, max_iter, tol) -> _Doubling:
 def _doubling(A, B, Q, R, S, max_iter, tol) -> _Doubling:
     """The doubling, on R + εI where R is singular (no weight on an input, or
     noise-free measurements in the dual), ε = ε_mach^¾ (‖R‖ + ‖B‖² ‖Q‖): X moves by
-    O(ε) relative (R + Bᵀ X B is regular at the solution), e.g. 5e-13 on DAREX example 3."""
+    O(ε) relative (R + Bᵀ X B is regular at the solution): 9e-12 from scipy on DAREX example 3."""
     dtype = A.dtype
     singular_R = ~jnp.all(jnp.isfinite(solve(R, jnp.concatenate([B.T, S.T], axis=1))))
     scale = fro(R) + fro(B) ** 2 * fro(Q) + jnp.finfo(dtype).tiny
@@ -280,7 +280,7 @@ def solve_dare(A, B, Q, R, S=None, *, max_iter=None, tol=None) -> RiccatiSolutio
     ``max_iter`` steps (default 50, i.e. powers up to 2^50 of the closed loop),
     ``NON_FINITE`` for NaN/inf input and ``SINGULAR`` when R + Bᵀ X B is singular. A
     singular R (no weight on some input, noise-free measurements in the dual) is
-    regularised by ε_mach^¾ of the data's scale (DAREX example 3: X within 5e-13).
+    regularised by ε_mach^¾ of the data's scale (DAREX example 3: X within 1e-11 of scipy's).
     ``tol`` is the relative change of X that stops the doubling (default 1e-8 in
     float64, 1e-4 in float32; convergence is quadratic, so X is then accurate to
     rounding). Differentiable in all matrix arguments (implicit gradient).
