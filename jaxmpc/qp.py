@@ -47,8 +47,8 @@ more, and under ``vmap`` that tail sets the time of the whole batch (measured: a
 :func:`solve_box_qp` (bounds on x alone, e.g. the input bounds of an MPC in the
 inputs) first runs a primal–dual active-set method, one SPD solve per step, which
 settles in 1–5 steps on closed-loop MPC QPs; the members it leaves unsolved go to the
-method above with A = I (measured: 4–5 µs per QP against 7–19 for the general path
-and 32 for the OSQP loop at 1e-6, 10 variables, batch of 1,000).
+method above with A = I (measured: 4–5 µs per QP against 7–21 for the general path
+and 28 for the OSQP loop at 1e-6, 10 variables, batch of 1,000).
 
 Inverses use :func:`~jaxmpc._linalg.spd_inverse` (no LAPACK call inside the loops;
 see there for the jaxlib deadlock this avoids). Work under ``vmap`` is bounded by
@@ -77,6 +77,7 @@ from ._linalg import masked, spd_inverse
 
 RHO_EQ_SCALE = 1e3
 RHO_MIN, RHO_MAX = 1e-6, 1e6
+RHO, SIGMA, SCALING_ITERS = 0.1, 1e-6, 10  # set-up defaults (qp_setup and the one-shot solvers)
 ALPHA = 1.6
 POLISH_ROUNDS = 2
 EQ_QP_ITERS = 10
@@ -170,7 +171,7 @@ def _ruiz(H, A, iters):
     return D, E, c, c * Hs, As
 
 
-def _setup(H, A, lower, upper, rho, sigma, scaling_iters):
+def _setup(H, A, lower, upper, rho=RHO, sigma=SIGMA, scaling_iters=SCALING_ITERS):
     H = 0.5 * (H + H.T)
     D, E, c, Hs, As = _ruiz(H, A, scaling_iters)
     rho_vec = _row_rho(jnp.asarray(rho, H.dtype), lower, upper)
@@ -623,7 +624,7 @@ def _box_active_set(H, f, lower, upper, x0, y0, *, eps_abs, eps_rel):
     than the dual tolerance) is freed. An unchanged guess is the solution. It starts
     from the bounds active at (x0, y0), so a warm start from the previous closed-loop
     solution mostly needs one step. Returns (solution, solved); a member that cycles,
-    meets a singular free block or has non-finite data is not solved.
+    meets a singular free block, or has non-finite data or crossed bounds is not solved.
     """
     H = 0.5 * (H + H.T)
     has_lower, has_upper = jnp.isfinite(lower), jnp.isfinite(upper)
@@ -646,9 +647,10 @@ def _box_active_set(H, f, lower, upper, x0, y0, *, eps_abs, eps_rel):
                                              jnp.where(at_lower, jnp.minimum(y, 0.0), 0.0)))
     r_dual = _inf_norm(H @ x + f + y)
     primal, dual = box.tolerances(x, y, eps_abs, eps_rel)
-    finite = (jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y)) & jnp.all(jnp.isfinite(H))
-              & jnp.all(jnp.isfinite(f)))
-    solved = settled & finite & (r_prim <= primal) & (r_dual <= dual)
+    # NaN or crossed bounds (possible inside jit) are left to the general solver, which flags them.
+    usable = (jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y)) & jnp.all(jnp.isfinite(H))
+              & jnp.all(jnp.isfinite(f)) & ~jnp.any(jnp.isnan(lower) | jnp.isnan(upper) | (lower > upper)))
+    solved = settled & usable & (r_prim <= primal) & (r_dual <= dual)
     sol = QPSolution(x, y, x, jnp.where(solved, Status.SOLVED, Status.MAX_ITERATIONS).astype(jnp.int32),
                      k, r_prim, r_dual)
     return sol, solved
@@ -661,7 +663,7 @@ def _solve_box(H, f, lower, upper, x0, y0, **options):
 
     def general(H, f, lower, upper, x0, y0):
         eye = jnp.eye(H.shape[0], dtype=H.dtype)
-        return _solve(_setup(H, eye, lower, upper, 0.1, 1e-6, 10), f, lower, upper, x0, y0, **options)
+        return _solve(_setup(H, eye, lower, upper), f, lower, upper, x0, y0, **options)
 
     start = [jnp.where(jnp.isfinite(v), v, 0.0) for v in (sol.x, sol.y)]
     return unless(solved, general, sol, H, f, lower, upper, *start)
@@ -754,7 +756,7 @@ def _options(dtype, method, max_iter, check_every, eps_abs, eps_rel, eps_infeasi
 _setup_jit = jax.jit(_setup, static_argnames=("scaling_iters",))
 
 
-def qp_setup(H, A, lower=None, upper=None, *, rho=0.1, sigma=1e-6, scaling_iters=10) -> QPSetup:
+def qp_setup(H, A, lower=None, upper=None, *, rho=RHO, sigma=SIGMA, scaling_iters=SCALING_ITERS) -> QPSetup:
     """Factor-once data for :func:`qp_solve`: scalings, step sizes and the KKT inverse.
 
     ``lower``/``upper`` only set the row types (equality rows, free rows) for the step
@@ -825,7 +827,7 @@ def _masked_kkt_vjp(H, A, lower, upper, sol, x_bar):
 
 @partial(jax.custom_vjp, nondiff_argnums=(7,))
 def _solve_qp_diff(H, f, A, lower, upper, x0, y0, options):
-    setup = _setup(H, A, lower, upper, 0.1, 1e-6, 10)
+    setup = _setup(H, A, lower, upper)
     return _solve(setup, f, lower, upper, x0, y0, **dict(options))
 
 

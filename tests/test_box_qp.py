@@ -84,12 +84,18 @@ def test_warm_start_from_the_solution_takes_one_step_and_unbounded_goes_to_the_f
     assert int(sol.status) == jm.Status.DUAL_INFEASIBLE
 
 
-def test_batch_isolation_with_a_nan_member():
+def test_batch_isolation_with_nan_and_crossed_members():
+    """Inside jit nothing validates the data: NaN in f or a bound, and crossed bounds,
+    get their status from the fallback without touching the other members."""
     problems, stacked = _problems(np.random.default_rng(4), N)
     stacked[1][3, 2] = np.nan
+    stacked[2][4, 0] = np.nan
+    stacked[2][6, 1], stacked[3][6, 1] = 1.0, -1.0  # lower > upper
     sol = batched_box(*stacked)
     status = np.asarray(sol.status)
-    assert status[3] == jm.Status.NON_FINITE and np.all(np.delete(status, 3) == jm.Status.SOLVED)
+    bad = {3: jm.Status.NON_FINITE, 4: jm.Status.NON_FINITE, 6: jm.Status.PRIMAL_INFEASIBLE}
+    assert {i: status[i] for i in bad} == bad
+    assert np.all(np.delete(status, list(bad)) == jm.Status.SOLVED)
     assert np.all(np.isfinite(sol.x))
     for i in (0, 5):
         np.testing.assert_allclose(sol.x[i], qp.solve_box_qp(*problems[i]).x, rtol=1e-12, atol=1e-14)
