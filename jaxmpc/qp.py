@@ -8,9 +8,12 @@ only changes (f, lower, upper) reuses it. Two methods solve on the scaled proble
 
 1. The warm start: the rows active at (x0, y0) (bounds A x0 meets or crosses, rows
    whose multiplier has its sign) are solved as an equality QP and re-guessed, as in
-   the polish below. In a closed loop the previous solution mostly has the right
-   active set, and then that is the answer, in zero iterations (measured on the
-   quadruple-tank MPC loop: 87% of the QPs).
+   the polish below, twice; members whose guess is still changing take up to
+   ``WARM_MORE_ROUNDS`` more rounds, compacted. In a closed loop the previous solution
+   mostly has the right active set, and then that is the answer, in zero iterations
+   (measured on closed-loop quadruple-tank MPC QPs: 90% of them, 85% without the
+   extra rounds; from x0 = 0, 75%). A guess that turns out inconsistent (more active
+   rows than the data can meet) makes the multipliers grow and fails the test.
 2. The others go on to a Mehrotra predictor–corrector interior point from x0. Each
    row with a finite bound gets a slack and a multiplier; equality rows a free
    multiplier through a regularised KKT row. A step solves one n×n SPD system
@@ -23,11 +26,11 @@ only changes (f, lower, upper) reuses it. Two methods solve on the scaled proble
 3. Members it leaves unsolved (MAX_ITERATIONS, e.g. infeasible problems) continue in
    ADMM from its point, which certifies infeasibility.
 
-Under ``vmap`` a loop runs until its slowest member is done, so phases 2 and 3 run
-only on the members that need them, gathered an eighth of the batch at a time
-(:func:`jaxmpc._batching.unless`); a step of a Monte Carlo closed loop where a few runs are in a
-transient costs those runs, not the batch (measured: 101 → 24 µs per run-step on the
-quadruple-tank loop, hard output bounds, 300 runs).
+Under ``vmap`` a loop runs until its slowest member is done, so the extra warm rounds
+and phases 2 and 3 run only on the members that need them, gathered an eighth of the
+batch at a time (:func:`jaxmpc._batching.unless`). A step of a Monte Carlo closed
+loop where a few runs are in a transient costs those runs, not the batch (measured:
+101 → 24 µs per run-step on the quadruple-tank loop, hard output bounds, 300 runs).
 
 ``method="admm"``: the operator-splitting ADMM of OSQP (Stellato et al., 2020), with
   * step sizes ρ per row (×1e3 on equality rows, ρ_min on free rows) and the inverse
@@ -82,6 +85,7 @@ ALPHA = 1.6
 POLISH_ROUNDS = 2
 EQ_QP_ITERS = 10
 WARM_EQ_QP_ITERS = 4  # the warm phase's equality QPs: a member they leave short goes on to the interior point
+WARM_MORE_ROUNDS = 4  # active-set rounds the warm phase adds, compacted, for members not solved in POLISH_ROUNDS
 METHODS = {"ipm": 50, "admm": 4000}  # method: default iteration cap
 IPM_STALL = 4
 IPM_STALL_MERIT = 1e4  # stalls count once the best merit is within 1e4x the tolerances
@@ -273,14 +277,15 @@ def _active_sets(Ax, y, lower, upper):
 def _polish(s, f, lower, upper, x, z, y, rounds, iters=EQ_QP_ITERS):
     """Solve the equality QP on the guessed active set (``iters`` steps), re-guess and
     repeat ``rounds`` times; returns (x, z, y) with y projected on its sign cone."""
-    lower_active, upper_active = _active_sets(z, y, lower, upper)
-    for _ in range(rounds):
-        used = (lower_active, upper_active)
+    def round_(_, carry):
+        x, y, _, (lower_active, upper_active) = carry
         b = jnp.where(lower_active, lower, jnp.where(upper_active, upper, 0.0))
         x, y = _equality_qp(s.H, f, s.A, b, lower_active | upper_active, x, y, iters)
-        Ax = s.A @ x
-        lower_active, upper_active = _active_sets(Ax, y, lower, upper)
-    lower_used, upper_used = used
+        return x, y, (lower_active, upper_active), _active_sets(s.A @ x, y, lower, upper)
+
+    guess = _active_sets(z, y, lower, upper)
+    x, y, (lower_used, upper_used), _ = lax.fori_loop(0, rounds, round_, (x, y, guess, guess))
+    Ax = s.A @ x
     equality = lower == upper
     y = jnp.where(equality, y, jnp.where(lower_used, jnp.minimum(y, 0.0),
                                          jnp.where(upper_used, jnp.maximum(y, 0.0), 0.0)))
@@ -499,7 +504,7 @@ def _ipm(setup: QPSetup, f, lower, upper, x0, *, max_iter, eps_abs, eps_rel, eps
     z = jnp.clip(s.A @ x, ls, us)
     # The interior point stops at the tolerances, strictly inside the active bounds;
     # the active-set polish on its (by then reliable) active set lands on them.
-    xp, zp, yp = _polish(s, fs, ls, us, x, z, y, POLISH_ROUNDS)
+    xp, zp, yp = _polish(s, fs, ls, us, x, z, y, POLISH_ROUNDS, WARM_EQ_QP_ITERS)
     rpp, rdp, pps, dps = _residuals(s, fs, xp, zp, yp)
     polished = ((status == Status.SOLVED) & jnp.all(jnp.isfinite(xp)) & jnp.all(jnp.isfinite(yp))
                 & (rpp <= eps_abs + eps_rel * pps) & (rdp <= eps_abs + eps_rel * dps))
@@ -519,10 +524,10 @@ def _finish(s: QPSetup, fs, x, z, y, status, iterations, eps_abs, eps_rel) -> QP
                       status.astype(jnp.int32), iterations, r_prim, r_dual)
 
 
-def _warm_active_set(s: QPSetup, f, lower, upper, x0, y0, *, eps_abs, eps_rel):
+def _warm_active_set(s: QPSetup, f, lower, upper, x0, y0, *, eps_abs, eps_rel, rounds=POLISH_ROUNDS):
     """The active-set polish from the warm start: the rows active at (x0, y0) (bounds
     that A x0 meets or crosses, with multipliers of their sign), solved as an equality QP
-    and re-guessed ``POLISH_ROUNDS`` times. In a closed loop the shifted previous
+    and re-guessed ``rounds`` times. In a closed loop the shifted previous
     solution mostly has the right active set, and then this is the answer. Returns the
     solution and whether it meets the tolerances."""
     finite_in, (fs, ls, us, xs, ys) = _scaled_inputs(s, f, lower, upper, x0, y0, ~jnp.any(lower > upper))
@@ -530,7 +535,7 @@ def _warm_active_set(s: QPSetup, f, lower, upper, x0, y0, *, eps_abs, eps_rel):
     near = jnp.sqrt(jnp.finfo(xs.dtype).eps) * (1.0 + jnp.abs(Ax))
     # Rows within ``near`` of a bound count as active there (pseudo-multipliers ±near).
     ys = jnp.where(ys != 0, ys, jnp.where(Ax - ls <= near, -near, jnp.where(us - Ax <= near, near, 0.0)))
-    x, z, y = _polish(s, fs, ls, us, xs, jnp.clip(Ax, ls, us), ys, POLISH_ROUNDS, WARM_EQ_QP_ITERS)
+    x, z, y = _polish(s, fs, ls, us, xs, jnp.clip(Ax, ls, us), ys, rounds, WARM_EQ_QP_ITERS)
     r_prim, r_dual, p_scale, d_scale = _residuals(s, fs, x, z, y)
     solved = (finite_in & jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
               & (r_prim <= eps_abs + eps_rel * p_scale) & (r_dual <= eps_abs + eps_rel * d_scale))
@@ -544,7 +549,12 @@ def _solve(setup, f, lower, upper, x0, y0, *, method, max_iter, check_every, eps
     admm = partial(_admm, check_every=check_every, adaptive_rho=adaptive_rho, polish=polish, **tolerances)
     if method == "admm":
         return admm(setup, f, lower, upper, x0, y0, max_iter=max_iter)
-    warm, warm_solved = _warm_active_set(setup, f, lower, upper, x0, y0, eps_abs=eps_abs, eps_rel=eps_rel)
+    accuracy = dict(eps_abs=eps_abs, eps_rel=eps_rel)
+    warm, warm_solved = _warm_active_set(setup, f, lower, upper, x0, y0, **accuracy)
+    # Members whose active set is still changing take more rounds, compacted; the
+    # interior point (from x0) gets only those still unsolved.
+    warm, warm_solved = unless(warm_solved, partial(_warm_active_set, rounds=WARM_MORE_ROUNDS, **accuracy),
+                               (warm, warm_solved), setup, f, lower, upper, warm.x, warm.y)
     sol = unless(warm_solved, partial(_ipm, max_iter=max_iter, **tolerances), warm, setup, f, lower, upper, x0)
     # Members the interior point did not finish continue in ADMM from its point, which
     # certifies infeasibility.

@@ -57,13 +57,19 @@ batched_admm = jax.jit(jax.vmap(lambda H, f, A, l, u: qp.solve_qp(H, f, A, l, u,
 @pytest.mark.parametrize("n,m,method", [(4, 8, "ipm"), (10, 30, "ipm"), (20, 60, "ipm"),
                                         (10, 30, "admm")])
 def test_random_qps_match_clarabel(n, m, method):
+    """Each member against Clarabel; with the batch reordered (other companions in the
+    compacted phases) every member gets the same answer."""
     rng = np.random.default_rng(n * 100 + m)
     problems = [random_qp(rng, n, m, singular=i % 4 == 3) for i in range(24)]
     stacked = [np.stack(p) for p in zip(*problems)]
-    sol = (batched_qp if method == "ipm" else batched_admm)(*stacked)
+    solve = batched_qp if method == "ipm" else batched_admm
+    sol = solve(*stacked)
     assert np.all(np.asarray(sol.status) == jm.Status.SOLVED)
     if method == "ipm":  # no member needed the ADMM continuation
         assert np.max(np.asarray(sol.iterations)) <= qp.METHODS["ipm"]
+    order = rng.permutation(len(problems))
+    reordered = solve(*(v[order] for v in stacked))
+    np.testing.assert_allclose(reordered.x, np.asarray(sol.x)[order], rtol=1e-9, atol=1e-10)
     for i, (H, f, A, lower, upper) in enumerate(problems):
         x = np.asarray(sol.x[i])
         value = 0.5 * x @ H @ x + f @ x
