@@ -76,7 +76,7 @@ from jax import lax
 from . import _checks
 from ._checks import Status
 from ._batching import unless
-from ._linalg import masked, spd_inverse
+from ._linalg import HIGHEST, masked, spd_inverse
 
 RHO_EQ_SCALE = 1e3
 RHO_MIN, RHO_MAX = 1e-6, 1e6
@@ -137,21 +137,34 @@ def _row_rho(rho, lower, upper):
 KHATRI_RAO_MAX = 1 << 16
 
 
-def _weighted_gram(A):
-    """w ↦ Aᵀ diag(w) A. For small A it is the product of w with the rows' outer
-    products [a_k a_kᵀ] (m × n², formed once): under ``vmap`` with a shared A that is one
-    matrix–matrix product over the batch, about 4x faster on CPU than per-member
-    products (measured for m = 60, n = 10 at a batch of 1,000)."""
-    m, n = A.shape
-    if m * n * n > KHATRI_RAO_MAX:
-        return lambda w: jnp.einsum("ki,k,kj->ij", A, w, A)
+def _scaled_gram(A, w):
+    return jnp.matmul((A * w[:, None]).T, A, precision=HIGHEST)
+
+
+@jax.custom_batching.custom_vmap
+def _weighted_gram(A, w):
+    """Aᵀ diag(w) A. Under ``vmap`` with A shared by the batch (one plant, many states)
+    and small (m·n² ≤ ``KHATRI_RAO_MAX``), it is the product of the weights with the
+    rows' outer products [a_k a_kᵀ] (m × n²): one matrix–matrix product over the batch,
+    about 4x faster on CPU than per-member products (m = 60, n = 10, batch of 1,000).
+    With A batched too (many plants) the outer products would be per member, and the
+    per-member product of A's scaled rows with A is 2–4x faster (m = 60, n = 10)."""
+    return _scaled_gram(A, w)
+
+
+@_weighted_gram.def_vmap
+def _weighted_gram_batch(axis_size, in_batched, A, w):
+    A_batched, w_batched = in_batched
+    m, n = A.shape[-2:]
+    if A_batched or m * n * n > KHATRI_RAO_MAX:
+        return jax.vmap(_scaled_gram, in_axes=(0 if A_batched else None, 0 if w_batched else None))(A, w), True
     outer = (A[:, :, None] * A[:, None, :]).reshape(m, n * n)
-    return lambda w: (w @ outer).reshape(n, n)
+    return jnp.matmul(w, outer, precision=HIGHEST).reshape(axis_size, n, n), True
 
 
 def _kkt_inverse(H, A, rho, sigma):
     n = H.shape[0]
-    return spd_inverse(H + sigma * jnp.eye(n, dtype=H.dtype) + _weighted_gram(A)(rho))
+    return spd_inverse(H + sigma * jnp.eye(n, dtype=H.dtype) + _weighted_gram(A, rho))
 
 
 def _ruiz(H, A, iters):
@@ -252,7 +265,7 @@ def _equality_qp(H, g, A, b, active, x0, y0=None, iters=EQ_QP_ITERS):
     n = H.shape[0]
     delta = 10.0 * jnp.sqrt(jnp.finfo(H.dtype).eps)
     mask = active.astype(H.dtype)
-    K_inv = spd_inverse(H + delta * jnp.eye(n, dtype=H.dtype) + _weighted_gram(A)(mask / delta))
+    K_inv = spd_inverse(H + delta * jnp.eye(n, dtype=H.dtype) + _weighted_gram(A, mask / delta))
 
     def body(_, carry):
         x, y = carry
@@ -397,7 +410,6 @@ def _ipm(setup: QPSetup, f, lower, upper, x0, *, max_iter, eps_abs, eps_rel, eps
     n_ineq = jnp.maximum(jnp.sum(on_u) + jnp.sum(on_l), 1).astype(dtype)
     delta = jnp.sqrt(jnp.finfo(dtype).eps)
     eye = jnp.eye(s.H.shape[0], dtype=dtype)
-    kkt_weighted = _weighted_gram(s.A)
 
     Ax = s.A @ x
     s_u = jnp.where(on_u, jnp.maximum(u_fin - Ax, 1.0), 1.0)
@@ -463,7 +475,7 @@ def _ipm(setup: QPSetup, f, lower, upper, x0, *, max_iter, eps_abs, eps_rel, eps
         _, r_d, r_u, r_l, r_e = residuals(st)
         w = (jnp.where(on_u, st.lam_u / st.s_u, 0.0) + jnp.where(on_l, st.lam_l / st.s_l, 0.0)
              + jnp.where(equality, 1.0 / delta, 0.0))
-        K = s.H + delta * eye + kkt_weighted(w)
+        K = s.H + delta * eye + _weighted_gram(s.A, w)
         d = 1.0 / jnp.sqrt(jnp.diagonal(K))
         K_inv = d[:, None] * spd_inverse(d[:, None] * K * d[None, :]) * d[None, :]
         mu = (jnp.sum(st.s_u * st.lam_u) + jnp.sum(st.s_l * st.lam_l)) / n_ineq
