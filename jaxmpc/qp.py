@@ -141,7 +141,7 @@ def _scaled_gram(A, w):
     return jnp.matmul((A * w[:, None]).T, A, precision=HIGHEST)
 
 
-@jax.custom_batching.custom_vmap
+@jax.custom_jvp
 def _weighted_gram(A, w):
     """Aᵀ diag(w) A. Under ``vmap`` with A shared by the batch (one plant, many states)
     and small (m·n² ≤ ``KHATRI_RAO_MAX``), it is the product of the weights with the
@@ -149,11 +149,24 @@ def _weighted_gram(A, w):
     about 4x faster on CPU than per-member products (m = 60, n = 10, batch of 1,000).
     With A batched too (many plants) the outer products would be per member, and the
     per-member product of A's scaled rows with A is 2–4x faster (m = 60, n = 10)."""
+    return _gram_by_batching(A, w)
+
+
+@_weighted_gram.defjvp
+def _weighted_gram_jvp(primals, tangents):
+    """d(Aᵀ W A) = dAᵀ W A + Aᵀ W dA + Aᵀ diag(dw) A, in plain (transposable) products."""
+    (A, w), (dA, dw) = primals, tangents
+    AtWdA = jnp.matmul((A * w[:, None]).T, dA, precision=HIGHEST)
+    return _weighted_gram(A, w), AtWdA + AtWdA.T + _scaled_gram(A, dw)
+
+
+@jax.custom_batching.custom_vmap
+def _gram_by_batching(A, w):
     return _scaled_gram(A, w)
 
 
-@_weighted_gram.def_vmap
-def _weighted_gram_batch(axis_size, in_batched, A, w):
+@_gram_by_batching.def_vmap
+def _gram_by_batching_rule(axis_size, in_batched, A, w):
     A_batched, w_batched = in_batched
     m, n = A.shape[-2:]
     if A_batched or m * n * n > KHATRI_RAO_MAX:

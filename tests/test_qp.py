@@ -236,3 +236,21 @@ def test_pivoted_solve_matches_numpy(dtype):
         x = np.asarray(jax.jit(jax.vmap(solve))(M.astype(dtype), rhs.astype(dtype)), np.float64)
         ref = np.linalg.solve(M, rhs)
         assert np.max(np.abs(x - ref)) / np.max(np.abs(ref)) <= TOL[dtype]["loose"], n
+
+
+def test_weighted_gram_batching_rules_and_derivative():
+    """Aᵀ diag(w) A with A shared by the batch (outer-product path) and batched (per
+    member), against numpy; its JVP against central differences."""
+    rng = np.random.default_rng(21)
+    A, W, As = rng.normal(size=(7, 3)), rng.uniform(size=(5, 7)), rng.normal(size=(5, 7, 3))
+    ref = lambda A, w: A.T @ np.diag(w) @ A  # noqa: E731
+    shared = jax.vmap(qp._weighted_gram, in_axes=(None, 0))(A, W)
+    batched = jax.vmap(qp._weighted_gram)(As, W)
+    for i in range(5):
+        np.testing.assert_allclose(shared[i], ref(A, W[i]), rtol=1e-12)
+        np.testing.assert_allclose(batched[i], ref(As[i], W[i]), rtol=1e-12)
+    dA, dw = rng.normal(size=A.shape), rng.normal(size=7)
+    _, tangent = jax.jvp(qp._weighted_gram, (A, W[0]), (dA, dw))
+    h = 1e-6
+    fd = (ref(A + h * dA, W[0] + h * dw) - ref(A - h * dA, W[0] - h * dw)) / (2 * h)
+    np.testing.assert_allclose(tangent, fd, rtol=1e-6, atol=1e-8)
