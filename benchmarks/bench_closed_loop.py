@@ -49,7 +49,17 @@ def cost(y, u, r):
     return np.mean(np.sum((y - r) ** 2, axis=(-1, -2)) + 0.1 * np.sum(np.diff(u, axis=-2) ** 2, axis=(-1, -2)))
 
 
-def osqp_loop(params, setpoints, w, v):
+def osqp_loop(params, setpoints, w, v, repeats=3):
+    """(median seconds per run-step over ``repeats`` passes, Y, U, OSQP statuses) of the
+    closed loop a user would write; each pass sets OSQP up afresh."""
+    times = []
+    for _ in range(repeats):
+        per, Y, U, statuses = _osqp_pass(params, setpoints, w, v)
+        times.append(per)
+    return float(np.median(times)), Y, U, statuses
+
+
+def _osqp_pass(params, setpoints, w, v):
     Phi, Gamma, C, L = (np.asarray(M) for M in (params.Phi, params.Gamma, params.C, params.L))
     S_x, S_u, S_d, Lam, Lam0 = (np.asarray(M) for M in params.prediction[:5])
     W_E, W_U = (np.asarray(M) for M in params.weights)

@@ -11,7 +11,8 @@ with many (F, lower, upper), runs × steps of them. jaxmpc: ``qp_setup`` once, t
 vmapped ``qp_solve`` (float64) at its default tolerance: the interior point (default)
 and ADMM cold, and the interior point warm-started from the previous step's solution
 of the same run (the closed-loop case). OSQP: set up once, ``update(q, l, u)`` and
-solve per problem, at eps 1e-4 and 1e-6, warm start on. jaxopt's BoxOSQP and qpax,
+solve per problem, at eps 1e-4 and 1e-6, warm start on (median of 3 passes, each set up
+afresh). jaxopt's BoxOSQP and qpax,
 vmapped, at ``--peer-tol``. Accuracy: max relative objective gap to OSQP at eps 1e-10
 with polishing. A batch of ``--plants`` different plants (perturbed tanks, ``--steps``
 QPs each): jaxmpc's ``solve_qp`` with a set-up per QP against OSQP set up once per
@@ -38,16 +39,21 @@ from _mpc_problems import closed_loop_qps  # noqa: E402
 from _util import time_compiled  # noqa: E402
 
 
-def osqp_loop(H, A, F, L, U, eps, polish=False):
-    solver = osqp.OSQP()
-    solver.setup(sp.csc_matrix(np.triu(H)), F[0], sp.csc_matrix(A), L[0], U[0], eps_abs=eps,
-                 eps_rel=eps, verbose=False, polishing=polish, warm_starting=True)
-    xs = []
-    t0 = time.perf_counter()
-    for f, lo, up in zip(F, L, U):
-        solver.update(q=f, l=lo, u=up)
-        xs.append(solver.solve().x)
-    return (time.perf_counter() - t0) / len(F), np.array(xs)
+def osqp_loop(H, A, F, L, U, eps, polish=False, repeats=3):
+    """(median seconds per QP over ``repeats`` passes, solutions of the last pass); each
+    pass sets OSQP up afresh, so every pass warm-starts the same way."""
+    times = []
+    for _ in range(repeats):
+        solver = osqp.OSQP()
+        solver.setup(sp.csc_matrix(np.triu(H)), F[0], sp.csc_matrix(A), L[0], U[0], eps_abs=eps,
+                     eps_rel=eps, verbose=False, polishing=polish, warm_starting=True)
+        xs = []
+        t0 = time.perf_counter()
+        for f, lo, up in zip(F, L, U):
+            solver.update(q=f, l=lo, u=up)
+            xs.append(solver.solve().x)
+        times.append((time.perf_counter() - t0) / len(F))
+    return float(np.median(times)), np.array(xs)
 
 
 def osqp_rows(H, A, F, L, U, gap_of, note=""):
@@ -80,7 +86,9 @@ def jax_peers(H, A, tol):
 def many_plants(count, steps):
     """A batch of different plants: ``count`` perturbed quadruple tanks, one run of
     ``steps`` QPs each; jaxmpc solves each QP with its own (H, A) (``solve_qp``, set-up
-    included), OSQP sets up once per plant and updates the vectors."""
+    included), OSQP sets up once per plant and updates the vectors. The OSQP loops run
+    here; returns (their row, a function that times jaxmpc and returns its row), so the
+    caller can time every Python loop before any batched run."""
     family = quadruple_tank_family(count, spread=0.1, seed=1)
     problems = [closed_loop_qps(1, steps, seed=i, model=jm.LinearModel(*(M[i] for M in family[:3])))
                 for i in range(count)]
@@ -88,29 +96,34 @@ def many_plants(count, steps):
     A = np.concatenate([np.broadcast_to(p[1], (steps,) + p[1].shape) for p in problems])
     F, L, U = (np.concatenate([p[k] for p in problems]) for k in (2, 3, 4))
 
-    def osqp_plants(eps):
-        loops = [osqp_loop(*p, eps, polish=eps < 1e-8) for p in problems]
+    def osqp_plants(eps, repeats=3):
+        loops = [osqp_loop(*p, eps, polish=eps < 1e-8, repeats=repeats) for p in problems]
         return sum(per for per, _ in loops) / count, np.concatenate([X for _, X in loops])
 
     value = lambda X: 0.5 * np.einsum("bi,bij,bj->b", X, H, X) + np.einsum("bi,bi->b", F, X)  # noqa: E731
-    ref = value(osqp_plants(1e-10)[1])
+    ref = value(osqp_plants(1e-10, repeats=1)[1])
     osqp_per, osqp_X = osqp_plants(1e-6)
     gap = lambda X: np.max(np.abs(value(X) - ref) / np.maximum(1, np.abs(ref)))  # noqa: E731
-    solve = jax.jit(jax.vmap(lambda H, f, A, lo, up: jm.solve_qp(H, f, A, lo, up)))
-    compile_s, run_s = time_compiled(solve, H, F, A, L, U, repeats=3)
-    sol = solve(H, F, A, L, U)
-    return [(f"jaxmpc, {count} plants", run_s / len(F), gap(np.asarray(sol.x)),
-             f"compile {compile_s:.1f} s, set-up per QP, {int(np.sum(np.asarray(sol.status) == 0))}/{len(F)} solved"),
-            (f"OSQP loop, {count} plants, 1e-6", osqp_per, gap(osqp_X), "set up once per plant")]
+
+    def jaxmpc_row():
+        solve = jax.jit(jax.vmap(lambda H, f, A, lo, up: jm.solve_qp(H, f, A, lo, up)))
+        compile_s, run_s = time_compiled(solve, H, F, A, L, U, repeats=3)
+        sol = solve(H, F, A, L, U)
+        return (f"jaxmpc, {count} plants", run_s / len(F), gap(np.asarray(sol.x)),
+                f"compile {compile_s:.1f} s, set-up per QP, {int(np.sum(np.asarray(sol.status) == 0))}/{len(F)} solved")
+
+    return (f"OSQP loop, {count} plants, 1e-6", osqp_per, gap(osqp_X), "set up once per plant"), jaxmpc_row
 
 
 def scaling(steps):
     """µs/QP of jaxmpc (cold and warm) and the OSQP loop (eps 1e-6) as q·m grows from
     10 to 100 (p = max(20, q)), 2 runs of ``steps`` QPs each."""
     print("scaling with the number of variables q·m (µs/QP; jaxmpc cold, warm, OSQP 1e-6):")
-    for q in (5, 10, 25, 50):
+    cases = []
+    for q in (5, 10, 25, 50):  # every OSQP loop before any batched run
         H, A, F, L, U = closed_loop_qps(2, steps, p=max(20, q), q=q)
-        osqp_per, X = osqp_loop(H, A, F, L, U, 1e-6)  # before any batched run
+        cases.append(((H, A, F, L, U), osqp_loop(H, A, F, L, U, 1e-6)))
+    for (H, A, F, L, U), (osqp_per, X) in cases:
         setup = jm.qp_setup(H, A, L[0], U[0])
         solve = jax.jit(jax.vmap(lambda f, lo, up, x0, y0: jm.qp_solve(setup, f, lo, up, x0, y0)))
         zeros_x, zeros_y = np.zeros((len(F), H.shape[0])), np.zeros((len(F), A.shape[0]))
@@ -133,7 +146,7 @@ def box(runs, steps):
     n = H.shape[0]
     eye, L, U = np.eye(n), L[:, :n], U[:, :n]
     objective = lambda X: 0.5 * np.einsum("bi,ij,bj->b", X, H, X) + np.einsum("bi,bi->b", F, X)  # noqa: E731
-    ref = objective(osqp_loop(H, eye, F, L, U, 1e-10, polish=True)[1])
+    ref = objective(osqp_loop(H, eye, F, L, U, 1e-10, polish=True, repeats=1)[1])
     gap_of = lambda X: np.max(np.abs(objective(X) - ref) / np.maximum(1, np.abs(ref)))  # noqa: E731
     first = np.arange(len(F)) % steps == 0
     shifted = lambda v: np.where(first[:, None], 0.0, np.roll(np.asarray(v), 1, axis=0))  # noqa: E731
@@ -178,11 +191,12 @@ def main():
     H, A, F, L, U = closed_loop_qps(args.runs, args.steps)
     batch = len(F)
     objective = lambda X: 0.5 * np.einsum("bi,ij,bj->b", X, H, X) + np.einsum("bi,bi->b", F, X)  # noqa: E731
-    _, X_ref = osqp_loop(H, A, F, L, U, 1e-10, polish=True)
+    _, X_ref = osqp_loop(H, A, F, L, U, 1e-10, polish=True, repeats=1)
     ref = objective(X_ref)
     gap_of = lambda X: np.max(np.abs(objective(X) - ref) / np.maximum(1, np.abs(ref)))  # noqa: E731
 
     osqp = osqp_rows(H, A, F, L, U, gap_of)
+    plants = many_plants(args.plants, args.steps) if args.plants else None
     setup = jm.qp_setup(H, A, L[0], U[0])
     rows = []
     for label, options in [("jaxmpc ipm (default)", {}), ("jaxmpc admm", dict(method="admm"))]:
@@ -209,8 +223,9 @@ def main():
     for label, solve, note in [] if args.skip_peers else jax_peers(H, A, args.peer_tol):
         compile_s, run_s = time_compiled(solve, F, L, U, repeats=3)
         rows.append((label, run_s / batch, gap_of(np.asarray(solve(F, L, U))), f"compile {compile_s:.1f} s, {note}"))
-    if args.plants:
-        rows += many_plants(args.plants, args.steps)
+    if plants:
+        osqp_plants_row, jaxmpc_plants_row = plants
+        rows += [jaxmpc_plants_row(), osqp_plants_row]
     base = rows[0][1]
     print(f"{batch} closed-loop MPC QPs, {H.shape[0]} variables, {A.shape[0]} rows, float64")
     print(f"{'solver':<26}{'QPs/s':>10}{'us/QP':>9}{'vs jaxmpc':>11}{'max obj gap':>13}")
