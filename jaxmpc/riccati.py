@@ -216,8 +216,8 @@ def _closed_loop_stability(A_cl, P, j):
     ``STABILITY_SQUARINGS`` = 16 squarings suffice: the estimate overshoots ρ(P) by
     c^(2^-16) (2.5e-4 relative for an eigenvector conditioning c = 1e7), while once
     the doubling has converged ρ(P) is far below 1 (at most 1.3e-4 on 4,000 random
-    plants, 6e-6 on DAREX example 14) and a unit-circle mode keeps it at 1. The radius of S rests on the
-    2^(16+j) powers of P's.
+    plants, 6e-6 on DAREX example 14) and a unit-circle mode keeps it at 1. The
+    radius of S rests on the 2^(16+j) powers of P's.
     """
     dtype = A_cl.dtype
     size = fro(P)
