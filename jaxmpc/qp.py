@@ -6,16 +6,21 @@ only changes (f, lower, upper) reuses it. Two methods solve on the scaled proble
 
 ``method="ipm"`` (default) has three phases:
 
-1. The warm start: the rows active at (x0, y0) (bounds A x0 meets or crosses, rows
-   whose multiplier has its sign) are solved as an equality QP and re-guessed, as in
-   the polish below, twice; members whose guess is still changing take up to
-   ``WARM_MORE_ROUNDS`` more rounds, compacted. In a closed loop the previous solution
-   mostly has the right active set, and then that is the answer, in zero iterations
-   (measured on closed-loop quadruple-tank MPC QPs: 90% of them, 85% without the
-   extra rounds; from x0 = 0, 75%). A guess that turns out inconsistent (more active
-   rows than the data can meet) makes the multipliers grow and fails the test.
-2. The others go on to a Mehrotra predictor–corrector interior point from x0. Each
-   row with a finite bound gets a slack and a multiplier; equality rows a free
+1. A dual active-set method (Goldfarb and Idnani, 1983, in the explicit form of DAQP,
+   Arnström, Bemporad and Axehill, 2022) for positive-definite H: from a dual-feasible
+   start it adds the most violated row, or first drops a row whose multiplier reaches
+   zero, one row per step, with G⁻¹ = (N H⁻¹ Nᵀ)⁻¹ of the working rows N kept by
+   rank-one updates; the first primal-feasible iterate is optimal and exact. Its start
+   is the warm start's active set (rows of (x0, y0) with a multiplier, those with
+   λ < 0 dropped) or, failing that, the unconstrained minimum. In a closed loop the
+   previous solution mostly has the right active set, and then it ends in zero steps
+   (measured on 1,000 closed-loop quadruple-tank MPC QPs, 10 variables, 60 rows: 86%
+   of them; from cold 70%, the unconstrained minimum being feasible). The others take
+   about one step per row that enters or leaves: 0–22 there. The steps cost a few
+   n×n mat-vecs each, where an interior-point step needs an n×n inverse and 6–14 steps.
+2. Members it leaves unsolved (semi-definite H, a step cap of ``DUAL_STEPS`` × n, an
+   infeasible problem) go on to a Mehrotra predictor–corrector interior point from
+   x0. Each row with a finite bound gets a slack and a multiplier; equality rows a free
    multiplier through a regularised KKT row. A step solves one n×n SPD system
    H + δI + Aᵀ diag(λ/s) A twice (predictor, corrector), by Jacobi-scaled
    Gauss–Jordan with one refinement step. Its iteration count hardly depends on the
@@ -26,11 +31,11 @@ only changes (f, lower, upper) reuses it. Two methods solve on the scaled proble
 3. Members it leaves unsolved (MAX_ITERATIONS, e.g. infeasible problems) continue in
    ADMM from its point, which certifies infeasibility.
 
-Under ``vmap`` a loop runs until its slowest member is done, so the extra warm rounds
-and phases 2 and 3 run only on the members that need them, gathered an eighth of the
-batch at a time (:func:`jaxmpc._batching.unless`). A step of a Monte Carlo closed
-loop where a few runs are in a transient costs those runs, not the batch (measured:
-101 → 24 µs per run-step on the quadruple-tank loop, hard output bounds, 300 runs).
+Under ``vmap`` a loop runs until its slowest member is done, so after
+``DUAL_BATCH_STEPS`` dual steps for the whole batch, the rest of phase 1 and phases 2
+and 3 run only on the members that need them, gathered an eighth of the batch at a
+time (:func:`jaxmpc._batching.unless`). A step of a Monte Carlo closed loop where a
+few runs are in a transient costs those runs, not the batch.
 
 ``method="admm"``: the operator-splitting ADMM of OSQP (Stellato et al., 2020), with
   * step sizes ρ per row (×1e3 on equality rows, ρ_min on free rows) and the inverse
@@ -76,7 +81,7 @@ from jax import lax
 from . import _checks
 from ._checks import Status
 from ._batching import unless
-from ._linalg import HIGHEST, masked, spd_inverse
+from ._linalg import HIGHEST, masked, mm, spd_inverse
 
 RHO_EQ_SCALE = 1e3
 RHO_MIN, RHO_MAX = 1e-6, 1e6
@@ -84,8 +89,10 @@ RHO, SIGMA, SCALING_ITERS = 0.1, 1e-6, 10  # set-up defaults (qp_setup and the o
 ALPHA = 1.6
 POLISH_ROUNDS = 2
 EQ_QP_ITERS = 10
-WARM_EQ_QP_ITERS = 4  # equality-QP steps of the warm phase and of the interior point's polish (ADMM's: EQ_QP_ITERS)
-WARM_MORE_ROUNDS = 4  # active-set rounds the warm phase adds, compacted, for members not solved in POLISH_ROUNDS
+WARM_EQ_QP_ITERS = 4  # equality-QP steps of the interior point's polish (ADMM's: EQ_QP_ITERS)
+DUAL_STEPS = 3  # the dual active-set phase's step cap, per variable
+DUAL_START_DROPS = 2  # rows with λ < 0 the warm start may drop before it starts cold instead
+DUAL_BATCH_STEPS = 2  # dual active-set steps the whole batch takes; members still running go on compacted
 METHODS = {"ipm": 50, "admm": 4000}  # method: default iteration cap
 IPM_STALL = 4
 IPM_STALL_MERIT = 1e4  # stalls count once the best merit is within 1e4x the tolerances
@@ -113,7 +120,9 @@ class QPSetup(NamedTuple):
 class QPSolution(NamedTuple):
     """x, the constraint duals y (y < 0 at an active lower bound, > 0 at an upper), the
     constraint values z = A x projected on the bounds, ``status`` (a
-    :class:`~jaxmpc.Status`), ADMM iterations, and ∞-norm primal/dual residuals."""
+    :class:`~jaxmpc.Status`), iterations (the dual active-set steps, plus the
+    interior-point steps and ADMM iterations where those phases ran; ADMM iterations
+    for ``method="admm"``), and ∞-norm primal/dual residuals."""
 
     x: jax.Array
     y: jax.Array
@@ -549,22 +558,210 @@ def _finish(s: QPSetup, fs, x, z, y, status, iterations, eps_abs, eps_rel) -> QP
                       status.astype(jnp.int32), iterations, r_prim, r_dual)
 
 
-def _warm_active_set(s: QPSetup, f, lower, upper, x0, y0, *, eps_abs, eps_rel, rounds=POLISH_ROUNDS):
-    """The active-set polish from the warm start: the rows active at (x0, y0) (bounds
-    that A x0 meets or crosses, with multipliers of their sign), solved as an equality QP
-    and re-guessed ``rounds`` times. In a closed loop the shifted previous
-    solution mostly has the right active set, and then this is the answer. Returns the
-    solution and whether it meets the tolerances."""
-    finite_in, (fs, ls, us, xs, ys) = _scaled_inputs(s, f, lower, upper, x0, y0, ~jnp.any(lower > upper))
+class _Dual(NamedTuple):
+    """State of the dual active-set method: the working set in n slots (the row of
+    each, its side σ = ±1 or 0 for an empty slot, its multiplier λ ≥ 0), the slots'
+    rows N H⁻¹ (σ_i (H⁻¹a_i)ᵀ, zero when empty), G⁻¹ = (N H⁻¹ Nᵀ)⁻¹ (the identity on
+    empty slots), and the row being added (−1 for none) with its side and multiplier."""
+
+    k: jax.Array
+    x: jax.Array
+    NH: jax.Array
+    G_inv: jax.Array
+    slot_row: jax.Array
+    slot_side: jax.Array
+    lam: jax.Array
+    row: jax.Array
+    row_side: jax.Array
+    row_lam: jax.Array
+    status: jax.Array  # 0 running, 1 optimal, 2 stuck (infeasible, no free slot or unusable)
+
+
+def _mv(M, v):
+    """M v as an elementwise product and row sums: under ``vmap`` with M batched XLA
+    fuses it into one loop, where a batch of tiny mat-vec ``dot`` calls is several
+    times slower on CPU (n = 10)."""
+    return jnp.sum(M * v[None, :], axis=1)
+
+
+class _DualData(NamedTuple):
+    """The scaled QP as the dual active-set steps use it; AH = A H⁻¹, ``row_norm`` the
+    rows' H⁻¹ norms ‖a_i‖_{H⁻¹}."""
+
+    A: jax.Array
+    AH: jax.Array
+    E: jax.Array
+    row_norm: jax.Array
+    lower: jax.Array
+    upper: jax.Array
+
+
+def _dual_steps(q: _DualData, d: _Dual, *, limit, eps_abs, eps_rel) -> _Dual:
+    """Dual active-set steps from ``d`` until it is optimal or stuck, or k reaches ``limit``."""
+    n = d.x.shape[0]
+    dtype = d.x.dtype
+    eps = jnp.finfo(dtype).eps
+    slots = jnp.arange(n)
+    has_l, has_u, equality = jnp.isfinite(q.lower), jnp.isfinite(q.upper), q.lower == q.upper
+
+    def body(d: _Dual) -> _Dual:
+        Ax = q.A @ d.x
+        over_u = jnp.where(has_u, Ax - q.upper, -jnp.inf)
+        over_l = jnp.where(has_l, q.lower - Ax, -jnp.inf)
+        over = jnp.maximum(over_u, over_l)
+        # Rows enter until the violations are well inside the tolerance (the rows off the
+        # working set keep what is left), but not down to rounding, where steps would cycle.
+        scale = _inf_norm(Ax / q.E)
+        violated = over / q.E > jnp.maximum(1e-3 * (eps_abs + eps_rel * scale), 100 * eps * (1.0 + scale))
+        p = jnp.argmax(jnp.where(violated, over / q.row_norm, -jnp.inf)).astype(jnp.int32)
+        fresh = d.row < 0
+        row = jnp.where(fresh, p, d.row)
+        side = jnp.where(fresh, jnp.where(over_u[p] >= over_l[p], 1.0, -1.0), d.row_side).astype(dtype)
+        row_lam = jnp.where(fresh, 0.0, d.row_lam)
+        optimal = fresh & ~violated[p]
+        n_p, Hn_p = side * q.A[row], side * q.AH[row]
+        b_p = side * jnp.where(side > 0, q.upper[row], q.lower[row])
+        r = _mv(d.G_inv, _mv(d.NH, n_p))
+        z = Hn_p - _mv(d.NH.T, r)
+        zz = jnp.sum(n_p * z)
+        independent = zz > 1e3 * eps * jnp.sum(n_p * Hn_p)
+        t_add = jnp.where(independent, (jnp.sum(n_p * d.x) - b_p) / jnp.where(independent, zz, 1.0), jnp.inf)
+        empty = d.slot_side == 0
+        droppable = ~empty & ~equality[d.slot_row] & (r > 10 * eps * _inf_norm(r))
+        ratios = jnp.where(droppable, d.lam / jnp.where(droppable, r, 1.0), jnp.inf)
+        j = jnp.argmin(ratios)
+        t = jnp.minimum(ratios[j], t_add)
+        add = t_add <= ratios[j]
+        stuck = ~jnp.isfinite(t) | (add & ~jnp.any(empty))
+        go = ~(optimal | stuck)  # a member that stops keeps its state: no step, no slot change
+        t = jnp.where(go, t, 0.0)
+        at = go & (slots == jnp.where(add, jnp.argmax(empty), j))  # the slot that changes, one-hot
+        # Entering row (slot s): G⁻¹ + (r − e_s)(r − e_s)ᵀ/zz − e_s e_sᵀ; leaving row
+        # (slot j): G⁻¹ − c cᵀ/c_j + e_j e_jᵀ with c = G⁻¹ e_j.
+        c = _mv(d.G_inv, at.astype(dtype))
+        c_j = jnp.sum(jnp.where(at, c, 0.0))
+        w = jnp.where(add, r - at, c)
+        scale = jnp.where(add, 1.0 / jnp.where(independent, zz, 1.0), -1.0 / jnp.where(go, c_j, 1.0))
+        scale = jnp.where(go, scale, 0.0)
+        G_inv = d.G_inv + scale * jnp.outer(w, w) - jnp.where(add, 1.0, -1.0) * jnp.diag(at.astype(dtype))
+        lam = d.lam - t * r
+        status = jnp.where(optimal, 1, jnp.where(stuck, 2, 0)).astype(jnp.int32)
+        return _Dual(d.k + go, d.x - t * z, jnp.where(at[:, None], jnp.where(add, Hn_p, 0.0), d.NH), G_inv,
+                     jnp.where(at & add, row, d.slot_row), jnp.where(at, jnp.where(add, side, 0.0), d.slot_side),
+                     jnp.where(at, jnp.where(add, row_lam + t, 0.0), lam),
+                     jnp.where(go, jnp.where(add, jnp.int32(-1), row), d.row), side, row_lam + t, status)
+
+    return lax.while_loop(lambda d: (d.k < limit) & (d.status == 0), body, d)
+
+
+def _dual_start(s: QPSetup, q: _DualData, H_inv, fs, xs, ys, usable) -> _Dual:
+    """The working set guessed at the warm start (x̃0, ỹ0): rows with a multiplier, or
+    if none, rows that A x̃0 meets. If they are at most n and independent, their
+    equality-QP multipliers λ = −G⁻¹(b + N H⁻¹ f) are computed and the rows with λ < 0
+    dropped one at a time (most negative first, G⁻¹ downdated), which leaves a dual
+    feasible start x = −H⁻¹(f + Nᵀλ). Otherwise the start is the unconstrained minimum
+    x = −H⁻¹f with an empty working set (the cold start)."""
+    n = s.A.shape[1]
+    dtype = s.H.dtype
+    eps = jnp.finfo(dtype).eps
+    eye = jnp.eye(n, dtype=dtype)
+    slots = jnp.arange(n)
     Ax = s.A @ xs
-    near = jnp.sqrt(jnp.finfo(xs.dtype).eps) * (1.0 + jnp.abs(Ax))
-    # Rows within ``near`` of a bound count as active there (pseudo-multipliers ±near).
-    ys = jnp.where(ys != 0, ys, jnp.where(Ax - ls <= near, -near, jnp.where(us - Ax <= near, near, 0.0)))
-    x, z, y = _polish(s, fs, ls, us, xs, jnp.clip(Ax, ls, us), ys, rounds, WARM_EQ_QP_ITERS)
-    r_prim, r_dual, p_scale, d_scale = _residuals(s, fs, x, z, y)
-    solved = (finite_in & jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
+    near = jnp.sqrt(eps) * (1.0 + jnp.abs(Ax))
+    side = jnp.where(ys != 0, jnp.sign(ys),
+                     jnp.where(q.upper - Ax <= near, 1.0, jnp.where(Ax - q.lower <= near, -1.0, 0.0)))
+    side = jnp.where(jnp.isfinite(jnp.where(side > 0, q.upper, q.lower)), side, 0.0)
+    count = jnp.sum(side != 0)
+    slot_row = jnp.nonzero(side != 0, size=n, fill_value=0)[0].astype(jnp.int32)
+    slot_side = jnp.where((slots < count) & (count <= n), side[slot_row], 0.0)
+    N = slot_side[:, None] * s.A[slot_row]
+    NH = slot_side[:, None] * q.AH[slot_row]
+    G = mm(N, NH.T) + jnp.diag((slot_side == 0).astype(dtype))
+    G_inv = spd_inverse(G)
+    b = slot_side * jnp.where(slot_side > 0, q.upper[slot_row], q.lower[slot_row])
+    rhs = b + _mv(NH, fs)  # zero on empty slots, so λ = −G⁻¹ rhs is too
+    lam = -_mv(G_inv, rhs)
+    # A singular or ill-conditioned G (dependent rows) shows in the working rows' residual.
+    on_bound = _inf_norm(_mv(N, -H_inv @ fs - _mv(NH.T, lam)) - b) <= jnp.sqrt(eps) * (1.0 + _inf_norm(b))
+    warm = jnp.all(jnp.isfinite(lam)) & on_bound
+    slot_side, NH, G_inv, rhs, lam = (jnp.where(warm, a, z) for a, z in (
+        (slot_side, jnp.zeros_like(slot_side)), (NH, jnp.zeros_like(NH)), (G_inv, eye),
+        (rhs, jnp.zeros_like(rhs)), (lam, jnp.zeros_like(lam))))
+    droppable = ~(q.lower == q.upper)[slot_row]
+
+    def drop(c):
+        slot_side, NH, G_inv, rhs, lam = c
+        j = slots == jnp.argmin(jnp.where(droppable & (slot_side != 0), lam, jnp.inf))
+        col = _mv(G_inv, j.astype(dtype))
+        G_inv = G_inv - jnp.outer(col, col) / jnp.sum(jnp.where(j, col, 0.0)) + jnp.diag(j.astype(dtype))
+        rhs = jnp.where(j, 0.0, rhs)
+        return jnp.where(j, 0.0, slot_side), jnp.where(j[:, None], 0.0, NH), G_inv, rhs, -_mv(G_inv, rhs)
+
+    def negative(c):
+        return jnp.any(droppable & (c[0] != 0) & (c[4] < 0))
+
+    c = lax.fori_loop(0, DUAL_START_DROPS, lambda _, c: lax.cond(negative(c), drop, lambda c: c, c),
+                      (slot_side, NH, G_inv, rhs, lam))
+    # Still not dual feasible: the cold start.
+    slot_side, NH, G_inv, _, lam = (jnp.where(negative(c), z, a) for a, z in zip(c, (
+        jnp.zeros_like(slot_side), jnp.zeros_like(NH), eye, rhs, jnp.zeros_like(lam))))
+    return _Dual(jnp.int32(0), -H_inv @ fs - _mv(NH.T, lam), NH, G_inv, slot_row, slot_side, lam,
+                 jnp.int32(-1), jnp.ones((), dtype), jnp.zeros((), dtype), jnp.where(usable, 0, 2).astype(jnp.int32))
+
+
+def _dual_active_set(s: QPSetup, f, lower, upper, x0, y0, *, eps_abs, eps_rel):
+    """Dual active-set method of Goldfarb and Idnani (1983) for positive-definite H, in
+    the explicit form of DAQP (Arnström, Bemporad and Axehill, 2022), on the scaled QP.
+
+    From a dual-feasible start (:func:`_dual_start`) it adds the most violated row p
+    (side σ, normal n_p = σ a_p, violation over the row's H⁻¹ norm), moving along
+    z = H⁻¹(n_p − Nᵀ r), r = G⁻¹ N H⁻¹ n_p, which keeps the working rows N on their
+    bounds and the multipliers dual feasible: λ ← λ − t r, λ_p ← λ_p + t. The full step
+    t = (n_pᵀx − b_p)/(n_pᵀz) adds p; a shorter one, where a multiplier reaches zero,
+    drops that row first. G⁻¹ is kept by rank-one updates (bordering when a row enters,
+    the Schur complement when one leaves), so a step costs a few n×n mat-vecs. Every
+    iterate is dual feasible and the first primal-feasible one is optimal. A warm start
+    with the right active set ends in zero steps; from cold the steps number about the
+    active rows. The batch takes ``DUAL_BATCH_STEPS`` steps; members still running go
+    on compacted, up to ``DUAL_STEPS`` × n steps. Returns (solution, solved); a
+    semi-definite H, a dependent violated row that no multiplier can make room for
+    (an infeasible problem) or the step cap leave a member unsolved.
+    """
+    n, m = s.A.shape[1], s.A.shape[0]
+    dtype = s.H.dtype
+    finite_in, (fs, ls, us, xs, ys) = _scaled_inputs(s, f, lower, upper, x0, y0, ~jnp.any(lower > upper))
+    H_inv = spd_inverse(s.H)
+    eye = jnp.eye(n, dtype=dtype)
+    definite = (jnp.all(jnp.isfinite(H_inv))
+                & (_inf_norm(jnp.matmul(s.H, H_inv, precision=HIGHEST) - eye) <= jnp.sqrt(jnp.finfo(dtype).eps)))
+    AH = jnp.matmul(s.A, H_inv, precision=HIGHEST)
+    row_norm = jnp.sqrt(jnp.maximum(jnp.sum(s.A * AH, axis=1), jnp.finfo(dtype).tiny))
+    q = _DualData(s.A, AH, s.E, row_norm, ls, us)
+    steps = partial(_dual_steps, eps_abs=eps_abs, eps_rel=eps_rel)
+    d = steps(q, _dual_start(s, q, H_inv, fs, xs, ys, finite_in & definite), limit=DUAL_BATCH_STEPS)
+    d = unless(d.status != 0, partial(steps, limit=DUAL_STEPS * n), d, q, d)
+    used = d.slot_side != 0
+    scatter = lambda v: jnp.zeros(m, dtype).at[d.slot_row].add(jnp.where(used, v, 0.0))  # noqa: E731
+    # One step of iterative refinement on the working set's KKT system, with the
+    # inverses at hand: H dx + Nᵀ dλ = −r_x, N dx = −r_b.
+    b = d.slot_side * jnp.where(d.slot_side > 0, us[d.slot_row], ls[d.slot_row])
+    r_x = s.H @ d.x + fs + s.A.T @ scatter(d.slot_side * d.lam)
+    r_b = jnp.where(used, d.slot_side * (s.A @ d.x)[d.slot_row] - b, 0.0)
+    d_lam = _mv(d.G_inv, r_b - _mv(d.NH, r_x))
+    equality = (ls == us)[d.slot_row]
+    lam = d.lam + jnp.where(used, d_lam, 0.0)
+    d = d._replace(x=d.x - H_inv @ r_x - _mv(d.NH.T, d_lam), lam=jnp.where(equality, lam, jnp.maximum(lam, 0.0)))
+    y = scatter(d.slot_side * d.lam)
+    on_upper = jnp.zeros(m, jnp.int32).at[d.slot_row].max((used & (d.slot_side > 0)).astype(jnp.int32)) > 0
+    on_lower = jnp.zeros(m, jnp.int32).at[d.slot_row].max((used & (d.slot_side < 0)).astype(jnp.int32)) > 0
+    Ax = s.A @ d.x
+    # z on the bound of the working rows: the primal residual also measures their
+    # complementarity (as in the polish).
+    z = jnp.where(on_upper, us, jnp.where(on_lower, ls, jnp.clip(Ax, ls, us)))
+    r_prim, r_dual, p_scale, d_scale = _residuals(s, fs, d.x, z, y)
+    solved = ((d.status == 1) & jnp.all(jnp.isfinite(d.x)) & jnp.all(jnp.isfinite(y))
               & (r_prim <= eps_abs + eps_rel * p_scale) & (r_dual <= eps_abs + eps_rel * d_scale))
-    sol = _finish(s, fs, x, z, y, jnp.where(solved, Status.SOLVED, -1), jnp.int32(0), eps_abs, eps_rel)
+    sol = _finish(s, fs, d.x, z, y, jnp.where(solved, Status.SOLVED, -1), d.k, eps_abs, eps_rel)
     return sol, solved
 
 
@@ -575,12 +772,9 @@ def _solve(setup, f, lower, upper, x0, y0, *, method, max_iter, check_every, eps
     if method == "admm":
         return admm(setup, f, lower, upper, x0, y0, max_iter=max_iter)
     accuracy = dict(eps_abs=eps_abs, eps_rel=eps_rel)
-    warm, warm_solved = _warm_active_set(setup, f, lower, upper, x0, y0, **accuracy)
-    # Members whose active set is still changing take more rounds, compacted; the
-    # interior point (from x0) gets only those still unsolved.
-    warm, warm_solved = unless(warm_solved, partial(_warm_active_set, rounds=WARM_MORE_ROUNDS, **accuracy),
-                               (warm, warm_solved), setup, f, lower, upper, warm.x, warm.y)
+    warm, warm_solved = _dual_active_set(setup, f, lower, upper, x0, y0, **accuracy)
     sol = unless(warm_solved, partial(_ipm, max_iter=max_iter, **tolerances), warm, setup, f, lower, upper, x0)
+    sol = sol._replace(iterations=jnp.where(warm_solved, warm.iterations, warm.iterations + sol.iterations))
     # Members the interior point did not finish continue in ADMM from its point, which
     # certifies infeasibility.
     done = (sol.status <= Status.SOLVED_INACCURATE) | (sol.status == Status.NON_FINITE)

@@ -1,6 +1,8 @@
 """QP solver against Clarabel (through cvxpy), infeasibility certificates, batch
 isolation, the set-up/solve split and implicit gradients against finite differences."""
 
+from functools import partial
+
 import cvxpy as cp
 import jax
 import jax.numpy as jnp
@@ -66,7 +68,7 @@ def test_random_qps_match_clarabel(n, m, method):
     sol = solve(*stacked)
     assert np.all(np.asarray(sol.status) == jm.Status.SOLVED)
     if method == "ipm":  # no member needed the ADMM continuation
-        assert np.max(np.asarray(sol.iterations)) <= qp.METHODS["ipm"]
+        assert np.max(np.asarray(sol.iterations)) <= qp.DUAL_STEPS * n + qp.METHODS["ipm"]
     order = rng.permutation(len(problems))
     reordered = solve(*(v[order] for v in stacked))
     np.testing.assert_allclose(reordered.x, np.asarray(sol.x)[order], rtol=1e-9, atol=1e-10)
@@ -141,6 +143,27 @@ def test_setup_solve_split_and_warm_start():
     again = qp.qp_solve(setup, f2, lower, upper)
     assert int(warm.iterations) < int(again.iterations)
     np.testing.assert_allclose(warm.x, again.x, rtol=1e-7, atol=1e-8)
+
+
+def test_dual_active_set_alone_solves_the_definite_qps():
+    """The dual active-set phase by itself, from cold, on random QPs with equality,
+    one-sided and duplicated rows: every positive-definite member is solved and matches
+    Clarabel; the semi-definite ones (no H⁻¹) are left to the interior point."""
+    rng = np.random.default_rng(5)
+    problems = [random_qp(rng, 10, 30, singular=i % 4 == 3) for i in range(12)]
+    H, f, A, lower, upper = (np.stack(p) for p in zip(*problems))
+    setup = jax.vmap(qp._setup)(H, A, lower, upper)
+    dual = jax.jit(jax.vmap(partial(qp._dual_active_set, eps_abs=1e-7, eps_rel=1e-7)))
+    sol, solved = dual(setup, f, lower, upper, np.zeros_like(f), np.zeros_like(lower))
+    solved = np.asarray(solved)
+    definite = np.arange(12) % 4 != 3
+    assert np.all(solved[definite]) and not np.any(solved[~definite])
+    for i in np.flatnonzero(definite):
+        x = np.asarray(sol.x[i])
+        ref = clarabel(H[i], f[i], A[i], lower[i], upper[i])
+        assert abs(0.5 * x @ H[i] @ x + f[i] @ x - ref) <= 1e-6 * max(1.0, abs(ref)), i
+        Ax = A[i] @ x
+        assert np.all(Ax >= lower[i] - 1e-7) and np.all(Ax <= upper[i] + 1e-7), i
 
 
 def test_warm_active_set_from_good_and_bad_starts():
