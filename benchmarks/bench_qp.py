@@ -218,7 +218,7 @@ def main():
     sol = warm(F, L, U, X0, Y0)
     rows.append(("jaxmpc ipm, warm start", run_s / batch, gap_of(np.asarray(sol.x)),
                  f"compile {compile_s:.1f} s, {int(np.sum(np.asarray(sol.iterations) == 0))}/{batch} "
-                 f"solved by the warm active set"))
+                 f"solved at the warm start (zero dual active-set steps)"))
     rows += osqp
     for label, solve, note in [] if args.skip_peers else jax_peers(H, A, args.peer_tol):
         compile_s, run_s = time_compiled(solve, F, L, U, repeats=3)
