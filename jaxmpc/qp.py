@@ -611,8 +611,8 @@ def _dual_steps(q: _DualData, d: _Dual, *, limit, eps_abs, eps_rel) -> _Dual:
         over = jnp.maximum(over_u, over_l)
         # Rows enter until the violations are well inside the tolerance (the rows off the
         # working set keep what is left), but not down to rounding, where steps would cycle.
-        scale = _inf_norm(Ax / q.E)
-        violated = over / q.E > jnp.maximum(1e-3 * (eps_abs + eps_rel * scale), 100 * eps * (1.0 + scale))
+        size = _inf_norm(Ax / q.E)
+        violated = over / q.E > jnp.maximum(1e-3 * (eps_abs + eps_rel * size), 100 * eps * (1.0 + size))
         p = jnp.argmax(jnp.where(violated, over / q.row_norm, -jnp.inf)).astype(jnp.int32)
         fresh = d.row < 0
         row = jnp.where(fresh, p, d.row)
@@ -704,7 +704,7 @@ def _dual_start(s: QPSetup, q: _DualData, H_inv, fs, xs, ys, usable) -> _Dual:
                       (slot_side, NH, G_inv, rhs, lam))
     # Still not dual feasible: the cold start.
     slot_side, NH, G_inv, _, lam = (jnp.where(negative(c), z, a) for a, z in zip(c, (
-        jnp.zeros_like(slot_side), jnp.zeros_like(NH), eye, rhs, jnp.zeros_like(lam))))
+        jnp.zeros_like(slot_side), jnp.zeros_like(NH), eye, jnp.zeros_like(rhs), jnp.zeros_like(lam))))
     return _Dual(jnp.int32(0), -H_inv @ fs - _mv(NH.T, lam), NH, G_inv, slot_row, slot_side, lam,
                  jnp.int32(-1), jnp.ones((), dtype), jnp.zeros((), dtype), jnp.where(usable, 0, 2).astype(jnp.int32))
 
