@@ -1,10 +1,10 @@
 """Running a phase of an iterative solver only on the batch members that still need it.
 
 Under ``vmap`` a ``while_loop`` runs until its slowest member is done. A solver whose
-members mostly finish early (the QP's warm phase, the first doubling steps of the
-DARE) hands the rest to :func:`unless`, whose ``vmap`` rule gathers the members that
-are not done ``1/COMPACT_PARTS`` of the batch at a time and runs the phase on those
-alone, so a few slow members no longer make the whole batch pay for it.
+members mostly finish early (the QP's dual active-set steps, the first doubling steps
+of the DARE) hands the rest to :func:`unless`, whose ``vmap`` rule gathers the members
+that are not done ``1/COMPACT_PARTS`` of the batch at a time and runs the phase on
+those alone, so a few slow members no longer make the whole batch pay for it.
 """
 
 from __future__ import annotations

@@ -167,9 +167,10 @@ def test_dual_active_set_alone_solves_the_definite_qps():
 
 
 def test_warm_active_set_from_good_and_bad_starts():
-    """Warm starts from the previous solutions finish in the active-set phase (zero
-    interior-point steps); garbage starts fall through to the interior point. Every
-    member matches Clarabel and the cold solve of its (strictly convex) problem."""
+    """Warm starts from the previous solutions finish at the start of the dual
+    active-set phase (zero steps); garbage starts (more guessed rows than variables)
+    start cold and take steps. Every member matches Clarabel and the cold solve of its
+    (strictly convex) problem."""
     rng = np.random.default_rng(11)
     problems = [random_qp(rng, 10, 30) for _ in range(8)]
     H, f, A, lower, upper = (np.stack(p) for p in zip(*problems))
