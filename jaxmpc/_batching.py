@@ -1,11 +1,13 @@
 """Running a phase of an iterative solver only on the batch members that still need it.
 
 Under ``vmap`` a ``while_loop`` runs until its slowest member is done. A solver whose
-members mostly finish early (the QP's dual active-set steps, the first doubling steps
-of the DARE) hands the rest to :func:`unless`, whose ``vmap`` rule gathers the members
-that are not done ``1/COMPACT_PARTS`` of the batch at a time and runs the phase on
-those alone, so a few slow members no longer make the whole batch pay for it.
-"""
+members mostly finish early hands the rest to :func:`unless`, whose ``vmap`` rule
+gathers the members that are not done ``1/COMPACT_PARTS`` of the batch at a time and
+runs the phase on those alone (the DARE's later doubling steps, the QP's interior
+point), or, where the phase is a loop of cheap steps whose counts vary widely (the
+QP's dual active-set steps), to :func:`iterate`, a work queue whose lanes take the
+next pending member as soon as theirs stops. Either way a few slow members no longer
+make the whole batch pay for them."""
 
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ import jax.numpy as jnp
 from jax import lax
 
 COMPACT_PARTS = 8
+QUEUE_PARTS = 32  # iterate's lanes: ceil(B / QUEUE_PARTS)
 
 
 def _one_pass(done, phase, given, *operands):
@@ -69,3 +72,58 @@ def unless(done, phase, given, *operands):
         return out, tree_map(lambda _: True, out)
 
     return run(done, given, *operands)
+
+
+def iterate(running, step, state, *operands):
+    """``state ← step(state, *operands)`` while ``running(state)``.
+
+    On one problem this is a ``while_loop``. Under ``vmap`` it is a work queue: the
+    members running at the start are queued, and ``ceil(B / QUEUE_PARTS)`` lanes step
+    them; a lane whose member stops writes it back and takes the next from the queue.
+    The batch then pays for the steps its members take (plus one member's tail), where
+    a loop over the whole batch, or over fixed parts of it (:func:`unless`), pays for
+    its slowest member's steps times the batch. ``step`` may see a finished member's
+    state in an idle lane (its result is dropped) and must not close over traced
+    values: pass them in ``operands``.
+    """
+    @jax.custom_batching.custom_vmap
+    def run(state, *operands):
+        return lax.while_loop(running, lambda s: step(s, *operands), state)
+
+    @run.def_vmap
+    def run_batch(axis_size, in_batched, state, *operands):
+        tree_map = jax.tree_util.tree_map
+        state = tree_map(lambda v, b: v if b else jnp.broadcast_to(v, (axis_size,) + jnp.shape(v)),
+                         state, in_batched[0])
+        operand_batched = tuple(in_batched[1:])
+        in_axes = (0,) + tuple(tree_map(lambda b: 0 if b else None, operand_batched))
+        lanes = max(1, -(-axis_size // QUEUE_PARTS))
+        pending = jax.vmap(running)(state)
+        count = jnp.sum(pending)
+        queue = jnp.nonzero(pending, size=axis_size, fill_value=axis_size)[0]
+
+        def take(tree, batched, index):
+            return tree_map(lambda v, b: jnp.take(v, index, axis=0, mode="clip") if b else v, tree, batched)
+
+        def body(carry):
+            out, index, lane_state, served = carry
+            ops = take(operands, operand_batched, index)
+            lane_state = jax.vmap(step, in_axes=in_axes)(lane_state, *ops)
+            stopped = (index < axis_size) & ~jax.vmap(running)(lane_state)
+            out = tree_map(lambda o, v: o.at[jnp.where(stopped, index, axis_size)].set(v, mode="drop"),
+                           out, lane_state)
+            place = served + jnp.cumsum(stopped) - 1
+            refill = jnp.where(place < count, queue[jnp.minimum(place, axis_size - 1)], axis_size)
+            index = jnp.where(stopped, refill, index)
+            fresh = take(state, tree_map(lambda _: True, state), index)
+            lane_state = tree_map(lambda new, v: jnp.where(stopped.reshape((-1,) + (1,) * (v.ndim - 1)), new, v),
+                                  fresh, lane_state)
+            return out, index, lane_state, served + jnp.sum(stopped)
+
+        index = queue[:lanes]
+        lane_state = take(state, tree_map(lambda _: True, state), index)
+        out = lax.while_loop(lambda c: jnp.any(c[1] < axis_size), body,
+                             (state, index, lane_state, jnp.minimum(count, lanes)))[0]
+        return out, tree_map(lambda _: True, out)
+
+    return run(state, *operands)

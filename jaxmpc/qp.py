@@ -32,10 +32,12 @@ only changes (f, lower, upper) reuses it. Two methods solve on the scaled proble
    ADMM from its point, which certifies infeasibility.
 
 Under ``vmap`` a loop runs until its slowest member is done, so after
-``DUAL_BATCH_STEPS`` dual steps for the whole batch, the rest of phase 1 and phases 2
-and 3 run only on the members that need them, gathered an eighth of the batch at a
-time (:func:`jaxmpc._batching.unless`). A step of a Monte Carlo closed loop where a
-few runs are in a transient costs those runs, not the batch.
+``DUAL_BATCH_STEPS`` dual steps for the whole batch, the members still running go
+through a work queue of lanes, each lane taking the next member when its own stops
+(:func:`jaxmpc._batching.iterate`), and phases 2 and 3 run only on the members that
+need them, gathered an eighth of the batch at a time (:func:`jaxmpc._batching.unless`).
+A step of a Monte Carlo closed loop where a few runs are in a transient costs those
+runs, not the batch.
 
 ``method="admm"``: the operator-splitting ADMM of OSQP (Stellato et al., 2020), with
   * step sizes ρ per row (×1e3 on equality rows, ρ_min on free rows) and the inverse
@@ -80,7 +82,7 @@ from jax import lax
 
 from . import _checks
 from ._checks import Status
-from ._batching import unless
+from ._batching import iterate, unless
 from ._linalg import HIGHEST, masked, mm, spd_inverse
 
 RHO_EQ_SCALE = 1e3
@@ -92,7 +94,7 @@ EQ_QP_ITERS = 10
 WARM_EQ_QP_ITERS = 4  # equality-QP steps of the interior point's polish (ADMM's: EQ_QP_ITERS)
 DUAL_STEPS = 4  # the dual active-set phase's step cap, per variable (random dense QPs with about n active rows take up to 3.8n)
 DUAL_START_DROPS = 2  # rows with λ < 0 the warm start may drop before it starts cold instead
-DUAL_BATCH_STEPS = 2  # dual active-set steps the whole batch takes; members still running go on compacted
+DUAL_BATCH_STEPS = 2  # dual active-set steps the whole batch takes; members still running go on in a work queue
 METHODS = {"ipm": 50, "admm": 4000}  # method: default iteration cap
 IPM_STALL = 4
 IPM_STALL_MERIT = 1e4  # stalls count once the best merit is within 1e4x the tolerances
@@ -104,7 +106,9 @@ class QPSetup(NamedTuple):
 
     H and A are the scaled matrices c·D H D and E A D; ``D`` (n,) and ``E`` (m,) the
     Ruiz scalings, ``cost_scale`` c; ``rho`` (m,) and ``sigma`` the ADMM step sizes;
-    ``K_inv`` the inverse of H + σI + Aᵀ diag(ρ) A.
+    ``K_inv`` the inverse of H + σI + Aᵀ diag(ρ) A. For the dual active-set phase:
+    ``H_inv`` = H⁻¹ (zero when H is not positive definite, which skips the phase),
+    ``AH`` = A H⁻¹ and ``row_norm`` the rows' H⁻¹ norms ‖a_i‖_{H⁻¹}.
     """
 
     H: jax.Array
@@ -115,6 +119,9 @@ class QPSetup(NamedTuple):
     rho: jax.Array
     sigma: jax.Array
     K_inv: jax.Array
+    H_inv: jax.Array
+    AH: jax.Array
+    row_norm: jax.Array
 
 
 class QPSolution(NamedTuple):
@@ -210,12 +217,25 @@ def _ruiz(H, A, iters):
     return D, E, c, c * Hs, As
 
 
+def _dual_data(H, A):
+    """(H⁻¹, A H⁻¹, ‖a_i‖_{H⁻¹}) for the dual active-set phase; H⁻¹ = 0 unless H is
+    positive definite (its inverse finite and H H⁻¹ = I to √eps)."""
+    dtype = H.dtype
+    H_inv = spd_inverse(H)
+    eye = jnp.eye(H.shape[0], dtype=dtype)
+    definite = (jnp.all(jnp.isfinite(H_inv))
+                & (_inf_norm(jnp.matmul(H, H_inv, precision=HIGHEST) - eye) <= jnp.sqrt(jnp.finfo(dtype).eps)))
+    H_inv = jnp.where(definite, H_inv, 0.0)
+    AH = jnp.matmul(A, H_inv, precision=HIGHEST)
+    return H_inv, AH, jnp.sqrt(jnp.maximum(jnp.sum(A * AH, axis=1), jnp.finfo(dtype).tiny))
+
+
 def _setup(H, A, lower, upper, rho=RHO, sigma=SIGMA, scaling_iters=SCALING_ITERS):
     H = 0.5 * (H + H.T)
     D, E, c, Hs, As = _ruiz(H, A, scaling_iters)
     rho_vec = _row_rho(jnp.asarray(rho, H.dtype), lower, upper)
     sigma = jnp.asarray(sigma, H.dtype)
-    return QPSetup(Hs, As, D, E, c, rho_vec, sigma, _kkt_inverse(Hs, As, rho_vec, sigma))
+    return QPSetup(Hs, As, D, E, c, rho_vec, sigma, _kkt_inverse(Hs, As, rho_vec, sigma), *_dual_data(Hs, As))
 
 
 class _State(NamedTuple):
@@ -584,6 +604,19 @@ def _mv(M, v):
     return jnp.sum(M * v[None, :], axis=1)
 
 
+def _slot_update(G_inv, slot, add, r, zz):
+    """G⁻¹ after the working row in the one-hot ``slot`` s changes. A row entering
+    (``add``; r = G⁻¹ N H⁻¹ n_p, zz = n_pᵀz) borders it: G⁻¹ + (r − e_s)(r − e_s)ᵀ/zz −
+    e_s e_sᵀ; a row leaving takes the Schur complement: G⁻¹ − c cᵀ/c_s + e_s e_sᵀ with
+    c = G⁻¹ e_s. Empty slots keep the identity; no slot set leaves G⁻¹ as it is."""
+    e = slot.astype(G_inv.dtype)
+    c = _mv(G_inv, e)
+    c_s = jnp.sum(jnp.where(slot, c, 0.0))
+    w = jnp.where(add, r - e, c)
+    scale = jnp.where(add, 1.0 / zz, -1.0 / jnp.where(c_s != 0, c_s, 1.0))
+    return G_inv + jnp.where(jnp.any(slot), scale, 0.0) * jnp.outer(w, w) - jnp.where(add, 1.0, -1.0) * jnp.diag(e)
+
+
 class _DualData(NamedTuple):
     """The scaled QP as the dual active-set steps use it; AH = A H⁻¹, ``row_norm`` the
     rows' H⁻¹ norms ‖a_i‖_{H⁻¹}."""
@@ -596,65 +629,59 @@ class _DualData(NamedTuple):
     upper: jax.Array
 
 
-def _dual_steps(q: _DualData, d: _Dual, *, limit, eps_abs, eps_rel) -> _Dual:
-    """Dual active-set steps from ``d`` until it is optimal or stuck, or k reaches ``limit``."""
+def _dual_running(d: _Dual, limit) -> jax.Array:
+    return (d.k < limit) & (d.status == 0)
+
+
+def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
+    """One dual active-set step: add the most violated row or drop a row (a member
+    that is optimal or stuck keeps its state and gets that status)."""
     n = d.x.shape[0]
     dtype = d.x.dtype
     eps = jnp.finfo(dtype).eps
     slots = jnp.arange(n)
     has_l, has_u, equality = jnp.isfinite(q.lower), jnp.isfinite(q.upper), q.lower == q.upper
-
-    def body(d: _Dual) -> _Dual:
-        Ax = q.A @ d.x
-        over_u = jnp.where(has_u, Ax - q.upper, -jnp.inf)
-        over_l = jnp.where(has_l, q.lower - Ax, -jnp.inf)
-        over = jnp.maximum(over_u, over_l)
-        # Rows enter until the violations are well inside the tolerance (the rows off the
-        # working set keep what is left), but not down to rounding, where steps would cycle.
-        size = _inf_norm(Ax / q.E)
-        violated = over / q.E > jnp.maximum(1e-3 * (eps_abs + eps_rel * size), 100 * eps * (1.0 + size))
-        p = jnp.argmax(jnp.where(violated, over / q.row_norm, -jnp.inf)).astype(jnp.int32)
-        fresh = d.row < 0
-        row = jnp.where(fresh, p, d.row)
-        side = jnp.where(fresh, jnp.where(over_u[p] >= over_l[p], 1.0, -1.0), d.row_side).astype(dtype)
-        row_lam = jnp.where(fresh, 0.0, d.row_lam)
-        optimal = fresh & ~violated[p]
-        n_p, Hn_p = side * q.A[row], side * q.AH[row]
-        b_p = side * jnp.where(side > 0, q.upper[row], q.lower[row])
-        r = _mv(d.G_inv, _mv(d.NH, n_p))
-        z = Hn_p - _mv(d.NH.T, r)
-        zz = jnp.sum(n_p * z)
-        independent = zz > 1e3 * eps * jnp.sum(n_p * Hn_p)
-        t_add = jnp.where(independent, (jnp.sum(n_p * d.x) - b_p) / jnp.where(independent, zz, 1.0), jnp.inf)
-        empty = d.slot_side == 0
-        droppable = ~empty & ~equality[d.slot_row] & (r > 10 * eps * _inf_norm(r))
-        ratios = jnp.where(droppable, d.lam / jnp.where(droppable, r, 1.0), jnp.inf)
-        j = jnp.argmin(ratios)
-        t = jnp.minimum(ratios[j], t_add)
-        add = t_add <= ratios[j]
-        stuck = ~jnp.isfinite(t) | (add & ~jnp.any(empty))
-        go = ~(optimal | stuck)  # a member that stops keeps its state: no step, no slot change
-        t = jnp.where(go, t, 0.0)
-        at = go & (slots == jnp.where(add, jnp.argmax(empty), j))  # the slot that changes, one-hot
-        # Entering row (slot s): G⁻¹ + (r − e_s)(r − e_s)ᵀ/zz − e_s e_sᵀ; leaving row
-        # (slot j): G⁻¹ − c cᵀ/c_j + e_j e_jᵀ with c = G⁻¹ e_j.
-        c = _mv(d.G_inv, at.astype(dtype))
-        c_j = jnp.sum(jnp.where(at, c, 0.0))
-        w = jnp.where(add, r - at, c)
-        scale = jnp.where(add, 1.0 / jnp.where(independent, zz, 1.0), -1.0 / jnp.where(go, c_j, 1.0))
-        scale = jnp.where(go, scale, 0.0)
-        G_inv = d.G_inv + scale * jnp.outer(w, w) - jnp.where(add, 1.0, -1.0) * jnp.diag(at.astype(dtype))
-        lam = d.lam - t * r
-        status = jnp.where(optimal, 1, jnp.where(stuck, 2, 0)).astype(jnp.int32)
-        return _Dual(d.k + go, d.x - t * z, jnp.where(at[:, None], jnp.where(add, Hn_p, 0.0), d.NH), G_inv,
-                     jnp.where(at & add, row, d.slot_row), jnp.where(at, jnp.where(add, side, 0.0), d.slot_side),
-                     jnp.where(at, jnp.where(add, row_lam + t, 0.0), lam),
-                     jnp.where(go, jnp.where(add, jnp.int32(-1), row), d.row), side, row_lam + t, status)
-
-    return lax.while_loop(lambda d: (d.k < limit) & (d.status == 0), body, d)
+    Ax = q.A @ d.x
+    over_u = jnp.where(has_u, Ax - q.upper, -jnp.inf)
+    over_l = jnp.where(has_l, q.lower - Ax, -jnp.inf)
+    over = jnp.maximum(over_u, over_l)
+    # Rows enter until the violations are well inside the tolerance (the rows off the
+    # working set keep what is left), but not down to rounding, where steps would cycle.
+    size = _inf_norm(Ax / q.E)
+    violated = over / q.E > jnp.maximum(1e-3 * (eps_abs + eps_rel * size), 100 * eps * (1.0 + size))
+    p = jnp.argmax(jnp.where(violated, over / q.row_norm, -jnp.inf)).astype(jnp.int32)
+    fresh = d.row < 0
+    row = jnp.where(fresh, p, d.row)
+    side = jnp.where(fresh, jnp.where(over_u[p] >= over_l[p], 1.0, -1.0), d.row_side).astype(dtype)
+    row_lam = jnp.where(fresh, 0.0, d.row_lam)
+    optimal = fresh & ~violated[p]
+    n_p, Hn_p = side * q.A[row], side * q.AH[row]
+    b_p = side * jnp.where(side > 0, q.upper[row], q.lower[row])
+    r = _mv(d.G_inv, _mv(d.NH, n_p))
+    z = Hn_p - _mv(d.NH.T, r)
+    zz = jnp.sum(n_p * z)
+    independent = zz > 1e3 * eps * jnp.sum(n_p * Hn_p)
+    t_add = jnp.where(independent, (jnp.sum(n_p * d.x) - b_p) / jnp.where(independent, zz, 1.0), jnp.inf)
+    empty = d.slot_side == 0
+    droppable = ~empty & ~equality[d.slot_row] & (r > 10 * eps * _inf_norm(r))
+    ratios = jnp.where(droppable, d.lam / jnp.where(droppable, r, 1.0), jnp.inf)
+    j = jnp.argmin(ratios)
+    t = jnp.minimum(ratios[j], t_add)
+    add = t_add <= ratios[j]
+    stuck = ~jnp.isfinite(t) | (add & ~jnp.any(empty))
+    go = ~(optimal | stuck)  # a member that stops keeps its state: no step, no slot change
+    t = jnp.where(go, t, 0.0)
+    at = go & (slots == jnp.where(add, jnp.argmax(empty), j))  # the slot that changes, one-hot
+    G_inv = _slot_update(d.G_inv, at, add, r, jnp.where(independent, zz, 1.0))
+    lam = d.lam - t * r
+    status = jnp.where(optimal, 1, jnp.where(stuck, 2, 0)).astype(jnp.int32)
+    return _Dual(d.k + go, d.x - t * z, jnp.where(at[:, None], jnp.where(add, Hn_p, 0.0), d.NH), G_inv,
+                 jnp.where(at & add, row, d.slot_row), jnp.where(at, jnp.where(add, side, 0.0), d.slot_side),
+                 jnp.where(at, jnp.where(add, row_lam + t, 0.0), lam),
+                 jnp.where(go, jnp.where(add, jnp.int32(-1), row), d.row), side, row_lam + t, status)
 
 
-def _dual_start(s: QPSetup, q: _DualData, H_inv, fs, xs, ys, usable) -> _Dual:
+def _dual_start(s: QPSetup, q: _DualData, fs, xs, ys, usable) -> _Dual:
     """The working set guessed at the warm start (x̃0, ỹ0): rows with a multiplier, or
     if none, rows that A x̃0 meets. If they are at most n and independent, their
     equality-QP multipliers λ = −G⁻¹(b + N H⁻¹ f) are computed and the rows with λ < 0
@@ -682,7 +709,7 @@ def _dual_start(s: QPSetup, q: _DualData, H_inv, fs, xs, ys, usable) -> _Dual:
     rhs = b + _mv(NH, fs)  # zero on empty slots, so λ = −G⁻¹ rhs is too
     lam = -_mv(G_inv, rhs)
     # A singular or ill-conditioned G (dependent rows) shows in the working rows' residual.
-    on_bound = _inf_norm(_mv(N, -H_inv @ fs - _mv(NH.T, lam)) - b) <= jnp.sqrt(eps) * (1.0 + _inf_norm(b))
+    on_bound = _inf_norm(_mv(N, -s.H_inv @ fs - _mv(NH.T, lam)) - b) <= jnp.sqrt(eps) * (1.0 + _inf_norm(b))
     warm = jnp.all(jnp.isfinite(lam)) & on_bound
     slot_side, NH, G_inv, rhs, lam = (jnp.where(warm, a, z) for a, z in (
         (slot_side, jnp.zeros_like(slot_side)), (NH, jnp.zeros_like(NH)), (G_inv, eye),
@@ -692,8 +719,7 @@ def _dual_start(s: QPSetup, q: _DualData, H_inv, fs, xs, ys, usable) -> _Dual:
     def drop(c):
         slot_side, NH, G_inv, rhs, lam = c
         j = slots == jnp.argmin(jnp.where(droppable & (slot_side != 0), lam, jnp.inf))
-        col = _mv(G_inv, j.astype(dtype))
-        G_inv = G_inv - jnp.outer(col, col) / jnp.sum(jnp.where(j, col, 0.0)) + jnp.diag(j.astype(dtype))
+        G_inv = _slot_update(G_inv, j, False, jnp.zeros_like(lam), 1.0)
         rhs = jnp.where(j, 0.0, rhs)
         return jnp.where(j, 0.0, slot_side), jnp.where(j[:, None], 0.0, NH), G_inv, rhs, -_mv(G_inv, rhs)
 
@@ -705,7 +731,7 @@ def _dual_start(s: QPSetup, q: _DualData, H_inv, fs, xs, ys, usable) -> _Dual:
     # Still not dual feasible: the cold start.
     slot_side, NH, G_inv, _, lam = (jnp.where(negative(c), z, a) for a, z in zip(c, (
         jnp.zeros_like(slot_side), jnp.zeros_like(NH), eye, jnp.zeros_like(rhs), jnp.zeros_like(lam))))
-    return _Dual(jnp.int32(0), -H_inv @ fs - _mv(NH.T, lam), NH, G_inv, slot_row, slot_side, lam,
+    return _Dual(jnp.int32(0), -s.H_inv @ fs - _mv(NH.T, lam), NH, G_inv, slot_row, slot_side, lam,
                  jnp.int32(-1), jnp.ones((), dtype), jnp.zeros((), dtype), jnp.where(usable, 0, 2).astype(jnp.int32))
 
 
@@ -723,23 +749,20 @@ def _dual_active_set(s: QPSetup, f, lower, upper, x0, y0, *, eps_abs, eps_rel):
     iterate is dual feasible and the first primal-feasible one is optimal. A warm start
     with the right active set ends in zero steps; from cold the steps number about the
     active rows. The batch takes ``DUAL_BATCH_STEPS`` steps; members still running go
-    on compacted, up to ``DUAL_STEPS`` × n steps. Returns (solution, solved); a
+    on in a work queue (:func:`~jaxmpc._batching.iterate`), up to ``DUAL_STEPS`` × n
+    steps. Returns (solution, solved); a
     semi-definite H, a dependent violated row that no multiplier can make room for
     (an infeasible problem) or the step cap leave a member unsolved.
     """
     n, m = s.A.shape[1], s.A.shape[0]
     dtype = s.H.dtype
     finite_in, (fs, ls, us, xs, ys) = _scaled_inputs(s, f, lower, upper, x0, y0, ~jnp.any(lower > upper))
-    H_inv = spd_inverse(s.H)
-    eye = jnp.eye(n, dtype=dtype)
-    definite = (jnp.all(jnp.isfinite(H_inv))
-                & (_inf_norm(jnp.matmul(s.H, H_inv, precision=HIGHEST) - eye) <= jnp.sqrt(jnp.finfo(dtype).eps)))
-    AH = jnp.matmul(s.A, H_inv, precision=HIGHEST)
-    row_norm = jnp.sqrt(jnp.maximum(jnp.sum(s.A * AH, axis=1), jnp.finfo(dtype).tiny))
-    q = _DualData(s.A, AH, s.E, row_norm, ls, us)
-    steps = partial(_dual_steps, eps_abs=eps_abs, eps_rel=eps_rel)
-    d = steps(q, _dual_start(s, q, H_inv, fs, xs, ys, finite_in & definite), limit=DUAL_BATCH_STEPS)
-    d = unless(d.status != 0, partial(steps, limit=DUAL_STEPS * n), d, q, d)
+    H_inv = s.H_inv
+    q = _DualData(s.A, s.AH, s.E, s.row_norm, ls, us)
+    step = partial(_dual_step, eps_abs=eps_abs, eps_rel=eps_rel)
+    d = _dual_start(s, q, fs, xs, ys, finite_in & (H_inv[0, 0] > 0))
+    d = lax.while_loop(partial(_dual_running, limit=DUAL_BATCH_STEPS), partial(step, q=q), d)
+    d = iterate(partial(_dual_running, limit=DUAL_STEPS * n), step, d, q)
     used = d.slot_side != 0
     scatter = lambda v: jnp.zeros(m, dtype).at[d.slot_row].add(jnp.where(used, v, 0.0))  # noqa: E731
     # One step of iterative refinement on the working set's KKT system, with the
@@ -1039,7 +1062,7 @@ def _qp_solve_bwd(options, saved, cotangents):
     H_bar, f_bar, A_bar, l_bar, u_bar = _masked_kkt_vjp(H, A, lower, upper, sol, cotangents.x)
     setup_bar = setup._replace(**dict(zip(("H", "A", "D", "E", "cost_scale"), pull((H_bar, A_bar)))),
                                rho=jnp.zeros_like(setup.rho), sigma=jnp.zeros_like(setup.sigma),
-                               K_inv=jnp.zeros_like(setup.K_inv))
+                               **{k: jnp.zeros_like(getattr(setup, k)) for k in ("K_inv", "H_inv", "AH", "row_norm")})
     return setup_bar, f_bar, l_bar, u_bar, jnp.zeros_like(sol.x), jnp.zeros_like(sol.y)
 
 

@@ -1,0 +1,60 @@
+"""The batching rules of ``jaxmpc._batching`` against plain Python loops: a Collatz
+iteration, whose step counts vary from 0 to over 100 across a batch."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax import lax
+
+from jaxmpc._batching import iterate, unless
+
+STARTS = np.arange(1, 98, dtype=np.int32)  # 97 members: not a multiple of the lane count
+LIMITS = np.where(STARTS % 5 == 0, 20, 200).astype(np.int32)  # some members stop at the limit
+
+
+def collatz(x, limit, a=3):
+    """(steps taken, value reached) in Python."""
+    k = 0
+    while x != 1 and k < limit:
+        x, k = x // 2 if x % 2 == 0 else a * x + 1, k + 1
+    return k, x
+
+
+EXPECTED = np.array([collatz(int(x), int(limit)) for x, limit in zip(STARTS, LIMITS)])
+
+
+def running(state):
+    k, x, limit = state
+    return (x != 1) & (k < limit)
+
+
+def step(state, a):
+    k, x, limit = state
+    return k + 1, jnp.where(x % 2 == 0, x // 2, a * x + 1), limit
+
+
+@pytest.mark.parametrize("shared", [True, False], ids=["shared-operand", "batched-operand"])
+def test_iterate_under_vmap_equals_one_at_a_time_loops(shared):
+    a = np.int32(3) if shared else np.full(STARTS.shape, 3, np.int32)
+    solve = jax.jit(jax.vmap(lambda x, limit, a: iterate(running, step, (jnp.int32(0), x, limit), a),
+                             in_axes=(0, 0, None if shared else 0)))
+    k, x, _ = solve(STARTS, LIMITS, a)
+    np.testing.assert_array_equal(np.stack([k, x], axis=1), EXPECTED)
+
+
+def test_iterate_on_one_problem_is_its_while_loop():
+    k, x, _ = jax.jit(lambda x: iterate(running, step, (jnp.int32(0), x, jnp.int32(200)), 3))(np.int32(27))
+    assert (int(k), int(x)) == collatz(27, 200) == (111, 1)
+
+
+def test_unless_runs_the_phase_only_where_not_done():
+    done = STARTS % 3 == 0
+    given = (np.zeros_like(STARTS), STARTS, LIMITS)
+
+    def phase(x, limit):
+        return lax.while_loop(running, lambda s: step(s, 3), (jnp.int32(0), x, limit))
+
+    k, x, _ = jax.jit(jax.vmap(lambda d, g, x, limit: unless(d, phase, g, x, limit)))(done, given, STARTS, LIMITS)
+    expected = np.where(done[:, None], np.stack([np.zeros_like(STARTS), STARTS], axis=1), EXPECTED)
+    np.testing.assert_array_equal(np.stack([k, x], axis=1), expected)
