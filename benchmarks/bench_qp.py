@@ -15,8 +15,9 @@ solve per problem, at eps 1e-4 and 1e-6, warm start on (median of 3 passes, each
 afresh). jaxopt's BoxOSQP and qpax,
 vmapped, at ``--peer-tol``. Accuracy: max relative objective gap to OSQP at eps 1e-10
 with polishing. A batch of ``--plants`` different plants (perturbed tanks, ``--steps``
-QPs each): jaxmpc's ``solve_qp`` with a set-up per QP against OSQP set up once per
-plant (its set-up not timed). ``--scaling``: time per QP as q·m grows from 10 to 100.
+QPs each): jaxmpc with ``qp_setup`` once per plant (timed) and ``qp_solve`` vmapped
+over the plants and their QPs, and ``solve_qp`` with a set-up per QP, against OSQP set
+up once per plant (its set-up not timed). ``--scaling``: time per QP as q·m grows from 10 to 100.
 ``--box``: the same loop with input bounds alone, a box on U, for ``solve_box_qp``.
 Compile time is reported apart.
 """
@@ -85,10 +86,11 @@ def jax_peers(H, A, tol):
 
 def many_plants(count, steps):
     """A batch of different plants: ``count`` perturbed quadruple tanks, one run of
-    ``steps`` QPs each; jaxmpc solves each QP with its own (H, A) (``solve_qp``, set-up
-    included), OSQP sets up once per plant and updates the vectors. The OSQP loops run
-    here; returns (their row, a function that times jaxmpc and returns its row), so the
-    caller can time every Python loop before any batched run."""
+    ``steps`` QPs each. jaxmpc sets up once per plant inside the timed function and
+    shares the set-up among the plant's QPs, or sets up per QP (``solve_qp``); OSQP sets
+    up once per plant and updates the vectors. The OSQP loops run here; returns (their
+    row, a function that times jaxmpc and returns its rows), so the caller can time
+    every Python loop before any batched run."""
     family = quadruple_tank_family(count, spread=0.1, seed=1)
     problems = [closed_loop_qps(1, steps, seed=i, model=jm.LinearModel(*(M[i] for M in family[:3])))
                 for i in range(count)]
@@ -105,14 +107,29 @@ def many_plants(count, steps):
     osqp_per, osqp_X = osqp_plants(1e-6)
     gap = lambda X: np.max(np.abs(value(X) - ref) / np.maximum(1, np.abs(ref)))  # noqa: E731
 
-    def jaxmpc_row():
-        solve = jax.jit(jax.vmap(lambda H, f, A, lo, up: jm.solve_qp(H, f, A, lo, up)))
-        compile_s, run_s = time_compiled(solve, H, F, A, L, U, repeats=3)
-        sol = solve(H, F, A, L, U)
-        return (f"jaxmpc, {count} plants", run_s / len(F), gap(np.asarray(sol.x)),
-                f"compile {compile_s:.1f} s, set-up per QP, {int(np.sum(np.asarray(sol.status) == 0))}/{len(F)} solved")
+    def per_plant(solve):
+        """Solve with the QPs grouped by plant: (count, steps, ...) in, flat solutions out."""
+        group = lambda v: v.reshape((count, steps) + v.shape[1:])  # noqa: E731
+        return lambda H, F, A, L, U: jax.tree_util.tree_map(
+            lambda v: v.reshape((count * steps,) + v.shape[2:]), solve(*map(group, (H, F, A, L, U))))
 
-    return (f"OSQP loop, {count} plants, 1e-6", osqp_per, gap(osqp_X), "set up once per plant"), jaxmpc_row
+    def one_setup(H, F, A, L, U):  # a plant's set-up, shared by its QPs
+        setup = jm.qp_setup(H[0], A[0], L[0], U[0])
+        return jax.vmap(lambda f, lo, up: jm.qp_solve(setup, f, lo, up))(F, L, U)
+
+    def jaxmpc_rows():
+        rows = []
+        for label, solve in [("set-up per plant (timed), vmap over plants and QPs",
+                              per_plant(jax.vmap(one_setup))),
+                             ("set-up per QP, solve_qp", jax.vmap(lambda H, f, A, lo, up: jm.solve_qp(H, f, A, lo, up)))]:
+            solve = jax.jit(solve)
+            compile_s, run_s = time_compiled(solve, H, F, A, L, U, repeats=3)
+            sol = solve(H, F, A, L, U)
+            rows.append((f"jaxmpc, {count} plants", run_s / len(F), gap(np.asarray(sol.x)),
+                         f"compile {compile_s:.1f} s, {label}, {int(np.sum(np.asarray(sol.status) == 0))}/{len(F)} solved"))
+        return rows
+
+    return (f"OSQP loop, {count} plants, 1e-6", osqp_per, gap(osqp_X), "set up once per plant"), jaxmpc_rows
 
 
 def scaling(steps):
@@ -224,8 +241,8 @@ def main():
         compile_s, run_s = time_compiled(solve, F, L, U, repeats=3)
         rows.append((label, run_s / batch, gap_of(np.asarray(solve(F, L, U))), f"compile {compile_s:.1f} s, {note}"))
     if plants:
-        osqp_plants_row, jaxmpc_plants_row = plants
-        rows += [jaxmpc_plants_row(), osqp_plants_row]
+        osqp_plants_row, jaxmpc_plants_rows = plants
+        rows += [*jaxmpc_plants_rows(), osqp_plants_row]
     base = rows[0][1]
     print(f"{batch} closed-loop MPC QPs, {H.shape[0]} variables, {A.shape[0]} rows, float64")
     print(f"{'solver':<26}{'QPs/s':>10}{'us/QP':>9}{'vs jaxmpc':>11}{'max obj gap':>13}")
