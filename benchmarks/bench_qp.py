@@ -16,8 +16,9 @@ afresh). jaxopt's BoxOSQP and qpax,
 vmapped, at ``--peer-tol``. Accuracy: max relative objective gap to OSQP at eps 1e-10
 with polishing. A batch of ``--plants`` different plants (perturbed tanks, ``--steps``
 QPs each): jaxmpc with ``qp_setup`` once per plant (timed) and ``qp_solve`` vmapped
-over the plants and their QPs, and ``solve_qp`` with a set-up per QP, against OSQP set
-up once per plant (its set-up not timed). ``--scaling``: time per QP as q·m grows from 10 to 100.
+over the plants and their QPs, cold and warm-started from the previous QP of the
+plant, and ``solve_qp`` with a set-up per QP, against OSQP set up once per plant (its
+set-up not timed, warm start on). ``--scaling``: time per QP as q·m grows from 10 to 100.
 ``--box``: the same loop with input bounds alone, a box on U, for ``solve_box_qp``.
 Compile time is reported apart.
 """
@@ -110,21 +111,29 @@ def many_plants(count, steps):
     def per_plant(solve):
         """Solve with the QPs grouped by plant: (count, steps, ...) in, flat solutions out."""
         group = lambda v: v.reshape((count, steps) + v.shape[1:])  # noqa: E731
-        return lambda H, F, A, L, U: jax.tree_util.tree_map(
-            lambda v: v.reshape((count * steps,) + v.shape[2:]), solve(*map(group, (H, F, A, L, U))))
+        return lambda *arrays: jax.tree_util.tree_map(
+            lambda v: v.reshape((count * steps,) + v.shape[2:]), solve(*map(group, arrays)))
 
-    def one_setup(H, F, A, L, U):  # a plant's set-up, shared by its QPs
+    def one_setup(H, F, A, L, U, X0, Y0):  # a plant's set-up, shared by its QPs
         setup = jm.qp_setup(H[0], A[0], L[0], U[0])
-        return jax.vmap(lambda f, lo, up: jm.qp_solve(setup, f, lo, up))(F, L, U)
+        return jax.vmap(lambda f, lo, up, x0, y0: jm.qp_solve(setup, f, lo, up, x0, y0))(F, L, U, X0, Y0)
 
     def jaxmpc_rows():
+        first = np.arange(len(F)) % steps == 0
+        cold_start = (np.zeros_like(F), np.zeros_like(L))
+        by_plant = jax.jit(per_plant(jax.vmap(one_setup)))
+        per_qp = jax.jit(jax.vmap(lambda H, f, A, lo, up, x0, y0: jm.solve_qp(H, f, A, lo, up, x0, y0)))
+        t0 = time.perf_counter()
+        cold = jax.block_until_ready(by_plant(H, F, A, L, U, *cold_start))
+        compile_first = time.perf_counter() - t0  # compile and first run, as time_compiled reports
+        warm_start = tuple(np.where(first[:, None], 0.0, np.roll(np.asarray(v), 1, axis=0)) for v in (cold.x, cold.y))
         rows = []
-        for label, solve in [("set-up per plant (timed), vmap over plants and QPs",
-                              per_plant(jax.vmap(one_setup))),
-                             ("set-up per QP, solve_qp", jax.vmap(lambda H, f, A, lo, up: jm.solve_qp(H, f, A, lo, up)))]:
-            solve = jax.jit(solve)
-            compile_s, run_s = time_compiled(solve, H, F, A, L, U, repeats=3)
-            sol = solve(H, F, A, L, U)
+        for label, solve, start in [("set-up per plant (timed), vmap over plants and QPs", by_plant, cold_start),
+                                    ("the same, warm-started from the previous QP of the plant", by_plant, warm_start),
+                                    ("set-up per QP, solve_qp", per_qp, cold_start)]:
+            compile_s, run_s = time_compiled(solve, H, F, A, L, U, *start, repeats=3)
+            compile_s = compile_first if solve is by_plant else compile_s
+            sol = solve(H, F, A, L, U, *start)
             rows.append((f"jaxmpc, {count} plants", run_s / len(F), gap(np.asarray(sol.x)),
                          f"compile {compile_s:.1f} s, {label}, {int(np.sum(np.asarray(sol.status) == 0))}/{len(F)} solved"))
         return rows
