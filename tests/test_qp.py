@@ -174,11 +174,13 @@ def test_warm_active_set_from_good_and_bad_starts():
     rng = np.random.default_rng(11)
     problems = [random_qp(rng, 10, 30) for _ in range(8)]
     H, f, A, lower, upper = (np.stack(p) for p in zip(*problems))
-    first = batched_qp(H, f, A, lower, upper)
+    solve = jax.jit(jax.vmap(qp.solve_qp))  # zero starts are the cold solve: one compile
+    cold_start = (np.zeros(f.shape), np.zeros(lower.shape))
+    first = solve(H, f, A, lower, upper, *cold_start)
     f2 = f + 1e-3 * rng.normal(size=f.shape)
     x0, y0 = np.array(first.x), np.array(first.y)
     x0[1::2], y0[1::2] = 5.0 * rng.normal(size=x0[1::2].shape), rng.normal(size=y0[1::2].shape)
-    warm = jax.jit(jax.vmap(qp.solve_qp))(H, f2, A, lower, upper, x0, y0)
+    warm = solve(H, f2, A, lower, upper, x0, y0)
     assert np.all(np.asarray(warm.status) == jm.Status.SOLVED)
     assert np.sum(np.asarray(warm.iterations)[::2] == 0) >= 3
     assert np.all(np.asarray(warm.iterations)[1::2] > 0)
@@ -186,7 +188,7 @@ def test_warm_active_set_from_good_and_bad_starts():
         x = np.asarray(warm.x[i])
         ref = clarabel(H[i], f2[i], A[i], lower[i], upper[i])
         assert abs(0.5 * x @ H[i] @ x + f2[i] @ x - ref) <= 1e-6 * max(1.0, abs(ref)), i
-    np.testing.assert_allclose(warm.x, batched_qp(H, f2, A, lower, upper).x, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(warm.x, solve(H, f2, A, lower, upper, *cold_start).x, rtol=1e-6, atol=1e-7)
 
 
 def test_gradients_match_finite_differences():
