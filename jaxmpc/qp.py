@@ -618,8 +618,9 @@ def _slot_update(G_inv, slot, add, r, zz):
 
 
 class _DualData(NamedTuple):
-    """The scaled QP as the dual active-set steps use it; AH = A H⁻¹, ``row_norm`` the
-    rows' H⁻¹ norms ‖a_i‖_{H⁻¹}."""
+    """The scaled QP as the dual active-set steps use it (AH = A H⁻¹, ``row_norm`` the
+    rows' H⁻¹ norms ‖a_i‖_{H⁻¹}): only what they read, so the work queue gathers no
+    more of a batched set-up than that."""
 
     A: jax.Array
     AH: jax.Array
@@ -775,12 +776,11 @@ def _dual_active_set(s: QPSetup, f, lower, upper, x0, y0, *, eps_abs, eps_rel):
     lam = d.lam + jnp.where(used, d_lam, 0.0)
     d = d._replace(x=d.x - H_inv @ r_x - _mv(d.NH.T, d_lam), lam=jnp.where(equality, lam, jnp.maximum(lam, 0.0)))
     y = scatter(d.slot_side * d.lam)
-    on_upper = jnp.zeros(m, jnp.int32).at[d.slot_row].max((used & (d.slot_side > 0)).astype(jnp.int32)) > 0
-    on_lower = jnp.zeros(m, jnp.int32).at[d.slot_row].max((used & (d.slot_side < 0)).astype(jnp.int32)) > 0
-    Ax = s.A @ d.x
     # z on the bound of the working rows: the primal residual also measures their
-    # complementarity (as in the polish).
-    z = jnp.where(on_upper, us, jnp.where(on_lower, ls, jnp.clip(Ax, ls, us)))
+    # complementarity (as in the polish). A row sits in one slot at most, except an
+    # equality row, whose two bounds are one.
+    side = scatter(d.slot_side)
+    z = jnp.where(side > 0, us, jnp.where(side < 0, ls, jnp.clip(s.A @ d.x, ls, us)))
     r_prim, r_dual, p_scale, d_scale = _residuals(s, fs, d.x, z, y)
     solved = ((d.status == 1) & jnp.all(jnp.isfinite(d.x)) & jnp.all(jnp.isfinite(y))
               & (r_prim <= eps_abs + eps_rel * p_scale) & (r_dual <= eps_abs + eps_rel * d_scale))
@@ -1060,9 +1060,9 @@ def _qp_solve_bwd(options, saved, cotangents):
     setup, lower, upper, sol = saved
     (H, A), pull = jax.vjp(_unscaled, setup.H, setup.A, setup.D, setup.E, setup.cost_scale)
     H_bar, f_bar, A_bar, l_bar, u_bar = _masked_kkt_vjp(H, A, lower, upper, sol, cotangents.x)
+    derived = ("rho", "sigma", "K_inv", "H_inv", "AH", "row_norm")  # no gradient: built from H and A
     setup_bar = setup._replace(**dict(zip(("H", "A", "D", "E", "cost_scale"), pull((H_bar, A_bar)))),
-                               rho=jnp.zeros_like(setup.rho), sigma=jnp.zeros_like(setup.sigma),
-                               **{k: jnp.zeros_like(getattr(setup, k)) for k in ("K_inv", "H_inv", "AH", "row_norm")})
+                               **{k: jnp.zeros_like(getattr(setup, k)) for k in derived})
     return setup_bar, f_bar, l_bar, u_bar, jnp.zeros_like(sol.x), jnp.zeros_like(sol.y)
 
 
