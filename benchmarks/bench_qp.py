@@ -9,8 +9,9 @@ Problems: condensed MPC QPs from closed-loop runs (``_mpc_problems``: quadruple 
 p = 20, q = 5, u, Δu and y rows: 10 variables, 60 two-sided rows), one shared (H, A)
 with many (F, lower, upper), runs × steps of them. jaxmpc: ``qp_setup`` once, then a
 vmapped ``qp_solve`` (float64) at its default tolerance: the interior point (default)
-and ADMM cold, and the interior point warm-started from the previous step's solution
-of the same run (the closed-loop case). OSQP: set up once, ``update(q, l, u)`` and
+and ADMM cold, the interior point warm-started from the previous step's solution
+of the same run (the closed-loop case), and ``qp_solve_working`` started from the
+working set of the run's previous solve (what ``mpc_step`` does). OSQP: set up once, ``update(q, l, u)`` and
 solve per problem, at eps 1e-4 and 1e-6, warm start on (median of 3 passes, each set up
 afresh). jaxopt's BoxOSQP and qpax,
 vmapped, at ``--peer-tol``. Accuracy: max relative objective gap to OSQP at eps 1e-10
@@ -245,6 +246,22 @@ def main():
     rows.append(("jaxmpc ipm, warm start", run_s / batch, gap_of(np.asarray(sol.x)),
                  f"compile {compile_s:.1f} s, {int(np.sum(np.asarray(sol.iterations) == 0))}/{batch} "
                  f"solved at the warm start (zero dual active-set steps)"))
+    # The controllers' case (mpc_step): each QP started from the working set that its
+    # run's previous solve left, the first of a run from the empty set.
+    runs = batch // args.steps
+    by_run = [v.reshape((runs, args.steps) + v.shape[1:]) for v in (F, L, U)]
+    carried = jax.jit(jax.vmap(lambda f, lo, up, ws: jm.qp_solve_working(setup, f, lo, up, ws)))
+    ws = jax.vmap(lambda _: jm.qp_working_set(setup))(np.arange(runs))
+    incoming = []
+    for k in range(args.steps):
+        incoming.append(ws)
+        ws = carried(*(v[:, k] for v in by_run), ws)[1]
+    W = jax.tree_util.tree_map(lambda *v: np.stack(v, axis=1).reshape((batch,) + v[0].shape[1:]), *incoming)
+    compile_s, run_s = time_compiled(carried, F, L, U, W, repeats=3)
+    sol = carried(F, L, U, W)[0]
+    rows.append(("jaxmpc, previous working set", run_s / batch, gap_of(np.asarray(sol.x)),
+                 f"compile {compile_s:.1f} s, {int(np.sum(np.asarray(sol.iterations) == 0))}/{batch} "
+                 f"solved at the start, qp_solve_working (as mpc_step)"))
     rows += osqp
     for label, solve, note in [] if args.skip_peers else jax_peers(H, A, args.peer_tol):
         compile_s, run_s = time_compiled(solve, F, L, U, repeats=3)

@@ -20,7 +20,7 @@ from .model import AugmentedModel, LinearModel, Noise, validate_model, validate_
 from .prediction import (MPCWeights, Prediction, augmented_prediction, innovation_bias_prediction, mpc_constraint_bounds,
                          mpc_constraint_matrix, mpc_hessian, mpc_linear_term, mpc_weights,
                          reference_trajectory, soften_output_bounds, soften_output_rows)
-from .qp import QPSetup, qp_setup, qp_solve
+from .qp import QPSetup, QPWorkingSet, qp_setup, qp_solve_working, qp_working_set
 from .riccati import solve_lqr
 from .targets import TargetDesign, augmented_target, innovation_bias_target, target_design
 
@@ -206,13 +206,15 @@ def _window(p: int, p1: int, size: int) -> np.ndarray:
 
 
 class MPCState(NamedTuple):
-    """x̂(k|k−1), e_f(k−1), u(k−1), and the previous move plan and duals (warm start)."""
+    """x̂(k|k−1), e_f(k−1), u(k−1), and the previous QP's move plan, duals and working set
+    (:class:`~jaxmpc.QPWorkingSet`), which warm-start the next."""
 
     x_hat: jax.Array
     e_f: jax.Array
     u_prev: jax.Array
     plan: jax.Array
     duals: jax.Array
+    working: QPWorkingSet
 
 
 class MPCInfo(NamedTuple):
@@ -288,7 +290,7 @@ def mpc_init(params: MPCParams, x_hat0=None, u_prev=None) -> MPCState:
     u_prev = jnp.zeros(m, dtype) if u_prev is None else jnp.asarray(u_prev, dtype)
     n_moves = params.prediction.S_u.shape[1] // m
     plan = jnp.concatenate([jnp.tile(u_prev, n_moves), jnp.zeros(n_u - n_moves * m, dtype)])
-    return MPCState(x_hat0, jnp.zeros(r, dtype), u_prev, plan, jnp.zeros(n_rows, dtype))
+    return MPCState(x_hat0, jnp.zeros(r, dtype), u_prev, plan, jnp.zeros(n_rows, dtype), qp_working_set(params.qp))
 
 
 def mpc_step(params: MPCParams, state: MPCState, y, r):
@@ -313,28 +315,29 @@ def mpc_step(params: MPCParams, state: MPCState, y, r):
     if p.soft:
         F = jnp.concatenate([F, jnp.zeros(1, F.dtype)]) + p.f_slack
         lower, upper = soften_output_bounds(lower, upper, rows.shape[0])
-    u, plan, duals, info = solve_move_plan(p, state, e, F, lower, upper)
+    u, state, info = solve_move_plan(p, state, e, F, lower, upper)
     x_hat = p.Phi @ state.x_hat + p.Gamma @ u + p.L @ e
-    return u, MPCState(x_hat, e_f, u, plan, duals), info
+    return u, state._replace(x_hat=x_hat, e_f=e_f, u_prev=u), info
 
 
 def solve_move_plan(params, state: MPCState, e, F, lower, upper):
-    """Solve an MPC step's QP warm-started from the previous plan shifted by one move,
-    with the fallback of :func:`mpc_step`: (u, plan, duals, :class:`MPCInfo`).
+    """Solve an MPC step's QP from the previous QP's working set, warm-started from the
+    previous plan shifted by one move, with the fallback of :func:`mpc_step`: (u, the
+    state with the new plan, duals and working set, :class:`MPCInfo`).
 
     ``params`` needs ``qp``, ``prediction``, ``u_bounds`` and ``Gamma``; a soft QP has
     one slack after the moves."""
     m, n_u = params.Gamma.shape[1], params.prediction.S_u.shape[1]
     moves = state.plan[:n_u]
     shifted = jnp.concatenate([moves[m:], moves[-m:], state.plan[n_u:]])
-    sol = qp_solve(params.qp, F, lower, upper, x0=shifted, y0=state.duals)
+    sol, working = qp_solve_working(params.qp, F, lower, upper, state.working, x0=shifted, y0=state.duals)
     ok = (sol.status == Status.SOLVED) | (sol.status == Status.SOLVED_INACCURATE)
     plan = jnp.where(ok, sol.x, shifted)
     u_low, u_high = params.u_bounds
     u = jnp.where(ok, plan[:m], jnp.clip(plan[:m], u_low[:m], u_high[:m]))
     duals = jnp.where(ok, sol.y, jnp.zeros_like(sol.y))
     slack = plan[n_u] if plan.shape[0] > n_u else jnp.zeros((), plan.dtype)
-    return u, plan, duals, MPCInfo(e, sol.status, sol.iterations, ~ok, slack)
+    return u, state._replace(plan=plan, duals=duals, working=working), MPCInfo(e, sol.status, sol.iterations, ~ok, slack)
 
 
 class MPCGains(NamedTuple):

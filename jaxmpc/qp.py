@@ -11,13 +11,16 @@ only changes (f, lower, upper) reuses it. Two methods solve on the scaled proble
    start it adds the most violated row, or first drops a row whose multiplier reaches
    zero, one row per step, with G⁻¹ = (N H⁻¹ Nᵀ)⁻¹ of the working rows N kept by
    rank-one updates; the first primal-feasible iterate is optimal and exact. Its start
-   is the warm start's active set (rows of (x0, y0) with a multiplier, those with
-   λ < 0 dropped) or, failing that, the unconstrained minimum. In a closed loop the
-   previous solution mostly has the right active set, and then it ends in zero steps
-   (measured on 1,000 closed-loop quadruple-tank MPC QPs, 10 variables, 60 rows: 86%
-   of them; from cold 70%, the unconstrained minimum being feasible). The others take
-   about one step per row that enters or leaves: 0–22 there. The steps cost a few
-   n×n mat-vecs each, where an interior-point step needs an n×n inverse and 6–14 steps.
+   is a working set: the one of the previous solve with its G⁻¹ as it is
+   (:func:`qp_solve_working`), or one guessed from (x0, y0) (rows with a multiplier)
+   with G⁻¹ computed afresh (:func:`qp_solve`), or, failing those, the empty set at the
+   unconstrained minimum; the first steps drop its rows with λ < 0 one at a time. In a
+   closed loop the previous solution mostly has the right active set, and then it ends
+   in zero steps (measured on 1,000 closed-loop quadruple-tank MPC QPs, 10 variables,
+   60 rows, from the previous working set: 81%, and 8% more in one or two steps; from
+   cold 70%, the unconstrained minimum being feasible). The others take about one step per row that
+   enters or leaves: up to 26 there. The steps cost a few n×n mat-vecs each, where an
+   interior-point step needs an n×n inverse and 6–14 steps.
 2. Members it leaves unsolved (semi-definite H, a step cap of ``DUAL_STEPS`` × n, an
    infeasible problem) go on to a Mehrotra predictor–corrector interior point from
    x0. Each row with a finite bound gets a slack and a multiplier; equality rows a free
@@ -31,13 +34,12 @@ only changes (f, lower, upper) reuses it. Two methods solve on the scaled proble
 3. Members it leaves unsolved (MAX_ITERATIONS, e.g. infeasible problems) continue in
    ADMM from its point, which certifies infeasibility.
 
-Under ``vmap`` a loop runs until its slowest member is done, so after
-``DUAL_BATCH_STEPS`` dual steps for the whole batch, the members still running go
-through a work queue of lanes, each lane taking the next member when its own stops
-(:func:`jaxmpc._batching.iterate`), and phases 2 and 3 run only on the members that
-need them, gathered an eighth of the batch at a time (:func:`jaxmpc._batching.unless`).
-A step of a Monte Carlo closed loop where a few runs are in a transient costs those
-runs, not the batch.
+Under ``vmap`` a loop runs until its slowest member is done, so the members that the
+start leaves running go through a work queue of lanes, each lane taking the next
+member when its own stops (:func:`jaxmpc._batching.iterate`), and phases 2 and 3 run
+only on the members that need them, gathered an eighth of the batch at a time
+(:func:`jaxmpc._batching.unless`). A step of a Monte Carlo closed loop where a few
+runs are in a transient costs those runs, not the batch.
 
 ``method="admm"``: the operator-splitting ADMM of OSQP (Stellato et al., 2020), with
   * step sizes ρ per row (×1e3 on equality rows, ρ_min on free rows) and the inverse
@@ -93,8 +95,6 @@ POLISH_ROUNDS = 2
 EQ_QP_ITERS = 10
 WARM_EQ_QP_ITERS = 4  # equality-QP steps of the interior point's polish (ADMM's: EQ_QP_ITERS)
 DUAL_STEPS = 4  # the dual active-set phase's step cap, per variable (random dense QPs with about n active rows take up to 3.8n)
-DUAL_START_DROPS = 2  # rows with λ < 0 the warm start may drop before it starts cold instead
-DUAL_BATCH_STEPS = 2  # dual active-set steps the whole batch takes; members still running go on in a work queue
 METHODS = {"ipm": 50, "admm": 4000}  # method: default iteration cap
 IPM_STALL = 4
 IPM_STALL_MERIT = 1e4  # stalls count once the best merit is within 1e4x the tolerances
@@ -582,7 +582,8 @@ class _Dual(NamedTuple):
     """State of the dual active-set method: the working set in n slots (the row of
     each, its side σ = ±1 or 0 for an empty slot, its multiplier λ ≥ 0), the slots'
     rows N H⁻¹ (σ_i (H⁻¹a_i)ᵀ, zero when empty), G⁻¹ = (N H⁻¹ Nᵀ)⁻¹ (the identity on
-    empty slots), and the row being added (−1 for none) with its side and multiplier."""
+    empty slots), and the row being added (−1: first drop a row with λ < 0) with its
+    side and multiplier."""
 
     k: jax.Array
     x: jax.Array
@@ -624,38 +625,93 @@ class _DualData(NamedTuple):
 
     A: jax.Array
     AH: jax.Array
+    H_inv: jax.Array
     E: jax.Array
     row_norm: jax.Array
+    f: jax.Array
     lower: jax.Array
     upper: jax.Array
+
+
+class QPWorkingSet(NamedTuple):
+    """The dual active-set phase's working set at a solution, to start the next solve of
+    the same set-up from (:func:`qp_solve_working`): the row in each of the n slots,
+    its side (+1 upper bound, −1 lower, 0 an empty slot) and G⁻¹ = (N H⁻¹ Nᵀ)⁻¹ of the
+    working rows N of the scaled problem (the identity on empty slots). Empty when the
+    dual phase did not solve the QP."""
+
+    row: jax.Array
+    side: jax.Array
+    G_inv: jax.Array
+
+
+def _empty_working_set(n, dtype) -> QPWorkingSet:
+    return QPWorkingSet(jnp.zeros(n, jnp.int32), jnp.zeros(n, dtype), jnp.eye(n, dtype=dtype))
 
 
 def _dual_running(d: _Dual, limit) -> jax.Array:
     return (d.k < limit) & (d.status == 0)
 
 
+def _most_violated(x, q: _DualData, eps_abs, eps_rel):
+    """(p, side, violated): the row whose violation of its bound over its H⁻¹ norm is
+    largest, the bound's side (±1), and whether it is violated beyond the entry
+    threshold: rows enter until the violations are well inside the tolerance (the rows
+    off the working set keep what is left), but not down to rounding, where steps
+    would cycle."""
+    eps = jnp.finfo(x.dtype).eps
+    Ax = q.A @ x
+    over_u = jnp.where(jnp.isfinite(q.upper), Ax - q.upper, -jnp.inf)
+    over_l = jnp.where(jnp.isfinite(q.lower), q.lower - Ax, -jnp.inf)
+    over = jnp.maximum(over_u, over_l)
+    size = _inf_norm(Ax / q.E)
+    violated = over / q.E > jnp.maximum(1e-3 * (eps_abs + eps_rel * size), 100 * eps * (1.0 + size))
+    p = jnp.argmax(jnp.where(violated, over / q.row_norm, -jnp.inf)).astype(jnp.int32)
+    return p, jnp.where(over_u[p] >= over_l[p], 1.0, -1.0).astype(x.dtype), violated[p]
+
+
+def _slot_bounds(slot_row, slot_side, lower, upper):
+    """b = σ_i × (the bound of side σ_i of row i) per slot; zero on empty slots."""
+    return jnp.where(slot_side > 0, upper[slot_row], jnp.where(slot_side < 0, -lower[slot_row], 0.0))
+
+
+def _equality_point(q: _DualData, slot_row, slot_side, NH, G_inv):
+    """The working set's equality-QP solution: multipliers λ = −G⁻¹(b + N H⁻¹ f), with b
+    the slots' bounds (zero on empty slots, so λ is too), and x = −H⁻¹(f + Nᵀλ)."""
+    b = _slot_bounds(slot_row, slot_side, q.lower, q.upper)
+    lam = -_mv(G_inv, b + _mv(NH, q.f))
+    return lam, -q.H_inv @ q.f - _mv(NH.T, lam)
+
+
+def _negative(d: _Dual, q: _DualData) -> jax.Array:
+    """Slots whose inequality row has λ < 0 beyond rounding (a start that is not dual
+    feasible)."""
+    tol = 100 * jnp.finfo(d.lam.dtype).eps * (1.0 + _inf_norm(d.lam))
+    return (d.slot_side != 0) & (q.lower != q.upper)[d.slot_row] & (d.lam < -tol)
+
+
+def _next_row(d: _Dual, q: _DualData, eps_abs, eps_rel) -> _Dual:
+    """After a row has entered (or at the start): the next step restores dual
+    feasibility (row −1) while some λ < 0, else adds the most violated row; with
+    neither, a running member is optimal."""
+    p, p_side, violated = _most_violated(d.x, q, eps_abs, eps_rel)
+    negative = jnp.any(_negative(d, q))
+    optimal = (d.status == 0) & ~negative & ~violated
+    return d._replace(row=jnp.where(negative, -1, p).astype(jnp.int32), row_side=p_side,
+                      row_lam=jnp.zeros_like(d.row_lam), status=jnp.where(optimal, 1, d.status).astype(jnp.int32))
+
+
 def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
-    """One dual active-set step: add the most violated row or drop a row (a member
-    that is optimal or stuck keeps its state and gets that status)."""
+    """One dual active-set step on the row chosen by :func:`_next_row`: drop the
+    inequality row with the most negative multiplier (row −1), or move towards adding
+    the row, which either enters (then the next row is chosen) or makes a row with a
+    multiplier reaching zero leave first. A member that is stuck keeps its state."""
     n = d.x.shape[0]
     dtype = d.x.dtype
     eps = jnp.finfo(dtype).eps
     slots = jnp.arange(n)
-    has_l, has_u, equality = jnp.isfinite(q.lower), jnp.isfinite(q.upper), q.lower == q.upper
-    Ax = q.A @ d.x
-    over_u = jnp.where(has_u, Ax - q.upper, -jnp.inf)
-    over_l = jnp.where(has_l, q.lower - Ax, -jnp.inf)
-    over = jnp.maximum(over_u, over_l)
-    # Rows enter until the violations are well inside the tolerance (the rows off the
-    # working set keep what is left), but not down to rounding, where steps would cycle.
-    size = _inf_norm(Ax / q.E)
-    violated = over / q.E > jnp.maximum(1e-3 * (eps_abs + eps_rel * size), 100 * eps * (1.0 + size))
-    p = jnp.argmax(jnp.where(violated, over / q.row_norm, -jnp.inf)).astype(jnp.int32)
-    fresh = d.row < 0
-    row = jnp.where(fresh, p, d.row)
-    side = jnp.where(fresh, jnp.where(over_u[p] >= over_l[p], 1.0, -1.0), d.row_side).astype(dtype)
-    row_lam = jnp.where(fresh, 0.0, d.row_lam)
-    optimal = fresh & ~violated[p]
+    restore = d.row < 0
+    row, side = jnp.maximum(d.row, 0), d.row_side
     n_p, Hn_p = side * q.A[row], side * q.AH[row]
     b_p = side * jnp.where(side > 0, q.upper[row], q.lower[row])
     r = _mv(d.G_inv, _mv(d.NH, n_p))
@@ -664,79 +720,80 @@ def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
     independent = zz > 1e3 * eps * jnp.sum(n_p * Hn_p)
     t_add = jnp.where(independent, (jnp.sum(n_p * d.x) - b_p) / jnp.where(independent, zz, 1.0), jnp.inf)
     empty = d.slot_side == 0
-    droppable = ~empty & ~equality[d.slot_row] & (r > 10 * eps * _inf_norm(r))
+    equality = (q.lower == q.upper)[d.slot_row]
+    droppable = ~empty & ~equality & (r > 10 * eps * _inf_norm(r))
     ratios = jnp.where(droppable, d.lam / jnp.where(droppable, r, 1.0), jnp.inf)
     j = jnp.argmin(ratios)
-    t = jnp.minimum(ratios[j], t_add)
-    add = t_add <= ratios[j]
-    stuck = ~jnp.isfinite(t) | (add & ~jnp.any(empty))
-    go = ~(optimal | stuck)  # a member that stops keeps its state: no step, no slot change
+    t = jnp.where(restore, 0.0, jnp.minimum(ratios[j], t_add))
+    add = ~restore & (t_add <= ratios[j])
+    stuck = ~restore & (~jnp.isfinite(t) | (add & ~jnp.any(empty)))
+    go = ~stuck  # a stuck member keeps its state: no step, no slot change
     t = jnp.where(go, t, 0.0)
-    at = go & (slots == jnp.where(add, jnp.argmax(empty), j))  # the slot that changes, one-hot
+    # The slot that changes, one-hot: the free slot a row enters, the blocking row, or
+    # (restoring) the most negative multiplier's.
+    leaving = jnp.where(restore, jnp.argmin(jnp.where(_negative(d, q), d.lam, jnp.inf)), j)
+    at = go & (slots == jnp.where(add, jnp.argmax(empty), leaving))
     G_inv = _slot_update(d.G_inv, at, add, r, jnp.where(independent, zz, 1.0))
-    lam = d.lam - t * r
-    status = jnp.where(optimal, 1, jnp.where(stuck, 2, 0)).astype(jnp.int32)
-    return _Dual(d.k + go, d.x - t * z, jnp.where(at[:, None], jnp.where(add, Hn_p, 0.0), d.NH), G_inv,
-                 jnp.where(at & add, row, d.slot_row), jnp.where(at, jnp.where(add, side, 0.0), d.slot_side),
-                 jnp.where(at, jnp.where(add, row_lam + t, 0.0), lam),
-                 jnp.where(go, jnp.where(add, jnp.int32(-1), row), d.row), side, row_lam + t, status)
+    NH = jnp.where(at[:, None], jnp.where(add, Hn_p, 0.0), d.NH)
+    slot_row = jnp.where(at & add, row, d.slot_row)
+    slot_side = jnp.where(at, jnp.where(add, side, 0.0), d.slot_side)
+    lam = jnp.where(at, jnp.where(add, d.row_lam + t, 0.0), d.lam - t * r)
+    x = d.x - t * z
+    restored_lam, restored_x = _equality_point(q, slot_row, slot_side, NH, G_inv)
+    lam, x = jnp.where(restore, restored_lam, lam), jnp.where(restore, restored_x, x)
+    d = _Dual(d.k + go, x, NH, G_inv, slot_row, slot_side, lam, d.row, side, d.row_lam + t,
+              jnp.where(stuck, 2, d.status).astype(jnp.int32))
+    chosen = _next_row(d, q, eps_abs, eps_rel)
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(go & (add | restore), a, b), chosen, d)
 
 
-def _dual_start(s: QPSetup, q: _DualData, fs, xs, ys, usable) -> _Dual:
+def _guessed_working_set(s: QPSetup, q: _DualData, xs, ys) -> QPWorkingSet:
     """The working set guessed at the warm start (x̃0, ỹ0): rows with a multiplier, or
-    if none, rows that A x̃0 meets. If they are at most n and independent, their
-    equality-QP multipliers λ = −G⁻¹(b + N H⁻¹ f) are computed and the rows with λ < 0
-    dropped one at a time (most negative first, G⁻¹ downdated), which leaves a dual
-    feasible start x = −H⁻¹(f + Nᵀλ). Otherwise the start is the unconstrained minimum
-    x = −H⁻¹f with an empty working set (the cold start)."""
+    if none, rows on whose bound A x̃0 lies; empty if they are more than n. G⁻¹ is computed
+    afresh."""
     n = s.A.shape[1]
     dtype = s.H.dtype
     eps = jnp.finfo(dtype).eps
-    eye = jnp.eye(n, dtype=dtype)
-    slots = jnp.arange(n)
     Ax = s.A @ xs
     near = jnp.sqrt(eps) * (1.0 + jnp.abs(Ax))
     side = jnp.where(ys != 0, jnp.sign(ys),
-                     jnp.where(q.upper - Ax <= near, 1.0, jnp.where(Ax - q.lower <= near, -1.0, 0.0)))
+                     jnp.where(jnp.abs(q.upper - Ax) <= near, 1.0, jnp.where(jnp.abs(Ax - q.lower) <= near, -1.0, 0.0)))
     side = jnp.where(jnp.isfinite(jnp.where(side > 0, q.upper, q.lower)), side, 0.0)
     count = jnp.sum(side != 0)
     slot_row = jnp.nonzero(side != 0, size=n, fill_value=0)[0].astype(jnp.int32)
-    slot_side = jnp.where((slots < count) & (count <= n), side[slot_row], 0.0)
+    slot_side = jnp.where((jnp.arange(n) < count) & (count <= n), side[slot_row], 0.0)
     N = slot_side[:, None] * s.A[slot_row]
     NH = slot_side[:, None] * q.AH[slot_row]
     G = mm(N, NH.T) + jnp.diag((slot_side == 0).astype(dtype))
-    G_inv = spd_inverse(G)
-    b = slot_side * jnp.where(slot_side > 0, q.upper[slot_row], q.lower[slot_row])
-    rhs = b + _mv(NH, fs)  # zero on empty slots, so λ = −G⁻¹ rhs is too
-    lam = -_mv(G_inv, rhs)
-    # A singular or ill-conditioned G (dependent rows) shows in the working rows' residual.
-    on_bound = _inf_norm(_mv(N, -s.H_inv @ fs - _mv(NH.T, lam)) - b) <= jnp.sqrt(eps) * (1.0 + _inf_norm(b))
-    warm = jnp.all(jnp.isfinite(lam)) & on_bound
-    slot_side, NH, G_inv, rhs, lam = (jnp.where(warm, a, z) for a, z in (
-        (slot_side, jnp.zeros_like(slot_side)), (NH, jnp.zeros_like(NH)), (G_inv, eye),
-        (rhs, jnp.zeros_like(rhs)), (lam, jnp.zeros_like(lam))))
-    droppable = ~(q.lower == q.upper)[slot_row]
-
-    def drop(c):
-        slot_side, NH, G_inv, rhs, lam = c
-        j = slots == jnp.argmin(jnp.where(droppable & (slot_side != 0), lam, jnp.inf))
-        G_inv = _slot_update(G_inv, j, False, jnp.zeros_like(lam), 1.0)
-        rhs = jnp.where(j, 0.0, rhs)
-        return jnp.where(j, 0.0, slot_side), jnp.where(j[:, None], 0.0, NH), G_inv, rhs, -_mv(G_inv, rhs)
-
-    def negative(c):
-        return jnp.any(droppable & (c[0] != 0) & (c[4] < 0))
-
-    c = lax.fori_loop(0, DUAL_START_DROPS, lambda _, c: lax.cond(negative(c), drop, lambda c: c, c),
-                      (slot_side, NH, G_inv, rhs, lam))
-    # Still not dual feasible: the cold start.
-    slot_side, NH, G_inv, _, lam = (jnp.where(negative(c), z, a) for a, z in zip(c, (
-        jnp.zeros_like(slot_side), jnp.zeros_like(NH), eye, jnp.zeros_like(rhs), jnp.zeros_like(lam))))
-    return _Dual(jnp.int32(0), -s.H_inv @ fs - _mv(NH.T, lam), NH, G_inv, slot_row, slot_side, lam,
-                 jnp.int32(-1), jnp.ones((), dtype), jnp.zeros((), dtype), jnp.where(usable, 0, 2).astype(jnp.int32))
+    return QPWorkingSet(slot_row, slot_side, spd_inverse(G))
 
 
-def _dual_active_set(s: QPSetup, f, lower, upper, x0, y0, *, eps_abs, eps_rel):
+def _dual_start(s: QPSetup, q: _DualData, working: QPWorkingSet, usable, *, eps_abs, eps_rel) -> _Dual:
+    """The start at the equality-QP point of a working set (:func:`_equality_point`).
+    A working set whose G⁻¹ is not finite or does not hold its rows on their bounds
+    (dependent rows, an ill-conditioned G) is replaced by the empty one, whose point is
+    the unconstrained minimum x = −H⁻¹f (the cold start). Rows with λ < 0 are dropped
+    by the first steps; a start with none and no violated row is optimal
+    (:func:`_next_row`)."""
+    n = s.A.shape[1]
+    dtype = s.H.dtype
+    eps = jnp.finfo(dtype).eps
+    slot_row, slot_side, G_inv = working
+    NH = slot_side[:, None] * q.AH[slot_row]
+    lam, x = _equality_point(q, slot_row, slot_side, NH, G_inv)
+    b = _slot_bounds(slot_row, slot_side, q.lower, q.upper)
+    on_bound = (_inf_norm(slot_side * (s.A[slot_row] @ x) - b) <= jnp.sqrt(eps) * (1.0 + _inf_norm(b)))
+    valid = jnp.all(jnp.isfinite(lam)) & on_bound
+    empty = _empty_working_set(n, dtype)
+    slot_side, G_inv = jnp.where(valid, slot_side, empty.side), jnp.where(valid, G_inv, empty.G_inv)
+    NH, lam = jnp.where(valid, NH, 0.0), jnp.where(valid, lam, 0.0)
+    x = jnp.where(valid, x, -q.H_inv @ q.f)
+    d = _Dual(jnp.int32(0), x, NH, G_inv, slot_row, slot_side, lam, jnp.int32(-1), jnp.ones((), dtype),
+              jnp.zeros((), dtype), jnp.where(usable, 0, 2).astype(jnp.int32))
+    return _next_row(d, q, eps_abs, eps_rel)
+
+
+def _dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_abs, eps_rel):
     """Dual active-set method of Goldfarb and Idnani (1983) for positive-definite H, in
     the explicit form of DAQP (Arnström, Bemporad and Axehill, 2022), on the scaled QP.
 
@@ -747,28 +804,31 @@ def _dual_active_set(s: QPSetup, f, lower, upper, x0, y0, *, eps_abs, eps_rel):
     t = (n_pᵀx − b_p)/(n_pᵀz) adds p; a shorter one, where a multiplier reaches zero,
     drops that row first. G⁻¹ is kept by rank-one updates (bordering when a row enters,
     the Schur complement when one leaves), so a step costs a few n×n mat-vecs. Every
-    iterate is dual feasible and the first primal-feasible one is optimal. A warm start
-    with the right active set ends in zero steps; from cold the steps number about the
-    active rows. The batch takes ``DUAL_BATCH_STEPS`` steps; members still running go
-    on in a work queue (:func:`~jaxmpc._batching.iterate`), up to ``DUAL_STEPS`` × n
-    steps. Returns (solution, solved); a
-    semi-definite H, a dependent violated row that no multiplier can make room for
-    (an infeasible problem) or the step cap leave a member unsolved.
+    iterate is dual feasible and the first primal-feasible one is optimal. The start is
+    ``working`` (a :class:`QPWorkingSet` of an earlier solve) or the working set
+    guessed from (x0, y0) (:func:`_guessed_working_set`). A start with the right active
+    set is optimal in zero steps; from cold the steps number about the active rows. The
+    members that are not optimal at the start step in a work queue
+    (:func:`~jaxmpc._batching.iterate`), up to ``DUAL_STEPS`` × n steps. Returns
+    (solution, solved, working set); a semi-definite H, a dependent violated row that
+    no multiplier can make room for (an infeasible problem) or the step cap leave a
+    member unsolved, with the empty working set.
     """
     n, m = s.A.shape[1], s.A.shape[0]
     dtype = s.H.dtype
     finite_in, (fs, ls, us, xs, ys) = _scaled_inputs(s, f, lower, upper, x0, y0, ~jnp.any(lower > upper))
     H_inv = s.H_inv
-    q = _DualData(s.A, s.AH, s.E, s.row_norm, ls, us)
-    step = partial(_dual_step, eps_abs=eps_abs, eps_rel=eps_rel)
-    d = _dual_start(s, q, fs, xs, ys, finite_in & (H_inv[0, 0] > 0))
-    d = lax.while_loop(partial(_dual_running, limit=DUAL_BATCH_STEPS), partial(step, q=q), d)
-    d = iterate(partial(_dual_running, limit=DUAL_STEPS * n), step, d, q)
+    q = _DualData(s.A, s.AH, H_inv, s.E, s.row_norm, fs, ls, us)
+    accuracy = dict(eps_abs=eps_abs, eps_rel=eps_rel)
+    if working is None:
+        working = _guessed_working_set(s, q, xs, ys)
+    d = _dual_start(s, q, working, finite_in & (H_inv[0, 0] > 0), **accuracy)
+    d = iterate(partial(_dual_running, limit=DUAL_STEPS * n), partial(_dual_step, **accuracy), d, q)
     used = d.slot_side != 0
     scatter = lambda v: jnp.zeros(m, dtype).at[d.slot_row].add(jnp.where(used, v, 0.0))  # noqa: E731
     # One step of iterative refinement on the working set's KKT system, with the
     # inverses at hand: H dx + Nᵀ dλ = −r_x, N dx = −r_b.
-    b = d.slot_side * jnp.where(d.slot_side > 0, us[d.slot_row], ls[d.slot_row])
+    b = _slot_bounds(d.slot_row, d.slot_side, ls, us)
     r_x = s.H @ d.x + fs + s.A.T @ scatter(d.slot_side * d.lam)
     r_b = jnp.where(used, d.slot_side * (s.A @ d.x)[d.slot_row] - b, 0.0)
     d_lam = _mv(d.G_inv, r_b - _mv(d.NH, r_x))
@@ -785,24 +845,28 @@ def _dual_active_set(s: QPSetup, f, lower, upper, x0, y0, *, eps_abs, eps_rel):
     solved = ((d.status == 1) & jnp.all(jnp.isfinite(d.x)) & jnp.all(jnp.isfinite(y))
               & (r_prim <= eps_abs + eps_rel * p_scale) & (r_dual <= eps_abs + eps_rel * d_scale))
     sol = _finish(s, fs, d.x, z, y, jnp.where(solved, Status.SOLVED, -1), d.k, eps_abs, eps_rel)
-    return sol, solved
+    empty = _empty_working_set(n, dtype)
+    kept = QPWorkingSet(d.slot_row, jnp.where(solved, d.slot_side, empty.side), jnp.where(solved, d.G_inv, empty.G_inv))
+    return sol, solved, kept
 
 
-def _solve(setup, f, lower, upper, x0, y0, *, method, max_iter, check_every, eps_abs, eps_rel,
+def _solve(setup, f, lower, upper, x0, y0, working=None, *, method, max_iter, check_every, eps_abs, eps_rel,
            eps_infeasible, adaptive_rho, polish):
+    """(solution, working set): the method's solution and the dual phase's working set
+    (:class:`QPWorkingSet`, empty where that phase did not solve the QP)."""
     tolerances = dict(eps_abs=eps_abs, eps_rel=eps_rel, eps_infeasible=eps_infeasible)
     admm = partial(_admm, check_every=check_every, adaptive_rho=adaptive_rho, polish=polish, **tolerances)
     if method == "admm":
-        return admm(setup, f, lower, upper, x0, y0, max_iter=max_iter)
+        return admm(setup, f, lower, upper, x0, y0, max_iter=max_iter), _empty_working_set(f.shape[0], f.dtype)
     accuracy = dict(eps_abs=eps_abs, eps_rel=eps_rel)
-    warm, warm_solved = _dual_active_set(setup, f, lower, upper, x0, y0, **accuracy)
+    warm, warm_solved, working = _dual_active_set(setup, f, lower, upper, x0, y0, working, **accuracy)
     sol = unless(warm_solved, partial(_ipm, max_iter=max_iter, **tolerances), warm, setup, f, lower, upper, x0)
     sol = sol._replace(iterations=jnp.where(warm_solved, warm.iterations, warm.iterations + sol.iterations))
     # Members the interior point did not finish continue in ADMM from its point, which
     # certifies infeasibility.
     done = (sol.status <= Status.SOLVED_INACCURATE) | (sol.status == Status.NON_FINITE)
     rescue = unless(done, partial(admm, max_iter=METHODS["admm"]), sol, setup, f, lower, upper, sol.x, sol.y)
-    return rescue._replace(iterations=jnp.where(done, sol.iterations, sol.iterations + rescue.iterations))
+    return rescue._replace(iterations=jnp.where(done, sol.iterations, sol.iterations + rescue.iterations)), working
 
 
 # ---------------------------------------------------------------------------------
@@ -915,7 +979,7 @@ def _solve_box(H, f, lower, upper, x0, y0, **options):
 
     def general(H, f, lower, upper, x0, y0):
         eye = jnp.eye(H.shape[0], dtype=H.dtype)
-        return _solve(_setup(H, eye, lower, upper), f, lower, upper, x0, y0, **options)
+        return _solve(_setup(H, eye, lower, upper), f, lower, upper, x0, y0, **options)[0]
 
     start = [jnp.where(jnp.isfinite(v), v, 0.0) for v in (sol.x, sol.y)]
     return unless(solved, general, sol, H, f, lower, upper, *start)
@@ -1018,6 +1082,20 @@ def qp_setup(H, A, lower=None, upper=None, *, rho=RHO, sigma=SIGMA, scaling_iter
     return _setup_jit(H, A, lower, upper, rho, sigma, scaling_iters=scaling_iters)
 
 
+def _solve_inputs(setup, f, lower, upper, x0, y0, method, max_iter, check_every, eps_abs, eps_rel,
+                  eps_infeasible, adaptive_rho, polish):
+    """:func:`qp_solve`'s arguments checked and as arrays, and its options as a static tuple."""
+    n, m = setup.H.shape[0], setup.A.shape[0]
+    dtype = setup.H.dtype
+    f = _checks.as_array("f", f, dtype, ndim=1)
+    _checks.check_shape("f", f, (n,))
+    lower = _bound("lower", lower, dtype, m, -jnp.inf)
+    upper = _bound("upper", upper, dtype, m, jnp.inf)
+    x0, y0 = _warm_start(x0, y0, n, m, dtype)
+    opts = _options(dtype, method, max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
+    return (f, lower, upper, x0, y0), tuple(sorted(opts.items()))
+
+
 def qp_solve(setup: QPSetup, f, lower, upper, x0=None, y0=None, *, method="ipm", max_iter=None,
              check_every=25, eps_abs=None, eps_rel=None, eps_infeasible=None, adaptive_rho=True,
              polish=True) -> QPSolution:
@@ -1030,25 +1108,62 @@ def qp_solve(setup: QPSetup, f, lower, upper, x0=None, y0=None, *, method="ipm",
     :func:`solve_qp`) in f, lower, upper and the set-up, whose H and A carry the
     gradient back to what built them (e.g. MPC weights through the Hessian).
     """
-    n, m = setup.H.shape[0], setup.A.shape[0]
-    dtype = setup.H.dtype
-    f = _checks.as_array("f", f, dtype, ndim=1)
-    _checks.check_shape("f", f, (n,))
-    lower = _bound("lower", lower, dtype, m, -jnp.inf)
-    upper = _bound("upper", upper, dtype, m, jnp.inf)
-    x0, y0 = _warm_start(x0, y0, n, m, dtype)
-    opts = _options(dtype, method, max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
-    return _qp_solve_diff_jit(setup, f, lower, upper, x0, y0, tuple(sorted(opts.items())))
+    vectors, opts = _solve_inputs(setup, f, lower, upper, x0, y0, method, max_iter, check_every, eps_abs, eps_rel,
+                                  eps_infeasible, adaptive_rho, polish)
+    return _qp_solve_jit(setup, *vectors, opts)
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(6,))
-def _qp_solve_diff(setup, f, lower, upper, x0, y0, options):
-    return _solve(setup, f, lower, upper, x0, y0, **dict(options))
+def qp_working_set(setup: QPSetup) -> QPWorkingSet:
+    """The empty :class:`QPWorkingSet` of ``setup``: :func:`qp_solve_working` starts
+    from it at the unconstrained minimum (the cold start)."""
+    return _empty_working_set(setup.H.shape[0], setup.H.dtype)
 
 
-def _qp_solve_fwd(setup, f, lower, upper, x0, y0, options):
-    sol = _qp_solve_diff(setup, f, lower, upper, x0, y0, options)
-    return sol, (setup, lower, upper, sol)
+def qp_solve_working(setup: QPSetup, f, lower, upper, working: QPWorkingSet, x0=None, y0=None,
+                     **options) -> tuple[QPSolution, QPWorkingSet]:
+    """:func:`qp_solve` started from the working set of an earlier solve of ``setup``:
+    (solution, its working set). For a sequence of QPs that share a set-up and whose
+    active sets mostly persist (a closed loop): the dual active-set phase then starts at
+    the working set's point with its G⁻¹ as it is, where :func:`qp_solve` guesses the
+    set from (x0, y0) and computes G⁻¹ afresh. Start a sequence from
+    :func:`qp_working_set`. (x0, y0) only warm-start the later phases, for members the
+    dual phase leaves unsolved; their working set is then empty. ``options`` are
+    :func:`qp_solve`'s. The solution is differentiable as :func:`qp_solve`'s; the
+    working sets carry no gradient (they change the path, not the solution).
+
+    >>> import numpy as np
+    >>> setup = qp_setup(np.eye(2), np.eye(2))
+    >>> sol, ws = qp_solve_working(setup, np.array([-1.0, -1.0]), np.full(2, -np.inf), np.array([0.5, 2.0]),
+    ...                            qp_working_set(setup))
+    >>> again, _ = qp_solve_working(setup, np.array([-1.1, -1.0]), np.full(2, -np.inf), np.array([0.5, 2.0]), ws)
+    >>> np.round(np.asarray(again.x), 6).tolist(), int(again.iterations)  # the same bound, no step
+    ([0.5, 1.0], 0)
+    """
+    vectors, opts = _solve_inputs(setup, f, lower, upper, x0, y0, **{**_OPTION_DEFAULTS, **options})
+    n, dtype = setup.H.shape[0], setup.H.dtype
+
+    def checked(name, value, value_dtype, shape):
+        value = _checks.as_array(f"working.{name}", value, value_dtype, ndim=len(shape))
+        _checks.check_shape(f"working.{name}", value, shape)
+        return value
+
+    working = QPWorkingSet(checked("row", working.row, jnp.int32, (n,)), checked("side", working.side, dtype, (n,)),
+                           checked("G_inv", working.G_inv, dtype, (n, n)))
+    return _qp_solve_working_jit(setup, *vectors, working, opts)
+
+
+_OPTION_DEFAULTS = dict(method="ipm", max_iter=None, check_every=25, eps_abs=None, eps_rel=None,
+                        eps_infeasible=None, adaptive_rho=True, polish=True)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(7,))
+def _qp_solve_diff(setup, f, lower, upper, x0, y0, working, options):
+    return _solve(setup, f, lower, upper, x0, y0, working, **dict(options))
+
+
+def _qp_solve_fwd(setup, f, lower, upper, x0, y0, working, options):
+    sol, working = _qp_solve_diff(setup, f, lower, upper, x0, y0, working, options)
+    return (sol, working), (setup, lower, upper, sol)
 
 
 def _unscaled(Hs, As, D, E, c):
@@ -1058,16 +1173,19 @@ def _unscaled(Hs, As, D, E, c):
 
 def _qp_solve_bwd(options, saved, cotangents):
     setup, lower, upper, sol = saved
+    cotangents = cotangents[0]  # the working set's are dropped
     (H, A), pull = jax.vjp(_unscaled, setup.H, setup.A, setup.D, setup.E, setup.cost_scale)
     H_bar, f_bar, A_bar, l_bar, u_bar = _masked_kkt_vjp(H, A, lower, upper, sol, cotangents.x)
     derived = ("rho", "sigma", "K_inv", "H_inv", "AH", "row_norm")  # no gradient: built from H and A
     setup_bar = setup._replace(**dict(zip(("H", "A", "D", "E", "cost_scale"), pull((H_bar, A_bar)))),
                                **{k: jnp.zeros_like(getattr(setup, k)) for k in derived})
-    return setup_bar, f_bar, l_bar, u_bar, jnp.zeros_like(sol.x), jnp.zeros_like(sol.y)
+    return setup_bar, f_bar, l_bar, u_bar, jnp.zeros_like(sol.x), jnp.zeros_like(sol.y), None
 
 
 _qp_solve_diff.defvjp(_qp_solve_fwd, _qp_solve_bwd)
-_qp_solve_diff_jit = jax.jit(_qp_solve_diff, static_argnums=(6,))
+_qp_solve_jit = jax.jit(lambda setup, f, lower, upper, x0, y0, options:
+                        _qp_solve_diff(setup, f, lower, upper, x0, y0, None, options)[0], static_argnums=(6,))
+_qp_solve_working_jit = jax.jit(_qp_solve_diff, static_argnums=(7,))
 
 
 def _masked_kkt_vjp(H, A, lower, upper, sol, x_bar):
@@ -1080,7 +1198,7 @@ def _masked_kkt_vjp(H, A, lower, upper, sol, x_bar):
 @partial(jax.custom_vjp, nondiff_argnums=(7,))
 def _solve_qp_diff(H, f, A, lower, upper, x0, y0, options):
     setup = _setup(H, A, lower, upper)
-    return _solve(setup, f, lower, upper, x0, y0, **dict(options))
+    return _solve(setup, f, lower, upper, x0, y0, **dict(options))[0]
 
 
 def _solve_qp_fwd(H, f, A, lower, upper, x0, y0, options):

@@ -214,6 +214,6 @@ def state_space_mpc_step(params: StateSpaceMPCParams, state: MPCState, y, r):
     if p.soft:
         F = jnp.concatenate([F, jnp.zeros(1, F.dtype)]) + p.f_slack
         lower, upper = soften_output_bounds(lower, upper, rows.shape[0])
-    u, plan, duals, info = solve_move_plan(p, state, e, F, lower, upper)
+    u, state, info = solve_move_plan(p, state, e, F, lower, upper)
     x_hat = p.Phi @ state.x_hat + p.Gamma @ u + p.L @ e
-    return u, MPCState(x_hat, e_f, u, plan, duals), StateSpaceMPCInfo(*info, x_s, u_s, target_status)
+    return u, state._replace(x_hat=x_hat, e_f=e_f, u_prev=u), StateSpaceMPCInfo(*info, x_s, u_s, target_status)

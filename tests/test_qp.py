@@ -154,7 +154,7 @@ def test_dual_active_set_alone_solves_the_definite_qps():
     H, f, A, lower, upper = (np.stack(p) for p in zip(*problems))
     setup = jax.vmap(qp._setup)(H, A, lower, upper)
     dual = jax.jit(jax.vmap(partial(qp._dual_active_set, eps_abs=1e-7, eps_rel=1e-7)))
-    sol, solved = dual(setup, f, lower, upper, np.zeros_like(f), np.zeros_like(lower))
+    sol, solved, _ = dual(setup, f, lower, upper, np.zeros_like(f), np.zeros_like(lower))
     solved = np.asarray(solved)
     definite = np.arange(12) % 4 != 3
     assert np.all(solved[definite]) and not np.any(solved[~definite])
@@ -189,6 +189,57 @@ def test_warm_active_set_from_good_and_bad_starts():
         ref = clarabel(H[i], f2[i], A[i], lower[i], upper[i])
         assert abs(0.5 * x @ H[i] @ x + f2[i] @ x - ref) <= 1e-6 * max(1.0, abs(ref)), i
     np.testing.assert_allclose(warm.x, solve(H, f2, A, lower, upper, *cold_start).x, rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_working_set_sequence_matches_clarabel(dtype):
+    """A closed-loop-like sequence of QPs on one set-up (f and the bounds drift), each
+    solved from the previous solve's working set: every solution matches Clarabel,
+    and the carried starts take fewer dual steps than cold starts through the same
+    compiled function. Members 0-1 start from garbage working sets (random rows,
+    sides and G⁻¹), which the start must reject."""
+    rng = np.random.default_rng(12)
+    H, f, A, lower, upper = random_qp(rng, 8, 24)
+    H, A = H.astype(dtype), A.astype(dtype)
+    setup = jm.qp_setup(H, A, lower.astype(dtype), upper.astype(dtype))
+    solve = jax.jit(jax.vmap(lambda f, lo, up, ws: jm.qp_solve_working(setup, f, lo, up, ws)))
+    members, steps = 6, 5
+    F = f + np.cumsum(0.3 * rng.normal(size=(steps, members, 8)), axis=0)
+    shift = np.cumsum(0.02 * rng.normal(size=(steps, members, 24)), axis=0)
+    L, U = lower + shift, upper + np.where(lower == upper, shift, shift + 0.01)
+    empty = jax.vmap(lambda _: jm.qp_working_set(setup))(np.arange(members))
+    garbage = jm.QPWorkingSet(rng.integers(0, 24, (members, 8)).astype(np.int32),
+                              rng.choice([-1.0, 0.0, 1.0], (members, 8)).astype(dtype),
+                              rng.normal(size=(members, 8, 8)).astype(dtype))
+    ws = jax.tree_util.tree_map(lambda g, e: np.where(np.arange(members).reshape((-1,) + (1,) * (e.ndim - 1)) < 2, g, e),
+                                garbage, empty)
+    carried_steps = cold_steps = 0
+    tol = TOL[dtype]["loose"] if dtype == np.float32 else 1e-6
+    for k in range(steps):
+        args = [v.astype(dtype) for v in (F[k], L[k], U[k])]
+        sol, ws = solve(*args, ws)
+        cold = solve(*args, empty)[0]
+        assert np.all(np.asarray(sol.status) == jm.Status.SOLVED), k
+        if k > 0:
+            carried_steps += int(np.sum(sol.iterations))
+            cold_steps += int(np.sum(cold.iterations))
+        for i in range(members):
+            x = np.asarray(sol.x[i], np.float64)
+            ref = clarabel(H.astype(np.float64), F[k, i], A.astype(np.float64), L[k, i], U[k, i])
+            assert abs(0.5 * x @ H @ x + F[k, i] @ x - ref) <= tol * max(1.0, abs(ref)), (k, i)
+            assert np.max(np.maximum(L[k, i] - A @ x, A @ x - U[k, i])) <= 10 * tol, (k, i)
+    assert carried_steps < cold_steps
+
+
+def test_working_set_of_the_wrong_size_is_a_value_error():
+    """Checked before tracing, naming the field (the closed-loop gradients through
+    :func:`qp_solve_working` are checked against finite differences in test_tuning)."""
+    setup = jm.qp_setup(np.eye(5), np.ones((8, 5)))
+    ws, f, lower, upper = jm.qp_working_set(setup), np.ones(5), -np.ones(8), np.ones(8)
+    with pytest.raises(ValueError, match=r"working.G_inv must have shape \(5, 5\)"):
+        jm.qp_solve_working(setup, f, lower, upper, ws._replace(G_inv=np.eye(4)))
+    with pytest.raises(ValueError, match="working.row must have 1 dimensions"):
+        jm.qp_solve_working(setup, f, lower, upper, ws._replace(row=np.zeros((5, 1), np.int32)))
 
 
 def test_gradients_match_finite_differences():
