@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax import lax
 
 COMPACT_PARTS = 8
@@ -102,53 +101,29 @@ def iterate(running, step, state, *operands):
         pending = jax.vmap(running)(state)
         count = jnp.sum(pending)
         queue = jnp.nonzero(pending, size=axis_size, fill_value=axis_size)[0]
-        pack, unpack = _packing(state)
-        packed = pack(state)
+
+        def take(tree, batched, index):
+            return tree_map(lambda v, b: jnp.take(v, index, axis=0, mode="clip") if b else v, tree, batched)
 
         def body(carry):
             out, index, lane_state, served = carry
-            ops = tree_map(lambda v, b: jnp.take(v, index, axis=0, mode="clip") if b else v, operands,
-                           operand_batched)
+            ops = take(operands, operand_batched, index)
             lane_state = jax.vmap(step, in_axes=in_axes)(lane_state, *ops)
             stopped = (index < axis_size) & ~jax.vmap(running)(lane_state)
-            out = [o.at[jnp.where(stopped, index, axis_size)].set(v, mode="drop") for o, v in zip(out, pack(lane_state))]
+            out = tree_map(lambda o, v: o.at[jnp.where(stopped, index, axis_size)].set(v, mode="drop"),
+                           out, lane_state)
             place = served + jnp.cumsum(stopped) - 1
             refill = jnp.where(place < count, queue[jnp.minimum(place, axis_size - 1)], axis_size)
             index = jnp.where(stopped, refill, index)
-            fresh = [jnp.where(stopped[:, None], jnp.take(p, index, axis=0, mode="clip"), v)
-                     for p, v in zip(packed, pack(lane_state))]
-            return out, index, unpack(fresh), served + jnp.sum(stopped)
+            fresh = take(state, tree_map(lambda _: True, state), index)
+            lane_state = tree_map(lambda new, v: jnp.where(stopped.reshape((-1,) + (1,) * (v.ndim - 1)), new, v),
+                                  fresh, lane_state)
+            return out, index, lane_state, served + jnp.sum(stopped)
 
         index = queue[:lanes]
-        lane_state = unpack([jnp.take(p, index, axis=0, mode="clip") for p in packed])
+        lane_state = take(state, tree_map(lambda _: True, state), index)
         out = lax.while_loop(lambda c: jnp.any(c[1] < axis_size), body,
-                             (packed, index, lane_state, jnp.minimum(count, lanes)))[0]
-        out = unpack(out)
+                             (state, index, lane_state, jnp.minimum(count, lanes)))[0]
         return out, tree_map(lambda _: True, out)
 
     return run(state, *operands)
-
-
-def _packing(batched):
-    """(pack, unpack) between a pytree of batched arrays and one (batch, size) array per
-    dtype, so that moving members between the queue and its lanes is a gather or a
-    scatter per dtype, not per leaf."""
-    leaves, treedef = jax.tree_util.tree_flatten(batched)
-    dtypes = sorted({leaf.dtype for leaf in leaves}, key=str)
-    shapes = [leaf.shape[1:] for leaf in leaves]
-
-    def pack(tree):
-        flat = [leaf.reshape(leaf.shape[0], -1) for leaf in jax.tree_util.tree_leaves(tree)]
-        return [jnp.concatenate([v for v in flat if v.dtype == dtype], axis=1) for dtype in dtypes]
-
-    def unpack(packed):
-        columns = {dtype: 0 for dtype in dtypes}
-        out = []
-        for leaf, shape in zip(leaves, shapes):
-            group, start = packed[dtypes.index(leaf.dtype)], columns[leaf.dtype]
-            size = int(np.prod(shape))
-            out.append(group[:, start:start + size].reshape((group.shape[0],) + shape))
-            columns[leaf.dtype] = start + size
-        return jax.tree_util.tree_unflatten(treedef, out)
-
-    return pack, unpack
