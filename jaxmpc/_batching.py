@@ -11,12 +11,15 @@ make the whole batch pay for them."""
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 from jax import lax
 
 COMPACT_PARTS = 8
 QUEUE_PARTS = 32  # iterate's lanes: ceil(B / QUEUE_PARTS)
+BATCH_WHILE = 4  # iterate steps the whole batch while more than 1 / BATCH_WHILE of it is running
 
 
 def _one_pass(done, phase, given, *operands):
@@ -77,8 +80,9 @@ def unless(done, phase, given, *operands):
 def iterate(running, step, state, *operands):
     """``state ← step(state, *operands)`` while ``running(state)``.
 
-    On one problem this is a ``while_loop``. Under ``vmap`` it is a work queue: the
-    members running at the start are queued, and ``ceil(B / QUEUE_PARTS)`` lanes step
+    On one problem this is a ``while_loop``. Under ``vmap`` the whole batch steps while
+    more than ``1 / BATCH_WHILE`` of it is running; then it is a work queue: the
+    members still running are queued, and ``ceil(B / QUEUE_PARTS)`` lanes step
     them; a lane whose member stops writes it back and takes the next from the queue.
     The batch then pays for the steps its members take (plus one member's tail), where
     a loop over the whole batch, or over fixed parts of it (:func:`unless`), pays for
@@ -98,6 +102,9 @@ def iterate(running, step, state, *operands):
         operand_batched = tuple(in_batched[1:])
         in_axes = (0,) + tuple(tree_map(lambda b: 0 if b else None, operand_batched))
         lanes = max(1, -(-axis_size // QUEUE_PARTS))
+        batch_step = jax.vmap(lambda s, *ops: tree_map(partial(jnp.where, running(s)), step(s, *ops), s), in_axes=in_axes)
+        state = lax.while_loop(lambda s: jnp.sum(jax.vmap(running)(s)) * BATCH_WHILE > axis_size,
+                               lambda s: batch_step(s, *operands), state)
         pending = jax.vmap(running)(state)
         count = jnp.sum(pending)
         queue = jnp.nonzero(pending, size=axis_size, fill_value=axis_size)[0]
