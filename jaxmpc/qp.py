@@ -705,17 +705,23 @@ def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
     """One dual active-set step on the row chosen by :func:`_next_row`: drop the
     inequality row with the most negative multiplier (row −1), or move towards adding
     the row, which either enters (then the next row is chosen) or makes a row with a
-    multiplier reaching zero leave first. A member that is stuck keeps its state."""
+    multiplier reaching zero leave first. A member that is stuck keeps its state.
+
+    Both moves are λ ← λ − t r, x ← x − t z. Adding row p: r = G⁻¹ N H⁻¹ n_p and
+    z = H⁻¹ n_p − (N H⁻¹)ᵀ r (:func:`_dual_active_set`). Dropping slot j: r = G⁻¹ e_j,
+    z = −(N H⁻¹)ᵀ r and t = λ_j / r_j, which zeroes λ_j and lands on the equality-QP
+    point of the other rows (by the Schur complement of G on slot j)."""
     n = d.x.shape[0]
     dtype = d.x.dtype
     eps = jnp.finfo(dtype).eps
     slots = jnp.arange(n)
     restore = d.row < 0
+    dropped = slots == jnp.argmin(jnp.where(_negative(d, q), d.lam, jnp.inf))
     row, side = jnp.maximum(d.row, 0), d.row_side
     n_p, Hn_p = side * q.A[row], side * q.AH[row]
     b_p = side * jnp.where(side > 0, q.upper[row], q.lower[row])
-    r = _mv(d.G_inv, _mv(d.NH, n_p))
-    z = Hn_p - _mv(d.NH.T, r)
+    r = _mv(d.G_inv, jnp.where(restore, dropped.astype(dtype), _mv(d.NH, n_p)))
+    z = jnp.where(restore, 0.0, Hn_p) - _mv(d.NH.T, r)
     zz = jnp.sum(n_p * z)
     independent = zz > 1e3 * eps * jnp.sum(n_p * Hn_p)
     t_add = jnp.where(independent, (jnp.sum(n_p * d.x) - b_p) / jnp.where(independent, zz, 1.0), jnp.inf)
@@ -724,24 +730,22 @@ def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
     droppable = ~empty & ~equality & (r > 10 * eps * _inf_norm(r))
     ratios = jnp.where(droppable, d.lam / jnp.where(droppable, r, 1.0), jnp.inf)
     j = jnp.argmin(ratios)
-    t = jnp.where(restore, 0.0, jnp.minimum(ratios[j], t_add))
+    r_j = jnp.sum(jnp.where(dropped, r, 0.0))
+    t = jnp.where(restore, jnp.sum(jnp.where(dropped, d.lam, 0.0)) / jnp.where(r_j != 0, r_j, 1.0),
+                  jnp.minimum(ratios[j], t_add))
     add = ~restore & (t_add <= ratios[j])
     stuck = ~restore & (~jnp.isfinite(t) | (add & ~jnp.any(empty)))
     go = ~stuck  # a stuck member keeps its state: no step, no slot change
     t = jnp.where(go, t, 0.0)
     # The slot that changes, one-hot: the free slot a row enters, the blocking row, or
     # (restoring) the most negative multiplier's.
-    leaving = jnp.where(restore, jnp.argmin(jnp.where(_negative(d, q), d.lam, jnp.inf)), j)
-    at = go & (slots == jnp.where(add, jnp.argmax(empty), leaving))
+    at = go & jnp.where(restore, dropped, slots == jnp.where(add, jnp.argmax(empty), j))
     G_inv = _slot_update(d.G_inv, at, add, r, jnp.where(independent, zz, 1.0))
     NH = jnp.where(at[:, None], jnp.where(add, Hn_p, 0.0), d.NH)
     slot_row = jnp.where(at & add, row, d.slot_row)
     slot_side = jnp.where(at, jnp.where(add, side, 0.0), d.slot_side)
     lam = jnp.where(at, jnp.where(add, d.row_lam + t, 0.0), d.lam - t * r)
-    x = d.x - t * z
-    restored_lam, restored_x = _equality_point(q, slot_row, slot_side, NH, G_inv)
-    lam, x = jnp.where(restore, restored_lam, lam), jnp.where(restore, restored_x, x)
-    d = _Dual(d.k + go, x, NH, G_inv, slot_row, slot_side, lam, d.row, side, d.row_lam + t,
+    d = _Dual(d.k + go, d.x - t * z, NH, G_inv, slot_row, slot_side, lam, d.row, side, d.row_lam + t,
               jnp.where(stuck, 2, d.status).astype(jnp.int32))
     chosen = _next_row(d, q, eps_abs, eps_rel)
     return jax.tree_util.tree_map(lambda a, b: jnp.where(go & (add | restore), a, b), chosen, d)
