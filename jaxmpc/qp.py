@@ -18,8 +18,8 @@ only changes (f, lower, upper) reuses it. Two methods solve on the scaled proble
    closed loop the previous solution mostly has the right active set, and then it ends
    in zero steps (measured on 1,000 closed-loop quadruple-tank MPC QPs, 10 variables,
    60 rows, from the previous working set: 81%, and 8% more in one or two steps; from
-   cold 70%, the unconstrained minimum being feasible). The others take about one step per row that
-   enters or leaves: up to 26 there. The steps cost a few n×n mat-vecs each, where an
+   cold 70%, the unconstrained minimum being feasible). The others take about one step
+   per row that enters or leaves: up to 26 there. The steps cost a few n×n mat-vecs each, where an
    interior-point step needs an n×n inverse and 6–14 steps.
 2. Members it leaves unsolved (semi-definite H, a step cap of ``DUAL_STEPS`` × n, an
    infeasible problem) go on to a Mehrotra predictor–corrector interior point from
@@ -625,10 +625,8 @@ class _DualData(NamedTuple):
 
     A: jax.Array
     AH: jax.Array
-    H_inv: jax.Array
     E: jax.Array
     row_norm: jax.Array
-    f: jax.Array
     lower: jax.Array
     upper: jax.Array
 
@@ -675,14 +673,6 @@ def _slot_bounds(slot_row, slot_side, lower, upper):
     return jnp.where(slot_side > 0, upper[slot_row], jnp.where(slot_side < 0, -lower[slot_row], 0.0))
 
 
-def _equality_point(q: _DualData, slot_row, slot_side, NH, G_inv):
-    """The working set's equality-QP solution: multipliers λ = −G⁻¹(b + N H⁻¹ f), with b
-    the slots' bounds (zero on empty slots, so λ is too), and x = −H⁻¹(f + Nᵀλ)."""
-    b = _slot_bounds(slot_row, slot_side, q.lower, q.upper)
-    lam = -_mv(G_inv, b + _mv(NH, q.f))
-    return lam, -q.H_inv @ q.f - _mv(NH.T, lam)
-
-
 def _negative(d: _Dual, q: _DualData) -> jax.Array:
     """Slots whose inequality row has λ < 0 beyond rounding (a start that is not dual
     feasible)."""
@@ -719,7 +709,7 @@ def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
     dropped = slots == jnp.argmin(jnp.where(_negative(d, q), d.lam, jnp.inf))
     row, side = jnp.maximum(d.row, 0), d.row_side
     n_p, Hn_p = side * q.A[row], side * q.AH[row]
-    b_p = side * jnp.where(side > 0, q.upper[row], q.lower[row])
+    b_p = _slot_bounds(row, side, q.lower, q.upper)
     r = _mv(d.G_inv, jnp.where(restore, dropped.astype(dtype), _mv(d.NH, n_p)))
     z = jnp.where(restore, 0.0, Hn_p) - _mv(d.NH.T, r)
     zz = jnp.sum(n_p * z)
@@ -753,8 +743,8 @@ def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
 
 def _guessed_working_set(s: QPSetup, q: _DualData, xs, ys) -> QPWorkingSet:
     """The working set guessed at the warm start (x̃0, ỹ0): rows with a multiplier, or
-    if none, rows on whose bound A x̃0 lies; empty if they are more than n. G⁻¹ is computed
-    afresh."""
+    if none, rows on whose bound A x̃0 lies; empty if they are more than n. G⁻¹ is
+    computed afresh."""
     n = s.A.shape[1]
     dtype = s.H.dtype
     eps = jnp.finfo(dtype).eps
@@ -772,9 +762,10 @@ def _guessed_working_set(s: QPSetup, q: _DualData, xs, ys) -> QPWorkingSet:
     return QPWorkingSet(slot_row, slot_side, spd_inverse(G))
 
 
-def _dual_start(s: QPSetup, q: _DualData, working: QPWorkingSet, usable, *, eps_abs, eps_rel) -> _Dual:
-    """The start at the equality-QP point of a working set (:func:`_equality_point`).
-    A working set whose G⁻¹ is not finite or does not hold its rows on their bounds
+def _dual_start(s: QPSetup, q: _DualData, fs, working: QPWorkingSet, usable, *, eps_abs, eps_rel) -> _Dual:
+    """The start at the equality-QP point of a working set: multipliers
+    λ = −G⁻¹(b + N H⁻¹ f̃), with b the slots' bounds (zero on empty slots, so λ is too),
+    and x = −H⁻¹(f̃ + Nᵀλ). A working set whose G⁻¹ is not finite or does not hold its rows on their bounds
     (dependent rows, an ill-conditioned G) is replaced by the empty one, whose point is
     the unconstrained minimum x = −H⁻¹f (the cold start). Rows with λ < 0 are dropped
     by the first steps; a start with none and no violated row is optimal
@@ -784,14 +775,15 @@ def _dual_start(s: QPSetup, q: _DualData, working: QPWorkingSet, usable, *, eps_
     eps = jnp.finfo(dtype).eps
     slot_row, slot_side, G_inv = working
     NH = slot_side[:, None] * q.AH[slot_row]
-    lam, x = _equality_point(q, slot_row, slot_side, NH, G_inv)
     b = _slot_bounds(slot_row, slot_side, q.lower, q.upper)
+    lam = -_mv(G_inv, b + _mv(NH, fs))
+    x = -s.H_inv @ fs - _mv(NH.T, lam)
     on_bound = (_inf_norm(slot_side * (s.A[slot_row] @ x) - b) <= jnp.sqrt(eps) * (1.0 + _inf_norm(b)))
     valid = jnp.all(jnp.isfinite(lam)) & on_bound
     empty = _empty_working_set(n, dtype)
     slot_side, G_inv = jnp.where(valid, slot_side, empty.side), jnp.where(valid, G_inv, empty.G_inv)
     NH, lam = jnp.where(valid, NH, 0.0), jnp.where(valid, lam, 0.0)
-    x = jnp.where(valid, x, -q.H_inv @ q.f)
+    x = jnp.where(valid, x, -s.H_inv @ fs)
     d = _Dual(jnp.int32(0), x, NH, G_inv, slot_row, slot_side, lam, jnp.int32(-1), jnp.ones((), dtype),
               jnp.zeros((), dtype), jnp.where(usable, 0, 2).astype(jnp.int32))
     return _next_row(d, q, eps_abs, eps_rel)
@@ -822,11 +814,11 @@ def _dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_a
     dtype = s.H.dtype
     finite_in, (fs, ls, us, xs, ys) = _scaled_inputs(s, f, lower, upper, x0, y0, ~jnp.any(lower > upper))
     H_inv = s.H_inv
-    q = _DualData(s.A, s.AH, H_inv, s.E, s.row_norm, fs, ls, us)
+    q = _DualData(s.A, s.AH, s.E, s.row_norm, ls, us)
     accuracy = dict(eps_abs=eps_abs, eps_rel=eps_rel)
     if working is None:
         working = _guessed_working_set(s, q, xs, ys)
-    d = _dual_start(s, q, working, finite_in & (H_inv[0, 0] > 0), **accuracy)
+    d = _dual_start(s, q, fs, working, finite_in & (H_inv[0, 0] > 0), **accuracy)
     d = iterate(partial(_dual_running, limit=DUAL_STEPS * n), partial(_dual_step, **accuracy), d, q)
     used = d.slot_side != 0
     scatter = lambda v: jnp.zeros(m, dtype).at[d.slot_row].add(jnp.where(used, v, 0.0))  # noqa: E731
@@ -1086,8 +1078,8 @@ def qp_setup(H, A, lower=None, upper=None, *, rho=RHO, sigma=SIGMA, scaling_iter
     return _setup_jit(H, A, lower, upper, rho, sigma, scaling_iters=scaling_iters)
 
 
-def _solve_inputs(setup, f, lower, upper, x0, y0, method, max_iter, check_every, eps_abs, eps_rel,
-                  eps_infeasible, adaptive_rho, polish):
+def _solve_inputs(setup, f, lower, upper, x0, y0, method="ipm", max_iter=None, check_every=25, eps_abs=None,
+                  eps_rel=None, eps_infeasible=None, adaptive_rho=True, polish=True):
     """:func:`qp_solve`'s arguments checked and as arrays, and its options as a static tuple."""
     n, m = setup.H.shape[0], setup.A.shape[0]
     dtype = setup.H.dtype
@@ -1143,7 +1135,7 @@ def qp_solve_working(setup: QPSetup, f, lower, upper, working: QPWorkingSet, x0=
     >>> np.round(np.asarray(again.x), 6).tolist(), int(again.iterations)  # the same bound, no step
     ([0.5, 1.0], 0)
     """
-    vectors, opts = _solve_inputs(setup, f, lower, upper, x0, y0, **{**_OPTION_DEFAULTS, **options})
+    vectors, opts = _solve_inputs(setup, f, lower, upper, x0, y0, **options)
     n, dtype = setup.H.shape[0], setup.H.dtype
 
     def checked(name, value, value_dtype, shape):
@@ -1154,10 +1146,6 @@ def qp_solve_working(setup: QPSetup, f, lower, upper, working: QPWorkingSet, x0=
     working = QPWorkingSet(checked("row", working.row, jnp.int32, (n,)), checked("side", working.side, dtype, (n,)),
                            checked("G_inv", working.G_inv, dtype, (n, n)))
     return _qp_solve_working_jit(setup, *vectors, working, opts)
-
-
-_OPTION_DEFAULTS = dict(method="ipm", max_iter=None, check_every=25, eps_abs=None, eps_rel=None,
-                        eps_infeasible=None, adaptive_rho=True, polish=True)
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(7,))
