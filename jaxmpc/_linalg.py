@@ -12,22 +12,32 @@ HIGHEST = lax.Precision.HIGHEST
 _UNROLL_MAX = 16
 
 
+def materialize(x):
+    """x, computed once. XLA's CPU fusion inlines elementwise producers into each
+    consumer and recomputes them per element, so a product of small matrices written
+    elementwise (:func:`mm`) and nested in another costs n times its flops; a
+    reduction ends a fusion, and summing x with zeros over a new axis of two is one."""
+    return jnp.sum(jnp.stack([x, jnp.zeros_like(x)]), axis=0)
+
+
 def mm(a, b):
     """Matrix product at full precision (no TF32 on GPUs).
 
     For small inner dimensions it is written as a sum of outer products, which XLA
     fuses into one elementwise loop; under ``vmap`` that runs 2–7x faster on CPU than
-    a batch of tiny ``dot`` calls (measured for n = 4 and 10, float64).
+    a batch of tiny ``dot`` calls (measured for n = 4 and 10, float64). The product is
+    materialised (:func:`materialize`): the DARE's doubling nests products, and
+    recomputing them inside their consumers made its step at n = 10 1.4x slower.
     """
     if a.ndim == 2 and b.ndim == 2 and a.shape[1] <= _UNROLL_MAX:
         acc = a[:, 0, None] * b[None, 0, :]
         for j in range(1, a.shape[1]):
             acc = acc + a[:, j, None] * b[None, j, :]
-        return acc
+        return materialize(acc)
     return jnp.matmul(a, b, precision=HIGHEST)
 
 
-SOLVE_UNROLL_MAX = 8  # solve() eliminates in array form up to this size, calls LAPACK above
+SOLVE_UNROLL_MAX = 10  # solve() eliminates in array form up to this size, calls LAPACK above
 
 
 def solve(M, rhs):
@@ -36,9 +46,9 @@ def solve(M, rhs):
     Up to ``SOLVE_UNROLL_MAX`` by Gauss–Jordan elimination with partial pivoting in
     array form (a static loop over pivots; the pivot row swapped in by a one-hot
     update). Under ``vmap`` on CPU that beats LAPACK's batched LU with 2n right-hand
-    sides 2.5x at n = 4 and 1.6x at n = 8 (float64, 10,000 members); the margin
-    shrinks above (1.1–1.3x at n = 12, a loss at 16) while compile time grows with n,
-    so larger systems go to ``jnp.linalg.solve``.
+    sides 2.5x at n = 4 and, inside the DARE's doubling, 1.4x at n = 10 (float64,
+    10,000 members); compile time grows with n, so larger systems go to
+    ``jnp.linalg.solve``.
     """
     n = M.shape[0]
     if n > SOLVE_UNROLL_MAX:

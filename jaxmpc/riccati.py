@@ -110,10 +110,12 @@ def _sda(A, B, Q, R, S, max_iter, tol) -> _Doubling:
         A1 = mm(Ak, V1)
         G1 = symmetrize(Gk + mm(mm(Ak, V2), Ak.T))
         H1 = symmetrize(Hk + mm(mm(Ak.T, Hk), V1))
-        finite = jnp.all(jnp.isfinite(A1)) & jnp.all(jnp.isfinite(G1)) & jnp.all(jnp.isfinite(H1))
+        # One sum tests all three for inf/NaN (a finite sum overflows only past 1e308).
+        finite = jnp.isfinite(jnp.sum(jnp.abs(A1)) + jnp.sum(jnp.abs(G1)) + jnp.sum(jnp.abs(H1)))
         converged = fro(H1 - Hk) <= tol * jnp.maximum(fro(H1), tiny)
-        keep = lambda new, old: jnp.where(finite, new, old)  # noqa: E731
-        return k + 1, keep(A1, Ak), keep(G1, Gk), keep(H1, Hk), converged & finite, ~finite, V1
+        # A member that blew up stops here; only X = H is returned, so only H keeps its
+        # last finite value.
+        return k + 1, A1, G1, jnp.where(finite, H1, Hk), converged & finite, ~finite, V1
 
     init = (jnp.int32(0), A0, G0, H0, jnp.array(False), singular_R, A0)
     c = steps(init, min(BATCH_STEPS, max_iter))
