@@ -28,7 +28,7 @@ def mm(a, b):
     fuses into one elementwise loop; under ``vmap`` that runs 2–7x faster on CPU than
     a batch of tiny ``dot`` calls (measured for n = 4 and 10, float64). The product is
     materialised (:func:`materialize`): the DARE's doubling nests products, and
-    recomputing them inside their consumers made its step at n = 10 1.4x slower.
+    without it recomputing them inside their consumers made it 1.25x slower (n = 4, 10).
     """
     if a.ndim == 2 and b.ndim == 2 and a.shape[1] <= _UNROLL_MAX:
         acc = a[:, 0, None] * b[None, 0, :]
@@ -47,8 +47,8 @@ def solve(M, rhs):
     Up to ``SOLVE_UNROLL_MAX`` by Gauss–Jordan elimination with partial pivoting in
     array form (a static loop over pivots; the pivot row swapped in by a one-hot
     update). Under ``vmap`` on CPU that beats LAPACK's batched LU with 2n right-hand
-    sides 2.5x at n = 4 and, inside the DARE's doubling, 1.4x at n = 10 (float64,
-    10,000 members); compile time grows with n, so larger systems go to
+    sides 2.5x at n = 4 and, in a loop of doubling-like steps, 1.4x at n = 10
+    (float64, 10,000 members); compile time grows with n, so larger systems go to
     ``jnp.linalg.solve``.
     """
     n = M.shape[0]
