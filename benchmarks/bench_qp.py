@@ -12,9 +12,9 @@ vmapped ``qp_solve`` (float64) at its default tolerance: the interior point (def
 and ADMM cold, the interior point warm-started from the previous step's solution
 of the same run (the closed-loop case), and ``qp_solve_working`` started from the
 working set of the run's previous solve (what ``mpc_step`` does). OSQP: set up once,
-``update(q, l, u)`` and solve per problem, at eps 1e-4 and 1e-6, warm start on (median of 3 passes, each set up
-afresh). jaxopt's BoxOSQP and qpax,
-vmapped, at ``--peer-tol``. Accuracy: max relative objective gap to OSQP at eps 1e-10
+``update(q, l, u)`` and solve per problem, at eps 1e-4 and 1e-6, warm start on
+(median of 3 passes, each set up afresh). jaxopt's BoxOSQP and qpax, vmapped, at
+``--peer-tol``. Accuracy: max relative objective gap to OSQP at eps 1e-10
 with polishing. A batch of ``--plants`` different plants (perturbed tanks, ``--steps``
 QPs each): jaxmpc with ``qp_setup`` once per plant (timed) and ``qp_solve`` vmapped
 over the plants and their QPs, cold and warm-started from the previous QP of the

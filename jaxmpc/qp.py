@@ -19,8 +19,8 @@ only changes (f, lower, upper) reuses it. Two methods solve on the scaled proble
    in zero steps (measured on 1,000 closed-loop quadruple-tank MPC QPs, 10 variables,
    60 rows, from the previous working set: 81%, and 8% more in one or two steps; from
    cold 70%, the unconstrained minimum being feasible). The others take about one step
-   per row that enters or leaves: up to 26 there. The steps cost a few n×n mat-vecs each, where an
-   interior-point step needs an n×n inverse and 6–14 steps.
+   per row that enters or leaves: up to 26 there. The steps cost a few n×n mat-vecs
+   each, where an interior-point step needs an n×n inverse and 6–14 steps.
 2. Members it leaves unsolved (semi-definite H, a step cap of ``DUAL_STEPS`` × n, an
    infeasible problem) go on to a Mehrotra predictor–corrector interior point from
    x0. Each row with a finite bound gets a slack and a multiplier; equality rows a free
@@ -765,11 +765,11 @@ def _guessed_working_set(s: QPSetup, q: _DualData, xs, ys) -> QPWorkingSet:
 def _dual_start(s: QPSetup, q: _DualData, fs, working: QPWorkingSet, usable, *, eps_abs, eps_rel) -> _Dual:
     """The start at the equality-QP point of a working set: multipliers
     λ = −G⁻¹(b + N H⁻¹ f̃), with b the slots' bounds (zero on empty slots, so λ is too),
-    and x = −H⁻¹(f̃ + Nᵀλ). A working set whose G⁻¹ is not finite or does not hold its rows on their bounds
-    (dependent rows, an ill-conditioned G) is replaced by the empty one, whose point is
-    the unconstrained minimum x = −H⁻¹f (the cold start). Rows with λ < 0 are dropped
-    by the first steps; a start with none and no violated row is optimal
-    (:func:`_next_row`)."""
+    and x = −H⁻¹(f̃ + Nᵀλ). A working set whose G⁻¹ is not finite or does not hold its
+    rows on their bounds (dependent rows, an ill-conditioned G) is replaced by the
+    empty one, whose point is the unconstrained minimum x = −H⁻¹f (the cold start).
+    Rows with λ < 0 are dropped by the first steps; a start with none and no violated
+    row is optimal (:func:`_next_row`)."""
     n = s.A.shape[1]
     dtype = s.H.dtype
     eps = jnp.finfo(dtype).eps

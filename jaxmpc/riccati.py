@@ -110,7 +110,8 @@ def _sda(A, B, Q, R, S, max_iter, tol) -> _Doubling:
         A1 = mm(Ak, V1)
         G1 = symmetrize(Gk + mm(mm(Ak, V2), Ak.T))
         H1 = symmetrize(Hk + mm(mm(Ak.T, Hk), V1))
-        # One sum tests all three for inf/NaN (a finite sum overflows only past 1e308).
+        # One sum tests all three for inf/NaN (a sum of finite entries overflows only
+        # past the dtype's largest value).
         finite = jnp.isfinite(jnp.sum(jnp.abs(A1)) + jnp.sum(jnp.abs(G1)) + jnp.sum(jnp.abs(H1)))
         converged = fro(H1 - Hk) <= tol * jnp.maximum(fro(H1), tiny)
         # A member that blew up stops here; only X = H is returned, so only H keeps its
