@@ -71,6 +71,9 @@ def to_theta(spec: dict, knobs: dict) -> dict:
     out = {}
     for name, knob in spec.items():
         value = jnp.asarray(knobs[name])
+        # A strong float type: a weakly typed θ from Python numbers would change type in
+        # the first step and make the compiled step compile again.
+        value = jnp.asarray(value, value.dtype if jnp.issubdtype(value.dtype, jnp.floating) else float)
         if value.shape != tuple(knob.shape):
             raise ValueError(f"knobs[{name!r}] must have shape {tuple(knob.shape)}, got {value.shape}")
         if knob.kind == "positive":

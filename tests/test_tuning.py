@@ -47,6 +47,10 @@ def test_knob_maps_round_trip():
     back = tuning.to_knobs(spec, tuning.to_theta(spec, knobs))
     for name in spec:
         np.testing.assert_allclose(back[name], knobs[name], rtol=1e-12)
+    # Python numbers give strongly typed θ (a weak type changes in the first step of
+    # tune, whose compiled step would then compile twice).
+    theta = tuning.to_theta(SPEC, {"wu": 0.5, "alpha": 0.5, "q": 1})
+    assert all(not jax.typeof(t).weak_type and jnp.issubdtype(t.dtype, jnp.floating) for t in theta.values())
     with pytest.raises(ValueError, match=r"knobs\['a'\] must lie in \(0, 1\)"):
         tuning.to_theta(spec, dict(knobs, a=np.array([0.2, 1.0])))
     with pytest.raises(ValueError, match="must be a Knob"):
