@@ -74,3 +74,16 @@ def random_dare_problem(rng, n, m, *, unstable=False, rank_q=None, cross=False):
         S = F.T @ T
         Q = Q + S @ np.linalg.solve(R, S.T)
     return A, B, Q, R, S
+
+
+# The heaviest test files first (by measured time), so that the two workers finish
+# together: xdist hands out whole files in collection order (``--no-loadscope-reorder``
+# in addopts; its default order, by number of tests, put heavy files of few tests last).
+HEAVIEST_FIRST = ["test_qp.py", "test_tuning.py", "test_state_space_mpc.py", "test_riccati.py",
+                  "test_box_qp.py", "test_mpc.py", "test_study.py", "test_closed_loop.py",
+                  "test_kalman.py", "test_prediction.py", "test_model.py"]
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(HEAVIEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
