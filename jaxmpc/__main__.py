@@ -10,7 +10,8 @@ and ``summary.csv`` to ``--out``. ``--config FILE.json`` sets the same options
 ``design``: the batched LQG design demo (LQ gain + Kalman predictor for perturbed
 plants) against scipy.
 
-Float64 is used inside a scoped ``jax.enable_x64`` context, never set globally.
+Float64 is used inside a scoped ``jax.enable_x64`` context, never set globally. ``demo``
+sets XLA's compile-time flags (:mod:`jaxmpc._compile`) unless XLA_FLAGS is set.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import pathlib
 import time
 
@@ -211,6 +213,11 @@ def main(argv=None) -> None:
             run_design_demo(args.runs, args.seed, args.out, args.spread)
         return
     options = _demo_options(args)
+    # The study is compile-bound: XLA's compile-time settings take it from about 57 s to
+    # 38 s on 2 cores, same results (jaxmpc._compile). Only where the user set no
+    # XLA_FLAGS, and only before JAX starts its backend (a later setting has no effect).
+    from ._compile import fast_compile_flags
+    os.environ.setdefault("XLA_FLAGS", fast_compile_flags())
     with jax.enable_x64(not options["float32"]):
         run_main_job(options)
 

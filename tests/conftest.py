@@ -2,18 +2,13 @@
 per-dtype tolerances in one table, and generators of random design problems."""
 
 import os
-from importlib.metadata import version
 
-# The test problems are small, so the suite's time goes mostly to XLA compiling (the
-# benchmarks keep the default flags). LLVM at optimisation level 0 cuts that by about a
-# quarter. With jaxlib 0.10 the CPU kernel emitters that precede the MLIR fusion
-# emitters (which put each fusion through an MLIR pipeline of its own, about 20 ms
-# apiece) halve what is left: the suite's CPU time went from 35 to 19 minutes. XLA
-# aborts on a flag it does not know, so that one is set for the tested series only.
-_FLAGS = ["--xla_backend_optimization_level=0"]
-if version("jaxlib").startswith("0.10."):
-    _FLAGS.append("--xla_cpu_use_fusion_emitters=false")
-os.environ.setdefault("XLA_FLAGS", " ".join(_FLAGS))
+from jaxmpc._compile import fast_compile_flags
+
+# The test problems are small, so the suite's time goes mostly to XLA compiling: its
+# compile-time settings (jaxmpc._compile) took the suite's CPU time from 35 to 19
+# minutes. Set before JAX starts its backend; the benchmarks keep the defaults.
+os.environ.setdefault("XLA_FLAGS", fast_compile_flags())
 
 import jax  # noqa: E402
 
