@@ -208,11 +208,7 @@ def _chunk(flat, params, plants, noise_sqrt, x0, setpoints, disturbances, seeds,
         w = jax.random.normal(kw, (steps, noise_sqrt[0].shape[0]), r.dtype) @ noise_sqrt[0].T
         v = jax.random.normal(kv, (steps, noise_sqrt[1].shape[0]), r.dtype) @ noise_sqrt[1].T
         d = None if disturbances is None else disturbances[s]
-        # The initial controller state is marked as varying by run (a select on the run
-        # number): vmap's batching of the closed-loop scan then settles in one pass,
-        # where finding the state varies after a step re-batched (and re-traced) the step.
-        state = jax.tree_util.tree_map(lambda a: jnp.where(i >= 0, a, a), init(ctrl))
-        traj = closed_loop(plant, step, ctrl, state, x0[x], r, w=w, v=v, disturbances=d)
+        traj = closed_loop(plant, step, ctrl, init(ctrl), x0[x], r, w=w, v=v, disturbances=d)
         Cr = plant.controlled
         metrics = closed_loop_metrics(traj, Cr, W_e, W_du, u_bounds, y_bounds, settle)
         return (metrics, traj.x @ Cr.T, traj.u) if trajectories else (metrics,)
