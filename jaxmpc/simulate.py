@@ -79,11 +79,10 @@ def closed_loop(plant: LinearModel, step: Callable, params, state, x0, setpoints
         u, ctrl, info = step(params, ctrl, y, r)
         return (advance(x, u, d_k) + w_k, ctrl), (x, y, u, info)
 
-    # The carry starts marked with the run's inputs (a select whose branches are equal,
-    # on a predicate computed from x0, the setpoints and the noise): under vmap over runs
-    # the carry varies once a step has seen them, and marked so from the start, vmap
-    # batches the scan in one pass instead of batching (and re-tracing the QP phases'
-    # batching rules) again once it finds that.
+    # Under vmap over runs the carry varies once a step has seen the run's inputs. Marked
+    # so from the start (a select with equal branches, on a predicate from x0, the
+    # setpoints and the noise), vmap batches the scan in one pass; otherwise it batches
+    # the step a second time on finding that, re-tracing the QP phases' batching rules.
     inputs = (x0, setpoints, w, v, disturbances)
     mark = sum(jnp.sum(a) for a in jax.tree_util.tree_leaves(inputs)) == 0
     carry = jax.tree_util.tree_map(lambda a: jnp.where(mark, a, a), (jnp.asarray(x0, dtype), state))
