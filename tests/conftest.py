@@ -5,9 +5,10 @@ import os
 
 from jaxmpc._compile import fast_compile_flags
 
-# The test problems are small, so the suite's time goes mostly to XLA compiling: its
-# compile-time settings (jaxmpc._compile) took the suite's CPU time from 35 to 19
-# minutes. Set before JAX starts its backend; the benchmarks keep the defaults.
+# The test problems are small, so the suite's time goes mostly to XLA compiling: with
+# LLVM at -O0 already set, the older kernel emitters (jaxmpc._compile) took the suite's
+# CPU time from 35 to 19 minutes. Set before JAX starts its backend; the benchmarks
+# keep the defaults.
 os.environ.setdefault("XLA_FLAGS", fast_compile_flags())
 
 import jax  # noqa: E402

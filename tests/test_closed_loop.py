@@ -274,3 +274,36 @@ def test_nonlinear_plant_step_matches_a_numpy_loop_and_innovation_bias_removes_t
             h = h + 0.5 / 6 * (s1 + 2 * s2 + 2 * s3 + s4)
     np.testing.assert_allclose(traj.y[:20], 0.5 * np.asarray(traj.x[:20, :2]), rtol=1e-12)
     assert np.max(np.abs(np.asarray(traj.y[-1] - traj.r[-1]))) <= 1e-6
+
+
+def test_vmapped_closed_loop_traces_a_batching_rule_once():
+    """A controller state that starts shared by the runs (its init has no run axis) is
+    batched from the first step, so vmap batches the loop's step once: a phase run by
+    ``unless`` is traced twice (unbatched, then by its batching rule), not three times."""
+    from jaxmpc._batching import unless
+
+    traces = []
+
+    def phase(y):
+        traces.append(1)
+        return -y
+
+    def step(params, state, y, r):
+        u = unless(jnp.all(jnp.abs(y) > 1e9), phase, jnp.zeros_like(y), y)
+        return u, state + u, None
+
+    plant = jm.LinearModel(0.5 * jnp.eye(1), jnp.eye(1), jnp.eye(1))
+    noise = jax.random.normal(jax.random.PRNGKey(0), (4, 5, 1))
+
+    def run(v):
+        return simulate.closed_loop(plant, step, None, jnp.zeros(1), jnp.ones(1), jnp.zeros((5, 1)), v=v)
+
+    traj = jax.vmap(run)(noise)
+    assert len(traces) == 2
+    # The loop itself, against a Python loop: u = -y, y = x + v, x ← 0.5 x + u.
+    for i in range(4):
+        x = 1.0
+        for k in range(5):
+            y = x + float(noise[i, k, 0])
+            np.testing.assert_allclose(traj.u[i, k, 0], -y, rtol=1e-12)
+            x = 0.5 * x - y
