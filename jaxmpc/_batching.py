@@ -7,7 +7,8 @@ runs the phase on those alone (the DARE's later doubling steps, the QP's interio
 point), or, where the phase is a loop of cheap steps whose counts vary widely (the
 QP's dual active-set steps), to :func:`iterate`, a work queue whose lanes take the
 next pending member as soon as theirs stops. Either way a few slow members no longer
-make the whole batch pay for them."""
+make the whole batch pay for them. :func:`in_parts` runs a batch too large for the
+CPU's caches a part at a time."""
 
 from __future__ import annotations
 
@@ -20,6 +21,8 @@ from jax import lax
 COMPACT_PARTS = 8
 QUEUE_PARTS = 32  # iterate's lanes: ceil(B / QUEUE_PARTS)
 BATCH_WHILE = 4  # iterate steps the whole batch while more than 1 / BATCH_WHILE of it is running
+PARTS_ABOVE = 8 * 2**20  # in_parts splits a batch whose batched operands exceed these bytes (CPU)
+PART_BYTES = 4 * 2**20  # into parts of at most about these bytes of operands
 
 
 def _one_pass(done, phase, given, *operands):
@@ -134,3 +137,48 @@ def iterate(running, step, state, *operands):
         return out, tree_map(lambda _: True, out)
 
     return run(state, *operands)
+
+
+def in_parts(phase, *operands):
+    """``phase(*operands)``; under ``vmap`` on CPU, a batch whose batched operands
+    take more than ``PARTS_ABOVE`` bytes runs ``PART_BYTES`` of them at a time
+    (``lax.map`` over equal parts, the last padded with copies of the last member).
+
+    A vmapped phase runs each operation over the whole batch before the next, so a
+    batch larger than the caches streams from memory at every step; a part at a time
+    stays in cache. The DARE's doubling at n = 10 (10,000 plants, 21 MB of operands)
+    runs 1.2x faster in parts of 1,667; at n = 4 (4 MB) parts gain nothing. Elsewhere
+    than on CPU the batch runs whole. ``phase`` must not close over traced values.
+    """
+    @jax.custom_batching.custom_vmap
+    def run(*operands):
+        return phase(*operands)
+
+    @run.def_vmap
+    def run_batch(axis_size, in_batched, *operands):
+        tree_map = jax.tree_util.tree_map
+        leaves, tree = jax.tree_util.tree_flatten(operands)
+        flags = jax.tree_util.tree_leaves(in_batched)
+        in_axes = tree.unflatten([0 if b else None for b in flags])
+        whole = sum(v.size * v.dtype.itemsize for v, b in zip(leaves, flags) if b)
+        if jax.default_backend() != "cpu" or whole <= PARTS_ABOVE:
+            out = jax.vmap(phase, in_axes=in_axes)(*operands)
+            return out, tree_map(lambda _: True, out)
+        parts = -(-whole // PART_BYTES)
+        size = -(-axis_size // parts)
+        pad = parts * size - axis_size
+
+        def split(v):
+            v = jnp.concatenate([v, jnp.broadcast_to(v[-1:], (pad,) + v.shape[1:])]) if pad else v
+            return v.reshape((parts, size) + v.shape[1:])
+
+        def part(batched):
+            it = iter(batched)
+            ops = tree.unflatten([next(it) if b else v for v, b in zip(leaves, flags)])
+            return jax.vmap(phase, in_axes=in_axes)(*ops)
+
+        out = lax.map(part, [split(v) for v, b in zip(leaves, flags) if b])
+        out = tree_map(lambda v: v.reshape((parts * size,) + v.shape[2:])[:axis_size], out)
+        return out, tree_map(lambda _: True, out)
+
+    return run(*operands)

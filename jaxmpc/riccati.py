@@ -25,7 +25,7 @@ import numpy as np
 from jax import lax
 
 from . import _checks
-from ._batching import unless
+from ._batching import in_parts, unless
 from ._checks import Status
 from ._linalg import default_tol, eps, fro, masked, mm, solve, spectral_radius, stein_doubling, symmetrize
 
@@ -125,7 +125,13 @@ def _sda(A, B, Q, R, S, max_iter, tol) -> _Doubling:
 
 
 def _doubling(A, B, Q, R, S, max_iter, tol) -> _Doubling:
-    """The doubling, on R + εI where R is singular (no weight on an input, or
+    """The doubling; under ``vmap`` a batch too large for the CPU's caches runs a part
+    at a time (:func:`jaxmpc._batching.in_parts`)."""
+    return in_parts(partial(_regularised_sda, max_iter=max_iter, tol=tol), A, B, Q, R, S)
+
+
+def _regularised_sda(A, B, Q, R, S, max_iter, tol) -> _Doubling:
+    """:func:`_sda` on R + εI where R is singular (no weight on an input, or
     noise-free measurements in the dual), ε = ε_mach^¾ (‖R‖ + ‖B‖² ‖Q‖): X moves by
     O(ε) relative (R + Bᵀ X B is regular at the solution): 9e-12 from scipy on DAREX example 3."""
     dtype = A.dtype
@@ -192,11 +198,8 @@ def _solve_dare(A, B, Q, R, S, max_iter, tol):
     ok_K = jnp.all(jnp.isfinite(K))
     K = masked(ok_K, K)
 
-    Xs, Ks = lax.stop_gradient(X), lax.stop_gradient(K)
-    res = mm(mm(A.T, Xs), A) - Xs - mm(mm(mm(A.T, Xs), B) + S, Ks) + Q
-    residual = fro(res) / jnp.maximum(fro(Xs) + fro(Q), jnp.finfo(dtype).tiny)
-    radius, stable = _closed_loop_stability(A - mm(B, Ks), lax.stop_gradient(out.power),
-                                            jnp.maximum(out.iterations - 1, 0))
+    residual, radius, stable = in_parts(
+        _diagnostics, *map(lax.stop_gradient, (A, B, Q, S, X, K, out.power)), jnp.maximum(out.iterations - 1, 0))
     converged, blew_up, singular_R = out.converged, out.blew_up, out.singular_R
     accurate = residual <= jnp.sqrt(eps(dtype))
     status = jnp.select(
@@ -206,6 +209,13 @@ def _solve_dare(A, B, Q, R, S, max_iter, tol):
         Status.SOLVED,
     ).astype(jnp.int32)
     return RiccatiSolution(X, K, status, out.iterations, residual, radius)
+
+
+def _diagnostics(A, B, Q, S, X, K, P, j):
+    """(‖DARE residual‖_F / (‖X‖_F + ‖Q‖_F), ρ(A − B K), whether X is stabilising)."""
+    res = mm(mm(A.T, X), A) - X - mm(mm(mm(A.T, X), B) + S, K) + Q
+    residual = fro(res) / jnp.maximum(fro(X) + fro(Q), jnp.finfo(A.dtype).tiny)
+    return (residual, *_closed_loop_stability(A - mm(B, K), P, j))
 
 
 def _closed_loop_stability(A_cl, P, j):

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from jax import lax
 
-from jaxmpc._batching import iterate, unless
+from jaxmpc import _batching
+from jaxmpc._batching import in_parts, iterate, unless
 
 STARTS = np.arange(1, 98, dtype=np.int32)  # 97 members: not a multiple of the lane count
 LIMITS = np.where(STARTS % 5 == 0, 20, 200).astype(np.int32)  # some members stop at the limit
@@ -58,3 +59,22 @@ def test_unless_runs_the_phase_only_where_not_done():
     k, x, _ = jax.jit(jax.vmap(lambda d, g, x, limit: unless(d, phase, g, x, limit)))(done, given, STARTS, LIMITS)
     expected = np.where(done[:, None], np.stack([np.zeros_like(STARTS), STARTS], axis=1), EXPECTED)
     np.testing.assert_array_equal(np.stack([k, x], axis=1), expected)
+
+
+@pytest.mark.parametrize("shared", [True, False], ids=["shared-operand", "batched-operand"])
+def test_in_parts_under_vmap_equals_one_at_a_time_loops(monkeypatch, shared):
+    # 97 members of 8 batched bytes (12 with a batched a) in parts of at most 100 bytes:
+    # 8 (or 12) parts, the last padded.
+    monkeypatch.setattr(_batching, "PARTS_ABOVE", 0)
+    monkeypatch.setattr(_batching, "PART_BYTES", 100)
+    a = np.int32(3) if shared else np.full(STARTS.shape, 3, np.int32)
+
+    def phase(x, limit, a):
+        return lax.while_loop(running, lambda s: step(s, a), (jnp.int32(0), x, limit))
+
+    batched = jax.vmap(lambda x, limit, a: in_parts(phase, x, limit, a), in_axes=(0, 0, None if shared else 0))
+    assert "scan" in str(jax.make_jaxpr(batched)(STARTS, LIMITS, a))  # it did run in parts
+    k, x, _ = jax.jit(batched)(STARTS, LIMITS, a)
+    np.testing.assert_array_equal(np.stack([k, x], axis=1), EXPECTED)
+    k, x, _ = jax.jit(lambda x: in_parts(phase, x, jnp.int32(200), 3))(np.int32(27))
+    assert (int(k), int(x)) == collatz(27, 200)

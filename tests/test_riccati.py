@@ -9,7 +9,7 @@ import pytest
 import scipy.linalg as sla
 
 import jaxmpc as jm
-from jaxmpc import riccati
+from jaxmpc import _batching, riccati
 
 from conftest import TOL, central_fd, random_dare_problem, rel_err
 
@@ -276,6 +276,31 @@ def test_vmap_equals_loop_and_jit_does_not_recompile():
     size = riccati._solve_dare_jit._cache_size()
     jm.solve_dare(A[1], B[1], Q[1], R[1])
     assert riccati._solve_dare_jit._cache_size() == size
+
+
+def test_vmap_in_parts_equals_loop_with_gradients(monkeypatch):
+    # Force the doubling and its diagnostics to run the batch in parts of two to three
+    # members (the last padded), as large batches do on CPU.
+    monkeypatch.setattr(_batching, "PARTS_ABOVE", 0)
+    monkeypatch.setattr(_batching, "PART_BYTES", 800)
+    rng = np.random.default_rng(23)
+    problems = [random_dare_problem(rng, 3, 2, unstable=i % 2 == 1) for i in range(7)]
+    A, B, Q, R, _ = _stack(problems, 3, 2)
+    A[4] = np.nan
+    solve = jax.vmap(jm.solve_dare)
+    assert "scan" in str(jax.make_jaxpr(solve)(A, B, Q, R))
+    batch = jax.jit(solve)(A, B, Q, R)
+    grad = jax.jit(jax.grad(lambda Q: jnp.sum(jnp.where(jnp.isfinite(A[:, :1, :1]), solve(A, B, Q, R).X, 0.0))))(Q)
+    assert int(batch.status[4]) == jm.Status.NON_FINITE and np.all(np.isfinite(batch.X[4]))
+    assert np.all(grad[4] == 0.0)
+    for i in (0, 1, 2, 3, 5, 6):
+        solo = jm.solve_dare(A[i], B[i], Q[i], R[i])
+        assert int(batch.status[i]) == int(solo.status) == jm.Status.SOLVED
+        np.testing.assert_allclose(batch.X[i], solo.X, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(batch.closed_loop_radius[i], solo.closed_loop_radius, rtol=1e-12)
+        assert rel_err(batch.X[i], sla.solve_discrete_are(A[i], B[i], Q[i], R[i])) <= TOL[np.float64]["design"]
+        solo_grad = jax.grad(lambda Q: jnp.sum(jm.solve_dare(A[i], B[i], Q, R[i]).X))(Q[i])
+        np.testing.assert_allclose(grad[i], solo_grad, rtol=1e-10, atol=1e-12)
 
 
 # --- bad input ------------------------------------------------------------------------
