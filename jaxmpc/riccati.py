@@ -66,12 +66,13 @@ STABILITY_SQUARINGS = 16  # squarings of the doubling's closed-loop power P in t
 
 
 class _Doubling(NamedTuple):
-    """What the doubling returns: X, the power S^(2^(k−1)) of the closed loop S that its
-    last step formed, the steps taken k and flags."""
+    """What the doubling returns: X, the power S^(2^j) of the closed loop S that its
+    last step formed (j + 1 steps), the steps k to convergence, j and flags."""
 
     X: jax.Array
     power: jax.Array
     iterations: jax.Array
+    power_exponent: jax.Array
     converged: jax.Array
     blew_up: jax.Array
     singular_R: jax.Array
@@ -84,8 +85,11 @@ def _sda(A, B, Q, R, S, max_iter, tol) -> _Doubling:
     H_(k+1) = H_k + A_kᵀ H_k (I + G_k H_k)⁻¹ A_k from A_0 = A − B R⁻¹ Sᵀ,
     G_0 = B R⁻¹ Bᵀ, H_0 = Q − S R⁻¹ Sᵀ; H_k → X and A_k = (I + G_k X) S^(2^k), so
     the step's (I + G_k H_k)⁻¹ A_k tends to S^(2^k).
-    Under ``vmap`` every member takes up to ``BATCH_STEPS`` steps (most converge in
-    4–6); the others continue on their own (:func:`jaxmpc._batching.unless`).
+    Every member takes ``BATCH_STEPS`` steps (most converge in 4–6); one that has
+    converged or blown up keeps its H and step count, while A_k and G_k go on (a loop
+    of fixed length: under ``vmap`` a ``while_loop`` would select every carried
+    matrix at every step). The members not converged then continue on their own
+    (:func:`jaxmpc._batching.unless`).
     """
     n = A.shape[0]
     R_inv_BS = solve(R, jnp.concatenate([B.T, S.T], axis=1))
@@ -97,14 +101,14 @@ def _sda(A, B, Q, R, S, max_iter, tol) -> _Doubling:
     tiny = jnp.finfo(A.dtype).tiny
 
     def running(c, limit):
-        k, _, _, _, converged, blew_up, _ = c
+        k, _, _, _, _, converged, blew_up, _ = c
         return (k < limit) & ~converged & ~blew_up
 
     def steps(c, limit):
         return lax.while_loop(partial(running, limit=limit), body, c)
 
     def body(c):
-        k, Ak, Gk, Hk, _, _, _ = c
+        k, j, Ak, Gk, Hk, converged, blew_up, _ = c
         V = solve(jnp.eye(n, dtype=Ak.dtype) + mm(Gk, Hk), jnp.concatenate([Ak, Gk], axis=1))
         V1, V2 = V[:, :n], V[:, n:]
         A1 = mm(Ak, V1)
@@ -113,15 +117,17 @@ def _sda(A, B, Q, R, S, max_iter, tol) -> _Doubling:
         # One sum tests all three for inf/NaN (a sum of finite entries overflows only
         # past the dtype's largest value).
         finite = jnp.isfinite(jnp.sum(jnp.abs(A1)) + jnp.sum(jnp.abs(G1)) + jnp.sum(jnp.abs(H1)))
-        converged = fro(H1 - Hk) <= tol * jnp.maximum(fro(H1), tiny)
-        # A member that blew up stops here; only X = H is returned, so only H keeps its
-        # last finite value.
-        return k + 1, A1, G1, jnp.where(finite, H1, Hk), converged & finite, ~finite, V1
+        settled = converged | blew_up
+        # X = H is returned: it stays at its value at convergence, or at its last
+        # finite value where the doubling blew up.
+        H1 = jnp.where(settled | ~finite, Hk, H1)
+        converged = converged | (~settled & finite & (fro(H1 - Hk) <= tol * jnp.maximum(fro(H1), tiny)))
+        return k + ~settled, j + 1, A1, G1, H1, converged, blew_up | (~settled & ~finite), V1
 
-    init = (jnp.int32(0), A0, G0, H0, jnp.array(False), singular_R, A0)
-    c = steps(init, min(BATCH_STEPS, max_iter))
-    k, _, _, X, converged, blew_up, power = unless(~running(c, max_iter), partial(steps, limit=max_iter), c, c)
-    return _Doubling(X, power, k, converged, blew_up & ~singular_R, singular_R)
+    init = (jnp.int32(0), jnp.int32(-1), A0, G0, H0, jnp.array(False), singular_R, A0)
+    c = lax.fori_loop(0, min(BATCH_STEPS, max_iter), lambda _, c: body(c), init)
+    k, j, _, _, X, converged, blew_up, power = unless(~running(c, max_iter), partial(steps, limit=max_iter), c, c)
+    return _Doubling(X, power, k, jnp.maximum(j, 0), converged, blew_up & ~singular_R, singular_R)
 
 
 def _doubling(A, B, Q, R, S, max_iter, tol) -> _Doubling:
@@ -199,7 +205,7 @@ def _solve_dare(A, B, Q, R, S, max_iter, tol):
     K = masked(ok_K, K)
 
     residual, radius, stable = in_parts(
-        _diagnostics, *map(lax.stop_gradient, (A, B, Q, S, X, K, out.power)), jnp.maximum(out.iterations - 1, 0))
+        _diagnostics, *map(lax.stop_gradient, (A, B, Q, S, X, K, out.power)), out.power_exponent)
     converged, blew_up, singular_R = out.converged, out.blew_up, out.singular_R
     accurate = residual <= jnp.sqrt(eps(dtype))
     status = jnp.select(

@@ -38,6 +38,8 @@ def test_dare_matches_scipy_on_random_problems(n, m):
         assert rel_err(sol.X[i], X_ref) <= TOL[np.float64]["design"], (i, n, m)
         K_ref = np.linalg.solve(R + B.T @ X_ref @ B, B.T @ X_ref @ A + (0 if S is None else S.T))
         assert rel_err(sol.K[i], K_ref) <= TOL[np.float64]["design"] * 10
+        radius = np.max(np.abs(np.linalg.eigvals(A - B @ K_ref)))
+        assert abs(float(sol.closed_loop_radius[i]) - radius) <= 1e-4 * radius, (i, n, m)
 
 
 def test_dare_float32_well_conditioned():
