@@ -18,7 +18,8 @@ working set of the run's previous solve (what ``mpc_step`` does). OSQP: set up o
 with polishing. A batch of ``--plants`` different plants (perturbed tanks, ``--steps``
 QPs each): jaxmpc with ``qp_setup`` once per plant (timed) and ``qp_solve`` vmapped
 over the plants and their QPs, cold and warm-started from the previous QP of the
-plant, and ``solve_qp`` with a set-up per QP, against OSQP set up once per plant (its
+plant; the same with the plants in sequence (``lax.map``) and each plant's QPs vmapped,
+so that they share its matrices; and ``solve_qp`` with a set-up per QP, against OSQP set up once per plant (its
 set-up not timed, warm start on). ``--scaling``: time per QP as q·m grows from 10 to 100.
 ``--box``: the same loop with input bounds alone, a box on U, for ``solve_box_qp``.
 Compile time is reported apart.
@@ -123,17 +124,22 @@ def many_plants(count, steps):
         first = np.arange(len(F)) % steps == 0
         cold_start = (np.zeros_like(F), np.zeros_like(L))
         by_plant = jax.jit(per_plant(jax.vmap(one_setup)))
+        # Plants in sequence, each plant's QPs vmapped: the QPs of a plant share its
+        # matrices, so their products are matrix-matrix products.
+        in_sequence = jax.jit(per_plant(lambda *arrays: jax.lax.map(lambda a: one_setup(*a), arrays)))
         per_qp = jax.jit(jax.vmap(lambda H, f, A, lo, up, x0, y0: jm.solve_qp(H, f, A, lo, up, x0, y0)))
         t0 = time.perf_counter()
         cold = jax.block_until_ready(by_plant(H, F, A, L, U, *cold_start))
         compile_first = time.perf_counter() - t0  # compile and first run, as time_compiled reports
         warm_start = tuple(np.where(first[:, None], 0.0, np.roll(np.asarray(v), 1, axis=0)) for v in (cold.x, cold.y))
-        rows = []
+        rows, compiled = [], {by_plant: compile_first}
         for label, solve, start in [("set-up per plant (timed), vmap over plants and QPs", by_plant, cold_start),
                                     ("the same, warm-started from the previous QP of the plant", by_plant, warm_start),
+                                    ("plants in sequence (lax.map), vmap over each plant's QPs", in_sequence, cold_start),
+                                    ("the same, warm-started", in_sequence, warm_start),
                                     ("set-up per QP, solve_qp", per_qp, cold_start)]:
             compile_s, run_s = time_compiled(solve, H, F, A, L, U, *start, repeats=3)
-            compile_s = compile_first if solve is by_plant else compile_s
+            compile_s = compiled.setdefault(solve, compile_s)  # a function's first call compiled it
             sol = solve(H, F, A, L, U, *start)
             rows.append((f"jaxmpc, {count} plants", run_s / len(F), gap(np.asarray(sol.x)),
                          f"compile {compile_s:.1f} s, {label}, {int(np.sum(np.asarray(sol.status) == 0))}/{len(F)} solved"))

@@ -160,6 +160,9 @@ def in_parts(phase, *operands):
         leaves, tree = jax.tree_util.tree_flatten(operands)
         flags = jax.tree_util.tree_leaves(in_batched)
         in_axes = tree.unflatten([0 if b else None for b in flags])
+        if not any(flags):  # the forward-mode rule can call for no batched operand
+            out = phase(*operands)
+            return out, tree_map(lambda _: False, out)
         whole = sum(v.size * v.dtype.itemsize for v, b in zip(leaves, flags) if b)
         if jax.default_backend() != "cpu" or whole <= PARTS_ABOVE:
             out = jax.vmap(phase, in_axes=in_axes)(*operands)

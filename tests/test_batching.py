@@ -78,3 +78,13 @@ def test_in_parts_under_vmap_equals_one_at_a_time_loops(monkeypatch, shared):
     np.testing.assert_array_equal(np.stack([k, x], axis=1), EXPECTED)
     k, x, _ = jax.jit(lambda x: in_parts(phase, x, jnp.int32(200), 3))(np.int32(27))
     assert (int(k), int(x)) == collatz(27, 200)
+
+
+def test_in_parts_under_vmap_of_forward_mode():
+    # vmap of a JVP whose tangent is not batched: the forward-mode rule asks in_parts
+    # for the members' common part with no batched operand.
+    xs = np.linspace(-1.0, 1.0, 5)
+    f = lambda x: in_parts(lambda v: jnp.sin(v) * v, x)  # noqa: E731
+    primal, tangent = jax.vmap(lambda x: jax.jvp(f, (x,), (np.ones((), xs.dtype),)))(xs)
+    np.testing.assert_allclose(primal, np.sin(xs) * xs, rtol=1e-6)
+    np.testing.assert_allclose(tangent, np.cos(xs) * xs + np.sin(xs), rtol=1e-6)
