@@ -805,32 +805,27 @@ def _dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_a
     guessed from (x0, y0) (:func:`_guessed_working_set`). A start with the right active
     set is optimal in zero steps; from cold the steps number about the active rows. The
     members that are not optimal at the start step in a work queue
-    (:func:`~jaxmpc._batching.iterate`), up to ``DUAL_STEPS`` × n steps. Returns
-    (solution, solved, working set); a semi-definite H, a dependent violated row that
-    no multiplier can make room for (an infeasible problem) or the step cap leave a
-    member unsolved, with the empty working set.
+    (:func:`~jaxmpc._batching.iterate`), up to ``DUAL_STEPS`` × n steps. The last
+    point is accepted as it is when its residuals meet the tolerances (a step of
+    iterative refinement on the working set's KKT system rescued 4 of 1,600 random QPs,
+    n = 5–40, float64 and float32, which the interior point solves instead, and cost
+    15–20% of a closed-loop solve). Returns (solution, solved, working set); a
+    semi-definite H, a dependent violated row that no multiplier can make room for (an
+    infeasible problem) or the step cap leave a member unsolved, with the empty working
+    set.
     """
     n, m = s.A.shape[1], s.A.shape[0]
     dtype = s.H.dtype
     finite_in, (fs, ls, us, xs, ys) = _scaled_inputs(s, f, lower, upper, x0, y0, ~jnp.any(lower > upper))
-    H_inv = s.H_inv
     q = _DualData(s.A, s.AH, s.E, s.row_norm, ls, us)
     accuracy = dict(eps_abs=eps_abs, eps_rel=eps_rel)
     if working is None:
         working = _guessed_working_set(s, q, xs, ys)
-    d = _dual_start(s, q, fs, working, finite_in & (H_inv[0, 0] > 0), **accuracy)
+    d = _dual_start(s, q, fs, working, finite_in & (s.H_inv[0, 0] > 0), **accuracy)
     d = iterate(partial(_dual_running, limit=DUAL_STEPS * n), partial(_dual_step, **accuracy), d, q)
     used = d.slot_side != 0
     scatter = lambda v: jnp.zeros(m, dtype).at[d.slot_row].add(jnp.where(used, v, 0.0))  # noqa: E731
-    # One step of iterative refinement on the working set's KKT system, with the
-    # inverses at hand: H dx + Nᵀ dλ = −r_x, N dx = −r_b.
-    b = _slot_bounds(d.slot_row, d.slot_side, ls, us)
-    r_x = s.H @ d.x + fs + s.A.T @ scatter(d.slot_side * d.lam)
-    r_b = jnp.where(used, d.slot_side * (s.A @ d.x)[d.slot_row] - b, 0.0)
-    d_lam = _mv(d.G_inv, r_b - _mv(d.NH, r_x))
-    equality = (ls == us)[d.slot_row]
-    lam = d.lam + jnp.where(used, d_lam, 0.0)
-    d = d._replace(x=d.x - H_inv @ r_x - _mv(d.NH.T, d_lam), lam=jnp.where(equality, lam, jnp.maximum(lam, 0.0)))
+    d = d._replace(lam=jnp.where((ls == us)[d.slot_row], d.lam, jnp.maximum(d.lam, 0.0)))
     y = scatter(d.slot_side * d.lam)
     # z on the bound of the working rows: the primal residual also measures their
     # complementarity (as in the polish). A row sits in one slot at most, except an
