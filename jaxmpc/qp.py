@@ -599,9 +599,10 @@ class _Dual(NamedTuple):
 
 
 def _mv(M, v):
-    """M v as an elementwise product and row sums: under ``vmap`` with M batched XLA
-    fuses it into one loop, where a batch of tiny mat-vec ``dot`` calls is several
-    times slower on CPU (n = 10)."""
+    """M v as an elementwise product and row sums, which XLA fuses with its neighbours.
+    Chosen when a batch of tiny mat-vec ``dot`` calls was several times slower on CPU
+    (n = 10); with jaxlib 0.10.2 a batched ``dot`` and an unrolled column sum run the
+    hard closed loop (1,000 runs) within noise of this form."""
     return jnp.sum(M * v[None, :], axis=1)
 
 
