@@ -18,9 +18,10 @@ working set of the run's previous solve (what ``mpc_step`` does). OSQP: set up o
 with polishing. A batch of ``--plants`` different plants (perturbed tanks, ``--steps``
 QPs each): jaxmpc with ``qp_setup`` once per plant (timed) and ``qp_solve`` vmapped
 over the plants and their QPs, cold and warm-started from the previous QP of the
-plant; the same with the plants in sequence (``lax.map``) and each plant's QPs vmapped,
-so that they share its matrices; and ``solve_qp`` with a set-up per QP, against OSQP set up once per plant (its
-set-up not timed, warm start on). ``--scaling``: time per QP as q·m grows from 10 to 100.
+plant; the same with the plants in sequence (``lax.map``) and each plant's QPs
+vmapped, so that they share its matrices; and ``solve_qp`` with a set-up per QP;
+against OSQP set up once per plant (its set-up not timed, warm start on).
+``--scaling``: time per QP as q·m grows from 10 to 100.
 ``--box``: the same loop with input bounds alone, a box on U, for ``solve_box_qp``.
 Compile time is reported apart.
 """
