@@ -17,9 +17,11 @@ working set of the run's previous solve (what ``mpc_step`` does). OSQP: set up o
 ``--peer-tol``. Accuracy: max relative objective gap to OSQP at eps 1e-10
 with polishing. A batch of ``--plants`` different plants (perturbed tanks, ``--steps``
 QPs each): jaxmpc with ``qp_setup`` once per plant (timed) and ``qp_solve`` vmapped
-over the plants and their QPs, cold and warm-started from the previous QP of the
-plant; the same with the plants in sequence (``lax.map``) and each plant's QPs
-vmapped, so that they share its matrices; and ``solve_qp`` with a set-up per QP;
+over the plants and their QPs (which runs the plants in sequence, each one's QPs
+sharing its matrices), cold and warm-started from the previous QP of the plant; the
+same with one batch axis, the set-up gathered per QP (each QP's own copy of its
+plant's matrices, as a vmap over the QPs without a nesting makes it); and
+``solve_qp`` with a set-up per QP;
 against OSQP set up once per plant (its set-up not timed, warm start on).
 ``--scaling``: time per QP as q·m grows from 10 to 100.
 ``--box``: the same loop with input bounds alone, a box on U, for ``solve_box_qp``.
@@ -125,9 +127,14 @@ def many_plants(count, steps):
         first = np.arange(len(F)) % steps == 0
         cold_start = (np.zeros_like(F), np.zeros_like(L))
         by_plant = jax.jit(per_plant(jax.vmap(one_setup)))
-        # Plants in sequence, each plant's QPs vmapped: the QPs of a plant share its
-        # matrices, so their products are matrix-matrix products.
-        in_sequence = jax.jit(per_plant(lambda *arrays: jax.lax.map(lambda a: one_setup(*a), arrays)))
+        plant_of = np.repeat(np.arange(count), steps)
+
+        def gathered(H, F, A, L, U, X0, Y0):  # one batch axis: each QP carries its plant's set-up
+            setups = jax.vmap(jm.qp_setup)(H[::steps], A[::steps], L[::steps], U[::steps])
+            per_qp_setup = jax.tree_util.tree_map(lambda v: v[plant_of], setups)
+            return jax.vmap(jm.qp_solve)(per_qp_setup, F, L, U, X0, Y0)
+
+        flat = jax.jit(gathered)
         per_qp = jax.jit(jax.vmap(lambda H, f, A, lo, up, x0, y0: jm.solve_qp(H, f, A, lo, up, x0, y0)))
         t0 = time.perf_counter()
         cold = jax.block_until_ready(by_plant(H, F, A, L, U, *cold_start))
@@ -136,8 +143,8 @@ def many_plants(count, steps):
         rows, compiled = [], {by_plant: compile_first}
         for label, solve, start in [("set-up per plant (timed), vmap over plants and QPs", by_plant, cold_start),
                                     ("the same, warm-started from the previous QP of the plant", by_plant, warm_start),
-                                    ("plants in sequence (lax.map), vmap over each plant's QPs", in_sequence, cold_start),
-                                    ("the same, warm-started", in_sequence, warm_start),
+                                    ("one vmap over the QPs, the plant's set-up gathered per QP", flat, cold_start),
+                                    ("the same, warm-started", flat, warm_start),
                                     ("set-up per QP, solve_qp", per_qp, cold_start)]:
             compile_s, run_s = time_compiled(solve, H, F, A, L, U, *start, repeats=3)
             compile_s = compiled.setdefault(solve, compile_s)  # a function's first call compiled it

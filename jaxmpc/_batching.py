@@ -8,7 +8,8 @@ point), or, where the phase is a loop of cheap steps whose counts vary widely (t
 QP's dual active-set steps), to :func:`iterate`, a work queue whose lanes take the
 next pending member as soon as theirs stops. Either way a few slow members no longer
 make the whole batch pay for them. :func:`in_parts` runs a batch too large for the
-CPU's caches a part at a time."""
+CPU's caches a part at a time. :func:`per_setup` runs many set-ups, each with many
+members, one set-up at a time, so that each one's members share its matrices."""
 
 from __future__ import annotations
 
@@ -23,6 +24,11 @@ QUEUE_PARTS = 32  # iterate's lanes: ceil(B / QUEUE_PARTS)
 BATCH_WHILE = 4  # iterate steps the whole batch while more than 1 / BATCH_WHILE of it is running
 PARTS_ABOVE = 8 * 2**20  # in_parts splits a batch whose batched operands exceed these bytes (CPU)
 PART_BYTES = 4 * 2**20  # into parts of at most about these bytes of operands
+# per_setup runs set-ups in sequence when each has at least this many members. Measured
+# on closed-loop MPC QPs (4,000 a batch), in sequence against a vmap over both: 1.7x
+# slower at 4 QPs a plant, 1.1x slower at 8, 1.7x faster at 200, and 10-50x faster at
+# 16-64, where over both a few infeasible members' ADMM ran in parts of 1/8 of the batch.
+SEQUENCE_FROM = 16
 
 
 def _one_pass(done, phase, given, *operands):
@@ -185,3 +191,69 @@ def in_parts(phase, *operands):
         return out, tree_map(lambda _: True, out)
 
     return run(*operands)
+
+
+def per_setup(phase, setup, *operands):
+    """``phase(setup, *operands)``, where ``setup`` is data shared by many calls (a QP's
+    factored matrices) and the operands vary.
+
+    Under ``vmap`` over the operands alone, ``setup`` is shared by the batch. Under a
+    further ``vmap`` over set-ups (many plants, each with its batch of QPs) the set-ups
+    run in sequence (``lax.map``), each one's members vmapped with its set-up shared,
+    when each has at least ``SEQUENCE_FROM`` members: their products with the set-up's
+    matrices are then matrix–matrix products, where a vmap over both axes makes them
+    batches of mat-vecs. With fewer members, or with ``setup`` batched together with the
+    operands (one set-up per member), it is a vmap over both. A member's result does
+    not depend on the others. ``phase`` must not close over traced values.
+    """
+    @jax.custom_batching.custom_vmap
+    def run(setup, *operands):
+        return phase(setup, *operands)
+
+    @run.def_vmap
+    def run_batch(axis_size, in_batched, setup, *operands):
+        tree_map = jax.tree_util.tree_map
+        if any(jax.tree_util.tree_leaves(in_batched[0])):  # a set-up per member
+            out = jax.vmap(phase, in_axes=_axes(in_batched))(setup, *operands)
+        else:
+            out = _shared_setup(phase, setup, *_broadcast(operands, tuple(in_batched[1:]), axis_size))
+        return out, tree_map(lambda _: True, out)
+
+    return run(setup, *operands)
+
+
+def _axes(batched):
+    return tuple(jax.tree_util.tree_map(lambda b: 0 if b else None, tuple(batched)))
+
+
+def _broadcast(tree, batched, axis_size):
+    return jax.tree_util.tree_map(
+        lambda v, b: v if b else jnp.broadcast_to(v, (axis_size,) + jnp.shape(v)), tree, batched)
+
+
+def _shared_setup(phase, setup, *operands):
+    """``vmap`` of ``phase`` over the operands' leading axis with ``setup`` shared; its
+    own ``vmap`` rule is :func:`per_setup`'s outer level."""
+    def members(setup, *operands):
+        return jax.vmap(phase, in_axes=(None,) + (0,) * len(operands))(setup, *operands)
+
+    run = jax.custom_batching.custom_vmap(members)
+
+    @run.def_vmap
+    def run_batch(axis_size, in_batched, setup, *operands):
+        tree_map = jax.tree_util.tree_map
+        operands = _broadcast(operands, tuple(in_batched[1:]), axis_size)
+        count = jax.tree_util.tree_leaves(operands)[0].shape[1]
+        if not any(jax.tree_util.tree_leaves(in_batched[0])):  # one set-up for all: one batch
+            flat = tree_map(lambda v: v.reshape((-1,) + v.shape[2:]), operands)
+            out = jax.vmap(lambda *ops: per_setup(phase, setup, *ops))(*flat)
+            out = tree_map(lambda v: v.reshape((axis_size, count) + v.shape[1:]), out)
+        else:
+            setup = _broadcast(setup, in_batched[0], axis_size)
+            if count >= SEQUENCE_FROM:
+                out = lax.map(lambda a: members(*a), (setup, *operands))
+            else:
+                out = jax.vmap(members)(setup, *operands)
+        return out, tree_map(lambda _: True, out)
+
+    return run(setup, *operands)

@@ -39,7 +39,9 @@ start leaves running go through a work queue of lanes, each lane taking the next
 member when its own stops (:func:`jaxmpc._batching.iterate`), and phases 2 and 3 run
 only on the members that need them, gathered an eighth of the batch at a time
 (:func:`jaxmpc._batching.unless`). A step of a Monte Carlo closed loop where a few
-runs are in a transient costs those runs, not the batch.
+runs are in a transient costs those runs, not the batch. Under ``vmap`` over set-ups
+of ``vmap`` over each one's QPs, the set-ups run in sequence when each has at least
+16 QPs (:func:`jaxmpc._batching.per_setup`): a set-up's QPs then share its matrices.
 
 ``method="admm"``: the operator-splitting ADMM of OSQP (Stellato et al., 2020), with
   * step sizes ρ per row (×1e3 on equality rows, ρ_min on free rows) and the inverse
@@ -84,7 +86,7 @@ from jax import lax
 
 from . import _checks
 from ._checks import Status
-from ._batching import iterate, unless
+from ._batching import iterate, per_setup, unless
 from ._linalg import HIGHEST, masked, mm, spd_inverse
 
 RHO_EQ_SCALE = 1e3
@@ -1146,7 +1148,7 @@ def qp_solve_working(setup: QPSetup, f, lower, upper, working: QPWorkingSet, x0=
 
 @partial(jax.custom_vjp, nondiff_argnums=(7,))
 def _qp_solve_diff(setup, f, lower, upper, x0, y0, working, options):
-    return _solve(setup, f, lower, upper, x0, y0, working, **dict(options))
+    return per_setup(partial(_solve, **dict(options)), setup, f, lower, upper, x0, y0, working)
 
 
 def _qp_solve_fwd(setup, f, lower, upper, x0, y0, working, options):

@@ -8,7 +8,7 @@ import pytest
 from jax import lax
 
 from jaxmpc import _batching
-from jaxmpc._batching import in_parts, iterate, unless
+from jaxmpc._batching import in_parts, iterate, per_setup, unless
 
 STARTS = np.arange(1, 98, dtype=np.int32)  # 97 members: not a multiple of the lane count
 LIMITS = np.where(STARTS % 5 == 0, 20, 200).astype(np.int32)  # some members stop at the limit
@@ -88,3 +88,28 @@ def test_in_parts_under_vmap_of_forward_mode():
     primal, tangent = jax.vmap(lambda x: jax.jvp(f, (x,), (np.ones((), xs.dtype),)))(xs)
     np.testing.assert_allclose(primal, np.sin(xs) * xs, rtol=1e-6)
     np.testing.assert_allclose(tangent, np.cos(xs) * xs + np.sin(xs), rtol=1e-6)
+
+
+def _multiplier_phase(a, x, limit):
+    return lax.while_loop(running, lambda s: step(s, a), (jnp.int32(0), x, limit))
+
+
+@pytest.mark.parametrize("members", [16, 8], ids=["in-sequence", "vmapped"])
+def test_per_setup_over_setups_and_members_equals_one_at_a_time_loops(monkeypatch, members):
+    # Two set-ups (the multiplier a = 3 and a = 1) with `members` members each; with at
+    # least SEQUENCE_FROM members a set-up the set-ups run in sequence (a scan).
+    monkeypatch.setattr(_batching, "SEQUENCE_FROM", 12)
+    a = np.array([3, 1], np.int32)
+    x, limit = STARTS[:members], LIMITS[:members]
+    expected = np.array([[collatz(int(s), int(k), int(ai)) for s, k in zip(x, limit)] for ai in a])
+    inner = lambda a, x, limit: jax.vmap(lambda x, k: per_setup(_multiplier_phase, a, x, k))(x, limit)  # noqa: E731
+    nested = jax.vmap(inner, in_axes=(0, None, None))
+    assert ("scan" in str(jax.make_jaxpr(nested)(a, x, limit))) == (members >= 12)
+    k, value, _ = jax.jit(nested)(a, x, limit)
+    np.testing.assert_array_equal(np.stack([k, value], axis=-1), expected)
+    # One set-up for both levels (a batch of batches), and a set-up per member.
+    k, value, _ = jax.jit(jax.vmap(lambda x, k: inner(a[0], x, k)))(np.stack([x, x]), np.stack([limit, limit]))
+    np.testing.assert_array_equal(np.stack([k, value], axis=-1), np.stack([expected[0], expected[0]]))
+    k, value, _ = jax.jit(jax.vmap(lambda a, x, k: per_setup(_multiplier_phase, a, x, k)))(
+        np.repeat(a, members), np.tile(x, 2), np.tile(limit, 2))
+    np.testing.assert_array_equal(np.stack([k, value], axis=-1), expected.reshape(-1, 2))

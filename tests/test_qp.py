@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import jaxmpc as jm
-from jaxmpc import qp
+from jaxmpc import _batching, qp
 
 from conftest import TOL, central_fd
 
@@ -143,6 +143,45 @@ def test_setup_solve_split_and_warm_start():
     again = qp.qp_solve(setup, f2, lower, upper)
     assert int(warm.iterations) < int(again.iterations)
     np.testing.assert_allclose(warm.x, again.x, rtol=1e-7, atol=1e-8)
+
+
+def test_setups_with_many_qps_each_equal_solo_solves_and_gradients():
+    """vmap over set-ups of vmap over each one's QPs (the set-ups then run in sequence):
+    the solutions and the gradient in f equal solve_qp's one QP at a time; an
+    infeasible member is flagged and leaves the others alone."""
+    rng = np.random.default_rng(11)
+    count = _batching.SEQUENCE_FROM
+    problems = [random_qp(rng, 5, 8, kinds=False) for _ in range(2)]
+    H, A = (np.stack([p[k] for p in problems]) for k in (0, 2))
+    F = 3.0 * rng.normal(size=(2, count, 5))
+    L, U = (np.stack([np.broadcast_to(p[k], (count, 8)) for p in problems]) for k in (3, 4))
+    A[1, 7] = A[1, 6]  # a duplicated row: redundant, and in one member with disjoint bounds
+    L[1, :, 7], U[1, :, 7] = L[1, :, 6], U[1, :, 6]
+    L[1, 2, 7], U[1, 2, 7] = U[1, 2, 6] + 1.0, U[1, 2, 6] + 2.0
+    w = rng.normal(size=5)
+
+    def per_setup(H, A, F, L, U):
+        setup = qp.qp_setup(H, A, L[0], U[0])
+        return jax.vmap(lambda f, lo, up: qp.qp_solve(setup, f, lo, up))(F, L, U)
+
+    def loss(solve, F, *args):  # (w·x summed, the solution): one compile gives both
+        sol = solve(F, *args)
+        return jnp.sum(sol.x @ w), sol
+
+    solve = jax.vmap(per_setup)
+    nested = partial(loss, lambda F, H, A, L, U: solve(H, A, F, L, U))
+    assert "scan" in str(jax.make_jaxpr(nested)(F, H, A, L, U))
+    grad, sol = jax.jit(jax.grad(nested, has_aux=True))(F, H, A, L, U)
+    solo = jax.jit(jax.grad(partial(loss, lambda f, H, A, lo, up: qp.solve_qp(H, f, A, lo, up)), has_aux=True))
+    for i in range(2):
+        for j in range(count):
+            solo_grad, solo_sol = solo(F[i, j], H[i], A[i], L[i, j], U[i, j])
+            assert int(sol.status[i, j]) == int(solo_sol.status)
+            if (i, j) == (1, 2):
+                assert int(solo_sol.status) == jm.Status.PRIMAL_INFEASIBLE and np.all(grad[i, j] == 0)
+                continue
+            np.testing.assert_allclose(sol.x[i, j], solo_sol.x, rtol=1e-8, atol=1e-9)
+            np.testing.assert_allclose(grad[i, j], solo_grad, rtol=1e-7, atol=1e-8)
 
 
 def test_dual_active_set_alone_solves_the_definite_qps():
