@@ -31,6 +31,15 @@ PART_BYTES = 4 * 2**20  # into parts of at most about these bytes of operands
 SEQUENCE_FROM = 16
 
 
+def _axes(batched):
+    return tuple(jax.tree_util.tree_map(lambda b: 0 if b else None, tuple(batched)))
+
+
+def _broadcast(tree, batched, axis_size):
+    return jax.tree_util.tree_map(
+        lambda v, b: v if b else jnp.broadcast_to(v, (axis_size,) + jnp.shape(v)), tree, batched)
+
+
 def _one_pass(done, phase, given, *operands):
     """``phase(*operands)`` if not ``done``, else ``given``, as a loop of at most one
     pass. The operands ride in the loop state through an optimization barrier with the
@@ -59,24 +68,20 @@ def unless(done, phase, given, *operands):
 
     @run.def_vmap
     def run_batch(axis_size, in_batched, done, given, *operands):
-        def batched(value, is_batched):
-            return value if is_batched else jnp.broadcast_to(value, (axis_size,) + jnp.shape(value))
-
         tree_map = jax.tree_util.tree_map
-        done = batched(done, in_batched[0])
-        given = tree_map(batched, given, in_batched[1])
-        operand_batched = list(in_batched[2:])
+        done, given = _broadcast((done, given), tuple(in_batched[:2]), axis_size)
+        operand_batched = tuple(in_batched[2:])
         if not any(jax.tree_util.tree_leaves(operand_batched)):
-            operands = tree_map(batched, operands, tuple(operand_batched))
+            operands = _broadcast(operands, operand_batched, axis_size)
             operand_batched = tree_map(lambda _: True, operand_batched)
-        in_axes = tuple(tree_map(lambda b: 0 if b else None, operand_batched))
+        in_axes = _axes(operand_batched)
         size = max(1, -(-axis_size // COMPACT_PARTS))
 
         def body(carry):
             pending, out = carry
             index = jnp.nonzero(pending, size=size, fill_value=axis_size)[0]
             take = lambda v, b: jnp.take(v, index, axis=0, mode="clip") if b else v  # noqa: E731
-            new = jax.vmap(phase, in_axes=in_axes)(*tree_map(take, operands, tuple(operand_batched)))
+            new = jax.vmap(phase, in_axes=in_axes)(*tree_map(take, operands, operand_batched))
             out = tree_map(lambda o, v: o.at[index].set(v, mode="drop"), out, new)
             return pending.at[index].set(False, mode="drop"), out
 
@@ -106,10 +111,9 @@ def iterate(running, step, state, *operands):
     @run.def_vmap
     def run_batch(axis_size, in_batched, state, *operands):
         tree_map = jax.tree_util.tree_map
-        state = tree_map(lambda v, b: v if b else jnp.broadcast_to(v, (axis_size,) + jnp.shape(v)),
-                         state, in_batched[0])
+        state = _broadcast(state, in_batched[0], axis_size)
         operand_batched = tuple(in_batched[1:])
-        in_axes = (0,) + tuple(tree_map(lambda b: 0 if b else None, operand_batched))
+        in_axes = (0,) + _axes(operand_batched)
         lanes = max(1, -(-axis_size // QUEUE_PARTS))
         batch_step = jax.vmap(lambda s, *ops: tree_map(partial(jnp.where, running(s)), step(s, *ops), s), in_axes=in_axes)
         state = lax.while_loop(lambda s: jnp.sum(jax.vmap(running)(s)) * BATCH_WHILE > axis_size,
@@ -220,15 +224,6 @@ def per_setup(phase, setup, *operands):
         return out, tree_map(lambda _: True, out)
 
     return run(setup, *operands)
-
-
-def _axes(batched):
-    return tuple(jax.tree_util.tree_map(lambda b: 0 if b else None, tuple(batched)))
-
-
-def _broadcast(tree, batched, axis_size):
-    return jax.tree_util.tree_map(
-        lambda v, b: v if b else jnp.broadcast_to(v, (axis_size,) + jnp.shape(v)), tree, batched)
 
 
 def _shared_setup(phase, setup, *operands):

@@ -25,6 +25,16 @@ TOL = {
 }
 
 
+def pytest_configure(config):
+    """A persistent compilation cache for the session (in pytest's cache folder): each
+    module drops JAX's in-memory caches (below), and a program compiled in one module or
+    in the other xdist worker (a design's Riccati solve, a QP set-up, a closed loop on
+    the same shapes) then loads from disk instead of compiling again."""
+    if getattr(config, "cache", None) is not None:
+        jax.config.update("jax_compilation_cache_dir", str(config.cache.mkdir("jax-compilation")))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_code():
     """Drop JAX's compiled executables after each test module. Each one keeps memory

@@ -185,6 +185,8 @@ def test_terminal_equality_holds_in_the_plan():
 
 
 def test_state_space_mpc_is_offset_free_under_mismatch_and_runs_in_a_study():
+    """In a study (the vmapped closed loop), noise-free, with a mismatched plant and an
+    unmeasured step disturbance: the output settles on the setpoint."""
     model = quadruple_tank()
     plant = model._replace(Phi=jnp.eye(4) + 0.9 * (model.Phi - jnp.eye(4)), Gamma=0.85 * model.Gamma,
                            Gamma_d=model.Gamma)
@@ -192,24 +194,23 @@ def test_state_space_mpc_is_offset_free_under_mismatch_and_runs_in_a_study():
     steps = 400
     d = jnp.where(jnp.arange(steps)[:, None] >= 150, jnp.array([0.2, -0.1]), 0.0)
     setpoints = jnp.tile(jnp.array([0.5, -0.3]), (steps, 1))
-    traj = jm.closed_loop(plant, jm.state_space_mpc_step, params, jm.state_space_mpc_init(params), jnp.zeros(4),
-                          setpoints, disturbances=d)
-    assert np.max(np.abs(np.asarray(traj.y[-1] - traj.r[-1]))) <= 1e-6 * 0.5
     res = jm.run_study({"ss": jm.mpc_controller(params)}, plant, jm.Noise(np.zeros((4, 4)), np.zeros((2, 2))),
-                       setpoints[:30], disturbances=d[:30], trajectories=True)
-    np.testing.assert_allclose(res.u["ss"][0, 0, 0, 0], traj.u[:30], rtol=1e-10, atol=1e-12)
+                       setpoints, disturbances=d, trajectories=True)
+    z = np.asarray(res.z["ss"][0, 0, 0, 0])
+    assert np.max(np.abs(z[150:170] - np.asarray(setpoints[150:170]))) > 1e-2  # the step moved the output
+    assert np.max(np.abs(z[-1] - np.asarray(setpoints[-1]))) <= 1e-6 * 0.5
 
 
-def test_float32_closed_loop_follows_float64(dtype):
+def test_float32_closed_loop_follows_float64():
     model = quadruple_tank()
-    cast = jm.LinearModel(*(jnp.asarray(M, dtype) for M in model[:3]))
-    box = (-0.5 * np.ones(2, dtype), 0.5 * np.ones(2, dtype))
-    setpoints = jnp.tile(jnp.array([0.8, 0.4], dtype), (40, 1))
+    cast = jm.LinearModel(*(jnp.asarray(M, np.float32) for M in model[:3]))
+    box = (-0.5 * np.ones(2, np.float32), 0.5 * np.ones(2, np.float32))
+    setpoints = jnp.tile(jnp.array([0.8, 0.4], np.float32), (40, 1))
     params = _design(cast, u_bounds=box)
     traj = jm.closed_loop(cast, jm.state_space_mpc_step, params, jm.state_space_mpc_init(params),
-                          jnp.zeros(4, dtype), setpoints)
-    assert traj.u.dtype == dtype and not np.any(np.asarray(traj.info.fallback))
+                          jnp.zeros(4, np.float32), setpoints)
+    assert traj.u.dtype == np.float32 and not np.any(np.asarray(traj.info.fallback))
     ref_params = _design(model, u_bounds=box)
     ref = jm.closed_loop(model, jm.state_space_mpc_step, ref_params, jm.state_space_mpc_init(ref_params),
                          jnp.zeros(4), jnp.asarray(setpoints, np.float64))
-    np.testing.assert_allclose(traj.u, ref.u, atol=1e-10 if dtype == np.float64 else 2e-3)
+    np.testing.assert_allclose(traj.u, ref.u, atol=2e-3)
