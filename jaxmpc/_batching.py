@@ -27,7 +27,7 @@ PART_BYTES = 4 * 2**20  # into parts of at most about these bytes of operands
 # per_setup runs set-ups in sequence when each has at least this many members. Measured
 # on closed-loop MPC QPs (4,000 a batch), in sequence against a vmap over both: 1.7x
 # slower at 4 QPs a plant, 1.1x slower at 8, 1.7x faster at 200, and 10-50x faster at
-# 16-64, where over both a few infeasible members' ADMM ran in parts of 1/8 of the batch.
+# 16-64 (batches with a few infeasible members, which a flat batch of 4,000 handles slowly).
 SEQUENCE_FROM = 16
 
 

@@ -160,7 +160,7 @@ def test_setups_with_many_qps_each_equal_solo_solves_and_gradients():
     L[1, 2, 7], U[1, 2, 7] = U[1, 2, 6] + 1.0, U[1, 2, 6] + 2.0
     w = rng.normal(size=5)
 
-    def per_setup(H, A, F, L, U):
+    def one_setup(H, A, F, L, U):
         setup = qp.qp_setup(H, A, L[0], U[0])
         return jax.vmap(lambda f, lo, up: qp.qp_solve(setup, f, lo, up))(F, L, U)
 
@@ -168,9 +168,10 @@ def test_setups_with_many_qps_each_equal_solo_solves_and_gradients():
         sol = solve(F, *args)
         return jnp.sum(sol.x @ w), sol
 
-    solve = jax.vmap(per_setup)
+    solve = jax.vmap(one_setup)
     nested = partial(loss, lambda F, H, A, L, U: solve(H, A, F, L, U))
-    assert "scan" in str(jax.make_jaxpr(nested)(F, H, A, L, U))
+    scans = lambda f, *args: str(jax.make_jaxpr(f)(*args)).count("scan[")  # noqa: E731
+    assert scans(nested, F, H, A, L, U) == scans(one_setup, H[0], A[0], F[0], L[0], U[0]) + 1  # the lax.map
     grad, sol = jax.jit(jax.grad(nested, has_aux=True))(F, H, A, L, U)
     solo = jax.jit(jax.grad(partial(loss, lambda f, H, A, lo, up: qp.solve_qp(H, f, A, lo, up)), has_aux=True))
     for i in range(2):
