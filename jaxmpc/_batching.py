@@ -26,8 +26,8 @@ PARTS_ABOVE = 8 * 2**20  # in_parts splits a batch whose batched operands exceed
 PART_BYTES = 4 * 2**20  # into parts of at most about these bytes of operands
 # per_setup runs set-ups in sequence when each has at least this many members. Measured
 # on closed-loop MPC QPs (4,000 a batch), in sequence against a vmap over both: 1.7x
-# slower at 4 QPs a plant, 1.1x slower at 8, 1.7x faster at 200, and 10-50x faster at
-# 16-64 (batches with a few infeasible members, which a flat batch of 4,000 handles slowly).
+# slower at 4 QPs a plant, 1.25x slower at 8, 1.7x faster at 200; on those of plants
+# that drift out of their output bounds (66 infeasible), 1.5-2x faster at 8 to 64.
 SEQUENCE_FROM = 16
 
 
@@ -58,35 +58,38 @@ def unless(done, phase, given, *operands):
     On one problem the phase is skipped when ``done``. Under ``vmap`` the members not
     done are gathered ``ceil(B / COMPACT_PARTS)`` at a time and the phase is vmapped
     over those; operands without a batch axis (a set-up shared by the batch) are passed
-    whole. A member's result does not depend on which others are pending. ``phase``
-    must not close over traced values (``custom_vmap`` cannot lift them): pass them in
-    ``operands``.
+    whole. Under nested ``vmap`` B counts the members of all levels
+    (:func:`_over_members`). A member's result does not depend on which others are
+    pending. ``phase`` must not close over traced values (``custom_vmap`` cannot lift
+    them): pass them in ``operands``.
     """
     @jax.custom_batching.custom_vmap
     def run(done, given, *operands):
         return _one_pass(done, phase, given, *operands)
 
+    def compact(members, operands_at, in_axes):
+        done, given = members
+        count = done.shape[0]
+        size = max(1, -(-count // COMPACT_PARTS))
+
+        def body(carry):
+            pending, out = carry
+            index = jnp.nonzero(pending, size=size, fill_value=count)[0]
+            new = jax.vmap(phase, in_axes=in_axes)(*operands_at(index))
+            out = jax.tree_util.tree_map(lambda o, v: o.at[index].set(v, mode="drop"), out, new)
+            return pending.at[index].set(False, mode="drop"), out
+
+        return lax.while_loop(lambda c: jnp.any(c[0]), body, (~done, given))[1]
+
     @run.def_vmap
     def run_batch(axis_size, in_batched, done, given, *operands):
-        tree_map = jax.tree_util.tree_map
         done, given = _broadcast((done, given), tuple(in_batched[:2]), axis_size)
         operand_batched = tuple(in_batched[2:])
         if not any(jax.tree_util.tree_leaves(operand_batched)):
             operands = _broadcast(operands, operand_batched, axis_size)
-            operand_batched = tree_map(lambda _: True, operand_batched)
-        in_axes = _axes(operand_batched)
-        size = max(1, -(-axis_size // COMPACT_PARTS))
-
-        def body(carry):
-            pending, out = carry
-            index = jnp.nonzero(pending, size=size, fill_value=axis_size)[0]
-            take = lambda v, b: jnp.take(v, index, axis=0, mode="clip") if b else v  # noqa: E731
-            new = jax.vmap(phase, in_axes=in_axes)(*tree_map(take, operands, operand_batched))
-            out = tree_map(lambda o, v: o.at[index].set(v, mode="drop"), out, new)
-            return pending.at[index].set(False, mode="drop"), out
-
-        out = lax.while_loop(lambda c: jnp.any(c[0]), body, (~done, given))[1]
-        return out, tree_map(lambda _: True, out)
+            operand_batched = jax.tree_util.tree_map(lambda _: True, operand_batched)
+        out = _over_members(compact, (done, given), operands, operand_batched)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
 
     return run(done, given, *operands)
 
@@ -98,55 +101,113 @@ def iterate(running, step, state, *operands):
     more than ``1 / BATCH_WHILE`` of it is running; then it is a work queue: the
     members still running are queued, and ``ceil(B / QUEUE_PARTS)`` lanes step
     them; a lane whose member stops writes it back and takes the next from the queue.
-    The batch then pays for the steps its members take (plus one member's tail), where
-    a loop over the whole batch, or over fixed parts of it (:func:`unless`), pays for
-    its slowest member's steps times the batch. ``step`` may see a finished member's
-    state in an idle lane (its result is dropped) and must not close over traced
-    values: pass them in ``operands``.
+    Under nested ``vmap`` the queue holds the members of all levels
+    (:func:`_over_members`). The batch then pays for the steps its members take (plus
+    one member's tail), where a loop over the whole batch, or over fixed parts of it
+    (:func:`unless`), pays for its slowest member's steps times the batch. ``step`` may
+    see a finished member's state in an idle lane (its result is dropped) and must not
+    close over traced values: pass them in ``operands``.
     """
+    tree_map = jax.tree_util.tree_map
+
     @jax.custom_batching.custom_vmap
     def run(state, *operands):
         return lax.while_loop(running, lambda s: step(s, *operands), state)
 
-    @run.def_vmap
-    def run_batch(axis_size, in_batched, state, *operands):
-        tree_map = jax.tree_util.tree_map
-        state = _broadcast(state, in_batched[0], axis_size)
-        operand_batched = tuple(in_batched[1:])
-        in_axes = (0,) + _axes(operand_batched)
-        lanes = max(1, -(-axis_size // QUEUE_PARTS))
-        batch_step = jax.vmap(lambda s, *ops: tree_map(partial(jnp.where, running(s)), step(s, *ops), s), in_axes=in_axes)
-        state = lax.while_loop(lambda s: jnp.sum(jax.vmap(running)(s)) * BATCH_WHILE > axis_size,
-                               lambda s: batch_step(s, *operands), state)
+    def queue(state, operands_at, in_axes):
+        count = jax.tree_util.tree_leaves(state)[0].shape[0]
+        lanes = max(1, -(-count // QUEUE_PARTS))
         pending = jax.vmap(running)(state)
-        count = jnp.sum(pending)
-        queue = jnp.nonzero(pending, size=axis_size, fill_value=axis_size)[0]
-
-        def take(tree, batched, index):
-            return tree_map(lambda v, b: jnp.take(v, index, axis=0, mode="clip") if b else v, tree, batched)
+        waiting = jnp.sum(pending)
+        order = jnp.nonzero(pending, size=count, fill_value=count)[0]
+        take = lambda index: tree_map(lambda v: jnp.take(v, index, axis=0, mode="clip"), state)  # noqa: E731
 
         def body(carry):
             out, index, lane_state, served = carry
-            ops = take(operands, operand_batched, index)
-            lane_state = jax.vmap(step, in_axes=in_axes)(lane_state, *ops)
-            stopped = (index < axis_size) & ~jax.vmap(running)(lane_state)
-            out = tree_map(lambda o, v: o.at[jnp.where(stopped, index, axis_size)].set(v, mode="drop"),
-                           out, lane_state)
+            lane_state = jax.vmap(step, in_axes=(0,) + in_axes)(lane_state, *operands_at(index))
+            stopped = (index < count) & ~jax.vmap(running)(lane_state)
+            out = tree_map(lambda o, v: o.at[jnp.where(stopped, index, count)].set(v, mode="drop"), out, lane_state)
             place = served + jnp.cumsum(stopped) - 1
-            refill = jnp.where(place < count, queue[jnp.minimum(place, axis_size - 1)], axis_size)
+            refill = jnp.where(place < waiting, order[jnp.minimum(place, count - 1)], count)
             index = jnp.where(stopped, refill, index)
-            fresh = take(state, tree_map(lambda _: True, state), index)
             lane_state = tree_map(lambda new, v: jnp.where(stopped.reshape((-1,) + (1,) * (v.ndim - 1)), new, v),
-                                  fresh, lane_state)
+                                  take(index), lane_state)
             return out, index, lane_state, served + jnp.sum(stopped)
 
-        index = queue[:lanes]
-        lane_state = take(state, tree_map(lambda _: True, state), index)
-        out = lax.while_loop(lambda c: jnp.any(c[1] < axis_size), body,
-                             (state, index, lane_state, jnp.minimum(count, lanes)))[0]
+        index = order[:lanes]
+        return lax.while_loop(lambda c: jnp.any(c[1] < count), body,
+                              (state, index, take(index), jnp.minimum(waiting, lanes)))[0]
+
+    @run.def_vmap
+    def run_batch(axis_size, in_batched, state, *operands):
+        state = _broadcast(state, in_batched[0], axis_size)
+        operand_batched = tuple(in_batched[1:])
+        batch_step = jax.vmap(lambda s, *ops: tree_map(partial(jnp.where, running(s)), step(s, *ops), s),
+                              in_axes=(0,) + _axes(operand_batched))
+        state = lax.while_loop(lambda s: jnp.sum(jax.vmap(running)(s)) * BATCH_WHILE > axis_size,
+                               lambda s: batch_step(s, *operands), state)
+        out = _over_members(queue, state, operands, operand_batched)
         return out, tree_map(lambda _: True, out)
 
     return run(state, *operands)
+
+
+def _over_members(kernel, members, operands, batched):
+    """``kernel(members, operands_at, in_axes)`` on a flat batch: ``members`` is a pytree
+    of arrays whose leading axis is the batch, ``operands`` the operands with
+    ``batched`` flags, ``operands_at(index)`` the operands of the members ``index``
+    (batched leaves gathered, axis 0 of ``in_axes``; the others whole).
+
+    Its ``vmap`` rule merges the level above into the flat batch: P set-ups of N
+    members each become P·N members, a leaf batched over the set-ups gathered by the
+    member's set-up. So under nested ``vmap`` the kernel's loop runs once over all
+    members, not once per set-up in lockstep with the others' (which, with a few hard
+    members in one set-up, made every set-up wait for them)."""
+    leaves, tree = jax.tree_util.tree_flatten(operands)
+    gathered = tuple(jax.tree_util.tree_leaves(batched))
+    count = jax.tree_util.tree_leaves(members)[0].shape[0]
+    rows = tuple(jnp.arange(count) for g in gathered if g)
+    return _flat_batch(kernel, tree, gathered, members, leaves, rows)
+
+
+def _flat_batch(kernel, tree, gathered, members, leaves, rows):
+    """:func:`_over_members` with the gathered leaves' rows given: member i takes row
+    ``rows[j][i]`` of the j-th gathered leaf."""
+    tree_map = jax.tree_util.tree_map
+
+    def flat(members, leaves, rows):
+        def operands_at(index):
+            member = jnp.minimum(index, jax.tree_util.tree_leaves(members)[0].shape[0] - 1)
+            row = iter(rows)
+            return tree.unflatten([jnp.take(v, next(row)[member], axis=0) if g else v
+                                   for v, g in zip(leaves, gathered)])
+
+        return kernel(members, operands_at, tuple(tree.unflatten([0 if g else None for g in gathered])))
+
+    run = jax.custom_batching.custom_vmap(flat)
+
+    @run.def_vmap
+    def run_batch(outer, in_batched, members, leaves, rows):
+        members = _broadcast(members, in_batched[0], outer)
+        count = jax.tree_util.tree_leaves(members)[0].shape[1]
+        merge = lambda v: v.reshape((-1,) + v.shape[2:])  # noqa: E731
+        row = iter(rows)
+        flat_leaves, flat_rows = [], []
+        for v, batched, g in zip(leaves, in_batched[1], gathered):
+            inner = jnp.broadcast_to(next(row), (outer, count)) if g else None
+            if batched:  # member (p, i) takes row p·R + rows[i] of the merged leaf (R rows a set-up)
+                setup = jnp.arange(outer)[:, None]
+                inner = setup * v.shape[1] + inner if g else jnp.broadcast_to(setup, (outer, count))
+                v = merge(v) if g else v
+            flat_leaves.append(v)
+            if inner is not None:
+                flat_rows.append(inner.reshape(-1))
+        flat_gathered = tuple(g or b for g, b in zip(gathered, in_batched[1]))
+        out = _flat_batch(kernel, tree, flat_gathered, tree_map(merge, members), flat_leaves, tuple(flat_rows))
+        out = tree_map(lambda v: v.reshape((outer, count) + v.shape[1:]), out)
+        return out, tree_map(lambda _: True, out)
+
+    return run(members, leaves, rows)
 
 
 def in_parts(phase, *operands):

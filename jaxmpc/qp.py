@@ -28,11 +28,14 @@ only changes (f, lower, upper) reuses it. Two methods solve on the scaled proble
    H + δI + Aᵀ diag(λ/s) A twice (predictor, corrector), by Jacobi-scaled
    Gauss–Jordan with one refinement step. Its iteration count hardly depends on the
    data: 6–14 on random and closed-loop MPC QPs. It stops at the tolerances (∞-norm
-   residuals of OSQP §3.4 plus the complementarity gap), or when rounding stalls it
-   near the solution (it keeps the best iterate). An active-set polish on its active
-   set then lands on the bounds.
-3. Members it leaves unsolved (MAX_ITERATIONS, e.g. infeasible problems) continue in
-   ADMM from its point, which certifies infeasibility.
+   residuals of OSQP §3.4 plus the complementarity gap), at an infeasibility
+   certificate (OSQP §3.3's tests on its last step, δy for primal, δx for dual
+   infeasibility), or when rounding stalls it near the solution (it keeps the best
+   iterate). An active-set polish on its active set then lands on the bounds.
+3. Members it leaves with neither a solution nor a certificate (MAX_ITERATIONS)
+   continue in ADMM from its point. (On 66 infeasible closed-loop MPC QPs the interior
+   point certified all in 7–20 steps, where ADMM from its point left 15 uncertified at
+   its cap of 4,000 iterations.)
 
 Under ``vmap`` a loop runs until its slowest member is done, so the members that the
 start leaves running go through a work queue of lanes, each lane taking the next
@@ -42,6 +45,7 @@ only on the members that need them, gathered an eighth of the batch at a time
 runs are in a transient costs those runs, not the batch. Under ``vmap`` over set-ups
 of ``vmap`` over each one's QPs, the set-ups run in sequence when each has at least
 16 QPs (:func:`jaxmpc._batching.per_setup`): a set-up's QPs then share its matrices.
+With fewer, the queue and the gathered parts take the QPs of all set-ups together.
 
 ``method="admm"``: the operator-splitting ADMM of OSQP (Stellato et al., 2020), with
   * step sizes ρ per row (×1e3 on equality rows, ρ_min on free rows) and the inverse
@@ -856,9 +860,9 @@ def _solve(setup, f, lower, upper, x0, y0, working=None, *, method, max_iter, ch
     warm, warm_solved, working = _dual_active_set(setup, f, lower, upper, x0, y0, working, **accuracy)
     sol = unless(warm_solved, partial(_ipm, max_iter=max_iter, **tolerances), warm, setup, f, lower, upper, x0)
     sol = sol._replace(iterations=jnp.where(warm_solved, warm.iterations, warm.iterations + sol.iterations))
-    # Members the interior point did not finish continue in ADMM from its point, which
-    # certifies infeasibility.
-    done = (sol.status <= Status.SOLVED_INACCURATE) | (sol.status == Status.NON_FINITE)
+    # Members the interior point did not finish (no solution, no certificate) continue
+    # in ADMM from its point.
+    done = sol.status != Status.MAX_ITERATIONS
     rescue = unless(done, partial(admm, max_iter=METHODS["admm"]), sol, setup, f, lower, upper, sol.x, sol.y)
     return rescue._replace(iterations=jnp.where(done, sol.iterations, sol.iterations + rescue.iterations)), working
 

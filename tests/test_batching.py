@@ -35,6 +35,10 @@ def step(state, a):
     return k + 1, jnp.where(x % 2 == 0, x // 2, a * x + 1), limit
 
 
+def _multiplier_phase(a, x, limit):
+    return lax.while_loop(running, lambda s: step(s, a), (jnp.int32(0), x, limit))
+
+
 @pytest.mark.parametrize("shared", [True, False], ids=["shared-operand", "batched-operand"])
 def test_iterate_under_vmap_equals_one_at_a_time_loops(shared):
     a = np.int32(3) if shared else np.full(STARTS.shape, 3, np.int32)
@@ -59,6 +63,61 @@ def test_unless_runs_the_phase_only_where_not_done():
     k, x, _ = jax.jit(jax.vmap(lambda d, g, x, limit: unless(d, phase, g, x, limit)))(done, given, STARTS, LIMITS)
     expected = np.where(done[:, None], np.stack([np.zeros_like(STARTS), STARTS], axis=1), EXPECTED)
     np.testing.assert_array_equal(np.stack([k, x], axis=1), expected)
+
+
+# Three nested vmaps: 3 copies of 2 set-ups (the multiplier a) of 7 members each. A
+# member's start is the same in every set-up, its limit varies with set-up and member.
+NESTED_A = np.array([3, 1], np.int32)
+NESTED_X = STARTS[20:27]
+NESTED_LIMIT = np.stack([LIMITS[20:27], LIMITS[40:47]])
+
+
+def nested(one):
+    """``one(varying, a, limit, x)`` over copies × set-ups × members; only ``varying``
+    (3, 2, 7) varies over the copies."""
+    members = jax.vmap(one, in_axes=(0, None, 0, 0))
+    setups = jax.vmap(members, in_axes=(0, 0, 0, None))
+    return jax.jit(jax.vmap(setups, in_axes=(0, None, None, None)))
+
+
+def nested_expected(start, skipped):
+    return np.array([[[(-1, start[c, s, i]) if skipped[c, s, i]
+                       else collatz(int(start[c, s, i]), int(NESTED_LIMIT[s, i]), int(NESTED_A[s]))
+                       for i in range(7)] for s in range(2)] for c in range(3)])
+
+
+def loop_shapes(jaxpr):
+    """The shapes of the values carried by every while loop in ``jaxpr``."""
+    shapes = set()
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "while":
+            shapes |= {v.aval.shape for v in eqn.outvars}
+        for param in eqn.params.values():
+            inner = getattr(param, "jaxpr", None)
+            if inner is not None:
+                shapes |= loop_shapes(getattr(inner, "jaxpr", inner))
+    return shapes
+
+
+def test_unless_under_nested_vmap_equals_one_at_a_time_loops():
+    copy, setup, member = np.ogrid[:3, :2, :7]
+    done = (copy + setup + NESTED_X[member]) % 3 == 0
+    run = nested(lambda d, a, limit, x: unless(d, _multiplier_phase, (jnp.int32(-1), x, limit), a, x, limit))
+    k, value, _ = run(done, NESTED_A, NESTED_LIMIT, NESTED_X)
+    expected = nested_expected(np.broadcast_to(NESTED_X, done.shape), done)
+    # One compaction over the 42 members, in parts of ceil(42 / 8).
+    assert {(42,), (6,)} <= loop_shapes(jax.make_jaxpr(run)(done, NESTED_A, NESTED_LIMIT, NESTED_X).jaxpr)
+    np.testing.assert_array_equal(np.stack([k, value], axis=-1), expected)
+
+
+def test_iterate_under_nested_vmap_equals_one_at_a_time_loops():
+    offset = np.broadcast_to(4 * np.arange(3)[:, None, None], (3, 2, 7)).astype(np.int32)
+    run = nested(lambda o, a, limit, x: iterate(running, step, (jnp.int32(0), x + o, limit), a))
+    k, value, _ = run(offset, NESTED_A, NESTED_LIMIT, NESTED_X)
+    expected = nested_expected(offset + NESTED_X, np.zeros(offset.shape, bool))
+    # One queue for the 42 members, with ceil(42 / 32) lanes.
+    assert (2,) in loop_shapes(jax.make_jaxpr(run)(offset, NESTED_A, NESTED_LIMIT, NESTED_X).jaxpr)
+    np.testing.assert_array_equal(np.stack([k, value], axis=-1), expected)
 
 
 @pytest.mark.parametrize("shared", [True, False], ids=["shared-operand", "batched-operand"])
@@ -88,10 +147,6 @@ def test_in_parts_under_vmap_of_forward_mode():
     primal, tangent = jax.vmap(lambda x: jax.jvp(f, (x,), (np.ones((), xs.dtype),)))(xs)
     np.testing.assert_allclose(primal, np.sin(xs) * xs, rtol=1e-6)
     np.testing.assert_allclose(tangent, np.cos(xs) * xs + np.sin(xs), rtol=1e-6)
-
-
-def _multiplier_phase(a, x, limit):
-    return lax.while_loop(running, lambda s: step(s, a), (jnp.int32(0), x, limit))
 
 
 @pytest.mark.parametrize("members", [16, 8], ids=["in-sequence", "vmapped"])

@@ -7,7 +7,9 @@ import cvxpy as cp
 import jax
 import jax.numpy as jnp
 import numpy as np
+import osqp
 import pytest
+import scipy.sparse as sp
 
 import jaxmpc as jm
 from jaxmpc import _batching, qp
@@ -102,6 +104,27 @@ def test_primal_infeasible_duplicated_row():
     lower = np.append(lower, upper[0] + 1.0)
     upper = np.append(upper, upper[0] + 2.0)
     assert int(qp.solve_qp(H, f, A, lower, upper).status) == jm.Status.PRIMAL_INFEASIBLE
+
+
+def test_infeasible_combination_row_is_certified_by_the_interior_point():
+    """A row that a positive combination of others bounds away from its own bound: the
+    interior point's certificate is final (no ADMM iterations), and OSQP agrees."""
+    rng = np.random.default_rng(11)
+    problems = []
+    for _ in range(12):
+        H, f, A, lower, upper = random_qp(rng, 8, 16, kinds=False)
+        rows, weights = rng.choice(16, 3, replace=False), rng.uniform(0.5, 2.0, 3)
+        problems.append((H, f, np.vstack([A, weights @ A[rows]]),
+                         np.append(lower, weights @ upper[rows] + rng.uniform(0.01, 1.0)), np.append(upper, np.inf)))
+    H, f, A, lower, upper = (np.stack(p) for p in zip(*problems))
+    sol = batched_qp(H, f, A, lower, upper)
+    np.testing.assert_array_equal(sol.status, jm.Status.PRIMAL_INFEASIBLE)
+    assert np.all(np.asarray(sol.iterations) <= qp.DUAL_STEPS * 8 + qp.METHODS["ipm"])
+    for P, q, M, lo, up in problems:
+        solver = osqp.OSQP()
+        solver.setup(sp.csc_matrix(np.triu(P)), q, sp.csc_matrix(M), lo, np.minimum(up, 1e30), verbose=False,
+                     polishing=False)
+        assert solver.solve().info.status == "primal infeasible"
 
 
 def test_unbounded_is_dual_infeasible():
