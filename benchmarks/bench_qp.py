@@ -23,7 +23,7 @@ same with one batch axis, the set-up gathered per QP (each QP's own copy of its
 plant's matrices, as a vmap over the QPs without a nesting makes it); and
 ``solve_qp`` with a set-up per QP;
 against OSQP set up once per plant (its set-up not timed, warm start on).
-``--scaling``: time per QP as q·m grows from 10 to 100.
+``--scaling``: time per QP as q·m grows from 10 to 100, and the achieved GFLOP/s.
 ``--box``: the same loop with input bounds alone, a box on U, for ``solve_box_qp``.
 Compile time is reported apart.
 """
@@ -42,6 +42,7 @@ import scipy.sparse as sp  # noqa: E402
 
 import jaxmpc as jm  # noqa: E402
 from jaxmpc.plants import quadruple_tank_family  # noqa: E402
+from _flops import count_flops  # noqa: E402
 from _mpc_problems import closed_loop_qps  # noqa: E402
 from _util import time_compiled  # noqa: E402
 
@@ -156,10 +157,13 @@ def many_plants(count, steps):
     return (f"OSQP loop, {count} plants, 1e-6", osqp_per, gap(osqp_X), "set up once per plant"), jaxmpc_rows
 
 
-def scaling(steps):
+def scaling(steps, sample=16):
     """µs/QP of jaxmpc (cold and warm) and the OSQP loop (eps 1e-6) as q·m grows from
-    10 to 100 (p = max(20, q)), 2 runs of ``steps`` QPs each."""
-    print("scaling with the number of variables q·m (µs/QP; jaxmpc cold, warm, OSQP 1e-6):")
+    10 to 100 (p = max(20, q)), 2 runs of ``steps`` QPs each; and jaxmpc's achieved
+    floating-point rate: the operations of one-at-a-time solves (``_flops``, the mean
+    over ``sample`` of the QPs) over the batched time per QP."""
+    print("scaling with the number of variables q·m (µs/QP: jaxmpc cold, warm, OSQP 1e-6; "
+          "jaxmpc kFLOP/QP and GFLOP/s, cold and warm):")
     cases = []
     for q in (5, 10, 25, 50):  # every OSQP loop before any batched run
         H, A, F, L, U = closed_loop_qps(2, steps, p=max(20, q), q=q)
@@ -175,9 +179,15 @@ def scaling(steps):
         _, warm_s = time_compiled(solve, F, L, U, X0, Y0, repeats=3)
         value = lambda X: 0.5 * np.einsum("bi,ij,bj->b", X, H, X) + np.einsum("bi,bi->b", F, X)  # noqa: E731
         gap = np.max((value(np.asarray(cold.x)) - value(X)) / np.maximum(1, np.abs(value(X))))
+        picked = np.linspace(0, len(F) - 1, sample).astype(int)
+        one = lambda f, lo, up, x0, y0: jm.qp_solve(setup, f, lo, up, x0, y0)  # noqa: E731
+        flops = [np.mean(count_flops(one, [tuple(v[i] for v in (F, L, U, X0s, Y0s)) for i in picked]))
+                 for X0s, Y0s in ((zeros_x, zeros_y), (X0, Y0))]
         print(f"  q·m = {H.shape[0]:>3}, {A.shape[0]:>3} rows: {cold_s / len(F) * 1e6:8.1f} "
-              f"{warm_s / len(F) * 1e6:8.1f} {osqp_per * 1e6:8.1f}   jaxmpc objective - OSQP's: "
-              f"{gap:.1e} relative at most, {int(np.sum(np.asarray(cold.status) == 0))}/{len(F)} solved")
+              f"{warm_s / len(F) * 1e6:8.1f} {osqp_per * 1e6:8.1f}   {flops[0] / 1e3:7.1f} {flops[1] / 1e3:7.1f} kFLOP"
+              f" {flops[0] / (cold_s / len(F)) / 1e9:5.2f} {flops[1] / (warm_s / len(F)) / 1e9:5.2f} GFLOP/s"
+              f"   objective - OSQP's: {gap:.1e} relative at most, "
+              f"{int(np.sum(np.asarray(cold.status) == 0))}/{len(F)} solved")
 
 
 def box(runs, steps):
