@@ -17,9 +17,13 @@ from jaxmpc import _batching, qp
 from conftest import TOL, central_fd
 
 
-def random_qp(rng, n, m, *, singular=False, kinds=True):
+def random_qp(rng, n, m, *, singular=False, kinds=True, ill_conditioned=False):
     M = rng.normal(size=(n, n))
     H = M @ M.T / n + (0.0 if singular else 0.1) * np.eye(n)
+    if ill_conditioned:  # eigenvalues from 1e-4 to 1e2
+        Q = np.linalg.qr(M)[0]
+        H = (Q * np.logspace(-4, 2, n)) @ Q.T
+        H = 0.5 * (H + H.T)
     if singular:
         H[:, 0] = H[0, :] = 0.0  # a direction with no curvature, bounded by constraints
     f = 3.0 * rng.normal(size=n)
@@ -61,10 +65,11 @@ batched_admm = jax.jit(jax.vmap(lambda H, f, A, l, u: qp.solve_qp(H, f, A, l, u,
 @pytest.mark.parametrize("n,m,method", [(4, 8, "ipm"), (10, 30, "ipm"), (20, 60, "ipm"),
                                         (10, 30, "admm")])
 def test_random_qps_match_clarabel(n, m, method):
-    """Each member against Clarabel; with the batch reordered (other companions in the
-    compacted phases) every member gets the same answer."""
+    """Each member against Clarabel (a quarter with a singular H, a quarter with H of
+    condition number 1e6); with the batch reordered (other companions in the compacted
+    phases) every member gets the same answer."""
     rng = np.random.default_rng(n * 100 + m)
-    problems = [random_qp(rng, n, m, singular=i % 4 == 3) for i in range(24)]
+    problems = [random_qp(rng, n, m, singular=i % 4 == 3, ill_conditioned=i % 4 == 1) for i in range(48)]
     stacked = [np.stack(p) for p in zip(*problems)]
     solve = batched_qp if method == "ipm" else batched_admm
     sol = solve(*stacked)
@@ -323,6 +328,40 @@ def test_gradients_match_finite_differences():
             D = D + D.T
         fd = central_fd(loss, args, i, D)
         assert abs(float(jnp.sum(g * D)) - fd) <= 1e-5 * max(1.0, abs(fd)), i
+
+
+def unrolled_dual_ascent(H, f, A, lower, upper, steps=6000):
+    """x of the QP by projected gradient ascent on its dual (multipliers λ_u, λ_l ≥ 0 of
+    the upper and lower bounds, x = −H⁻¹(f + Aᵀ(λ_u − λ_l))), a fixed number of steps
+    that reverse mode differentiates through."""
+    H_inv = jnp.linalg.inv(H)
+    step = jax.lax.stop_gradient(0.5 / jnp.linalg.norm(A @ H_inv @ A.T, 2))
+    x_of = lambda lam_u, lam_l: -H_inv @ (f + A.T @ (lam_u - lam_l))  # noqa: E731
+
+    def ascend(_, lam):
+        Ax = A @ x_of(*lam)
+        return jnp.maximum(0.0, lam[0] + step * (Ax - upper)), jnp.maximum(0.0, lam[1] + step * (lower - Ax))
+
+    return x_of(*jax.lax.fori_loop(0, steps, ascend, (jnp.zeros_like(lower), jnp.zeros_like(lower))))
+
+
+def test_gradients_match_unrolled_dual_ascent():
+    """Where the active set is stable (strict complementarity), the implicit gradients
+    equal those of differentiating through a converged iterative solver."""
+    rng = np.random.default_rng(8)
+    H, f, A, lower, upper = random_qp(rng, 5, 8, kinds=False)
+    sol = qp.solve_qp(H, f, A, lower, upper)
+    active = np.abs(np.asarray(sol.y)) > 1e-3
+    slack = np.minimum(A @ np.asarray(sol.x) - lower, upper - A @ np.asarray(sol.x))
+    assert active.any() and np.all(slack[~active] > 1e-3)  # a stable active set
+    np.testing.assert_allclose(unrolled_dual_ascent(H, f, A, lower, upper), sol.x, atol=1e-9)
+    w = rng.normal(size=5)
+    implicit = jax.grad(lambda *a: jnp.dot(w, qp.solve_qp(*a).x), argnums=(0, 1, 2, 3, 4))(H, f, A, lower, upper)
+    unrolled = jax.grad(lambda *a: jnp.dot(w, unrolled_dual_ascent(*a)), argnums=(0, 1, 2, 3, 4))(H, f, A, lower, upper)
+    for name, g, ref in zip(["H", "f", "A", "lower", "upper"], implicit, unrolled):
+        if name == "H":  # H is symmetric: compare the symmetric parts
+            g, ref = 0.5 * (g + g.T), 0.5 * (ref + ref.T)
+        np.testing.assert_allclose(g, ref, atol=1e-7, err_msg=name)
 
 
 def test_gradient_of_infeasible_member_is_zero_not_nan():
