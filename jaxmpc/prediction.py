@@ -22,7 +22,7 @@ import numpy as np
 from jax import lax
 
 from . import _checks
-from ._linalg import mm
+from ._linalg import mm, mv
 
 
 class Prediction(NamedTuple):
@@ -202,9 +202,9 @@ def mpc_hessian(pred: Prediction, weights: MPCWeights):
 def mpc_linear_term(pred: Prediction, weights: MPCWeights, x_hat, d, u_prev, R):
     """F(k) = −2 [S_uᵀ W_E (R − S_x x̂ − S_d d) + Λᵀ W_U Λ0 u(k−1)], eq. 184 (with S_η e_f,
     ERRATA); the unconstrained optimum is U_f = −H⁻¹ F (eq. 185, corrected)."""
-    free = R - pred.S_x @ x_hat - pred.S_d @ d
-    return -2.0 * (pred.S_u.T @ (weights.W_E @ free)
-                   + pred.Lambda.T @ (weights.W_U @ (pred.Lambda0 @ u_prev)))
+    free = R - mv(pred.S_x, x_hat) - mv(pred.S_d, d)
+    return -2.0 * (mv(pred.S_u.T, mv(weights.W_E, free))
+                   + mv(pred.Lambda.T, mv(weights.W_U, mv(pred.Lambda0, u_prev))))
 
 
 def mpc_constraint_matrix(pred: Prediction, output_rows=None):
@@ -240,8 +240,8 @@ def mpc_constraint_bounds(pred: Prediction, x_hat, d, u_prev, u_bounds, du_bound
         tuple(_repeat(name, jnp.asarray(b, dtype), total) for b in bounds)
         for name, bounds, total in (("u_bounds", u_bounds, q_m), ("du_bounds", du_bounds, q_m),
                                     ("y_bounds", y_bounds, p_r)))
-    shift = pred.Lambda0 @ u_prev
-    free = pred.S_x @ x_hat + pred.S_d @ d
+    shift = mv(pred.Lambda0, u_prev)
+    free = mv(pred.S_x, x_hat) + mv(pred.S_d, d)
     yL, yH = yL - free, yH - free
     if output_rows is not None:
         rows = jnp.asarray(output_rows)

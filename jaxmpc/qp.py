@@ -91,7 +91,7 @@ from jax import lax
 from . import _checks
 from ._checks import Status
 from ._batching import iterate, per_setup, unless
-from ._linalg import HIGHEST, masked, mm, spd_inverse
+from ._linalg import HIGHEST, masked, mm, mv, spd_inverse
 
 RHO_EQ_SCALE = 1e3
 RHO_MIN, RHO_MAX = 1e-6, 1e6
@@ -266,15 +266,21 @@ def _admm_step(s: QPSetup, f, lower, upper, st: _State) -> _State:
 
 
 def _residuals(s: QPSetup, f, x, z, y):
-    """Unscaled ∞-norm residuals and their tolerance scales (OSQP §3.4)."""
-    Ax, Hx, ATy = s.A @ x, s.H @ x, s.A.T @ y
-    E_inv, D_inv = 1.0 / s.E, 1.0 / s.D
+    """Unscaled ∞-norm residuals and their tolerance scales (OSQP §3.4):
+    (r_prim, r_dual, prim_scale, dual_scale)."""
+    Ax, E_inv = mv(s.A, x), 1.0 / s.E
     r_prim = _inf_norm(E_inv * (Ax - z))
-    r_dual = _inf_norm(D_inv * (Hx + f + ATy)) / s.cost_scale
     prim_scale = jnp.maximum(_inf_norm(E_inv * Ax), _inf_norm(E_inv * z))
-    dual_scale = jnp.maximum(jnp.maximum(_inf_norm(D_inv * Hx), _inf_norm(D_inv * ATy)),
-                             _inf_norm(D_inv * f)) / s.cost_scale
+    r_dual, dual_scale = _dual_residual(s, f, x, y)
     return r_prim, r_dual, prim_scale, dual_scale
+
+
+def _dual_residual(s: QPSetup, f, x, y):
+    """The unscaled dual residual ‖H x + f + Aᵀy‖∞ and its tolerance scale."""
+    Hx, ATy, D_inv = mv(s.H, x), mv(s.A.T, y), 1.0 / s.D
+    r_dual = _inf_norm(D_inv * (Hx + f + ATy)) / s.cost_scale
+    scale = jnp.maximum(jnp.maximum(_inf_norm(D_inv * Hx), _inf_norm(D_inv * ATy)), _inf_norm(D_inv * f))
+    return r_dual, scale / s.cost_scale
 
 
 def _primal_infeasible(s, lower, upper, dy, eps):
@@ -578,6 +584,11 @@ def _finish(s: QPSetup, fs, x, z, y, status, iterations, eps_abs, eps_rel) -> QP
     r_prim, r_dual, p_scale, d_scale = _residuals(s, fs, x, z, y)
     near = (r_prim <= 10 * (eps_abs + eps_rel * p_scale)) & (r_dual <= 10 * (eps_abs + eps_rel * d_scale))
     status = jnp.where(status >= 0, status, jnp.where(near, Status.SOLVED_INACCURATE, Status.MAX_ITERATIONS))
+    return _solution(s, x, z, y, status, iterations, r_prim, r_dual)
+
+
+def _solution(s: QPSetup, x, z, y, status, iterations, r_prim, r_dual) -> QPSolution:
+    """The unscaled solution; zeros where the status is NON_FINITE."""
     ok = status != Status.NON_FINITE
     x_out, y_out, z_out = masked(ok, (s.D * x, s.E * y / s.cost_scale, z / s.E))
     return QPSolution(x_out, y_out, jnp.where(jnp.isfinite(z_out), z_out, 0.0),
@@ -586,14 +597,13 @@ def _finish(s: QPSetup, fs, x, z, y, status, iterations, eps_abs, eps_rel) -> QP
 
 class _Dual(NamedTuple):
     """State of the dual active-set method: the working set in n slots (the row of
-    each, its side σ = ±1 or 0 for an empty slot, its multiplier λ ≥ 0), the slots'
-    rows N H⁻¹ (σ_i (H⁻¹a_i)ᵀ, zero when empty), G⁻¹ = (N H⁻¹ Nᵀ)⁻¹ (the identity on
-    empty slots), and the row being added (−1: first drop a row with λ < 0) with its
-    side and multiplier."""
+    each, its side σ = ±1 or 0 for an empty slot, its multiplier λ ≥ 0),
+    G⁻¹ = (N H⁻¹ Nᵀ)⁻¹ of the working rows N (the identity on empty slots), the row
+    being added (−1: first drop a row with λ < 0) with its side and multiplier, and
+    the unscaled primal residual at x with its tolerance scale (:func:`_next_row`)."""
 
     k: jax.Array
     x: jax.Array
-    NH: jax.Array
     G_inv: jax.Array
     slot_row: jax.Array
     slot_side: jax.Array
@@ -602,24 +612,20 @@ class _Dual(NamedTuple):
     row_side: jax.Array
     row_lam: jax.Array
     status: jax.Array  # 0 running, 1 optimal, 2 stuck (infeasible, no free slot or unusable)
-
-
-def _mv(M, v):
-    """M v as an elementwise product and row sums, which XLA fuses with its neighbours.
-    Chosen when a batch of tiny mat-vec ``dot`` calls was several times slower on CPU
-    (n = 10); with jaxlib 0.10.2 a batched ``dot`` and an unrolled column sum run the
-    hard closed loop (1,000 runs) within noise of this form."""
-    return jnp.sum(M * v[None, :], axis=1)
+    r_prim: jax.Array
+    prim_scale: jax.Array
 
 
 def _slot_update(G_inv, slot, add, r, zz):
     """G⁻¹ after the working row in the one-hot ``slot`` s changes. A row entering
     (``add``; r = G⁻¹ N H⁻¹ n_p, zz = n_pᵀz) borders it: G⁻¹ + (r − e_s)(r − e_s)ᵀ/zz −
     e_s e_sᵀ; a row leaving takes the Schur complement: G⁻¹ − c cᵀ/c_s + e_s e_sᵀ with
-    c = G⁻¹ e_s. Empty slots keep the identity; no slot set leaves G⁻¹ as it is."""
+    c = G⁻¹ e_s (row s of the symmetric G⁻¹). Empty slots keep the identity; no slot
+    set leaves G⁻¹ as it is."""
     e = slot.astype(G_inv.dtype)
-    c = _mv(G_inv, e)
-    c_s = jnp.sum(jnp.where(slot, c, 0.0))
+    index = jnp.argmax(slot)
+    c = G_inv[index]
+    c_s = c[index]
     w = jnp.where(add, r - e, c)
     scale = jnp.where(add, 1.0 / zz, -1.0 / jnp.where(c_s != 0, c_s, 1.0))
     return G_inv + jnp.where(jnp.any(slot), scale, 0.0) * jnp.outer(w, w) - jnp.where(add, 1.0, -1.0) * jnp.diag(e)
@@ -642,8 +648,8 @@ class QPWorkingSet(NamedTuple):
     """The dual active-set phase's working set at a solution, to start the next solve of
     the same set-up from (:func:`qp_solve_working`): the row in each of the n slots,
     its side (+1 upper bound, −1 lower, 0 an empty slot) and G⁻¹ = (N H⁻¹ Nᵀ)⁻¹ of the
-    working rows N of the scaled problem (the identity on empty slots). Empty when the
-    dual phase did not solve the QP."""
+    working rows N of the scaled problem (the identity on empty slots). Empty (every
+    side 0, when G⁻¹ is not read) when the dual phase did not solve the QP."""
 
     row: jax.Array
     side: jax.Array
@@ -658,21 +664,29 @@ def _dual_running(d: _Dual, limit) -> jax.Array:
     return (d.k < limit) & (d.status == 0)
 
 
-def _most_violated(x, q: _DualData, eps_abs, eps_rel):
-    """(p, side, violated): the row whose violation of its bound over its H⁻¹ norm is
-    largest, the bound's side (±1), and whether it is violated beyond the entry
-    threshold: rows enter until the violations are well inside the tolerance (the rows
-    off the working set keep what is left), but not down to rounding, where steps
+def _most_violated(Ax, q: _DualData, eps_abs, eps_rel):
+    """(p, side, violated, violation, size) at the scaled row values Ax: the row whose
+    violation of its bound over its H⁻¹ norm is largest, the bound's side (±1), whether
+    it is violated beyond the entry threshold, and the largest unscaled violation (≥ 0)
+    and row value. Rows enter until the violations are well inside the tolerance (the
+    rows off the working set keep what is left), but not down to rounding, where steps
     would cycle."""
-    eps = jnp.finfo(x.dtype).eps
-    Ax = q.A @ x
-    over_u = jnp.where(jnp.isfinite(q.upper), Ax - q.upper, -jnp.inf)
-    over_l = jnp.where(jnp.isfinite(q.lower), q.lower - Ax, -jnp.inf)
-    over = jnp.maximum(over_u, over_l)
+    eps = jnp.finfo(Ax.dtype).eps
+    over = jnp.maximum(Ax - q.upper, q.lower - Ax)  # −inf where both sides are open
     size = _inf_norm(Ax / q.E)
-    violated = over / q.E > jnp.maximum(1e-3 * (eps_abs + eps_rel * size), 100 * eps * (1.0 + size))
-    p = jnp.argmax(jnp.where(violated, over / q.row_norm, -jnp.inf)).astype(jnp.int32)
-    return p, jnp.where(over_u[p] >= over_l[p], 1.0, -1.0).astype(x.dtype), violated[p]
+    violation = over / q.E
+    violated = violation > jnp.maximum(1e-3 * (eps_abs + eps_rel * size), 100 * eps * (1.0 + size))
+    p = _first_max(jnp.where(violated, over / q.row_norm, -jnp.inf))
+    side = jnp.where(Ax[p] - q.upper[p] >= q.lower[p] - Ax[p], 1.0, -1.0).astype(Ax.dtype)
+    return p, side, violated[p], jnp.max(violation, initial=0.0), size
+
+
+def _first_max(v):
+    """The index of the first largest entry of ``v`` (0 when all are −inf), as two plain
+    reductions: ``argmax``'s (value, index) reduction ran 3x slower than both together
+    on CPU (batch of 1,000, 60 entries)."""
+    index = jnp.min(jnp.where(v >= jnp.max(v), jnp.arange(v.shape[0], dtype=v.dtype), v.shape[0]))
+    return jnp.minimum(index, v.shape[0] - 1).astype(jnp.int32)
 
 
 def _slot_bounds(slot_row, slot_side, lower, upper):
@@ -687,15 +701,23 @@ def _negative(d: _Dual, q: _DualData) -> jax.Array:
     return (d.slot_side != 0) & (q.lower != q.upper)[d.slot_row] & (d.lam < -tol)
 
 
-def _next_row(d: _Dual, q: _DualData, eps_abs, eps_rel) -> _Dual:
+def _next_row(d: _Dual, q: _DualData, Ax, eps_abs, eps_rel) -> _Dual:
     """After a row has entered (or at the start): the next step restores dual
     feasibility (row −1) while some λ < 0, else adds the most violated row; with
-    neither, a running member is optimal."""
-    p, p_side, violated = _most_violated(d.x, q, eps_abs, eps_rel)
+    neither, a running member is optimal. Also records the primal residual at x: the
+    largest violation, or distance of a working row from its bound (z is the bound
+    there, as in :func:`_dual_active_set`), and its scale from the row values and the
+    working rows' bounds. ``Ax`` is A x."""
+    p, p_side, violated, violation, size = _most_violated(Ax, q, eps_abs, eps_rel)
+    b = _slot_bounds(d.slot_row, d.slot_side, q.lower, q.upper)
+    E_slot = q.E[d.slot_row]
+    gap = _inf_norm(jnp.where(d.slot_side != 0, (d.slot_side * Ax[d.slot_row] - b) / E_slot, 0.0))
+    bound = _inf_norm(b / E_slot)
     negative = jnp.any(_negative(d, q))
     optimal = (d.status == 0) & ~negative & ~violated
     return d._replace(row=jnp.where(negative, -1, p).astype(jnp.int32), row_side=p_side,
-                      row_lam=jnp.zeros_like(d.row_lam), status=jnp.where(optimal, 1, d.status).astype(jnp.int32))
+                      row_lam=jnp.zeros_like(d.row_lam), status=jnp.where(optimal, 1, d.status).astype(jnp.int32),
+                      r_prim=jnp.maximum(violation, gap), prim_scale=jnp.maximum(size, bound))
 
 
 def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
@@ -707,7 +729,8 @@ def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
     Both moves are λ ← λ − t r, x ← x − t z. Adding row p: r = G⁻¹ N H⁻¹ n_p and
     z = H⁻¹ n_p − (N H⁻¹)ᵀ r (:func:`_dual_active_set`). Dropping slot j: r = G⁻¹ e_j,
     z = −(N H⁻¹)ᵀ r and t = λ_j / r_j, which zeroes λ_j and lands on the equality-QP
-    point of the other rows (by the Schur complement of G on slot j)."""
+    point of the other rows (by the Schur complement of G on slot j). N H⁻¹ is
+    gathered from A H⁻¹ by the slots' rows (zero rows on empty slots)."""
     n = d.x.shape[0]
     dtype = d.x.dtype
     eps = jnp.finfo(dtype).eps
@@ -717,8 +740,9 @@ def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
     row, side = jnp.maximum(d.row, 0), d.row_side
     n_p, Hn_p = side * q.A[row], side * q.AH[row]
     b_p = _slot_bounds(row, side, q.lower, q.upper)
-    r = _mv(d.G_inv, jnp.where(restore, dropped.astype(dtype), _mv(d.NH, n_p)))
-    z = jnp.where(restore, 0.0, Hn_p) - _mv(d.NH.T, r)
+    AH_slots = q.AH[d.slot_row]
+    r = mv(d.G_inv, jnp.where(restore, dropped.astype(dtype), d.slot_side * mv(AH_slots, n_p)))
+    z = jnp.where(restore, 0.0, Hn_p) - mv(AH_slots.T, d.slot_side * r)
     zz = jnp.sum(n_p * z)
     independent = zz > 1e3 * eps * jnp.sum(n_p * Hn_p)
     t_add = jnp.where(independent, (jnp.sum(n_p * d.x) - b_p) / jnp.where(independent, zz, 1.0), jnp.inf)
@@ -738,13 +762,12 @@ def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
     # (restoring) the most negative multiplier's.
     at = go & jnp.where(restore, dropped, slots == jnp.where(add, jnp.argmax(empty), j))
     G_inv = _slot_update(d.G_inv, at, add, r, jnp.where(independent, zz, 1.0))
-    NH = jnp.where(at[:, None], jnp.where(add, Hn_p, 0.0), d.NH)
     slot_row = jnp.where(at & add, row, d.slot_row)
     slot_side = jnp.where(at, jnp.where(add, side, 0.0), d.slot_side)
     lam = jnp.where(at, jnp.where(add, d.row_lam + t, 0.0), d.lam - t * r)
-    d = _Dual(d.k + go, d.x - t * z, NH, G_inv, slot_row, slot_side, lam, d.row, side, d.row_lam + t,
-              jnp.where(stuck, 2, d.status).astype(jnp.int32))
-    chosen = _next_row(d, q, eps_abs, eps_rel)
+    d = d._replace(k=d.k + go, x=d.x - t * z, G_inv=G_inv, slot_row=slot_row, slot_side=slot_side, lam=lam,
+                   row_side=side, row_lam=d.row_lam + t, status=jnp.where(stuck, 2, d.status).astype(jnp.int32))
+    chosen = _next_row(d, q, mv(q.A, d.x), eps_abs, eps_rel)
     return jax.tree_util.tree_map(lambda a, b: jnp.where(go & (add | restore), a, b), chosen, d)
 
 
@@ -773,27 +796,32 @@ def _dual_start(s: QPSetup, q: _DualData, fs, working: QPWorkingSet, usable, *, 
     """The start at the equality-QP point of a working set: multipliers
     λ = −G⁻¹(b + N H⁻¹ f̃), with b the slots' bounds (zero on empty slots, so λ is too),
     and x = −H⁻¹(f̃ + Nᵀλ). A working set whose G⁻¹ is not finite or does not hold its
-    rows on their bounds (dependent rows, an ill-conditioned G) is replaced by the
-    empty one, whose point is the unconstrained minimum x = −H⁻¹f (the cold start).
-    Rows with λ < 0 are dropped by the first steps; a start with none and no violated
-    row is optimal (:func:`_next_row`)."""
-    n = s.A.shape[1]
+    rows on their bounds (dependent rows, an ill-conditioned G), or that has no row
+    (its G⁻¹ is not read), is replaced by the empty one, whose point is the
+    unconstrained minimum x = −H⁻¹f (the cold start). Rows with λ < 0 are dropped by
+    the first steps; a start with none and no violated row is optimal
+    (:func:`_next_row`). The products with the working rows are taken as A H⁻¹ f̃ and
+    H⁻¹Aᵀ y (the multipliers scattered onto their rows): products with the set-up's
+    matrices, which a batch shares, in place of gathering N H⁻¹ per member."""
+    n, m = s.A.shape[1], s.A.shape[0]
     dtype = s.H.dtype
     eps = jnp.finfo(dtype).eps
     slot_row, slot_side, G_inv = working
-    NH = slot_side[:, None] * q.AH[slot_row]
+    AHf = mv(q.AH, fs)
     b = _slot_bounds(slot_row, slot_side, q.lower, q.upper)
-    lam = -_mv(G_inv, b + _mv(NH, fs))
-    x = -s.H_inv @ fs - _mv(NH.T, lam)
-    on_bound = (_inf_norm(slot_side * (s.A[slot_row] @ x) - b) <= jnp.sqrt(eps) * (1.0 + _inf_norm(b)))
-    valid = jnp.all(jnp.isfinite(lam)) & on_bound
+    lam = -mv(G_inv, b + slot_side * AHf[slot_row])
+    x_free = -mv(s.H_inv, fs)
+    x = x_free - mv(q.AH.T, jnp.zeros(m, dtype).at[slot_row].add(slot_side * lam))
+    Ax = mv(q.A, x)
+    on_bound = _inf_norm(slot_side * Ax[slot_row] - b) <= jnp.sqrt(eps) * (1.0 + _inf_norm(b))
+    valid = jnp.all(jnp.isfinite(lam)) & on_bound & jnp.any(slot_side != 0)
     empty = _empty_working_set(n, dtype)
     slot_side, G_inv = jnp.where(valid, slot_side, empty.side), jnp.where(valid, G_inv, empty.G_inv)
-    NH, lam = jnp.where(valid, NH, 0.0), jnp.where(valid, lam, 0.0)
-    x = jnp.where(valid, x, -s.H_inv @ fs)
-    d = _Dual(jnp.int32(0), x, NH, G_inv, slot_row, slot_side, lam, jnp.int32(-1), jnp.ones((), dtype),
-              jnp.zeros((), dtype), jnp.where(usable, 0, 2).astype(jnp.int32))
-    return _next_row(d, q, eps_abs, eps_rel)
+    lam, x, Ax = jnp.where(valid, lam, 0.0), jnp.where(valid, x, x_free), jnp.where(valid, Ax, -AHf)
+    zero = jnp.zeros((), dtype)
+    d = _Dual(jnp.int32(0), x, G_inv, slot_row, slot_side, lam, jnp.int32(-1), jnp.ones((), dtype), zero,
+              jnp.where(usable, 0, 2).astype(jnp.int32), zero, zero)
+    return _next_row(d, q, Ax, eps_abs, eps_rel)
 
 
 def _dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_abs, eps_rel):
@@ -838,14 +866,17 @@ def _dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_a
     # complementarity (as in the polish). A row sits in one slot at most, except an
     # equality row, whose two bounds are one.
     side = scatter(d.slot_side)
-    z = jnp.where(side > 0, us, jnp.where(side < 0, ls, jnp.clip(s.A @ d.x, ls, us)))
-    r_prim, r_dual, p_scale, d_scale = _residuals(s, fs, d.x, z, y)
+    z = jnp.where(side > 0, us, jnp.where(side < 0, ls, jnp.clip(mv(s.A, d.x), ls, us)))
+    # The primal residual comes from the last row choice, which saw the final x of an
+    # optimal member (the one check of its rows); the dual one is computed here.
+    r_dual, d_scale = _dual_residual(s, fs, d.x, y)
     solved = ((d.status == 1) & jnp.all(jnp.isfinite(d.x)) & jnp.all(jnp.isfinite(y))
-              & (r_prim <= eps_abs + eps_rel * p_scale) & (r_dual <= eps_abs + eps_rel * d_scale))
-    sol = _finish(s, fs, d.x, z, y, jnp.where(solved, Status.SOLVED, -1), d.k, eps_abs, eps_rel)
-    empty = _empty_working_set(n, dtype)
-    kept = QPWorkingSet(d.slot_row, jnp.where(solved, d.slot_side, empty.side), jnp.where(solved, d.G_inv, empty.G_inv))
-    return sol, solved, kept
+              & (d.r_prim <= eps_abs + eps_rel * d.prim_scale) & (r_dual <= eps_abs + eps_rel * d_scale))
+    # Members left unsolved go on to the interior point, which replaces this solution.
+    sol = _solution(s, d.x, z, y, jnp.where(solved, Status.SOLVED, Status.MAX_ITERATIONS), d.k, d.r_prim, r_dual)
+    # An unsolved member's working set is emptied by its sides alone (_dual_start does
+    # not read the G⁻¹ of a set without rows).
+    return sol, solved, QPWorkingSet(d.slot_row, jnp.where(solved, d.slot_side, 0.0), d.G_inv)
 
 
 def _solve(setup, f, lower, upper, x0, y0, working=None, *, method, max_iter, check_every, eps_abs, eps_rel,

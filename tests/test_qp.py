@@ -265,7 +265,9 @@ def test_working_set_sequence_matches_clarabel(dtype):
     solved from the previous solve's working set: every solution matches Clarabel,
     and the carried starts take fewer dual steps than cold starts through the same
     compiled function. Members 0-1 start from garbage working sets (random rows,
-    sides and G⁻¹), which the start must reject."""
+    sides and G⁻¹), which the start must reject; member 2 from an emptied one (every
+    side 0, as an unsolved member leaves it, with a random G⁻¹ that must not be read),
+    which must take the cold start's steps."""
     rng = np.random.default_rng(12)
     H, f, A, lower, upper = random_qp(rng, 8, 24)
     H, A = H.astype(dtype), A.astype(dtype)
@@ -276,10 +278,11 @@ def test_working_set_sequence_matches_clarabel(dtype):
     shift = np.cumsum(0.02 * rng.normal(size=(steps, members, 24)), axis=0)
     L, U = lower + shift, upper + np.where(lower == upper, shift, shift + 0.01)
     empty = jax.vmap(lambda _: jm.qp_working_set(setup))(np.arange(members))
-    garbage = jm.QPWorkingSet(rng.integers(0, 24, (members, 8)).astype(np.int32),
-                              rng.choice([-1.0, 0.0, 1.0], (members, 8)).astype(dtype),
+    sides = rng.choice([-1.0, 0.0, 1.0], (members, 8)).astype(dtype)
+    sides[2] = 0.0
+    garbage = jm.QPWorkingSet(rng.integers(0, 24, (members, 8)).astype(np.int32), sides,
                               rng.normal(size=(members, 8, 8)).astype(dtype))
-    ws = jax.tree_util.tree_map(lambda g, e: np.where(np.arange(members).reshape((-1,) + (1,) * (e.ndim - 1)) < 2, g, e),
+    ws = jax.tree_util.tree_map(lambda g, e: np.where(np.arange(members).reshape((-1,) + (1,) * (e.ndim - 1)) < 3, g, e),
                                 garbage, empty)
     carried_steps = cold_steps = 0
     tol = TOL[dtype]["loose"] if dtype == np.float32 else 1e-6
@@ -288,6 +291,9 @@ def test_working_set_sequence_matches_clarabel(dtype):
         sol, ws = solve(*args, ws)
         cold = solve(*args, empty)[0]
         assert np.all(np.asarray(sol.status) == jm.Status.SOLVED), k
+        if k == 0:
+            assert int(sol.iterations[2]) == int(cold.iterations[2])
+            np.testing.assert_array_equal(sol.x[2], cold.x[2])
         if k > 0:
             carried_steps += int(np.sum(sol.iterations))
             cold_steps += int(np.sum(cold.iterations))
@@ -297,6 +303,18 @@ def test_working_set_sequence_matches_clarabel(dtype):
             assert abs(0.5 * x @ H @ x + F[k, i] @ x - ref) <= tol * max(1.0, abs(ref)), (k, i)
             assert np.max(np.maximum(L[k, i] - A @ x, A @ x - U[k, i])) <= 10 * tol, (k, i)
     assert carried_steps < cold_steps
+
+
+def test_first_max_matches_argmax():
+    """The first largest entry, as numpy's argmax finds it: ties, −inf entries, a
+    vector of −inf only (index 0)."""
+    rng = np.random.default_rng(3)
+    cases = [rng.integers(0, 4, 60).astype(float) for _ in range(20)]
+    cases += [np.where(rng.random(60) < 0.7, -np.inf, rng.normal(size=60)) for _ in range(10)]
+    cases.append(np.full(60, -np.inf))
+    batch = np.stack(cases)
+    for dtype in (np.float64, np.float32):
+        np.testing.assert_array_equal(jax.vmap(qp._first_max)(batch.astype(dtype)), np.argmax(batch, axis=1))
 
 
 def test_working_set_of_the_wrong_size_is_a_value_error():
