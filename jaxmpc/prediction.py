@@ -207,6 +207,18 @@ def mpc_linear_term(pred: Prediction, weights: MPCWeights, x_hat, d, u_prev, R):
                    + mv(pred.Lambda.T, mv(weights.W_U, mv(pred.Lambda0, u_prev))))
 
 
+def _output_rows(v, output_rows):
+    """``v[output_rows]`` (all of v for None). A NumPy array of consecutive rows (the
+    window p1…p) is taken as a slice: a gather of them took 3% of a closed-loop MPC
+    step under ``vmap`` on CPU."""
+    if output_rows is None:
+        return v
+    if isinstance(output_rows, np.ndarray) and output_rows.size and np.array_equal(
+            output_rows, output_rows[0] + np.arange(output_rows.size)):
+        return v[int(output_rows[0]):int(output_rows[0]) + output_rows.size]
+    return v[jnp.asarray(output_rows)]
+
+
 def mpc_constraint_matrix(pred: Prediction, output_rows=None):
     """Rows of eq. 194 as two-sided constraints: A = [I; Λ; S_u(window)].
 
@@ -214,7 +226,7 @@ def mpc_constraint_matrix(pred: Prediction, output_rows=None):
     p1…p of eq. 159) selects the output rows; default all.
     """
     n_u = pred.S_u.shape[1]
-    S_y = pred.S_u if output_rows is None else pred.S_u[jnp.asarray(output_rows)]
+    S_y = _output_rows(pred.S_u, output_rows)
     return jnp.concatenate([jnp.eye(n_u, dtype=pred.S_u.dtype), pred.Lambda, S_y], axis=0)
 
 
@@ -242,10 +254,7 @@ def mpc_constraint_bounds(pred: Prediction, x_hat, d, u_prev, u_bounds, du_bound
                                     ("y_bounds", y_bounds, p_r)))
     shift = mv(pred.Lambda0, u_prev)
     free = mv(pred.S_x, x_hat) + mv(pred.S_d, d)
-    yL, yH = yL - free, yH - free
-    if output_rows is not None:
-        rows = jnp.asarray(output_rows)
-        yL, yH = yL[rows], yH[rows]
+    yL, yH = _output_rows(yL - free, output_rows), _output_rows(yH - free, output_rows)
     return jnp.concatenate([uL, duL + shift, yL]), jnp.concatenate([uH, duH + shift, yH])
 
 

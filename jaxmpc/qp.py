@@ -363,15 +363,23 @@ def _polish(s, f, lower, upper, x, z, y, rounds, iters=EQ_QP_ITERS):
     return x, z, y
 
 
+def _usable(f, lower, upper, x0, y0, usable):
+    """``usable`` (the caller's own test) and finite f, x0, y0 and NaN-free bounds."""
+    return (usable & jnp.all(jnp.isfinite(f)) & ~jnp.any(jnp.isnan(lower)) & ~jnp.any(jnp.isnan(upper))
+            & jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(y0)))
+
+
+def _scaled(s: QPSetup, f, lower, upper, x0, y0):
+    """The scaled vectors f̃ = c D f, l̃ = E l, ũ = E u, x̃ = D⁻¹ x0, ỹ = c E⁻¹ y0."""
+    return s.cost_scale * s.D * f, s.E * lower, s.E * upper, x0 / s.D, s.cost_scale * y0 / s.E
+
+
 def _scaled_inputs(s: QPSetup, f, lower, upper, x0, y0, usable):
-    """Whether the inputs are usable (``usable``, the caller's own test, and finite f,
-    x0, y0 and NaN-free bounds), and the scaled vectors f̃ = c D f, l̃ = E l, ũ = E u,
-    x̃ = D⁻¹ x0, ỹ = c E⁻¹ y0 (zeros and open bounds where the inputs are not usable)."""
-    ok = (usable & jnp.all(jnp.isfinite(f)) & ~jnp.any(jnp.isnan(lower)) & ~jnp.any(jnp.isnan(upper))
-          & jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(y0)))
-    return ok, (jnp.where(ok, s.cost_scale * s.D * f, 0.0), jnp.where(ok, s.E * lower, -jnp.inf),
-                jnp.where(ok, s.E * upper, jnp.inf), jnp.where(ok, x0 / s.D, 0.0),
-                jnp.where(ok, s.cost_scale * y0 / s.E, 0.0))
+    """Whether the inputs are usable (:func:`_usable`), and the scaled vectors
+    (:func:`_scaled`; zeros and open bounds where the inputs are not usable)."""
+    ok = _usable(f, lower, upper, x0, y0, usable)
+    fills = (0.0, -jnp.inf, jnp.inf, 0.0, 0.0)
+    return ok, tuple(jnp.where(ok, v, fill) for v, fill in zip(_scaled(s, f, lower, upper, x0, y0), fills))
 
 
 class _Loop(NamedTuple):
@@ -851,7 +859,10 @@ def _dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_a
     """
     n, m = s.A.shape[1], s.A.shape[0]
     dtype = s.H.dtype
-    finite_in, (fs, ls, us, xs, ys) = _scaled_inputs(s, f, lower, upper, x0, y0, ~jnp.any(lower > upper))
+    # Unmasked: a member with unusable inputs stops at the start (status 2), and the
+    # interior point, which masks them, replaces its solution.
+    finite_in = _usable(f, lower, upper, x0, y0, ~jnp.any(lower > upper))
+    fs, ls, us, xs, ys = _scaled(s, f, lower, upper, x0, y0)
     q = _DualData(s.A, s.AH, s.E, s.row_norm, ls, us)
     accuracy = dict(eps_abs=eps_abs, eps_rel=eps_rel)
     if working is None:

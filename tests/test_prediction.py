@@ -124,6 +124,21 @@ def test_constrained_mpc_qp_matches_direct_formulation():
     assert np.abs(np.asarray(sol.y)).max() > 1e-6  # constraints are active
 
 
+@pytest.mark.parametrize("rows", [np.arange(6, 20), np.array([1, 4, 5, 9, 19]), [0, 2, 3]])
+def test_output_rows_select_the_bounded_predictions(rows):
+    """A window of consecutive rows (taken as a slice), scattered rows and a list
+    (gathered) select the same rows of A and of the bounds as NumPy indexing."""
+    rng = np.random.default_rng(5)
+    pred, weights, x_hat, e_f, u_prev, R = _mpc_case(rng)
+    bounds = [(-np.ones(2), np.ones(2))] * 3
+    A_all = np.asarray(pr.mpc_constraint_matrix(pred))
+    lo_all, up_all = (np.asarray(b) for b in pr.mpc_constraint_bounds(pred, x_hat, e_f, u_prev, *bounds))
+    keep = np.concatenate([np.arange(12), 12 + np.asarray(rows)])
+    np.testing.assert_array_equal(pr.mpc_constraint_matrix(pred, rows), A_all[keep])
+    for got, want in zip(pr.mpc_constraint_bounds(pred, x_hat, e_f, u_prev, *bounds, output_rows=rows), (lo_all, up_all)):
+        np.testing.assert_array_equal(got, want[keep])
+
+
 def test_bad_horizons():
     with pytest.raises(ValueError, match="control horizon q = 5 may not exceed"):
         pr.control_horizon_blocks(3, 5)
