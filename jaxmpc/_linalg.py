@@ -26,8 +26,9 @@ def mv(M, v):
     XLA then forms a batch × rows product, where M @ v gives rows × batch, whose
     transposes back to the batch-major layout of the other operands took 12% of a
     closed-loop MPC step on CPU (jaxlib 0.10.2, batch of 1,000, float64). With M
-    batched too it is a batched ``dot``, 3x faster there than the elementwise
-    product and row sums of :func:`mm`'s kind."""
+    batched too it is a batched ``dot``: for the QP's per-member mat-vecs (n = 10)
+    3x faster there than an elementwise product and row sums. (Products of two
+    matrices are another matter: :func:`mm`.)"""
     return jnp.matmul(v, M.T, precision=HIGHEST)
 
 

@@ -737,8 +737,8 @@ def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
     Both moves are λ ← λ − t r, x ← x − t z. Adding row p: r = G⁻¹ N H⁻¹ n_p and
     z = H⁻¹ n_p − (N H⁻¹)ᵀ r (:func:`_dual_active_set`). Dropping slot j: r = G⁻¹ e_j,
     z = −(N H⁻¹)ᵀ r and t = λ_j / r_j, which zeroes λ_j and lands on the equality-QP
-    point of the other rows (by the Schur complement of G on slot j). N H⁻¹ is
-    gathered from A H⁻¹ by the slots' rows (zero rows on empty slots)."""
+    point of the other rows (by the Schur complement of G on slot j). N H⁻¹ is the
+    rows of A H⁻¹ at the slots times their sides (zero on empty slots)."""
     n = d.x.shape[0]
     dtype = d.x.dtype
     eps = jnp.finfo(dtype).eps

@@ -124,7 +124,7 @@ def test_infeasible_combination_row_is_certified_by_the_interior_point():
     H, f, A, lower, upper = (np.stack(p) for p in zip(*problems))
     sol = batched_qp(H, f, A, lower, upper)
     np.testing.assert_array_equal(sol.status, jm.Status.PRIMAL_INFEASIBLE)
-    assert np.all(np.asarray(sol.iterations) <= qp.DUAL_STEPS * 8 + qp.METHODS["ipm"])
+    assert np.all(np.asarray(sol.iterations) <= qp.DUAL_STEPS * H.shape[-1] + qp.METHODS["ipm"])
     for P, q, M, lo, up in problems:
         solver = osqp.OSQP()
         solver.setup(sp.csc_matrix(np.triu(P)), q, sp.csc_matrix(M), lo, np.minimum(up, 1e30), verbose=False,
