@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 from jax import lax
+from jax.flatten_util import ravel_pytree
 
 HIGHEST = lax.Precision.HIGHEST
 
@@ -30,6 +31,19 @@ def mv(M, v):
     3x faster there than an elementwise product and row sums. (Products of two
     matrices are another matter: :func:`mm`.)"""
     return jnp.matmul(v, M.T, precision=HIGHEST)
+
+
+def affine(fn, *args):
+    """``fn(*args)`` for ``fn`` affine in its array arguments, as one product:
+    fn(0) + J a, with a the arguments stacked and J = ∂fn/∂a (exact, fn being affine).
+    fn(0) and J depend only on what ``fn`` closes over, so under ``vmap`` over the
+    arguments they are formed once, and a batch of evaluations is one batch × |a| by
+    |a| × |fn| product (:func:`mv`) in place of fn's own chain of products."""
+    a, unravel_args = ravel_pytree(args)
+    zero = jnp.zeros(a.shape, a.dtype)
+    flat = lambda v: ravel_pytree(fn(*unravel_args(v)))[0]  # noqa: E731
+    offset, unravel_out = ravel_pytree(fn(*unravel_args(zero)))
+    return unravel_out(offset + mv(jax.jacfwd(flat)(zero), a))
 
 
 def mm(a, b):

@@ -146,3 +146,32 @@ def test_bad_horizons():
         pr.innovation_bias_prediction(np.eye(2), np.ones((2, 1)), np.ones((1, 2)), 6, blocks=(2, 2))
     with pytest.raises(ValueError, match="either q"):
         pr.innovation_bias_prediction(np.eye(2), np.ones((2, 1)), np.ones((1, 2)), 6, 2, blocks=(3, 3))
+
+
+def test_affine_evaluation_equals_the_function_under_vmap(dtype):
+    """_linalg.affine (the MPC step's QP vectors as one product) against evaluating the
+    affine function itself: one and batched arguments, a batched closure, and constant
+    ±inf entries kept as they are."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxmpc._linalg import affine
+
+    rng = np.random.default_rng(7)
+    M1, M2, c = (rng.normal(size=s).astype(dtype) for s in ((5, 3), (5, 2), (5,)))
+    bound = np.array([-np.inf, 0.5, np.inf], dtype)
+
+    def fn(M1, a, b):
+        return M1 @ a + M2 @ b + c, jnp.concatenate([bound, 2.0 * b])
+
+    a, b = rng.normal(size=(6, 3)).astype(dtype), rng.normal(size=(6, 2)).astype(dtype)
+    batch_M1 = np.stack([M1 * (1 + i) for i in range(6)])
+    want = [fn(M1, a[i], b[i]) for i in range(6)]
+    got_shared = jax.jit(jax.vmap(lambda a, b: affine(lambda *v: fn(M1, *v), a, b)))(a, b)
+    got_batched = jax.jit(jax.vmap(lambda M, a, b: affine(lambda *v: fn(M, *v), a, b)))(batch_M1, a, b)
+    want_batched = [fn(batch_M1[i], a[i], b[i]) for i in range(6)]
+    tol = TOL[dtype]["design"]
+    for got, ref in ((got_shared, want), (got_batched, want_batched)):
+        for k in range(2):
+            np.testing.assert_allclose(np.asarray(got[k]), np.stack([np.asarray(r[k]) for r in ref]), rtol=tol, atol=tol)
+    assert np.all(np.asarray(got_shared[1])[:, [0, 2]] == [-np.inf, np.inf])
