@@ -606,9 +606,8 @@ def _solution(s: QPSetup, x, z, y, status, iterations, r_prim, r_dual) -> QPSolu
 class _Dual(NamedTuple):
     """State of the dual active-set method: the working set in n slots (the row of
     each, its side σ = ±1 or 0 for an empty slot, its multiplier λ ≥ 0),
-    G⁻¹ = (N H⁻¹ Nᵀ)⁻¹ of the working rows N (the identity on empty slots), the row
-    being added (−1: first drop a row with λ < 0) with its side and multiplier, and
-    the unscaled primal residual at x with its tolerance scale (:func:`_next_row`)."""
+    G⁻¹ = (N H⁻¹ Nᵀ)⁻¹ of the working rows N (the identity on empty slots), and the row
+    being added (−1: first drop a row with λ < 0) with its side and multiplier."""
 
     k: jax.Array
     x: jax.Array
@@ -620,8 +619,6 @@ class _Dual(NamedTuple):
     row_side: jax.Array
     row_lam: jax.Array
     status: jax.Array  # 0 running, 1 optimal, 2 stuck (infeasible, no free slot or unusable)
-    r_prim: jax.Array
-    prim_scale: jax.Array
 
 
 def _slot_update(G_inv, slot, add, r, zz):
@@ -673,20 +670,19 @@ def _dual_running(d: _Dual, limit) -> jax.Array:
 
 
 def _most_violated(Ax, q: _DualData, eps_abs, eps_rel):
-    """(p, side, violated, violation, size) at the scaled row values Ax: the row whose
-    violation of its bound over its H⁻¹ norm is largest, the bound's side (±1), whether
-    it is violated beyond the entry threshold, and the largest unscaled violation (≥ 0)
-    and row value. Rows enter until the violations are well inside the tolerance (the
-    rows off the working set keep what is left), but not down to rounding, where steps
-    would cycle."""
+    """(p, side, violated) at the scaled row values Ax: the row whose violation of its
+    bound over its H⁻¹ norm is largest, the bound's side (±1), and whether it is
+    violated beyond the entry threshold (in unscaled terms, relative to the largest
+    unscaled row value). Rows enter until the violations are well inside the tolerance
+    (the rows off the working set keep what is left), but not down to rounding, where
+    steps would cycle."""
     eps = jnp.finfo(Ax.dtype).eps
     over = jnp.maximum(Ax - q.upper, q.lower - Ax)  # −inf where both sides are open
     size = _inf_norm(Ax / q.E)
-    violation = over / q.E
-    violated = violation > jnp.maximum(1e-3 * (eps_abs + eps_rel * size), 100 * eps * (1.0 + size))
+    violated = over / q.E > jnp.maximum(1e-3 * (eps_abs + eps_rel * size), 100 * eps * (1.0 + size))
     p = _first_max(jnp.where(violated, over / q.row_norm, -jnp.inf))
     side = jnp.where(Ax[p] - q.upper[p] >= q.lower[p] - Ax[p], 1.0, -1.0).astype(Ax.dtype)
-    return p, side, violated[p], jnp.max(violation, initial=0.0), size
+    return p, side, violated[p]
 
 
 def _first_max(v):
@@ -702,30 +698,28 @@ def _slot_bounds(slot_row, slot_side, lower, upper):
     return jnp.where(slot_side > 0, upper[slot_row], jnp.where(slot_side < 0, -lower[slot_row], 0.0))
 
 
+def _equality(slot_row, q: _DualData) -> jax.Array:
+    """Whether each slot's row is an equality (l = u), from the slots' bounds: comparing
+    all rows and gathering took a whole-batch pass over them."""
+    return q.lower[slot_row] == q.upper[slot_row]
+
+
 def _negative(d: _Dual, q: _DualData) -> jax.Array:
     """Slots whose inequality row has λ < 0 beyond rounding (a start that is not dual
     feasible)."""
     tol = 100 * jnp.finfo(d.lam.dtype).eps * (1.0 + _inf_norm(d.lam))
-    return (d.slot_side != 0) & (q.lower != q.upper)[d.slot_row] & (d.lam < -tol)
+    return (d.slot_side != 0) & ~_equality(d.slot_row, q) & (d.lam < -tol)
 
 
 def _next_row(d: _Dual, q: _DualData, Ax, eps_abs, eps_rel) -> _Dual:
     """After a row has entered (or at the start): the next step restores dual
     feasibility (row −1) while some λ < 0, else adds the most violated row; with
-    neither, a running member is optimal. Also records the primal residual at x: the
-    largest violation, or distance of a working row from its bound (z is the bound
-    there, as in :func:`_dual_active_set`), and its scale from the row values and the
-    working rows' bounds. ``Ax`` is A x."""
-    p, p_side, violated, violation, size = _most_violated(Ax, q, eps_abs, eps_rel)
-    b = _slot_bounds(d.slot_row, d.slot_side, q.lower, q.upper)
-    E_slot = q.E[d.slot_row]
-    gap = _inf_norm(jnp.where(d.slot_side != 0, (d.slot_side * Ax[d.slot_row] - b) / E_slot, 0.0))
-    bound = _inf_norm(b / E_slot)
+    neither, a running member is optimal. ``Ax`` is A x."""
+    p, p_side, violated = _most_violated(Ax, q, eps_abs, eps_rel)
     negative = jnp.any(_negative(d, q))
     optimal = (d.status == 0) & ~negative & ~violated
     return d._replace(row=jnp.where(negative, -1, p).astype(jnp.int32), row_side=p_side,
-                      row_lam=jnp.zeros_like(d.row_lam), status=jnp.where(optimal, 1, d.status).astype(jnp.int32),
-                      r_prim=jnp.maximum(violation, gap), prim_scale=jnp.maximum(size, bound))
+                      row_lam=jnp.zeros_like(d.row_lam), status=jnp.where(optimal, 1, d.status).astype(jnp.int32))
 
 
 def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
@@ -755,7 +749,7 @@ def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
     independent = zz > 1e3 * eps * jnp.sum(n_p * Hn_p)
     t_add = jnp.where(independent, (jnp.sum(n_p * d.x) - b_p) / jnp.where(independent, zz, 1.0), jnp.inf)
     empty = d.slot_side == 0
-    equality = (q.lower == q.upper)[d.slot_row]
+    equality = _equality(d.slot_row, q)
     droppable = ~empty & ~equality & (r > 10 * eps * _inf_norm(r))
     ratios = jnp.where(droppable, d.lam / jnp.where(droppable, r, 1.0), jnp.inf)
     j = jnp.argmin(ratios)
@@ -828,7 +822,7 @@ def _dual_start(s: QPSetup, q: _DualData, fs, working: QPWorkingSet, usable, *, 
     lam, x, Ax = jnp.where(valid, lam, 0.0), jnp.where(valid, x, x_free), jnp.where(valid, Ax, -AHf)
     zero = jnp.zeros((), dtype)
     d = _Dual(jnp.int32(0), x, G_inv, slot_row, slot_side, lam, jnp.int32(-1), jnp.ones((), dtype), zero,
-              jnp.where(usable, 0, 2).astype(jnp.int32), zero, zero)
+              jnp.where(usable, 0, 2).astype(jnp.int32))
     return _next_row(d, q, Ax, eps_abs, eps_rel)
 
 
@@ -860,31 +854,28 @@ def _dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_a
     n, m = s.A.shape[1], s.A.shape[0]
     dtype = s.H.dtype
     # Unmasked: a member with unusable inputs stops at the start (status 2), and the
-    # interior point, which masks them, replaces its solution.
-    finite_in = _usable(f, lower, upper, x0, y0, ~jnp.any(lower > upper))
+    # interior point, which masks them, replaces its solution. l ≤ u fails for NaN and
+    # crossed bounds alike; (x0, y0) are read only to guess a working set.
+    finite_in = jnp.all(lower <= upper) & jnp.all(jnp.isfinite(f))
     fs, ls, us, xs, ys = _scaled(s, f, lower, upper, x0, y0)
     q = _DualData(s.A, s.AH, s.E, s.row_norm, ls, us)
     accuracy = dict(eps_abs=eps_abs, eps_rel=eps_rel)
     if working is None:
+        finite_in &= jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(y0))
         working = _guessed_working_set(s, q, xs, ys)
     d = _dual_start(s, q, fs, working, finite_in & (s.H_inv[0, 0] > 0), **accuracy)
     d = iterate(partial(_dual_running, limit=DUAL_STEPS * n), partial(_dual_step, **accuracy), d, q)
-    used = d.slot_side != 0
-    scatter = lambda v: jnp.zeros(m, dtype).at[d.slot_row].add(jnp.where(used, v, 0.0))  # noqa: E731
-    d = d._replace(lam=jnp.where((ls == us)[d.slot_row], d.lam, jnp.maximum(d.lam, 0.0)))
-    y = scatter(d.slot_side * d.lam)
-    # z on the bound of the working rows: the primal residual also measures their
-    # complementarity (as in the polish). A row sits in one slot at most, except an
-    # equality row, whose two bounds are one.
-    side = scatter(d.slot_side)
-    z = jnp.where(side > 0, us, jnp.where(side < 0, ls, jnp.clip(mv(s.A, d.x), ls, us)))
-    # The primal residual comes from the last row choice, which saw the final x of an
-    # optimal member (the one check of its rows); the dual one is computed here.
-    r_dual, d_scale = _dual_residual(s, fs, d.x, y)
+    d = d._replace(lam=jnp.where(_equality(d.slot_row, q), d.lam, jnp.maximum(d.lam, 0.0)))
+    y = jnp.zeros(m, dtype).at[d.slot_row].add(jnp.where(d.slot_side != 0, d.slot_side * d.lam, 0.0))
+    # z on the bound of the rows with a multiplier: the primal residual also measures
+    # their complementarity (as in the polish). A row sits in one slot at most, except
+    # an equality row, whose two bounds are one.
+    z = jnp.where(y > 0, us, jnp.where(y < 0, ls, jnp.clip(mv(s.A, d.x), ls, us)))
+    r_prim, r_dual, p_scale, d_scale = _residuals(s, fs, d.x, z, y)
     solved = ((d.status == 1) & jnp.all(jnp.isfinite(d.x)) & jnp.all(jnp.isfinite(y))
-              & (d.r_prim <= eps_abs + eps_rel * d.prim_scale) & (r_dual <= eps_abs + eps_rel * d_scale))
+              & (r_prim <= eps_abs + eps_rel * p_scale) & (r_dual <= eps_abs + eps_rel * d_scale))
     # Members left unsolved go on to the interior point, which replaces this solution.
-    sol = _solution(s, d.x, z, y, jnp.where(solved, Status.SOLVED, Status.MAX_ITERATIONS), d.k, d.r_prim, r_dual)
+    sol = _solution(s, d.x, z, y, jnp.where(solved, Status.SOLVED, Status.MAX_ITERATIONS), d.k, r_prim, r_dual)
     # An unsolved member's working set is emptied by its sides alone (_dual_start does
     # not read the G⁻¹ of a set without rows).
     return sol, solved, QPWorkingSet(d.slot_row, jnp.where(solved, d.slot_side, 0.0), d.G_inv)
