@@ -268,19 +268,14 @@ def _admm_step(s: QPSetup, f, lower, upper, st: _State) -> _State:
 def _residuals(s: QPSetup, f, x, z, y):
     """Unscaled ∞-norm residuals and their tolerance scales (OSQP §3.4):
     (r_prim, r_dual, prim_scale, dual_scale)."""
-    Ax, E_inv = mv(s.A, x), 1.0 / s.E
+    Ax, Hx, ATy = mv(s.A, x), mv(s.H, x), mv(s.A.T, y)
+    E_inv, D_inv = 1.0 / s.E, 1.0 / s.D
     r_prim = _inf_norm(E_inv * (Ax - z))
-    prim_scale = jnp.maximum(_inf_norm(E_inv * Ax), _inf_norm(E_inv * z))
-    r_dual, dual_scale = _dual_residual(s, f, x, y)
-    return r_prim, r_dual, prim_scale, dual_scale
-
-
-def _dual_residual(s: QPSetup, f, x, y):
-    """The unscaled dual residual ‖H x + f + Aᵀy‖∞ and its tolerance scale."""
-    Hx, ATy, D_inv = mv(s.H, x), mv(s.A.T, y), 1.0 / s.D
     r_dual = _inf_norm(D_inv * (Hx + f + ATy)) / s.cost_scale
-    scale = jnp.maximum(jnp.maximum(_inf_norm(D_inv * Hx), _inf_norm(D_inv * ATy)), _inf_norm(D_inv * f))
-    return r_dual, scale / s.cost_scale
+    prim_scale = jnp.maximum(_inf_norm(E_inv * Ax), _inf_norm(E_inv * z))
+    dual_scale = jnp.maximum(jnp.maximum(_inf_norm(D_inv * Hx), _inf_norm(D_inv * ATy)),
+                             _inf_norm(D_inv * f)) / s.cost_scale
+    return r_prim, r_dual, prim_scale, dual_scale
 
 
 def _primal_infeasible(s, lower, upper, dy, eps):
@@ -363,21 +358,17 @@ def _polish(s, f, lower, upper, x, z, y, rounds, iters=EQ_QP_ITERS):
     return x, z, y
 
 
-def _usable(f, lower, upper, x0, y0, usable):
-    """``usable`` (the caller's own test) and finite f, x0, y0 and NaN-free bounds."""
-    return (usable & jnp.all(jnp.isfinite(f)) & ~jnp.any(jnp.isnan(lower)) & ~jnp.any(jnp.isnan(upper))
-            & jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(y0)))
-
-
 def _scaled(s: QPSetup, f, lower, upper, x0, y0):
     """The scaled vectors f̃ = c D f, l̃ = E l, ũ = E u, x̃ = D⁻¹ x0, ỹ = c E⁻¹ y0."""
     return s.cost_scale * s.D * f, s.E * lower, s.E * upper, x0 / s.D, s.cost_scale * y0 / s.E
 
 
 def _scaled_inputs(s: QPSetup, f, lower, upper, x0, y0, usable):
-    """Whether the inputs are usable (:func:`_usable`), and the scaled vectors
-    (:func:`_scaled`; zeros and open bounds where the inputs are not usable)."""
-    ok = _usable(f, lower, upper, x0, y0, usable)
+    """Whether the inputs are usable (``usable``, the caller's own test, and finite f,
+    x0, y0 and NaN-free bounds), and the scaled vectors (:func:`_scaled`; zeros and
+    open bounds where the inputs are not usable)."""
+    ok = (usable & jnp.all(jnp.isfinite(f)) & ~jnp.any(jnp.isnan(lower)) & ~jnp.any(jnp.isnan(upper))
+          & jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(y0)))
     fills = (0.0, -jnp.inf, jnp.inf, 0.0, 0.0)
     return ok, tuple(jnp.where(ok, v, fill) for v, fill in zip(_scaled(s, f, lower, upper, x0, y0), fills))
 
