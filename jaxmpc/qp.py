@@ -595,20 +595,24 @@ def _solution(s: QPSetup, x, z, y, status, iterations, r_prim, r_dual) -> QPSolu
 
 
 class _Dual(NamedTuple):
-    """State of the dual active-set method: the working set in n slots (the row of
-    each, its side σ = ±1 or 0 for an empty slot, its multiplier λ ≥ 0),
+    """State of the dual active-set method: the point x and A x, the working set in n
+    slots (the row of each, its side σ = ±1 or 0 for an empty slot, whether it is an
+    inequality row (l < u, the rows that may leave), its multiplier λ ≥ 0),
     G⁻¹ = (N H⁻¹ Nᵀ)⁻¹ of the working rows N (the identity on empty slots), and the row
     being added (−1: first drop a row with λ < 0) with its side and multiplier."""
 
     k: jax.Array
     x: jax.Array
+    Ax: jax.Array
     G_inv: jax.Array
     slot_row: jax.Array
     slot_side: jax.Array
+    slot_inequality: jax.Array
     lam: jax.Array
     row: jax.Array
     row_side: jax.Array
     row_lam: jax.Array
+    Ax_size: jax.Array  # ‖E⁻¹ A x‖∞ at the last row choice
     status: jax.Array  # 0 running, 1 optimal, 2 stuck (infeasible, no free slot or unusable)
 
 
@@ -661,19 +665,19 @@ def _dual_running(d: _Dual, limit) -> jax.Array:
 
 
 def _most_violated(Ax, q: _DualData, eps_abs, eps_rel):
-    """(p, side, violated) at the scaled row values Ax: the row whose violation of its
-    bound over its H⁻¹ norm is largest, the bound's side (±1), and whether it is
+    """(p, side, violated, size) at the scaled row values Ax: the row whose violation of
+    its bound over its H⁻¹ norm is largest, the bound's side (±1), whether it is
     violated beyond the entry threshold (in unscaled terms, relative to the largest
-    unscaled row value). Rows enter until the violations are well inside the tolerance
-    (the rows off the working set keep what is left), but not down to rounding, where
-    steps would cycle."""
+    unscaled row value ``size`` = ‖E⁻¹ A x‖∞). Rows enter until the violations are
+    well inside the tolerance (the rows off the working set keep what is left), but
+    not down to rounding, where steps would cycle."""
     eps = jnp.finfo(Ax.dtype).eps
     over = jnp.maximum(Ax - q.upper, q.lower - Ax)  # −inf where both sides are open
     size = _inf_norm(Ax / q.E)
     violated = over / q.E > jnp.maximum(1e-3 * (eps_abs + eps_rel * size), 100 * eps * (1.0 + size))
     p = _first_max(jnp.where(violated, over / q.row_norm, -jnp.inf))
     side = jnp.where(Ax[p] - q.upper[p] >= q.lower[p] - Ax[p], 1.0, -1.0).astype(Ax.dtype)
-    return p, side, violated[p]
+    return p, side, violated[p], size
 
 
 def _first_max(v):
@@ -684,33 +688,29 @@ def _first_max(v):
     return jnp.minimum(index, v.shape[0] - 1).astype(jnp.int32)
 
 
-def _slot_bounds(slot_row, slot_side, lower, upper):
-    """b = σ_i × (the bound of side σ_i of row i) per slot; zero on empty slots."""
-    return jnp.where(slot_side > 0, upper[slot_row], jnp.where(slot_side < 0, -lower[slot_row], 0.0))
+def _slot_bounds(slot_side, slot_lower, slot_upper):
+    """b = σ_i × (the bound of side σ_i of row i) per slot, from the slots' rows' bounds;
+    zero on empty slots."""
+    return jnp.where(slot_side > 0, slot_upper, jnp.where(slot_side < 0, -slot_lower, 0.0))
 
 
-def _equality(slot_row, q: _DualData) -> jax.Array:
-    """Whether each slot's row is an equality (l = u), from the slots' bounds: comparing
-    all rows and gathering took a whole-batch pass over them."""
-    return q.lower[slot_row] == q.upper[slot_row]
-
-
-def _negative(d: _Dual, q: _DualData) -> jax.Array:
+def _negative(d: _Dual) -> jax.Array:
     """Slots whose inequality row has λ < 0 beyond rounding (a start that is not dual
     feasible)."""
     tol = 100 * jnp.finfo(d.lam.dtype).eps * (1.0 + _inf_norm(d.lam))
-    return (d.slot_side != 0) & ~_equality(d.slot_row, q) & (d.lam < -tol)
+    return d.slot_inequality & (d.lam < -tol)
 
 
-def _next_row(d: _Dual, q: _DualData, Ax, eps_abs, eps_rel) -> _Dual:
+def _next_row(d: _Dual, q: _DualData, eps_abs, eps_rel) -> _Dual:
     """After a row has entered (or at the start): the next step restores dual
     feasibility (row −1) while some λ < 0, else adds the most violated row; with
-    neither, a running member is optimal. ``Ax`` is A x."""
-    p, p_side, violated = _most_violated(Ax, q, eps_abs, eps_rel)
-    negative = jnp.any(_negative(d, q))
+    neither, a running member is optimal."""
+    p, p_side, violated, size = _most_violated(d.Ax, q, eps_abs, eps_rel)
+    negative = jnp.any(_negative(d))
     optimal = (d.status == 0) & ~negative & ~violated
     return d._replace(row=jnp.where(negative, -1, p).astype(jnp.int32), row_side=p_side,
-                      row_lam=jnp.zeros_like(d.row_lam), status=jnp.where(optimal, 1, d.status).astype(jnp.int32))
+                      row_lam=jnp.zeros_like(d.row_lam), Ax_size=size,
+                      status=jnp.where(optimal, 1, d.status).astype(jnp.int32))
 
 
 def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
@@ -729,10 +729,11 @@ def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
     eps = jnp.finfo(dtype).eps
     slots = jnp.arange(n)
     restore = d.row < 0
-    dropped = slots == jnp.argmin(jnp.where(_negative(d, q), d.lam, jnp.inf))
+    dropped = slots == jnp.argmin(jnp.where(_negative(d), d.lam, jnp.inf))
     row, side = jnp.maximum(d.row, 0), d.row_side
     n_p, Hn_p = side * q.A[row], side * q.AH[row]
-    b_p = _slot_bounds(row, side, q.lower, q.upper)
+    l_p, u_p = q.lower[row], q.upper[row]
+    b_p = _slot_bounds(side, l_p, u_p)
     AH_slots = q.AH[d.slot_row]
     r = mv(d.G_inv, jnp.where(restore, dropped.astype(dtype), d.slot_side * mv(AH_slots, n_p)))
     z = jnp.where(restore, 0.0, Hn_p) - mv(AH_slots.T, d.slot_side * r)
@@ -740,8 +741,7 @@ def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
     independent = zz > 1e3 * eps * jnp.sum(n_p * Hn_p)
     t_add = jnp.where(independent, (jnp.sum(n_p * d.x) - b_p) / jnp.where(independent, zz, 1.0), jnp.inf)
     empty = d.slot_side == 0
-    equality = _equality(d.slot_row, q)
-    droppable = ~empty & ~equality & (r > 10 * eps * _inf_norm(r))
+    droppable = d.slot_inequality & (r > 10 * eps * _inf_norm(r))
     ratios = jnp.where(droppable, d.lam / jnp.where(droppable, r, 1.0), jnp.inf)
     j = jnp.argmin(ratios)
     r_j = jnp.sum(jnp.where(dropped, r, 0.0))
@@ -757,10 +757,13 @@ def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
     G_inv = _slot_update(d.G_inv, at, add, r, jnp.where(independent, zz, 1.0))
     slot_row = jnp.where(at & add, row, d.slot_row)
     slot_side = jnp.where(at, jnp.where(add, side, 0.0), d.slot_side)
+    slot_inequality = jnp.where(at, add & (l_p < u_p), d.slot_inequality)
     lam = jnp.where(at, jnp.where(add, d.row_lam + t, 0.0), d.lam - t * r)
-    d = d._replace(k=d.k + go, x=d.x - t * z, G_inv=G_inv, slot_row=slot_row, slot_side=slot_side, lam=lam,
-                   row_side=side, row_lam=d.row_lam + t, status=jnp.where(stuck, 2, d.status).astype(jnp.int32))
-    chosen = _next_row(d, q, mv(q.A, d.x), eps_abs, eps_rel)
+    x = d.x - t * z
+    d = d._replace(k=d.k + go, x=x, Ax=mv(q.A, x), G_inv=G_inv, slot_row=slot_row, slot_side=slot_side,
+                   slot_inequality=slot_inequality, lam=lam, row_side=side, row_lam=d.row_lam + t,
+                   status=jnp.where(stuck, 2, d.status).astype(jnp.int32))
+    chosen = _next_row(d, q, eps_abs, eps_rel)
     return jax.tree_util.tree_map(lambda a, b: jnp.where(go & (add | restore), a, b), chosen, d)
 
 
@@ -801,7 +804,8 @@ def _dual_start(s: QPSetup, q: _DualData, fs, working: QPWorkingSet, usable, *, 
     eps = jnp.finfo(dtype).eps
     slot_row, slot_side, G_inv = working
     AHf = mv(q.AH, fs)
-    b = _slot_bounds(slot_row, slot_side, q.lower, q.upper)
+    l_slots, u_slots = q.lower[slot_row], q.upper[slot_row]
+    b = _slot_bounds(slot_side, l_slots, u_slots)
     lam = -mv(G_inv, b + slot_side * AHf[slot_row])
     x_free = -mv(s.H_inv, fs)
     x = x_free - mv(q.AH.T, jnp.zeros(m, dtype).at[slot_row].add(slot_side * lam))
@@ -812,9 +816,30 @@ def _dual_start(s: QPSetup, q: _DualData, fs, working: QPWorkingSet, usable, *, 
     slot_side, G_inv = jnp.where(valid, slot_side, empty.side), jnp.where(valid, G_inv, empty.G_inv)
     lam, x, Ax = jnp.where(valid, lam, 0.0), jnp.where(valid, x, x_free), jnp.where(valid, Ax, -AHf)
     zero = jnp.zeros((), dtype)
-    d = _Dual(jnp.int32(0), x, G_inv, slot_row, slot_side, lam, jnp.int32(-1), jnp.ones((), dtype), zero,
-              jnp.where(usable, 0, 2).astype(jnp.int32))
-    return _next_row(d, q, Ax, eps_abs, eps_rel)
+    inequality = (slot_side != 0) & (l_slots < u_slots)
+    d = _Dual(jnp.int32(0), x, Ax, G_inv, slot_row, slot_side, inequality, lam, jnp.int32(-1), jnp.ones((), dtype),
+              zero, zero, jnp.where(usable, 0, 2).astype(jnp.int32))
+    return _next_row(d, q, eps_abs, eps_rel)
+
+
+def _dual_residuals(s: QPSetup, q: _DualData, fs, d: _Dual, y_slots, y):
+    """:func:`_residuals` at the dual phase's last point, with z on the bound of the rows
+    with a multiplier (as in the polish: the primal residual then also measures their
+    complementarity) and the nearest point of [l, u] elsewhere: (r_prim, r_dual,
+    prim_scale, dual_scale). ‖E⁻¹(A x − z)‖∞ is taken as the larger of the rows'
+    distances outside [l, u] and the slots' distances from their bounds: one pass over
+    the rows, where forming z takes three with the norms of A x and z. The primal scale
+    is ‖E⁻¹ A x‖∞ of the last row choice (at the last point, for an optimal member),
+    without OSQP's ‖E⁻¹ z‖∞: the tolerance is then no looser."""
+    outside = jnp.max(jnp.maximum(d.Ax - q.upper, q.lower - d.Ax) / q.E)
+    b = _slot_bounds(d.slot_side, q.lower[d.slot_row], q.upper[d.slot_row])
+    on_bound = jnp.where(y_slots != 0, d.slot_side * d.Ax[d.slot_row] - b, 0.0)
+    r_prim = jnp.maximum(jnp.maximum(outside, 0.0), _inf_norm(on_bound / q.E[d.slot_row]))
+    Hx, ATy, D_inv = mv(s.H, d.x), mv(s.A.T, y), 1.0 / s.D
+    r_dual = _inf_norm(D_inv * (Hx + fs + ATy)) / s.cost_scale
+    dual_scale = jnp.maximum(jnp.maximum(_inf_norm(D_inv * Hx), _inf_norm(D_inv * ATy)),
+                             _inf_norm(D_inv * fs)) / s.cost_scale
+    return r_prim, r_dual, d.Ax_size, dual_scale
 
 
 def _dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_abs, eps_rel):
@@ -856,13 +881,13 @@ def _dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_a
         working = _guessed_working_set(s, q, xs, ys)
     d = _dual_start(s, q, fs, working, finite_in & (s.H_inv[0, 0] > 0), **accuracy)
     d = iterate(partial(_dual_running, limit=DUAL_STEPS * n), partial(_dual_step, **accuracy), d, q)
-    d = d._replace(lam=jnp.where(_equality(d.slot_row, q), d.lam, jnp.maximum(d.lam, 0.0)))
-    y = jnp.zeros(m, dtype).at[d.slot_row].add(jnp.where(d.slot_side != 0, d.slot_side * d.lam, 0.0))
-    # z on the bound of the rows with a multiplier: the primal residual also measures
-    # their complementarity (as in the polish). A row sits in one slot at most, except
-    # an equality row, whose two bounds are one.
-    z = jnp.where(y > 0, us, jnp.where(y < 0, ls, jnp.clip(mv(s.A, d.x), ls, us)))
-    r_prim, r_dual, p_scale, d_scale = _residuals(s, fs, d.x, z, y)
+    d = d._replace(lam=jnp.where(d.slot_inequality, jnp.maximum(d.lam, 0.0), d.lam))
+    y_slots = jnp.where(d.slot_side != 0, d.slot_side * d.lam, 0.0)
+    y = jnp.zeros(m, dtype).at[d.slot_row].add(y_slots)
+    r_prim, r_dual, p_scale, d_scale = _dual_residuals(s, q, fs, d, y_slots, y)
+    # z on the bound of the rows with a multiplier (a row sits in one slot at most,
+    # except an equality row, whose two bounds are one).
+    z = jnp.where(y > 0, us, jnp.where(y < 0, ls, jnp.clip(d.Ax, ls, us)))
     solved = ((d.status == 1) & jnp.all(jnp.isfinite(d.x)) & jnp.all(jnp.isfinite(y))
               & (r_prim <= eps_abs + eps_rel * p_scale) & (r_dual <= eps_abs + eps_rel * d_scale))
     # Members left unsolved go on to the interior point, which replaces this solution.

@@ -216,7 +216,9 @@ def test_setups_with_many_qps_each_equal_solo_solves_and_gradients():
 def test_dual_active_set_alone_solves_the_definite_qps():
     """The dual active-set phase by itself, from cold, on random QPs with equality,
     one-sided and duplicated rows: every positive-definite member is solved and matches
-    Clarabel; the semi-definite ones (no H⁻¹) are left to the interior point."""
+    Clarabel, with the residuals it reports equal to ‖A x − z‖∞ and ‖H x + f + Aᵀy‖∞
+    of its solution (OSQP §3.4); the semi-definite ones (no H⁻¹) are left to the
+    interior point."""
     rng = np.random.default_rng(5)
     problems = [random_qp(rng, 10, 30, singular=i % 4 == 3) for i in range(12)]
     H, f, A, lower, upper = (np.stack(p) for p in zip(*problems))
@@ -232,6 +234,10 @@ def test_dual_active_set_alone_solves_the_definite_qps():
         assert abs(0.5 * x @ H[i] @ x + f[i] @ x - ref) <= 1e-6 * max(1.0, abs(ref)), i
         Ax = A[i] @ x
         assert np.all(Ax >= lower[i] - 1e-7) and np.all(Ax <= upper[i] + 1e-7), i
+        z, y = np.asarray(sol.z[i]), np.asarray(sol.y[i])
+        rounding = 1e-10 * (1.0 + np.max(np.abs(Ax)) + np.max(np.abs(f[i])))
+        assert abs(float(sol.primal_residual[i]) - np.max(np.abs(Ax - z))) <= rounding, i
+        assert abs(float(sol.dual_residual[i]) - np.max(np.abs(H[i] @ x + f[i] + A[i].T @ y))) <= rounding, i
 
 
 def test_warm_active_set_from_good_and_bad_starts():
