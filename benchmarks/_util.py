@@ -8,15 +8,25 @@ import numpy as np
 
 def time_compiled(fn, *args, repeats=5):
     """(compile-and-first-run seconds, median seconds of later runs) of a jitted fn."""
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t0
-    runs = []
-    for _ in range(repeats):
+    return time_interleaved([fn], *args, repeats=repeats)[0]
+
+
+def time_interleaved(fns, *args, repeats=5):
+    """[(compile-and-first-run seconds, median seconds of later runs)] of jitted fns on
+    the same arguments, their runs taken in turn: a ratio of two of them then compares
+    runs under the same machine load, which drifts over a benchmark's minutes."""
+    first = []
+    for fn in fns:
         t0 = time.perf_counter()
         jax.block_until_ready(fn(*args))
-        runs.append(time.perf_counter() - t0)
-    return first, float(np.median(runs))
+        first.append(time.perf_counter() - t0)
+    runs = [[] for _ in fns]
+    for _ in range(repeats):
+        for fn, times in zip(fns, runs):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            times.append(time.perf_counter() - t0)
+    return [(c, float(np.median(times))) for c, times in zip(first, runs)]
 
 
 def time_loop(fn, items, repeats=3):

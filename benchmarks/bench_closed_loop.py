@@ -7,8 +7,10 @@ predictor, process and measurement noise, setpoint changes. The OSQP loop is wha
 user would write: one OSQP set-up, vectors updated each step, warm start (eps 1e-6).
 jaxmpc runs all runs at once as ``vmap`` of one ``lax.scan`` (float64), and the
 unconstrained closed-form law (eq. 187) in the same loop gives the floor, and the
-default soft-output controller is timed too. Printed:
-time per run-step, ratios, compile time apart, and the mean closed-loop cost of each.
+default soft-output controller is timed too; the three jaxmpc loops run in turn,
+``REPEATS`` times each, so that their ratios compare runs under the same machine load.
+Printed: median time per run-step, ratios, compile time apart, and the mean
+closed-loop cost of each.
 """
 
 import argparse
@@ -26,13 +28,14 @@ import scipy.sparse as sp  # noqa: E402
 import jaxmpc as jm  # noqa: E402
 from jaxmpc import controllers, simulate  # noqa: E402
 from jaxmpc.plants import quadruple_tank  # noqa: E402
-from _util import time_compiled  # noqa: E402
+from _util import time_interleaved  # noqa: E402
 
 P, Q = 20, 5
 U_B = (-1.5 * np.ones(2), 1.5 * np.ones(2))
 DU_B = (-0.3 * np.ones(2), 0.3 * np.ones(2))
 Y_B = (-2.5 * np.ones(2), 2.5 * np.ones(2))
 NOISE = jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2))
+REPEATS = 5  # timed runs of each jaxmpc loop, taken in turn (medians)
 
 
 def scenario(runs, steps, seed=0):
@@ -123,12 +126,12 @@ def main():
     osqp_row = ("OSQP Python loop", per, cost(Y, U, setpoints), f"eps 1e-6, warm start, {statuses}")
     rows = []
     n = args.runs * args.steps
-    for label, step, ctrl, init in [
-            ("jaxmpc hard outputs", controllers.mpc_step, params, params),
-            ("jaxmpc unconstrained", controllers.mpc_unconstrained_step, (params, gains), params),
-            ("jaxmpc soft outputs", controllers.mpc_step, soft_params, soft_params)]:
-        fn = batched(step, ctrl, init)
-        compile_s, run_s = time_compiled(fn, setpoints, w, v, repeats=3)
+    loops = [("jaxmpc hard outputs", controllers.mpc_step, params, params),
+             ("jaxmpc unconstrained", controllers.mpc_unconstrained_step, (params, gains), params),
+             ("jaxmpc soft outputs", controllers.mpc_step, soft_params, soft_params)]
+    fns = [batched(step, ctrl, init) for _, step, ctrl, init in loops]
+    times = time_interleaved(fns, setpoints, w, v, repeats=REPEATS)
+    for (label, *_), fn, (compile_s, run_s) in zip(loops, fns, times):
         traj = fn(setpoints, w, v)
         fallbacks = int(np.sum(np.asarray(traj.info.fallback)))
         rows.append((label, run_s / n, cost(np.asarray(traj.y), np.asarray(traj.u), setpoints),
