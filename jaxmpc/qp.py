@@ -268,14 +268,20 @@ def _admm_step(s: QPSetup, f, lower, upper, st: _State) -> _State:
 def _residuals(s: QPSetup, f, x, z, y):
     """Unscaled ∞-norm residuals and their tolerance scales (OSQP §3.4):
     (r_prim, r_dual, prim_scale, dual_scale)."""
-    Ax, Hx, ATy = mv(s.A, x), mv(s.H, x), mv(s.A.T, y)
-    E_inv, D_inv = 1.0 / s.E, 1.0 / s.D
+    Ax, E_inv = mv(s.A, x), 1.0 / s.E
     r_prim = _inf_norm(E_inv * (Ax - z))
-    r_dual = _inf_norm(D_inv * (Hx + f + ATy)) / s.cost_scale
     prim_scale = jnp.maximum(_inf_norm(E_inv * Ax), _inf_norm(E_inv * z))
+    r_dual, dual_scale = _dual_residual(s, f, x, y)
+    return r_prim, r_dual, prim_scale, dual_scale
+
+
+def _dual_residual(s: QPSetup, f, x, y):
+    """The unscaled ‖H x + f + Aᵀy‖∞ and its tolerance scale (OSQP §3.4)."""
+    Hx, ATy, D_inv = mv(s.H, x), mv(s.A.T, y), 1.0 / s.D
+    r_dual = _inf_norm(D_inv * (Hx + f + ATy)) / s.cost_scale
     dual_scale = jnp.maximum(jnp.maximum(_inf_norm(D_inv * Hx), _inf_norm(D_inv * ATy)),
                              _inf_norm(D_inv * f)) / s.cost_scale
-    return r_prim, r_dual, prim_scale, dual_scale
+    return r_dual, dual_scale
 
 
 def _primal_infeasible(s, lower, upper, dy, eps):
@@ -822,7 +828,7 @@ def _dual_start(s: QPSetup, q: _DualData, fs, working: QPWorkingSet, usable, *, 
     return _next_row(d, q, eps_abs, eps_rel)
 
 
-def _dual_residuals(s: QPSetup, q: _DualData, fs, d: _Dual, y_slots, y):
+def _dual_phase_residuals(s: QPSetup, q: _DualData, fs, d: _Dual, y_slots, y):
     """:func:`_residuals` at the dual phase's last point, with z on the bound of the rows
     with a multiplier (as in the polish: the primal residual then also measures their
     complementarity) and the nearest point of [l, u] elsewhere: (r_prim, r_dual,
@@ -835,10 +841,7 @@ def _dual_residuals(s: QPSetup, q: _DualData, fs, d: _Dual, y_slots, y):
     b = _slot_bounds(d.slot_side, q.lower[d.slot_row], q.upper[d.slot_row])
     on_bound = jnp.where(y_slots != 0, d.slot_side * d.Ax[d.slot_row] - b, 0.0)
     r_prim = jnp.maximum(jnp.maximum(outside, 0.0), _inf_norm(on_bound / q.E[d.slot_row]))
-    Hx, ATy, D_inv = mv(s.H, d.x), mv(s.A.T, y), 1.0 / s.D
-    r_dual = _inf_norm(D_inv * (Hx + fs + ATy)) / s.cost_scale
-    dual_scale = jnp.maximum(jnp.maximum(_inf_norm(D_inv * Hx), _inf_norm(D_inv * ATy)),
-                             _inf_norm(D_inv * fs)) / s.cost_scale
+    r_dual, dual_scale = _dual_residual(s, fs, d.x, y)
     return r_prim, r_dual, d.Ax_size, dual_scale
 
 
@@ -884,7 +887,7 @@ def _dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_a
     d = d._replace(lam=jnp.where(d.slot_inequality, jnp.maximum(d.lam, 0.0), d.lam))
     y_slots = jnp.where(d.slot_side != 0, d.slot_side * d.lam, 0.0)
     y = jnp.zeros(m, dtype).at[d.slot_row].add(y_slots)
-    r_prim, r_dual, p_scale, d_scale = _dual_residuals(s, q, fs, d, y_slots, y)
+    r_prim, r_dual, p_scale, d_scale = _dual_phase_residuals(s, q, fs, d, y_slots, y)
     # z on the bound of the rows with a multiplier (a row sits in one slot at most,
     # except an equality row, whose two bounds are one).
     z = jnp.where(y > 0, us, jnp.where(y < 0, ls, jnp.clip(d.Ax, ls, us)))
