@@ -276,12 +276,12 @@ def _residuals(s: QPSetup, f, x, z, y):
 
 
 def _dual_residual(s: QPSetup, f, x, y):
-    """The unscaled ‖H x + f + Aᵀy‖∞ and its tolerance scale (OSQP §3.4)."""
+    """The unscaled ‖H x + f + Aᵀy‖∞ and its tolerance scale, the largest of ‖H x‖∞,
+    ‖Aᵀy‖∞ and ‖f‖∞ (OSQP §3.4). The four norms are one reduction: as four, they took
+    1.0 ms of a 1,000-member closed-loop step, 0.65 ms as one (CPU profile)."""
     Hx, ATy, D_inv = mv(s.H, x), mv(s.A.T, y), 1.0 / s.D
-    r_dual = _inf_norm(D_inv * (Hx + f + ATy)) / s.cost_scale
-    dual_scale = jnp.maximum(jnp.maximum(_inf_norm(D_inv * Hx), _inf_norm(D_inv * ATy)),
-                             _inf_norm(D_inv * f)) / s.cost_scale
-    return r_dual, dual_scale
+    norms = jnp.max(jnp.abs(D_inv * jnp.stack([Hx + f + ATy, Hx, ATy, f])), axis=-1) / s.cost_scale
+    return norms[0], jnp.max(norms[1:])
 
 
 def _primal_infeasible(s, lower, upper, dy, eps):
@@ -619,6 +619,7 @@ class _Dual(NamedTuple):
     row_side: jax.Array
     row_lam: jax.Array
     Ax_size: jax.Array  # ‖E⁻¹ A x‖∞ at the last row choice
+    bound_gap: jax.Array  # ‖E⁻¹(σ N x − b)‖∞, the working rows' distances from their bounds, at the last point
     status: jax.Array  # 0 running, 1 optimal, 2 stuck (infeasible, no free slot or unusable)
 
 
@@ -700,6 +701,13 @@ def _slot_bounds(slot_side, slot_lower, slot_upper):
     return jnp.where(slot_side > 0, slot_upper, jnp.where(slot_side < 0, -slot_lower, 0.0))
 
 
+def _bound_gap(slot_side, slot_Ax, b, slot_E):
+    """‖E⁻¹(σ N x − b)‖∞ over the slots, from their rows' values of A x, bounds b
+    (:func:`_slot_bounds`) and scales E: how far the working rows lie from their
+    bounds, in unscaled terms (zero on empty slots)."""
+    return _inf_norm((slot_side * slot_Ax - b) / slot_E)
+
+
 def _negative(d: _Dual) -> jax.Array:
     """Slots whose inequality row has λ < 0 beyond rounding (a start that is not dual
     feasible)."""
@@ -766,8 +774,11 @@ def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
     slot_inequality = jnp.where(at, add & (l_p < u_p), d.slot_inequality)
     lam = jnp.where(at, jnp.where(add, d.row_lam + t, 0.0), d.lam - t * r)
     x = d.x - t * z
-    d = d._replace(k=d.k + go, x=x, Ax=mv(q.A, x), G_inv=G_inv, slot_row=slot_row, slot_side=slot_side,
+    Ax = mv(q.A, x)
+    b = _slot_bounds(slot_side, q.lower[slot_row], q.upper[slot_row])
+    d = d._replace(k=d.k + go, x=x, Ax=Ax, G_inv=G_inv, slot_row=slot_row, slot_side=slot_side,
                    slot_inequality=slot_inequality, lam=lam, row_side=side, row_lam=d.row_lam + t,
+                   bound_gap=_bound_gap(slot_side, Ax[slot_row], b, q.E[slot_row]),
                    status=jnp.where(stuck, 2, d.status).astype(jnp.int32))
     chosen = _next_row(d, q, eps_abs, eps_rel)
     return jax.tree_util.tree_map(lambda a, b: jnp.where(go & (add | restore), a, b), chosen, d)
@@ -816,33 +827,42 @@ def _dual_start(s: QPSetup, q: _DualData, fs, working: QPWorkingSet, usable, *, 
     x_free = -mv(s.H_inv, fs)
     x = x_free - mv(q.AH.T, jnp.zeros(m, dtype).at[slot_row].add(slot_side * lam))
     Ax = mv(q.A, x)
-    on_bound = _inf_norm(slot_side * Ax[slot_row] - b) <= jnp.sqrt(eps) * (1.0 + _inf_norm(b))
+    slot_Ax = Ax[slot_row]
+    on_bound = _inf_norm(slot_side * slot_Ax - b) <= jnp.sqrt(eps) * (1.0 + _inf_norm(b))
     valid = jnp.all(jnp.isfinite(lam)) & on_bound & jnp.any(slot_side != 0)
+    gap = jnp.where(valid, _bound_gap(slot_side, slot_Ax, b, q.E[slot_row]), 0.0)
     empty = _empty_working_set(n, dtype)
     slot_side, G_inv = jnp.where(valid, slot_side, empty.side), jnp.where(valid, G_inv, empty.G_inv)
     lam, x, Ax = jnp.where(valid, lam, 0.0), jnp.where(valid, x, x_free), jnp.where(valid, Ax, -AHf)
     zero = jnp.zeros((), dtype)
     inequality = (slot_side != 0) & (l_slots < u_slots)
     d = _Dual(jnp.int32(0), x, Ax, G_inv, slot_row, slot_side, inequality, lam, jnp.int32(-1), jnp.ones((), dtype),
-              zero, zero, jnp.where(usable, 0, 2).astype(jnp.int32))
+              zero, zero, gap, jnp.where(usable, 0, 2).astype(jnp.int32))
     return _next_row(d, q, eps_abs, eps_rel)
 
 
-def _dual_phase_residuals(s: QPSetup, q: _DualData, fs, d: _Dual, y_slots, y):
-    """:func:`_residuals` at the dual phase's last point, with z on the bound of the rows
-    with a multiplier (as in the polish: the primal residual then also measures their
+def _dual_phase_residuals(s: QPSetup, q: _DualData, fs, d: _Dual, y):
+    """:func:`_residuals` at the dual phase's last point, with z on the bound of the
+    working rows (as in the polish: the primal residual then also measures their
     complementarity) and the nearest point of [l, u] elsewhere: (r_prim, r_dual,
     prim_scale, dual_scale). ‖E⁻¹(A x − z)‖∞ is taken as the larger of the rows'
-    distances outside [l, u] and the slots' distances from their bounds: one pass over
-    the rows, where forming z takes three with the norms of A x and z. The primal scale
-    is ‖E⁻¹ A x‖∞ of the last row choice (at the last point, for an optimal member),
+    distances outside [l, u] and the working rows' distances from their bounds
+    (``bound_gap``, measured at the last point): one pass over the rows, where forming z
+    takes three with the norms of A x and z. The returned z puts only the rows with a
+    multiplier on their bounds, so r_prim is at least its residual. The primal scale is
+    ‖E⁻¹ A x‖∞ of the last row choice (at the last point, for an optimal member),
     without OSQP's ‖E⁻¹ z‖∞: the tolerance is then no looser."""
     outside = jnp.max(jnp.maximum(d.Ax - q.upper, q.lower - d.Ax) / q.E)
-    b = _slot_bounds(d.slot_side, q.lower[d.slot_row], q.upper[d.slot_row])
-    on_bound = jnp.where(y_slots != 0, d.slot_side * d.Ax[d.slot_row] - b, 0.0)
-    r_prim = jnp.maximum(jnp.maximum(outside, 0.0), _inf_norm(on_bound / q.E[d.slot_row]))
     r_dual, dual_scale = _dual_residual(s, fs, d.x, y)
-    return r_prim, r_dual, d.Ax_size, dual_scale
+    return jnp.maximum(jnp.maximum(outside, 0.0), d.bound_gap), r_dual, d.Ax_size, dual_scale
+
+
+def _entry_within_tolerance(dtype, eps_abs, eps_rel) -> bool:
+    """Whether :func:`_most_violated`'s entry threshold, max(10⁻³(ε_abs + ε_rel s),
+    100 ε (1 + s)), is within the primal tolerance ε_abs + ε_rel s for every scale s,
+    with a factor 2 to spare: true when both tolerances are at least 200 ε (the
+    defaults are, in float64 and float32)."""
+    return min(eps_abs, eps_rel) >= 200 * float(jnp.finfo(dtype).eps)
 
 
 def _dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_abs, eps_rel):
@@ -885,14 +905,18 @@ def _dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_a
     d = _dual_start(s, q, fs, working, finite_in & (s.H_inv[0, 0] > 0), **accuracy)
     d = iterate(partial(_dual_running, limit=DUAL_STEPS * n), partial(_dual_step, **accuracy), d, q)
     d = d._replace(lam=jnp.where(d.slot_inequality, jnp.maximum(d.lam, 0.0), d.lam))
-    y_slots = jnp.where(d.slot_side != 0, d.slot_side * d.lam, 0.0)
-    y = jnp.zeros(m, dtype).at[d.slot_row].add(y_slots)
-    r_prim, r_dual, p_scale, d_scale = _dual_phase_residuals(s, q, fs, d, y_slots, y)
+    y = jnp.zeros(m, dtype).at[d.slot_row].add(jnp.where(d.slot_side != 0, d.slot_side * d.lam, 0.0))
+    r_prim, r_dual, p_scale, d_scale = _dual_phase_residuals(s, q, fs, d, y)
+    primal = eps_abs + eps_rel * p_scale
+    # An optimal member's rows are within the entry threshold outside their bounds:
+    # where that is within the tolerance, only the working rows' gaps are tested, and
+    # the rows' pass of r_prim runs only where r_prim is read.
+    feasible = d.bound_gap <= primal if _entry_within_tolerance(dtype, eps_abs, eps_rel) else r_prim <= primal
     # z on the bound of the rows with a multiplier (a row sits in one slot at most,
     # except an equality row, whose two bounds are one).
     z = jnp.where(y > 0, us, jnp.where(y < 0, ls, jnp.clip(d.Ax, ls, us)))
-    solved = ((d.status == 1) & jnp.all(jnp.isfinite(d.x)) & jnp.all(jnp.isfinite(y))
-              & (r_prim <= eps_abs + eps_rel * p_scale) & (r_dual <= eps_abs + eps_rel * d_scale))
+    solved = ((d.status == 1) & jnp.all(jnp.isfinite(d.x)) & jnp.all(jnp.isfinite(d.lam)) & feasible
+              & (r_dual <= eps_abs + eps_rel * d_scale))
     # Members left unsolved go on to the interior point, which replaces this solution.
     sol = _solution(s, d.x, z, y, jnp.where(solved, Status.SOLVED, Status.MAX_ITERATIONS), d.k, r_prim, r_dual)
     # An unsolved member's working set is emptied by its sides alone (_dual_start does

@@ -240,6 +240,23 @@ def test_dual_active_set_alone_solves_the_definite_qps():
         assert abs(float(sol.dual_residual[i]) - np.max(np.abs(H[i] @ x + f[i] + A[i].T @ y))) <= rounding, i
 
 
+def test_dual_active_set_measures_the_rows_at_tolerances_near_rounding():
+    """A row that the unconstrained minimum x = (1, 0) violates by 3e-14, below the dual
+    phase's entry threshold (100 ε (1 + ‖A x‖∞) = 4.4e-14), is left out of the working
+    set. At tolerances of 1e-14 (below 200 ε) the rows outside their bounds are then
+    measured, and the member is left unsolved with that residual; at 1e-7 it is solved
+    at x."""
+    H, f = np.eye(2), np.array([-1.0, 0.0])
+    A, lower, upper = np.array([[1.0, 0.0]]), np.array([-10.0]), np.array([1.0 - 3e-14])
+    setup = qp._setup(H, A, lower, upper)
+    for eps, solved_expected in ((1e-14, False), (1e-7, True)):
+        assert qp._entry_within_tolerance(np.float64, eps, eps) == solved_expected
+        sol, solved, _ = qp._dual_active_set(setup, f, lower, upper, np.zeros(2), np.zeros(1), eps_abs=eps, eps_rel=eps)
+        assert bool(solved) == solved_expected and int(sol.iterations) == 0
+        np.testing.assert_allclose(np.asarray(sol.x), [1.0, 0.0], rtol=0, atol=1e-15)
+        np.testing.assert_allclose(float(sol.primal_residual), 3e-14, rtol=0.05)
+
+
 def test_warm_active_set_from_good_and_bad_starts():
     """Warm starts from the previous solutions finish at the start of the dual
     active-set phase (zero steps); garbage starts (more guessed rows than variables)
