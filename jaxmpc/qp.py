@@ -842,19 +842,17 @@ def _dual_start(s: QPSetup, q: _DualData, fs, working: QPWorkingSet, usable, *, 
 
 
 def _dual_phase_residuals(s: QPSetup, q: _DualData, fs, d: _Dual, y):
-    """:func:`_residuals` at the dual phase's last point, with z on the bound of the
-    working rows (as in the polish: the primal residual then also measures their
-    complementarity) and the nearest point of [l, u] elsewhere: (r_prim, r_dual,
-    prim_scale, dual_scale). ‖E⁻¹(A x − z)‖∞ is taken as the larger of the rows'
-    distances outside [l, u] and the working rows' distances from their bounds
-    (``bound_gap``, measured at the last point): one pass over the rows, where forming z
-    takes three with the norms of A x and z. The returned z puts only the rows with a
+    """:func:`_residuals` at the dual phase's last point: (r_prim, r_dual, prim_scale,
+    dual_scale). r_prim = ‖E⁻¹(A x − z)‖∞ with z on the bounds of the working rows (as
+    in the polish, it then also measures their complementarity) and the nearest point
+    of [l, u] elsewhere, taken as the larger of the rows' distances outside [l, u] (one
+    pass over the rows) and ``bound_gap``; the z returned puts only rows with a
     multiplier on their bounds, so r_prim is at least its residual. The primal scale is
     ‖E⁻¹ A x‖∞ of the last row choice (at the last point, for an optimal member),
     without OSQP's ‖E⁻¹ z‖∞: the tolerance is then no looser."""
     outside = jnp.max(jnp.maximum(d.Ax - q.upper, q.lower - d.Ax) / q.E)
     r_dual, dual_scale = _dual_residual(s, fs, d.x, y)
-    return jnp.maximum(jnp.maximum(outside, 0.0), d.bound_gap), r_dual, d.Ax_size, dual_scale
+    return jnp.maximum(outside, d.bound_gap), r_dual, d.Ax_size, dual_scale
 
 
 def _entry_within_tolerance(dtype, eps_abs, eps_rel) -> bool:
