@@ -1,4 +1,4 @@
-"""Batched QP throughput against OSQP looped from Python and the JAX QP solvers.
+"""Batched QP throughput against DAQP and OSQP looped from Python and the JAX QP solvers.
 
     python benchmarks/bench_qp.py [--runs 5] [--steps 200] [--peer-tol 1e-6] [--skip-peers]
                                   [--plants 20]
@@ -8,10 +8,13 @@
 Problems: condensed MPC QPs from closed-loop runs (``_mpc_problems``: quadruple tank,
 p = 20, q = 5, u, Δu and y rows: 10 variables, 60 two-sided rows), one shared (H, A)
 with many (F, lower, upper), runs × steps of them. jaxmpc: ``qp_setup`` once, then a
-vmapped ``qp_solve`` (float64) at its default tolerance: the interior point (default)
-and ADMM cold, the interior point warm-started from the previous step's solution
+vmapped ``qp_solve`` (float64) at its default tolerance: "auto" (the default: the dual
+active-set method alone, the set-up being known and H positive definite), "ipm" and
+ADMM cold, the interior point warm-started from the previous step's solution
 of the same run (the closed-loop case), and ``qp_solve_working`` started from the
-working set of the run's previous solve (what ``mpc_step`` does). OSQP: set up once,
+working set of the run's previous solve (what ``mpc_step`` does). DAQP (the peer to
+beat on small dense MPC QPs): ``daqp.solve`` per problem from Python, cold and
+warm-started from the previous QP's multipliers (a run's first QP cold). OSQP: set up once,
 ``update(q, l, u)`` and solve per problem, at eps 1e-4 and 1e-6, warm start on
 (median of 3 passes, each set up afresh). jaxopt's BoxOSQP and qpax, vmapped, at
 ``--peer-tol``. Accuracy: max relative objective gap to OSQP at eps 1e-10
@@ -31,6 +34,7 @@ Compile time is reported apart.
 import argparse
 import time
 
+import daqp
 import jax
 
 jax.config.update("jax_enable_x64", True)
@@ -62,6 +66,32 @@ def osqp_loop(H, A, F, L, U, eps, polish=False, repeats=3):
             xs.append(solver.solve().x)
         times.append((time.perf_counter() - t0) / len(F))
     return float(np.median(times)), np.array(xs)
+
+
+def daqp_loop(H, A, F, L, U, run_starts=None, repeats=3):
+    """(median seconds per QP over ``repeats`` passes, solutions of the last pass) of DAQP
+    called per QP from Python; with ``run_starts`` (a mask of the QPs that begin a run)
+    each other QP starts from the previous one's multipliers, as in a closed loop."""
+    times = []
+    for _ in range(repeats):
+        xs, lam = [], None
+        t0 = time.perf_counter()
+        for k, (f, lo, up) in enumerate(zip(F, L, U)):
+            start = None if run_starts is None or run_starts[k] else lam
+            x, _, flag, info = daqp.solve(H, f, A, up, lo, dual_start=start)
+            lam = info["lam"] if flag > 0 else None
+            xs.append(x)
+        times.append((time.perf_counter() - t0) / len(F))
+    return float(np.median(times)), np.array(xs)
+
+
+def daqp_rows(H, A, F, L, U, gap_of, run_starts):
+    """Table rows of the DAQP loop, cold and warm-started (call before any batched run)."""
+    rows = []
+    for label, starts in (("DAQP loop, cold", None), ("DAQP loop, warm start", run_starts)):
+        per, X = daqp_loop(H, A, F, L, U, starts)
+        rows.append((label, per, gap_of(X), "dual active set in C, from Python"))
+    return rows
 
 
 def osqp_rows(H, A, F, L, U, gap_of, note=""):
@@ -246,11 +276,13 @@ def main():
     ref = objective(X_ref)
     gap_of = lambda X: np.max(np.abs(objective(X) - ref) / np.maximum(1, np.abs(ref)))  # noqa: E731
 
-    osqp = osqp_rows(H, A, F, L, U, gap_of)
+    first = np.arange(batch) % args.steps == 0
+    osqp = daqp_rows(H, A, F, L, U, gap_of, first) + osqp_rows(H, A, F, L, U, gap_of)
     plants = many_plants(args.plants, args.steps) if args.plants else None
     setup = jm.qp_setup(H, A, L[0], U[0])
     rows = []
-    for label, options in [("jaxmpc ipm (default)", {}), ("jaxmpc admm", dict(method="admm"))]:
+    for label, options in [("jaxmpc auto (default)", {}), ("jaxmpc ipm", dict(method="ipm")),
+                           ("jaxmpc admm", dict(method="admm"))]:
         solve = jax.jit(jax.vmap(lambda f, lo, up: jm.qp_solve(setup, f, lo, up, **options)))
         compile_s, run_s = time_compiled(solve, F, L, U, repeats=3)
         sol = solve(F, L, U)
@@ -261,13 +293,12 @@ def main():
     # The closed-loop case: each QP warm-started from the previous step's solution of its
     # run (as OSQP's warm start does in its loop), the first step of a run cold.
     cold = jax.jit(jax.vmap(lambda f, lo, up: jm.qp_solve(setup, f, lo, up)))(F, L, U)
-    first = np.arange(batch) % args.steps == 0
     X0 = np.where(first[:, None], 0.0, np.roll(np.asarray(cold.x), 1, axis=0))
     Y0 = np.where(first[:, None], 0.0, np.roll(np.asarray(cold.y), 1, axis=0))
     warm = jax.jit(jax.vmap(lambda f, lo, up, x0, y0: jm.qp_solve(setup, f, lo, up, x0, y0)))
     compile_s, run_s = time_compiled(warm, F, L, U, X0, Y0, repeats=3)
     sol = warm(F, L, U, X0, Y0)
-    rows.append(("jaxmpc ipm, warm start", run_s / batch, gap_of(np.asarray(sol.x)),
+    rows.append(("jaxmpc auto, warm start", run_s / batch, gap_of(np.asarray(sol.x)),
                  f"compile {compile_s:.1f} s, {int(np.sum(np.asarray(sol.iterations) == 0))}/{batch} "
                  f"solved at the warm start (zero dual active-set steps)"))
     # The controllers' case (mpc_step): each QP started from the working set that its

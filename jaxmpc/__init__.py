@@ -8,6 +8,7 @@ The library never changes global JAX configuration: for float64, turn on JAX's
 from importlib.metadata import PackageNotFoundError, version
 
 from ._checks import Status, status_name
+from ._compile import enable_compilation_cache, jit
 from ._linalg import spectral_radius
 from .controllers import (LQGInfo, LQGParams, LQGState, MPCGains, MPCInfo, MPCParams, MPCState,
                           lqg_design, lqg_init, lqg_step, mpc_design, mpc_init, mpc_step,
@@ -46,7 +47,8 @@ __all__ = [
     "augmented_prediction", "augmented_target", "c2d", "closed_loop", "closed_loop_metrics",
     "closed_loop_objective", "constrained_target", "constrained_target_design",
     "control_horizon_blocks", "covariance_sqrt", "dare", "disturbance_bias", "dlyap", "draw_noise",
-    "innovation_bias_prediction", "innovation_bias_target", "input_bias", "kalman_filter",
+    "enable_compilation_cache",
+    "innovation_bias_prediction", "innovation_bias_target", "input_bias", "jit", "kalman_filter",
     "kalman_predictor", "kalman_predictor_finite", "lqg_closed_loop", "lqg_controller",
     "lqg_design", "lqg_init", "lqg_step", "lqr", "lqr_finite", "mpc_constraint_bounds",
     "mpc_constraint_matrix", "mpc_controller", "mpc_design", "mpc_hessian", "mpc_init",

@@ -11,7 +11,11 @@ and ``summary.csv`` to ``--out``. ``--config FILE.json`` sets the same options
 plants) against scipy.
 
 Float64 is used inside a scoped ``jax.enable_x64`` context, never set globally. ``demo``
-sets XLA's compile-time flags (:mod:`jaxmpc._compile`) unless XLA_FLAGS is set.
+sets XLA's compile-time flags (:mod:`jaxmpc._compile`) unless XLA_FLAGS is set. Both
+commands keep JAX's persistent compilation cache in a per-user folder
+(:func:`jaxmpc.enable_compilation_cache`; JAXMPC_CACHE_DIR moves it), so a second run
+loads its programs instead of compiling them; ``--no-cache`` or JAXMPC_CACHE=0 turns
+it off.
 """
 
 from __future__ import annotations
@@ -199,13 +203,18 @@ def main(argv=None) -> None:
     demo.add_argument("--out", type=str, help="output folder (default jaxmpc-output)")
     demo.add_argument("--float32", action="store_true", default=None, help="float32 instead of float64")
     demo.add_argument("--config", type=pathlib.Path, help="JSON file with any of the options above")
+    demo.add_argument("--no-cache", action="store_true", help="no persistent compilation cache")
     design = sub.add_parser("design", help="batched LQG design demo against scipy")
     design.add_argument("--runs", type=int, default=1000, help="number of perturbed plants")
     design.add_argument("--seed", type=int, default=0)
     design.add_argument("--spread", type=float, default=0.05, help="relative parameter spread")
     design.add_argument("--out", type=pathlib.Path, default=pathlib.Path("jaxmpc-output"))
     design.add_argument("--float32", action="store_true", help="run in float32 instead of float64")
+    design.add_argument("--no-cache", action="store_true", help="no persistent compilation cache")
     args = parser.parse_args(argv)
+    if not args.no_cache and os.environ.get("JAXMPC_CACHE", "1") != "0":
+        from ._compile import enable_compilation_cache
+        enable_compilation_cache(min_compile_seconds=0.0)
     if args.command == "design":
         if args.runs < 1:
             parser.error("--runs must be at least 1")

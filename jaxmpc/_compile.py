@@ -1,21 +1,131 @@
-"""XLA settings for compile-bound work: the test suite and the command line's study.
+"""Compiling for time to first answer: per-program XLA options and the persistent cache.
 
-A Monte Carlo study or a test compiles one large program (the QP solver's phases in a
-closed-loop scan) and runs it for seconds, so XLA's CPU compile time dominates. Two
-settings halve it, with the same results: LLVM at optimisation level 0, and (jaxlib
-0.10) the CPU kernel emitters that precede the MLIR fusion emitters, which put each
-fusion through an MLIR pipeline of its own (about 20 ms apiece). They slow long runs
-(the benchmarks keep the defaults). XLA reads XLA_FLAGS once, when JAX starts its
-backend, and aborts on a flag it does not know, so the second is given for the
-tested jaxlib series only. The library itself never sets them.
+jaxmpc's programs are loop-heavy (solver phases inside a closed-loop scan), and on CPU
+XLA spends most of their first call compiling them, most of it in LLVM's optimisation
+of each kernel and, in jaxlib 0.10, in the MLIR fusion emitters, which put each fusion
+through a pipeline of its own. Two options cut that with the same results: a lower
+LLVM optimisation level, and (jaxlib 0.10) the CPU kernel emitters that preceded the
+fusion emitters. At level 1 jaxmpc's closed loops compile about twice as fast as at
+XLA's default (2) and run as fast; at level 0 they compile about twice as fast again
+and run several times slower (loops are not vectorised), which a one-problem call never
+notices.
+
+:func:`jit` is ``jax.jit`` with those options on CPU, given per program (as
+``compiler_options``), so no global setting changes: jaxmpc's own entry points
+compile with it (level 0 for one-problem calls and designs, level 1 for studies and
+tuning objectives), and a user may wrap a closed loop in it. :func:`fast_compile_flags`
+is the same as XLA_FLAGS, for processes that compile only small programs (the test
+suite). :func:`enable_compilation_cache` is the opt-in to JAX's persistent cache,
+which the command line turns on by default.
 """
 
+from __future__ import annotations
+
+import functools
+import os
 from importlib.metadata import version
+
+import jax
+
+
+def fast_compile_options(backend: str = "cpu", level: int = 0) -> dict:
+    """The XLA options of :func:`jit` for ``backend`` (none but on CPU) and LLVM
+    optimisation ``level``."""
+    if backend != "cpu":
+        return {}
+    options = {"xla_backend_optimization_level": level}
+    if version("jaxlib").startswith("0.10."):  # XLA rejects an option it does not know
+        options["xla_cpu_use_fusion_emitters"] = False
+    return options
 
 
 def fast_compile_flags() -> str:
-    """XLA_FLAGS for compile-bound work (module docstring)."""
-    flags = ["--xla_backend_optimization_level=0"]
-    if version("jaxlib").startswith("0.10."):
-        flags.append("--xla_cpu_use_fusion_emitters=false")
-    return " ".join(flags)
+    """:func:`fast_compile_options` at level 0 as XLA_FLAGS (read once, when JAX starts
+    its backend)."""
+    return " ".join(f"--{k}={str(v).lower()}" for k, v in fast_compile_options().items())
+
+
+def top_level(args) -> bool:
+    """Whether a call with ``args`` happens outside any JAX transformation (only there
+    may a jit carry compiler options). JAX's own test where it has one, else whether no
+    argument is a tracer."""
+    clean = getattr(getattr(getattr(jax, "_src", None), "core", None), "trace_state_clean", None)
+    if clean is not None:
+        return clean()
+    return not any(isinstance(v, jax.core.Tracer) for v in jax.tree_util.tree_leaves(args))
+
+
+class _FastCompiled:
+    """A jitted function that compiles with :func:`fast_compile_options` of the default
+    backend, chosen at the first call (so that creating one at import starts no backend).
+    Called inside another transformation it is a plain ``jax.jit``: the outermost jit
+    compiles the whole program with its own options."""
+
+    def __init__(self, fun, level, jit_kwargs):
+        functools.update_wrapper(self, fun, updated=())  # name and docs; not fun's __dict__
+        self._fun, self._level, self._jit_kwargs, self._by_backend = fun, level, jit_kwargs, {}
+        self._nested = jax.jit(fun, **jit_kwargs)
+
+    def _jitted(self):
+        backend = jax.default_backend()
+        jitted = self._by_backend.get(backend)
+        if jitted is None:
+            options = fast_compile_options(backend, int(os.environ.get("JAXMPC_XLA_LEVEL", self._level)))
+            jitted = jax.jit(self._fun, compiler_options=options, **self._jit_kwargs) if options else self._nested
+            self._by_backend[backend] = jitted
+        return jitted
+
+    def __call__(self, *args, **kwargs):
+        jitted = self._jitted() if top_level((args, kwargs)) else self._nested
+        return jitted(*args, **kwargs)
+
+    def __getattr__(self, name):  # lower, trace, eval_shape, ... of the jitted function
+        return getattr(self._jitted(), name)
+
+
+def jit(fun=None, /, *, level: int | None = 1, **jit_kwargs):
+    """``jax.jit(fun, **jit_kwargs)`` compiled on CPU with :func:`fast_compile_options`
+    at LLVM optimisation ``level``: 1 (the default) about halves the compile time of
+    jaxmpc's closed loops with the same run speed; 0 halves it again and runs them
+    several times slower (a first answer, a short study, a test); ``None`` is plain
+    ``jax.jit`` (XLA's level 2). The environment variable JAXMPC_XLA_LEVEL, read at a
+    program's first call, sets the level of every such program (the test suite sets
+    0). Usable as a decorator, with or without arguments.
+
+    >>> import jax.numpy as jnp
+    >>> double = jit(lambda x: 2 * x)
+    >>> int(double(jnp.int32(21)))
+    42
+    """
+    if fun is None:
+        return functools.partial(jit, level=level, **jit_kwargs)
+    if level is None:
+        return jax.jit(fun, **jit_kwargs)
+    return _FastCompiled(fun, int(level), jit_kwargs)
+
+
+def default_cache_dir() -> str:
+    """The per-user persistent cache folder: JAXMPC_CACHE_DIR, else
+    $XDG_CACHE_HOME/jaxmpc/xla (~/.cache/jaxmpc/xla)."""
+    if os.environ.get("JAXMPC_CACHE_DIR"):
+        return os.environ["JAXMPC_CACHE_DIR"]
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "jaxmpc", "xla")
+
+
+def enable_compilation_cache(path: str | os.PathLike | None = None, min_compile_seconds: float = 0.5) -> str:
+    """Turn on JAX's persistent compilation cache in ``path`` (default
+    :func:`default_cache_dir`), so that a later process loads a program compiled before
+    instead of compiling it again: the one-line opt-in for scripts and notebooks.
+    Programs that compile in under ``min_compile_seconds`` are not stored. This sets
+    JAX's global cache options, which importing jaxmpc never does. Returns the folder.
+
+    >>> import jaxmpc as jm
+    >>> jm.enable_compilation_cache()  # doctest: +SKIP
+    """
+    folder = os.fspath(path) if path is not None else default_cache_dir()
+    os.makedirs(folder, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", folder)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_seconds))
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return folder

@@ -63,31 +63,32 @@ def mm(a, b):
     return jnp.matmul(a, b, precision=HIGHEST)
 
 
-SOLVE_UNROLL_MAX = 10  # solve() eliminates in array form up to this size, calls LAPACK above
+SOLVE_ELIMINATE_MAX = 10  # solve() eliminates in array form up to this size, calls LAPACK above
 
 
 def solve(M, rhs):
     """M⁻¹ rhs for a general square M (rhs a matrix).
 
-    Up to ``SOLVE_UNROLL_MAX`` by Gauss–Jordan elimination with partial pivoting in
-    array form (a static loop over pivots; the pivot row swapped in by a one-hot
-    update). Under ``vmap`` on CPU that beats LAPACK's batched LU with 2n right-hand
-    sides 2.5x at n = 4 and, in a loop of doubling-like steps, 1.4x at n = 10
-    (float64, 10,000 members); compile time grows with n, so larger systems go to
-    ``jnp.linalg.solve``.
+    Up to ``SOLVE_ELIMINATE_MAX`` by Gauss–Jordan elimination with partial pivoting in
+    array form: a loop over the pivots (one loop body in the program, whatever n), the
+    pivot row swapped in by a one-hot update. Under ``vmap`` on CPU that beats LAPACK's
+    batched LU with 2n right-hand sides; larger systems go to ``jnp.linalg.solve``.
     """
     n = M.shape[0]
-    if n > SOLVE_UNROLL_MAX:
+    if n > SOLVE_ELIMINATE_MAX:
         return jnp.linalg.solve(M, rhs)
-    aug = jnp.concatenate([M, rhs], axis=1)
     rows = jnp.arange(n)
-    for k in range(n):
-        pivot = jnp.argmax(jnp.where(rows >= k, jnp.abs(aug[:, k]), -1.0))
+
+    def pivot_step(k, aug):
+        column = lax.dynamic_index_in_dim(aug, k, axis=1, keepdims=False)
+        pivot = jnp.argmax(jnp.where(rows >= k, jnp.abs(column), -1.0))
         to_k = (rows == k).astype(M.dtype) - (rows == pivot).astype(M.dtype)
         aug = aug - to_k[:, None] * (aug[k] - aug[pivot])[None, :]  # swap rows k and pivot
-        row = aug[k] / aug[k, k]
-        aug = (aug - aug[:, k, None].at[k].set(0.0) * row[None, :]).at[k].set(row)
-    return aug[:, n:]
+        row = aug[k] / lax.dynamic_index_in_dim(aug[k], k, keepdims=False)
+        factor = jnp.where(rows == k, 0.0, lax.dynamic_index_in_dim(aug, k, axis=1, keepdims=False))
+        return jnp.where((rows == k)[:, None], row[None, :], aug - factor[:, None] * row[None, :])
+
+    return lax.fori_loop(0, n, pivot_step, jnp.concatenate([M, rhs], axis=1))[:, n:]
 
 
 def symmetrize(x):
@@ -156,7 +157,7 @@ def stein_doubling(A, Q, max_iter: int = 60):
     return symmetrize(X), converged
 
 
-UNROLL_MAX = 32  # spd_inverse unrolls its elimination up to this size
+SPLIT_ABOVE = 32  # spd_inverse eliminates in one loop up to this size, splits in halves above
 
 
 def spd_inverse(K):
@@ -167,25 +168,30 @@ def spd_inverse(K):
     ``vmap``: with jaxlib 0.10 on CPU, batched LAPACK calls (``cho_factor``,
     ``linalg.inv``) nested in ``while_loop``/``fori_loop`` under ``vmap`` were seen to
     deadlock in the FFI's parallel batch map for batches of about 800 and more. Up to
-    ``UNROLL_MAX`` the elimination is unrolled with static indices; a larger K is split
-    in halves [[A, B], [Bᵀ, D]] and inverted through the Schur complement
-    S = D − Bᵀ A⁻¹ B (SPD too), so most of the work is matrix products (at n = 50 and
-    100 about 10x faster batched than a rolled elimination loop).
+    ``SPLIT_ABOVE`` the elimination is one loop over the pivots (one loop body in the
+    program, whatever n, where an unrolled elimination compiled n copies); a larger K is
+    split in halves [[A, B], [Bᵀ, D]] and inverted through the Schur complement
+    S = D − Bᵀ A⁻¹ B (SPD too), so most of the work is matrix products.
     """
     n = K.shape[0]
-    if n > UNROLL_MAX:
+    if n > SPLIT_ABOVE:
         h = n // 2
         A_inv = spd_inverse(K[:h, :h])
         AB = A_inv @ K[:h, h:]
         S_inv = spd_inverse(K[h:, h:] - K[:h, h:].T @ AB)
         upper_right = -AB @ S_inv
         return symmetrize(jnp.block([[A_inv - upper_right @ AB.T, upper_right], [upper_right.T, S_inv]]))
-    M = K
-    for k in range(n):
-        row = (M[k] / M[k, k]).at[k].set(1.0 / M[k, k])
-        M = M.at[:, k].set(0.0) - jnp.outer(M[:, k].at[k].set(0.0), row)
-        M = M.at[k].set(row)
-    return symmetrize(M)
+    index = jnp.arange(n)
+
+    def pivot_step(k, M):
+        at_k = index == k
+        column = lax.dynamic_index_in_dim(M, k, axis=1, keepdims=False)
+        inverse_pivot = 1.0 / column[k]
+        row = jnp.where(at_k, inverse_pivot, M[k] * inverse_pivot)
+        M = jnp.where(at_k[None, :], 0.0, M) - jnp.outer(jnp.where(at_k, 0.0, column), row)
+        return jnp.where(at_k[:, None], row[None, :], M)
+
+    return symmetrize(lax.fori_loop(0, n, pivot_step, K))
 
 
 def masked(ok, x):

@@ -16,6 +16,7 @@ import numpy as np
 
 from . import _checks
 from ._checks import Status
+from ._compile import jit
 from ._linalg import affine
 from .kalman import solve_kalman_filter, solve_kalman_predictor
 from .model import AugmentedModel, LinearModel, Noise, validate_model, validate_noise
@@ -101,9 +102,18 @@ def lqg_design(model: LinearModel | AugmentedModel, Wx, Wu, noise: Noise | None 
       104–115; from :func:`~jaxmpc.output_bias` and friends) with ``noise`` and
       ``alpha`` None: the augmented Kalman gain estimates β and η, and the targets are
       those of eqs. 114–115.
+
+    Called eagerly, the design is one compiled program (its inputs are checked first).
     """
     if estimator not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
+    _estimator_model(model, noise, alpha, "lqg_design")
+    for name, weight in (("Wx", Wx), ("Wu", Wu)):
+        _checks.check_symmetric(name, _checks.as_array(name, weight, None, ndim=2))
+    return _lqg_design_jit(model, Wx, Wu, noise, alpha, estimator=estimator)
+
+
+def _lqg_design(model, Wx, Wu, noise, alpha, *, estimator) -> LQGParams:
     est, est_noise, Gamma_beta, C_eta = _estimator_model(model, noise, alpha, "lqg_design")
     dtype = est.Phi.dtype
     n = Gamma_beta.shape[0]
@@ -119,6 +129,9 @@ def lqg_design(model: LinearModel | AugmentedModel, Wx, Wu, noise: Noise | None 
     alpha = jnp.broadcast_to(jnp.asarray(1.0 if alpha is None else alpha, dtype), (est.r,))
     status = jnp.maximum(jnp.maximum(lq.status, kf.status), targets.status)
     return LQGParams(est.Phi, est.Gamma, est.C, lq.G, L, alpha, targets, status, Lc, Gamma_beta, C_eta)
+
+
+_lqg_design_jit = jit(_lqg_design, level=0, static_argnames=("estimator",))
 
 
 def lqg_init(params: LQGParams, x_hat0=None) -> LQGState:
@@ -255,7 +268,33 @@ def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int,
     With an :class:`~jaxmpc.AugmentedModel` (output, input or disturbance bias) and
     ``noise`` and ``alpha`` None, the predictions are those of the augmented model
     (eqs. 142–145) driven by its raw innovation e_a(k) (α = 0), with the augmented
-    Kalman gain (eqs. 110–113, corrected)."""
+    Kalman gain (eqs. 110–113, corrected).
+
+    Called eagerly, the design is one compiled program (its inputs are checked first)."""
+    _estimator_model(model, noise, alpha, "mpc_design")
+    for name, pair in (("u_bounds", u_bounds), ("du_bounds", du_bounds), ("y_bounds", y_bounds)):
+        _check_bound_pair(name, pair)
+    blocks = None if blocks is None else tuple(int(b) for b in blocks)
+    return _mpc_design_jit(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bounds, gamma,
+                           slack_weight, p=p, q=q, blocks=blocks, p1=p1, soft_outputs=bool(soft_outputs))
+
+
+def _check_bound_pair(name, pair):
+    """A (low, high) pair of concrete bounds: no NaN (±inf for none) and low ≤ high."""
+    if not isinstance(pair, tuple | list) or len(pair) != 2:
+        raise ValueError(f"{name} must be a (low, high) pair, got {pair!r}")
+    low, high = pair
+    if not (_checks._is_concrete(low) and _checks._is_concrete(high)):
+        return
+    low, high = np.asarray(low, np.float64), np.asarray(high, np.float64)
+    if np.any(np.isnan(low)) or np.any(np.isnan(high)):
+        raise ValueError(f"{name} has NaN entries (use ±inf for absent bounds)")
+    if np.any(low > high):
+        raise ValueError(f"{name}: low must not exceed high")
+
+
+def _mpc_design(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bounds, gamma, slack_weight, *,
+                p, q, blocks, p1, soft_outputs) -> MPCParams:
     augmented = isinstance(model, AugmentedModel)
     model, noise, _, _ = _estimator_model(model, noise, alpha, "mpc_design")
     kf = solve_kalman_predictor(model.Phi, model.C, noise.R1, noise.R2, noise.R12)
@@ -284,6 +323,9 @@ def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int,
                      u_bounds, du_bounds, y_bounds, f_slack, kf.status)
 
 
+_mpc_design_jit = jit(_mpc_design, level=0, static_argnames=("p", "q", "blocks", "p1", "soft_outputs"))
+
+
 def mpc_init(params: MPCParams, x_hat0=None, u_prev=None) -> MPCState:
     dtype = params.Phi.dtype
     n, m, r = params.Phi.shape[0], params.Gamma.shape[1], params.C.shape[0]
@@ -295,7 +337,7 @@ def mpc_init(params: MPCParams, x_hat0=None, u_prev=None) -> MPCState:
     return MPCState(x_hat0, jnp.zeros(r, dtype), u_prev, plan, jnp.zeros(n_rows, dtype), qp_working_set(params.qp))
 
 
-def mpc_step(params: MPCParams, state: MPCState, y, r):
+def mpc_step(params: MPCParams, state: MPCState, y, r, *, qp_method="auto"):
     """One sample of conventional MPC:
 
     e(k) = y(k) − C x̂(k|k−1);  e_f(k) = α e_f(k−1) + (1 − α) e(k)        (44, 95)
@@ -304,13 +346,16 @@ def mpc_step(params: MPCParams, state: MPCState, y, r):
 
     with R(k) the reference trajectory of eq. 163 (r(k) itself for γ = 0). The QP is warm-started from the previous plan
     shifted by one move. If it fails, the previous plan, shifted, is applied (clipped to
-    the input bounds) and ``info.fallback`` is set; u(k) is never NaN.
+    the input bounds) and ``info.fallback`` is set; u(k) is never NaN. ``qp_method`` is
+    :func:`~jaxmpc.qp_solve`'s ``method``: with "auto", a design that is a constant of
+    the traced loop (closed over, as in the README) and has a positive-definite Hessian
+    compiles the dual active-set method alone, a fraction of the program.
     """
     p = params
     e = y - p.C @ state.x_hat
     e_f = p.alpha * state.e_f + (1.0 - p.alpha) * e
     F, lower, upper = affine(partial(_qp_vectors, p), state.x_hat, e_f, state.u_prev, r, y)
-    u, state, info = solve_move_plan(p, state, e, F, lower, upper)
+    u, state, info = solve_move_plan(p, state, e, F, lower, upper, qp_method)
     x_hat = p.Phi @ state.x_hat + p.Gamma @ u + p.L @ e
     return u, state._replace(x_hat=x_hat, e_f=e_f, u_prev=u), info
 
@@ -331,17 +376,19 @@ def _qp_vectors(p: MPCParams, x_hat, e_f, u_prev, r, y):
     return F, lower, upper
 
 
-def solve_move_plan(params, state: MPCState, e, F, lower, upper):
+def solve_move_plan(params, state: MPCState, e, F, lower, upper, qp_method="auto"):
     """Solve an MPC step's QP from the previous QP's working set, warm-started from the
     previous plan shifted by one move, with the fallback of :func:`mpc_step`: (u, the
-    state with the new plan, duals and working set, :class:`MPCInfo`).
+    state with the new plan, duals and working set, :class:`MPCInfo`). ``qp_method`` is
+    :func:`~jaxmpc.qp_solve`'s ``method``.
 
     ``params`` needs ``qp``, ``prediction``, ``u_bounds`` and ``Gamma``; a soft QP has
     one slack after the moves."""
     m, n_u = params.Gamma.shape[1], params.prediction.S_u.shape[1]
     moves = state.plan[:n_u]
     shifted = jnp.concatenate([moves[m:], moves[-m:], state.plan[n_u:]])
-    sol, working = qp_solve_working(params.qp, F, lower, upper, state.working, x0=shifted, y0=state.duals)
+    sol, working = qp_solve_working(params.qp, F, lower, upper, state.working, x0=shifted, y0=state.duals,
+                                    method=qp_method)
     ok = (sol.status == Status.SOLVED) | (sol.status == Status.SOLVED_INACCURATE)
     plan = jnp.where(ok, sol.x, shifted)
     u_low, u_high = params.u_bounds

@@ -15,6 +15,7 @@ import numpy as np
 from jax import lax
 
 from . import _checks
+from ._compile import jit
 from ._linalg import mm, solve, symmetrize
 from .riccati import _iteration_settings, _solve_dare_jit, _validate_dare, raise_if_failed
 
@@ -97,7 +98,7 @@ def _filter_from_predictor(Phi, C, R2, R12, sol: KalmanSolution) -> KalmanFilter
                                 sol.closed_loop_radius)
 
 
-_filter_from_predictor_jit = jax.jit(_filter_from_predictor)
+_filter_from_predictor_jit = jit(_filter_from_predictor, level=0)
 
 
 def solve_kalman_filter(Phi, C, R1, R2, R12=None, *, max_iter=None, tol=None) -> KalmanFilterSolution:
@@ -137,7 +138,7 @@ def _kalman_predictor_finite(Phi, C, R1, R2, R12, P_init, N):
     return L, jnp.concatenate([P_init[None], P], axis=0)
 
 
-_kalman_predictor_finite_jit = jax.jit(_kalman_predictor_finite, static_argnames=("N",))
+_kalman_predictor_finite_jit = jit(_kalman_predictor_finite, level=0, static_argnames=("N",))
 
 
 def kalman_predictor_finite(Phi, C, R1, R2, P_init, N, R12=None):

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from . import _checks
+from ._compile import jit
 from ._linalg import mm
 
 
@@ -106,6 +107,14 @@ def noise_from_innovations(L, Ve) -> Noise:
     return Noise(mm(mm(L, Ve), L.T), Ve, mm(L, Ve))
 
 
+@jit(level=0)
+def _zoh_exponential(A, inputs, dt):
+    """expm([[A, inputs], [0, 0]]·dt): one compiled program for an eager call."""
+    n, k = A.shape[0], inputs.shape[1]
+    block = jnp.zeros((n + k, n + k), A.dtype).at[:n, :n].set(A).at[:n, n:].set(inputs)
+    return jax.scipy.linalg.expm(block * dt)
+
+
 def c2d(A, B, C, dt, Bd=None, Cr=None) -> LinearModel:
     """Zero-order-hold discretisation of dx/dt = A x + B u + Bd d, y = C x.
 
@@ -121,9 +130,7 @@ def c2d(A, B, C, dt, Bd=None, Cr=None) -> LinearModel:
         [B, _checks.as_array("Bd", Bd, dtype, ndim=2)], axis=1)
     if inputs.shape[0] != n:
         raise ValueError(f"Bd must have {n} rows, got shape {Bd.shape}")
-    k = inputs.shape[1]
-    block = jnp.zeros((n + k, n + k), dtype).at[:n, :n].set(A).at[:n, n:].set(inputs)
-    E = jax.scipy.linalg.expm(block * jnp.asarray(dt, dtype))
+    E = _zoh_exponential(A, inputs, jnp.asarray(dt, dtype))
     m = B.shape[1]
     Gamma_d = None if Bd is None else E[:n, n + m:]
     Cr = None if Cr is None else _checks.as_array("Cr", Cr, dtype, ndim=2)

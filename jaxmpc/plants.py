@@ -4,12 +4,15 @@ Example 1, and a seeded random-plant generator."""
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Callable, NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
+from ._compile import jit
 from .model import LinearModel, Noise, c2d
 
 # Johansson (2000), "The quadruple-tank process", IEEE Trans. Control Syst. Technol. 8(3).
@@ -38,6 +41,11 @@ def quadruple_tank(setting: str = "minimum_phase", dt: float = 5.0) -> LinearMod
 
 
 def _tank(h0, k, gamma, outlet, dt) -> LinearModel:
+    return c2d(*_tank_continuous(h0, k, gamma, outlet), dt)
+
+
+def _tank_continuous(h0, k, gamma, outlet):
+    """The linearised tank's continuous-time (A, B, C)."""
     (k1, k2), (g1, g2) = k, gamma
     T = _TANK_AREA / outlet * np.sqrt(2.0 * h0 / _G)
     a1, a2, a3, a4 = _TANK_AREA
@@ -54,7 +62,7 @@ def _tank(h0, k, gamma, outlet, dt) -> LinearModel:
         [(1 - g1) * k1 / a4, 0],
     ])
     C = np.array([[_KC, 0, 0, 0], [0, _KC, 0, 0]])
-    return c2d(A, B, C, dt)
+    return A, B, C
 
 
 class NonlinearPlant(NamedTuple):
@@ -151,12 +159,20 @@ def quadruple_tank_family(count: int, spread: float = 0.05, seed: int = 0,
     if setting not in _SETTINGS:
         raise ValueError(f"setting must be one of {sorted(_SETTINGS)}, got {setting!r}")
     p, rng = _SETTINGS[setting], np.random.default_rng(seed)
-    models = []
+    systems = []
     for _ in range(count):
         scale = lambda v: np.asarray(v) * (1 + spread * rng.standard_normal(np.shape(v)))  # noqa: E731
         k, gamma = scale(p["k"]), np.clip(scale(p["gamma"]), 0.05, 0.95)
-        models.append(_tank(np.asarray(p["h0"]), k, gamma, scale(_OUTLET_AREA), dt))
-    return LinearModel(*(np.stack(M) for M in zip(*[(m.Phi, m.Gamma, m.C) for m in models])))
+        systems.append(_tank_continuous(np.asarray(p["h0"]), k, gamma, scale(_OUTLET_AREA)))
+    A, B, C = (np.stack(M) for M in zip(*systems))
+    family = _c2d_batch(A, B, C, float(dt))
+    return LinearModel(*(np.asarray(M) for M in family[:3]))
+
+
+@partial(jit, static_argnames=("dt",))
+def _c2d_batch(A, B, C, dt):
+    """:func:`~jaxmpc.c2d` of stacked plants, as one compiled program."""
+    return jax.vmap(lambda A, B, C: c2d(A, B, C, dt))(A, B, C)
 
 
 def cstr(dt: float = 0.1, measured: str = "temperature") -> LinearModel:

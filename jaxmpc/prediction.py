@@ -22,6 +22,7 @@ import numpy as np
 from jax import lax
 
 from . import _checks
+from ._compile import jit
 from ._linalg import mm, mv
 
 
@@ -107,7 +108,7 @@ def _build(Phi, Gamma, C, first_step, p, blocks, disturbance):
     return Prediction(S_x, S_u, S_d.reshape(p * r, -1), Lam, Lam0, expand)
 
 
-_build_jit = jax.jit(_build, static_argnames=("p", "blocks", "disturbance"))
+_build_jit = jit(_build, level=0, static_argnames=("p", "blocks", "disturbance"))
 
 
 def _validate_system(Phi, Gamma, C, gain, gain_name):

@@ -2,9 +2,9 @@
 
 Set-up (:func:`qp_setup`, once per (H, A)): modified Ruiz equilibration of the KKT
 matrix and cost scaling (OSQP §5.1), ADMM step sizes and factor. A closed loop that
-only changes (f, lower, upper) reuses it. Two methods solve on the scaled problem:
+only changes (f, lower, upper) reuses it. The methods solve on the scaled problem:
 
-``method="ipm"`` (default) has three phases:
+``method="ipm"`` has three phases:
 
 1. A dual active-set method (Goldfarb and Idnani, 1983, in the explicit form of DAQP,
    Arnström, Bemporad and Axehill, 2022) for positive-definite H: from a dual-feasible
@@ -16,11 +16,9 @@ only changes (f, lower, upper) reuses it. Two methods solve on the scaled proble
    with G⁻¹ computed afresh (:func:`qp_solve`), or, failing those, the empty set at the
    unconstrained minimum; the first steps drop its rows with λ < 0 one at a time. In a
    closed loop the previous solution mostly has the right active set, and then it ends
-   in zero steps (measured on 1,000 closed-loop quadruple-tank MPC QPs, 10 variables,
-   60 rows, from the previous working set: 81%, and 8% more in one or two steps; from
-   cold 70%, the unconstrained minimum being feasible). The others take about one step
-   per row that enters or leaves: up to 26 there. The steps cost a few n×n mat-vecs
-   each, where an interior-point step needs an n×n inverse and 6–14 steps.
+   in zero steps; the others take about one step per row that enters or leaves. The
+   steps cost a few n×n mat-vecs each, where an interior-point step needs an n×n
+   inverse and 6–14 steps.
 2. Members it leaves unsolved (semi-definite H, a step cap of ``DUAL_STEPS`` × n, an
    infeasible problem) go on to a Mehrotra predictor–corrector interior point from
    x0. Each row with a finite bound gets a slack and a multiplier; equality rows a free
@@ -32,10 +30,17 @@ only changes (f, lower, upper) reuses it. Two methods solve on the scaled proble
    certificate (OSQP §3.3's tests on its last step, δy for primal, δx for dual
    infeasibility), or when rounding stalls it near the solution (it keeps the best
    iterate). An active-set polish on its active set then lands on the bounds.
-3. Members it leaves with neither a solution nor a certificate (MAX_ITERATIONS)
-   continue in ADMM from its point. (On 66 infeasible closed-loop MPC QPs the interior
-   point certified all in 7–20 steps, where ADMM from its point left 15 uncertified at
-   its cap of 4,000 iterations.)
+3. Members it leaves with neither a solution nor a certificate (MAX_ITERATIONS: in
+   float32, rounding can stall it) continue in ADMM from its point.
+
+``method="dual"`` is the first phase alone, for positive-definite H: a member it
+leaves is PRIMAL_INFEASIBLE where the dual ray of its last step certifies it
+(Goldfarb and Idnani's test, checked as OSQP's), else MAX_ITERATIONS. Its program is a
+fraction of the size, and compiles in a fraction of the time. ``method="auto"`` (the
+default of :func:`qp_solve`, :func:`qp_solve_working` and :func:`solve_qp`) is "dual"
+where the set-up is known before tracing with a positive-definite H, and "ipm"
+otherwise; an eager call that "dual" leaves unsolved is solved again by "ipm", and
+inside a traced program (no second try) "dual" is taken in float64 only.
 
 Under ``vmap`` a loop runs until its slowest member is done, so the members that the
 start leaves running go through a work queue of lanes, each lane taking the next
@@ -71,7 +76,8 @@ and 28 for the OSQP loop at 1e-6, 10 variables, batch of 1,000).
 Inverses use :func:`~jaxmpc._linalg.spd_inverse` (no LAPACK call inside the loops;
 see there for the jaxlib deadlock this avoids). Work under ``vmap`` is bounded by
 ``max_iter`` (default 50 interior-point steps, then 4,000 ADMM iterations for members
-left unsolved). A batch member's result equals its solo solve.
+left unsolved; 4n dual steps for "dual").
+A batch member's result equals its solo solve.
 
 Gradients (:func:`solve_qp`) are implicit: the KKT system on the active set at the
 solution, never the unrolled iterations; members that did not solve get zero
@@ -88,9 +94,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from . import _checks
-from ._checks import Status
+from . import _checks, _compile
 from ._batching import iterate, per_setup, unless
+from ._checks import Status
+from ._compile import jit
 from ._linalg import HIGHEST, masked, mm, mv, spd_inverse
 
 RHO_EQ_SCALE = 1e3
@@ -101,7 +108,7 @@ POLISH_ROUNDS = 2
 EQ_QP_ITERS = 10
 WARM_EQ_QP_ITERS = 4  # equality-QP steps of the interior point's polish (ADMM's: EQ_QP_ITERS)
 DUAL_STEPS = 4  # the dual active-set phase's step cap, per variable (random dense QPs with about n active rows take up to 3.8n)
-METHODS = {"ipm": 50, "admm": 4000}  # method: default iteration cap
+METHODS = {"ipm": 50, "dual": None, "admm": 4000}  # method: default iteration cap ("dual": DUAL_STEPS × n)
 IPM_STALL = 4
 IPM_STALL_MERIT = 1e4  # stalls count once the best merit is within 1e4x the tolerances
 STALLED = -2  # internal loop status: no progress, leave with the best iterate
@@ -671,15 +678,18 @@ def _dual_running(d: _Dual, limit) -> jax.Array:
     return (d.k < limit) & (d.status == 0)
 
 
-def _most_violated(Ax, q: _DualData, eps_abs, eps_rel):
-    """(p, side, violated, size) at the scaled row values Ax: the row whose violation of
-    its bound over its H⁻¹ norm is largest, the bound's side (±1), whether it is
-    violated beyond the entry threshold (in unscaled terms, relative to the largest
-    unscaled row value ``size`` = ‖E⁻¹ A x‖∞). Rows enter until the violations are
-    well inside the tolerance (the rows off the working set keep what is left), but
-    not down to rounding, where steps would cycle."""
+def _most_violated(Ax, q: _DualData, eps_abs, eps_rel, working):
+    """(p, side, violated, size) at the scaled row values Ax: the row off the
+    ``working`` rows (an m-mask) whose violation of its bound over its H⁻¹ norm is
+    largest, the bound's side (±1), whether it is violated beyond the entry threshold
+    (in unscaled terms, relative to the largest unscaled row value ``size`` =
+    ‖E⁻¹ A x‖∞). Rows enter until the violations are well inside the tolerance (the
+    rows off the working set keep what is left), but not down to rounding, where steps
+    would cycle. A working row is never a candidate: where rounding has moved it off
+    its bound (an equality row after many updates in float32), adding it again would
+    be a dependent step that stops the method; its gap is tested instead."""
     eps = jnp.finfo(Ax.dtype).eps
-    over = jnp.maximum(Ax - q.upper, q.lower - Ax)  # −inf where both sides are open
+    over = jnp.where(working, -jnp.inf, jnp.maximum(Ax - q.upper, q.lower - Ax))  # −inf: both sides open
     size = _inf_norm(Ax / q.E)
     violated = over / q.E > jnp.maximum(1e-3 * (eps_abs + eps_rel * size), 100 * eps * (1.0 + size))
     p = _first_max(jnp.where(violated, over / q.row_norm, -jnp.inf))
@@ -719,7 +729,8 @@ def _next_row(d: _Dual, q: _DualData, eps_abs, eps_rel) -> _Dual:
     """After a row has entered (or at the start): the next step restores dual
     feasibility (row −1) while some λ < 0, else adds the most violated row; with
     neither, a running member is optimal."""
-    p, p_side, violated, size = _most_violated(d.Ax, q, eps_abs, eps_rel)
+    working = jnp.any((jnp.arange(d.Ax.shape[0])[:, None] == d.slot_row) & (d.slot_side != 0), axis=1)
+    p, p_side, violated, size = _most_violated(d.Ax, q, eps_abs, eps_rel, working)
     negative = jnp.any(_negative(d))
     optimal = (d.status == 0) & ~negative & ~violated
     return d._replace(row=jnp.where(negative, -1, p).astype(jnp.int32), row_side=p_side,
@@ -855,6 +866,20 @@ def _dual_phase_residuals(s: QPSetup, q: _DualData, fs, d: _Dual, y):
     return jnp.maximum(outside, d.bound_gap), r_dual, d.Ax_size, dual_scale
 
 
+def _dual_ray_certifies(s: QPSetup, q: _DualData, d: _Dual, eps) -> jax.Array:
+    """Whether a member that stopped stuck on adding row p (no multiplier blocks the
+    step, and n_p depends on the working rows) is primal infeasible: the dual ray of
+    that step, δy = σ_p e_p − Σ σ_i r_i e_(row i) with r = G⁻¹ N H⁻¹ n_p (the
+    multipliers' rates as λ_p grows), passes OSQP's certificate test (§3.3, as
+    :func:`_primal_infeasible`). Goldfarb and Idnani's infeasibility test, checked."""
+    m = q.A.shape[0]
+    row = jnp.maximum(d.row, 0)
+    n_p = d.row_side * q.A[row]
+    r = mv(d.G_inv, d.slot_side * mv(q.AH[d.slot_row], n_p))
+    ray = jnp.zeros(m, d.x.dtype).at[d.slot_row].add(-d.slot_side * r).at[row].add(d.row_side)
+    return (d.status == 2) & (d.row >= 0) & _primal_infeasible(s, q.lower, q.upper, ray, eps)
+
+
 def _entry_within_tolerance(dtype, eps_abs, eps_rel) -> bool:
     """Whether :func:`_most_violated`'s entry threshold, max(10⁻³(ε_abs + ε_rel s),
     100 ε (1 + s)), is within the primal tolerance ε_abs + ε_rel s for every scale s,
@@ -863,7 +888,8 @@ def _entry_within_tolerance(dtype, eps_abs, eps_rel) -> bool:
     return min(eps_abs, eps_rel) >= 200 * float(jnp.finfo(dtype).eps)
 
 
-def _dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_abs, eps_rel):
+def _dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_abs, eps_rel, max_steps=None,
+                     eps_infeasible=None):
     """Dual active-set method of Goldfarb and Idnani (1983) for positive-definite H, in
     the explicit form of DAQP (Arnström, Bemporad and Axehill, 2022), on the scaled QP.
 
@@ -901,7 +927,8 @@ def _dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_a
         finite_in &= jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(y0))
         working = _guessed_working_set(s, q, xs, ys)
     d = _dual_start(s, q, fs, working, finite_in & (s.H_inv[0, 0] > 0), **accuracy)
-    d = iterate(partial(_dual_running, limit=DUAL_STEPS * n), partial(_dual_step, **accuracy), d, q)
+    limit = DUAL_STEPS * n if max_steps is None else max_steps
+    d = iterate(partial(_dual_running, limit=limit), partial(_dual_step, **accuracy), d, q)
     d = d._replace(lam=jnp.where(d.slot_inequality, jnp.maximum(d.lam, 0.0), d.lam))
     y = jnp.zeros(m, dtype).at[d.slot_row].add(jnp.where(d.slot_side != 0, d.slot_side * d.lam, 0.0))
     r_prim, r_dual, p_scale, d_scale = _dual_phase_residuals(s, q, fs, d, y)
@@ -915,8 +942,11 @@ def _dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_a
     z = jnp.where(y > 0, us, jnp.where(y < 0, ls, jnp.clip(d.Ax, ls, us)))
     solved = ((d.status == 1) & jnp.all(jnp.isfinite(d.x)) & jnp.all(jnp.isfinite(d.lam)) & feasible
               & (r_dual <= eps_abs + eps_rel * d_scale))
-    # Members left unsolved go on to the interior point, which replaces this solution.
-    sol = _solution(s, d.x, z, y, jnp.where(solved, Status.SOLVED, Status.MAX_ITERATIONS), d.k, r_prim, r_dual)
+    status = jnp.where(solved, Status.SOLVED, Status.MAX_ITERATIONS)
+    if eps_infeasible is not None:
+        status = jnp.where(~solved & _dual_ray_certifies(s, q, d, eps_infeasible), Status.PRIMAL_INFEASIBLE, status)
+    # Members left unsolved go on to the interior point (method "ipm"), which replaces this solution.
+    sol = _solution(s, d.x, z, y, status, d.k, r_prim, r_dual)
     # An unsolved member's working set is emptied by its sides alone (_dual_start does
     # not read the G⁻¹ of a set without rows).
     return sol, solved, QPWorkingSet(d.slot_row, jnp.where(solved, d.slot_side, 0.0), d.G_inv)
@@ -931,6 +961,10 @@ def _solve(setup, f, lower, upper, x0, y0, working=None, *, method, max_iter, ch
     if method == "admm":
         return admm(setup, f, lower, upper, x0, y0, max_iter=max_iter), _empty_working_set(f.shape[0], f.dtype)
     accuracy = dict(eps_abs=eps_abs, eps_rel=eps_rel)
+    if method == "dual":
+        sol, _, working = _dual_active_set(setup, f, lower, upper, x0, y0, working, max_steps=max_iter,
+                                           eps_infeasible=eps_infeasible, **accuracy)
+        return sol, working
     warm, warm_solved, working = _dual_active_set(setup, f, lower, upper, x0, y0, working, **accuracy)
     sol = unless(warm_solved, partial(_ipm, max_iter=max_iter, **tolerances), warm, setup, f, lower, upper, x0)
     sol = sol._replace(iterations=jnp.where(warm_solved, warm.iterations, warm.iterations + sol.iterations))
@@ -1051,7 +1085,10 @@ def _solve_box(H, f, lower, upper, x0, y0, **options):
 
     def general(H, f, lower, upper, x0, y0):
         eye = jnp.eye(H.shape[0], dtype=H.dtype)
-        return _solve(_setup(H, eye, lower, upper), f, lower, upper, x0, y0, **options)[0]
+        sol = _solve(_setup(H, eye, lower, upper), f, lower, upper, x0, y0, **options)[0]
+        # A solution within the tolerance of its bounds is put on them.
+        solved = (sol.status == Status.SOLVED) | (sol.status == Status.SOLVED_INACCURATE)
+        return sol._replace(x=jnp.where(solved, jnp.clip(sol.x, lower, upper), sol.x))
 
     start = [jnp.where(jnp.isfinite(v), v, 0.0) for v in (sol.x, sol.y)]
     return unless(solved, general, sol, H, f, lower, upper, *start)
@@ -1129,19 +1166,19 @@ def _warm_start(x0, y0, n, m, dtype):
 def _options(dtype, method, max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho,
              polish):
     if method not in METHODS:
-        raise ValueError(f"method must be one of {sorted(METHODS)}, got {method!r}")
-    max_iter = METHODS[method] if max_iter is None else max_iter
+        raise ValueError(f"method must be one of {sorted(METHODS) + ['auto']}, got {method!r}")
+    max_iter = METHODS[method] if max_iter is None else _checks.check_positive_int("max_iter", max_iter)
     f64 = jnp.dtype(dtype) == jnp.float64
     eps_abs = (1e-7 if f64 else 1e-4) if eps_abs is None else float(eps_abs)
     eps_rel = (1e-7 if f64 else 1e-4) if eps_rel is None else float(eps_rel)
     eps_infeasible = (1e-6 if f64 else 1e-4) if eps_infeasible is None else float(eps_infeasible)
-    return dict(method=method, max_iter=_checks.check_positive_int("max_iter", max_iter),
+    return dict(method=method, max_iter=max_iter,
                 check_every=_checks.check_positive_int("check_every", check_every),
                 eps_abs=eps_abs, eps_rel=eps_rel, eps_infeasible=eps_infeasible,
                 adaptive_rho=bool(adaptive_rho), polish=bool(polish))
 
 
-_setup_jit = jax.jit(_setup, static_argnames=("scaling_iters",))
+_setup_jit = jit(_setup, level=0, static_argnames=("scaling_iters",))
 
 
 def qp_setup(H, A, lower=None, upper=None, *, rho=RHO, sigma=SIGMA, scaling_iters=SCALING_ITERS) -> QPSetup:
@@ -1154,9 +1191,39 @@ def qp_setup(H, A, lower=None, upper=None, *, rho=RHO, sigma=SIGMA, scaling_iter
     return _setup_jit(H, A, lower, upper, rho, sigma, scaling_iters=scaling_iters)
 
 
-def _solve_inputs(setup, f, lower, upper, x0, y0, method="ipm", max_iter=None, check_every=25, eps_abs=None,
+def definite_setup(setup: QPSetup, eager: bool = False) -> bool:
+    """Whether ``setup`` is concrete (not traced), its H positive definite (for every
+    set-up of a stacked batch) and, unless the call is ``eager`` (its unsolved members
+    then go to "ipm" afterwards), in float64: then ``method="auto"`` solves with the dual
+    active-set method alone. (In float32 its rank-one updates drift enough that about
+    2% of random dense QPs end off their tolerance, which the interior point behind it
+    solves.)"""
+    H_inv = setup.H_inv
+    return (_checks._is_concrete(H_inv) and (eager or H_inv.dtype == np.float64)
+            and bool(np.all(np.asarray(H_inv)[..., 0, 0] > 0)))
+
+
+def _auto_method(method, definite: bool) -> str:
+    """``method``, with "auto" read as "dual" for a positive-definite H known before
+    tracing and "ipm" otherwise."""
+    if method != "auto":
+        return method
+    return "dual" if definite else "ipm"
+
+
+def _needs_ipm(status, method: str, requested: str) -> bool:
+    """Whether an eager call that "auto" gave to the dual active-set method is left
+    unsolved without a certificate: it is then solved again by the "ipm" pipeline
+    (compiled only then), whose dual phase is the same, so the answer is that of "ipm"."""
+    return (requested == "auto" and method == "dual" and _compile.top_level(status)
+            and int(jnp.max(status)) == Status.MAX_ITERATIONS)
+
+
+def _solve_inputs(setup, f, lower, upper, x0, y0, method="auto", max_iter=None, check_every=25, eps_abs=None,
                   eps_rel=None, eps_infeasible=None, adaptive_rho=True, polish=True):
     """:func:`qp_solve`'s arguments checked and as arrays, and its options as a static tuple."""
+    chosen = _auto_method(method, definite_setup(setup, eager=_compile.top_level(())))
+    max_iter, method = (None if chosen != method else max_iter), chosen  # "auto": the dual method's own cap
     n, m = setup.H.shape[0], setup.A.shape[0]
     dtype = setup.H.dtype
     f = _checks.as_array("f", f, dtype, ndim=1)
@@ -1168,21 +1235,33 @@ def _solve_inputs(setup, f, lower, upper, x0, y0, method="ipm", max_iter=None, c
     return (f, lower, upper, x0, y0), tuple(sorted(opts.items()))
 
 
-def qp_solve(setup: QPSetup, f, lower, upper, x0=None, y0=None, *, method="ipm", max_iter=None,
+def qp_solve(setup: QPSetup, f, lower, upper, x0=None, y0=None, *, method="auto", max_iter=None,
              check_every=25, eps_abs=None, eps_rel=None, eps_infeasible=None, adaptive_rho=True,
              polish=True) -> QPSolution:
     """Solve the QP of ``setup`` for new (f, lower, upper), warm-started from (x0, y0).
 
-    ``method`` is ``"ipm"`` or ``"admm"`` (module docstring); both use (x0, y0), the
-    first to guess the active set. ``max_iter`` defaults to 50 (ipm) or 4,000
-    (admm); ``check_every``, ``adaptive_rho`` and ``polish`` tune ADMM. Tolerances default to 1e-7 (float64) and 1e-4 (float32), absolute and relative,
-    on the ∞-norm residuals of OSQP §3.4. Differentiable (implicitly, as
+    ``method`` (module docstring) is ``"ipm"`` (the dual active-set method, then the
+    interior point for the members it leaves), ``"dual"`` (the dual active-set method
+    alone, for positive-definite H: members it leaves are MAX_ITERATIONS, or
+    PRIMAL_INFEASIBLE where its dual ray certifies it; a far smaller program), ``"admm"``,
+    or ``"auto"`` (the default): ``"dual"`` where the set-up is known before tracing
+    (an eager call, or a closed loop whose design is a constant of the traced program)
+    and H is positive definite, else ``"ipm"``; an eager call that the dual method
+    leaves unsolved is solved again by ``"ipm"``. All use (x0, y0), the active-set
+    methods to guess the active set. ``max_iter`` defaults to 50 (ipm), 4n dual steps
+    (dual) or 4,000 (admm); ``check_every``, ``adaptive_rho`` and ``polish`` tune
+    ADMM. Tolerances default to 1e-7 (float64) and 1e-4 (float32), absolute and
+    relative, on the ∞-norm residuals of OSQP §3.4. Differentiable (implicitly, as
     :func:`solve_qp`) in f, lower, upper and the set-up, whose H and A carry the
     gradient back to what built them (e.g. MPC weights through the Hessian).
     """
-    vectors, opts = _solve_inputs(setup, f, lower, upper, x0, y0, method, max_iter, check_every, eps_abs, eps_rel,
-                                  eps_infeasible, adaptive_rho, polish)
-    return _qp_solve_jit(setup, *vectors, opts)
+    options = dict(max_iter=max_iter, check_every=check_every, eps_abs=eps_abs, eps_rel=eps_rel,
+                   eps_infeasible=eps_infeasible, adaptive_rho=adaptive_rho, polish=polish)
+    vectors, opts = _solve_inputs(setup, f, lower, upper, x0, y0, method, **options)
+    sol = _qp_solve_jit(setup, *vectors, opts)
+    if _needs_ipm(sol.status, dict(opts)["method"], method):
+        return qp_solve(setup, f, lower, upper, x0, y0, method="ipm", **options)
+    return sol
 
 
 def qp_working_set(setup: QPSetup) -> QPWorkingSet:
@@ -1219,9 +1298,12 @@ def qp_solve_working(setup: QPSetup, f, lower, upper, working: QPWorkingSet, x0=
         _checks.check_shape(f"working.{name}", value, shape)
         return value
 
-    working = QPWorkingSet(checked("row", working.row, jnp.int32, (n,)), checked("side", working.side, dtype, (n,)),
-                           checked("G_inv", working.G_inv, dtype, (n, n)))
-    return _qp_solve_working_jit(setup, *vectors, working, opts)
+    working_set = QPWorkingSet(checked("row", working.row, jnp.int32, (n,)),
+                               checked("side", working.side, dtype, (n,)), checked("G_inv", working.G_inv, dtype, (n, n)))
+    sol, new_working = _qp_solve_working_jit(setup, *vectors, working_set, opts)
+    if _needs_ipm(sol.status, dict(opts)["method"], options.get("method", "auto")):
+        return qp_solve_working(setup, f, lower, upper, working, x0, y0, **dict(options, method="ipm"))
+    return sol, new_working
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(7,))
@@ -1251,9 +1333,9 @@ def _qp_solve_bwd(options, saved, cotangents):
 
 
 _qp_solve_diff.defvjp(_qp_solve_fwd, _qp_solve_bwd)
-_qp_solve_jit = jax.jit(lambda setup, f, lower, upper, x0, y0, options:
-                        _qp_solve_diff(setup, f, lower, upper, x0, y0, None, options)[0], static_argnums=(6,))
-_qp_solve_working_jit = jax.jit(_qp_solve_diff, static_argnums=(7,))
+_qp_solve_jit = jit(lambda setup, f, lower, upper, x0, y0, options:
+                        _qp_solve_diff(setup, f, lower, upper, x0, y0, None, options)[0], level=0, static_argnums=(6,))
+_qp_solve_working_jit = jit(_qp_solve_diff, level=0, static_argnums=(7,))
 
 
 def _masked_kkt_vjp(H, A, lower, upper, sol, x_bar):
@@ -1281,10 +1363,23 @@ def _solve_qp_bwd(options, saved, cotangents):
 
 
 _solve_qp_diff.defvjp(_solve_qp_fwd, _solve_qp_bwd)
-_solve_qp_diff_jit = jax.jit(_solve_qp_diff, static_argnums=(7,))
+_solve_qp_diff_jit = jit(_solve_qp_diff, level=0, static_argnums=(7,))
 
 
-def solve_qp(H, f, A, lower=None, upper=None, x0=None, y0=None, *, method="ipm", max_iter=None,
+def _concrete_definite(H, eager: bool) -> bool:
+    """Whether H is concrete (not traced) and positive definite (a Cholesky factor
+    exists), and in float64 unless the call is ``eager``, as :func:`definite_setup`
+    asks of a set-up."""
+    if not _checks._is_concrete(H) or not (eager or H.dtype == np.float64):
+        return False
+    try:
+        np.linalg.cholesky(np.asarray(H, np.float64))
+    except np.linalg.LinAlgError:
+        return False
+    return True
+
+
+def solve_qp(H, f, A, lower=None, upper=None, x0=None, y0=None, *, method="auto", max_iter=None,
              check_every=25, eps_abs=None, eps_rel=None, eps_infeasible=None, adaptive_rho=True,
              polish=True) -> QPSolution:
     """Solve min ½ xᵀHx + fᵀx s.t. lower ≤ A x ≤ upper (H positive semi-definite).
@@ -1293,7 +1388,9 @@ def solve_qp(H, f, A, lower=None, upper=None, x0=None, y0=None, *, method="ipm",
     equalities. Returns a :class:`QPSolution`; ``status`` says SOLVED,
     SOLVED_INACCURATE, MAX_ITERATIONS, PRIMAL_INFEASIBLE, DUAL_INFEASIBLE or
     NON_FINITE. Differentiable in H, f, A, lower and upper through the solution ``x``
-    (implicit differentiation on the active set). Options as in :func:`qp_solve`.
+    (implicit differentiation on the active set). Options as in :func:`qp_solve`; with
+    ``method="auto"`` an eager call on a positive-definite H compiles the dual
+    active-set method alone, and the interior point only when a QP needs it.
 
     >>> import numpy as np
     >>> sol = solve_qp(np.eye(2), np.array([-1.0, -1.0]), np.eye(2), upper=np.array([0.5, 2.0]))
@@ -1302,8 +1399,14 @@ def solve_qp(H, f, A, lower=None, upper=None, x0=None, y0=None, *, method="ipm",
     """
     H, f, A, lower, upper = _validate_qp(H, f, A, lower, upper)
     x0, y0 = _warm_start(x0, y0, H.shape[0], A.shape[0], H.dtype)
-    opts = _options(H.dtype, method, max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
-    return _solve_qp_diff_jit(H, f, A, lower, upper, x0, y0, tuple(sorted(opts.items())))
+    chosen = _auto_method(method, _concrete_definite(H, eager=_compile.top_level(())))
+    opts = _options(H.dtype, chosen, None if chosen != method else max_iter, check_every, eps_abs, eps_rel,
+                    eps_infeasible, adaptive_rho, polish)
+    sol = _solve_qp_diff_jit(H, f, A, lower, upper, x0, y0, tuple(sorted(opts.items())))
+    if _needs_ipm(sol.status, chosen, method):
+        opts = _options(H.dtype, "ipm", max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
+        return _solve_qp_diff_jit(H, f, A, lower, upper, x0, y0, tuple(sorted(opts.items())))
+    return sol
 
 
 def solve_box_qp(H, f, lower=None, upper=None, x0=None, y0=None, *, method="ipm", max_iter=None,
@@ -1330,6 +1433,7 @@ def solve_box_qp(H, f, lower=None, upper=None, x0=None, y0=None, *, method="ipm"
         raise ValueError(f"f must have 1 dimension, got shape {tuple(jnp.shape(f))}")
     H, f, _, lower, upper = _validate_qp(H, f, np.eye(n, dtype=_checks.common_dtype(H, f)), lower, upper)
     x0, y0 = _warm_start(x0, y0, n, n, H.dtype)
+    method = "ipm" if method == "auto" else method  # the general path behind it is traced: no dual-only shortcut
     opts = _options(H.dtype, method, max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
     return _solve_box_qp_diff_jit(H, f, lower, upper, x0, y0, tuple(sorted(opts.items())))
 
@@ -1352,4 +1456,4 @@ def _solve_box_qp_bwd(options, saved, cotangents):
 
 
 _solve_box_qp_diff.defvjp(_solve_box_qp_fwd, _solve_box_qp_bwd)
-_solve_box_qp_diff_jit = jax.jit(_solve_box_qp_diff, static_argnums=(6,))
+_solve_box_qp_diff_jit = jit(_solve_box_qp_diff, level=0, static_argnums=(6,))

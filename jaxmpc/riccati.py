@@ -27,6 +27,7 @@ from jax import lax
 from . import _checks
 from ._batching import in_parts, unless
 from ._checks import Status
+from ._compile import jit
 from ._linalg import default_tol, eps, fro, masked, mm, solve, spectral_radius, stein_doubling, symmetrize
 
 
@@ -246,7 +247,7 @@ def _closed_loop_stability(A_cl, P, j):
     return radius, estimate < 1.0 - jnp.sqrt(eps(dtype))
 
 
-_solve_dare_jit = jax.jit(_solve_dare, static_argnames=("max_iter", "tol"))
+_solve_dare_jit = jit(_solve_dare, level=0, static_argnames=("max_iter", "tol"))
 
 
 # ---------------------------------------------------------------------------------
@@ -367,7 +368,7 @@ def _lqr_finite(Phi, Gamma, Wx, Wu, WN, N):
     return G, jnp.concatenate([S, WN[None]], axis=0)
 
 
-_lqr_finite_jit = jax.jit(_lqr_finite, static_argnames=("N",))
+_lqr_finite_jit = jit(_lqr_finite, level=0, static_argnames=("N",))
 
 
 def lqr_finite(Phi, Gamma, Wx, Wu, WN, N):
@@ -394,7 +395,7 @@ def _dlyap(A, Q):
     return jnp.linalg.solve(lhs, Q.reshape(-1)).reshape(n, n)
 
 
-_dlyap_jit = jax.jit(_dlyap)
+_dlyap_jit = jit(_dlyap, level=0)
 
 
 def dlyap(A, Q):

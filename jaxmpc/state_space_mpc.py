@@ -185,7 +185,7 @@ def state_space_mpc_init(params: StateSpaceMPCParams, x_hat0=None, u_prev=None) 
     return mpc_init(params, x_hat0, u_prev)
 
 
-def state_space_mpc_step(params: StateSpaceMPCParams, state: MPCState, y, r):
+def state_space_mpc_step(params: StateSpaceMPCParams, state: MPCState, y, r, *, qp_method="auto"):
     """One sample of the state-space MPC:
 
     e(k) = y(k) − C x̂(k|k−1);  e_f(k) = α e_f(k−1) + (1 − α) e(k)       (44, 95)
@@ -195,7 +195,7 @@ def state_space_mpc_step(params: StateSpaceMPCParams, state: MPCState, y, r):
       F = −2 [S_uᵀ W_E (Z_s − S_x x̂ − S_d e_f) + Λᵀ W_Δu Λ0 u(k−1) + W_u U_s]  (204–205)
     u(k) = first move;  x̂(k+1|k) = Φ x̂ + Γ u(k) + L e(k)                 (45)
 
-    with the warm start and fallback of :func:`~jaxmpc.mpc_step`.
+    with the warm start, fallback and ``qp_method`` of :func:`~jaxmpc.mpc_step`.
     """
     p = params
     n = p.Phi.shape[0]
@@ -214,6 +214,6 @@ def state_space_mpc_step(params: StateSpaceMPCParams, state: MPCState, y, r):
     if p.soft:
         F = jnp.concatenate([F, jnp.zeros(1, F.dtype)]) + p.f_slack
         lower, upper = soften_output_bounds(lower, upper, rows.shape[0])
-    u, state, info = solve_move_plan(p, state, e, F, lower, upper)
+    u, state, info = solve_move_plan(p, state, e, F, lower, upper, qp_method)
     x_hat = p.Phi @ state.x_hat + p.Gamma @ u + p.L @ e
     return u, state._replace(x_hat=x_hat, e_f=e_f, u_prev=u), StateSpaceMPCInfo(*info, x_s, u_s, target_status)

@@ -28,8 +28,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
+from ._compile import jit
 from .controllers import lqg_init, lqg_step, mpc_init, mpc_step
 from .model import LinearModel, Noise
+from .qp import definite_setup
 from .simulate import closed_loop, closed_loop_metrics, covariance_sqrt
 from .state_space_mpc import StateSpaceMPCParams, state_space_mpc_init, state_space_mpc_step
 
@@ -54,13 +56,24 @@ def lqg_controller(params, tunings: int = 0) -> Controller:
     return Controller(lqg_step, lqg_init, params, tunings)
 
 
-def mpc_controller(params, tunings: int = 0) -> Controller:
+def mpc_controller(params, tunings: int = 0, qp_method: str = "auto") -> Controller:
     """The conventional MPC of :func:`~jaxmpc.mpc_design` or the state-space MPC of
     :func:`~jaxmpc.state_space_mpc_design` (params stacked over ``tunings`` designs if
-    nonzero)."""
+    nonzero). ``qp_method`` is :func:`~jaxmpc.qp_solve`'s ``method``, decided here:
+    "auto" is "dual" (the dual active-set method alone, a far smaller program) when
+    every design's QP Hessian is positive definite, else "ipm"."""
+    if qp_method == "auto":
+        qp_method = "dual" if definite_setup(params.qp) else "ipm"
     if isinstance(params, StateSpaceMPCParams):
-        return Controller(state_space_mpc_step, state_space_mpc_init, params, tunings)
-    return Controller(mpc_step, mpc_init, params, tunings)
+        return Controller(_with_qp_method(state_space_mpc_step, qp_method), state_space_mpc_init, params, tunings)
+    return Controller(_with_qp_method(mpc_step, qp_method), mpc_init, params, tunings)
+
+
+@functools.lru_cache(maxsize=None)
+def _with_qp_method(step, qp_method):
+    """``step`` with its QP method fixed; one function per pair, so that the study's
+    compiled chunks are found again (the step is a static argument)."""
+    return functools.partial(step, qp_method=qp_method)
 
 
 class StudyResults(NamedTuple):
@@ -216,8 +229,8 @@ def _chunk(flat, params, plants, noise_sqrt, x0, setpoints, disturbances, seeds,
     return jax.vmap(one)(flat)
 
 
-_chunk_jit = jax.jit(_chunk, static_argnames=("step", "init", "sizes", "combine", "tunings", "settle",
-                                              "trajectories"))
+# Level 1: about half XLA's compile time at its run speed (jaxmpc.jit).
+_chunk_jit = jit(_chunk, static_argnames=("step", "init", "sizes", "combine", "tunings", "settle", "trajectories"))
 
 
 def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *, x0=None,

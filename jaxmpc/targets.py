@@ -28,6 +28,7 @@ import jax.numpy as jnp
 
 from . import _checks
 from ._checks import Status
+from ._compile import jit
 from ._linalg import mm
 from .qp import QPSetup, qp_setup, qp_solve
 
@@ -133,7 +134,7 @@ def constrained_target_design(Phi, Gamma, C, L, u_bounds, weight) -> Constrained
     return _constrained_target_design(Phi, Gamma, C, L, low, high, weight)
 
 
-@jax.jit
+@jit(level=0)
 def _constrained_target_design(Phi, Gamma, C, L, low, high, weight):
     m, r = Gamma.shape[1], C.shape[0]
     design = target_design(Phi, Gamma, C)

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import study as _study
+from ._compile import jit
 from .simulate import covariance_sqrt
 
 KINDS = ("positive", "unit", "pd", "real")
@@ -109,8 +110,9 @@ def closed_loop_objective(spec: dict, design: Callable, plants, noise, setpoints
     ``checkpoint=True`` recomputes each sample in the backward pass (memory ∝ steps
     instead of steps × controller internals). The inputs are checked once here, before
     any tracing, with ``design(example_knobs)`` (default: every knob 1, identity for
-    "pd", 0.5 for "unit"). The returned function is pure and jittable; use
-    ``jax.value_and_grad`` on it.
+    "pd", 0.5 for "unit"). The returned function is pure and jitted (and jittable);
+    use ``jax.value_and_grad`` on it, ideally inside :func:`jaxmpc.jit`, which compiles
+    the value and its gradient as one program.
     """
     _check_knobs(spec)
     if example_knobs is None:
@@ -145,7 +147,7 @@ def closed_loop_objective(spec: dict, design: Callable, plants, noise, setpoints
         valid = (metrics.fallbacks == 0) & jnp.isfinite(value)
         return jnp.sum(jnp.where(valid, value, 0.0)) / jnp.maximum(jnp.sum(valid), 1)
 
-    return objective
+    return jit(objective)
 
 
 class TuneResult(NamedTuple):

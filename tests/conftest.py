@@ -10,6 +10,7 @@ from jaxmpc._compile import fast_compile_flags
 # CPU time from 35 to 19 minutes. Set before JAX starts its backend; the benchmarks
 # keep the defaults.
 os.environ.setdefault("XLA_FLAGS", fast_compile_flags())
+os.environ.setdefault("JAXMPC_XLA_LEVEL", "0")  # jaxmpc's own programs too (studies compile at level 1)
 
 import jax  # noqa: E402
 

@@ -1,0 +1,259 @@
+"""Time to first answer: each case in a fresh Python process, XLA's default flags, no
+persistent compilation cache, first and second call, peers in the same run.
+
+    python benchmarks/bench_compile.py [--cases dare,solve_qp,...] [--repeats 1]
+
+Cases (jaxmpc, then the peer it is measured against):
+
+- ``dare``, ``lqr``, ``kalman_predictor``: the quadruple tank (n = 4), against scipy;
+- ``solve_qp``: one closed-loop MPC QP of ``_mpc_problems`` (10 variables, 60 rows),
+  against qpax and jaxopt's BoxOSQP (float32: it fails under x64) on the same QP, each
+  in its own process;
+- ``readme_closed_loop``: the README's 100-run MPC closed loop (100 steps, ``jm.jit``),
+  from the design to the first trajectories;
+- ``hard_study``: the hard-output loop of ``bench_closed_loop.py`` at 200 runs × 200
+  steps from its design to its trajectories (compiled by ``jm.jit``, as the README's), against the same loop written in Python
+  around DAQP (``daqp_study``, timed from the design's matrices on); the whole
+  process's wall time is reported beside both;
+- ``demo``: ``python -m jaxmpc demo`` end to end, first with an empty persistent cache
+  (the command line's default), then a second time with that cache;
+- ``tuning``: the README's tuning example, ``jm.jit(jax.value_and_grad(J))`` of
+  ``closed_loop_objective``, first call (``tuning_plain``: ``jax.value_and_grad(J)``
+  as the README had it).
+
+"first" is the first call's wall time (trace, compile, run), "second" a second call
+on new values of the same shapes. Each process is started with XLA_FLAGS and the
+compilation-cache variables removed from its environment.
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+PRELUDE = """
+import time, json, sys
+_t0 = time.perf_counter()
+import jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+"""
+
+CASES = {}
+README_JIT = "jm.jit"  # the jit the README's closed loop is compiled with
+
+
+def case(name):
+    def register(code):
+        CASES[name] = code
+        return code
+    return register
+
+
+DESIGN = PRELUDE + """
+import jaxmpc as jm
+from jaxmpc.plants import quadruple_tank
+import scipy.linalg
+m = quadruple_tank()
+Phi, Gamma, C = (np.asarray(M) for M in m[:3])
+args = {{"dare": (Phi, Gamma, C.T @ C, 0.1 * np.eye(2)), "lqr": (Phi, Gamma, C.T @ C, 0.1 * np.eye(2)),
+        "kalman_predictor": (Phi, C, 0.01 * np.eye(4), 1e-3 * np.eye(2))}}["{fn}"]
+fn = getattr(jm, "{fn}")
+t = time.perf_counter(); jax.block_until_ready(fn(*args)); first = time.perf_counter() - t
+args2 = tuple(1.01 * a for a in args)
+t = time.perf_counter(); jax.block_until_ready(fn(*args2)); second = time.perf_counter() - t
+peer_args = args if "{fn}" != "kalman_predictor" else (Phi.T, C.T, 0.01 * np.eye(4), 1e-3 * np.eye(2))
+t = time.perf_counter(); scipy.linalg.solve_discrete_are(*peer_args); peer = time.perf_counter() - t
+print(json.dumps(dict(first=first, second=second, peer=peer)))
+"""
+for _fn in ("dare", "lqr", "kalman_predictor"):
+    case(_fn)(DESIGN.format(fn=_fn))
+
+QP_FILE = os.path.join(tempfile.gettempdir(), "jaxmpc_bench_compile_qp.npz")
+
+case("solve_qp")(PRELUDE + f"""
+import jaxmpc as jm
+d = np.load({QP_FILE!r})
+t = time.perf_counter(); jax.block_until_ready(jm.solve_qp(d["H"], d["f"], d["A"], d["lower"], d["upper"]).x)
+first = time.perf_counter() - t
+t = time.perf_counter(); jax.block_until_ready(jm.solve_qp(d["H"], d["f2"], d["A"], d["lower2"], d["upper2"]).x)
+print(json.dumps(dict(first=first, second=time.perf_counter() - t)))
+""")
+
+case("qpax")(PRELUDE + f"""
+import qpax
+d = np.load({QP_FILE!r})
+# qpax's form: min ½xᵀQx + qᵀx s.t. Ax = b, Gx ≤ h (no equality rows here).
+def solve(f, lower, upper):
+    G = np.vstack([d["A"], -d["A"]]); h = np.concatenate([upper, -lower])
+    return qpax.solve_qp(d["H"], f, np.zeros((0, f.size)), np.zeros(0), G, h)[0]
+t = time.perf_counter(); jax.block_until_ready(solve(d["f"], d["lower"], d["upper"])); first = time.perf_counter() - t
+t = time.perf_counter(); jax.block_until_ready(solve(d["f2"], d["lower2"], d["upper2"]))
+print(json.dumps(dict(first=first, second=time.perf_counter() - t)))
+""")
+
+# In float32: jaxopt 0.8.5's BoxOSQP mixes float32 and float64 branches under x64.
+case("boxosqp")(PRELUDE.replace('jax.config.update("jax_enable_x64", True)', "") + f"""
+from jaxopt import BoxOSQP
+d = np.load({QP_FILE!r})
+solver = BoxOSQP(tol=1e-6, jit=True)
+def solve(f, lower, upper):
+    return solver.run(params_obj=(d["H"], f), params_eq=d["A"], params_ineq=(lower, upper)).params.primal[0]
+t = time.perf_counter(); jax.block_until_ready(solve(d["f"], d["lower"], d["upper"])); first = time.perf_counter() - t
+t = time.perf_counter(); jax.block_until_ready(solve(d["f2"], d["lower2"], d["upper2"]))
+print(json.dumps(dict(first=first, second=time.perf_counter() - t)))
+""")
+
+case("readme_closed_loop")(PRELUDE + """
+import jax.numpy as jnp
+import jaxmpc as jm
+from jaxmpc.plants import quadruple_tank
+t = time.perf_counter()
+plant = quadruple_tank()
+mpc = jm.mpc_design(plant, jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2)), p=20, q=5,
+                    w_e=np.eye(2), w_du=0.1 * np.eye(2), w_inf=np.eye(2), alpha=0.9,
+                    u_bounds=(-1.5 * np.ones(2), 1.5 * np.ones(2)),
+                    du_bounds=(-0.3 * np.ones(2), 0.3 * np.ones(2)),
+                    y_bounds=(-2.5 * np.ones(2), 2.5 * np.ones(2)))
+setpoints = jnp.tile(jnp.array([1.0, -0.5]), (100, 1))
+def run(key):
+    w, v = jm.draw_noise(key, 100, 1e-4 * jnp.eye(4), 1e-4 * jnp.eye(2))
+    return jm.closed_loop(plant, jm.mpc_step, mpc, jm.mpc_init(mpc), jnp.zeros(4), setpoints, w=w, v=v)
+loop = JIT(jax.vmap(run))
+jax.block_until_ready(loop(jax.random.split(jax.random.PRNGKey(0), 100)).y)
+first = time.perf_counter() - t
+t = time.perf_counter(); jax.block_until_ready(loop(jax.random.split(jax.random.PRNGKey(1), 100)).y)
+print(json.dumps(dict(first=first, second=time.perf_counter() - t)))
+""".replace("JIT", README_JIT))
+
+HARD_STUDY = PRELUDE + f"""
+sys.path.insert(0, {HERE!r})
+import bench_closed_loop as b
+setpoints, w, v = b.scenario(200, 200)
+{{body}}
+print(json.dumps(dict(first=time.perf_counter() - t)))
+"""
+
+# jaxmpc's time includes its design; DAQP's loop is timed from the design's matrices on.
+case("hard_study")(HARD_STUDY.format(
+    body="t = time.perf_counter(); b.jaxmpc_loop(b.design(False), setpoints, w, v, jit=JIT)".replace("JIT", README_JIT)))
+case("daqp_study")(HARD_STUDY.format(
+    body='params = b.design(False); t = time.perf_counter(); b.python_loop(params, setpoints, w, v, "daqp", repeats=1)'))
+
+TUNING = PRELUDE + """
+import jax.numpy as jnp
+import jaxmpc as jm
+from jaxmpc import plants
+from jaxmpc.tuning import Knob
+case = plants.quadruple_tank_case()
+setpoints = jnp.tile(jnp.array([1.0, -0.5]), (40, 1))
+spec = {"w_du": Knob("positive"), "alpha": Knob("unit"), "sigma2": Knob("positive")}
+design = lambda k: jm.mpc_controller(jm.mpc_design(
+    case.model, jm.Noise(k["sigma2"] * jnp.eye(4), 1e-3 * jnp.eye(2)), 15, 3, jnp.eye(2),
+    k["w_du"] * jnp.eye(2), jnp.eye(2), k["alpha"], case.u_bounds, case.du_bounds, case.y_bounds))
+t = time.perf_counter()
+J = jm.closed_loop_objective(spec, design, plants.quadruple_tank_family(8, 0.05), case.noise,
+                             setpoints, seeds=2, u_bounds=case.u_bounds, y_bounds=case.y_bounds)
+setup = time.perf_counter() - t
+theta = jm.to_theta(spec, {"w_du": 1.0, "alpha": 0.9, "sigma2": 0.01})
+value_and_grad = VG
+t = time.perf_counter(); jax.block_until_ready(value_and_grad(theta)); first = time.perf_counter() - t
+t = time.perf_counter(); jax.block_until_ready(value_and_grad(jax.tree.map(lambda t: 1.1 * t, theta)))
+print(json.dumps(dict(first=first, second=time.perf_counter() - t, setup=setup)))
+"""
+case("tuning")(TUNING.replace("VG", "jm.jit(jax.value_and_grad(J))"))
+case("tuning_plain")(TUNING.replace("VG", "jax.value_and_grad(J)"))
+
+
+def clean_env(**extra):
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("XLA_FLAGS", "JAX_COMPILATION_CACHE",
+                                                                     "JAX_PERSISTENT_CACHE", "JAXMPC_"))}
+    env.update(extra)
+    return env
+
+
+def run_case(name):
+    """The case's printed timings, and ``process``, the whole process's wall seconds."""
+    t = time.perf_counter()
+    out = subprocess.run([sys.executable, "-c", CASES[name]], capture_output=True, text=True, env=clean_env(),
+                         cwd=HERE)
+    wall = time.perf_counter() - t
+    if out.returncode:
+        raise RuntimeError(f"case {name} failed:\n{out.stderr[-3000:]}")
+    return dict(json.loads(out.stdout.strip().splitlines()[-1]), process=wall)
+
+
+def run_demo(cache_dir):
+    """Wall seconds of ``python -m jaxmpc demo`` (its default persistent cache in ``cache_dir``)."""
+    env = clean_env(JAXMPC_CACHE_DIR=cache_dir, MPLBACKEND="Agg")
+    with tempfile.TemporaryDirectory() as out_dir:
+        t = time.perf_counter()
+        out = subprocess.run([sys.executable, "-m", "jaxmpc", "demo", "--out", out_dir], capture_output=True,
+                             text=True, env=env)
+        wall = time.perf_counter() - t
+    if out.returncode:
+        raise RuntimeError(f"demo failed:\n{out.stderr[-3000:]}")
+    return wall
+
+
+def write_qp():
+    """One closed-loop QP and a second of the same shapes, for the solve_qp cases."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)  # float64 QPs, as the cases solve them
+    sys.path.insert(0, HERE)
+    import numpy as np
+    from _mpc_problems import closed_loop_qps
+
+    H, A, F, lower, upper = closed_loop_qps(1, 60, seed=3)
+    np.savez(QP_FILE, H=H, A=A, f=F[50], lower=lower[50], upper=upper[50], f2=F[51], lower2=lower[51],
+             upper2=upper[51])
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    default = ("dare,lqr,kalman_predictor,solve_qp,qpax,boxosqp,readme_closed_loop,hard_study,daqp_study,tuning,"
+               "tuning_plain,demo")
+    parser.add_argument("--cases", default=default)
+    parser.add_argument("--repeats", type=int, default=1, help="fresh processes per case (medians)")
+    args = parser.parse_args()
+    cases = args.cases.split(",")
+    if {"solve_qp", "qpax", "boxosqp"} & set(cases):
+        write_qp()
+    import numpy as np
+
+    print(f"{'case':<22}{'first (s)':>11}{'second (s)':>12}  notes")
+    for name in cases:
+        if name == "demo":
+            firsts, seconds = [], []
+            for _ in range(args.repeats):
+                with tempfile.TemporaryDirectory() as cache_dir:
+                    firsts.append(run_demo(cache_dir))
+                    seconds.append(run_demo(cache_dir))
+            print(f"{'demo (end to end)':<22}{np.median(firsts):>11.2f}{np.median(seconds):>12.2f}  "
+                  "python -m jaxmpc demo; second run with the first's persistent cache")
+            continue
+        try:
+            results = [run_case(name) for _ in range(args.repeats)]
+        except RuntimeError as error:
+            print(f"{name:<22}  failed: {str(error).strip().splitlines()[-1]}", flush=True)
+            continue
+        first = np.median([r["first"] for r in results])
+        second = np.median([r.get("second", np.nan) for r in results])
+        notes = []
+        if "peer" in results[0]:
+            notes.append(f"scipy {1e3 * np.median([r['peer'] for r in results]):.2f} ms")
+        if "setup" in results[0]:
+            notes.append(f"closed_loop_objective itself {np.median([r['setup'] for r in results]):.2f} s")
+        if name.endswith("study"):
+            notes.append(f"whole process {np.median([r['process'] for r in results]):.2f} s")
+        print(f"{name:<22}{first:>11.2f}{second:>12.3f}  {', '.join(notes)}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

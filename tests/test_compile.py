@@ -1,0 +1,56 @@
+"""jaxmpc.jit (per-program XLA options) and the persistent-cache opt-in."""
+
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxmpc as jm
+
+
+def _loop(x):
+    """A small loop-heavy program: Newton's square root, as a while loop."""
+    return jax.lax.fori_loop(0, 30, lambda _, y: 0.5 * (y + x / y), jnp.ones_like(x))
+
+
+def test_jit_levels_agree_with_jax_jit_and_nest():
+    """Every level computes what jax.jit computes (and what NumPy does); inside another
+    jit, and under vmap and grad, the wrapped function is an ordinary jitted function."""
+    x = np.linspace(1.0, 9.0, 5)
+    reference = np.asarray(jax.jit(_loop)(x))
+    np.testing.assert_allclose(reference, np.sqrt(x), rtol=1e-14)
+    for level in (0, 1, None):
+        fn = jm.jit(_loop, level=level)
+        np.testing.assert_allclose(fn(x), reference, rtol=1e-14)
+        np.testing.assert_allclose(jax.jit(lambda v: 2.0 * fn(v))(x), 2.0 * reference, rtol=1e-14)
+        np.testing.assert_allclose(jax.vmap(fn)(x), reference, rtol=1e-14)
+        np.testing.assert_allclose(jax.grad(lambda v: fn(v).sum())(x), 0.5 / np.sqrt(x), rtol=1e-10)
+    assert fn.__name__ == "_loop"
+    from jaxmpc._compile import fast_compile_options
+
+    assert fast_compile_options("gpu") == {}  # XLA's defaults off CPU
+    assert fast_compile_options("cpu", 1)["xla_backend_optimization_level"] == 1
+
+
+def _python(code, **env):
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=240,
+                         env={**{k: v for k, v in os.environ.items() if not k.startswith("JAX_")}, **env})
+    assert out.returncode == 0, out.stderr[-2000:]
+    return out.stdout.strip().splitlines()[-1]
+
+
+def test_cache_is_off_by_default_and_the_opt_in_writes_programs(tmp_path):
+    """Importing jaxmpc leaves JAX's persistent cache off; enable_compilation_cache turns
+    it on in the folder given, and a compiled program is written there (and found by a
+    second process, which then compiles nothing)."""
+    assert _python("import jax, jaxmpc; print(jax.config.jax_compilation_cache_dir)") == "None"
+    code = ("import jax, numpy as np, jaxmpc as jm; print(jm.enable_compilation_cache({!r}, 0.0)); "
+            "jax.jit(lambda x: jax.numpy.sin(x) * 3)(np.ones(7)).block_until_ready()").format(str(tmp_path))
+    assert _python(code) == str(tmp_path)
+    written = sorted(os.listdir(tmp_path))
+    assert any(name.startswith("jit__lambda") for name in written), written
+    _python(code)
+    assert sorted(os.listdir(tmp_path)) == written
