@@ -133,6 +133,7 @@ print(json.dumps(dict(first=first, second=time.perf_counter() - t)))
 
 HARD_STUDY = PRELUDE + f"""
 sys.path.insert(0, {HERE!r})
+import jaxmpc as jm
 import bench_closed_loop as b
 setpoints, w, v = b.scenario(200, 200)
 {{body}}

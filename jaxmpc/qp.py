@@ -872,12 +872,16 @@ def _dual_ray_certifies(s: QPSetup, q: _DualData, d: _Dual, eps) -> jax.Array:
     that step, δy = σ_p e_p − Σ σ_i r_i e_(row i) with r = G⁻¹ N H⁻¹ n_p (the
     multipliers' rates as λ_p grows), passes OSQP's certificate test (§3.3, as
     :func:`_primal_infeasible`). Goldfarb and Idnani's infeasibility test, checked."""
-    m = q.A.shape[0]
-    row = jnp.maximum(d.row, 0)
-    n_p = d.row_side * q.A[row]
-    r = mv(d.G_inv, d.slot_side * mv(q.AH[d.slot_row], n_p))
-    ray = jnp.zeros(m, d.x.dtype).at[d.slot_row].add(-d.slot_side * r).at[row].add(d.row_side)
-    return (d.status == 2) & (d.row >= 0) & _primal_infeasible(s, q.lower, q.upper, ray, eps)
+    def certifies(s, q, d):
+        row = jnp.maximum(d.row, 0)
+        n_p = d.row_side * q.A[row]
+        r = mv(d.G_inv, d.slot_side * mv(q.AH[d.slot_row], n_p))
+        ray = jnp.zeros(q.A.shape[0], d.x.dtype).at[d.slot_row].add(-d.slot_side * r).at[row].add(d.row_side)
+        return _primal_infeasible(s, q.lower, q.upper, ray, eps)
+
+    stuck = (d.status == 2) & (d.row >= 0)
+    # Under vmap only the stuck members (rare) form their ray.
+    return stuck & unless(~stuck, certifies, jnp.zeros((), bool), s, q, d)
 
 
 def _entry_within_tolerance(dtype, eps_abs, eps_rel) -> bool:
@@ -1223,7 +1227,8 @@ def _solve_inputs(setup, f, lower, upper, x0, y0, method="auto", max_iter=None, 
                   eps_rel=None, eps_infeasible=None, adaptive_rho=True, polish=True):
     """:func:`qp_solve`'s arguments checked and as arrays, and its options as a static tuple."""
     chosen = _auto_method(method, definite_setup(setup, eager=_compile.top_level(())))
-    max_iter, method = (None if chosen != method else max_iter), chosen  # "auto": the dual method's own cap
+    max_iter = None if method == "auto" and chosen == "dual" else max_iter  # max_iter caps the ipm
+    method = chosen
     n, m = setup.H.shape[0], setup.A.shape[0]
     dtype = setup.H.dtype
     f = _checks.as_array("f", f, dtype, ndim=1)
@@ -1400,8 +1405,8 @@ def solve_qp(H, f, A, lower=None, upper=None, x0=None, y0=None, *, method="auto"
     H, f, A, lower, upper = _validate_qp(H, f, A, lower, upper)
     x0, y0 = _warm_start(x0, y0, H.shape[0], A.shape[0], H.dtype)
     chosen = _auto_method(method, _concrete_definite(H, eager=_compile.top_level(())))
-    opts = _options(H.dtype, chosen, None if chosen != method else max_iter, check_every, eps_abs, eps_rel,
-                    eps_infeasible, adaptive_rho, polish)
+    cap = None if method == "auto" and chosen == "dual" else max_iter  # max_iter caps the ipm
+    opts = _options(H.dtype, chosen, cap, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
     sol = _solve_qp_diff_jit(H, f, A, lower, upper, x0, y0, tuple(sorted(opts.items())))
     if _needs_ipm(sol.status, chosen, method):
         opts = _options(H.dtype, "ipm", max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
