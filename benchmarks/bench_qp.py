@@ -72,6 +72,7 @@ def daqp_loop(H, A, F, L, U, run_starts=None, repeats=3):
     """(median seconds per QP over ``repeats`` passes, solutions of the last pass) of DAQP
     called per QP from Python; with ``run_starts`` (a mask of the QPs that begin a run)
     each other QP starts from the previous one's multipliers, as in a closed loop."""
+    H, A, F, L, U = (np.array(v, dtype=np.float64) for v in (H, A, F, L, U))  # DAQP takes writable buffers
     times = []
     for _ in range(repeats):
         xs, lam = [], None

@@ -486,9 +486,10 @@ def test_dual_method_matches_clarabel_and_certifies_infeasibility():
     combination of others bounds away certified PRIMAL_INFEASIBLE by the dual ray, as
     OSQP finds them."""
     rng = np.random.default_rng(31)
-    feasible = [random_qp(rng, 8, 16) for _ in range(16)]
+    batched_dual = jax.jit(jax.vmap(lambda *a: qp.solve_qp(*a, method="dual")))
+    feasible = [random_qp(rng, 8, 17) for _ in range(12)]  # the shapes of the infeasible batch below
     H, f, A, lower, upper = (np.stack(p) for p in zip(*feasible))
-    dual = jax.jit(jax.vmap(lambda *a: qp.solve_qp(*a, method="dual")))(H, f, A, lower, upper)
+    dual = batched_dual(H, f, A, lower, upper)
     ipm = batched_qp(H, f, A, lower, upper)
     np.testing.assert_array_equal(dual.status, jm.Status.SOLVED)
     np.testing.assert_allclose(dual.x, ipm.x, rtol=1e-7, atol=1e-8)
@@ -503,7 +504,7 @@ def test_dual_method_matches_clarabel_and_certifies_infeasibility():
         infeasible.append((Hi, fi, np.vstack([Ai, weights @ Ai[rows]]),
                            np.append(lo, weights @ up[rows] + rng.uniform(0.01, 1.0)), np.append(up, np.inf)))
     H, f, A, lower, upper = (np.stack(p) for p in zip(*infeasible))
-    sol = jax.jit(jax.vmap(lambda *a: qp.solve_qp(*a, method="dual")))(H, f, A, lower, upper)
+    sol = batched_dual(H, f, A, lower, upper)
     np.testing.assert_array_equal(sol.status, jm.Status.PRIMAL_INFEASIBLE)
     for P, q, M, lo, up in infeasible:
         solver = osqp.OSQP()
