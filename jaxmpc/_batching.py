@@ -94,6 +94,30 @@ def unless(done, phase, given, *operands):
     return run(done, given, *operands)
 
 
+def steps_then_while(running, body, state, steps, taken):
+    """``state ← body(state)`` for at least ``steps`` steps (``taken(state)`` counts them)
+    and then while ``running(state)``; ``body`` must leave a member that has stopped as
+    it is, by flags it carries, apart from what goes on with the steps.
+
+    On one problem this is one ``while_loop``. Under ``vmap`` the ``steps`` are a loop of
+    fixed length for the whole batch (a ``while_loop`` under ``vmap`` would select every
+    carried array at every step), then the members still running go on alone
+    (:func:`unless`): the same steps, so a member's result equals its solo run.
+    ``running``, ``body`` and ``taken`` must not close over traced values."""
+    @jax.custom_batching.custom_vmap
+    def run(state):
+        return lax.while_loop(lambda s: (taken(s) < steps) | running(s), body, state)
+
+    @run.def_vmap
+    def run_batch(axis_size, in_batched, state):
+        state = _broadcast(state, in_batched[0], axis_size)
+        state = jax.vmap(lambda s: lax.fori_loop(0, steps, lambda _, c: body(c), s))(state)
+        out = jax.vmap(lambda s: unless(~running(s), partial(lax.while_loop, running, body), s, s))(state)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return run(state)
+
+
 def iterate(running, step, state, *operands):
     """``state ← step(state, *operands)`` while ``running(state)``.
 

@@ -25,7 +25,7 @@ import numpy as np
 from jax import lax
 
 from . import _checks
-from ._batching import in_parts, unless
+from ._batching import in_parts, steps_then_while
 from ._checks import Status
 from ._compile import jit
 from ._linalg import default_tol, eps, fro, masked, mm, solve, spectral_radius, stein_doubling, symmetrize
@@ -79,21 +79,19 @@ class _Doubling(NamedTuple):
     singular_R: jax.Array
 
 
-def _sda(A, B, Q, R, S, max_iter, tol) -> _Doubling:
+def _sda(A, B, Q, R_inv_BS, S, max_iter, tol) -> _Doubling:
     """SDA for the DARE.
 
     A_(k+1) = A_k (I + G_k H_k)⁻¹ A_k, G_(k+1) = G_k + A_k (I + G_k H_k)⁻¹ G_k A_kᵀ,
     H_(k+1) = H_k + A_kᵀ H_k (I + G_k H_k)⁻¹ A_k from A_0 = A − B R⁻¹ Sᵀ,
     G_0 = B R⁻¹ Bᵀ, H_0 = Q − S R⁻¹ Sᵀ; H_k → X and A_k = (I + G_k X) S^(2^k), so
-    the step's (I + G_k H_k)⁻¹ A_k tends to S^(2^k).
+    the step's (I + G_k H_k)⁻¹ A_k tends to S^(2^k). ``R_inv_BS`` is R⁻¹[Bᵀ Sᵀ].
     Every member takes ``BATCH_STEPS`` steps (most converge in 4–6); one that has
-    converged or blown up keeps its H and step count, while A_k and G_k go on (a loop
-    of fixed length: under ``vmap`` a ``while_loop`` would select every carried
-    matrix at every step). The members not converged then continue on their own
-    (:func:`jaxmpc._batching.unless`).
+    converged or blown up keeps its H and step count, while A_k and G_k go on. The
+    members not converged then continue (:func:`jaxmpc._batching.steps_then_while`:
+    under ``vmap`` a loop of fixed length for the batch, then alone).
     """
     n = A.shape[0]
-    R_inv_BS = solve(R, jnp.concatenate([B.T, S.T], axis=1))
     R_inv_BT, R_inv_ST = R_inv_BS[:, :n], R_inv_BS[:, n:]
     A0 = A - mm(B, R_inv_ST)
     H0 = symmetrize(Q - mm(S, R_inv_ST))
@@ -101,12 +99,9 @@ def _sda(A, B, Q, R, S, max_iter, tol) -> _Doubling:
     singular_R = ~(jnp.all(jnp.isfinite(A0)) & jnp.all(jnp.isfinite(H0)) & jnp.all(jnp.isfinite(G0)))
     tiny = jnp.finfo(A.dtype).tiny
 
-    def running(c, limit):
+    def running(c):
         k, _, _, _, _, converged, blew_up, _ = c
-        return (k < limit) & ~converged & ~blew_up
-
-    def steps(c, limit):
-        return lax.while_loop(partial(running, limit=limit), body, c)
+        return (k < max_iter) & ~converged & ~blew_up
 
     def body(c):
         k, j, Ak, Gk, Hk, converged, blew_up, _ = c
@@ -126,8 +121,8 @@ def _sda(A, B, Q, R, S, max_iter, tol) -> _Doubling:
         return k + ~settled, j + 1, A1, G1, H1, converged, blew_up | (~settled & ~finite), V1
 
     init = (jnp.int32(0), jnp.int32(-1), A0, G0, H0, jnp.array(False), singular_R, A0)
-    c = lax.fori_loop(0, min(BATCH_STEPS, max_iter), lambda _, c: body(c), init)
-    k, j, _, _, X, converged, blew_up, power = unless(~running(c, max_iter), partial(steps, limit=max_iter), c, c)
+    k, j, _, _, X, converged, blew_up, power = steps_then_while(running, body, init, min(BATCH_STEPS, max_iter),
+                                                                lambda c: c[1] + 1)
     return _Doubling(X, power, k, jnp.maximum(j, 0), converged, blew_up & ~singular_R, singular_R)
 
 
@@ -142,10 +137,13 @@ def _regularised_sda(A, B, Q, R, S, max_iter, tol) -> _Doubling:
     noise-free measurements in the dual), ε = ε_mach^¾ (‖R‖ + ‖B‖² ‖Q‖): X moves by
     O(ε) relative (R + Bᵀ X B is regular at the solution): 9e-12 from scipy on DAREX example 3."""
     dtype = A.dtype
-    singular_R = ~jnp.all(jnp.isfinite(solve(R, jnp.concatenate([B.T, S.T], axis=1))))
     scale = fro(R) + fro(B) ** 2 * fro(Q) + jnp.finfo(dtype).tiny
-    shift = jnp.where(singular_R, eps(dtype) ** 0.75 * scale, 0.0)
-    return _sda(A, B, Q, R + shift * jnp.eye(R.shape[0], dtype=dtype), S, max_iter, tol)
+    shifted = R + eps(dtype) ** 0.75 * scale * jnp.eye(R.shape[0], dtype=dtype)
+    # Both solves as one (a batch of two): the program has one elimination loop.
+    plain, regularised = jax.vmap(solve, in_axes=(0, None))(jnp.stack([R, shifted]),
+                                                              jnp.concatenate([B.T, S.T], axis=1))
+    singular_R = ~jnp.all(jnp.isfinite(plain))
+    return _sda(A, B, Q, jnp.where(singular_R, regularised, plain), S, max_iter, tol)
 
 
 def _gain(A, B, R, S, X):

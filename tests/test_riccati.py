@@ -237,7 +237,7 @@ def test_implicit_gradient_matches_unrolled_doubling():
     dirs = [rng.normal(size=M.shape) for M in (A, B, Q, R, S)]
     dirs[2] = dirs[2] + dirs[2].T
     dirs[3] = dirs[3] + dirs[3].T
-    unrolled = lambda *M: riccati._sda(*M, 60, 1e-14)[0]  # noqa: E731
+    unrolled = lambda *M: riccati._regularised_sda(*M, 60, 1e-14)[0]  # noqa: E731
     _, dX = jax.jvp(unrolled, (A, B, Q, R, S), tuple(dirs))
     grads = jax.grad(_loss_dare, argnums=(0, 1, 2, 3, 4))(A, B, Q, R, S, W)
     implicit = sum(float(jnp.sum(g * d)) for g, d in zip(grads, dirs))
