@@ -191,6 +191,16 @@ def _demo_options(args) -> dict:
     return options
 
 
+def enable_cache(no_cache: bool = False) -> str | None:
+    """The command line's persistent compilation cache (every program, however quickly
+    it compiled), unless ``no_cache`` or JAXMPC_CACHE=0: the folder, or None."""
+    if no_cache or os.environ.get("JAXMPC_CACHE", "1") == "0":
+        return None
+    from ._compile import enable_compilation_cache
+
+    return enable_compilation_cache(min_compile_seconds=0.0)
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="jaxmpc", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -212,16 +222,15 @@ def main(argv=None) -> None:
     design.add_argument("--float32", action="store_true", help="run in float32 instead of float64")
     design.add_argument("--no-cache", action="store_true", help="no persistent compilation cache")
     args = parser.parse_args(argv)
-    if not args.no_cache and os.environ.get("JAXMPC_CACHE", "1") != "0":
-        from ._compile import enable_compilation_cache
-        enable_compilation_cache(min_compile_seconds=0.0)
     if args.command == "design":
         if args.runs < 1:
             parser.error("--runs must be at least 1")
+        enable_cache(args.no_cache)
         with jax.enable_x64(not args.float32):
             run_design_demo(args.runs, args.seed, args.out, args.spread)
         return
     options = _demo_options(args)
+    enable_cache(args.no_cache)
     # The study is compile-bound: XLA's compile-time settings take it from about 57 s to
     # 33 s on 2 cores, same results (jaxmpc._compile). Only where the user set no
     # XLA_FLAGS, and only before JAX starts its backend (a later setting has no effect).

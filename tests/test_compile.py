@@ -54,3 +54,13 @@ def test_cache_is_off_by_default_and_the_opt_in_writes_programs(tmp_path):
     assert any(name.startswith("jit__lambda") for name in written), written
     _python(code)
     assert sorted(os.listdir(tmp_path)) == written
+
+
+def test_command_line_cache_is_on_unless_turned_off(tmp_path):
+    """The command line keeps every program in JAXMPC_CACHE_DIR; JAXMPC_CACHE=0 (or
+    --no-cache) turns that off."""
+    code = ("import jax, numpy as np; from jaxmpc.__main__ import enable_cache; print(enable_cache()); "
+            "jax.jit(lambda x: x + 1)(np.ones(3)).block_until_ready()")
+    on, off = tmp_path / "on", tmp_path / "off"
+    assert _python(code, JAXMPC_CACHE_DIR=str(on)) == str(on) and os.listdir(on)
+    assert _python(code, JAXMPC_CACHE_DIR=str(off), JAXMPC_CACHE="0") == "None" and not off.exists()

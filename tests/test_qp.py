@@ -114,22 +114,28 @@ def test_primal_infeasible_duplicated_row():
 def test_infeasible_combination_row_is_certified_by_the_interior_point():
     """A row that a positive combination of others bounds away from its own bound: the
     interior point's certificate is final (no ADMM iterations), and OSQP agrees."""
-    rng = np.random.default_rng(11)
-    problems = []
-    for _ in range(12):
-        H, f, A, lower, upper = random_qp(rng, 8, 16, kinds=False)
-        rows, weights = rng.choice(16, 3, replace=False), rng.uniform(0.5, 2.0, 3)
-        problems.append((H, f, np.vstack([A, weights @ A[rows]]),
-                         np.append(lower, weights @ upper[rows] + rng.uniform(0.01, 1.0)), np.append(upper, np.inf)))
+    problems = infeasible_qps(np.random.default_rng(11))
     H, f, A, lower, upper = (np.stack(p) for p in zip(*problems))
     sol = batched_qp(H, f, A, lower, upper)
     np.testing.assert_array_equal(sol.status, jm.Status.PRIMAL_INFEASIBLE)
     assert np.all(np.asarray(sol.iterations) <= qp.DUAL_STEPS * H.shape[-1] + qp.METHODS["ipm"])
+
+
+def infeasible_qps(rng, count=12):
+    """QPs (8 variables, 17 rows) whose last row a positive combination of three others
+    bounds away from its lower bound; OSQP finds each primal infeasible."""
+    problems = []
+    for _ in range(count):
+        H, f, A, lower, upper = random_qp(rng, 8, 16, kinds=False)
+        rows, weights = rng.choice(16, 3, replace=False), rng.uniform(0.5, 2.0, 3)
+        problems.append((H, f, np.vstack([A, weights @ A[rows]]),
+                         np.append(lower, weights @ upper[rows] + rng.uniform(0.01, 1.0)), np.append(upper, np.inf)))
     for P, q, M, lo, up in problems:
         solver = osqp.OSQP()
         solver.setup(sp.csc_matrix(np.triu(P)), q, sp.csc_matrix(M), lo, np.minimum(up, 1e30), verbose=False,
                      polishing=False)
         assert solver.solve().info.status == "primal infeasible"
+    return problems
 
 
 def test_unbounded_is_dual_infeasible():
@@ -497,20 +503,9 @@ def test_dual_method_matches_clarabel_and_certifies_infeasibility():
         x = np.asarray(dual.x[i])
         ref = clarabel(H[i], f[i], A[i], lower[i], upper[i])
         assert abs(0.5 * x @ H[i] @ x + f[i] @ x - ref) <= 1e-7 * max(1.0, abs(ref)), i
-    infeasible = []
-    for _ in range(12):
-        Hi, fi, Ai, lo, up = random_qp(rng, 8, 16, kinds=False)
-        rows, weights = rng.choice(16, 3, replace=False), rng.uniform(0.5, 2.0, 3)
-        infeasible.append((Hi, fi, np.vstack([Ai, weights @ Ai[rows]]),
-                           np.append(lo, weights @ up[rows] + rng.uniform(0.01, 1.0)), np.append(up, np.inf)))
-    H, f, A, lower, upper = (np.stack(p) for p in zip(*infeasible))
+    H, f, A, lower, upper = (np.stack(p) for p in zip(*infeasible_qps(rng)))
     sol = batched_dual(H, f, A, lower, upper)
     np.testing.assert_array_equal(sol.status, jm.Status.PRIMAL_INFEASIBLE)
-    for P, q, M, lo, up in infeasible:
-        solver = osqp.OSQP()
-        solver.setup(sp.csc_matrix(np.triu(P)), q, sp.csc_matrix(M), lo, np.minimum(up, 1e30), verbose=False,
-                     polishing=False)
-        assert solver.solve().info.status == "primal infeasible"
 
 
 def test_auto_method_resolution_and_eager_backup(monkeypatch):

@@ -193,7 +193,7 @@ def test_command_line_runs_end_to_end(tmp_path):
 
     config = tmp_path / "config.json"
     config.write_text(json.dumps({"runs": 3, "steps": 12, "horizon": 4}))
-    main(["demo", "--config", str(config), "--out", str(tmp_path / "out")])
+    main(["demo", "--config", str(config), "--out", str(tmp_path / "out"), "--no-cache"])  # the session's cache stays
     for name in ("summary.csv", "bands.png", "cost.png", "constraints.png"):
         assert (tmp_path / "out" / name).stat().st_size > 0
     config.write_text(json.dumps({"runs": 3, "colour": "red"}))
