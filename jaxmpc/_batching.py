@@ -96,8 +96,9 @@ def unless(done, phase, given, *operands):
 
 def steps_then_while(running, body, state, steps, taken):
     """``state ← body(state)`` for at least ``steps`` steps (``taken(state)`` counts them)
-    and then while ``running(state)``; ``body`` must leave a member that has stopped as
-    it is, by flags it carries, apart from what goes on with the steps.
+    and then while ``running(state)``. A member takes the fixed steps whether or not it
+    is still running, so ``body`` must keep a stopped member's results as they are (by
+    flags it carries).
 
     On one problem this is one ``while_loop``. Under ``vmap`` the ``steps`` are a loop of
     fixed length for the whole batch (a ``while_loop`` under ``vmap`` would select every

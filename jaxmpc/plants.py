@@ -169,7 +169,7 @@ def quadruple_tank_family(count: int, spread: float = 0.05, seed: int = 0,
     return LinearModel(*(np.asarray(M) for M in family[:3]))
 
 
-@partial(jit, static_argnames=("dt",))
+@partial(jit, level=0, static_argnames=("dt",))  # a one-off design computation, as c2d
 def _c2d_batch(A, B, C, dt):
     """:func:`~jaxmpc.c2d` of stacked plants, as one compiled program."""
     return jax.vmap(lambda A, B, C: c2d(A, B, C, dt))(A, B, C)
