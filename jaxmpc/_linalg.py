@@ -107,6 +107,11 @@ def fro(x):
     return jnp.sqrt(jnp.sum(x * x))
 
 
+def inf_norm(v):
+    """max |v_i|, 0 for an empty v."""
+    return jnp.max(jnp.abs(v), initial=0.0)
+
+
 def spectral_radius(M, squarings: int = 24):
     """Spectral radius ρ(M) from ‖M^(2^j)‖^(1/2^j), by repeated squaring with rescaling.
 

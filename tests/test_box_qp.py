@@ -9,6 +9,7 @@ import pytest
 
 import jaxmpc as jm
 from jaxmpc import qp
+from jaxmpc.qp import box as qp_box
 
 from conftest import TOL, central_fd
 from test_qp import clarabel
@@ -33,7 +34,7 @@ def random_box_qp(rng, n, *, ill_conditioned=False, singular=False):
 
 
 batched_box = jax.jit(jax.vmap(lambda H, f, lo, up: qp.solve_box_qp(H, f, lo, up)))
-active_set_only = jax.jit(jax.vmap(lambda H, f, lo, up: qp._box_active_set(
+active_set_only = jax.jit(jax.vmap(lambda H, f, lo, up: qp_box._box_active_set(
     H, f, lo, up, jnp.zeros_like(f), jnp.zeros_like(f), eps_abs=1e-7, eps_rel=1e-7)))
 
 

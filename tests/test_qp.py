@@ -13,6 +13,7 @@ import scipy.sparse as sp
 
 import jaxmpc as jm
 from jaxmpc import _batching, qp
+from jaxmpc.qp import dual as qp_dual, pipeline as qp_pipeline, scaling as qp_scaling
 
 from conftest import TOL, central_fd
 
@@ -75,7 +76,7 @@ def test_random_qps_match_clarabel(n, m, method):
     sol = solve(*stacked)
     assert np.all(np.asarray(sol.status) == jm.Status.SOLVED)
     if method == "ipm":  # no member needed the ADMM continuation
-        assert np.max(np.asarray(sol.iterations)) <= qp.DUAL_STEPS * n + qp.METHODS["ipm"]
+        assert np.max(np.asarray(sol.iterations)) <= qp_dual.DUAL_STEPS * n + qp_pipeline.METHODS["ipm"]
     order = rng.permutation(len(problems))
     reordered = solve(*(v[order] for v in stacked))
     np.testing.assert_allclose(reordered.x, np.asarray(sol.x)[order], rtol=1e-9, atol=1e-10)
@@ -118,7 +119,7 @@ def test_infeasible_combination_row_is_certified_by_the_interior_point():
     H, f, A, lower, upper = (np.stack(p) for p in zip(*problems))
     sol = batched_qp(H, f, A, lower, upper)
     np.testing.assert_array_equal(sol.status, jm.Status.PRIMAL_INFEASIBLE)
-    assert np.all(np.asarray(sol.iterations) <= qp.DUAL_STEPS * H.shape[-1] + qp.METHODS["ipm"])
+    assert np.all(np.asarray(sol.iterations) <= qp_dual.DUAL_STEPS * H.shape[-1] + qp_pipeline.METHODS["ipm"])
 
 
 def infeasible_qps(rng, count=12):
@@ -228,8 +229,8 @@ def test_dual_active_set_alone_solves_the_definite_qps():
     rng = np.random.default_rng(5)
     problems = [random_qp(rng, 10, 30, singular=i % 4 == 3) for i in range(12)]
     H, f, A, lower, upper = (np.stack(p) for p in zip(*problems))
-    setup = jax.vmap(qp._setup)(H, A, lower, upper)
-    dual = jax.jit(jax.vmap(partial(qp._dual_active_set, eps_abs=1e-7, eps_rel=1e-7)))
+    setup = jax.vmap(qp_scaling.build_setup)(H, A, lower, upper)
+    dual = jax.jit(jax.vmap(partial(qp_dual.dual_active_set, eps_abs=1e-7, eps_rel=1e-7)))
     sol, solved, _ = dual(setup, f, lower, upper, np.zeros_like(f), np.zeros_like(lower))
     solved = np.asarray(solved)
     definite = np.arange(12) % 4 != 3
@@ -254,10 +255,10 @@ def test_dual_active_set_measures_the_rows_at_tolerances_near_rounding():
     at x."""
     H, f = np.eye(2), np.array([-1.0, 0.0])
     A, lower, upper = np.array([[1.0, 0.0]]), np.array([-10.0]), np.array([1.0 - 3e-14])
-    setup = qp._setup(H, A, lower, upper)
+    setup = qp_scaling.build_setup(H, A, lower, upper)
     for eps, solved_expected in ((1e-14, False), (1e-7, True)):
-        assert qp._entry_within_tolerance(np.float64, eps, eps) == solved_expected
-        sol, solved, _ = qp._dual_active_set(setup, f, lower, upper, np.zeros(2), np.zeros(1), eps_abs=eps, eps_rel=eps)
+        assert qp_dual._entry_within_tolerance(np.float64, eps, eps) == solved_expected
+        sol, solved, _ = qp_dual.dual_active_set(setup, f, lower, upper, np.zeros(2), np.zeros(1), eps_abs=eps, eps_rel=eps)
         assert bool(solved) == solved_expected and int(sol.iterations) == 0
         np.testing.assert_allclose(np.asarray(sol.x), [1.0, 0.0], rtol=0, atol=1e-15)
         np.testing.assert_allclose(float(sol.primal_residual), 3e-14, rtol=0.05)
@@ -347,7 +348,7 @@ def test_first_max_matches_argmax():
     cases.append(np.full(60, -np.inf))
     batch = np.stack(cases)
     for dtype in (np.float64, np.float32):
-        np.testing.assert_array_equal(jax.vmap(qp._first_max)(batch.astype(dtype)), np.argmax(batch, axis=1))
+        np.testing.assert_array_equal(jax.vmap(qp_dual._first_max)(batch.astype(dtype)), np.argmax(batch, axis=1))
 
 
 def test_working_set_of_the_wrong_size_is_a_value_error():
@@ -474,13 +475,13 @@ def test_weighted_gram_batching_rules_and_derivative():
     rng = np.random.default_rng(21)
     A, W, As = rng.normal(size=(7, 3)), rng.uniform(size=(5, 7)), rng.normal(size=(5, 7, 3))
     ref = lambda A, w: A.T @ np.diag(w) @ A  # noqa: E731
-    shared = jax.vmap(qp._weighted_gram, in_axes=(None, 0))(A, W)
-    batched = jax.vmap(qp._weighted_gram)(As, W)
+    shared = jax.vmap(qp_scaling.weighted_gram, in_axes=(None, 0))(A, W)
+    batched = jax.vmap(qp_scaling.weighted_gram)(As, W)
     for i in range(5):
         np.testing.assert_allclose(shared[i], ref(A, W[i]), rtol=1e-12)
         np.testing.assert_allclose(batched[i], ref(As[i], W[i]), rtol=1e-12)
     dA, dw = rng.normal(size=A.shape), rng.normal(size=7)
-    _, tangent = jax.jvp(qp._weighted_gram, (A, W[0]), (dA, dw))
+    _, tangent = jax.jvp(qp_scaling.weighted_gram, (A, W[0]), (dA, dw))
     h = 1e-6
     fd = (ref(A + h * dA, W[0] + h * dw) - ref(A - h * dA, W[0] - h * dw)) / (2 * h)
     np.testing.assert_allclose(tangent, fd, rtol=1e-6, atol=1e-8)
@@ -526,7 +527,7 @@ def test_auto_method_resolution_and_eager_backup(monkeypatch):
     assert traced == [False]
     reference = jm.qp_solve(setup, f, lower, upper, method="ipm")
     assert int(reference.status) == jm.Status.SOLVED and int(reference.iterations) > 0
-    monkeypatch.setattr(qp, "DUAL_STEPS", 0)  # read when "dual" is traced: it takes no step
+    monkeypatch.setattr(qp_dual, "DUAL_STEPS", 0)  # read when "dual" is traced: it takes no step
     assert int(jm.qp_solve(setup, f, lower, upper, method="dual").status) == jm.Status.MAX_ITERATIONS
     backed_up = jm.qp_solve(setup, f, lower, upper)
     assert int(backed_up.status) == jm.Status.SOLVED

@@ -1,0 +1,121 @@
+"""Implicit differentiation of the QP solutions on the active set at the solution
+(never through the iterations), as custom VJPs of the solver entry points; members that
+did not solve get zero cotangents."""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+
+from .._batching import per_setup
+from .._checks import Status
+from .._linalg import masked
+from .box import solve_box
+from .kkt import equality_qp
+from .pipeline import solve
+from .scaling import build_setup
+from .types import QPSolution
+
+
+def _kkt_vjp(H, A, lower, upper, sol: QPSolution, x_bar):
+    """Cotangents of (H, f, A, lower, upper) for x̄, from the KKT system on the active set.
+
+    With active rows 𝒜: H x + f + A_𝒜ᵀ y_𝒜 = 0, A_𝒜 x = b_𝒜. Solve
+    H w + A_𝒜ᵀ v = x̄, A_𝒜 w = 0; then f̄ = −w, H̄ = −½(w xᵀ + x wᵀ),
+    Ā = −(y wᵀ + v xᵀ), and b̄ = v goes to lower or upper by the sign of y.
+
+    A row is active when its multiplier has the sign of its bound and exceeds the
+    row's distance to that bound. That is exact at a polished point (zero multipliers
+    off the active set, zero distance on it) and separates the interior point's rows
+    (y s ≈ μ). A threshold relative to the largest multiplier would drop active rows
+    with small multipliers next to a large one (an exact-penalty slack row).
+    """
+    x, y = sol.x, sol.y
+    Ax = A @ x
+    equality = lower == upper
+    lower_active = (y < 0) & ((Ax - lower < -y) | equality)
+    upper_active = (y > 0) & ((upper - Ax < y) | equality)
+    active = lower_active | upper_active
+    w, v = equality_qp(H, -x_bar, A, jnp.zeros_like(y), active, jnp.zeros_like(x))
+    H_bar = -0.5 * (jnp.outer(w, x) + jnp.outer(x, w))
+    A_bar = -(jnp.outer(y, w) + jnp.outer(v, x))
+    return H_bar, -w, A_bar, jnp.where(lower_active, v, 0.0), jnp.where(upper_active, v, 0.0)
+
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(7,))
+def qp_solve_diff(setup, f, lower, upper, x0, y0, working, options):
+    return per_setup(partial(solve, **dict(options)), setup, f, lower, upper, x0, y0, working)
+
+
+def _qp_solve_fwd(setup, f, lower, upper, x0, y0, working, options):
+    sol, working = qp_solve_diff(setup, f, lower, upper, x0, y0, working, options)
+    return (sol, working), (setup, lower, upper, sol)
+
+
+def _unscaled(Hs, As, D, E, c):
+    """(H, A) from the scaled set-up matrices: H = H̃ / (c D Dᵀ), A = Ã / (E Dᵀ)."""
+    return Hs / (c * jnp.outer(D, D)), As / jnp.outer(E, D)
+
+
+def _qp_solve_bwd(options, saved, cotangents):
+    setup, lower, upper, sol = saved
+    cotangents = cotangents[0]  # the working set's are dropped
+    (H, A), pull = jax.vjp(_unscaled, setup.H, setup.A, setup.D, setup.E, setup.cost_scale)
+    H_bar, f_bar, A_bar, l_bar, u_bar = _masked_kkt_vjp(H, A, lower, upper, sol, cotangents.x)
+    derived = ("rho", "sigma", "K_inv", "H_inv", "AH", "row_norm")  # no gradient: built from H and A
+    setup_bar = setup._replace(**dict(zip(("H", "A", "D", "E", "cost_scale"), pull((H_bar, A_bar)))),
+                               **{k: jnp.zeros_like(getattr(setup, k)) for k in derived})
+    return setup_bar, f_bar, l_bar, u_bar, jnp.zeros_like(sol.x), jnp.zeros_like(sol.y), None
+
+
+qp_solve_diff.defvjp(_qp_solve_fwd, _qp_solve_bwd)
+
+
+def _masked_kkt_vjp(H, A, lower, upper, sol, x_bar):
+    """:func:`_kkt_vjp` for solved members; zeros (never NaN) for the others."""
+    ok = (sol.status == Status.SOLVED) | (sol.status == Status.SOLVED_INACCURATE)
+    grads = masked(ok, _kkt_vjp(0.5 * (H + H.T), A, lower, upper, sol, jnp.where(ok, x_bar, 0.0)))
+    return jax.tree_util.tree_map(lambda g: jnp.where(jnp.isfinite(g), g, 0.0), grads)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(7,))
+def solve_qp_diff(H, f, A, lower, upper, x0, y0, options):
+    setup = build_setup(H, A, lower, upper)
+    return solve(setup, f, lower, upper, x0, y0, **dict(options))[0]
+
+
+def _solve_qp_fwd(H, f, A, lower, upper, x0, y0, options):
+    sol = solve_qp_diff(H, f, A, lower, upper, x0, y0, options)
+    return sol, (H, A, lower, upper, sol)
+
+
+def _solve_qp_bwd(options, saved, cotangents):
+    H, A, lower, upper, sol = saved
+    grads = _masked_kkt_vjp(H, A, lower, upper, sol, cotangents.x)
+    return (*grads, jnp.zeros_like(sol.x), jnp.zeros_like(sol.y))
+
+
+solve_qp_diff.defvjp(_solve_qp_fwd, _solve_qp_bwd)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(6,))
+def solve_box_qp_diff(H, f, lower, upper, x0, y0, options):
+    return solve_box(H, f, lower, upper, x0, y0, **dict(options))
+
+
+def _solve_box_qp_fwd(H, f, lower, upper, x0, y0, options):
+    sol = solve_box_qp_diff(H, f, lower, upper, x0, y0, options)
+    return sol, (H, lower, upper, sol)
+
+
+def _solve_box_qp_bwd(options, saved, cotangents):
+    H, lower, upper, sol = saved
+    eye = jnp.eye(H.shape[0], dtype=H.dtype)
+    H_bar, f_bar, _, l_bar, u_bar = _masked_kkt_vjp(H, eye, lower, upper, sol, cotangents.x)
+    return H_bar, f_bar, l_bar, u_bar, jnp.zeros_like(sol.x), jnp.zeros_like(sol.y)
+
+
+solve_box_qp_diff.defvjp(_solve_box_qp_fwd, _solve_box_qp_bwd)

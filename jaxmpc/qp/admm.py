@@ -1,0 +1,98 @@
+"""The operator-splitting ADMM of OSQP (Stellato et al., 2020) on the scaled QP
+(``method="admm"``, and the rescue behind the interior point)."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from .._checks import Status
+from .kkt import POLISH_ROUNDS, dual_infeasible, finish, polish_active_set, primal_infeasible, residuals
+from .scaling import RHO_MAX, RHO_MIN, kkt_inverse, scaled_inputs
+from .types import QPSetup
+
+ALPHA = 1.6
+
+
+class _State(NamedTuple):
+    x: jax.Array
+    z: jax.Array
+    y: jax.Array
+    dx: jax.Array
+    dy: jax.Array
+    rho: jax.Array
+    K_inv: jax.Array
+
+
+def _admm_step(s: QPSetup, f, lower, upper, st: _State) -> _State:
+    rhs = s.sigma * st.x - f + s.A.T @ (st.rho * st.z - st.y)
+    x_tilde = st.K_inv @ rhs
+    z_tilde = s.A @ x_tilde
+    x_new = ALPHA * x_tilde + (1.0 - ALPHA) * st.x
+    z_relax = ALPHA * z_tilde + (1.0 - ALPHA) * st.z
+    z_new = jnp.clip(z_relax + st.y / st.rho, lower, upper)
+    y_new = st.y + st.rho * (z_relax - z_new)
+    return _State(x_new, z_new, y_new, x_new - st.x, y_new - st.y, st.rho, st.K_inv)
+
+
+
+class _Loop(NamedTuple):
+    k: jax.Array
+    state: _State
+    status: jax.Array
+
+
+def admm(setup: QPSetup, f, lower, upper, x0, y0, *, max_iter, check_every, eps_abs, eps_rel,
+          eps_infeasible, adaptive_rho, polish):
+    s = setup
+    crossed = jnp.any(lower > upper)
+    finite_in, (fs, ls, us, xs, ys) = scaled_inputs(s, f, lower, upper, x0, y0,
+                                                     jnp.all(jnp.isfinite(s.K_inv)))
+    zs = jnp.clip(s.A @ xs, ls, us)
+    zero_x, zero_y = jnp.zeros_like(xs), jnp.zeros_like(ys)
+    state = _State(xs, zs, ys, zero_x, zero_y, s.rho, s.K_inv)
+    base_rho = s.rho
+
+    def check(st: _State):
+        r_prim, r_dual, p_scale, d_scale = residuals(s, fs, st.x, st.z, st.y)
+        solved = (r_prim <= eps_abs + eps_rel * p_scale) & (r_dual <= eps_abs + eps_rel * d_scale)
+        if polish:
+            xp, zp, yp = polish_active_set(s, fs, ls, us, st.x, st.z, st.y, POLISH_ROUNDS)
+            rpp, rdp, pps, dps = residuals(s, fs, xp, zp, yp)
+            polished = (jnp.all(jnp.isfinite(xp)) & jnp.all(jnp.isfinite(yp))
+                        & (rpp <= eps_abs + eps_rel * pps) & (rdp <= eps_abs + eps_rel * dps))
+            keep = lambda new, old: jnp.where(polished, new, old)  # noqa: E731
+            st = st._replace(x=keep(xp, st.x), z=keep(zp, st.z), y=keep(yp, st.y))
+            solved = solved | polished
+        p_inf = primal_infeasible(s, ls, us, st.dy, eps_infeasible)
+        d_inf = dual_infeasible(s, fs, ls, us, st.dx, eps_infeasible)
+        status = jnp.select([solved, p_inf, d_inf], [Status.SOLVED, Status.PRIMAL_INFEASIBLE,
+                                                    Status.DUAL_INFEASIBLE], -1)
+        if adaptive_rho:
+            ratio = jnp.sqrt((r_prim / jnp.maximum(p_scale, 1e-30))
+                             / jnp.maximum(r_dual / jnp.maximum(d_scale, 1e-30), 1e-30))
+            ratio = jnp.clip(ratio, 1e-3, 1e3)
+            move = (ratio > 5.0) | (ratio < 0.2)
+            rho = jnp.clip(st.rho * jnp.where(move, ratio, 1.0), RHO_MIN, RHO_MAX)
+            rho = jnp.where(base_rho == RHO_MIN, RHO_MIN, rho)
+            K_inv = lax.cond(move, lambda: kkt_inverse(s.H, s.A, rho, s.sigma), lambda: st.K_inv)
+            st = st._replace(rho=rho, K_inv=jnp.where(jnp.all(jnp.isfinite(K_inv)), K_inv, st.K_inv))
+        return st, status.astype(jnp.int32)
+
+    def cond(loop: _Loop):
+        return (loop.k < max_iter) & (loop.status < 0)
+
+    def body(loop: _Loop):
+        st = lax.fori_loop(0, check_every, lambda _, st: _admm_step(s, fs, ls, us, st), loop.state)
+        st, status = check(st)
+        return _Loop(loop.k + check_every, st, status)
+
+    init_status = jnp.where(finite_in, jnp.where(crossed, Status.PRIMAL_INFEASIBLE, -1),
+                            Status.NON_FINITE).astype(jnp.int32)
+    loop = lax.while_loop(cond, body, _Loop(jnp.int32(0), state, init_status))
+    st = loop.state
+    return finish(s, fs, st.x, st.z, st.y, loop.status, loop.k, eps_abs, eps_rel)
+

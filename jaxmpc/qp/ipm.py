@@ -1,0 +1,168 @@
+"""Mehrotra's predictor–corrector interior point on the scaled QP (the second phase of
+``method="ipm"``)."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from .._checks import Status
+from .._linalg import spd_inverse
+from .kkt import POLISH_ROUNDS, dual_infeasible, finish, polish_active_set, primal_infeasible, residuals
+from .scaling import scaled_inputs, weighted_gram
+from .types import QPSetup
+
+WARM_EQ_QP_ITERS = 4  # equality-QP steps of the interior point's polish (ADMM's: EQ_QP_ITERS)
+IPM_STALL = 4
+IPM_STALL_MERIT = 1e4  # stalls count once the best merit is within 1e4x the tolerances
+STALLED = -2  # internal loop status: no progress, leave with the best iterate
+
+
+class _IPMState(NamedTuple):
+    x: jax.Array
+    s_u: jax.Array
+    s_l: jax.Array
+    lam_u: jax.Array
+    lam_l: jax.Array
+    nu: jax.Array
+    dx: jax.Array
+    dy: jax.Array
+
+
+def ipm(setup: QPSetup, f, lower, upper, x0, *, max_iter, eps_abs, eps_rel, eps_infeasible):
+    """Mehrotra predictor–corrector interior point on the scaled QP (see the module
+    docstring): rows with a finite upper (lower) bound get a slack s_u (s_l) and a
+    multiplier λ_u (λ_l) ≥ 0; equality rows a free multiplier ν through the
+    regularised KKT row A_i Δx − δ Δν_i = −(A_i x − b_i). Each step solves one n×n
+    system (H + δI + Aᵀ diag(w) A) Δx = rhs, w = λ_u/s_u + λ_l/s_l (+ 1/δ on equality
+    rows), twice (predictor and corrector)."""
+    s = setup
+    dtype = s.H.dtype
+    crossed = jnp.any(lower > upper)
+    finite_in, (fs, ls, us, x, _) = scaled_inputs(s, f, lower, upper, x0, jnp.zeros_like(lower),
+                                                   jnp.all(jnp.isfinite(s.H)) & jnp.all(jnp.isfinite(s.A)))
+    equality = ls == us
+    on_u = jnp.isfinite(us) & ~equality
+    on_l = jnp.isfinite(ls) & ~equality
+    u_fin = jnp.where(on_u, us, 0.0)
+    l_fin = jnp.where(on_l, ls, 0.0)
+    b_eq = jnp.where(equality, ls, 0.0)
+    n_ineq = jnp.maximum(jnp.sum(on_u) + jnp.sum(on_l), 1).astype(dtype)
+    delta = jnp.sqrt(jnp.finfo(dtype).eps)
+    eye = jnp.eye(s.H.shape[0], dtype=dtype)
+
+    Ax = s.A @ x
+    s_u = jnp.where(on_u, jnp.maximum(u_fin - Ax, 1.0), 1.0)
+    s_l = jnp.where(on_l, jnp.maximum(Ax - l_fin, 1.0), 1.0)
+    lam_u, lam_l = jnp.where(on_u, 1.0, 0.0), jnp.where(on_l, 1.0, 0.0)
+    zero_y = jnp.zeros_like(ls)
+    state = _IPMState(x, s_u, s_l, lam_u, lam_l, zero_y, jnp.zeros_like(x), zero_y)
+
+    def multipliers(st):
+        return st.lam_u - st.lam_l + st.nu
+
+    def step_residuals(st):
+        Ax = s.A @ st.x
+        r_d = s.H @ st.x + fs + s.A.T @ multipliers(st)
+        r_u = jnp.where(on_u, Ax + st.s_u - u_fin, 0.0)
+        r_l = jnp.where(on_l, -Ax + st.s_l + l_fin, 0.0)
+        r_e = jnp.where(equality, Ax - b_eq, 0.0)
+        return Ax, r_d, r_u, r_l, r_e
+
+    def direction(st, K, K_inv, r_d, r_u, r_l, r_e, comp_u, comp_l):
+        # comp = target complementarity minus current: σμ − s λ (− Δs_aff Δλ_aff).
+        c_u = jnp.where(on_u, (comp_u + st.lam_u * r_u) / st.s_u, 0.0)
+        c_l = jnp.where(on_l, (comp_l + st.lam_l * r_l) / st.s_l, 0.0)
+        rhs = -r_d - s.A.T @ (c_u - c_l + jnp.where(equality, r_e / delta, 0.0))
+        dx = K_inv @ rhs
+        dx = dx + K_inv @ (rhs - K @ dx)
+        Adx = s.A @ dx
+        ds_u = jnp.where(on_u, -r_u - Adx, 0.0)
+        ds_l = jnp.where(on_l, -r_l + Adx, 0.0)
+        dlam_u = jnp.where(on_u, st.lam_u / st.s_u * Adx + c_u, 0.0)
+        dlam_l = jnp.where(on_l, -st.lam_l / st.s_l * Adx + c_l, 0.0)
+        dnu = jnp.where(equality, (Adx + r_e) / delta, 0.0)
+        return dx, ds_u, ds_l, dlam_u, dlam_l, dnu
+
+    def max_step(v, dv):
+        ratio = jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), jnp.inf)
+        return jnp.minimum(1.0, jnp.min(ratio, initial=jnp.inf))
+
+    def step_length(st, d):
+        _, ds_u, ds_l, dlam_u, dlam_l, _ = d
+        return jnp.minimum(jnp.minimum(max_step(st.s_u, ds_u), max_step(st.s_l, ds_l)),
+                           jnp.minimum(max_step(st.lam_u, dlam_u), max_step(st.lam_l, dlam_l)))
+
+    def check(st):
+        """(status, merit): merit ≤ 1 means solved (the largest residual over its tolerance)."""
+        y = multipliers(st)
+        z = jnp.clip(s.A @ st.x, ls, us)
+        r_prim, r_dual, p_scale, d_scale = residuals(s, fs, st.x, z, y)
+        gap = (jnp.sum(st.s_u * st.lam_u) + jnp.sum(st.s_l * st.lam_l)) / s.cost_scale
+        objective = jnp.abs(0.5 * st.x @ (s.H @ st.x) + fs @ st.x) / s.cost_scale
+        merit = jnp.maximum(jnp.maximum(r_prim / (eps_abs + eps_rel * p_scale),
+                                        r_dual / (eps_abs + eps_rel * d_scale)),
+                            gap / (eps_abs + eps_rel * jnp.maximum(objective, 1.0)))
+        merit = jnp.where(jnp.isnan(merit), jnp.inf, merit)
+        p_inf = primal_infeasible(s, ls, us, st.dy, eps_infeasible)
+        d_inf = dual_infeasible(s, fs, ls, us, st.dx, eps_infeasible)
+        status = jnp.select([merit <= 1.0, p_inf, d_inf], [Status.SOLVED, Status.PRIMAL_INFEASIBLE,
+                            Status.DUAL_INFEASIBLE], -1).astype(jnp.int32)
+        return status, merit
+
+    def body(loop):
+        k, st, _, best, best_merit, stall = loop
+        _, r_d, r_u, r_l, r_e = step_residuals(st)
+        w = (jnp.where(on_u, st.lam_u / st.s_u, 0.0) + jnp.where(on_l, st.lam_l / st.s_l, 0.0)
+             + jnp.where(equality, 1.0 / delta, 0.0))
+        K = s.H + delta * eye + weighted_gram(s.A, w)
+        d = 1.0 / jnp.sqrt(jnp.diagonal(K))
+        K_inv = d[:, None] * spd_inverse(d[:, None] * K * d[None, :]) * d[None, :]
+        mu = (jnp.sum(st.s_u * st.lam_u) + jnp.sum(st.s_l * st.lam_l)) / n_ineq
+        aff = direction(st, K, K_inv, r_d, r_u, r_l, r_e, -st.s_u * st.lam_u, -st.s_l * st.lam_l)
+        a = step_length(st, aff)
+        mu_aff = (jnp.sum((st.s_u + a * aff[1]) * (st.lam_u + a * aff[3]))
+                  + jnp.sum((st.s_l + a * aff[2]) * (st.lam_l + a * aff[4]))) / n_ineq
+        sigma = jnp.clip(mu_aff / jnp.maximum(mu, jnp.finfo(dtype).tiny), 0.0, 1.0) ** 3
+        target = sigma * mu
+        comp_u = jnp.where(on_u, target - st.s_u * st.lam_u - aff[1] * aff[3], 0.0)
+        comp_l = jnp.where(on_l, target - st.s_l * st.lam_l - aff[2] * aff[4], 0.0)
+        d = direction(st, K, K_inv, r_d, r_u, r_l, r_e, comp_u, comp_l)
+        a = 0.99 * step_length(st, d)
+        dx, ds_u, ds_l, dlam_u, dlam_l, dnu = (a * v for v in d)
+        new = _IPMState(st.x + dx, jnp.where(on_u, st.s_u + ds_u, 1.0),
+                        jnp.where(on_l, st.s_l + ds_l, 1.0), st.lam_u + dlam_u,
+                        st.lam_l + dlam_l, st.nu + dnu, dx, dlam_u - dlam_l + dnu)
+        status, merit = check(new)
+        better = merit < best_merit
+        best = jax.tree_util.tree_map(lambda a, b: jnp.where(better, a, b), new, best)
+        # Near the solution rounding ends progress (w = λ/s spans many decades): stop
+        # after IPM_STALL steps there without a better iterate, or at a non-finite one.
+        stall = jnp.where(better | (best_merit > IPM_STALL_MERIT), 0, stall + 1)
+        ended = (stall >= IPM_STALL) | ~jnp.all(jnp.isfinite(new.x))
+        status = jnp.where((status < 0) & ended, STALLED, status)
+        return k + 1, new, status, best, jnp.minimum(merit, best_merit), stall
+
+    def cond(loop):
+        k, _, status = loop[:3]
+        return (k < max_iter) & (status < 0) & (status != STALLED)
+
+    status0, merit0 = check(state)
+    init_status = jnp.where(finite_in, jnp.where(crossed, Status.PRIMAL_INFEASIBLE, status0),
+                            Status.NON_FINITE).astype(jnp.int32)
+    k, _, status, st, _, _ = lax.while_loop(
+        cond, body, (jnp.int32(0), state, init_status, state, merit0, jnp.int32(0)))
+    x, y = st.x, multipliers(st)
+    z = jnp.clip(s.A @ x, ls, us)
+    # The interior point stops at the tolerances, strictly inside the active bounds;
+    # the active-set polish on its (by then reliable) active set lands on them.
+    xp, zp, yp = polish_active_set(s, fs, ls, us, x, z, y, POLISH_ROUNDS, WARM_EQ_QP_ITERS)
+    rpp, rdp, pps, dps = residuals(s, fs, xp, zp, yp)
+    polished = ((status == Status.SOLVED) & jnp.all(jnp.isfinite(xp)) & jnp.all(jnp.isfinite(yp))
+                & (rpp <= eps_abs + eps_rel * pps) & (rdp <= eps_abs + eps_rel * dps))
+    x, z, y = (jnp.where(polished, a, b) for a, b in ((xp, x), (zp, z), (yp, y)))
+    return finish(s, fs, x, z, y, jnp.where(status == STALLED, -1, status), k, eps_abs, eps_rel)
+
