@@ -231,9 +231,9 @@ def main(argv=None) -> None:
         return
     options = _demo_options(args)
     enable_cache(args.no_cache)
-    # The study is compile-bound: XLA's compile-time settings take it from about 57 s to
-    # 33 s on 2 cores, same results (jaxmpc._compile). Only where the user set no
-    # XLA_FLAGS, and only before JAX starts its backend (a later setting has no effect).
+    # The study is compile-bound, and XLA's compile-time settings (jaxmpc._compile) cut
+    # its compile with the same results. Only where the user set no XLA_FLAGS, and only
+    # before JAX starts its backend (a later setting has no effect).
     from ._compile import fast_compile_flags
     os.environ.setdefault("XLA_FLAGS", fast_compile_flags())
     with jax.enable_x64(not options["float32"]):

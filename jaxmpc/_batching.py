@@ -24,10 +24,8 @@ QUEUE_PARTS = 32  # iterate's lanes: ceil(B / QUEUE_PARTS)
 BATCH_WHILE = 4  # iterate steps the whole batch while more than 1 / BATCH_WHILE of it is running
 PARTS_ABOVE = 8 * 2**20  # in_parts splits a batch whose batched operands exceed these bytes (CPU)
 PART_BYTES = 4 * 2**20  # into parts of at most about these bytes of operands
-# per_setup runs set-ups in sequence when each has at least this many members. Measured
-# on closed-loop MPC QPs (4,000 a batch), in sequence against a vmap over both: 1.7x
-# slower at 4 QPs a plant, 1.25x slower at 8, 1.7x faster at 200; on those of plants
-# that drift out of their output bounds (66 infeasible), 1.5-2x faster at 8 to 64.
+# per_setup runs set-ups in sequence when each has at least this many members: with
+# fewer, a vmap over both is faster (benchmarks/RESULTS.md).
 SEQUENCE_FROM = 16
 
 
@@ -242,9 +240,7 @@ def in_parts(phase, *operands):
 
     A vmapped phase runs each operation over the whole batch before the next, so a
     batch larger than the caches streams from memory at every step; a part at a time
-    stays in cache. The DARE's doubling at n = 10 (10,000 plants, 21 MB of operands)
-    runs 1.2x faster in parts of 1,667; at n = 4 (4 MB) parts gain nothing. Elsewhere
-    than on CPU the batch runs whole. ``phase`` must not close over traced values.
+    stays in cache. Elsewhere than on CPU the batch runs whole. ``phase`` must not close over traced values.
     """
     @jax.custom_batching.custom_vmap
     def run(*operands):

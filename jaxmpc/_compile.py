@@ -5,10 +5,10 @@ XLA spends most of their first call compiling them, most of it in LLVM's optimis
 of each kernel and, in jaxlib 0.10, in the MLIR fusion emitters, which put each fusion
 through a pipeline of its own. Two options cut that with the same results: a lower
 LLVM optimisation level, and (jaxlib 0.10) the CPU kernel emitters that preceded the
-fusion emitters. At level 1 jaxmpc's closed loops compile about twice as fast as at
-XLA's default (2) and run as fast; at level 0 they compile about twice as fast again
-and run several times slower (loops are not vectorised), which a one-problem call never
-notices.
+fusion emitters. At level 1 jaxmpc's closed loops compile faster than at XLA's
+default (2) and run as fast; at level 0 they compile faster again and run several
+times slower (loops are not vectorised), which a one-problem call never notices
+(figures in benchmarks/RESULTS.md).
 
 :func:`jit` is ``jax.jit`` with those options on CPU, given per program (as
 ``compiler_options``), so no global setting changes: jaxmpc's own entry points

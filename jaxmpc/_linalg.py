@@ -17,19 +17,18 @@ def materialize(x):
     """x, computed once. XLA's CPU fusion inlines elementwise producers into each
     consumer and recomputes them per element, so a product of small matrices written
     elementwise (:func:`mm`) and nested in another costs n times its flops. Writing a
-    row of x back into x, an in-place dynamic-update-slice, ends the fusion: in the
-    DARE's doubling 15-20% faster than a reduction that does (n = 4 and 10)."""
+    row of x back into x, an in-place dynamic-update-slice, ends the fusion at no cost
+    (a reduction would do it with one)."""
     return x.at[0].set(x[0])
 
 
 def mv(M, v):
     """M v at full precision (no TF32 on GPUs), written v Mᵀ. Under ``vmap`` over v
-    XLA then forms a batch × rows product, where M @ v gives rows × batch, whose
-    transposes back to the batch-major layout of the other operands took 12% of a
-    closed-loop MPC step on CPU (jaxlib 0.10.2, batch of 1,000, float64). With M
-    batched too it is a batched ``dot``: for the QP's per-member mat-vecs (n = 10)
-    3x faster there than an elementwise product and row sums. (Products of two
-    matrices are another matter: :func:`mm`.)"""
+    XLA then forms a batch × rows product, where M @ v gives rows × batch and
+    transposes it back to the batch-major layout of the other operands. With M
+    batched too it is a batched ``dot``, faster on CPU for the QP's per-member
+    mat-vecs than an elementwise product and row sums. (Products of two matrices are
+    another matter: :func:`mm`.)"""
     return jnp.matmul(v, M.T, precision=HIGHEST)
 
 
@@ -50,10 +49,10 @@ def mm(a, b):
     """Matrix product at full precision (no TF32 on GPUs).
 
     For small inner dimensions it is written as a sum of outer products, which XLA
-    fuses into one elementwise loop; under ``vmap`` that runs 2–7x faster on CPU than
-    a batch of tiny ``dot`` calls (measured for n = 4 and 10, float64). The product is
-    materialised (:func:`materialize`): the DARE's doubling nests products, and
-    without it recomputing them inside their consumers made it 1.25x slower (n = 4, 10).
+    fuses into one elementwise loop; under ``vmap`` on CPU that beats a batch of tiny
+    ``dot`` calls. The product is materialised (:func:`materialize`): the DARE's
+    doubling nests products, which XLA would otherwise recompute inside their
+    consumers.
     """
     if a.ndim == 2 and b.ndim == 2 and a.shape[1] <= _UNROLL_MAX:
         acc = a[:, 0, None] * b[None, 0, :]

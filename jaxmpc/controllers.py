@@ -362,10 +362,9 @@ def mpc_step(params: MPCParams, state: MPCState, y, r, *, qp_method="auto"):
 
 def _qp_vectors(p: MPCParams, x_hat, e_f, u_prev, r, y):
     """(F, lower, upper) of :func:`mpc_step`'s QP (eqs. 163, 184, 194), affine in the
-    signals: the step forms them as one product (:func:`~jaxmpc._linalg.affine`), which
-    replaced seven products with the prediction matrices and the bounds'
-    concatenations, 4% of a hard closed-loop step (quadruple tank, 1,000 runs, one CPU
-    core)."""
+    signals: the step forms them as one product (:func:`~jaxmpc._linalg.affine`) in
+    place of seven products with the prediction matrices and the bounds'
+    concatenations."""
     R = reference_trajectory(r, y, p.gamma, p.prediction.S_x.shape[0] // r.shape[0])
     F = mpc_linear_term(p.prediction, p.weights, x_hat, e_f, u_prev, R)
     rows = p.output_rows

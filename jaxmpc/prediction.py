@@ -210,8 +210,8 @@ def mpc_linear_term(pred: Prediction, weights: MPCWeights, x_hat, d, u_prev, R):
 
 def _output_rows(v, output_rows):
     """``v[output_rows]`` (all of v for None). A NumPy array of consecutive rows (the
-    window p1…p) is taken as a slice: a gather of them took 3% of a closed-loop MPC
-    step under ``vmap`` on CPU."""
+    window p1…p) is taken as a slice, which under ``vmap`` on CPU costs less than a
+    gather."""
     if output_rows is None:
         return v
     if isinstance(output_rows, np.ndarray) and output_rows.size and np.array_equal(

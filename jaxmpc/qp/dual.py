@@ -97,8 +97,7 @@ def _most_violated(Ax, q: _DualData, eps_abs, eps_rel, working):
 
 def _first_max(v):
     """The index of the first largest entry of ``v`` (0 when all are −inf), as two plain
-    reductions: ``argmax``'s (value, index) reduction ran 3x slower than both together
-    on CPU (batch of 1,000, 60 entries)."""
+    reductions, which on CPU run faster than ``argmax``'s (value, index) reduction."""
     index = jnp.min(jnp.where(v >= jnp.max(v), jnp.arange(v.shape[0], dtype=v.dtype), v.shape[0]))
     return jnp.minimum(index, v.shape[0] - 1).astype(jnp.int32)
 
@@ -308,10 +307,9 @@ def dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_ab
     set is optimal in zero steps; from cold the steps number about the active rows. The
     members that are not optimal at the start step in a work queue
     (:func:`~jaxmpc._batching.iterate`), up to ``DUAL_STEPS`` × n steps. The last
-    point is accepted as it is when its residuals meet the tolerances (a step of
-    iterative refinement on the working set's KKT system rescued 4 of 1,600 random QPs,
-    n = 5–40, float64 and float32, which the interior point solves instead, and cost
-    15–20% of a closed-loop solve). Returns (solution, solved, working set); a
+    point is accepted as it is when its residuals meet the tolerances (iterative
+    refinement on the working set's KKT system would rescue a few QPs that the interior
+    point solves anyway, at a cost to every solve). Returns (solution, solved, working set); a
     semi-definite H, a dependent violated row that no multiplier can make room for (an
     infeasible problem) or the step cap leave a member unsolved, with the empty working
     set.

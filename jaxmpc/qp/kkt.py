@@ -28,8 +28,8 @@ def residuals(s: QPSetup, f, x, z, y):
 
 def dual_residual(s: QPSetup, f, x, y):
     """The unscaled ‖H x + f + Aᵀy‖∞ and its tolerance scale, the largest of ‖H x‖∞,
-    ‖Aᵀy‖∞ and ‖f‖∞ (OSQP §3.4). The four norms are one reduction: as four, they took
-    1.0 ms of a 1,000-member closed-loop step, 0.65 ms as one (CPU profile)."""
+    ‖Aᵀy‖∞ and ‖f‖∞ (OSQP §3.4). The four norms are one reduction, cheaper under
+    ``vmap`` than four."""
     Hx, ATy, D_inv = mv(s.H, x), mv(s.A.T, y), 1.0 / s.D
     norms = jnp.max(jnp.abs(D_inv * jnp.stack([Hx + f + ATy, Hx, ATy, f])), axis=-1) / s.cost_scale
     return norms[0], jnp.max(norms[1:])

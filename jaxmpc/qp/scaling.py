@@ -33,10 +33,10 @@ def _scaled_gram(A, w):
 def weighted_gram(A, w):
     """Aᵀ diag(w) A. Under ``vmap`` with A shared by the batch (one plant, many states)
     and small (m·n² ≤ ``KHATRI_RAO_MAX``), it is the product of the weights with the
-    rows' outer products [a_k a_kᵀ] (m × n²): one matrix–matrix product over the batch,
-    about 4x faster on CPU than per-member products (m = 60, n = 10, batch of 1,000).
-    With A batched too (many plants) the outer products would be per member, and the
-    per-member product of A's scaled rows with A is 2–4x faster (m = 60, n = 10)."""
+    rows' outer products [a_k a_kᵀ] (m × n²): one matrix–matrix product over the batch
+    in place of per-member products. With A batched too (many plants) the outer
+    products would be per member, and the per-member product of A's scaled rows with A
+    is faster."""
     return _gram_by_batching(A, w)
 
 
