@@ -12,8 +12,8 @@ Cases (jaxmpc, then the peer it is measured against):
 - ``readme_closed_loop``: the README's 100-run MPC closed loop (100 steps, ``jm.jit``),
   from the design to the first trajectories;
 - ``hard_study``: the hard-output loop of ``bench_closed_loop.py`` at 200 runs × 200
-  steps from its design to its trajectories (compiled by ``jm.jit``, as the README's), against the same loop written in Python
-  around DAQP (``daqp_study``, timed from the design's matrices on); the whole
+  steps from its design to its trajectories (compiled by ``jm.jit``, as the README's), against the same
+  loop written in Python around DAQP (``daqp_study``, timed from the design's matrices on); the whole
   process's wall time is reported beside both;
 - ``demo``: ``python -m jaxmpc demo`` end to end, first with an empty persistent cache
   (the command line's default), then a second time with that cache;
@@ -142,9 +142,10 @@ print(json.dumps(dict(first=time.perf_counter() - t)))
 
 # jaxmpc's time includes its design; DAQP's loop is timed from the design's matrices on.
 case("hard_study")(HARD_STUDY.format(
-    body="t = time.perf_counter(); b.jaxmpc_loop(b.design(False), setpoints, w, v, jit=JIT)".replace("JIT", README_JIT)))
+    body=f"t = time.perf_counter(); b.jaxmpc_loop(b.design(False), setpoints, w, v, jit={README_JIT})"))
 case("daqp_study")(HARD_STUDY.format(
-    body='params = b.design(False); t = time.perf_counter(); b.python_loop(params, setpoints, w, v, "daqp", repeats=1)'))
+    body=('params = b.design(False); t = time.perf_counter(); '
+          'b.python_loop(params, setpoints, w, v, "daqp", repeats=1)')))
 
 TUNING = PRELUDE + """
 import jax.numpy as jnp

@@ -182,7 +182,8 @@ def many_plants(count, steps):
             compile_s = compiled.setdefault(solve, compile_s)  # a function's first call compiled it
             sol = solve(H, F, A, L, U, *start)
             rows.append((f"jaxmpc, {count} plants", run_s / len(F), gap(np.asarray(sol.x)),
-                         f"compile {compile_s:.1f} s, {label}, {int(np.sum(np.asarray(sol.status) == 0))}/{len(F)} solved"))
+                         f"compile {compile_s:.1f} s, {label}, "
+                         f"{int(np.sum(np.asarray(sol.status) == 0))}/{len(F)} solved"))
         return rows
 
     return (f"OSQP loop, {count} plants, 1e-6", osqp_per, gap(osqp_X), "set up once per plant"), jaxmpc_rows
@@ -234,8 +235,9 @@ def box(runs, steps):
     shifted = lambda v: np.where(first[:, None], 0.0, np.roll(np.asarray(v), 1, axis=0))  # noqa: E731
     osqp = osqp_rows(H, eye, F, L, U, gap_of, "A = I, warm start")
     setup = jm.qp_setup(H, eye, L[0], U[0])
-    solvers = [("jaxmpc solve_box_qp", jax.jit(jax.vmap(lambda f, lo, up, x0, y0: jm.solve_box_qp(H, f, lo, up, x0, y0)))),
-               ("jaxmpc qp_solve, A = I", jax.jit(jax.vmap(lambda f, lo, up, x0, y0: jm.qp_solve(setup, f, lo, up, x0, y0))))]
+    box = jax.vmap(lambda f, lo, up, x0, y0: jm.solve_box_qp(H, f, lo, up, x0, y0))
+    general = jax.vmap(lambda f, lo, up, x0, y0: jm.qp_solve(setup, f, lo, up, x0, y0))
+    solvers = [("jaxmpc solve_box_qp", jax.jit(box)), ("jaxmpc qp_solve, A = I", jax.jit(general))]
     rows = []
     for label, solve in solvers:
         zeros = np.zeros_like(F)

@@ -21,7 +21,8 @@ from .model import (AugmentedModel, LinearModel, Noise, augment, c2d, disturbanc
 from .prediction import (MPCWeights, Prediction, augmented_prediction, control_horizon_blocks,
                          innovation_bias_prediction, mpc_constraint_bounds, mpc_constraint_matrix,
                          mpc_hessian, mpc_linear_term, mpc_weights, reference_trajectory, state_prediction)
-from .qp import QPSetup, QPSolution, QPWorkingSet, qp_setup, qp_solve, qp_solve_working, qp_working_set, solve_box_qp, solve_qp
+from .qp import (QPSetup, QPSolution, QPWorkingSet, qp_setup, qp_solve, qp_solve_working, qp_working_set,
+                 solve_box_qp, solve_qp)
 from .riccati import (LQRSolution, RiccatiSolution, dare, dlyap, lqr, lqr_finite, solve_dare,
                       solve_lqr)
 from .simulate import Metrics, Trajectory, closed_loop, closed_loop_metrics, covariance_sqrt, draw_noise
@@ -54,7 +55,8 @@ __all__ = [
     "mpc_constraint_matrix", "mpc_controller", "mpc_design", "mpc_hessian", "mpc_init",
     "mpc_linear_term", "mpc_step", "mpc_unconstrained_gains", "mpc_unconstrained_step",
     "mpc_weights", "noise_from_disturbance", "noise_from_innovations", "output_bias", "qp_setup",
-    "qp_solve", "qp_solve_working", "qp_working_set", "reference_trajectory", "run_study", "saturated", "solve_box_qp", "solve_dare",
+    "qp_solve", "qp_solve_working", "qp_working_set", "reference_trajectory", "run_study", "saturated",
+    "solve_box_qp", "solve_dare",
     "solve_kalman_filter", "solve_kalman_predictor", "solve_lqr", "solve_move_plan", "solve_qp",
     "spectral_radius", "state_prediction", "state_space_mpc_design", "state_space_mpc_init",
     "state_space_mpc_step", "status_name", "steady_state_target", "summarize", "target_design",

@@ -20,8 +20,8 @@ from ._compile import jit
 from ._linalg import affine
 from .kalman import solve_kalman_filter, solve_kalman_predictor
 from .model import AugmentedModel, LinearModel, Noise, validate_model, validate_noise
-from .prediction import (MPCWeights, Prediction, augmented_prediction, innovation_bias_prediction, mpc_constraint_bounds,
-                         mpc_constraint_matrix, mpc_hessian, mpc_linear_term, mpc_weights,
+from .prediction import (MPCWeights, Prediction, augmented_prediction, innovation_bias_prediction,
+                         mpc_constraint_bounds, mpc_constraint_matrix, mpc_hessian, mpc_linear_term, mpc_weights,
                          reference_trajectory, soften_output_bounds, soften_output_rows)
 from .qp import QPSetup, QPWorkingSet, qp_setup, qp_solve_working, qp_working_set
 from .riccati import solve_lqr
@@ -394,7 +394,8 @@ def solve_move_plan(params, state: MPCState, e, F, lower, upper, qp_method="auto
     u = jnp.where(ok, plan[:m], jnp.clip(plan[:m], u_low[:m], u_high[:m]))
     duals = jnp.where(ok, sol.y, jnp.zeros_like(sol.y))
     slack = plan[n_u] if plan.shape[0] > n_u else jnp.zeros((), plan.dtype)
-    return u, state._replace(plan=plan, duals=duals, working=working), MPCInfo(e, sol.status, sol.iterations, ~ok, slack)
+    info = MPCInfo(e, sol.status, sol.iterations, ~ok, slack)
+    return u, state._replace(plan=plan, duals=duals, working=working), info
 
 
 class MPCGains(NamedTuple):

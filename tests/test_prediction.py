@@ -135,7 +135,8 @@ def test_output_rows_select_the_bounded_predictions(rows):
     lo_all, up_all = (np.asarray(b) for b in pr.mpc_constraint_bounds(pred, x_hat, e_f, u_prev, *bounds))
     keep = np.concatenate([np.arange(12), 12 + np.asarray(rows)])
     np.testing.assert_array_equal(pr.mpc_constraint_matrix(pred, rows), A_all[keep])
-    for got, want in zip(pr.mpc_constraint_bounds(pred, x_hat, e_f, u_prev, *bounds, output_rows=rows), (lo_all, up_all)):
+    got_bounds = pr.mpc_constraint_bounds(pred, x_hat, e_f, u_prev, *bounds, output_rows=rows)
+    for got, want in zip(got_bounds, (lo_all, up_all)):
         np.testing.assert_array_equal(got, want[keep])
 
 
@@ -173,5 +174,6 @@ def test_affine_evaluation_equals_the_function_under_vmap(dtype):
     tol = TOL[dtype]["design"]
     for got, ref in ((got_shared, want), (got_batched, want_batched)):
         for k in range(2):
-            np.testing.assert_allclose(np.asarray(got[k]), np.stack([np.asarray(r[k]) for r in ref]), rtol=tol, atol=tol)
+            expected = np.stack([np.asarray(r[k]) for r in ref])
+            np.testing.assert_allclose(np.asarray(got[k]), expected, rtol=tol, atol=tol)
     assert np.all(np.asarray(got_shared[1])[:, [0, 2]] == [-np.inf, np.inf])

@@ -258,7 +258,8 @@ def test_dual_active_set_measures_the_rows_at_tolerances_near_rounding():
     setup = qp_scaling.build_setup(H, A, lower, upper)
     for eps, solved_expected in ((1e-14, False), (1e-7, True)):
         assert qp_dual._entry_within_tolerance(np.float64, eps, eps) == solved_expected
-        sol, solved, _ = qp_dual.dual_active_set(setup, f, lower, upper, np.zeros(2), np.zeros(1), eps_abs=eps, eps_rel=eps)
+        sol, solved, _ = qp_dual.dual_active_set(setup, f, lower, upper, np.zeros(2), np.zeros(1),
+                                                 eps_abs=eps, eps_rel=eps)
         assert bool(solved) == solved_expected and int(sol.iterations) == 0
         np.testing.assert_allclose(np.asarray(sol.x), [1.0, 0.0], rtol=0, atol=1e-15)
         np.testing.assert_allclose(float(sol.primal_residual), 3e-14, rtol=0.05)
@@ -315,8 +316,8 @@ def test_working_set_sequence_matches_clarabel(dtype):
     sides[2] = 0.0
     garbage = jm.QPWorkingSet(rng.integers(0, 24, (members, 8)).astype(np.int32), sides,
                               rng.normal(size=(members, 8, 8)).astype(dtype))
-    ws = jax.tree_util.tree_map(lambda g, e: np.where(np.arange(members).reshape((-1,) + (1,) * (e.ndim - 1)) < 3, g, e),
-                                garbage, empty)
+    first_three = lambda e: np.arange(members).reshape((-1,) + (1,) * (e.ndim - 1)) < 3  # noqa: E731
+    ws = jax.tree_util.tree_map(lambda g, e: np.where(first_three(e), g, e), garbage, empty)
     carried_steps = cold_steps = 0
     tol = TOL[dtype]["loose"] if dtype == np.float32 else 1e-6
     for k in range(steps):

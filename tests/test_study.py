@@ -121,8 +121,8 @@ def test_plants_of_another_order_given_as_a_list():
     lag = jm.LinearModel(Phi, np.vstack([nominal.Gamma, np.zeros((1, 2))]), C)
     params = _lqg(0.9)
     setpoints = np.ones((25, 2))
-    res = study.run_study({"lqg": study.lqg_controller(params)}, [lag, lag], jm.Noise(np.zeros((5, 5)), np.zeros((2, 2))),
-                          setpoints, trajectories=True)
+    noise = jm.Noise(np.zeros((5, 5)), np.zeros((2, 2)))
+    res = study.run_study({"lqg": study.lqg_controller(params)}, [lag, lag], noise, setpoints, trajectories=True)
     assert res.metrics["lqg"].cost.shape == (2, 1, 1, 1)
     G, L, Ku = (np.asarray(M) for M in (params.G, params.L, params.targets.Ku_pinv))
     inv = np.asarray(params.targets.inv_I_minus_Phi)

@@ -28,7 +28,8 @@ def _validate_qp(H, f, A, lower, upper):
     m = A.shape[0]
     lower = _bound("lower", lower, dtype, m, -jnp.inf)
     upper = _bound("upper", upper, dtype, m, jnp.inf)
-    if _checks._is_concrete(lower) and _checks._is_concrete(upper) and bool(np.any(np.asarray(lower) > np.asarray(upper))):
+    concrete = _checks._is_concrete(lower) and _checks._is_concrete(upper)
+    if concrete and bool(np.any(np.asarray(lower) > np.asarray(upper))):
         i = int(jnp.argmax(lower > upper))
         raise ValueError(f"lower must not exceed upper: lower[{i}] = {float(lower[i])} > "
                          f"upper[{i}] = {float(upper[i])}")
@@ -192,7 +193,8 @@ def qp_solve_working(setup: QPSetup, f, lower, upper, working: QPWorkingSet, x0=
         return value
 
     working_set = QPWorkingSet(checked("row", working.row, jnp.int32, (n,)),
-                               checked("side", working.side, dtype, (n,)), checked("G_inv", working.G_inv, dtype, (n, n)))
+                               checked("side", working.side, dtype, (n,)),
+                               checked("G_inv", working.G_inv, dtype, (n, n)))
     sol, new_working = _qp_solve_working_jit(setup, *vectors, working_set, opts)
     if _needs_ipm(sol.status, dict(opts)["method"], options.get("method", "auto")):
         return qp_solve_working(setup, f, lower, upper, working, x0, y0, **dict(options, method="ipm"))
