@@ -47,7 +47,7 @@ def _kkt_vjp(H, A, lower, upper, sol: QPSolution, x_bar):
 
 @partial(jax.custom_vjp, nondiff_argnums=(7,))
 def qp_solve_diff(setup, f, lower, upper, x0, y0, working, options):
-    return per_setup(partial(solve, **dict(options)), setup, f, lower, upper, x0, y0, working)
+    return per_setup(partial(solve, options=options), setup, f, lower, upper, x0, y0, working)
 
 
 def _qp_solve_fwd(setup, f, lower, upper, x0, y0, working, options):
@@ -84,7 +84,7 @@ def _masked_kkt_vjp(H, A, lower, upper, sol, x_bar):
 @partial(jax.custom_vjp, nondiff_argnums=(7,))
 def solve_qp_diff(H, f, A, lower, upper, x0, y0, options):
     setup = build_setup(H, A, lower, upper)
-    return solve(setup, f, lower, upper, x0, y0, **dict(options))[0]
+    return solve(setup, f, lower, upper, x0, y0, None, options)[0]
 
 
 def _solve_qp_fwd(H, f, A, lower, upper, x0, y0, options):
@@ -103,7 +103,7 @@ solve_qp_diff.defvjp(_solve_qp_fwd, _solve_qp_bwd)
 
 @partial(jax.custom_vjp, nondiff_argnums=(6,))
 def solve_box_qp_diff(H, f, lower, upper, x0, y0, options):
-    return solve_box(H, f, lower, upper, x0, y0, **dict(options))
+    return solve_box(H, f, lower, upper, x0, y0, options)
 
 
 def _solve_box_qp_fwd(H, f, lower, upper, x0, y0, options):

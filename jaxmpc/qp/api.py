@@ -12,7 +12,7 @@ from .._compile import jit
 from .adjoint import qp_solve_diff, solve_box_qp_diff, solve_qp_diff
 from .pipeline import METHODS
 from .scaling import RHO, SCALING_ITERS, SIGMA, build_setup
-from .types import QPSetup, QPSolution, QPWorkingSet, empty_working_set
+from .types import QPOptions, QPSetup, QPSolution, QPWorkingSet, empty_working_set
 
 
 def _validate_qp(H, f, A, lower, upper):
@@ -56,8 +56,10 @@ def _warm_start(x0, y0, n, m, dtype):
     return x0, y0
 
 
-def _options(dtype, method, max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho,
-             polish):
+def qp_options(dtype, method, max_iter=None, check_every=25, eps_abs=None, eps_rel=None, eps_infeasible=None,
+               adaptive_rho=True, polish=True) -> QPOptions:
+    """The :class:`QPOptions` of a solve in ``dtype`` with a resolved ``method``: the
+    options checked, and the defaults filled in (:func:`qp_solve`)."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {sorted(METHODS) + ['auto']}, got {method!r}")
     max_iter = METHODS[method] if max_iter is None else _checks.check_positive_int("max_iter", max_iter)
@@ -65,10 +67,8 @@ def _options(dtype, method, max_iter, check_every, eps_abs, eps_rel, eps_infeasi
     eps_abs = (1e-7 if f64 else 1e-4) if eps_abs is None else float(eps_abs)
     eps_rel = (1e-7 if f64 else 1e-4) if eps_rel is None else float(eps_rel)
     eps_infeasible = (1e-6 if f64 else 1e-4) if eps_infeasible is None else float(eps_infeasible)
-    return dict(method=method, max_iter=max_iter,
-                check_every=_checks.check_positive_int("check_every", check_every),
-                eps_abs=eps_abs, eps_rel=eps_rel, eps_infeasible=eps_infeasible,
-                adaptive_rho=bool(adaptive_rho), polish=bool(polish))
+    return QPOptions(method, max_iter, _checks.check_positive_int("check_every", check_every), eps_abs, eps_rel,
+                     eps_infeasible, bool(adaptive_rho), bool(polish))
 
 
 _setup_jit = jit(build_setup, level=0, static_argnames=("scaling_iters",))
@@ -114,7 +114,7 @@ def _needs_ipm(status, method: str, requested: str) -> bool:
 
 def _solve_inputs(setup, f, lower, upper, x0, y0, method="auto", max_iter=None, check_every=25, eps_abs=None,
                   eps_rel=None, eps_infeasible=None, adaptive_rho=True, polish=True):
-    """:func:`qp_solve`'s arguments checked and as arrays, and its options as a static tuple."""
+    """:func:`qp_solve`'s arguments checked and as arrays, and its :class:`QPOptions`."""
     chosen = _auto_method(method, definite_setup(setup, eager=_compile.top_level(())))
     max_iter = None if method == "auto" and chosen == "dual" else max_iter  # max_iter caps the ipm
     method = chosen
@@ -125,8 +125,8 @@ def _solve_inputs(setup, f, lower, upper, x0, y0, method="auto", max_iter=None, 
     lower = _bound("lower", lower, dtype, m, -jnp.inf)
     upper = _bound("upper", upper, dtype, m, jnp.inf)
     x0, y0 = _warm_start(x0, y0, n, m, dtype)
-    opts = _options(dtype, method, max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
-    return (f, lower, upper, x0, y0), tuple(sorted(opts.items()))
+    return (f, lower, upper, x0, y0), qp_options(dtype, method, max_iter, check_every, eps_abs, eps_rel,
+                                                 eps_infeasible, adaptive_rho, polish)
 
 
 def qp_solve(setup: QPSetup, f, lower, upper, x0=None, y0=None, *, method="auto", max_iter=None,
@@ -153,7 +153,7 @@ def qp_solve(setup: QPSetup, f, lower, upper, x0=None, y0=None, *, method="auto"
                    eps_infeasible=eps_infeasible, adaptive_rho=adaptive_rho, polish=polish)
     vectors, opts = _solve_inputs(setup, f, lower, upper, x0, y0, method, **options)
     sol = _qp_solve_jit(setup, *vectors, opts)
-    if _needs_ipm(sol.status, dict(opts)["method"], method):
+    if _needs_ipm(sol.status, opts.method, method):
         return qp_solve(setup, f, lower, upper, x0, y0, method="ipm", **options)
     return sol
 
@@ -196,7 +196,7 @@ def qp_solve_working(setup: QPSetup, f, lower, upper, working: QPWorkingSet, x0=
                                checked("side", working.side, dtype, (n,)),
                                checked("G_inv", working.G_inv, dtype, (n, n)))
     sol, new_working = _qp_solve_working_jit(setup, *vectors, working_set, opts)
-    if _needs_ipm(sol.status, dict(opts)["method"], options.get("method", "auto")):
+    if _needs_ipm(sol.status, opts.method, options.get("method", "auto")):
         return qp_solve_working(setup, f, lower, upper, working, x0, y0, **dict(options, method="ipm"))
     return sol, new_working
 
@@ -245,11 +245,11 @@ def solve_qp(H, f, A, lower=None, upper=None, x0=None, y0=None, *, method="auto"
     x0, y0 = _warm_start(x0, y0, H.shape[0], A.shape[0], H.dtype)
     chosen = _auto_method(method, _concrete_definite(H, eager=_compile.top_level(())))
     cap = None if method == "auto" and chosen == "dual" else max_iter  # max_iter caps the ipm
-    opts = _options(H.dtype, chosen, cap, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
-    sol = _solve_qp_diff_jit(H, f, A, lower, upper, x0, y0, tuple(sorted(opts.items())))
+    opts = qp_options(H.dtype, chosen, cap, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
+    sol = _solve_qp_diff_jit(H, f, A, lower, upper, x0, y0, opts)
     if _needs_ipm(sol.status, chosen, method):
-        opts = _options(H.dtype, "ipm", max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
-        return _solve_qp_diff_jit(H, f, A, lower, upper, x0, y0, tuple(sorted(opts.items())))
+        opts = qp_options(H.dtype, "ipm", max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
+        return _solve_qp_diff_jit(H, f, A, lower, upper, x0, y0, opts)
     return sol
 
 
@@ -278,8 +278,8 @@ def solve_box_qp(H, f, lower=None, upper=None, x0=None, y0=None, *, method="ipm"
     H, f, _, lower, upper = _validate_qp(H, f, np.eye(n, dtype=_checks.common_dtype(H, f)), lower, upper)
     x0, y0 = _warm_start(x0, y0, n, n, H.dtype)
     method = "ipm" if method == "auto" else method  # the general path behind it is traced: no dual-only shortcut
-    opts = _options(H.dtype, method, max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
-    return _solve_box_qp_diff_jit(H, f, lower, upper, x0, y0, tuple(sorted(opts.items())))
+    opts = qp_options(H.dtype, method, max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
+    return _solve_box_qp_diff_jit(H, f, lower, upper, x0, y0, opts)
 
 
 

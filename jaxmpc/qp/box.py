@@ -15,7 +15,7 @@ from .._checks import Status
 from .._linalg import inf_norm, spd_inverse
 from .pipeline import solve
 from .scaling import build_setup
-from .types import QPSolution
+from .types import QPOptions, QPSolution
 
 BOX_MAX_STEPS = 50  # active-set steps before a box QP goes to the general solver
 BOX_BATCH_STEPS = 3  # steps a whole batch takes; members still changing then go on compacted
@@ -120,14 +120,13 @@ def _box_active_set(H, f, lower, upper, x0, y0, *, eps_abs, eps_rel):
     return sol, solved
 
 
-def solve_box(H, f, lower, upper, x0, y0, **options):
+def solve_box(H, f, lower, upper, x0, y0, options: QPOptions):
     """The active-set method, then the general solver (A = I) for members it leaves unsolved."""
-    sol, solved = _box_active_set(H, f, lower, upper, x0, y0, eps_abs=options["eps_abs"],
-                                  eps_rel=options["eps_rel"])
+    sol, solved = _box_active_set(H, f, lower, upper, x0, y0, eps_abs=options.eps_abs, eps_rel=options.eps_rel)
 
     def general(H, f, lower, upper, x0, y0):
         eye = jnp.eye(H.shape[0], dtype=H.dtype)
-        sol = solve(build_setup(H, eye, lower, upper), f, lower, upper, x0, y0, **options)[0]
+        sol = solve(build_setup(H, eye, lower, upper), f, lower, upper, x0, y0, None, options)[0]
         # A solution within the tolerance of its bounds is put on them.
         solved = (sol.status == Status.SOLVED) | (sol.status == Status.SOLVED_INACCURATE)
         return sol._replace(x=jnp.where(solved, jnp.clip(sol.x, lower, upper), sol.x))

@@ -13,26 +13,28 @@ from .._checks import Status
 from .admm import admm
 from .dual import dual_active_set
 from .ipm import ipm
-from .types import empty_working_set
+from .types import QPOptions, empty_working_set
 
 METHODS = {"ipm": 50, "dual": None, "admm": 4000}  # method: default iteration cap ("dual": DUAL_STEPS × n)
 
 
-def solve(setup, f, lower, upper, x0, y0, working=None, *, method, max_iter, check_every, eps_abs, eps_rel,
-           eps_infeasible, adaptive_rho, polish):
-    """(solution, working set): the method's solution and the dual phase's working set
-    (:class:`QPWorkingSet`, empty where that phase did not solve the QP)."""
-    tolerances = dict(eps_abs=eps_abs, eps_rel=eps_rel, eps_infeasible=eps_infeasible)
-    admm_phase = partial(admm, check_every=check_every, adaptive_rho=adaptive_rho, polish=polish, **tolerances)
-    if method == "admm":
-        return admm_phase(setup, f, lower, upper, x0, y0, max_iter=max_iter), empty_working_set(f.shape[0], f.dtype)
-    accuracy = dict(eps_abs=eps_abs, eps_rel=eps_rel)
-    if method == "dual":
-        sol, _, working = dual_active_set(setup, f, lower, upper, x0, y0, working, max_steps=max_iter,
-                                           eps_infeasible=eps_infeasible, **accuracy)
+def solve(setup, f, lower, upper, x0, y0, working, options: QPOptions):
+    """(solution, working set): the solution of ``options.method`` and the dual phase's
+    working set (:class:`QPWorkingSet`, empty where that phase did not solve the QP;
+    ``working`` None starts it from the set guessed at (x0, y0))."""
+    o = options
+    tolerances = dict(eps_abs=o.eps_abs, eps_rel=o.eps_rel, eps_infeasible=o.eps_infeasible)
+    admm_phase = partial(admm, check_every=o.check_every, adaptive_rho=o.adaptive_rho, polish=o.polish,
+                         **tolerances)
+    if o.method == "admm":
+        return admm_phase(setup, f, lower, upper, x0, y0, max_iter=o.max_iter), empty_working_set(f.shape[0], f.dtype)
+    accuracy = dict(eps_abs=o.eps_abs, eps_rel=o.eps_rel)
+    if o.method == "dual":
+        sol, _, working = dual_active_set(setup, f, lower, upper, x0, y0, working, max_steps=o.max_iter,
+                                          eps_infeasible=o.eps_infeasible, **accuracy)
         return sol, working
     warm, warm_solved, working = dual_active_set(setup, f, lower, upper, x0, y0, working, **accuracy)
-    sol = unless(warm_solved, partial(ipm, max_iter=max_iter, **tolerances), warm, setup, f, lower, upper, x0)
+    sol = unless(warm_solved, partial(ipm, max_iter=o.max_iter, **tolerances), warm, setup, f, lower, upper, x0)
     sol = sol._replace(iterations=jnp.where(warm_solved, warm.iterations, warm.iterations + sol.iterations))
     # Members the interior point did not finish (no solution, no certificate) continue
     # in ADMM from its point.

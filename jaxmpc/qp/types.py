@@ -49,6 +49,21 @@ class QPSolution(NamedTuple):
 
 
 
+class QPOptions(NamedTuple):
+    """A solve's options with the defaults of its dtype filled in (``method`` resolved,
+    never "auto"): hashable, so the compiled entry points take it as one static
+    argument. Built by :func:`jaxmpc.qp.api.qp_options`."""
+
+    method: str
+    max_iter: int
+    check_every: int
+    eps_abs: float
+    eps_rel: float
+    eps_infeasible: float
+    adaptive_rho: bool
+    polish: bool
+
+
 class QPWorkingSet(NamedTuple):
     """The dual active-set phase's working set at a solution, to start the next solve of
     the same set-up from (:func:`qp_solve_working`): the row in each of the n slots,
