@@ -7,7 +7,7 @@ The library never changes global JAX configuration: for float64, turn on JAX's
 
 from importlib.metadata import PackageNotFoundError, version
 
-from ._checks import Status, status_name
+from .status import Status, status_name
 from ._compile import enable_compilation_cache, jit
 from ._linalg import spectral_radius
 from .controllers import (LQGInfo, LQGParams, LQGState, MPCGains, MPCInfo, MPCParams, MPCState,

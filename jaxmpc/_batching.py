@@ -92,6 +92,15 @@ def unless(done, phase, given, *operands):
     return run(done, given, *operands)
 
 
+def batched_like(tree, *inputs):
+    """``tree`` as it is, but batched under ``vmap`` wherever one of ``inputs`` is: each
+    leaf goes through a select with equal branches on a predicate of the inputs. A scan
+    whose carry starts so is batched in one pass; otherwise ``vmap`` batches its body a
+    second time on finding that the carry varies, re-tracing every batching rule in it."""
+    mark = sum(jnp.sum(a) for a in jax.tree_util.tree_leaves(inputs)) == 0
+    return jax.tree_util.tree_map(lambda a: jnp.where(mark, a, a), tree)
+
+
 def steps_then_while(running, body, state, steps, taken):
     """``state ← body(state)`` for at least ``steps`` steps (``taken(state)`` counts them)
     and then while ``running(state)``. A member takes the fixed steps whether or not it

@@ -1,37 +1,18 @@
-"""Eager input validation and the status codes shared by every solver.
+"""Eager input validation (the status codes live in :mod:`jaxmpc.status`).
 
 Two tiers, as in DESIGN.md: shapes and dtypes are checked on every call (they are
 static, so this works on tracers too); values (finiteness, symmetry) are checked
 only when the inputs are concrete, i.e. before tracing. Inside ``jit`` nothing
-raises: failures are reported through the integer codes of :class:`Status`.
+raises: failures are reported through the integer codes of :class:`~jaxmpc.Status`.
 """
 
 from __future__ import annotations
 
-import enum
 import warnings
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-
-class Status(enum.IntEnum):
-    """Integer status codes carried by every solution pytree (0 means success)."""
-
-    SOLVED = 0
-    SOLVED_INACCURATE = 1
-    MAX_ITERATIONS = 2
-    PRIMAL_INFEASIBLE = 3
-    DUAL_INFEASIBLE = 4
-    NON_FINITE = 5
-    NOT_STABILIZABLE = 6
-    SINGULAR = 7
-
-
-def status_name(code) -> str:
-    """Name of a status code, e.g. ``status_name(0) == "SOLVED"``."""
-    return Status(int(code)).name
 
 
 _x64_warned = False

@@ -104,6 +104,13 @@ def jit(fun=None, /, *, level: int | None = 1, **jit_kwargs):
     return _FastCompiled(fun, int(level), jit_kwargs)
 
 
+def stable(factory):
+    """``factory`` memoised, so that equal arguments give the same function object: jit's
+    cache keys a static function argument on its identity, and a fresh partial or lambda
+    per call would compile the program again."""
+    return functools.lru_cache(maxsize=None)(factory)
+
+
 def default_cache_dir() -> str:
     """The per-user persistent cache folder: JAXMPC_CACHE_DIR, else
     $XDG_CACHE_HOME/jaxmpc/xla (~/.cache/jaxmpc/xla)."""

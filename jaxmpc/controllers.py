@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
-from ._checks import Status
+from .status import Status
 from ._compile import jit
 from ._linalg import affine
 from .kalman import solve_kalman_filter, solve_kalman_predictor

@@ -26,7 +26,7 @@ from jax import lax
 
 from . import _checks
 from ._batching import in_parts, steps_then_while
-from ._checks import Status
+from .status import Status
 from ._compile import jit
 from ._linalg import default_tol, eps, fro, masked, mm, solve, spectral_radius, stein_doubling, symmetrize
 
@@ -79,6 +79,20 @@ class _Doubling(NamedTuple):
     singular_R: jax.Array
 
 
+class _SDAState(NamedTuple):
+    """The doubling's loop state: steps to convergence k, steps taken j, the iterates
+    (A_k, G_k, H_k), flags, and the step's (I + G_k H_k)⁻¹ A_k (the closed loop's power)."""
+
+    k: jax.Array
+    j: jax.Array
+    A: jax.Array
+    G: jax.Array
+    H: jax.Array
+    converged: jax.Array
+    blew_up: jax.Array
+    power: jax.Array
+
+
 def _sda(A, B, Q, R_inv_BS, S, max_iter, tol) -> _Doubling:
     """SDA for the DARE.
 
@@ -99,12 +113,11 @@ def _sda(A, B, Q, R_inv_BS, S, max_iter, tol) -> _Doubling:
     singular_R = ~(jnp.all(jnp.isfinite(A0)) & jnp.all(jnp.isfinite(H0)) & jnp.all(jnp.isfinite(G0)))
     tiny = jnp.finfo(A.dtype).tiny
 
-    def running(c):
-        k, _, _, _, _, converged, blew_up, _ = c
-        return (k < max_iter) & ~converged & ~blew_up
+    def running(c: _SDAState):
+        return (c.k < max_iter) & ~c.converged & ~c.blew_up
 
-    def body(c):
-        k, j, Ak, Gk, Hk, converged, blew_up, _ = c
+    def body(c: _SDAState) -> _SDAState:
+        Ak, Gk, Hk, converged, blew_up = c.A, c.G, c.H, c.converged, c.blew_up
         V = solve(jnp.eye(n, dtype=Ak.dtype) + mm(Gk, Hk), jnp.concatenate([Ak, Gk], axis=1))
         V1, V2 = V[:, :n], V[:, n:]
         A1 = mm(Ak, V1)
@@ -118,12 +131,12 @@ def _sda(A, B, Q, R_inv_BS, S, max_iter, tol) -> _Doubling:
         # finite value where the doubling blew up.
         H1 = jnp.where(settled | ~finite, Hk, H1)
         converged = converged | (~settled & finite & (fro(H1 - Hk) <= tol * jnp.maximum(fro(H1), tiny)))
-        return k + ~settled, j + 1, A1, G1, H1, converged, blew_up | (~settled & ~finite), V1
+        return _SDAState(c.k + ~settled, c.j + 1, A1, G1, H1, converged, blew_up | (~settled & ~finite), V1)
 
-    init = (jnp.int32(0), jnp.int32(-1), A0, G0, H0, jnp.array(False), singular_R, A0)
-    k, j, _, _, X, converged, blew_up, power = steps_then_while(running, body, init, min(BATCH_STEPS, max_iter),
-                                                                lambda c: c[1] + 1)
-    return _Doubling(X, power, k, jnp.maximum(j, 0), converged, blew_up & ~singular_R, singular_R)
+    init = _SDAState(jnp.int32(0), jnp.int32(-1), A0, G0, H0, jnp.array(False), singular_R, A0)
+    end = steps_then_while(running, body, init, min(BATCH_STEPS, max_iter), lambda c: c.j + 1)
+    return _Doubling(end.H, end.power, end.k, jnp.maximum(end.j, 0), end.converged, end.blew_up & ~singular_R,
+                     singular_R)
 
 
 def _doubling(A, B, Q, R, S, max_iter, tol) -> _Doubling:
@@ -290,7 +303,7 @@ def raise_if_failed(func: str, status) -> None:
     code = int(status)
     if code not in (Status.SOLVED, Status.SOLVED_INACCURATE):
         raise np.linalg.LinAlgError(
-            f"{func} failed with status {Status(code).name}; call the solve_* form to "
+            f"{func} failed with status {Status(code).name} ({Status(code).message}); call the solve_* form to "
             f"inspect the status inside jit")
 
 

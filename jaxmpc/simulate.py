@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from ._batching import batched_like
 from .model import LinearModel
 
 
@@ -79,13 +80,8 @@ def closed_loop(plant: LinearModel, step: Callable, params, state, x0, setpoints
         u, ctrl, info = step(params, ctrl, y, r)
         return (advance(x, u, d_k) + w_k, ctrl), (x, y, u, info)
 
-    # Under vmap over runs the carry varies once a step has seen the run's inputs. Marked
-    # so from the start (a select with equal branches, on a predicate from x0, the
-    # setpoints and the noise), vmap batches the scan in one pass; otherwise it batches
-    # the step a second time on finding that, re-tracing the QP phases' batching rules.
-    inputs = (x0, setpoints, w, v, disturbances)
-    mark = sum(jnp.sum(a) for a in jax.tree_util.tree_leaves(inputs)) == 0
-    carry = jax.tree_util.tree_map(lambda a: jnp.where(mark, a, a), (jnp.asarray(x0, dtype), state))
+    # Under vmap over runs the carry varies once a step has seen the run's inputs.
+    carry = batched_like((jnp.asarray(x0, dtype), state), x0, setpoints, w, v, disturbances)
     _, (x, y, u, info) = lax.scan(sample, carry, (setpoints, w, v, disturbances))
     return Trajectory(x, y, u, setpoints, info)
 

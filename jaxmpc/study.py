@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
-from ._compile import jit
+from ._compile import jit, stable
 from .controllers import lqg_init, lqg_step, mpc_init, mpc_step
 from .model import LinearModel, Noise
 from .qp import definite_setup
@@ -69,7 +69,7 @@ def mpc_controller(params, tunings: int = 0, qp_method: str = "auto") -> Control
     return Controller(_with_qp_method(mpc_step, qp_method), mpc_init, params, tunings)
 
 
-@functools.lru_cache(maxsize=None)
+@stable
 def _with_qp_method(step, qp_method):
     """``step`` with its QP method fixed; one function per pair, so that the study's
     compiled chunks are found again (the step is a static argument)."""
@@ -395,7 +395,7 @@ def _saturated_step(params, state, y, r, *, step):
     return jnp.clip(u, low, high), state, info
 
 
-@functools.lru_cache(maxsize=None)
+@stable
 def _saturating(step):
     return functools.partial(_saturated_step, step=step)
 
@@ -412,6 +412,6 @@ def saturated(controller: Controller, u_bounds) -> Controller:
                       (controller.params, low, high), controller.tunings)
 
 
-@functools.lru_cache(maxsize=None)
+@stable
 def _init_inner(init):
     return lambda params: init(params[0])

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 
 from . import _checks
-from ._checks import Status
+from .status import Status
 from ._compile import jit
 from ._linalg import mm
 from .qp import QPSetup, qp_setup, qp_solve

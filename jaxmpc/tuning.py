@@ -16,7 +16,6 @@ cost is not finite are left out of the mean, so they add nothing to the gradient
 
 from __future__ import annotations
 
-import functools
 import math
 from typing import Callable, NamedTuple
 
@@ -25,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import study as _study
-from ._compile import jit
+from ._compile import jit, stable
 from .simulate import covariance_sqrt
 
 KINDS = ("positive", "unit", "pd", "real")
@@ -95,7 +94,7 @@ def to_theta(spec: dict, knobs: dict) -> dict:
     return out
 
 
-@functools.lru_cache(maxsize=None)
+@stable
 def _remat(step):
     return jax.checkpoint(step)
 

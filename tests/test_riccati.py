@@ -118,8 +118,14 @@ def test_unit_circle_mode_invisible_to_q_is_flagged():
     sol = jm.solve_dare(*_critical_problem())
     assert int(sol.status) == jm.Status.NOT_STABILIZABLE
     assert float(sol.closed_loop_radius) >= 1 - 1e-6
-    with pytest.raises(np.linalg.LinAlgError, match="NOT_STABILIZABLE"):
+    with pytest.raises(np.linalg.LinAlgError, match="NOT_STABILIZABLE") as raised:
         jm.dare(*_critical_problem())
+    assert jm.Status.NOT_STABILIZABLE.message in str(raised.value)
+
+
+def test_every_status_has_a_message_and_a_name():
+    for code in jm.Status:
+        assert code.message and jm.status_name(int(code)) == code.name
 
 
 def test_unstable_uncontrollable_mode_is_flagged_and_finite():

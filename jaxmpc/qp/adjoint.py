@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from .._batching import per_setup
-from .._checks import Status
+from ..status import Status
 from .._linalg import masked
 from .box import solve_box
 from .kkt import equality_qp

@@ -9,8 +9,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from .._checks import Status
-from .kkt import POLISH_ROUNDS, dual_infeasible, finish, polish_active_set, primal_infeasible, residuals
+from ..status import Status
+from .kkt import POLISH_ROUNDS, UNDECIDED, dual_infeasible, finish, polish_active_set, primal_infeasible, residuals
 from .scaling import RHO_MAX, RHO_MIN, kkt_inverse, scaled_inputs
 from .types import QPSetup
 
@@ -70,7 +70,7 @@ def admm(setup: QPSetup, f, lower, upper, x0, y0, *, max_iter, check_every, eps_
         p_inf = primal_infeasible(s, ls, us, st.dy, eps_infeasible)
         d_inf = dual_infeasible(s, fs, ls, us, st.dx, eps_infeasible)
         status = jnp.select([solved, p_inf, d_inf], [Status.SOLVED, Status.PRIMAL_INFEASIBLE,
-                                                    Status.DUAL_INFEASIBLE], -1)
+                                                    Status.DUAL_INFEASIBLE], UNDECIDED)
         if adaptive_rho:
             ratio = jnp.sqrt((r_prim / jnp.maximum(p_scale, 1e-30))
                              / jnp.maximum(r_dual / jnp.maximum(d_scale, 1e-30), 1e-30))
@@ -83,14 +83,14 @@ def admm(setup: QPSetup, f, lower, upper, x0, y0, *, max_iter, check_every, eps_
         return st, status.astype(jnp.int32)
 
     def cond(loop: _Loop):
-        return (loop.k < max_iter) & (loop.status < 0)
+        return (loop.k < max_iter) & (loop.status == UNDECIDED)
 
     def body(loop: _Loop):
         st = lax.fori_loop(0, check_every, lambda _, st: _admm_step(s, fs, ls, us, st), loop.state)
         st, status = check(st)
         return _Loop(loop.k + check_every, st, status)
 
-    init_status = jnp.where(finite_in, jnp.where(crossed, Status.PRIMAL_INFEASIBLE, -1),
+    init_status = jnp.where(finite_in, jnp.where(crossed, Status.PRIMAL_INFEASIBLE, UNDECIDED),
                             Status.NON_FINITE).astype(jnp.int32)
     loop = lax.while_loop(cond, body, _Loop(jnp.int32(0), state, init_status))
     st = loop.state

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import _checks, _compile
-from .._checks import Status
+from ..status import Status
 from .._compile import jit
 from .adjoint import qp_solve_diff, solve_box_qp_diff, solve_qp_diff
 from .pipeline import METHODS

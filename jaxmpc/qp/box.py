@@ -11,7 +11,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from .._batching import unless
-from .._checks import Status
+from ..status import Status
 from .._linalg import inf_norm, spd_inverse
 from .pipeline import solve
 from .scaling import build_setup
@@ -60,11 +60,22 @@ class _Box(NamedTuple):
         return primal, dual
 
 
-def _box_steps(box: _Box, c, *, limit, eps_abs, eps_rel):
-    """Active-set steps from the loop state c = (k, x, y, at_lower, at_upper, settled)
-    until the guess settles or k reaches ``limit``."""
-    def body(c):
-        k, _, _, at_lower, at_upper, _ = c
+class _BoxLoop(NamedTuple):
+    """The active-set steps' state: steps taken, the point and multipliers, the guessed
+    active bounds, and whether the last step left the guess unchanged."""
+
+    k: jax.Array
+    x: jax.Array
+    y: jax.Array
+    at_lower: jax.Array
+    at_upper: jax.Array
+    settled: jax.Array
+
+
+def _box_steps(box: _Box, c: _BoxLoop, *, limit, eps_abs, eps_rel) -> _BoxLoop:
+    """Active-set steps from ``c`` until the guess settles or ``c.k`` reaches ``limit``."""
+    def body(c: _BoxLoop):
+        at_lower, at_upper = c.at_lower, c.at_upper
         x, y = _box_equality_qp(box.H, box.f, box.lower, box.upper, at_lower, at_upper)
         primal, dual = box.tolerances(x, y, eps_abs, eps_rel)
         free = ~(at_lower | at_upper)
@@ -73,9 +84,9 @@ def _box_steps(box: _Box, c, *, limit, eps_abs, eps_rel):
         low = low & (box.equality | ~up)
         finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
         settled = ~finite | (jnp.all(low == at_lower) & jnp.all(up == at_upper))
-        return k + 1, x, y, low, up, settled
+        return _BoxLoop(c.k + 1, x, y, low, up, settled)
 
-    return lax.while_loop(lambda c: (c[0] < limit) & ~c[5], body, c)
+    return lax.while_loop(lambda c: (c.k < limit) & ~c.settled, body, c)
 
 
 def _box_active_set(H, f, lower, upper, x0, y0, *, eps_abs, eps_rel):
@@ -99,9 +110,9 @@ def _box_active_set(H, f, lower, upper, x0, y0, *, eps_abs, eps_rel):
     at_upper0 = has_upper & (box.equality | (y0 > 0) | (x0 >= box.upper))
     at_lower0 = has_lower & (box.equality | (y0 < 0) | (x0 <= box.lower)) & (box.equality | ~at_upper0)
     steps = partial(_box_steps, eps_abs=eps_abs, eps_rel=eps_rel)
-    c = (jnp.int32(0), x0, y0, at_lower0, at_upper0, jnp.array(False))
-    c = steps(box, c, limit=min(BOX_BATCH_STEPS, BOX_MAX_STEPS))
-    k, x, y, at_lower, at_upper, settled = unless(c[5] | (c[0] >= BOX_MAX_STEPS),
+    c = steps(box, _BoxLoop(jnp.int32(0), x0, y0, at_lower0, at_upper0, jnp.array(False)),
+              limit=min(BOX_BATCH_STEPS, BOX_MAX_STEPS))
+    k, x, y, at_lower, at_upper, settled = unless(c.settled | (c.k >= BOX_MAX_STEPS),
                                                   partial(steps, limit=BOX_MAX_STEPS), c, box, c)
     # Multipliers of the wrong sign (within the dual tolerance) are dropped, x is put on
     # its bounds (within the primal tolerance), and the residuals are measured there.

@@ -4,6 +4,7 @@ and the first phase of ``method="ipm"``."""
 
 from __future__ import annotations
 
+from enum import IntEnum
 from functools import partial
 from typing import NamedTuple
 
@@ -11,13 +12,21 @@ import jax
 import jax.numpy as jnp
 
 from .._batching import iterate, unless
-from .._checks import Status
+from ..status import Status
 from .._linalg import inf_norm, mm, mv, spd_inverse
 from .kkt import dual_residual, primal_infeasible, solution
 from .scaling import scaled
 from .types import QPSetup, QPWorkingSet, empty_working_set
 
 DUAL_STEPS = 4  # the step cap, per variable (random dense QPs with about n active rows take up to 3.8n)
+
+
+class _Phase(IntEnum):
+    """Where a member of the dual active-set method stands (``_Dual.status``)."""
+
+    RUNNING = 0
+    OPTIMAL = 1
+    STUCK = 2  # a violated row that no multiplier makes room for, no free slot, or unusable inputs
 
 
 class _Dual(NamedTuple):
@@ -40,7 +49,7 @@ class _Dual(NamedTuple):
     row_lam: jax.Array
     Ax_size: jax.Array  # ‖E⁻¹ A x‖∞ at the last row choice
     bound_gap: jax.Array  # ‖E⁻¹(σ N x − b)‖∞, the working rows' distances from their bounds, at the last point
-    status: jax.Array  # 0 running, 1 optimal, 2 stuck (infeasible, no free slot or unusable)
+    status: jax.Array  # a _Phase
 
 
 def _slot_update(G_inv, slot, add, r, zz):
@@ -73,7 +82,7 @@ class _DualData(NamedTuple):
 
 
 def _dual_running(d: _Dual, limit) -> jax.Array:
-    return (d.k < limit) & (d.status == 0)
+    return (d.k < limit) & (d.status == _Phase.RUNNING)
 
 
 def _most_violated(Ax, q: _DualData, eps_abs, eps_rel, working):
@@ -129,10 +138,10 @@ def _next_row(d: _Dual, q: _DualData, eps_abs, eps_rel) -> _Dual:
     working = jnp.any((jnp.arange(d.Ax.shape[0])[:, None] == d.slot_row) & (d.slot_side != 0), axis=1)
     p, p_side, violated, size = _most_violated(d.Ax, q, eps_abs, eps_rel, working)
     negative = jnp.any(_negative(d))
-    optimal = (d.status == 0) & ~negative & ~violated
+    optimal = (d.status == _Phase.RUNNING) & ~negative & ~violated
     return d._replace(row=jnp.where(negative, -1, p).astype(jnp.int32), row_side=p_side,
                       row_lam=jnp.zeros_like(d.row_lam), Ax_size=size,
-                      status=jnp.where(optimal, 1, d.status).astype(jnp.int32))
+                      status=jnp.where(optimal, _Phase.OPTIMAL, d.status).astype(jnp.int32))
 
 
 def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
@@ -187,7 +196,7 @@ def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
     d = d._replace(k=d.k + go, x=x, Ax=Ax, G_inv=G_inv, slot_row=slot_row, slot_side=slot_side,
                    slot_inequality=slot_inequality, lam=lam, row_side=side, row_lam=d.row_lam + t,
                    bound_gap=_bound_gap(slot_side, Ax[slot_row], b, q.E[slot_row]),
-                   status=jnp.where(stuck, 2, d.status).astype(jnp.int32))
+                   status=jnp.where(stuck, _Phase.STUCK, d.status).astype(jnp.int32))
     chosen = _next_row(d, q, eps_abs, eps_rel)
     return jax.tree_util.tree_map(lambda a, b: jnp.where(go & (add | restore), a, b), chosen, d)
 
@@ -245,7 +254,7 @@ def _dual_start(s: QPSetup, q: _DualData, fs, working: QPWorkingSet, usable, *, 
     zero = jnp.zeros((), dtype)
     inequality = (slot_side != 0) & (l_slots < u_slots)
     d = _Dual(jnp.int32(0), x, Ax, G_inv, slot_row, slot_side, inequality, lam, jnp.int32(-1), jnp.ones((), dtype),
-              zero, zero, gap, jnp.where(usable, 0, 2).astype(jnp.int32))
+              zero, zero, gap, jnp.where(usable, _Phase.RUNNING, _Phase.STUCK).astype(jnp.int32))
     return _next_row(d, q, eps_abs, eps_rel)
 
 
@@ -276,7 +285,7 @@ def _dual_ray_certifies(s: QPSetup, q: _DualData, d: _Dual, eps) -> jax.Array:
         ray = jnp.zeros(q.A.shape[0], d.x.dtype).at[d.slot_row].add(-d.slot_side * r).at[row].add(d.row_side)
         return primal_infeasible(s, q.lower, q.upper, ray, eps)
 
-    stuck = (d.status == 2) & (d.row >= 0)
+    stuck = (d.status == _Phase.STUCK) & (d.row >= 0)
     # Under vmap only the stuck members (rare) form their ray.
     return stuck & unless(~stuck, certifies, jnp.zeros((), bool), s, q, d)
 
@@ -316,7 +325,7 @@ def dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_ab
     """
     n, m = s.A.shape[1], s.A.shape[0]
     dtype = s.H.dtype
-    # Unmasked: a member with unusable inputs stops at the start (status 2), and the
+    # Unmasked: a member with unusable inputs stops at the start (STUCK), and the
     # interior point, which masks them, replaces its solution. l ≤ u fails for NaN and
     # crossed bounds alike; (x0, y0) are read only to guess a working set.
     finite_in = jnp.all(lower <= upper) & jnp.all(jnp.isfinite(f))
@@ -340,7 +349,7 @@ def dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_ab
     # z on the bound of the rows with a multiplier (a row sits in one slot at most,
     # except an equality row, whose two bounds are one).
     z = jnp.where(y > 0, us, jnp.where(y < 0, ls, jnp.clip(d.Ax, ls, us)))
-    solved = ((d.status == 1) & jnp.all(jnp.isfinite(d.x)) & jnp.all(jnp.isfinite(d.lam)) & feasible
+    solved = ((d.status == _Phase.OPTIMAL) & jnp.all(jnp.isfinite(d.x)) & jnp.all(jnp.isfinite(d.lam)) & feasible
               & (r_dual <= eps_abs + eps_rel * d_scale))
     status = jnp.where(solved, Status.SOLVED, Status.MAX_ITERATIONS)
     if eps_infeasible is not None:

@@ -9,16 +9,16 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from .._checks import Status
+from ..status import Status
 from .._linalg import spd_inverse
-from .kkt import POLISH_ROUNDS, dual_infeasible, finish, polish_active_set, primal_infeasible, residuals
+from .kkt import POLISH_ROUNDS, UNDECIDED, dual_infeasible, finish, polish_active_set, primal_infeasible, residuals
 from .scaling import scaled_inputs, weighted_gram
 from .types import QPSetup
 
 WARM_EQ_QP_ITERS = 4  # equality-QP steps of the interior point's polish (ADMM's: EQ_QP_ITERS)
 IPM_STALL = 4
 IPM_STALL_MERIT = 1e4  # stalls count once the best merit is within 1e4x the tolerances
-STALLED = -2  # internal loop status: no progress, leave with the best iterate
+STALLED = -2  # loop status: no progress, leave with the best iterate
 
 
 class _IPMState(NamedTuple):
@@ -30,6 +30,29 @@ class _IPMState(NamedTuple):
     nu: jax.Array
     dx: jax.Array
     dy: jax.Array
+
+
+class _Direction(NamedTuple):
+    """A step direction of :func:`ipm` (Δs, Δλ zero on rows without that bound)."""
+
+    dx: jax.Array
+    ds_u: jax.Array
+    ds_l: jax.Array
+    dlam_u: jax.Array
+    dlam_l: jax.Array
+    dnu: jax.Array
+
+
+class _IPMLoop(NamedTuple):
+    """:func:`ipm`'s loop state: steps taken, the iterate, its status, the best iterate
+    so far and its merit, and the steps since the best improved."""
+
+    k: jax.Array
+    state: _IPMState
+    status: jax.Array
+    best: _IPMState
+    best_merit: jax.Array
+    stall: jax.Array
 
 
 def ipm(setup: QPSetup, f, lower, upper, x0, *, max_iter, eps_abs, eps_rel, eps_infeasible):
@@ -85,16 +108,15 @@ def ipm(setup: QPSetup, f, lower, upper, x0, *, max_iter, eps_abs, eps_rel, eps_
         dlam_u = jnp.where(on_u, st.lam_u / st.s_u * Adx + c_u, 0.0)
         dlam_l = jnp.where(on_l, -st.lam_l / st.s_l * Adx + c_l, 0.0)
         dnu = jnp.where(equality, (Adx + r_e) / delta, 0.0)
-        return dx, ds_u, ds_l, dlam_u, dlam_l, dnu
+        return _Direction(dx, ds_u, ds_l, dlam_u, dlam_l, dnu)
 
     def max_step(v, dv):
         ratio = jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), jnp.inf)
         return jnp.minimum(1.0, jnp.min(ratio, initial=jnp.inf))
 
-    def step_length(st, d):
-        _, ds_u, ds_l, dlam_u, dlam_l, _ = d
-        return jnp.minimum(jnp.minimum(max_step(st.s_u, ds_u), max_step(st.s_l, ds_l)),
-                           jnp.minimum(max_step(st.lam_u, dlam_u), max_step(st.lam_l, dlam_l)))
+    def step_length(st, d: _Direction):
+        return jnp.minimum(jnp.minimum(max_step(st.s_u, d.ds_u), max_step(st.s_l, d.ds_l)),
+                           jnp.minimum(max_step(st.lam_u, d.dlam_u), max_step(st.lam_l, d.dlam_l)))
 
     def check(st):
         """(status, merit): merit ≤ 1 means solved (the largest residual over its tolerance)."""
@@ -110,11 +132,11 @@ def ipm(setup: QPSetup, f, lower, upper, x0, *, max_iter, eps_abs, eps_rel, eps_
         p_inf = primal_infeasible(s, ls, us, st.dy, eps_infeasible)
         d_inf = dual_infeasible(s, fs, ls, us, st.dx, eps_infeasible)
         status = jnp.select([merit <= 1.0, p_inf, d_inf], [Status.SOLVED, Status.PRIMAL_INFEASIBLE,
-                            Status.DUAL_INFEASIBLE], -1).astype(jnp.int32)
+                            Status.DUAL_INFEASIBLE], UNDECIDED).astype(jnp.int32)
         return status, merit
 
-    def body(loop):
-        k, st, _, best, best_merit, stall = loop
+    def body(loop: _IPMLoop) -> _IPMLoop:
+        st, best, best_merit, stall = loop.state, loop.best, loop.best_merit, loop.stall
         _, r_d, r_u, r_l, r_e = step_residuals(st)
         w = (jnp.where(on_u, st.lam_u / st.s_u, 0.0) + jnp.where(on_l, st.lam_l / st.s_l, 0.0)
              + jnp.where(equality, 1.0 / delta, 0.0))
@@ -124,12 +146,12 @@ def ipm(setup: QPSetup, f, lower, upper, x0, *, max_iter, eps_abs, eps_rel, eps_
         mu = (jnp.sum(st.s_u * st.lam_u) + jnp.sum(st.s_l * st.lam_l)) / n_ineq
         aff = direction(st, K, K_inv, r_d, r_u, r_l, r_e, -st.s_u * st.lam_u, -st.s_l * st.lam_l)
         a = step_length(st, aff)
-        mu_aff = (jnp.sum((st.s_u + a * aff[1]) * (st.lam_u + a * aff[3]))
-                  + jnp.sum((st.s_l + a * aff[2]) * (st.lam_l + a * aff[4]))) / n_ineq
+        mu_aff = (jnp.sum((st.s_u + a * aff.ds_u) * (st.lam_u + a * aff.dlam_u))
+                  + jnp.sum((st.s_l + a * aff.ds_l) * (st.lam_l + a * aff.dlam_l))) / n_ineq
         sigma = jnp.clip(mu_aff / jnp.maximum(mu, jnp.finfo(dtype).tiny), 0.0, 1.0) ** 3
         target = sigma * mu
-        comp_u = jnp.where(on_u, target - st.s_u * st.lam_u - aff[1] * aff[3], 0.0)
-        comp_l = jnp.where(on_l, target - st.s_l * st.lam_l - aff[2] * aff[4], 0.0)
+        comp_u = jnp.where(on_u, target - st.s_u * st.lam_u - aff.ds_u * aff.dlam_u, 0.0)
+        comp_l = jnp.where(on_l, target - st.s_l * st.lam_l - aff.ds_l * aff.dlam_l, 0.0)
         d = direction(st, K, K_inv, r_d, r_u, r_l, r_e, comp_u, comp_l)
         a = 0.99 * step_length(st, d)
         dx, ds_u, ds_l, dlam_u, dlam_l, dnu = (a * v for v in d)
@@ -143,18 +165,17 @@ def ipm(setup: QPSetup, f, lower, upper, x0, *, max_iter, eps_abs, eps_rel, eps_
         # after IPM_STALL steps there without a better iterate, or at a non-finite one.
         stall = jnp.where(better | (best_merit > IPM_STALL_MERIT), 0, stall + 1)
         ended = (stall >= IPM_STALL) | ~jnp.all(jnp.isfinite(new.x))
-        status = jnp.where((status < 0) & ended, STALLED, status)
-        return k + 1, new, status, best, jnp.minimum(merit, best_merit), stall
+        status = jnp.where((status == UNDECIDED) & ended, STALLED, status)
+        return _IPMLoop(loop.k + 1, new, status, best, jnp.minimum(merit, best_merit), stall)
 
-    def cond(loop):
-        k, _, status = loop[:3]
-        return (k < max_iter) & (status < 0) & (status != STALLED)
+    def cond(loop: _IPMLoop):
+        return (loop.k < max_iter) & (loop.status == UNDECIDED)
 
     status0, merit0 = check(state)
     init_status = jnp.where(finite_in, jnp.where(crossed, Status.PRIMAL_INFEASIBLE, status0),
                             Status.NON_FINITE).astype(jnp.int32)
-    k, _, status, st, _, _ = lax.while_loop(
-        cond, body, (jnp.int32(0), state, init_status, state, merit0, jnp.int32(0)))
+    loop = lax.while_loop(cond, body, _IPMLoop(jnp.int32(0), state, init_status, state, merit0, jnp.int32(0)))
+    k, status, st = loop.k, loop.status, loop.best
     x, y = st.x, multipliers(st)
     z = jnp.clip(s.A @ x, ls, us)
     # The interior point stops at the tolerances, strictly inside the active bounds;
@@ -164,5 +185,5 @@ def ipm(setup: QPSetup, f, lower, upper, x0, *, max_iter, eps_abs, eps_rel, eps_
     polished = ((status == Status.SOLVED) & jnp.all(jnp.isfinite(xp)) & jnp.all(jnp.isfinite(yp))
                 & (rpp <= eps_abs + eps_rel * pps) & (rdp <= eps_abs + eps_rel * dps))
     x, z, y = (jnp.where(polished, a, b) for a, b in ((xp, x), (zp, z), (yp, y)))
-    return finish(s, fs, x, z, y, jnp.where(status == STALLED, -1, status), k, eps_abs, eps_rel)
+    return finish(s, fs, x, z, y, jnp.where(status == STALLED, UNDECIDED, status), k, eps_abs, eps_rel)
 

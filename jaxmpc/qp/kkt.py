@@ -7,12 +7,13 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jax import lax
 
-from .._checks import Status
+from ..status import Status
 from .._linalg import inf_norm, masked, mv, spd_inverse
 from .scaling import weighted_gram
 from .types import QPSetup, QPSolution
 
 POLISH_ROUNDS = 2
+UNDECIDED = -1  # a method's loop status while it goes on; finish() decides it
 EQ_QP_ITERS = 10
 
 
@@ -117,7 +118,7 @@ def polish_active_set(s, f, lower, upper, x, z, y, rounds, iters=EQ_QP_ITERS):
 
 
 def finish(s: QPSetup, fs, x, z, y, status, iterations, eps_abs, eps_rel) -> QPSolution:
-    """Unscale (x, y, z); an undecided status (−1) becomes SOLVED_INACCURATE when the
+    """Unscale (x, y, z); an UNDECIDED status becomes SOLVED_INACCURATE when the
     residuals are within 10× the tolerances, else MAX_ITERATIONS."""
     r_prim, r_dual, p_scale, d_scale = residuals(s, fs, x, z, y)
     near = (r_prim <= 10 * (eps_abs + eps_rel * p_scale)) & (r_dual <= 10 * (eps_abs + eps_rel * d_scale))

@@ -9,7 +9,7 @@ from functools import partial
 import jax.numpy as jnp
 
 from .._batching import unless
-from .._checks import Status
+from ..status import Status
 from .admm import admm
 from .dual import dual_active_set
 from .ipm import ipm
