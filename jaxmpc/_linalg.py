@@ -198,6 +198,13 @@ def spd_inverse(K):
     return symmetrize(lax.fori_loop(0, n, pivot_step, K))
 
 
+def jacobi_spd_inverse(K):
+    """K⁻¹ for a symmetric positive-definite K as D (D K D)⁻¹ D, D = diag(K)^(−½): the
+    Jacobi scaling puts ones on the diagonal that :func:`spd_inverse` eliminates."""
+    d = 1.0 / jnp.sqrt(jnp.diagonal(K))
+    return d[:, None] * spd_inverse(d[:, None] * K * d[None, :]) * d[None, :]
+
+
 def masked(ok, x):
     """``x`` where ``ok`` else zeros: keeps NaN/inf of failed members out of results."""
     return jax.tree_util.tree_map(lambda a: jnp.where(ok, a, jnp.zeros_like(a)), x)

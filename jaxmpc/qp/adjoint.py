@@ -4,6 +4,7 @@ did not solve get zero cotangents."""
 
 from __future__ import annotations
 
+import inspect
 from functools import partial
 
 import jax
@@ -45,33 +46,19 @@ def _kkt_vjp(H, A, lower, upper, sol: QPSolution, x_bar):
 
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(7,))
-def qp_solve_diff(setup, f, lower, upper, x0, y0, working, options):
-    return per_setup(partial(solve, options=options), setup, f, lower, upper, x0, y0, working)
+def _implicit(solve_fn, save, cotangents):
+    """``solve_fn(*arrays, options)`` (``options`` static and last) with a VJP from its
+    solution alone: the forward pass keeps ``save(*arrays, out)`` and the backward pass
+    returns ``cotangents(*saved, out_bar)``, one per array (never through the iterations)."""
+    options_at = len(inspect.signature(solve_fn).parameters) - 1
+    solve_diff = jax.custom_vjp(solve_fn, nondiff_argnums=(options_at,))
 
+    def forward(*args):
+        out = solve_diff(*args)
+        return out, save(*args[:options_at], out)
 
-def _qp_solve_fwd(setup, f, lower, upper, x0, y0, working, options):
-    sol, working = qp_solve_diff(setup, f, lower, upper, x0, y0, working, options)
-    return (sol, working), (setup, lower, upper, sol)
-
-
-def _unscaled(Hs, As, D, E, c):
-    """(H, A) from the scaled set-up matrices: H = H̃ / (c D Dᵀ), A = Ã / (E Dᵀ)."""
-    return Hs / (c * jnp.outer(D, D)), As / jnp.outer(E, D)
-
-
-def _qp_solve_bwd(options, saved, cotangents):
-    setup, lower, upper, sol = saved
-    cotangents = cotangents[0]  # the working set's are dropped
-    (H, A), pull = jax.vjp(_unscaled, setup.H, setup.A, setup.D, setup.E, setup.cost_scale)
-    H_bar, f_bar, A_bar, l_bar, u_bar = _masked_kkt_vjp(H, A, lower, upper, sol, cotangents.x)
-    derived = ("rho", "sigma", "K_inv", "H_inv", "AH", "row_norm")  # no gradient: built from H and A
-    setup_bar = setup._replace(**dict(zip(("H", "A", "D", "E", "cost_scale"), pull((H_bar, A_bar)))),
-                               **{k: jnp.zeros_like(getattr(setup, k)) for k in derived})
-    return setup_bar, f_bar, l_bar, u_bar, jnp.zeros_like(sol.x), jnp.zeros_like(sol.y), None
-
-
-qp_solve_diff.defvjp(_qp_solve_fwd, _qp_solve_bwd)
+    solve_diff.defvjp(forward, lambda options, saved, out_bar: cotangents(*saved, out_bar))
+    return solve_diff
 
 
 def _masked_kkt_vjp(H, A, lower, upper, sol, x_bar):
@@ -81,41 +68,46 @@ def _masked_kkt_vjp(H, A, lower, upper, sol, x_bar):
     return jax.tree_util.tree_map(lambda g: jnp.where(jnp.isfinite(g), g, 0.0), grads)
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(7,))
-def solve_qp_diff(H, f, A, lower, upper, x0, y0, options):
-    setup = build_setup(H, A, lower, upper)
-    return solve(setup, f, lower, upper, x0, y0, None, options)[0]
+def _unscaled(Hs, As, D, E, c):
+    """(H, A) from the scaled set-up matrices: H = H̃ / (c D Dᵀ), A = Ã / (E Dᵀ)."""
+    return Hs / (c * jnp.outer(D, D)), As / jnp.outer(E, D)
 
 
-def _solve_qp_fwd(H, f, A, lower, upper, x0, y0, options):
-    sol = solve_qp_diff(H, f, A, lower, upper, x0, y0, options)
-    return sol, (H, A, lower, upper, sol)
+def _set_up_solve(setup, f, lower, upper, x0, y0, working, options):
+    return per_setup(partial(solve, options=options), setup, f, lower, upper, x0, y0, working)
 
 
-def _solve_qp_bwd(options, saved, cotangents):
-    H, A, lower, upper, sol = saved
-    grads = _masked_kkt_vjp(H, A, lower, upper, sol, cotangents.x)
-    return (*grads, jnp.zeros_like(sol.x), jnp.zeros_like(sol.y))
+def _set_up_cotangents(setup, lower, upper, sol, out_bar):
+    """Through the set-up's scaled H and A back to the unscaled ones; the working set's
+    cotangents are dropped."""
+    (H, A), pull = jax.vjp(_unscaled, setup.H, setup.A, setup.D, setup.E, setup.cost_scale)
+    H_bar, f_bar, A_bar, l_bar, u_bar = _masked_kkt_vjp(H, A, lower, upper, sol, out_bar[0].x)
+    derived = ("rho", "sigma", "K_inv", "H_inv", "AH", "row_norm")  # no gradient: built from H and A
+    setup_bar = setup._replace(**dict(zip(("H", "A", "D", "E", "cost_scale"), pull((H_bar, A_bar)))),
+                               **{k: jnp.zeros_like(getattr(setup, k)) for k in derived})
+    return setup_bar, f_bar, l_bar, u_bar, jnp.zeros_like(sol.x), jnp.zeros_like(sol.y), None
 
 
-solve_qp_diff.defvjp(_solve_qp_fwd, _solve_qp_bwd)
+def _one_shot_solve(H, f, A, lower, upper, x0, y0, options):
+    return solve(build_setup(H, A, lower, upper), f, lower, upper, x0, y0, None, options)[0]
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(6,))
-def solve_box_qp_diff(H, f, lower, upper, x0, y0, options):
-    return solve_box(H, f, lower, upper, x0, y0, options)
+def _one_shot_cotangents(H, A, lower, upper, sol, out_bar):
+    return (*_masked_kkt_vjp(H, A, lower, upper, sol, out_bar.x), jnp.zeros_like(sol.x), jnp.zeros_like(sol.y))
 
 
-def _solve_box_qp_fwd(H, f, lower, upper, x0, y0, options):
-    sol = solve_box_qp_diff(H, f, lower, upper, x0, y0, options)
-    return sol, (H, lower, upper, sol)
-
-
-def _solve_box_qp_bwd(options, saved, cotangents):
-    H, lower, upper, sol = saved
+def _box_cotangents(H, lower, upper, sol, out_bar):
     eye = jnp.eye(H.shape[0], dtype=H.dtype)
-    H_bar, f_bar, _, l_bar, u_bar = _masked_kkt_vjp(H, eye, lower, upper, sol, cotangents.x)
+    H_bar, f_bar, _, l_bar, u_bar = _masked_kkt_vjp(H, eye, lower, upper, sol, out_bar.x)
     return H_bar, f_bar, l_bar, u_bar, jnp.zeros_like(sol.x), jnp.zeros_like(sol.y)
 
 
-solve_box_qp_diff.defvjp(_solve_box_qp_fwd, _solve_box_qp_bwd)
+# qp_solve / qp_solve_working: (solution, working set) from a set-up shared by the solves.
+qp_solve_diff = _implicit(_set_up_solve, lambda setup, f, lower, upper, x0, y0, working, out:
+                          (setup, lower, upper, out[0]), _set_up_cotangents)
+# solve_qp: the set-up formed inside.
+solve_qp_diff = _implicit(_one_shot_solve, lambda H, f, A, lower, upper, x0, y0, sol: (H, A, lower, upper, sol),
+                          _one_shot_cotangents)
+# solve_box_qp: the box active set, the general solver behind it.
+solve_box_qp_diff = _implicit(solve_box, lambda H, f, lower, upper, x0, y0, sol: (H, lower, upper, sol),
+                              _box_cotangents)

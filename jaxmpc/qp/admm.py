@@ -10,7 +10,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from ..status import Status
-from .kkt import POLISH_ROUNDS, UNDECIDED, dual_infeasible, finish, polish_active_set, primal_infeasible, residuals
+from .kkt import UNDECIDED, accept_polish, dual_infeasible, finish, primal_infeasible, residuals
 from .scaling import RHO_MAX, RHO_MIN, kkt_inverse, scaled_inputs
 from .types import QPSetup
 
@@ -60,12 +60,8 @@ def admm(setup: QPSetup, f, lower, upper, x0, y0, *, max_iter, check_every, eps_
         r_prim, r_dual, p_scale, d_scale = residuals(s, fs, st.x, st.z, st.y)
         solved = (r_prim <= eps_abs + eps_rel * p_scale) & (r_dual <= eps_abs + eps_rel * d_scale)
         if polish:
-            xp, zp, yp = polish_active_set(s, fs, ls, us, st.x, st.z, st.y, POLISH_ROUNDS)
-            rpp, rdp, pps, dps = residuals(s, fs, xp, zp, yp)
-            polished = (jnp.all(jnp.isfinite(xp)) & jnp.all(jnp.isfinite(yp))
-                        & (rpp <= eps_abs + eps_rel * pps) & (rdp <= eps_abs + eps_rel * dps))
-            keep = lambda new, old: jnp.where(polished, new, old)  # noqa: E731
-            st = st._replace(x=keep(xp, st.x), z=keep(zp, st.z), y=keep(yp, st.y))
+            x, z, y, polished = accept_polish(s, fs, ls, us, st.x, st.z, st.y, eps_abs, eps_rel)
+            st = st._replace(x=x, z=z, y=y)
             solved = solved | polished
         p_inf = primal_infeasible(s, ls, us, st.dy, eps_infeasible)
         d_inf = dual_infeasible(s, fs, ls, us, st.dx, eps_infeasible)

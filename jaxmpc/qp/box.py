@@ -12,7 +12,7 @@ from jax import lax
 
 from .._batching import unless
 from ..status import Status
-from .._linalg import inf_norm, spd_inverse
+from .._linalg import inf_norm, jacobi_spd_inverse
 from .pipeline import solve
 from .scaling import build_setup
 from .types import QPOptions, QPSolution
@@ -34,8 +34,7 @@ def _box_equality_qp(H, f, lower, upper, at_lower, at_upper):
     free = ~fixed
     K = jnp.where(free[:, None] & free[None, :], H, 0.0) + jnp.diag(fixed.astype(H.dtype))
     rhs = jnp.where(free, -f - H @ x_fixed, x_fixed)
-    d = 1.0 / jnp.sqrt(jnp.diagonal(K))
-    K_inv = d[:, None] * spd_inverse(d[:, None] * K * d[None, :]) * d[None, :]
+    K_inv = jacobi_spd_inverse(K)
     x = K_inv @ rhs
     x = jnp.where(fixed, x_fixed, x + K_inv @ (rhs - K @ x))
     return x, jnp.where(fixed, -(H @ x + f), 0.0)

@@ -10,8 +10,8 @@ import jax.numpy as jnp
 from jax import lax
 
 from ..status import Status
-from .._linalg import spd_inverse
-from .kkt import POLISH_ROUNDS, UNDECIDED, dual_infeasible, finish, polish_active_set, primal_infeasible, residuals
+from .._linalg import jacobi_spd_inverse
+from .kkt import UNDECIDED, accept_polish, dual_infeasible, finish, primal_infeasible, residuals
 from .scaling import scaled_inputs, weighted_gram
 from .types import QPSetup
 
@@ -62,11 +62,10 @@ def ipm(setup: QPSetup, f, lower, upper, x0, *, max_iter, eps_abs, eps_rel, eps_
     regularised KKT row A_i Δx − δ Δν_i = −(A_i x − b_i). Each step solves one n×n
     system (H + δI + Aᵀ diag(w) A) Δx = rhs, w = λ_u/s_u + λ_l/s_l (+ 1/δ on equality
     rows), twice (predictor and corrector)."""
-    s = setup
-    dtype = s.H.dtype
+    dtype = setup.H.dtype
     crossed = jnp.any(lower > upper)
-    finite_in, (fs, ls, us, x, _) = scaled_inputs(s, f, lower, upper, x0, jnp.zeros_like(lower),
-                                                   jnp.all(jnp.isfinite(s.H)) & jnp.all(jnp.isfinite(s.A)))
+    finite_in, (fs, ls, us, x, _) = scaled_inputs(setup, f, lower, upper, x0, jnp.zeros_like(lower),
+                                                   jnp.all(jnp.isfinite(setup.H)) & jnp.all(jnp.isfinite(setup.A)))
     equality = ls == us
     on_u = jnp.isfinite(us) & ~equality
     on_l = jnp.isfinite(ls) & ~equality
@@ -75,9 +74,9 @@ def ipm(setup: QPSetup, f, lower, upper, x0, *, max_iter, eps_abs, eps_rel, eps_
     b_eq = jnp.where(equality, ls, 0.0)
     n_ineq = jnp.maximum(jnp.sum(on_u) + jnp.sum(on_l), 1).astype(dtype)
     delta = jnp.sqrt(jnp.finfo(dtype).eps)
-    eye = jnp.eye(s.H.shape[0], dtype=dtype)
+    eye = jnp.eye(setup.H.shape[0], dtype=dtype)
 
-    Ax = s.A @ x
+    Ax = setup.A @ x
     s_u = jnp.where(on_u, jnp.maximum(u_fin - Ax, 1.0), 1.0)
     s_l = jnp.where(on_l, jnp.maximum(Ax - l_fin, 1.0), 1.0)
     lam_u, lam_l = jnp.where(on_u, 1.0, 0.0), jnp.where(on_l, 1.0, 0.0)
@@ -88,8 +87,8 @@ def ipm(setup: QPSetup, f, lower, upper, x0, *, max_iter, eps_abs, eps_rel, eps_
         return st.lam_u - st.lam_l + st.nu
 
     def step_residuals(st):
-        Ax = s.A @ st.x
-        r_d = s.H @ st.x + fs + s.A.T @ multipliers(st)
+        Ax = setup.A @ st.x
+        r_d = setup.H @ st.x + fs + setup.A.T @ multipliers(st)
         r_u = jnp.where(on_u, Ax + st.s_u - u_fin, 0.0)
         r_l = jnp.where(on_l, -Ax + st.s_l + l_fin, 0.0)
         r_e = jnp.where(equality, Ax - b_eq, 0.0)
@@ -99,10 +98,10 @@ def ipm(setup: QPSetup, f, lower, upper, x0, *, max_iter, eps_abs, eps_rel, eps_
         # comp = target complementarity minus current: σμ − s λ (− Δs_aff Δλ_aff).
         c_u = jnp.where(on_u, (comp_u + st.lam_u * r_u) / st.s_u, 0.0)
         c_l = jnp.where(on_l, (comp_l + st.lam_l * r_l) / st.s_l, 0.0)
-        rhs = -r_d - s.A.T @ (c_u - c_l + jnp.where(equality, r_e / delta, 0.0))
+        rhs = -r_d - setup.A.T @ (c_u - c_l + jnp.where(equality, r_e / delta, 0.0))
         dx = K_inv @ rhs
         dx = dx + K_inv @ (rhs - K @ dx)
-        Adx = s.A @ dx
+        Adx = setup.A @ dx
         ds_u = jnp.where(on_u, -r_u - Adx, 0.0)
         ds_l = jnp.where(on_l, -r_l + Adx, 0.0)
         dlam_u = jnp.where(on_u, st.lam_u / st.s_u * Adx + c_u, 0.0)
@@ -114,23 +113,23 @@ def ipm(setup: QPSetup, f, lower, upper, x0, *, max_iter, eps_abs, eps_rel, eps_
         ratio = jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), jnp.inf)
         return jnp.minimum(1.0, jnp.min(ratio, initial=jnp.inf))
 
-    def step_length(st, d: _Direction):
-        return jnp.minimum(jnp.minimum(max_step(st.s_u, d.ds_u), max_step(st.s_l, d.ds_l)),
-                           jnp.minimum(max_step(st.lam_u, d.dlam_u), max_step(st.lam_l, d.dlam_l)))
+    def step_length(st, step: _Direction):
+        return jnp.minimum(jnp.minimum(max_step(st.s_u, step.ds_u), max_step(st.s_l, step.ds_l)),
+                           jnp.minimum(max_step(st.lam_u, step.dlam_u), max_step(st.lam_l, step.dlam_l)))
 
     def check(st):
         """(status, merit): merit ≤ 1 means solved (the largest residual over its tolerance)."""
         y = multipliers(st)
-        z = jnp.clip(s.A @ st.x, ls, us)
-        r_prim, r_dual, p_scale, d_scale = residuals(s, fs, st.x, z, y)
-        gap = (jnp.sum(st.s_u * st.lam_u) + jnp.sum(st.s_l * st.lam_l)) / s.cost_scale
-        objective = jnp.abs(0.5 * st.x @ (s.H @ st.x) + fs @ st.x) / s.cost_scale
+        z = jnp.clip(setup.A @ st.x, ls, us)
+        r_prim, r_dual, p_scale, d_scale = residuals(setup, fs, st.x, z, y)
+        gap = (jnp.sum(st.s_u * st.lam_u) + jnp.sum(st.s_l * st.lam_l)) / setup.cost_scale
+        objective = jnp.abs(0.5 * st.x @ (setup.H @ st.x) + fs @ st.x) / setup.cost_scale
         merit = jnp.maximum(jnp.maximum(r_prim / (eps_abs + eps_rel * p_scale),
                                         r_dual / (eps_abs + eps_rel * d_scale)),
                             gap / (eps_abs + eps_rel * jnp.maximum(objective, 1.0)))
         merit = jnp.where(jnp.isnan(merit), jnp.inf, merit)
-        p_inf = primal_infeasible(s, ls, us, st.dy, eps_infeasible)
-        d_inf = dual_infeasible(s, fs, ls, us, st.dx, eps_infeasible)
+        p_inf = primal_infeasible(setup, ls, us, st.dy, eps_infeasible)
+        d_inf = dual_infeasible(setup, fs, ls, us, st.dx, eps_infeasible)
         status = jnp.select([merit <= 1.0, p_inf, d_inf], [Status.SOLVED, Status.PRIMAL_INFEASIBLE,
                             Status.DUAL_INFEASIBLE], UNDECIDED).astype(jnp.int32)
         return status, merit
@@ -140,9 +139,8 @@ def ipm(setup: QPSetup, f, lower, upper, x0, *, max_iter, eps_abs, eps_rel, eps_
         _, r_d, r_u, r_l, r_e = step_residuals(st)
         w = (jnp.where(on_u, st.lam_u / st.s_u, 0.0) + jnp.where(on_l, st.lam_l / st.s_l, 0.0)
              + jnp.where(equality, 1.0 / delta, 0.0))
-        K = s.H + delta * eye + weighted_gram(s.A, w)
-        d = 1.0 / jnp.sqrt(jnp.diagonal(K))
-        K_inv = d[:, None] * spd_inverse(d[:, None] * K * d[None, :]) * d[None, :]
+        K = setup.H + delta * eye + weighted_gram(setup.A, w)
+        K_inv = jacobi_spd_inverse(K)
         mu = (jnp.sum(st.s_u * st.lam_u) + jnp.sum(st.s_l * st.lam_l)) / n_ineq
         aff = direction(st, K, K_inv, r_d, r_u, r_l, r_e, -st.s_u * st.lam_u, -st.s_l * st.lam_l)
         a = step_length(st, aff)
@@ -152,9 +150,9 @@ def ipm(setup: QPSetup, f, lower, upper, x0, *, max_iter, eps_abs, eps_rel, eps_
         target = sigma * mu
         comp_u = jnp.where(on_u, target - st.s_u * st.lam_u - aff.ds_u * aff.dlam_u, 0.0)
         comp_l = jnp.where(on_l, target - st.s_l * st.lam_l - aff.ds_l * aff.dlam_l, 0.0)
-        d = direction(st, K, K_inv, r_d, r_u, r_l, r_e, comp_u, comp_l)
-        a = 0.99 * step_length(st, d)
-        dx, ds_u, ds_l, dlam_u, dlam_l, dnu = (a * v for v in d)
+        step = direction(st, K, K_inv, r_d, r_u, r_l, r_e, comp_u, comp_l)
+        a = 0.99 * step_length(st, step)
+        dx, ds_u, ds_l, dlam_u, dlam_l, dnu = (a * v for v in step)
         new = _IPMState(st.x + dx, jnp.where(on_u, st.s_u + ds_u, 1.0),
                         jnp.where(on_l, st.s_l + ds_l, 1.0), st.lam_u + dlam_u,
                         st.lam_l + dlam_l, st.nu + dnu, dx, dlam_u - dlam_l + dnu)
@@ -177,13 +175,10 @@ def ipm(setup: QPSetup, f, lower, upper, x0, *, max_iter, eps_abs, eps_rel, eps_
     loop = lax.while_loop(cond, body, _IPMLoop(jnp.int32(0), state, init_status, state, merit0, jnp.int32(0)))
     k, status, st = loop.k, loop.status, loop.best
     x, y = st.x, multipliers(st)
-    z = jnp.clip(s.A @ x, ls, us)
+    z = jnp.clip(setup.A @ x, ls, us)
     # The interior point stops at the tolerances, strictly inside the active bounds;
     # the active-set polish on its (by then reliable) active set lands on them.
-    xp, zp, yp = polish_active_set(s, fs, ls, us, x, z, y, POLISH_ROUNDS, WARM_EQ_QP_ITERS)
-    rpp, rdp, pps, dps = residuals(s, fs, xp, zp, yp)
-    polished = ((status == Status.SOLVED) & jnp.all(jnp.isfinite(xp)) & jnp.all(jnp.isfinite(yp))
-                & (rpp <= eps_abs + eps_rel * pps) & (rdp <= eps_abs + eps_rel * dps))
-    x, z, y = (jnp.where(polished, a, b) for a, b in ((xp, x), (zp, z), (yp, y)))
-    return finish(s, fs, x, z, y, jnp.where(status == STALLED, UNDECIDED, status), k, eps_abs, eps_rel)
+    x, z, y, _ = accept_polish(setup, fs, ls, us, x, z, y, eps_abs, eps_rel, WARM_EQ_QP_ITERS,
+                               allowed=status == Status.SOLVED)
+    return finish(setup, fs, x, z, y, jnp.where(status == STALLED, UNDECIDED, status), k, eps_abs, eps_rel)
 

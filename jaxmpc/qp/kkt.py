@@ -117,6 +117,18 @@ def polish_active_set(s, f, lower, upper, x, z, y, rounds, iters=EQ_QP_ITERS):
 
 
 
+def accept_polish(s, f, lower, upper, x, z, y, eps_abs, eps_rel, iters=EQ_QP_ITERS, allowed=True):
+    """(x, z, y) polished (:func:`polish_active_set`, ``POLISH_ROUNDS`` rounds of
+    ``iters`` steps) where the polished point is finite and meets the tolerances (and
+    ``allowed``), else as given; and whether the polish was kept."""
+    xp, zp, yp = polish_active_set(s, f, lower, upper, x, z, y, POLISH_ROUNDS, iters)
+    r_prim, r_dual, p_scale, d_scale = residuals(s, f, xp, zp, yp)
+    kept = (allowed & jnp.all(jnp.isfinite(xp)) & jnp.all(jnp.isfinite(yp))
+            & (r_prim <= eps_abs + eps_rel * p_scale) & (r_dual <= eps_abs + eps_rel * d_scale))
+    x, z, y = (jnp.where(kept, new, old) for new, old in ((xp, x), (zp, z), (yp, y)))
+    return x, z, y, kept
+
+
 def finish(s: QPSetup, fs, x, z, y, status, iterations, eps_abs, eps_rel) -> QPSolution:
     """Unscale (x, y, z); an UNDECIDED status becomes SOLVED_INACCURATE when the
     residuals are within 10× the tolerances, else MAX_ITERATIONS."""
