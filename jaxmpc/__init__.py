@@ -7,6 +7,8 @@ The library never changes global JAX configuration: for float64, turn on JAX's
 
 from importlib.metadata import PackageNotFoundError, version
 
+from . import plants, plots  # noqa: F401  (module namespaces, as jm.qp, jm.study, ... are)
+
 from .status import Status, status_name
 from ._compile import enable_compilation_cache, jit
 from ._linalg import spectral_radius

@@ -18,7 +18,8 @@ import numpy as np
 _x64_warned = False
 
 
-def _is_concrete(x) -> bool:
+def is_concrete(x) -> bool:
+    """Whether x is a value known before tracing (not a tracer): value checks run only then."""
     return not isinstance(x, jax.core.Tracer)
 
 
@@ -58,7 +59,7 @@ def as_array(name: str, x, dtype, ndim: int | None = None):
         raise ValueError(f"{name} must be real numeric, got dtype {x.dtype}")
     if ndim is not None and x.ndim != ndim:
         raise ValueError(f"{name} must have {ndim} dimensions, got shape {tuple(x.shape)}")
-    if _is_concrete(x) and not bool(np.all(np.isfinite(np.asarray(x)))):
+    if is_concrete(x) and not bool(np.all(np.isfinite(np.asarray(x)))):
         raise ValueError(f"{name} has non-finite entries (NaN or inf)")
     return jnp.asarray(x, dtype=dtype)
 
@@ -76,7 +77,7 @@ def check_square(name: str, x) -> int:
 
 def check_symmetric(name: str, x, rtol: float | None = None) -> None:
     """Raise if concrete ``x`` is not symmetric to a relative tolerance (dtype-based default)."""
-    if not _is_concrete(x):
+    if not is_concrete(x):
         return
     a = np.asarray(x)
     if rtol is None:

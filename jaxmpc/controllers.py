@@ -22,7 +22,8 @@ from .kalman import solve_kalman_filter, solve_kalman_predictor
 from .model import AugmentedModel, LinearModel, Noise, validate_model, validate_noise
 from .prediction import (MPCWeights, Prediction, augmented_prediction, innovation_bias_prediction,
                          mpc_constraint_bounds, mpc_constraint_matrix, mpc_hessian, mpc_linear_term, mpc_weights,
-                         reference_trajectory, soften_output_bounds, soften_output_rows)
+                         reference_trajectory, soften_output_bounds, soften_output_rows,
+                         soften_qp_vectors)
 from .qp import QPSetup, QPWorkingSet, qp_setup, qp_solve_working, qp_working_set
 from .riccati import solve_lqr
 from .targets import TargetDesign, augmented_target, innovation_bias_target, target_design
@@ -67,7 +68,7 @@ class LQGInfo(NamedTuple):
 ESTIMATORS = ("predictor", "filter")
 
 
-def _estimator_model(model, noise, alpha, name):
+def estimator_model(model, noise, alpha, name):
     """(model, noise, Γβ, Cη) of the estimator for a plain or augmented model.
 
     An :class:`AugmentedModel` carries its noise, and its disturbance states replace the
@@ -107,14 +108,14 @@ def lqg_design(model: LinearModel | AugmentedModel, Wx, Wu, noise: Noise | None 
     """
     if estimator not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
-    _estimator_model(model, noise, alpha, "lqg_design")
+    estimator_model(model, noise, alpha, "lqg_design")
     for name, weight in (("Wx", Wx), ("Wu", Wu)):
         _checks.check_symmetric(name, _checks.as_array(name, weight, None, ndim=2))
     return _lqg_design_jit(model, Wx, Wu, noise, alpha, estimator=estimator)
 
 
 def _lqg_design(model, Wx, Wu, noise, alpha, *, estimator) -> LQGParams:
-    est, est_noise, Gamma_beta, C_eta = _estimator_model(model, noise, alpha, "lqg_design")
+    est, est_noise, Gamma_beta, C_eta = estimator_model(model, noise, alpha, "lqg_design")
     dtype = est.Phi.dtype
     n = Gamma_beta.shape[0]
     Phi, Gamma, C = est.Phi[:n, :n], est.Gamma[:n], est.C[:, :n]
@@ -156,8 +157,7 @@ def lqg_step(params: LQGParams, state: LQGState, y, r):
     """
     p = params
     n, s = p.Gamma_beta.shape
-    e = y - p.C @ state.x_hat
-    e_f = p.alpha * state.e_f + (1.0 - p.alpha) * e
+    e, e_f = innovation(p, state, y)
     x_now = state.x_hat + p.Lc @ e
     x, beta, eta = x_now[:n], x_now[n:n + s], x_now[n + s:]
     Gamma, C = p.Gamma[:n], p.C[:, :n]
@@ -166,7 +166,7 @@ def lqg_step(params: LQGParams, state: LQGState, y, r):
     else:
         x_s, u_s = innovation_bias_target(p.targets, Gamma, C, p.L[:n], r, e_f)
     u = u_s - p.G @ (x - x_s - p.Lc[:n] @ e_f)
-    x_hat = p.Phi @ state.x_hat + p.Gamma @ u + p.L @ e
+    x_hat = predicted_state(p, state, u, e)
     return u, LQGState(x_hat, e_f), LQGInfo(e, x_s, u_s)
 
 
@@ -201,18 +201,31 @@ class MPCParams(NamedTuple):
     @property
     def output_rows(self) -> np.ndarray:
         """Indices of the bounded predictions ŷ(k+j|k), j = p1…p (eq. 159), in Ŷ."""
-        return _window_rows(self.qp.A.shape[0] - 2 * self.prediction.S_u.shape[1], self.soft,
-                            self.prediction.S_x.shape[0])
+        return window_rows(self.qp.A.shape[0] - 2 * self.prediction.S_u.shape[1], self.soft,
+                           self.prediction.S_x.shape[0])
 
 
-def _window_rows(rows: int, soft: bool, total: int) -> np.ndarray:
+def innovation(params, state, y):
+    """The estimator's innovation e(k) = y(k) − C x̂(k|k−1) and its filtered value
+    e_f(k) = α e_f(k−1) + (1 − α) e(k)  (eqs. 44, 95), for every controller whose
+    params and state carry (C, α) and (x̂, e_f)."""
+    e = y - params.C @ state.x_hat
+    return e, params.alpha * state.e_f + (1.0 - params.alpha) * e
+
+
+def predicted_state(params, state, u, e):
+    """x̂(k+1|k) = Φ x̂(k|k−1) + Γ u(k) + L e(k)  (eq. 45)."""
+    return params.Phi @ state.x_hat + params.Gamma @ u + params.L @ e
+
+
+def window_rows(rows: int, soft: bool, total: int) -> np.ndarray:
     """The last rows of a prediction vector of ``total`` entries that carry bounds, read
     off the number of QP ``rows`` they take (two per row and one slack row when soft)."""
     count = (rows - 1) // 2 if soft else rows
     return np.arange(total - count, total)
 
 
-def _window(p: int, p1: int, size: int) -> np.ndarray:
+def horizon_window(p: int, p1: int, size: int) -> np.ndarray:
     """Indices of steps p1…p of a stacked prediction with ``size`` entries per step."""
     p1 = _checks.check_positive_int("p1", p1)
     if p1 > p:
@@ -271,7 +284,7 @@ def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int,
     Kalman gain (eqs. 110–113, corrected).
 
     Called eagerly, the design is one compiled program (its inputs are checked first)."""
-    _estimator_model(model, noise, alpha, "mpc_design")
+    estimator_model(model, noise, alpha, "mpc_design")
     for name, pair in (("u_bounds", u_bounds), ("du_bounds", du_bounds), ("y_bounds", y_bounds)):
         _check_bound_pair(name, pair)
     blocks = None if blocks is None else tuple(int(b) for b in blocks)
@@ -284,7 +297,7 @@ def _check_bound_pair(name, pair):
     if not isinstance(pair, tuple | list) or len(pair) != 2:
         raise ValueError(f"{name} must be a (low, high) pair, got {pair!r}")
     low, high = pair
-    if not (_checks._is_concrete(low) and _checks._is_concrete(high)):
+    if not (_checks.is_concrete(low) and _checks.is_concrete(high)):
         return
     low, high = np.asarray(low, np.float64), np.asarray(high, np.float64)
     if np.any(np.isnan(low)) or np.any(np.isnan(high)):
@@ -296,7 +309,7 @@ def _check_bound_pair(name, pair):
 def _mpc_design(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bounds, gamma, slack_weight, *,
                 p, q, blocks, p1, soft_outputs) -> MPCParams:
     augmented = isinstance(model, AugmentedModel)
-    model, noise, _, _ = _estimator_model(model, noise, alpha, "mpc_design")
+    model, noise, _, _ = estimator_model(model, noise, alpha, "mpc_design")
     kf = solve_kalman_predictor(model.Phi, model.C, noise.R1, noise.R2, noise.R12)
     if augmented:
         pred = augmented_prediction(model.Phi, model.Gamma, model.C, kf.L, p, q, blocks=blocks)
@@ -304,7 +317,7 @@ def _mpc_design(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bo
         pred = innovation_bias_prediction(model.Phi, model.Gamma, model.C, p, q, blocks=blocks, L=kf.L)
     weights = mpc_weights(w_e, w_du, w_inf, p, pred.S_u.shape[1] // model.m)
     H = mpc_hessian(pred, weights)
-    rows = _window(p, p1, model.r)
+    rows = horizon_window(p, p1, model.r)
     A = mpc_constraint_matrix(pred, rows)
     dtype = model.Phi.dtype
     u_bounds, du_bounds, y_bounds = (tuple(jnp.asarray(b, dtype) for b in pair)
@@ -352,11 +365,10 @@ def mpc_step(params: MPCParams, state: MPCState, y, r, *, qp_method="auto"):
     compiles the dual active-set method alone, a fraction of the program.
     """
     p = params
-    e = y - p.C @ state.x_hat
-    e_f = p.alpha * state.e_f + (1.0 - p.alpha) * e
+    e, e_f = innovation(p, state, y)
     F, lower, upper = affine(partial(_qp_vectors, p), state.x_hat, e_f, state.u_prev, r, y)
     u, state, info = solve_move_plan(p, state, e, F, lower, upper, qp_method)
-    x_hat = p.Phi @ state.x_hat + p.Gamma @ u + p.L @ e
+    x_hat = predicted_state(p, state, u, e)
     return u, state._replace(x_hat=x_hat, e_f=e_f, u_prev=u), info
 
 
@@ -370,8 +382,7 @@ def _qp_vectors(p: MPCParams, x_hat, e_f, u_prev, r, y):
     rows = p.output_rows
     lower, upper = mpc_constraint_bounds(p.prediction, x_hat, e_f, u_prev, p.u_bounds, p.du_bounds, p.y_bounds, rows)
     if p.soft:
-        F = jnp.concatenate([F, jnp.zeros(1, F.dtype)]) + p.f_slack
-        lower, upper = soften_output_bounds(lower, upper, rows.shape[0])
+        F, lower, upper = soften_qp_vectors(F, lower, upper, p.f_slack, rows.shape[0])
     return F, lower, upper
 
 
@@ -423,10 +434,9 @@ def mpc_unconstrained_gains(params: MPCParams) -> MPCGains:
 def mpc_unconstrained_step(params: tuple[MPCParams, MPCGains], state: MPCState, y, r):
     """:func:`mpc_step` without constraints: the closed-form law of eq. 187."""
     p, g = params
-    e = y - p.C @ state.x_hat
-    e_f = p.alpha * state.e_f + (1.0 - p.alpha) * e
+    e, e_f = innovation(p, state, y)
     R = reference_trajectory(r, y, p.gamma, p.prediction.S_x.shape[0] // r.shape[0])
     u = g.G_u @ state.u_prev - g.G_x @ state.x_hat + g.G_eta @ e_f + g.G_r @ R
-    x_hat = p.Phi @ state.x_hat + p.Gamma @ u + p.L @ e
+    x_hat = predicted_state(p, state, u, e)
     info = MPCInfo(e, jnp.int32(Status.SOLVED), jnp.int32(0), jnp.array(False), jnp.zeros((), u.dtype))
     return u, state._replace(x_hat=x_hat, e_f=e_f, u_prev=u), info

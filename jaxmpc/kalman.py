@@ -17,7 +17,7 @@ from jax import lax
 from . import _checks
 from ._compile import jit
 from ._linalg import mm, solve, symmetrize
-from .riccati import _iteration_settings, _solve_dare_jit, _validate_dare, raise_if_failed
+from .riccati import iteration_settings, solve_checked_dare, validate_dare, raise_if_failed
 
 
 class KalmanSolution(NamedTuple):
@@ -57,8 +57,8 @@ def _transpose(name, M):
 
 def _validate_kalman(Phi, C, R1, R2, R12):
     """Validate and return the estimation DARE in its dual variables A = Φᵀ, B = Cᵀ."""
-    return _validate_dare(_transpose("Phi", Phi), _transpose("C", C), R1, R2, R12,
-                          names=("Phi^T", "C^T", "R1", "R2", "R12"))
+    return validate_dare(_transpose("Phi", Phi), _transpose("C", C), R1, R2, R12,
+                         names=("Phi^T", "C^T", "R1", "R2", "R12"))
 
 
 def solve_kalman_predictor(Phi, C, R1, R2, R12=None, *, max_iter=None, tol=None) -> KalmanSolution:
@@ -72,8 +72,8 @@ def solve_kalman_predictor(Phi, C, R1, R2, R12=None, *, max_iter=None, tol=None)
     unreachable mode on the unit circle (Thm 3–4 with the ERRATA's (Φ, √R1)).
     """
     A, B, Q, R, S = _validate_kalman(Phi, C, R1, R2, R12)
-    max_iter, tol = _iteration_settings(A.dtype, max_iter, tol)
-    sol = _solve_dare_jit(A, B, Q, R, S, max_iter=max_iter, tol=tol)
+    max_iter, tol = iteration_settings(A.dtype, max_iter, tol)
+    sol = solve_checked_dare(A, B, Q, R, S, max_iter=max_iter, tol=tol)
     return KalmanSolution(sol.K.T, sol.X, sol.status, sol.iterations, sol.residual,
                           sol.closed_loop_radius)
 
@@ -112,8 +112,8 @@ def solve_kalman_filter(Phi, C, R1, R2, R12=None, *, max_iter=None, tol=None) ->
     (V = C P1 Cᵀ + R2), so the predictor gain is L = Φ Lc + R12 V⁻¹, also returned.
     """
     A, B, Q, R, S = _validate_kalman(Phi, C, R1, R2, R12)
-    max_iter, tol = _iteration_settings(A.dtype, max_iter, tol)
-    sol = _solve_dare_jit(A, B, Q, R, S, max_iter=max_iter, tol=tol)
+    max_iter, tol = iteration_settings(A.dtype, max_iter, tol)
+    sol = solve_checked_dare(A, B, Q, R, S, max_iter=max_iter, tol=tol)
     pred = KalmanSolution(sol.K.T, sol.X, sol.status, sol.iterations, sol.residual,
                           sol.closed_loop_radius)
     return _filter_from_predictor_jit(A.T, B.T, R, S, pred)

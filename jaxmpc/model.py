@@ -124,7 +124,7 @@ def c2d(A, B, C, dt, Bd=None, Cr=None) -> LinearModel:
     dtype = _checks.common_dtype(A, B, C, Bd, Cr)
     A, B, C = _checks.state_space(("A", "B", "C"), A, B, C, dtype)
     n = A.shape[0]
-    if _checks._is_concrete(dt) and not float(dt) > 0:
+    if _checks.is_concrete(dt) and not float(dt) > 0:
         raise ValueError(f"dt must be positive, got {dt}")
     inputs = B if Bd is None else jnp.concatenate(
         [B, _checks.as_array("Bd", Bd, dtype, ndim=2)], axis=1)

@@ -231,7 +231,7 @@ def mpc_constraint_matrix(pred: Prediction, output_rows=None):
     return jnp.concatenate([jnp.eye(n_u, dtype=pred.S_u.dtype), pred.Lambda, S_y], axis=0)
 
 
-def _repeat(name, v, total):
+def tile_over_horizon(name, v, total):
     """A per-step bound vector tiled over the horizon (or an already stacked one)."""
     if total % v.shape[-1]:
         raise ValueError(f"{name} has {v.shape[-1]} entries, which does not divide {total}")
@@ -250,7 +250,7 @@ def mpc_constraint_bounds(pred: Prediction, x_hat, d, u_prev, u_bounds, du_bound
     dtype = pred.S_u.dtype
     q_m, p_r = pred.S_u.shape[1], pred.S_x.shape[0]
     (uL, uH), (duL, duH), (yL, yH) = (
-        tuple(_repeat(name, jnp.asarray(b, dtype), total) for b in bounds)
+        tuple(tile_over_horizon(name, jnp.asarray(b, dtype), total) for b in bounds)
         for name, bounds, total in (("u_bounds", u_bounds, q_m), ("du_bounds", du_bounds, q_m),
                                     ("y_bounds", y_bounds, p_r)))
     shift = mv(pred.Lambda0, u_prev)
@@ -282,6 +282,14 @@ def soften_output_rows(H, A, n_outputs: int, slack_weight):
     ], axis=0)
     f_slack = jnp.zeros(n_u + 1, dtype).at[n_u].set(slack_weight)
     return H_soft, A_soft, f_slack
+
+
+def soften_qp_vectors(F, lower, upper, f_slack, n_outputs: int):
+    """A step's (F, lower, upper) for the QP of :func:`soften_output_rows`: F with the
+    slack's entry and its linear weight ``f_slack`` (the design's), the bounds by
+    :func:`soften_output_bounds`."""
+    F = jnp.concatenate([F, jnp.zeros(1, F.dtype)]) + f_slack
+    return (F, *soften_output_bounds(lower, upper, n_outputs))
 
 
 def soften_output_bounds(lower, upper, n_outputs: int):

@@ -258,14 +258,15 @@ def _closed_loop_stability(A_cl, P, j):
     return radius, estimate < 1.0 - jnp.sqrt(eps(dtype))
 
 
-_solve_dare_jit = jit(_solve_dare, level=0, static_argnames=("max_iter", "tol"))
+# The DARE on arguments already checked (validate_dare, iteration_settings): solve_dare, the LQR and the Kalman designs.
+solve_checked_dare = jit(_solve_dare, level=0, static_argnames=("max_iter", "tol"))
 
 
 # ---------------------------------------------------------------------------------
 # Validation and public entry points
 
 
-def _validate_dare(A, B, Q, R, S, names=("A", "B", "Q", "R", "S")):
+def validate_dare(A, B, Q, R, S, names=("A", "B", "Q", "R", "S")):
     nA, nB, nQ, nR, nS = names
     dtype = _checks.common_dtype(A, B, Q, R, S)
     A = _checks.as_array(nA, A, dtype, ndim=2)
@@ -288,7 +289,7 @@ def _validate_dare(A, B, Q, R, S, names=("A", "B", "Q", "R", "S")):
     return A, B, Q, R, S
 
 
-def _iteration_settings(dtype, max_iter, tol):
+def iteration_settings(dtype, max_iter, tol):
     max_iter = 50 if max_iter is None else _checks.check_positive_int("max_iter", max_iter)
     tol = default_tol(dtype, 1e-8, 1e-4) if tol is None else float(tol)
     if not tol > 0:
@@ -328,9 +329,9 @@ def solve_dare(A, B, Q, R, S=None, *, max_iter=None, tol=None) -> RiccatiSolutio
     >>> int(sol.status), round(float(sol.X[0, 0]), 4)  # closed form (1.21 + √5.4641) / 2
     (0, 1.7738)
     """
-    A, B, Q, R, S = _validate_dare(A, B, Q, R, S)
-    max_iter, tol = _iteration_settings(A.dtype, max_iter, tol)
-    return _solve_dare_jit(A, B, Q, R, S, max_iter=max_iter, tol=tol)
+    A, B, Q, R, S = validate_dare(A, B, Q, R, S)
+    max_iter, tol = iteration_settings(A.dtype, max_iter, tol)
+    return solve_checked_dare(A, B, Q, R, S, max_iter=max_iter, tol=tol)
 
 
 def dare(A, B, Q, R, S=None, *, max_iter=None, tol=None) -> jax.Array:
@@ -350,9 +351,9 @@ def solve_lqr(Phi, Gamma, Wx, Wu, *, max_iter=None, tol=None) -> LQRSolution:
     G∞ = (Wu + Γᵀ S∞ Γ)⁻¹ Γᵀ S∞ Φ for u = −G∞ x, where S∞ solves the ARE (40).
     Wx may be semi-definite provided (Φ, Wx^½) is detectable (ERRATA, Thm 2).
     """
-    A, B, Q, R, S = _validate_dare(Phi, Gamma, Wx, Wu, None, names=("Phi", "Gamma", "Wx", "Wu", "S"))
-    max_iter, tol = _iteration_settings(A.dtype, max_iter, tol)
-    sol = _solve_dare_jit(A, B, Q, R, S, max_iter=max_iter, tol=tol)
+    A, B, Q, R, S = validate_dare(Phi, Gamma, Wx, Wu, None, names=("Phi", "Gamma", "Wx", "Wu", "S"))
+    max_iter, tol = iteration_settings(A.dtype, max_iter, tol)
+    sol = solve_checked_dare(A, B, Q, R, S, max_iter=max_iter, tol=tol)
     return LQRSolution(sol.K, sol.X, sol.status, sol.iterations, sol.residual, sol.closed_loop_radius)
 
 
@@ -391,8 +392,8 @@ def lqr_finite(Phi, Gamma, Wx, Wu, WN, N):
     as one reverse ``lax.scan``. Returns G with shape (N, m, n) (G[k] = G(k), for
     u(k) = −G(k) x(k)) and S with shape (N + 1, n, n).
     """
-    Phi, Gamma, Wx, Wu, _ = _validate_dare(Phi, Gamma, Wx, Wu, None,
-                                           names=("Phi", "Gamma", "Wx", "Wu", "S"))
+    Phi, Gamma, Wx, Wu, _ = validate_dare(Phi, Gamma, Wx, Wu, None,
+                                          names=("Phi", "Gamma", "Wx", "Wu", "S"))
     WN = _checks.as_array("WN", WN, Phi.dtype, ndim=2)
     _checks.check_shape("WN", WN, Phi.shape)
     _checks.check_symmetric("WN", WN)

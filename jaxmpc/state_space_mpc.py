@@ -26,11 +26,13 @@ import numpy as np
 
 from . import _checks
 from ._linalg import spectral_radius
-from .controllers import MPCState, _estimator_model, _window, _window_rows, mpc_init, solve_move_plan
+from .controllers import (MPCState, estimator_model, horizon_window, innovation, mpc_init, predicted_state,
+                          solve_move_plan, window_rows)
 from .kalman import solve_kalman_predictor
 from .model import LinearModel, Noise
-from .prediction import (MPCWeights, Prediction, _repeat, mpc_constraint_matrix, mpc_hessian, mpc_linear_term,
-                         mpc_weights, soften_output_bounds, soften_output_rows, state_prediction)
+from .prediction import (MPCWeights, Prediction, tile_over_horizon, mpc_constraint_matrix, mpc_hessian, mpc_linear_term,
+                         mpc_weights, soften_output_bounds, soften_output_rows,
+                         soften_qp_vectors, state_prediction)
 from .qp import QPSetup, qp_setup
 from .riccati import dlyap, solve_lqr
 from .targets import ConstrainedTarget, constrained_target, constrained_target_design
@@ -77,7 +79,7 @@ class StateSpaceMPCParams(NamedTuple):
     @property
     def state_rows(self):
         """Indices of the bounded predicted states ẑ(k+j), j = p1…p (eq. 210), in Ẑ."""
-        return _window_rows(self._bounded_rows, self.soft, self.prediction.S_x.shape[0])
+        return window_rows(self._bounded_rows, self.soft, self.prediction.S_x.shape[0])
 
 
 class StateSpaceMPCInfo(NamedTuple):
@@ -120,7 +122,7 @@ def state_space_mpc_design(model: LinearModel, noise: Noise, p: int, q: int | No
     needs enough free moves to reach the target in p steps; when it cannot be met the
     QP fails and the fallback plan is applied.
     """
-    model, noise, _, _ = _estimator_model(model, noise, alpha, "state_space_mpc_design")
+    model, noise, _, _ = estimator_model(model, noise, alpha, "state_space_mpc_design")
     n, m, r = model.n, model.m, model.r
     dtype = model.Phi.dtype
     kf = solve_kalman_predictor(model.Phi, model.C, noise.R1, noise.R2, noise.R12)
@@ -135,10 +137,10 @@ def state_space_mpc_design(model: LinearModel, noise: Noise, p: int, q: int | No
     weights = mpc_weights(w_x, w_du, w_inf, p, n_moves)
     W_u = jax.scipy.linalg.block_diag(*[w_u] * n_moves)
     H = mpc_hessian(pred, weights) + 2.0 * W_u
-    u_bounds, du_bounds = (tuple(_repeat(name, jnp.asarray(b, dtype), pred.S_u.shape[1]) for b in pair)
+    u_bounds, du_bounds = (tuple(tile_over_horizon(name, jnp.asarray(b, dtype), pred.S_u.shape[1]) for b in pair)
                            for name, pair in (("u_bounds", u_bounds), ("du_bounds", du_bounds)))
-    rows = _window(p, p1, n) if x_bounds is not None else np.arange(0)
-    x_bounds = tuple(_repeat("x_bounds", jnp.asarray(b, dtype), p * n)[rows]
+    rows = horizon_window(p, p1, n) if x_bounds is not None else np.arange(0)
+    x_bounds = tuple(tile_over_horizon("x_bounds", jnp.asarray(b, dtype), p * n)[rows]
                      for b in ((jnp.zeros(n), jnp.zeros(n)) if x_bounds is None else x_bounds))
     zeros_n = jnp.zeros(n, dtype)
     A = mpc_constraint_matrix(pred, rows)
@@ -199,8 +201,7 @@ def state_space_mpc_step(params: StateSpaceMPCParams, state: MPCState, y, r, *, 
     """
     p = params
     n = p.Phi.shape[0]
-    e = y - p.C @ state.x_hat
-    e_f = p.alpha * state.e_f + (1.0 - p.alpha) * e
+    e, e_f = innovation(p, state, y)
     x_s, u_s, target_status = constrained_target(p.target, p.Gamma, r, e_f)
     horizon, n_moves = p.prediction.S_x.shape[0] // n, p.W_u.shape[0] // u_s.shape[0]
     F = mpc_linear_term(p.prediction, p.weights, state.x_hat, e_f, state.u_prev, jnp.tile(x_s, horizon)) \
@@ -212,8 +213,7 @@ def state_space_mpc_step(params: StateSpaceMPCParams, state: MPCState, y, r, *, 
     lower, upper = _bounds(p.prediction, p.u_bounds, p.du_bounds, p.x_bounds, rows, state.x_hat, e_f,
                            state.u_prev, terminal)
     if p.soft:
-        F = jnp.concatenate([F, jnp.zeros(1, F.dtype)]) + p.f_slack
-        lower, upper = soften_output_bounds(lower, upper, rows.shape[0])
+        F, lower, upper = soften_qp_vectors(F, lower, upper, p.f_slack, rows.shape[0])
     u, state, info = solve_move_plan(p, state, e, F, lower, upper, qp_method)
-    x_hat = p.Phi @ state.x_hat + p.Gamma @ u + p.L @ e
+    x_hat = predicted_state(p, state, u, e)
     return u, state._replace(x_hat=x_hat, e_f=e_f, u_prev=u), StateSpaceMPCInfo(*info, x_s, u_s, target_status)

@@ -209,28 +209,83 @@ def _run_indices(flat, sizes, combine, tunings):
     return (tuning, *reversed(index))
 
 
-def _chunk(flat, params, plants, noise_sqrt, x0, setpoints, disturbances, seeds, W_e, W_du,
-           u_bounds, y_bounds, *, step, init, sizes, combine, tunings, settle, trajectories):
+class StudyInputs(NamedTuple):
+    """A study's checked inputs as its runs read them (:func:`prepare_study`): the plants
+    stacked on a leading axis, the noise covariances' square roots, the x0, setpoint and
+    disturbance axes, the seeds, and the evaluation weights and bounds."""
+
+    plants: LinearModel
+    noise_sqrt: tuple
+    x0: jax.Array
+    setpoints: jax.Array
+    disturbances: jax.Array | None
+    seeds: jax.Array
+    W_e: jax.Array
+    W_du: jax.Array
+    u_bounds: tuple
+    y_bounds: tuple
+
+
+class StudyShape(NamedTuple):
+    """The static side of a study: the sizes of its axes, how they combine, the runs
+    they make, and the settling window of the offset."""
+
+    sizes: tuple
+    combine: str
+    runs: int
+    settle: int
+
+
+def prepare_study(controllers: dict, plants, noise, setpoints, *, x0=None, disturbances=None, seeds=1,
+                  combine="product", W_e=None, W_du=None, u_bounds=None, y_bounds=None, settle=None,
+                  chunk_size=None) -> tuple[StudyInputs, StudyShape]:
+    """The arguments of :func:`run_study` checked before any tracing (each controller
+    traced abstractly against the plants), as (:class:`StudyInputs`,
+    :class:`StudyShape`); :func:`~jaxmpc.closed_loop_objective` shares it."""
+    plants, noise, setpoints, disturbances, x0, seeds, sizes, dtype = _validate_study(
+        controllers, plants, noise, setpoints, x0, disturbances, seeds, combine, chunk_size)
+    r, m = plants.C.shape[-2], plants.Gamma.shape[-1]
+    steps = setpoints.shape[1]
+    settle = max(1, steps // 10) if settle is None else _checks.check_positive_int("settle", settle)
+    if settle > steps:
+        raise ValueError(f"settle must be at most the number of steps ({steps}), got {settle}")
+    W_e = jnp.eye(r, dtype=dtype) if W_e is None else jnp.asarray(W_e, dtype)
+    W_du = jnp.zeros((m, m), dtype) if W_du is None else jnp.asarray(W_du, dtype)
+    _checks.check_shape("W_e", W_e, (r, r))
+    _checks.check_shape("W_du", W_du, (m, m))
+    inputs = StudyInputs(plants, (covariance_sqrt(noise.R1), covariance_sqrt(noise.R2)), x0, setpoints, disturbances,
+                         jnp.asarray(seeds, jnp.uint32), W_e, W_du, _bounds(u_bounds, m, dtype),
+                         _bounds(y_bounds, r, dtype))
+    runs = math.prod(sizes) if combine == "product" else max(sizes)
+    return inputs, StudyShape(sizes, combine, runs, settle)
+
+
+def run_chunk(flat, params, inputs: StudyInputs, *, step, init, shape: StudyShape, tunings, trajectories):
+    """The runs numbered ``flat`` (tuning-major) of one controller: (metrics,), and the
+    controlled outputs and inputs when ``trajectories``; ``vmap`` over the runs."""
+    noise_sqrt = inputs.noise_sqrt
+
     def one(i):
-        t, p, x, s, k = _run_indices(i, sizes, combine, tunings)
-        plant = jax.tree_util.tree_map(lambda a: a[p], plants)
+        t, p, x, s, k = _run_indices(i, shape.sizes, shape.combine, tunings)
+        plant = jax.tree_util.tree_map(lambda a: a[p], inputs.plants)
         ctrl = jax.tree_util.tree_map(lambda a: a[t], params) if tunings else params
-        r = setpoints[s]
+        r = inputs.setpoints[s]
         steps = r.shape[0]
-        kw, kv = jax.random.split(jax.random.PRNGKey(seeds[k]))
+        kw, kv = jax.random.split(jax.random.PRNGKey(inputs.seeds[k]))
         w = jax.random.normal(kw, (steps, noise_sqrt[0].shape[0]), r.dtype) @ noise_sqrt[0].T
         v = jax.random.normal(kv, (steps, noise_sqrt[1].shape[0]), r.dtype) @ noise_sqrt[1].T
-        d = None if disturbances is None else disturbances[s]
-        traj = closed_loop(plant, step, ctrl, init(ctrl), x0[x], r, w=w, v=v, disturbances=d)
+        d = None if inputs.disturbances is None else inputs.disturbances[s]
+        traj = closed_loop(plant, step, ctrl, init(ctrl), inputs.x0[x], r, w=w, v=v, disturbances=d)
         Cr = plant.controlled
-        metrics = closed_loop_metrics(traj, Cr, W_e, W_du, u_bounds, y_bounds, settle)
+        metrics = closed_loop_metrics(traj, Cr, inputs.W_e, inputs.W_du, inputs.u_bounds, inputs.y_bounds,
+                                      shape.settle)
         return (metrics, traj.x @ Cr.T, traj.u) if trajectories else (metrics,)
 
     return jax.vmap(one)(flat)
 
 
 # Level 1: about half XLA's compile time at its run speed (jaxmpc.jit).
-_chunk_jit = jit(_chunk, static_argnames=("step", "init", "sizes", "combine", "tunings", "settle", "trajectories"))
+_chunk_jit = jit(run_chunk, static_argnames=("step", "init", "shape", "tunings", "trajectories"))
 
 
 def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *, x0=None,
@@ -256,24 +311,13 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
     chunks, unless ``progress=False``. ``devices`` (default ``jax.devices()``) shard
     the run axis of each chunk.
     """
-    plants, noise, setpoints, disturbances, x0, seeds, sizes, dtype = _validate_study(
-        controllers, plants, noise, setpoints, x0, disturbances, seeds, combine, chunk_size)
-    r, m = plants.C.shape[-2], plants.Gamma.shape[-1]
-    steps = setpoints.shape[1]
-    settle = max(1, steps // 10) if settle is None else _checks.check_positive_int("settle", settle)
-    if settle > steps:
-        raise ValueError(f"settle must be at most the number of steps ({steps}), got {settle}")
-    W_e = jnp.eye(r, dtype=dtype) if W_e is None else jnp.asarray(W_e, dtype)
-    W_du = jnp.zeros((m, m), dtype) if W_du is None else jnp.asarray(W_du, dtype)
-    _checks.check_shape("W_e", W_e, (r, r))
-    _checks.check_shape("W_du", W_du, (m, m))
-    u_bounds, y_bounds = _bounds(u_bounds, m, dtype), _bounds(y_bounds, r, dtype)
-    noise_sqrt = (covariance_sqrt(noise.R1), covariance_sqrt(noise.R2))
+    inputs, shape = prepare_study(controllers, plants, noise, setpoints, x0=x0, disturbances=disturbances,
+                                  seeds=seeds, combine=combine, W_e=W_e, W_du=W_du, u_bounds=u_bounds,
+                                  y_bounds=y_bounds, settle=settle, chunk_size=chunk_size)
     devices = list(jax.devices() if devices is None else devices)
-    runs = math.prod(sizes) if combine == "product" else max(sizes)
+    runs = shape.runs
     study_axes = AXES if combine == "product" else ("run",)
-    shape = sizes if combine == "product" else (runs,)
-    seeds_arr = jnp.asarray(seeds, jnp.uint32)
+    run_axes = shape.sizes if combine == "product" else (runs,)
 
     metrics, axes, zs, us, seconds = {}, {}, {}, {}, {}
     for name, c in controllers.items():
@@ -285,7 +329,7 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
         if len(devices) > 1:
             mesh = jax.sharding.Mesh(np.array(devices), ("runs",))
             sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("runs"))
-        bar = _progress(chunks, f"study {name}", progress)
+        bar = progress_bar(chunks, f"study {name}", progress)
         outputs = []
         t0 = time.perf_counter()
         for j in range(chunks):
@@ -293,9 +337,7 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
             flat = jnp.asarray(flat, jnp.int32)
             if sharding is not None:
                 flat = jax.device_put(flat, sharding)
-            out = _chunk_jit(flat, c.params, plants, noise_sqrt, x0, setpoints, disturbances,
-                             seeds_arr, W_e, W_du, u_bounds, y_bounds, step=c.step, init=c.init,
-                             sizes=sizes, combine=combine, tunings=c.tunings, settle=settle,
+            out = _chunk_jit(flat, c.params, inputs, step=c.step, init=c.init, shape=shape, tunings=c.tunings,
                              trajectories=trajectories)
             outputs.append(jax.tree_util.tree_map(np.asarray, out))
             if bar is not None:
@@ -303,7 +345,7 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
         if bar is not None:
             bar.close()
         seconds[name] = time.perf_counter() - t0
-        lead = ((c.tunings,) if c.tunings else ()) + tuple(shape)
+        lead = ((c.tunings,) if c.tunings else ()) + tuple(run_axes)
         joined = jax.tree_util.tree_map(
             lambda *a: np.concatenate(a)[:total].reshape(lead + a[0].shape[1:]), *outputs)
         metrics[name] = joined[0]
@@ -311,11 +353,11 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
         if trajectories:
             zs[name], us[name] = joined[1], joined[2]
     return StudyResults(metrics, axes, zs if trajectories else None, us if trajectories else None,
-                        np.asarray(setpoints), tuple(map(np.asarray, u_bounds)),
-                        tuple(map(np.asarray, y_bounds)), seconds)
+                        np.asarray(inputs.setpoints), tuple(map(np.asarray, inputs.u_bounds)),
+                        tuple(map(np.asarray, inputs.y_bounds)), seconds)
 
 
-def _progress(total, desc, progress, unit="chunk"):
+def progress_bar(total, desc, progress, unit="chunk"):
     """A tqdm bar over ``total`` units, or None (one unit, ``progress=False``, no tqdm)."""
     if total < 2 or progress is False:
         return None

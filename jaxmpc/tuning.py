@@ -16,7 +16,6 @@ cost is not finite are left out of the mean, so they add nothing to the gradient
 
 from __future__ import annotations
 
-import math
 from typing import Callable, NamedTuple
 
 import jax
@@ -25,7 +24,6 @@ import numpy as np
 
 from . import study as _study
 from ._compile import jit, stable
-from .simulate import covariance_sqrt
 
 KINDS = ("positive", "unit", "pd", "real")
 
@@ -122,26 +120,16 @@ def closed_loop_objective(spec: dict, design: Callable, plants, noise, setpoints
         raise ValueError("design must return a Controller without tunings")
     if violation_weight < 0:
         raise ValueError(f"violation_weight must be non-negative, got {violation_weight}")
-    plants, noise, setpoints, disturbances, x0, seeds, sizes, dtype = _study._validate_study(
-        {"design": example}, plants, noise, setpoints, x0, disturbances, seeds, combine, None)
-    r, m = plants.C.shape[-2], plants.Gamma.shape[-1]
-    steps = setpoints.shape[1]
-    settle = max(1, steps // 10) if settle is None else settle
-    W_e = jnp.eye(r, dtype=dtype) if W_e is None else jnp.asarray(W_e, dtype)
-    W_du = jnp.zeros((m, m), dtype) if W_du is None else jnp.asarray(W_du, dtype)
-    u_bounds, y_bounds = _study._bounds(u_bounds, m, dtype), _study._bounds(y_bounds, r, dtype)
-    noise_sqrt = (covariance_sqrt(noise.R1), covariance_sqrt(noise.R2))
-    runs = math.prod(sizes) if combine == "product" else max(sizes)
-    flat = jnp.arange(runs, dtype=jnp.int32)
-    seeds = jnp.asarray(seeds, jnp.uint32)
+    inputs, shape = _study.prepare_study({"design": example}, plants, noise, setpoints, x0=x0,
+                                         disturbances=disturbances, seeds=seeds, combine=combine, W_e=W_e,
+                                         W_du=W_du, u_bounds=u_bounds, y_bounds=y_bounds, settle=settle)
+    flat = jnp.arange(shape.runs, dtype=jnp.int32)
 
     def objective(theta):
         c = design(to_knobs(spec, theta))
         step = _remat(c.step) if checkpoint else c.step
-        metrics, = _study._chunk(flat, c.params, plants, noise_sqrt, x0, setpoints, disturbances,
-                                 seeds, W_e, W_du, u_bounds, y_bounds, step=step, init=c.init,
-                                 sizes=sizes, combine=combine, tunings=0, settle=settle,
-                                 trajectories=False)
+        metrics, = _study.run_chunk(flat, c.params, inputs, step=step, init=c.init, shape=shape, tunings=0,
+                                    trajectories=False)
         value = metrics.cost + violation_weight * metrics.squared_excess
         valid = (metrics.fallbacks == 0) & jnp.isfinite(value)
         return jnp.sum(jnp.where(valid, value, 0.0)) / jnp.maximum(jnp.sum(valid), 1)
@@ -197,7 +185,7 @@ def tune(spec: dict, objective: Callable, starts: list[dict], *, steps: int = 20
     history = [np.asarray(state.value)]
     rejected = np.zeros(len(starts), int)
     evaluations = [np.ones(len(starts), int)]
-    bar = _study._progress(steps, "tune", progress, unit="step")
+    bar = _study.progress_bar(steps, "tune", progress, unit="step")
     for _ in range(steps):
         theta, state, bad = update(theta, state)
         rejected += np.asarray(bad)

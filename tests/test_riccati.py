@@ -281,9 +281,9 @@ def test_vmap_equals_loop_and_jit_does_not_recompile():
         np.testing.assert_allclose(batch.X[i], jm.solve_dare(A[i], B[i], Q[i], R[i]).X,
                                    rtol=1e-12, atol=1e-14)
     jm.solve_dare(A[0], B[0], Q[0], R[0])
-    size = riccati._solve_dare_jit._cache_size()
+    size = riccati.solve_checked_dare._cache_size()
     jm.solve_dare(A[1], B[1], Q[1], R[1])
-    assert riccati._solve_dare_jit._cache_size() == size
+    assert riccati.solve_checked_dare._cache_size() == size
 
 
 def test_vmap_in_parts_equals_loop_with_gradients(monkeypatch):

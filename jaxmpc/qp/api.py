@@ -28,7 +28,7 @@ def _validate_qp(H, f, A, lower, upper):
     m = A.shape[0]
     lower = _bound("lower", lower, dtype, m, -jnp.inf)
     upper = _bound("upper", upper, dtype, m, jnp.inf)
-    concrete = _checks._is_concrete(lower) and _checks._is_concrete(upper)
+    concrete = _checks.is_concrete(lower) and _checks.is_concrete(upper)
     if concrete and bool(np.any(np.asarray(lower) > np.asarray(upper))):
         i = int(jnp.argmax(lower > upper))
         raise ValueError(f"lower must not exceed upper: lower[{i}] = {float(lower[i])} > "
@@ -42,7 +42,7 @@ def _bound(name, value, dtype, m, default):
     b = jnp.asarray(value, dtype)
     if b.ndim != 1 or b.shape[0] != m:
         raise ValueError(f"{name} must have shape ({m},), got {tuple(b.shape)}")
-    if _checks._is_concrete(b) and bool(np.any(np.isnan(np.asarray(b)))):
+    if _checks.is_concrete(b) and bool(np.any(np.isnan(np.asarray(b)))):
         raise ValueError(f"{name} has NaN entries (use ±inf for absent bounds)")
     return b
 
@@ -92,7 +92,7 @@ def definite_setup(setup: QPSetup, eager: bool = False) -> bool:
     2% of random dense QPs end off their tolerance, which the interior point behind it
     solves.)"""
     H_inv = setup.H_inv
-    return (_checks._is_concrete(H_inv) and (eager or H_inv.dtype == np.float64)
+    return (_checks.is_concrete(H_inv) and (eager or H_inv.dtype == np.float64)
             and bool(np.all(np.asarray(H_inv)[..., 0, 0] > 0)))
 
 
@@ -214,7 +214,7 @@ def _concrete_definite(H, eager: bool) -> bool:
     """Whether H is concrete (not traced) and positive definite (a Cholesky factor
     exists), and in float64 unless the call is ``eager``, as :func:`definite_setup`
     asks of a set-up."""
-    if not _checks._is_concrete(H) or not (eager or H.dtype == np.float64):
+    if not _checks.is_concrete(H) or not (eager or H.dtype == np.float64):
         return False
     try:
         np.linalg.cholesky(np.asarray(H, np.float64))
