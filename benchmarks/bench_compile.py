@@ -17,6 +17,9 @@ Cases (jaxmpc, then the peer it is measured against):
   process's wall time is reported beside both;
 - ``demo``: ``python -m jaxmpc demo`` end to end, first with an empty persistent cache
   (the command line's default), then a second time with that cache;
+- ``small_study``: ``run_study`` of the hard-output MPC over 100 plants × 100 steps (at
+  most ``study.QUICK_RUN_STEPS`` run-steps, so compiled at level 0), from the design on;
+  ``small_study_level1`` the same compiled at level 1;
 - ``tuning``: the README's tuning example, ``jm.jit(jax.value_and_grad(J))`` of
   ``closed_loop_objective``, first call (``tuning_plain``: ``jax.value_and_grad(J)``
   as the README had it).
@@ -147,6 +150,25 @@ case("daqp_study")(HARD_STUDY.format(
     body=('params = b.design(False); t = time.perf_counter(); '
           'b.python_loop(params, setpoints, w, v, "daqp", repeats=1)')))
 
+SMALL_STUDY = PRELUDE + """
+import jaxmpc as jm
+from jaxmpc import plants, study
+QUICK
+case = plants.quadruple_tank_case()
+mpc = jm.mpc_design(case.model, jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2)), 20, 5, np.eye(2), 0.1 * np.eye(2),
+                    np.eye(2), 0.9, case.u_bounds, case.du_bounds, case.y_bounds, soft_outputs=False)
+setpoints = np.where(np.arange(100)[:, None] >= 10, np.array([2.0, 1.6]), 0.0)
+family = plants.quadruple_tank_family(100, 0.05, 0)
+def run(seed):
+    return study.run_study({"MPC": study.mpc_controller(mpc)}, family, case.noise, setpoints,
+                           seeds=np.arange(100) + seed, combine="zip", u_bounds=case.u_bounds, y_bounds=case.y_bounds)
+t = time.perf_counter(); run(0); first = time.perf_counter() - t
+t = time.perf_counter(); run(1)
+print(json.dumps(dict(first=first, second=time.perf_counter() - t)))
+"""
+case("small_study")(SMALL_STUDY.replace("QUICK", ""))
+case("small_study_level1")(SMALL_STUDY.replace("QUICK", "study.QUICK_RUN_STEPS = 0  # every chunk at level 1"))
+
 TUNING = PRELUDE + """
 import jax.numpy as jnp
 import jaxmpc as jm
@@ -219,8 +241,8 @@ def write_qp():
 
 def main():
     parser = argparse.ArgumentParser()
-    default = ("dare,lqr,kalman_predictor,solve_qp,qpax,boxosqp,readme_closed_loop,hard_study,daqp_study,tuning,"
-               "tuning_plain,demo")
+    default = ("dare,lqr,kalman_predictor,solve_qp,qpax,boxosqp,readme_closed_loop,hard_study,daqp_study,"
+               "small_study,small_study_level1,tuning,tuning_plain,demo")
     parser.add_argument("--cases", default=default)
     parser.add_argument("--repeats", type=int, default=1, help="fresh processes per case (medians)")
     args = parser.parse_args()

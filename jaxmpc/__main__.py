@@ -30,6 +30,7 @@ import time
 import jax
 import numpy as np
 
+LQG_NAME = "LQG (clipped u, du)"
 DEMO_DEFAULTS = dict(runs=1000, steps=100, seed=0, spread=0.05, horizon=20, out="jaxmpc-output",
                      float32=False)
 
@@ -49,12 +50,14 @@ def demo_study(runs: int, steps: int, seed: int, spread: float, horizon: int, tr
     k = np.arange(steps)[:, None]
     setpoints = np.where(k >= steps // 10, np.array([2.0, 1.6]), 0.0)
     setpoints = np.where(k >= steps // 2, np.array([-1.0, 0.5]), setpoints)
-    controllers = {"LQG (saturated)": study.saturated(study.lqg_controller(lqg), case.u_bounds),
+    # The LQG behind an actuator that clips its moves and inputs to MPC's bounds, its
+    # estimator fed the applied input (anti-windup): the same limits for both.
+    controllers = {LQG_NAME: study.saturated(study.lqg_controller(lqg), case.u_bounds, case.du_bounds),
                    "MPC": study.mpc_controller(mpc)}
     family = plants.quadruple_tank_family(runs, spread, seed)
     results = study.run_study(controllers, family, noise, setpoints, seeds=np.arange(runs) + seed,
                               combine="zip", W_du=0.1 * np.eye(2), u_bounds=case.u_bounds,
-                              y_bounds=case.y_bounds, trajectories=trajectories)
+                              du_bounds=case.du_bounds, y_bounds=case.y_bounds, trajectories=trajectories)
     return results, study.summarize(results)
 
 
@@ -67,6 +70,8 @@ def run_main_job(options: dict) -> dict:
     print(f"LQG vs MPC on the quadruple tank: {options['runs']} runs x {options['steps']} steps, "
           f"{options['spread']:.0%} parameter spread, noise, u/du/y bounds "
           f"({'float32' if options['float32'] else 'float64'})")
+    print(f"{LQG_NAME}: the LQG of the same weights behind an actuator that clips its moves and inputs to "
+          "MPC's bounds, its estimator fed the applied input")
     print(summary.table())
     per = ", ".join(f"{n} {s:.1f} s" for n, s in results.seconds.items())
     print(f"study time {seconds:.1f} s (compile included; {per})")

@@ -78,15 +78,18 @@ def cost_histogram(results: StudyResults, path) -> pathlib.Path:
 
 
 def constraint_activity(results: StudyResults, path) -> pathlib.Path:
-    """Per controller: fraction of runs that violate the u and y bounds, and fraction of
-    samples whose QP failed or used the fallback plan."""
+    """Per controller: fraction of runs that violate the u, Δu (where the study had
+    ``du_bounds``) and y bounds, and fraction of samples whose QP failed or used the
+    fallback plan."""
     plt = _pyplot()
     names = list(results.metrics)
     steps = results.setpoints.shape[1]
-    measures = {"u bounds violated\n(runs)": lambda m: m.u_violation_steps > 0,
-                "y bounds violated\n(runs)": lambda m: m.y_violation_steps > 0,
-                "QP not solved\n(samples)": lambda m: m.qp_failures / steps,
-                "fallback used\n(samples)": lambda m: m.fallbacks / steps}
+    measures = {"u bounds violated\n(runs)": lambda m: m.u_violation_steps > 0}
+    if results.du_bounds is not None:
+        measures["du bounds violated\n(runs)"] = lambda m: m.du_violation_steps > 0
+    measures |= {"y bounds violated\n(runs)": lambda m: m.y_violation_steps > 0,
+                 "QP not solved\n(samples)": lambda m: m.qp_failures / steps,
+                 "fallback used\n(samples)": lambda m: m.fallbacks / steps}
     fig, ax = plt.subplots(figsize=(8, 4))
     width = 0.8 / len(names)
     x = np.arange(len(measures))

@@ -96,8 +96,9 @@ class Metrics(NamedTuple):
     ``u_violation_steps``/``y_violation_steps`` the number of samples with an excess;
     ``qp_failures`` and ``fallbacks`` the samples whose QP did not solve and that used
     the fallback plan, ``qp_iterations`` the solver iterations summed over the run (all
-    0 for controllers without a QP); ``squared_excess`` Σ_k of the squared u and z bound
-    excesses (a smooth violation measure for tuning).
+    0 for controllers without a QP); ``squared_excess`` Σ_k of the squared u, Δu and z
+    bound excesses (a smooth violation measure for tuning); ``du_violation`` and
+    ``du_violation_steps`` as for u, on the moves Δu(k) = u(k) − u(k−1).
     """
 
     cost: jax.Array
@@ -112,6 +113,8 @@ class Metrics(NamedTuple):
     fallbacks: jax.Array
     qp_iterations: jax.Array
     squared_excess: jax.Array
+    du_violation: jax.Array
+    du_violation_steps: jax.Array
 
 
 def _excess(v, bounds):
@@ -121,21 +124,23 @@ def _excess(v, bounds):
 
 
 def closed_loop_metrics(traj: Trajectory, Cr, W_e, W_du, u_bounds, y_bounds, settle: int,
-                        u0=None) -> Metrics:
+                        u0=None, du_bounds=None) -> Metrics:
     """:class:`Metrics` of one run. ``Cr`` maps plant states to controlled outputs,
-    bounds are (low, high) pairs per sample (±inf for none), ``u0`` is the input before
-    the run (zeros by default) for the first Δu. Excesses below 0.1·√eps (rounding at
-    an active bound) are not counted as violations."""
+    bounds are (low, high) pairs per sample (±inf for none; ``du_bounds`` on the moves,
+    none by default), ``u0`` is the input before the run (zeros by default) for the
+    first Δu. Excesses below 0.1·√eps (rounding at an active bound) are not counted as
+    violations."""
     z = traj.x @ Cr.T
     e = z - traj.r
     u0 = jnp.zeros_like(traj.u[0]) if u0 is None else u0
     du = jnp.diff(traj.u, axis=0, prepend=u0[None])
     cost = jnp.sum(jnp.einsum("ki,ij,kj->k", e, W_e, e) + jnp.einsum("ki,ij,kj->k", du, W_du, du))
     tol = jnp.sqrt(jnp.finfo(traj.u.dtype).eps) * 1e-1
+    du_all = jnp.zeros_like(du) if du_bounds is None else _excess(du, du_bounds)
     u_all, y_all = _excess(traj.u, u_bounds), _excess(z, y_bounds)
-    squared = jnp.sum(u_all**2) + jnp.sum(y_all**2)
-    u_exc, y_exc = jnp.max(u_all, axis=-1), jnp.max(y_all, axis=-1)
-    u_exc, y_exc = jnp.where(u_exc > tol, u_exc, 0.0), jnp.where(y_exc > tol, y_exc, 0.0)
+    squared = jnp.sum(u_all**2) + jnp.sum(du_all**2) + jnp.sum(y_all**2)
+    u_exc, du_exc, y_exc = (jnp.max(a, axis=-1) for a in (u_all, du_all, y_all))
+    u_exc, du_exc, y_exc = (jnp.where(a > tol, a, 0.0) for a in (u_exc, du_exc, y_exc))
     status = getattr(traj.info, "qp_status", None)
     failures = (jnp.sum((status != 0) & (status != 1)) if status is not None else jnp.int32(0))
     fallback = getattr(traj.info, "fallback", None)
@@ -145,4 +150,4 @@ def closed_loop_metrics(traj: Trajectory, Cr, W_e, W_du, u_bounds, y_bounds, set
                    jnp.max(y_exc), jnp.sum(y_exc > 0), failures.astype(jnp.int32),
                    (jnp.sum(fallback) if fallback is not None else jnp.int32(0)).astype(jnp.int32),
                    (jnp.sum(iterations) if iterations is not None else jnp.int32(0)).astype(jnp.int32),
-                   squared)
+                   squared, jnp.max(du_exc), jnp.sum(du_exc > 0))

@@ -91,6 +91,7 @@ class StudyResults(NamedTuple):
     u_bounds: tuple
     y_bounds: tuple
     seconds: dict
+    du_bounds: tuple | None = None
 
 
 def _batched(model: LinearModel) -> bool:
@@ -224,6 +225,7 @@ class StudyInputs(NamedTuple):
     W_du: jax.Array
     u_bounds: tuple
     y_bounds: tuple
+    du_bounds: tuple | None
 
 
 class StudyShape(NamedTuple):
@@ -238,7 +240,7 @@ class StudyShape(NamedTuple):
 
 def prepare_study(controllers: dict, plants, noise, setpoints, *, x0=None, disturbances=None, seeds=1,
                   combine="product", W_e=None, W_du=None, u_bounds=None, y_bounds=None, settle=None,
-                  chunk_size=None) -> tuple[StudyInputs, StudyShape]:
+                  chunk_size=None, du_bounds=None) -> tuple[StudyInputs, StudyShape]:
     """The arguments of :func:`run_study` checked before any tracing (each controller
     traced abstractly against the plants), as (:class:`StudyInputs`,
     :class:`StudyShape`); :func:`~jaxmpc.closed_loop_objective` shares it."""
@@ -255,7 +257,7 @@ def prepare_study(controllers: dict, plants, noise, setpoints, *, x0=None, distu
     _checks.check_shape("W_du", W_du, (m, m))
     inputs = StudyInputs(plants, (covariance_sqrt(noise.R1), covariance_sqrt(noise.R2)), x0, setpoints, disturbances,
                          jnp.asarray(seeds, jnp.uint32), W_e, W_du, _bounds(u_bounds, m, dtype),
-                         _bounds(y_bounds, r, dtype))
+                         _bounds(y_bounds, r, dtype), None if du_bounds is None else _bounds(du_bounds, m, dtype))
     runs = math.prod(sizes) if combine == "product" else max(sizes)
     return inputs, StudyShape(sizes, combine, runs, settle)
 
@@ -278,21 +280,31 @@ def run_chunk(flat, params, inputs: StudyInputs, *, step, init, shape: StudyShap
         traj = closed_loop(plant, step, ctrl, init(ctrl), inputs.x0[x], r, w=w, v=v, disturbances=d)
         Cr = plant.controlled
         metrics = closed_loop_metrics(traj, Cr, inputs.W_e, inputs.W_du, inputs.u_bounds, inputs.y_bounds,
-                                      shape.settle)
+                                      shape.settle, du_bounds=inputs.du_bounds)
         return (metrics, traj.x @ Cr.T, traj.u) if trajectories else (metrics,)
 
     return jax.vmap(one)(flat)
 
 
-# Level 1: about half XLA's compile time at its run speed (jaxmpc.jit).
-_chunk_jit = jit(run_chunk, static_argnames=("step", "init", "shape", "tunings", "trajectories"))
+# A controller's chunks compile at LLVM level 1 (jaxmpc.jit: a shorter compile at XLA's
+# run speed), or at level 0 (shorter again, several times slower to run) when all its
+# runs together take at most QUICK_RUN_STEPS run-steps: there the compile saved outweighs
+# the slower run even for the costliest step (soft-output MPC; benchmarks/RESULTS.md).
+QUICK_RUN_STEPS = 50_000
+_CHUNK_STATIC = ("step", "init", "shape", "tunings", "trajectories")
+_chunk_jits = {level: jit(run_chunk, level=level, static_argnames=_CHUNK_STATIC) for level in (0, 1)}
+
+
+def _chunk_jit(run_steps: int):
+    """The compiled chunk for a controller whose runs take ``run_steps`` steps in all."""
+    return _chunk_jits[0 if run_steps <= QUICK_RUN_STEPS else 1]
 
 
 def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *, x0=None,
               disturbances=None, seeds=1, combine: str = "product", W_e=None, W_du=None,
               u_bounds=None, y_bounds=None, settle: int | None = None,
               chunk_size: int | None = None, trajectories: bool = False, devices=None,
-              progress: bool | None = None) -> StudyResults:
+              progress: bool | None = None, du_bounds=None) -> StudyResults:
     """Run every controller over the study axes (module docstring) and return
     :class:`StudyResults`.
 
@@ -304,8 +316,9 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
     ``x0`` (n,) or (X, n) plant initial states; ``seeds`` a count or a list of ints
     (run noise comes from ``jax.random.PRNGKey(seed)``). The evaluation cost uses
     ``W_e`` (r×r, identity by default) and ``W_du`` (m×m, zero by default) on the
-    controlled outputs; ``u_bounds``/``y_bounds`` ((low, high) per sample) are the
-    limits whose violations are counted; ``settle`` (default: the last tenth) the
+    controlled outputs; ``u_bounds``/``y_bounds`` ((low, high) per sample) and
+    ``du_bounds`` (on the moves Δu, none by default) are the limits whose violations are
+    counted; ``settle`` (default: the last tenth) the
     window of the offset. ``chunk_size`` runs go through one compiled call at a time
     (default: all), with a progress bar (tqdm, if installed) when there are several
     chunks, unless ``progress=False``. ``devices`` (default ``jax.devices()``) shard
@@ -313,7 +326,7 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
     """
     inputs, shape = prepare_study(controllers, plants, noise, setpoints, x0=x0, disturbances=disturbances,
                                   seeds=seeds, combine=combine, W_e=W_e, W_du=W_du, u_bounds=u_bounds,
-                                  y_bounds=y_bounds, settle=settle, chunk_size=chunk_size)
+                                  y_bounds=y_bounds, settle=settle, chunk_size=chunk_size, du_bounds=du_bounds)
     devices = list(jax.devices() if devices is None else devices)
     runs = shape.runs
     study_axes = AXES if combine == "product" else ("run",)
@@ -325,6 +338,7 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
         size = min(chunk_size or total, total)
         size = -(-size // len(devices)) * len(devices)
         chunks = -(-total // size)
+        chunk_jit = _chunk_jit(total * inputs.setpoints.shape[1])
         sharding = None
         if len(devices) > 1:
             mesh = jax.sharding.Mesh(np.array(devices), ("runs",))
@@ -337,8 +351,8 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
             flat = jnp.asarray(flat, jnp.int32)
             if sharding is not None:
                 flat = jax.device_put(flat, sharding)
-            out = _chunk_jit(flat, c.params, inputs, step=c.step, init=c.init, shape=shape, tunings=c.tunings,
-                             trajectories=trajectories)
+            out = chunk_jit(flat, c.params, inputs, step=c.step, init=c.init, shape=shape, tunings=c.tunings,
+                            trajectories=trajectories)
             outputs.append(jax.tree_util.tree_map(np.asarray, out))
             if bar is not None:
                 bar.update(1)
@@ -354,7 +368,8 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
             zs[name], us[name] = joined[1], joined[2]
     return StudyResults(metrics, axes, zs if trajectories else None, us if trajectories else None,
                         np.asarray(inputs.setpoints), tuple(map(np.asarray, inputs.u_bounds)),
-                        tuple(map(np.asarray, inputs.y_bounds)), seconds)
+                        tuple(map(np.asarray, inputs.y_bounds)), seconds,
+                        None if inputs.du_bounds is None else tuple(map(np.asarray, inputs.du_bounds)))
 
 
 def progress_bar(total, desc, progress, unit="chunk"):
@@ -408,8 +423,9 @@ def _fmt(v) -> str:
 
 def summarize(results: StudyResults) -> Summary:
     """Mean and 5/50/95th percentiles over all runs (and tunings) of each controller:
-    cost, IAE and |offset| per output, the fraction of runs that violate the u and y
-    bounds and the mean worst excess, and QP failures and fallbacks per run."""
+    cost, IAE and |offset| per output, the fraction of runs that violate the u, Δu (where
+    the study was given ``du_bounds``) and y bounds and the mean worst excess, and QP
+    failures and fallbacks per run."""
     rows = []
     for name, met in results.metrics.items():
         flat = jax.tree_util.tree_map(lambda a: np.reshape(a, (-1,) + a.shape[len(results.axes[name]):]),
@@ -420,8 +436,11 @@ def summarize(results: StudyResults) -> Summary:
         for i in range(flat.offset.shape[1]):
             measures.append((f"|offset| y{i + 1}", np.abs(flat.offset[:, i])))
         measures += [("u violated (fraction of runs)", (flat.u_violation_steps > 0).astype(float)),
-                     ("u worst excess", flat.u_violation),
-                     ("y violated (fraction of runs)", (flat.y_violation_steps > 0).astype(float)),
+                     ("u worst excess", flat.u_violation)]
+        if results.du_bounds is not None:
+            measures += [("du violated (fraction of runs)", (flat.du_violation_steps > 0).astype(float)),
+                         ("du worst excess", flat.du_violation)]
+        measures += [("y violated (fraction of runs)", (flat.y_violation_steps > 0).astype(float)),
                      ("y worst excess", flat.y_violation),
                      ("QP failures per run", flat.qp_failures.astype(float)),
                      ("fallbacks per run", flat.fallbacks.astype(float))]
@@ -431,29 +450,76 @@ def summarize(results: StudyResults) -> Summary:
     return Summary(rows, tuple(results.metrics))
 
 
-def _saturated_step(params, state, y, r, *, step):
-    inner, low, high = params
-    u, state, info = step(inner, state, y, r)
-    return jnp.clip(u, low, high), state, info
+OBSERVERS = ("applied", "commanded")
+
+
+class Actuator(NamedTuple):
+    """The limits of :func:`saturated`'s actuator: input bounds and move bounds (the
+    moves' (−inf, inf) where none are given)."""
+
+    low: jax.Array
+    high: jax.Array
+    du_low: jax.Array
+    du_high: jax.Array
+
+
+def _saturated_step(params, state, y, r, *, step, observer):
+    """u(k) = clip(u_c(k), u(k−1) + Δu_low, u(k−1) + Δu_high), then clipped to the input
+    bounds; with observer "applied" the controller's prediction x̂(k+1|k), formed with
+    its command u_c, is moved to the applied u: + Γ (u − u_c) (eq. 45 is linear in u)."""
+    inner, actuator = params
+    inner_state, u_prev = state
+    u_command, inner_state, info = step(inner, inner_state, y, r)
+    u = jnp.clip(u_command, u_prev + actuator.du_low, u_prev + actuator.du_high)
+    u = jnp.clip(u, actuator.low, actuator.high)
+    if observer == "applied":
+        inner_state = inner_state._replace(x_hat=inner_state.x_hat + inner.Gamma @ (u - u_command))
+    return u, (inner_state, u), info
 
 
 @stable
-def _saturating(step):
-    return functools.partial(_saturated_step, step=step)
+def _saturating(step, observer):
+    return functools.partial(_saturated_step, step=step, observer=observer)
 
 
-def saturated(controller: Controller, u_bounds) -> Controller:
-    """``controller`` with its inputs clipped to ``u_bounds`` at the actuator (as a
-    physical plant would; the controller's own state update still sees its unclipped
-    input, so an unconstrained design winds up, which is what a study shows)."""
+def saturated(controller: Controller, u_bounds, du_bounds=None, *, observer: str = "applied") -> Controller:
+    """``controller`` behind an actuator that clips its inputs as a physical one would:
+    each move to ``du_bounds`` (if given) from the input applied before (zero before the
+    run, as the MPC's u(−1)), then the input to ``u_bounds``.
+
+    ``observer="applied"`` (the default) feeds the applied input to the controller's
+    estimator, the usual anti-windup: its prediction x̂(k+1|k) = Φ x̂ + Γ u + L e
+    (eq. 45) is formed with the input the plant received. It needs a controller whose
+    params carry Γ and whose state carries x̂ (the LQG and MPC of jaxmpc).
+    ``observer="commanded"`` keeps the estimate on the commanded input, so an
+    unconstrained design winds up (what a study of saturation without anti-windup
+    shows)."""
+    if observer not in OBSERVERS:
+        raise ValueError(f"observer must be one of {OBSERVERS}, got {observer!r}")
+    one = (lambda p: jax.tree_util.tree_map(lambda a: a[0], p)) if controller.tunings else (lambda p: p)
+    if observer == "applied" and not (hasattr(controller.params, "Gamma") and hasattr(
+            jax.eval_shape(lambda p: controller.init(one(p)), controller.params), "x_hat")):
+        raise ValueError("observer='applied' needs a controller whose params have Gamma and whose state has "
+                         "x_hat (lqg_controller, mpc_controller); pass observer='commanded' for others")
     low, high = (jnp.asarray(b) for b in u_bounds)
+    m = low.shape[-1]
+    du = (jnp.full(m, -jnp.inf, low.dtype), jnp.full(m, jnp.inf, low.dtype)) if du_bounds is None else \
+        tuple(jnp.asarray(b, low.dtype) for b in du_bounds)
+    actuator = Actuator(low, high, *du)
+    for name, b in zip(Actuator._fields, actuator):
+        if b.shape != (m,):
+            raise ValueError(f"saturated: {name} must have shape ({m},), got {b.shape}")
     if controller.tunings:
-        low, high = (jnp.broadcast_to(b, (controller.tunings,) + b.shape) for b in (low, high))
-    init = controller.init
-    return Controller(_saturating(controller.step), _init_inner(init),
-                      (controller.params, low, high), controller.tunings)
+        actuator = jax.tree_util.tree_map(lambda b: jnp.broadcast_to(b, (controller.tunings,) + b.shape), actuator)
+    return Controller(_saturating(controller.step, observer), _init_inner(controller.init),
+                      (controller.params, actuator), controller.tunings)
 
 
 @stable
 def _init_inner(init):
-    return lambda params: init(params[0])
+    """The wrapped controller's state, and the input applied before the run (zero)."""
+    def init_with_input(params):
+        inner, actuator = params
+        return init(inner), jnp.zeros_like(actuator.low)
+
+    return init_with_input

@@ -99,7 +99,7 @@ def _remat(step):
 
 def closed_loop_objective(spec: dict, design: Callable, plants, noise, setpoints, *, seeds=1,
                           x0=None, disturbances=None, combine="product", W_e=None, W_du=None,
-                          u_bounds=None, y_bounds=None, violation_weight=0.0, settle=None,
+                          u_bounds=None, y_bounds=None, violation_weight=0.0, settle=None, du_bounds=None,
                           checkpoint=False, example_knobs=None) -> Callable:
     """θ ↦ J(θ) = mean over the runs of [cost + ``violation_weight`` · Σ_k (bound
     excess)²], the runs being those of :func:`~jaxmpc.run_study` with the same
@@ -122,7 +122,8 @@ def closed_loop_objective(spec: dict, design: Callable, plants, noise, setpoints
         raise ValueError(f"violation_weight must be non-negative, got {violation_weight}")
     inputs, shape = _study.prepare_study({"design": example}, plants, noise, setpoints, x0=x0,
                                          disturbances=disturbances, seeds=seeds, combine=combine, W_e=W_e,
-                                         W_du=W_du, u_bounds=u_bounds, y_bounds=y_bounds, settle=settle)
+                                         W_du=W_du, u_bounds=u_bounds, y_bounds=y_bounds, settle=settle,
+                                         du_bounds=du_bounds)
     flat = jnp.arange(shape.runs, dtype=jnp.int32)
 
     def objective(theta):

@@ -1,5 +1,5 @@
 """The public surface: every flat name of ``jaxmpc`` is also its module's, and the QP
-package exports what its README row names."""
+package's ``__all__`` names what it has."""
 
 import jaxmpc as jm
 

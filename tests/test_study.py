@@ -144,9 +144,10 @@ def test_second_study_call_does_not_recompile(setting):
     controllers, family, setpoints, kwargs = setting
     run = lambda: study.run_study(controllers, family, NOISE, setpoints, **kwargs)  # noqa: E731
     run()
-    before = study._chunk_jit._cache_size()
+    cache_sizes = lambda: [jitted._cache_size() for jitted in study._chunk_jits.values()]  # noqa: E731
+    before = cache_sizes()
     again = run()
-    assert study._chunk_jit._cache_size() == before
+    assert cache_sizes() == before and sum(before) > 0
     assert np.all(np.isfinite(again.metrics["plain"].cost))
 
 
@@ -238,3 +239,53 @@ def test_bad_study_inputs(change, match):
     with pytest.raises(ValueError, match=match):
         study.run_study(args.pop("controllers"), args.pop("plants"), args.pop("noise"),
                         args.pop("setpoints"), **args)
+
+
+def _numpy_saturated_lqg(params, plant, setpoints, u_bounds, du_bounds, observer):
+    """The innovation-bias LQG (eqs. 44–45, 95–103, 86) behind an actuator that clips
+    each move, then each input; the estimate is propagated with the applied or the
+    commanded input."""
+    G, L, Ku = (np.asarray(M) for M in (params.G, params.L, params.targets.Ku_pinv))
+    inv = np.asarray(params.targets.inv_I_minus_Phi)
+    P, Gm, Cm = (np.asarray(M) for M in (params.Phi, params.Gamma, params.C))
+    alpha = np.asarray(params.alpha)
+    x, x_hat, e_f, u_prev, us = np.zeros(4), np.zeros(4), np.zeros(2), np.zeros(2), []
+    for r in setpoints:
+        e = np.asarray(plant.C) @ x - Cm @ x_hat
+        e_f = alpha * e_f + (1 - alpha) * e
+        u_s = Ku @ (r - e_f - Cm @ inv @ (L @ e_f))
+        x_s = inv @ (Gm @ u_s + L @ e_f)
+        command = u_s - G @ (x_hat - x_s)
+        u = np.clip(np.clip(command, u_prev + du_bounds[0], u_prev + du_bounds[1]), *u_bounds)
+        x_hat = P @ x_hat + Gm @ (u if observer == "applied" else command) + L @ e
+        x = np.asarray(plant.Phi) @ x + np.asarray(plant.Gamma) @ u
+        us.append(u)
+        u_prev = u
+    return np.array(us)
+
+
+@pytest.mark.parametrize("observer", ["applied", "commanded"])
+def test_saturated_actuator_clips_moves_and_inputs_against_numpy(observer):
+    plant, params = plants.quadruple_tank(), _lqg(0.9)
+    du_bounds = (-0.2 * np.ones(2), 0.2 * np.ones(2))
+    setpoints = np.where(np.arange(STEPS)[:, None] >= 3, np.array([1.5, -1.2]), 0.0)
+    c = study.saturated(study.lqg_controller(params), U_B, du_bounds, observer=observer)
+    traj = simulate.closed_loop(plant, c.step, c.params, c.init(c.params), jnp.zeros(4), jnp.asarray(setpoints))
+    want = _numpy_saturated_lqg(params, plant, setpoints, U_B, du_bounds, observer)
+    np.testing.assert_allclose(traj.u, want, rtol=1e-9, atol=1e-12)
+    moves = np.diff(want, axis=0, prepend=np.zeros((1, 2)))
+    assert np.max(np.abs(moves)) <= 0.2 + 1e-12 and np.any(np.isclose(np.abs(moves), 0.2))  # the rate bound binds
+    metrics = simulate.closed_loop_metrics(traj, plant.C, jnp.eye(2), jnp.zeros((2, 2)), U_B, Y_B, 5,
+                                           du_bounds=(-0.1 * np.ones(2), 0.1 * np.ones(2)))
+    assert int(metrics.du_violation_steps) == int(np.sum(np.max(np.abs(moves), axis=1) > 0.1 + 1e-9))
+    np.testing.assert_allclose(metrics.du_violation, np.max(np.abs(moves)) - 0.1, rtol=1e-9)
+
+
+def test_saturated_rejects_what_it_cannot_wrap():
+    with pytest.raises(ValueError, match="observer"):
+        study.saturated(study.lqg_controller(_lqg(0.9)), U_B, observer="estimated")
+    opaque = study.Controller(lambda p, s, y, r: (jnp.zeros(2), s, None), lambda p: jnp.zeros(1), jnp.zeros(1))
+    with pytest.raises(ValueError, match="observer='commanded'"):
+        study.saturated(opaque, U_B)
+    with pytest.raises(ValueError, match="du_low"):
+        study.saturated(study.lqg_controller(_lqg(0.9)), U_B, (-np.ones(3), np.ones(3)))
