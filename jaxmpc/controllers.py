@@ -155,18 +155,17 @@ def lqg_step(params: LQGParams, state: LQGState, y, r):
     The Lc e_f shift puts the target where the filtered estimate settles, so the filter
     form is offset-free too.
     """
-    p = params
-    n, s = p.Gamma_beta.shape
-    e, e_f = innovation(p, state, y)
-    x_now = state.x_hat + p.Lc @ e
+    n, s = params.Gamma_beta.shape
+    e, e_f = innovation(params, state, y)
+    x_now = state.x_hat + params.Lc @ e
     x, beta, eta = x_now[:n], x_now[n:n + s], x_now[n + s:]
-    Gamma, C = p.Gamma[:n], p.C[:, :n]
-    if s + p.C_eta.shape[1]:
-        x_s, u_s = augmented_target(p.targets, Gamma, C, p.Gamma_beta, p.C_eta, r, beta, eta)
+    Gamma, C = params.Gamma[:n], params.C[:, :n]
+    if s + params.C_eta.shape[1]:
+        x_s, u_s = augmented_target(params.targets, Gamma, C, params.Gamma_beta, params.C_eta, r, beta, eta)
     else:
-        x_s, u_s = innovation_bias_target(p.targets, Gamma, C, p.L[:n], r, e_f)
-    u = u_s - p.G @ (x - x_s - p.Lc[:n] @ e_f)
-    x_hat = predicted_state(p, state, u, e)
+        x_s, u_s = innovation_bias_target(params.targets, Gamma, C, params.L[:n], r, e_f)
+    u = u_s - params.G @ (x - x_s - params.Lc[:n] @ e_f)
+    x_hat = predicted_state(params, state, u, e)
     return u, LQGState(x_hat, e_f), LQGInfo(e, x_s, u_s)
 
 
@@ -364,25 +363,25 @@ def mpc_step(params: MPCParams, state: MPCState, y, r, *, qp_method="auto"):
     the traced loop (closed over, as in the README) and has a positive-definite Hessian
     compiles the dual active-set method alone, a fraction of the program.
     """
-    p = params
-    e, e_f = innovation(p, state, y)
-    F, lower, upper = affine(partial(_qp_vectors, p), state.x_hat, e_f, state.u_prev, r, y)
-    u, state, info = solve_move_plan(p, state, e, F, lower, upper, qp_method)
-    x_hat = predicted_state(p, state, u, e)
+    e, e_f = innovation(params, state, y)
+    F, lower, upper = affine(partial(_qp_vectors, params), state.x_hat, e_f, state.u_prev, r, y)
+    u, state, info = solve_move_plan(params, state, e, F, lower, upper, qp_method)
+    x_hat = predicted_state(params, state, u, e)
     return u, state._replace(x_hat=x_hat, e_f=e_f, u_prev=u), info
 
 
-def _qp_vectors(p: MPCParams, x_hat, e_f, u_prev, r, y):
+def _qp_vectors(params: MPCParams, x_hat, e_f, u_prev, r, y):
     """(F, lower, upper) of :func:`mpc_step`'s QP (eqs. 163, 184, 194), affine in the
     signals: the step forms them as one product (:func:`~jaxmpc._linalg.affine`) in
     place of seven products with the prediction matrices and the bounds'
     concatenations."""
-    R = reference_trajectory(r, y, p.gamma, p.prediction.S_x.shape[0] // r.shape[0])
-    F = mpc_linear_term(p.prediction, p.weights, x_hat, e_f, u_prev, R)
-    rows = p.output_rows
-    lower, upper = mpc_constraint_bounds(p.prediction, x_hat, e_f, u_prev, p.u_bounds, p.du_bounds, p.y_bounds, rows)
-    if p.soft:
-        F, lower, upper = soften_qp_vectors(F, lower, upper, p.f_slack, rows.shape[0])
+    R = reference_trajectory(r, y, params.gamma, params.prediction.S_x.shape[0] // r.shape[0])
+    F = mpc_linear_term(params.prediction, params.weights, x_hat, e_f, u_prev, R)
+    rows = params.output_rows
+    lower, upper = mpc_constraint_bounds(params.prediction, x_hat, e_f, u_prev, params.u_bounds, params.du_bounds,
+                                         params.y_bounds, rows)
+    if params.soft:
+        F, lower, upper = soften_qp_vectors(F, lower, upper, params.f_slack, rows.shape[0])
     return F, lower, upper
 
 
@@ -433,10 +432,10 @@ def mpc_unconstrained_gains(params: MPCParams) -> MPCGains:
 
 def mpc_unconstrained_step(params: tuple[MPCParams, MPCGains], state: MPCState, y, r):
     """:func:`mpc_step` without constraints: the closed-form law of eq. 187."""
-    p, g = params
-    e, e_f = innovation(p, state, y)
-    R = reference_trajectory(r, y, p.gamma, p.prediction.S_x.shape[0] // r.shape[0])
-    u = g.G_u @ state.u_prev - g.G_x @ state.x_hat + g.G_eta @ e_f + g.G_r @ R
-    x_hat = predicted_state(p, state, u, e)
+    mpc, gains = params
+    e, e_f = innovation(mpc, state, y)
+    R = reference_trajectory(r, y, mpc.gamma, mpc.prediction.S_x.shape[0] // r.shape[0])
+    u = gains.G_u @ state.u_prev - gains.G_x @ state.x_hat + gains.G_eta @ e_f + gains.G_r @ R
+    x_hat = predicted_state(mpc, state, u, e)
     info = MPCInfo(e, jnp.int32(Status.SOLVED), jnp.int32(0), jnp.array(False), jnp.zeros((), u.dtype))
     return u, state._replace(x_hat=x_hat, e_f=e_f, u_prev=u), info

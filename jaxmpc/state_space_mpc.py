@@ -199,21 +199,20 @@ def state_space_mpc_step(params: StateSpaceMPCParams, state: MPCState, y, r, *, 
 
     with the warm start, fallback and ``qp_method`` of :func:`~jaxmpc.mpc_step`.
     """
-    p = params
-    n = p.Phi.shape[0]
-    e, e_f = innovation(p, state, y)
-    x_s, u_s, target_status = constrained_target(p.target, p.Gamma, r, e_f)
-    horizon, n_moves = p.prediction.S_x.shape[0] // n, p.W_u.shape[0] // u_s.shape[0]
-    F = mpc_linear_term(p.prediction, p.weights, state.x_hat, e_f, state.u_prev, jnp.tile(x_s, horizon)) \
-        - 2.0 * p.W_u @ jnp.tile(u_s, n_moves)
-    rows = p.state_rows
+    n = params.Phi.shape[0]
+    e, e_f = innovation(params, state, y)
+    x_s, u_s, target_status = constrained_target(params.target, params.Gamma, r, e_f)
+    horizon, n_moves = params.prediction.S_x.shape[0] // n, params.W_u.shape[0] // u_s.shape[0]
+    F = mpc_linear_term(params.prediction, params.weights, state.x_hat, e_f, state.u_prev, jnp.tile(x_s, horizon)) \
+        - 2.0 * params.W_u @ jnp.tile(u_s, n_moves)
+    rows = params.state_rows
     terminal = None
-    if p.terminal_equality:
-        terminal = x_s - p.prediction.S_x[-n:] @ state.x_hat - p.prediction.S_d[-n:] @ e_f
-    lower, upper = _bounds(p.prediction, p.u_bounds, p.du_bounds, p.x_bounds, rows, state.x_hat, e_f,
-                           state.u_prev, terminal)
-    if p.soft:
-        F, lower, upper = soften_qp_vectors(F, lower, upper, p.f_slack, rows.shape[0])
-    u, state, info = solve_move_plan(p, state, e, F, lower, upper, qp_method)
-    x_hat = predicted_state(p, state, u, e)
+    if params.terminal_equality:
+        terminal = x_s - params.prediction.S_x[-n:] @ state.x_hat - params.prediction.S_d[-n:] @ e_f
+    lower, upper = _bounds(params.prediction, params.u_bounds, params.du_bounds, params.x_bounds, rows, state.x_hat,
+                           e_f, state.u_prev, terminal)
+    if params.soft:
+        F, lower, upper = soften_qp_vectors(F, lower, upper, params.f_slack, rows.shape[0])
+    u, state, info = solve_move_plan(params, state, e, F, lower, upper, qp_method)
+    x_hat = predicted_state(params, state, u, e)
     return u, state._replace(x_hat=x_hat, e_f=e_f, u_prev=u), StateSpaceMPCInfo(*info, x_s, u_s, target_status)
