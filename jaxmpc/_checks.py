@@ -91,6 +91,60 @@ def check_symmetric(name: str, x, rtol: float | None = None) -> None:
         )
 
 
+def check_psd(name: str, x) -> None:
+    """Raise if concrete symmetric ``x`` is not positive semi-definite (an eigenvalue
+    below −√eps·max|x|: a negative variance or weight)."""
+    if not is_concrete(x) or np.size(x) == 0:
+        return
+    a = np.asarray(x, np.float64)
+    lowest = float(np.linalg.eigvalsh(0.5 * (a + a.T))[0])
+    eps = float(np.finfo(np.asarray(x).dtype).eps) if np.issubdtype(np.asarray(x).dtype, np.floating) else 0.0
+    if lowest < -np.sqrt(eps) * float(np.max(np.abs(a))):
+        raise ValueError(f"{name} must be positive semi-definite, but has the eigenvalue {lowest:.3g}")
+
+
+def weight(name: str, x, size: int, dtype):
+    """A size×size weight or covariance: finite, symmetric and positive semi-definite."""
+    x = as_array(name, x, dtype, ndim=2)
+    check_shape(name, x, (size, size))
+    check_symmetric(name, x)
+    check_psd(name, x)
+    return x
+
+
+def check_filter_constant(name: str, x, size: int) -> None:
+    """A filter constant (α of eq. 95, γ of eq. 163): a scalar or one per output, each
+    in [0, 1] where concrete."""
+    shape = tuple(np.shape(x))
+    if shape not in ((), (size,)):
+        raise ValueError(f"{name} must be a scalar or have {size} entries (one per output), got shape {shape}")
+    if is_concrete(x):
+        a = np.asarray(x, np.float64)
+        if not bool(np.all((a >= 0.0) & (a <= 1.0))):
+            raise ValueError(f"{name} must lie in [0, 1], got {a}")
+
+
+def check_bounds(name: str, pair, size: int, scalars: bool = False) -> None:
+    """A (low, high) pair of bound vectors of ``size`` entries (or scalars, where
+    ``scalars``): shapes always, and where concrete no NaN (±inf for none) and
+    low ≤ high."""
+    if not isinstance(pair, tuple | list) or len(pair) != 2:
+        raise ValueError(f"{name} must be a (low, high) pair, got {pair!r}")
+    for side, b in zip(("low", "high"), pair):
+        shape = tuple(np.shape(b))
+        if shape != (size,) and not (scalars and shape == ()):
+            raise ValueError(f"{name}: {side} must have {size} entries" + (" (or be a scalar)" if scalars else "")
+                             + f", got shape {shape}")
+    low, high = pair
+    if not (is_concrete(low) and is_concrete(high)):
+        return
+    low, high = np.asarray(low, np.float64), np.asarray(high, np.float64)
+    if np.any(np.isnan(low)) or np.any(np.isnan(high)):
+        raise ValueError(f"{name} has NaN entries (use ±inf for absent bounds)")
+    if np.any(low > high):
+        raise ValueError(f"{name}: low must not exceed high")
+
+
 def check_positive_int(name: str, value, minimum: int = 1) -> int:
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")

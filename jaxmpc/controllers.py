@@ -81,6 +81,8 @@ def estimator_model(model, noise, alpha, name):
     if noise is None:
         raise ValueError(f"{name}: noise is required with a LinearModel")
     model = validate_model(model)
+    if alpha is not None:
+        _checks.check_filter_constant("alpha", alpha, model.r)
     dtype = model.Phi.dtype
     return model, validate_noise(noise, model.n, model.r, dtype=dtype), jnp.zeros((model.n, 0), dtype), \
         jnp.zeros((model.r, 0), dtype)
@@ -110,7 +112,9 @@ def lqg_design(model: LinearModel | AugmentedModel, Wx, Wu, noise: Noise | None 
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
     estimator_model(model, noise, alpha, "lqg_design")
     for name, weight in (("Wx", Wx), ("Wu", Wu)):
-        _checks.check_symmetric(name, _checks.as_array(name, weight, None, ndim=2))
+        weight = _checks.as_array(name, weight, None, ndim=2)
+        _checks.check_symmetric(name, weight)
+        _checks.check_psd(name, weight)
     return _lqg_design_jit(model, Wx, Wu, noise, alpha, estimator=estimator)
 
 
@@ -283,26 +287,16 @@ def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int,
     Kalman gain (eqs. 110–113, corrected).
 
     Called eagerly, the design is one compiled program (its inputs are checked first)."""
-    estimator_model(model, noise, alpha, "mpc_design")
-    for name, pair in (("u_bounds", u_bounds), ("du_bounds", du_bounds), ("y_bounds", y_bounds)):
-        _check_bound_pair(name, pair)
+    est = estimator_model(model, noise, alpha, "mpc_design")[0]
+    m, r = est.m, est.r
+    for name, w, size in (("w_e", w_e, r), ("w_du", w_du, m), ("w_inf", w_inf, r)):
+        _checks.weight(name, w, size, est.Phi.dtype)
+    _checks.check_filter_constant("gamma", gamma, r)
+    for name, pair, size in (("u_bounds", u_bounds, m), ("du_bounds", du_bounds, m), ("y_bounds", y_bounds, r)):
+        _checks.check_bounds(name, pair, size)
     blocks = None if blocks is None else tuple(int(b) for b in blocks)
     return _mpc_design_jit(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bounds, gamma,
                            slack_weight, p=p, q=q, blocks=blocks, p1=p1, soft_outputs=bool(soft_outputs))
-
-
-def _check_bound_pair(name, pair):
-    """A (low, high) pair of concrete bounds: no NaN (±inf for none) and low ≤ high."""
-    if not isinstance(pair, tuple | list) or len(pair) != 2:
-        raise ValueError(f"{name} must be a (low, high) pair, got {pair!r}")
-    low, high = pair
-    if not (_checks.is_concrete(low) and _checks.is_concrete(high)):
-        return
-    low, high = np.asarray(low, np.float64), np.asarray(high, np.float64)
-    if np.any(np.isnan(low)) or np.any(np.isnan(high)):
-        raise ValueError(f"{name} has NaN entries (use ±inf for absent bounds)")
-    if np.any(low > high):
-        raise ValueError(f"{name}: low must not exceed high")
 
 
 def _mpc_design(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bounds, gamma, slack_weight, *,

@@ -56,9 +56,13 @@ def _transpose(name, M):
 
 
 def _validate_kalman(Phi, C, R1, R2, R12):
-    """Validate and return the estimation DARE in its dual variables A = Φᵀ, B = Cᵀ."""
-    return validate_dare(_transpose("Phi", Phi), _transpose("C", C), R1, R2, R12,
-                         names=("Phi^T", "C^T", "R1", "R2", "R12"))
+    """Validate and return the estimation DARE in its dual variables A = Φᵀ, B = Cᵀ; the
+    covariances R1 and R2 must be positive semi-definite."""
+    A, B, Q, R, S = validate_dare(_transpose("Phi", Phi), _transpose("C", C), R1, R2, R12,
+                                  names=("Phi^T", "C^T", "R1", "R2", "R12"))
+    _checks.check_psd("R1", Q)
+    _checks.check_psd("R2", R)
+    return A, B, Q, R, S
 
 
 def solve_kalman_predictor(Phi, C, R1, R2, R12=None, *, max_iter=None, tol=None) -> KalmanSolution:

@@ -74,17 +74,13 @@ def validate_model(model: LinearModel, name: str = "model") -> LinearModel:
 
 
 def validate_noise(noise: Noise, n: int, r: int, name: str = "noise", dtype=None) -> Noise:
-    """Check that R1 (n×n) and R2 (r×r) are symmetric and R12 is n×r; cast to ``dtype``
-    (default: the covariances' common dtype)."""
+    """Check that R1 (n×n) and R2 (r×r) are symmetric and positive semi-definite and R12
+    is n×r; cast to ``dtype`` (default: the covariances' common dtype)."""
     if not isinstance(noise, Noise):
         raise ValueError(f"{name} must be a Noise, got {type(noise).__name__}")
     dtype = _checks.common_dtype(*noise) if dtype is None else dtype
-    R1 = _checks.as_array(f"{name}.R1", noise.R1, dtype, ndim=2)
-    _checks.check_shape(f"{name}.R1", R1, (n, n))
-    _checks.check_symmetric(f"{name}.R1", R1)
-    R2 = _checks.as_array(f"{name}.R2", noise.R2, dtype, ndim=2)
-    _checks.check_shape(f"{name}.R2", R2, (r, r))
-    _checks.check_symmetric(f"{name}.R2", R2)
+    R1 = _checks.weight(f"{name}.R1", noise.R1, n, dtype)
+    R2 = _checks.weight(f"{name}.R2", noise.R2, r, dtype)
     R12 = None
     if noise.R12 is not None:
         R12 = _checks.as_array(f"{name}.R12", noise.R12, dtype, ndim=2)

@@ -13,8 +13,10 @@ from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
+from . import _checks
 from ._batching import batched_like
 from .model import LinearModel
 
@@ -38,12 +40,24 @@ def covariance_sqrt(R):
 
 def draw_noise(key, steps: int, R1, R2):
     """Process and measurement noise sequences w (steps, n), v (steps, r) with
-    covariances R1 and R2."""
+    covariances R1 and R2 (square, symmetric, positive semi-definite)."""
+    dtype = _checks.common_dtype(R1, R2)
+    R1, R2 = (_checks.weight(name, R, np.shape(R)[0] if np.ndim(R) else 0, dtype)
+              for name, R in (("R1", R1), ("R2", R2)))
     kw, kv = jax.random.split(key)
     n, r = R1.shape[0], R2.shape[0]
-    w = jax.random.normal(kw, (steps, n), R1.dtype) @ covariance_sqrt(R1).T
-    v = jax.random.normal(kv, (steps, r), R2.dtype) @ covariance_sqrt(R2).T
+    w = jax.random.normal(kw, (steps, n), dtype) @ covariance_sqrt(R1).T
+    v = jax.random.normal(kv, (steps, r), dtype) @ covariance_sqrt(R2).T
     return w, v
+
+
+def _signal(name, value, steps, size) -> int:
+    """Check that a signal has shape (steps, size) (either None: any); its steps."""
+    shape = tuple(np.shape(value))
+    if len(shape) != 2 or (steps is not None and shape[0] != steps) or (size is not None and shape[1] != size):
+        want = f"({'steps' if steps is None else steps}, {'·' if size is None else size})"
+        raise ValueError(f"{name} must have shape {want}, got {shape}")
+    return shape[0]
 
 
 def closed_loop(plant: LinearModel, step: Callable, params, state, x0, setpoints, *, w=None,
@@ -61,10 +75,17 @@ def closed_loop(plant: LinearModel, step: Callable, params, state, x0, setpoints
     the linear map where one is not replaced. Pure and traceable: ``vmap`` it over
     plants, initial states, parameters and noise.
     """
-    steps = setpoints.shape[0]
+    n, r = plant.Phi.shape[-1], plant.C.shape[0]
+    steps = _signal("setpoints", setpoints, None, plant.controlled.shape[0])
     dtype = plant.Phi.dtype
-    w = jnp.zeros((steps, plant.Phi.shape[0]), dtype) if w is None else w
-    v = jnp.zeros((steps, plant.C.shape[0]), dtype) if v is None else v
+    if np.shape(x0) != (n,):
+        raise ValueError(f"x0 must have shape ({n},) (the plant's states), got {np.shape(x0)}")
+    w = jnp.zeros((steps, n), dtype) if w is None else w
+    v = jnp.zeros((steps, r), dtype) if v is None else v
+    _signal("w", w, steps, n)
+    _signal("v", v, steps, r)
+    if disturbances is not None:
+        _signal("disturbances", disturbances, steps, None if plant.Gamma_d is None else plant.Gamma_d.shape[1])
 
     def linear_step(x, u, d):
         x_next = plant.Phi @ x + plant.Gamma @ u

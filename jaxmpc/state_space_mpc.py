@@ -128,12 +128,15 @@ def state_space_mpc_design(model: LinearModel, noise: Noise, p: int, q: int | No
     kf = solve_kalman_predictor(model.Phi, model.C, noise.R1, noise.R2, noise.R12)
     pred = state_prediction(model.Phi, model.Gamma, kf.L, p, q, blocks=blocks)
     n_moves = pred.S_u.shape[1] // m
-    w_x = _checks.as_array("w_x", w_x, dtype, ndim=2)
-    _checks.check_shape("w_x", w_x, (n, n))
-    w_u = _checks.as_array("w_u", w_u, dtype, ndim=2)
-    _checks.check_shape("w_u", w_u, (m, m))
-    w_inf = _terminal_weight(model.Phi, model.Gamma, w_x, w_u) if w_inf is None else w_inf
-    w_du = jnp.zeros((m, m), dtype) if w_du is None else w_du
+    w_x, w_u = _checks.weight("w_x", w_x, n, dtype), _checks.weight("w_u", w_u, m, dtype)
+    if w_inf is None:
+        w_inf = _terminal_weight(model.Phi, model.Gamma, w_x, w_u)
+    else:
+        w_inf = _checks.weight("w_inf", w_inf, n, dtype)
+    w_du = jnp.zeros((m, m), dtype) if w_du is None else _checks.weight("w_du", w_du, m, dtype)
+    for name, pair, size in (("u_bounds", u_bounds, m), ("du_bounds", du_bounds, m), ("x_bounds", x_bounds, n)):
+        if pair is not None:
+            _checks.check_bounds(name, pair, size)
     weights = mpc_weights(w_x, w_du, w_inf, p, n_moves)
     W_u = jax.scipy.linalg.block_diag(*[w_u] * n_moves)
     H = mpc_hessian(pred, weights) + 2.0 * W_u

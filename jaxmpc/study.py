@@ -136,6 +136,7 @@ def _validate_study(controllers, plants, noise, setpoints, x0, disturbances, see
     if R1.shape != (n, n) or R2.shape != (r, r):
         raise ValueError(f"noise.R1 must be {n}x{n} and noise.R2 {r}x{r} (the plants' sizes), "
                          f"got {R1.shape} and {R2.shape}")
+    R1, R2 = _checks.weight("noise.R1", R1, n, dtype), _checks.weight("noise.R2", R2, r, dtype)
     setpoints = jnp.asarray(setpoints, dtype)
     setpoints = setpoints[None] if setpoints.ndim == 2 else setpoints
     if setpoints.ndim != 3 or setpoints.shape[2] != r or 0 in setpoints.shape[:2]:
@@ -191,9 +192,11 @@ def _check_controller(name, c: Controller, plants, setpoints, dtype):
         raise ValueError(f"controllers[{name!r}] returns inputs of shape {u.shape}, the plants take ({m},)")
 
 
-def _bounds(bounds, size, dtype):
+def _bounds(name, bounds, size, dtype):
+    """A study's (low, high) pair of ``size`` entries (scalars broadcast; ±inf where none)."""
     if bounds is None:
         return (jnp.full(size, -jnp.inf, dtype), jnp.full(size, jnp.inf, dtype))
+    _checks.check_bounds(name, bounds, size, scalars=True)
     return tuple(jnp.broadcast_to(jnp.asarray(b, dtype), (size,)) for b in bounds)
 
 
@@ -251,13 +254,12 @@ def prepare_study(controllers: dict, plants, noise, setpoints, *, x0=None, distu
     settle = max(1, steps // 10) if settle is None else _checks.check_positive_int("settle", settle)
     if settle > steps:
         raise ValueError(f"settle must be at most the number of steps ({steps}), got {settle}")
-    W_e = jnp.eye(r, dtype=dtype) if W_e is None else jnp.asarray(W_e, dtype)
-    W_du = jnp.zeros((m, m), dtype) if W_du is None else jnp.asarray(W_du, dtype)
-    _checks.check_shape("W_e", W_e, (r, r))
-    _checks.check_shape("W_du", W_du, (m, m))
+    W_e = jnp.eye(r, dtype=dtype) if W_e is None else _checks.weight("W_e", W_e, r, dtype)
+    W_du = jnp.zeros((m, m), dtype) if W_du is None else _checks.weight("W_du", W_du, m, dtype)
     inputs = StudyInputs(plants, (covariance_sqrt(noise.R1), covariance_sqrt(noise.R2)), x0, setpoints, disturbances,
-                         jnp.asarray(seeds, jnp.uint32), W_e, W_du, _bounds(u_bounds, m, dtype),
-                         _bounds(y_bounds, r, dtype), None if du_bounds is None else _bounds(du_bounds, m, dtype))
+                         jnp.asarray(seeds, jnp.uint32), W_e, W_du, _bounds("u_bounds", u_bounds, m, dtype),
+                         _bounds("y_bounds", y_bounds, r, dtype),
+                         None if du_bounds is None else _bounds("du_bounds", du_bounds, m, dtype))
     runs = math.prod(sizes) if combine == "product" else max(sizes)
     return inputs, StudyShape(sizes, combine, runs, settle)
 

@@ -33,6 +33,26 @@ def test_targets_solve_the_steady_state_equations(dtype):
     np.testing.assert_allclose(C @ x_s + e_f, r, atol=tol * 100)  # eq. 101
 
 
+@pytest.mark.parametrize("m, r", [(3, 2), (1, 2)])
+def test_targets_with_m_not_r_are_least_squares(m, r):
+    """m ≠ r (eqs. 75–77 with the pseudo-inverse): u_s is numpy.linalg.lstsq's solution
+    of K_u u_s = r − K_e e_f (the least-norm input for m > r, the least-squares one for
+    m < r), and x_s the steady state it drives."""
+    rng = np.random.default_rng(m)
+    n = 4
+    Phi = np.diag([0.9, 0.7, 0.5, 0.3]) + 0.05 * rng.normal(size=(n, n))
+    Gamma, C, L = rng.normal(size=(n, m)), rng.normal(size=(r, n)), rng.normal(size=(n, r))
+    design = targets.target_design(Phi, Gamma, C)
+    setpoint, e_f = rng.normal(size=r), rng.normal(size=r)
+    x_s, u_s = (np.asarray(v) for v in targets.innovation_bias_target(design, Gamma, C, L, setpoint, e_f))
+    inv = np.linalg.inv(np.eye(n) - Phi)
+    Ku = C @ inv @ Gamma
+    want = np.linalg.lstsq(Ku, setpoint - e_f - C @ inv @ L @ e_f, rcond=None)[0]
+    assert int(design.status) == jm.Status.SOLVED
+    np.testing.assert_allclose(u_s, want, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(x_s, inv @ (Gamma @ want + L @ e_f), rtol=1e-9, atol=1e-12)
+
+
 def test_targets_flag_an_integrating_plant():
     Phi = np.diag([1.0, 0.5])
     design = targets.target_design(Phi, np.ones((2, 1)), np.ones((1, 2)))
