@@ -17,7 +17,7 @@ import numpy as np
 from . import _checks
 from .status import Status
 from ._compile import jit
-from ._linalg import affine
+from ._linalg import affine, mv
 from .kalman import solve_kalman_filter, solve_kalman_predictor
 from .model import AugmentedModel, LinearModel, Noise, validate_model, validate_noise
 from .prediction import (MPCWeights, Prediction, augmented_prediction, innovation_bias_prediction,
@@ -238,7 +238,8 @@ def horizon_window(p: int, p1: int, size: int) -> np.ndarray:
 
 class MPCState(NamedTuple):
     """x̂(k|k−1), e_f(k−1), u(k−1), and the previous QP's move plan, duals and working set
-    (:class:`~jaxmpc.QPWorkingSet`), which warm-start the next."""
+    (:class:`~jaxmpc.QPWorkingSet`), which warm-start the next; ``planned``: whether a
+    QP has solved yet (the plan is then one it made)."""
 
     x_hat: jax.Array
     e_f: jax.Array
@@ -246,17 +247,20 @@ class MPCState(NamedTuple):
     plan: jax.Array
     duals: jax.Array
     working: QPWorkingSet
+    planned: jax.Array
 
 
 class MPCInfo(NamedTuple):
-    """Innovation, QP status and iterations, whether the fallback plan was applied, and
-    the output-constraint slack ε (0 with hard outputs)."""
+    """Innovation, QP status and iterations, whether the fallback was applied, the
+    output-constraint slack ε (0 with hard outputs), and whether the fallback had no plan
+    of a solved QP and applied the clipped unconstrained move (``unplanned``)."""
 
     e: jax.Array
     qp_status: jax.Array
     qp_iterations: jax.Array
     fallback: jax.Array
     slack: jax.Array
+    unplanned: jax.Array
 
 
 def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int, q: int | None, w_e, w_du,
@@ -340,7 +344,8 @@ def mpc_init(params: MPCParams, x_hat0=None, u_prev=None) -> MPCState:
     u_prev = jnp.zeros(m, dtype) if u_prev is None else jnp.asarray(u_prev, dtype)
     n_moves = params.prediction.S_u.shape[1] // m
     plan = jnp.concatenate([jnp.tile(u_prev, n_moves), jnp.zeros(n_u - n_moves * m, dtype)])
-    return MPCState(x_hat0, jnp.zeros(r, dtype), u_prev, plan, jnp.zeros(n_rows, dtype), qp_working_set(params.qp))
+    return MPCState(x_hat0, jnp.zeros(r, dtype), u_prev, plan, jnp.zeros(n_rows, dtype), qp_working_set(params.qp),
+                    jnp.array(False))
 
 
 def mpc_step(params: MPCParams, state: MPCState, y, r, *, qp_method="auto"):
@@ -351,8 +356,9 @@ def mpc_step(params: MPCParams, state: MPCState, y, r, *, qp_method="auto"):
     u(k) = first move of U_f;  x̂(k+1|k) = Φ x̂ + Γ u(k) + L e(k)           (45)
 
     with R(k) the reference trajectory of eq. 163 (r(k) itself for γ = 0). The QP is warm-started from the previous plan
-    shifted by one move. If it fails, the previous plan, shifted, is applied (clipped to
-    the input bounds) and ``info.fallback`` is set; u(k) is never NaN. ``qp_method`` is
+    shifted by one move. If it fails, ``info.fallback`` is set and the previous plan,
+    shifted, is applied, or before any QP has solved the unconstrained move (and
+    ``info.unplanned``), either clipped to the Δu and u bounds; u(k) is never NaN. ``qp_method`` is
     :func:`~jaxmpc.qp_solve`'s ``method``: with "auto", a design that is a constant of
     the traced loop (closed over, as in the README) and has a positive-definite Hessian
     compiles the dual active-set method alone, a fraction of the program.
@@ -385,8 +391,11 @@ def solve_move_plan(params, state: MPCState, e, F, lower, upper, qp_method="auto
     state with the new plan, duals and working set, :class:`MPCInfo`). ``qp_method`` is
     :func:`~jaxmpc.qp_solve`'s ``method``.
 
-    ``params`` needs ``qp``, ``prediction``, ``u_bounds`` and ``Gamma``; a soft QP has
-    one slack after the moves."""
+    ``params`` needs ``qp``, ``prediction``, ``u_bounds``, ``du_bounds`` and ``Gamma``; a
+    soft QP has one slack after the moves. The fallback move is the first of the shifted
+    plan when a QP has solved before, else the first move of the unconstrained optimum
+    −H⁻¹F (eq. 185, corrected); either is clipped to the Δu bounds from u(k−1), then to
+    the u bounds."""
     m, n_u = params.Gamma.shape[1], params.prediction.S_u.shape[1]
     moves = state.plan[:n_u]
     shifted = jnp.concatenate([moves[m:], moves[-m:], state.plan[n_u:]])
@@ -394,12 +403,21 @@ def solve_move_plan(params, state: MPCState, e, F, lower, upper, qp_method="auto
                                     method=qp_method)
     ok = (sol.status == Status.SOLVED) | (sol.status == Status.SOLVED_INACCURATE)
     plan = jnp.where(ok, sol.x, shifted)
-    u_low, u_high = params.u_bounds
-    u = jnp.where(ok, plan[:m], jnp.clip(plan[:m], u_low[:m], u_high[:m]))
+    (u_low, u_high), (du_low, du_high) = params.u_bounds, params.du_bounds
+    fallback = jnp.where(state.planned, shifted[:m], _unconstrained_first_move(params.qp, F, m))
+    fallback = jnp.clip(fallback, state.u_prev + du_low[:m], state.u_prev + du_high[:m])
+    u = jnp.where(ok, plan[:m], jnp.clip(fallback, u_low[:m], u_high[:m]))
     duals = jnp.where(ok, sol.y, jnp.zeros_like(sol.y))
     slack = plan[n_u] if plan.shape[0] > n_u else jnp.zeros((), plan.dtype)
-    info = MPCInfo(e, sol.status, sol.iterations, ~ok, slack)
-    return u, state._replace(plan=plan, duals=duals, working=working), info
+    info = MPCInfo(e, sol.status, sol.iterations, ~ok, slack, ~ok & ~state.planned)
+    return u, state._replace(plan=plan, duals=duals, working=working, planned=state.planned | ok), info
+
+
+def _unconstrained_first_move(setup: QPSetup, F, m: int):
+    """The first move of the QP's unconstrained minimiser −H⁻¹F, from the set-up's scaled
+    inverse (x = D x̃, x̃ = −H̃⁻¹ c D F; zero where H is not positive definite). The slack
+    of a soft QP does not couple to the moves in H, so the moves are those of −H_uu⁻¹F_u."""
+    return (setup.D * -mv(setup.H_inv, setup.cost_scale * setup.D * F))[:m]
 
 
 class MPCGains(NamedTuple):
@@ -431,5 +449,6 @@ def mpc_unconstrained_step(params: tuple[MPCParams, MPCGains], state: MPCState, 
     R = reference_trajectory(r, y, mpc.gamma, mpc.prediction.S_x.shape[0] // r.shape[0])
     u = gains.G_u @ state.u_prev - gains.G_x @ state.x_hat + gains.G_eta @ e_f + gains.G_r @ R
     x_hat = predicted_state(mpc, state, u, e)
-    info = MPCInfo(e, jnp.int32(Status.SOLVED), jnp.int32(0), jnp.array(False), jnp.zeros((), u.dtype))
+    info = MPCInfo(e, jnp.int32(Status.SOLVED), jnp.int32(0), jnp.array(False), jnp.zeros((), u.dtype),
+                   jnp.array(False))
     return u, state._replace(x_hat=x_hat, e_f=e_f, u_prev=u), info

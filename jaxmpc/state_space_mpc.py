@@ -26,6 +26,7 @@ import numpy as np
 
 from . import _checks
 from ._linalg import spectral_radius
+from .status import Status
 from .controllers import (MPCState, estimator_model, horizon_window, innovation, mpc_init, predicted_state,
                           solve_move_plan, window_rows)
 from .kalman import solve_kalman_predictor
@@ -84,13 +85,14 @@ class StateSpaceMPCParams(NamedTuple):
 
 class StateSpaceMPCInfo(NamedTuple):
     """The conventional MPC's info (innovation, QP status and iterations, fallback,
-    slack) and the sample's targets with the target QP's status."""
+    slack, unplanned fallback) and the sample's targets with the target QP's status."""
 
     e: jax.Array
     qp_status: jax.Array
     qp_iterations: jax.Array
     fallback: jax.Array
     slack: jax.Array
+    unplanned: jax.Array
     x_s: jax.Array
     u_s: jax.Array
     target_status: jax.Array
@@ -119,8 +121,13 @@ def state_space_mpc_design(model: LinearModel, noise: Noise, p: int, q: int | No
     (optional; over j = ``p1``…p) are (low, high) pairs per step. ``target_weight`` is
     the w_e of eq. 197 (r×r) when m ≤ r or the w_U of eq. 200 (m×m) when m > r
     (identity by default). ``terminal_equality`` adds ẑ(k+p) = z_s (§4.4.1), which
-    needs enough free moves to reach the target in p steps; when it cannot be met the
-    QP fails and the fallback plan is applied.
+    needs enough free moves to reach the target in p steps: the design's ``status`` is
+    PRIMAL_INFEASIBLE when the moves cannot place the terminal state on every target
+    (the terminal rows of S_u lack full row rank). Where the bounds keep a sample's
+    target out of reach, that QP fails and the fallback of
+    :func:`~jaxmpc.solve_move_plan` is applied: the shifted plan of the last solved QP,
+    or before any, the clipped unconstrained move (``info.unplanned``), which moves the
+    plant towards the target until the QP is feasible.
     """
     model, noise, _, _ = estimator_model(model, noise, alpha, "state_space_mpc_design")
     n, m, r = model.n, model.m, model.r
@@ -160,6 +167,9 @@ def state_space_mpc_design(model: LinearModel, noise: Noise, p: int, q: int | No
                                        target_weight)
     alpha = jnp.broadcast_to(jnp.asarray(1.0 if alpha is None else alpha, dtype), (r,))
     status = jnp.maximum(kf.status, target.design.status)
+    if terminal_equality:  # ẑ(k+p) = z_s for every target needs full row rank of its rows in U
+        reachable = jnp.linalg.matrix_rank(pred.S_u[-n:]) == n
+        status = jnp.where(reachable, status, jnp.maximum(status, Status.PRIMAL_INFEASIBLE)).astype(status.dtype)
     return StateSpaceMPCParams(model.Phi, model.Gamma, model.C, kf.L, alpha, pred, weights, W_u,
                                qp_setup(H, A, lower, upper), u_bounds, du_bounds, x_bounds, f_slack, target,
                                status)

@@ -184,6 +184,43 @@ def test_terminal_equality_holds_in_the_plan():
     assert np.max(np.abs((S_x @ x_hat + S_u @ np.asarray(free_state.plan))[-4:] - np.asarray(info.x_s))) > 1e-3
 
 
+def test_unreachable_terminal_equality_falls_back_on_the_clipped_unconstrained_move():
+    """The README's state-space MPC: with |Δu| ≤ 0.3 and |u| ≤ 1.5 the target cannot be
+    reached in p = 20 steps from rest, so the first QPs are infeasible. With no plan of a
+    solved QP yet, u(k) is the first move of the unconstrained minimiser (NumPy: −H⁻¹F
+    of eqs. 204–205), clipped to the Δu bounds, then the u bounds; the plant moves, the
+    QP becomes feasible and the loop settles on the setpoint."""
+    model = quadruple_tank()
+    C = np.asarray(model.C)
+    u_b, du_b = (-1.5 * np.ones(2), 1.5 * np.ones(2)), (-0.3 * np.ones(2), 0.3 * np.ones(2))
+    params = jm.state_space_mpc_design(model, NOISE, 20, 5, C.T @ C, 0.1 * np.eye(2), None, 0.9, u_b, du_b,
+                                       terminal_equality=True)
+    assert int(params.status) == jm.Status.SOLVED
+    traj = jm.closed_loop(model, jm.state_space_mpc_step, params, jm.state_space_mpc_init(params), jnp.zeros(4),
+                          jnp.tile(jnp.array([1.0, -0.5]), (100, 1)))
+    info = traj.info
+    assert int(info.qp_status[0]) == jm.Status.PRIMAL_INFEASIBLE and bool(info.unplanned[0])
+    # The first sample: x̂ = 0, e_f = 0, u(−1) = 0, so F = −2 (S_uᵀ W_E Z_s + W_u U_s).
+    S_u, W_E, W_u = (np.asarray(M) for M in (params.prediction.S_u, params.weights.W_E, params.W_u))
+    Lam, W_dU = np.asarray(params.prediction.Lambda), np.asarray(params.weights.W_U)
+    H = 2 * (S_u.T @ W_E @ S_u + Lam.T @ W_dU @ Lam + W_u)
+    F = -2 * (S_u.T @ W_E @ np.tile(np.asarray(info.x_s[0]), 20) + W_u @ np.tile(np.asarray(info.u_s[0]), 5))
+    move = np.linalg.solve(H, -F)[:2]
+    np.testing.assert_allclose(traj.u[0], np.clip(np.clip(move, -0.3, 0.3), -1.5, 1.5), rtol=1e-9, atol=1e-12)
+    solved = np.asarray(info.qp_status) == jm.Status.SOLVED
+    first = int(np.argmax(solved))
+    assert 0 < first < 100 and np.all(np.asarray(info.unplanned)[:first]) and not np.any(info.unplanned[first:])
+    assert np.all(np.abs(np.diff(np.asarray(traj.u), axis=0)) <= 0.3 + 1e-9)
+    np.testing.assert_allclose(traj.y[-1], [1.0, -0.5], atol=1e-6)
+
+
+def test_terminal_equality_that_no_plan_can_meet_is_flagged_at_design():
+    """One move of two inputs cannot put four states on an arbitrary target: the terminal
+    rows of S_u have rank 2 < 4, and the design says so; two moves can."""
+    assert int(_design(p=20, q=1, terminal_equality=True).status) == jm.Status.PRIMAL_INFEASIBLE
+    assert int(_design(p=20, q=2, terminal_equality=True).status) == jm.Status.SOLVED
+
+
 def test_state_space_mpc_is_offset_free_under_mismatch_and_runs_in_a_study():
     """In a study (the vmapped closed loop), noise-free, with a mismatched plant and an
     unmeasured step disturbance: the output settles on the setpoint."""
