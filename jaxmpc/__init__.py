@@ -25,6 +25,7 @@ from .prediction import (MPCWeights, Prediction, augmented_prediction, control_h
                          mpc_hessian, mpc_linear_term, mpc_weights, reference_trajectory, state_prediction)
 from .qp import (QPSetup, QPSolution, QPWorkingSet, qp_setup, qp_solve, qp_solve_working, qp_working_set,
                  solve_box_qp, solve_qp)
+from .design_review import DesignReview, review
 from .riccati import (LQRSolution, RiccatiSolution, dare, dlyap, lqr, lqr_finite, solve_dare,
                       solve_lqr)
 from .simulate import Metrics, Trajectory, closed_loop, closed_loop_metrics, covariance_sqrt, draw_noise
@@ -42,7 +43,7 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
     __version__ = "0.0.0+unknown"
 
 __all__ = [
-    "AugmentedModel", "ConstrainedTarget", "Controller", "KalmanFilterSolution", "KalmanSolution",
+    "AugmentedModel", "ConstrainedTarget", "Controller", "DesignReview", "KalmanFilterSolution", "KalmanSolution",
     "Knob", "LinearModel", "LQGInfo", "LQGParams", "LQGState", "LQRSolution", "Metrics", "MPCGains",
     "MPCInfo", "MPCParams", "MPCState", "MPCWeights", "Noise", "Prediction", "QPSetup",
     "QPSolution", "QPWorkingSet", "RiccatiSolution", "StateSpaceMPCInfo", "StateSpaceMPCParams", "Status",
@@ -57,8 +58,8 @@ __all__ = [
     "mpc_constraint_matrix", "mpc_controller", "mpc_design", "mpc_hessian", "mpc_init",
     "mpc_linear_term", "mpc_step", "mpc_unconstrained_gains", "mpc_unconstrained_step",
     "mpc_weights", "noise_from_disturbance", "noise_from_innovations", "output_bias", "qp_setup",
-    "qp_solve", "qp_solve_working", "qp_working_set", "reference_trajectory", "run_study", "saturated",
-    "solve_box_qp", "solve_dare",
+    "qp_solve", "qp_solve_working", "qp_working_set", "reference_trajectory", "review", "run_study",
+    "saturated", "solve_box_qp", "solve_dare",
     "solve_kalman_filter", "solve_kalman_predictor", "solve_lqr", "solve_move_plan", "solve_qp",
     "spectral_radius", "state_prediction", "state_space_mpc_design", "state_space_mpc_init",
     "state_space_mpc_step", "status_name", "steady_state_target", "summarize", "target_design",

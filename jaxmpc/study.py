@@ -32,10 +32,12 @@ from ._compile import jit, stable
 from .controllers import lqg_init, lqg_step, mpc_init, mpc_step
 from .model import LinearModel, Noise
 from .qp import definite_setup
+from .status import Status
 from .simulate import closed_loop, closed_loop_metrics, covariance_sqrt
 from .state_space_mpc import StateSpaceMPCParams, state_space_mpc_init, state_space_mpc_step
 
 AXES = ("plant", "x0", "scenario", "seed")
+USABLE = (Status.SOLVED, Status.SOLVED_INACCURATE)  # design status codes whose design may be used
 COMBINE = ("product", "zip")
 
 
@@ -81,7 +83,9 @@ class StudyResults(NamedTuple):
     ``axes[name]`` (``("tuning",)`` first when the controller has tunings, then the
     study axes for a product, or ``("run",)`` for a zip), and when asked for, the
     trajectories ``z`` (controlled outputs) and ``u`` with a time axis after the run
-    axes. ``setpoints`` and the bounds are kept for plots and tables."""
+    axes. ``setpoints`` and the bounds are kept for plots and tables; ``design_status``
+    holds each controller's design status code (one per tuning), where its params carry
+    one (:func:`design_status`)."""
 
     metrics: dict
     axes: dict
@@ -92,6 +96,7 @@ class StudyResults(NamedTuple):
     y_bounds: tuple
     seconds: dict
     du_bounds: tuple | None = None
+    design_status: dict | None = None
 
 
 def _batched(model: LinearModel) -> bool:
@@ -368,10 +373,21 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
         axes[name] = (("tuning",) if c.tunings else ()) + study_axes
         if trajectories:
             zs[name], us[name] = joined[1], joined[2]
+    statuses = {name: design_status(c.params) for name, c in controllers.items()}
     return StudyResults(metrics, axes, zs if trajectories else None, us if trajectories else None,
                         np.asarray(inputs.setpoints), tuple(map(np.asarray, inputs.u_bounds)),
                         tuple(map(np.asarray, inputs.y_bounds)), seconds,
-                        None if inputs.du_bounds is None else tuple(map(np.asarray, inputs.du_bounds)))
+                        None if inputs.du_bounds is None else tuple(map(np.asarray, inputs.du_bounds)),
+                        {name: s for name, s in statuses.items() if s is not None})
+
+
+def design_status(params):
+    """The design status codes of a controller's params (those of the design inside a
+    wrapped controller's tuple, e.g. :func:`saturated`'s), or None where there is none."""
+    while isinstance(params, tuple) and not hasattr(params, "status") and params:
+        params = params[0]
+    status = getattr(params, "status", None)
+    return None if status is None else np.asarray(status)
 
 
 def progress_bar(total, desc, progress, unit="chunk"):
@@ -426,8 +442,9 @@ def _fmt(v) -> str:
 def summarize(results: StudyResults) -> Summary:
     """Mean and 5/50/95th percentiles over all runs (and tunings) of each controller:
     cost, IAE and |offset| per output, the fraction of runs that violate the u, Δu (where
-    the study was given ``du_bounds``) and y bounds and the mean worst excess, and QP
-    failures and fallbacks per run."""
+    the study was given ``du_bounds``) and y bounds and the mean worst excess, QP
+    failures and fallbacks per run, and the fraction of the controller's designs whose
+    status is usable (SOLVED or SOLVED_INACCURATE)."""
     rows = []
     for name, met in results.metrics.items():
         flat = jax.tree_util.tree_map(lambda a: np.reshape(a, (-1,) + a.shape[len(results.axes[name]):]),
@@ -446,6 +463,9 @@ def summarize(results: StudyResults) -> Summary:
                      ("y worst excess", flat.y_violation),
                      ("QP failures per run", flat.qp_failures.astype(float)),
                      ("fallbacks per run", flat.fallbacks.astype(float))]
+        status = (results.design_status or {}).get(name)
+        if status is not None:  # over the designs (tunings), not the runs
+            measures.append(("design usable (fraction)", np.isin(np.reshape(status, -1), USABLE).astype(float)))
         for measure, values in measures:
             p5, p50, p95 = np.percentile(values, [5, 50, 95])
             rows.append((name, measure, float(np.mean(values)), float(p5), float(p50), float(p95)))

@@ -87,7 +87,7 @@ def random_dare_problem(rng, n, m, *, unstable=False, rank_q=None, cross=False):
 # together: xdist hands out whole files in collection order (``--no-loadscope-reorder``
 # in addopts; its default order, by number of tests, put heavy files of few tests last).
 HEAVIEST_FIRST = ["test_qp.py", "test_tuning.py", "test_state_space_mpc.py", "test_riccati.py",
-                  "test_box_qp.py", "test_mpc.py", "test_study.py", "test_closed_loop.py",
+                  "test_box_qp.py", "test_mpc.py", "test_study.py", "test_closed_loop.py", "test_design_review.py",
                   "test_kalman.py", "test_prediction.py", "test_model.py"]
 
 

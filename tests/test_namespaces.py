@@ -3,7 +3,7 @@ package's ``__all__`` names what it has."""
 
 import jaxmpc as jm
 
-MODULES = [jm.model, jm.riccati, jm.kalman, jm.prediction, jm.targets, jm.qp, jm.controllers,
+MODULES = [jm.model, jm.riccati, jm.kalman, jm.prediction, jm.targets, jm.qp, jm.controllers, jm.design_review,
            jm.state_space_mpc, jm.simulate, jm.study, jm.tuning, jm.plants, jm.plots, jm.status]
 # Helpers whose modules are internal (_compile, _linalg): reached through the flat names only.
 FLAT_ONLY = {"jit", "enable_compilation_cache", "spectral_radius"}

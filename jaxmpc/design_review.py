@@ -1,0 +1,152 @@
+"""A designed controller's review, as MATLAB's ``review`` gives one: is the nominal loop
+stable, is the estimator, how well conditioned is the QP, can the targets be formed, do
+the hard bounds hold at rest, and what the design status means.
+
+The nominal closed loop is the controller's own step on its model, linearised at rest
+(x = 0, r = 0) by reverse-mode differentiation: for the LQG that is its (linear) law
+(eqs. 44–45, 86, 95); for the MPCs the QP at rest has no active bound but the slack's,
+so its implicit derivative is the unconstrained law (eq. 187 for the conventional MPC).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+
+from ._compile import jit
+from .controllers import LQGParams, MPCParams, lqg_init, lqg_step, mpc_init, mpc_step
+from .model import LinearModel
+from .state_space_mpc import StateSpaceMPCParams, state_space_mpc_init, state_space_mpc_step
+from .status import Status
+
+
+class DesignReview(NamedTuple):
+    """What :func:`review` finds: the design ``status`` and its message, the spectral
+    radius of the nominal closed loop (plant, estimator and the law at rest; below 1 is
+    stable) and of the estimator, Φ − L C; the condition number of the QP Hessian (None
+    for the LQG); whether the steady-state targets are singular (None where the design
+    forms none); whether the hard bounds hold at rest, u = Δu = 0 and zero outputs or
+    states (None for the LQG)."""
+
+    status: int
+    message: str
+    closed_loop_radius: float
+    estimator_radius: float
+    hessian_condition: float | None
+    targets_singular: bool | None
+    bounds_hold_at_rest: bool | None
+
+    def report(self) -> str:
+        """The review in words, one line a finding."""
+        lines = [f"design status: {Status(self.status).name} ({self.message})",
+                 f"nominal closed loop: spectral radius {self.closed_loop_radius:.4g} "
+                 f"({'stable' if self.closed_loop_radius < 1 else 'NOT stable'})",
+                 f"estimator: spectral radius of Phi - L C {self.estimator_radius:.4g} "
+                 f"({'stable' if self.estimator_radius < 1 else 'NOT stable'})"]
+        if self.hessian_condition is not None:
+            lines.append(f"QP Hessian: condition number {self.hessian_condition:.3g}")
+        if self.targets_singular is not None:
+            lines.append("steady-state targets: " + ("SINGULAR (an integrating plant, or a gain of lower rank)"
+                                                     if self.targets_singular else "regular"))
+        if self.bounds_hold_at_rest is not None:
+            lines.append("hard bounds at rest: " + ("hold" if self.bounds_hold_at_rest else "VIOLATED at u = 0"))
+        return "\n".join(lines)
+
+
+def _loop(step, init, params, plant: LinearModel):
+    """The loop map (x, controller state) ↦ next, at r = 0, as a function of the
+    floating-point leaves of the state (the integer working-set rows and flags stay)."""
+    state = init(params)
+    n, r = plant.Phi.shape[0], plant.C.shape[0]
+    start = (jnp.zeros(n, plant.Phi.dtype), state)
+    leaves, tree = jax.tree_util.tree_flatten(start)
+    floating = [jnp.issubdtype(leaf.dtype, jnp.floating) for leaf in leaves]
+    vector, unravel = ravel_pytree([leaf for leaf, f in zip(leaves, floating) if f])
+
+    def rebuild(values):
+        values = iter(unravel(values))
+        return tree.unflatten([next(values) if f else leaf for leaf, f in zip(leaves, floating)])
+
+    def advance(values):
+        x, ctrl = rebuild(values)
+        u, ctrl, _ = step(params, ctrl, plant.C @ x, jnp.zeros(r, x.dtype))
+        next_leaves = jax.tree_util.tree_leaves((plant.Phi @ x + plant.Gamma @ u, ctrl))
+        return ravel_pytree([leaf for leaf, f in zip(next_leaves, floating) if f])[0]
+
+    return advance, vector
+
+
+_STEPS = {"lqg": (lqg_step, lqg_init), "mpc": (mpc_step, mpc_init),
+          "state_space_mpc": (state_space_mpc_step, state_space_mpc_init)}
+
+
+def _loop_matrix(kind, params, plant):
+    """The nominal loop's matrix at rest. The design is a constant of the compiled
+    program, so an MPC's QP compiles its dual active-set method alone (as a closed loop
+    that closes over its design does)."""
+    step, init = _STEPS[kind]
+    advance, vector = _loop(step, init, params, plant)
+    return jit(jax.jacrev(advance), level=0)(vector)
+
+
+def _radius(M) -> float:
+    M = np.asarray(M, np.float64)
+    return float(np.max(np.abs(np.linalg.eigvals(M)), initial=0.0)) if M.size else 0.0
+
+
+def _at_rest(pairs) -> bool:
+    return all(bool(np.all(np.asarray(low) <= 0.0) and np.all(np.asarray(high) >= 0.0)) for low, high in pairs)
+
+
+def review(params, plant: LinearModel | None = None) -> DesignReview:
+    """Review a design of :func:`~jaxmpc.lqg_design`, :func:`~jaxmpc.mpc_design` or
+    :func:`~jaxmpc.state_space_mpc_design` (one design, not a stacked batch).
+
+    The nominal closed loop runs the controller on ``plant`` (default: the design's own
+    model; an LQG on a disturbance-augmented model uses its plant states, while for an
+    MPC on an augmented model pass the plant, as its integrating disturbance states are
+    not the plant's).
+
+    >>> import numpy as np, jaxmpc as jm
+    >>> from jaxmpc.plants import quadruple_tank
+    >>> m = quadruple_tank()
+    >>> lqg = jm.lqg_design(m, np.eye(4), 0.1 * np.eye(2), jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2)), 0.9)
+    >>> print(jm.review(lqg).report().splitlines()[0])
+    design status: SOLVED (solved to the tolerances)
+    """
+    if isinstance(params, LQGParams):
+        kind = "lqg"
+    elif isinstance(params, StateSpaceMPCParams):
+        kind = "state_space_mpc"
+    elif isinstance(params, MPCParams):
+        kind = "mpc"
+    else:
+        raise ValueError(f"params must be an LQGParams, MPCParams or StateSpaceMPCParams, got {type(params).__name__}")
+    if np.ndim(params.status) != 0:
+        raise ValueError("review takes one design: params are stacked (index one tuning first)")
+    if plant is None:
+        n = params.Gamma_beta.shape[0] if kind == "lqg" else params.Phi.shape[0]
+        plant = LinearModel(params.Phi[:n, :n], params.Gamma[:n], params.C[:, :n])
+    status = int(params.status)
+    loop = _radius(_loop_matrix(kind, params, plant))
+    estimator = _radius(np.asarray(params.Phi) - np.asarray(params.L) @ np.asarray(params.C))
+    hessian = targets = at_rest = None
+    if kind != "lqg":
+        setup = params.qp
+        D, c = np.asarray(setup.D), float(setup.cost_scale)
+        H = np.asarray(setup.H) / (c * np.outer(D, D))
+        eigenvalues = np.linalg.eigvalsh(0.5 * (H + H.T))
+        hessian = float(eigenvalues[-1] / eigenvalues[0]) if eigenvalues[0] > 0 else float("inf")
+        m = params.Gamma.shape[1]
+        rows = [(b[0][:m], b[1][:m]) for b in (params.u_bounds, params.du_bounds)]
+        rows.append(params.y_bounds if kind == "mpc" else params.x_bounds)
+        at_rest = _at_rest(rows)
+    if kind == "lqg":
+        targets = int(params.targets.status) == Status.SINGULAR
+    elif kind == "state_space_mpc":
+        targets = int(params.target.design.status) == Status.SINGULAR
+    return DesignReview(status, Status(status).message, loop, estimator, hessian, targets, at_rest)
