@@ -21,8 +21,8 @@ Cases (jaxmpc, then the peer it is measured against):
   most ``study.QUICK_RUN_STEPS`` run-steps, so compiled at level 0), from the design on;
   ``small_study_level1`` the same compiled at level 1;
 - ``tuning``: the README's tuning example, ``jm.jit(jax.value_and_grad(J))`` of
-  ``closed_loop_objective``, first call (``tuning_plain``: ``jax.value_and_grad(J)``
-  as the README had it).
+  ``closed_loop_objective`` with ``qp_method="dual"``, first call (``tuning_ipm``: with
+  "auto", which is "ipm" for the traced design; ``tuning_plain``: ``jax.value_and_grad(J)``).
 
 "first" is the first call's wall time (trace, compile, run), "second" a second call
 on new values of the same shapes. Each process is started with XLA_FLAGS and the
@@ -179,19 +179,21 @@ setpoints = jnp.tile(jnp.array([1.0, -0.5]), (40, 1))
 spec = {"w_du": Knob("positive"), "alpha": Knob("unit"), "sigma2": Knob("positive")}
 design = lambda k: jm.mpc_controller(jm.mpc_design(
     case.model, jm.Noise(k["sigma2"] * jnp.eye(4), 1e-3 * jnp.eye(2)), 15, 3, jnp.eye(2),
-    k["w_du"] * jnp.eye(2), jnp.eye(2), k["alpha"], case.u_bounds, case.du_bounds, case.y_bounds))
+    k["w_du"] * jnp.eye(2), jnp.eye(2), k["alpha"], case.u_bounds, case.du_bounds, case.y_bounds),
+    qp_method=QP_METHOD)
 t = time.perf_counter()
 J = jm.closed_loop_objective(spec, design, plants.quadruple_tank_family(8, 0.05), case.noise,
                              setpoints, seeds=2, u_bounds=case.u_bounds, y_bounds=case.y_bounds)
 setup = time.perf_counter() - t
 theta = jm.to_theta(spec, {"w_du": 1.0, "alpha": 0.9, "sigma2": 0.01})
 value_and_grad = VG
-t = time.perf_counter(); jax.block_until_ready(value_and_grad(theta)); first = time.perf_counter() - t
+t = time.perf_counter(); value = float(jax.block_until_ready(value_and_grad(theta))[0]); first = time.perf_counter() - t
 t = time.perf_counter(); jax.block_until_ready(value_and_grad(jax.tree.map(lambda t: 1.1 * t, theta)))
-print(json.dumps(dict(first=first, second=time.perf_counter() - t, setup=setup)))
+print(json.dumps(dict(first=first, second=time.perf_counter() - t, setup=setup, value=value)))
 """
-case("tuning")(TUNING.replace("VG", "jm.jit(jax.value_and_grad(J))"))
-case("tuning_plain")(TUNING.replace("VG", "jax.value_and_grad(J)"))
+case("tuning")(TUNING.replace("VG", "jm.jit(jax.value_and_grad(J))").replace("QP_METHOD", '"dual"'))
+case("tuning_ipm")(TUNING.replace("VG", "jm.jit(jax.value_and_grad(J))").replace("QP_METHOD", '"auto"'))
+case("tuning_plain")(TUNING.replace("VG", "jax.value_and_grad(J)").replace("QP_METHOD", '"dual"'))
 
 
 def clean_env(**extra):
@@ -242,7 +244,7 @@ def write_qp():
 def main():
     parser = argparse.ArgumentParser()
     default = ("dare,lqr,kalman_predictor,solve_qp,qpax,boxosqp,readme_closed_loop,hard_study,daqp_study,"
-               "small_study,small_study_level1,tuning,tuning_plain,demo")
+               "small_study,small_study_level1,tuning,tuning_ipm,tuning_plain,demo")
     parser.add_argument("--cases", default=default)
     parser.add_argument("--repeats", type=int, default=1, help="fresh processes per case (medians)")
     args = parser.parse_args()
@@ -273,7 +275,8 @@ def main():
         if "peer" in results[0]:
             notes.append(f"scipy {1e3 * np.median([r['peer'] for r in results]):.2f} ms")
         if "setup" in results[0]:
-            notes.append(f"closed_loop_objective itself {np.median([r['setup'] for r in results]):.2f} s")
+            notes.append(f"closed_loop_objective itself {np.median([r['setup'] for r in results]):.2f} s, "
+                         f"J = {results[0]['value']:.10g}")
         if name.endswith("study"):
             notes.append(f"whole process {np.median([r['process'] for r in results]):.2f} s")
         print(f"{name:<22}{first:>11.2f}{second:>12.3f}  {', '.join(notes)}", flush=True)

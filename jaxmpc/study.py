@@ -63,7 +63,11 @@ def mpc_controller(params, tunings: int = 0, qp_method: str = "auto") -> Control
     :func:`~jaxmpc.state_space_mpc_design` (params stacked over ``tunings`` designs if
     nonzero). ``qp_method`` is :func:`~jaxmpc.qp_solve`'s ``method``, decided here:
     "auto" is "dual" (the dual active-set method alone, a far smaller program) when
-    every design's QP Hessian is positive definite, else "ipm"."""
+    every design's QP Hessian is positive definite, else "ipm". A design traced inside a
+    tuning objective cannot be checked, so there "auto" is "ipm"; pass "dual" where the
+    Hessian is positive definite for every knob value (a Δu weight w_Δu ≻ 0 makes it so,
+    H ⪰ 2 Λᵀ W_Δu Λ with Λ invertible, eq. 183): the objective then compiles without
+    the interior point and ADMM, in far less time."""
     if qp_method == "auto":
         qp_method = "dual" if definite_setup(params.qp) else "ipm"
     if isinstance(params, StateSpaceMPCParams):

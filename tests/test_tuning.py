@@ -24,11 +24,12 @@ def lqg(k):
     return jm.lqg_controller(jm.lqg_design(MODEL, C.T @ C, k["wu"] * jnp.eye(2), noise, k["alpha"]))
 
 
-def mpc(k, soft=True):
+def mpc(k, soft=True, qp_method="auto"):
     noise = jm.Noise(k["q"] * jnp.eye(4), 1e-3 * jnp.eye(2))
     return jm.mpc_controller(jm.mpc_design(MODEL, noise, 8, 3, jnp.eye(2), k["wu"] * jnp.eye(2), jnp.eye(2),
                                            k["alpha"], CASE.u_bounds, CASE.du_bounds,
-                                           (-2.3 * np.ones(2), 2.3 * np.ones(2)), soft_outputs=soft))
+                                           (-2.3 * np.ones(2), 2.3 * np.ones(2)), soft_outputs=soft),
+                             qp_method=qp_method)
 
 
 def objective(design, family=None, **kw):
@@ -100,13 +101,14 @@ def test_implicit_riccati_gradient_equals_unrolled_recursion():
 
 def test_failed_runs_are_left_out_of_value_and_gradient():
     """Hard output bounds and a run started far outside them: its QPs are infeasible
-    (fallback), and the objective and gradient equal those of the batch without it."""
+    (fallback), and the objective and gradient equal those of the batch without it. The
+    dual active-set method alone (w_Δu > 0 keeps every knob's Hessian positive definite)."""
     x_far = np.array([30.0, 30.0, 0.0, 0.0])
     family = plants.quadruple_tank_family(3, 0.05)
-    three = objective(lambda k: mpc(k, soft=False), family, combine="zip", seeds=[0, 1, 2],
-                      x0=np.stack([np.zeros(4), np.zeros(4), x_far]))
-    two = objective(lambda k: mpc(k, soft=False), jax.tree_util.tree_map(lambda a: a[:2], family),
-                    combine="zip", seeds=[0, 1], x0=np.zeros((2, 4)))
+    hard = lambda k: mpc(k, soft=False, qp_method="dual")  # noqa: E731
+    three = objective(hard, family, combine="zip", seeds=[0, 1, 2], x0=np.stack([np.zeros(4), np.zeros(4), x_far]))
+    two = objective(hard, jax.tree_util.tree_map(lambda a: a[:2], family), combine="zip", seeds=[0, 1],
+                    x0=np.zeros((2, 4)))
     theta = tuning.to_theta(SPEC, {"wu": 0.2, "alpha": 0.7, "q": 0.01})
     v3, g3 = jax.jit(jax.value_and_grad(three))(theta)
     v2, g2 = jax.jit(jax.value_and_grad(two))(theta)
