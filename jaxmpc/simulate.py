@@ -119,7 +119,8 @@ class Metrics(NamedTuple):
     the fallback plan, ``qp_iterations`` the solver iterations summed over the run (all
     0 for controllers without a QP); ``squared_excess`` Σ_k of the squared u, Δu and z
     bound excesses (a smooth violation measure for tuning); ``du_violation`` and
-    ``du_violation_steps`` as for u, on the moves Δu(k) = u(k) − u(k−1).
+    ``du_violation_steps`` as for u, on the moves Δu(k) = u(k) − u(k−1); ``peak_error``
+    max_k ‖e(k)‖∞ (a run that has run away has a large one).
     """
 
     cost: jax.Array
@@ -136,6 +137,7 @@ class Metrics(NamedTuple):
     squared_excess: jax.Array
     du_violation: jax.Array
     du_violation_steps: jax.Array
+    peak_error: jax.Array
 
 
 def _excess(v, bounds):
@@ -171,4 +173,4 @@ def closed_loop_metrics(traj: Trajectory, Cr, W_e, W_du, u_bounds, y_bounds, set
                    jnp.max(y_exc), jnp.sum(y_exc > 0), failures.astype(jnp.int32),
                    (jnp.sum(fallback) if fallback is not None else jnp.int32(0)).astype(jnp.int32),
                    (jnp.sum(iterations) if iterations is not None else jnp.int32(0)).astype(jnp.int32),
-                   squared, jnp.max(du_exc), jnp.sum(du_exc > 0))
+                   squared, jnp.max(du_exc), jnp.sum(du_exc > 0), jnp.max(jnp.abs(e)))

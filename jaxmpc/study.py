@@ -38,6 +38,9 @@ from .state_space_mpc import StateSpaceMPCParams, state_space_mpc_init, state_sp
 
 AXES = ("plant", "x0", "scenario", "seed")
 USABLE = (Status.SOLVED, Status.SOLVED_INACCURATE)  # design status codes whose design may be used
+# A run has diverged when its cost is not finite or its tracking error exceeded this many
+# times the setpoints' scale (their largest magnitude, at least 1).
+DIVERGED_ERROR = 100.0
 COMBINE = ("product", "zip")
 
 
@@ -448,12 +451,18 @@ def summarize(results: StudyResults) -> Summary:
     cost, IAE and |offset| per output, the fraction of runs that violate the u, Δu (where
     the study was given ``du_bounds``) and y bounds and the mean worst excess, QP
     failures and fallbacks per run, and the fraction of the controller's designs whose
-    status is usable (SOLVED or SOLVED_INACCURATE)."""
+    status is usable (SOLVED or SOLVED_INACCURATE). Runs that diverged (a cost that is not
+    finite, or a tracking error beyond ``DIVERGED_ERROR`` times the setpoints' scale) are
+    counted first and kept out of the other measures, so that they do not set the means
+    (NaN where every run diverged)."""
     rows = []
+    scale = max(1.0, float(np.max(np.abs(results.setpoints), initial=0.0)))
     for name, met in results.metrics.items():
         flat = jax.tree_util.tree_map(lambda a: np.reshape(a, (-1,) + a.shape[len(results.axes[name]):]),
                                       met)
-        measures = [("cost", flat.cost)]
+        diverged = ~np.isfinite(flat.cost) | ~(flat.peak_error <= DIVERGED_ERROR * scale)
+        flat = jax.tree_util.tree_map(lambda a: a[~diverged], flat)
+        measures = [("diverged (fraction of runs)", diverged.astype(float)), ("cost", flat.cost)]
         for i in range(flat.iae.shape[1]):
             measures.append((f"IAE y{i + 1}", flat.iae[:, i]))
         for i in range(flat.offset.shape[1]):
@@ -471,6 +480,9 @@ def summarize(results: StudyResults) -> Summary:
         if status is not None:  # over the designs (tunings), not the runs
             measures.append(("design usable (fraction)", np.isin(np.reshape(status, -1), USABLE).astype(float)))
         for measure, values in measures:
+            if np.size(values) == 0:
+                rows.append((name, measure, *[float("nan")] * 4))
+                continue
             p5, p50, p95 = np.percentile(values, [5, 50, 95])
             rows.append((name, measure, float(np.mean(values)), float(p5), float(p50), float(p95)))
     return Summary(rows, tuple(results.metrics))

@@ -289,3 +289,21 @@ def test_saturated_rejects_what_it_cannot_wrap():
         study.saturated(opaque, U_B)
     with pytest.raises(ValueError, match="du_low"):
         study.saturated(study.lqg_controller(_lqg(0.9)), U_B, (-np.ones(3), np.ones(3)))
+
+
+def test_summary_counts_diverged_runs_apart():
+    """No feedback on a stable and an unstable plant (Φ scaled by 1.2): the unstable run's
+    error grows as 1.2^k, past DIVERGED_ERROR times the setpoints' scale; the summary
+    counts it as diverged and takes the other measures over the stable run alone."""
+    nominal = plants.quadruple_tank()
+    unstable = nominal._replace(Phi=1.2 * np.asarray(nominal.Phi))
+    idle = study.Controller(lambda params, state, y, r: (jnp.zeros(2), state, None), lambda params: jnp.zeros(()),
+                            jnp.zeros(()))
+    res = study.run_study({"idle": idle}, [nominal, unstable], jm.Noise(np.zeros((4, 4)), np.zeros((2, 2))),
+                          np.zeros((60, 2)), x0=np.ones(4))
+    peak = np.asarray(res.metrics["idle"].peak_error).ravel()
+    assert peak[0] < 1.0 < study.DIVERGED_ERROR < peak[1]
+    rows = {r[1]: r for r in study.summarize(res).rows}
+    assert rows["diverged (fraction of runs)"][2] == 0.5
+    assert rows["cost"][2] == pytest.approx(float(np.asarray(res.metrics["idle"].cost).ravel()[0]))
+    assert "diverged" in study.summarize(res).table()
