@@ -10,7 +10,7 @@ from importlib.metadata import PackageNotFoundError, version
 from . import plants, plots  # noqa: F401  (module namespaces, as jm.qp, jm.study, ... are)
 
 from .status import Status, status_name
-from ._compile import enable_compilation_cache, jit
+from ._compile import compilation_cache, jit
 from ._linalg import spectral_radius
 from .controllers import (LQGInfo, LQGParams, LQGState, MPCGains, MPCInfo, MPCParams, MPCState,
                           lqg_design, lqg_init, lqg_step, mpc_design, mpc_init, mpc_step,
@@ -51,7 +51,7 @@ __all__ = [
     "augmented_prediction", "augmented_target", "c2d", "closed_loop", "closed_loop_metrics",
     "closed_loop_objective", "constrained_target", "constrained_target_design",
     "control_horizon_blocks", "covariance_sqrt", "dare", "disturbance_bias", "dlyap", "draw_noise",
-    "enable_compilation_cache",
+    "compilation_cache",
     "innovation_bias_prediction", "innovation_bias_target", "input_bias", "jit", "kalman_filter",
     "kalman_predictor", "kalman_predictor_finite", "lqg_closed_loop", "lqg_controller",
     "lqg_design", "lqg_init", "lqg_step", "lqr", "lqr_finite", "mpc_constraint_bounds",

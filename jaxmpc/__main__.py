@@ -13,7 +13,7 @@ plants) against scipy.
 Float64 is used inside a scoped ``jax.enable_x64`` context, never set globally. ``demo``
 sets XLA's compile-time flags (:mod:`jaxmpc._compile`) unless XLA_FLAGS is set. Both
 commands keep JAX's persistent compilation cache in a per-user folder
-(:func:`jaxmpc.enable_compilation_cache`; JAXMPC_CACHE_DIR moves it), so a second run
+(:func:`jaxmpc.compilation_cache`, for the command's run; JAXMPC_CACHE_DIR moves it), so a second run
 loads its programs instead of compiling them; ``--no-cache`` or JAXMPC_CACHE=0 turns
 it off.
 """
@@ -21,6 +21,7 @@ it off.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
 import os
@@ -196,14 +197,15 @@ def _demo_options(args) -> dict:
     return options
 
 
-def enable_cache(no_cache: bool = False) -> str | None:
+def cache_scope(no_cache: bool = False):
     """The command line's persistent compilation cache (every program, however quickly
-    it compiled), unless ``no_cache`` or JAXMPC_CACHE=0: the folder, or None."""
+    it compiled) for the block, unless ``no_cache`` or JAXMPC_CACHE=0: a context that
+    yields the folder, or None."""
     if no_cache or os.environ.get("JAXMPC_CACHE", "1") == "0":
-        return None
-    from ._compile import enable_compilation_cache
+        return contextlib.nullcontext()
+    from ._compile import compilation_cache
 
-    return enable_compilation_cache(min_compile_seconds=0.0)
+    return compilation_cache(min_compile_seconds=0.0)
 
 
 def main(argv=None) -> None:
@@ -230,18 +232,16 @@ def main(argv=None) -> None:
     if args.command == "design":
         if args.runs < 1:
             parser.error("--runs must be at least 1")
-        enable_cache(args.no_cache)
-        with jax.enable_x64(not args.float32):
+        with cache_scope(args.no_cache), jax.enable_x64(not args.float32):
             run_design_demo(args.runs, args.seed, args.out, args.spread)
         return
     options = _demo_options(args)
-    enable_cache(args.no_cache)
     # The study is compile-bound, and XLA's compile-time settings (jaxmpc._compile) cut
     # its compile with the same results. Only where the user set no XLA_FLAGS, and only
     # before JAX starts its backend (a later setting has no effect).
     from ._compile import fast_compile_flags
     os.environ.setdefault("XLA_FLAGS", fast_compile_flags())
-    with jax.enable_x64(not options["float32"]):
+    with cache_scope(args.no_cache), jax.enable_x64(not options["float32"]):
         run_main_job(options)
 
 

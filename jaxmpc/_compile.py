@@ -15,14 +15,16 @@ times slower (loops are not vectorised), which a one-problem call never notices
 compile with it (level 0 for one-problem calls and designs, level 1 for studies and
 tuning objectives), and a user may wrap a closed loop in it. :func:`fast_compile_flags`
 is the same as XLA_FLAGS, for processes that compile only small programs (the test
-suite). :func:`enable_compilation_cache` is the opt-in to JAX's persistent cache,
+suite). :func:`compilation_cache` is the scoped opt-in to JAX's persistent cache,
 which the command line turns on by default.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
+import warnings
 from importlib.metadata import version
 
 import jax
@@ -120,19 +122,30 @@ def default_cache_dir() -> str:
     return os.path.join(base, "jaxmpc", "xla")
 
 
-def enable_compilation_cache(path: str | os.PathLike | None = None, min_compile_seconds: float = 0.5) -> str:
-    """Turn on JAX's persistent compilation cache in ``path`` (default
-    :func:`default_cache_dir`), so that a later process loads a program compiled before
-    instead of compiling it again: the one-line opt-in for scripts and notebooks.
-    Programs that compile in under ``min_compile_seconds`` are not stored. This sets
-    JAX's global cache options, which importing jaxmpc never does. Returns the folder.
+@contextlib.contextmanager
+def compilation_cache(path: str | os.PathLike | None = None, min_compile_seconds: float = 0.5):
+    """JAX's persistent compilation cache in ``path`` (default :func:`default_cache_dir`)
+    for the programs compiled inside the ``with`` block, so that a later process loads
+    them instead of compiling them again; programs that compile in under
+    ``min_compile_seconds`` are not stored. JAX's cache settings are set for the block
+    alone (its context-manager form of each), as ``jax.enable_x64`` sets 64-bit mode: no
+    global setting changes. (JAX keeps the cache it opened for the rest of the
+    process.) Yields the folder.
 
     >>> import jaxmpc as jm
-    >>> jm.enable_compilation_cache()  # doctest: +SKIP
+    >>> with jm.compilation_cache():  # doctest: +SKIP
+    ...     results = jm.run_study(...)
     """
     folder = os.fspath(path) if path is not None else default_cache_dir()
     os.makedirs(folder, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", folder)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_seconds))
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    return folder
+    states = getattr(getattr(jax, "_src", None), "config", None)
+    names = ("compilation_cache_dir", "persistent_cache_min_compile_time_secs", "persistent_cache_min_entry_size_bytes")
+    if not all(callable(getattr(states, name, None)) for name in names):
+        warnings.warn("this JAX has no scoped persistent-cache settings; programs are compiled without the cache",
+                      stacklevel=3)
+        yield folder
+        return
+    # A minimum entry size of 0 would make JAX set its default globally: 1 byte stores all.
+    with (states.compilation_cache_dir(folder), states.persistent_cache_min_compile_time_secs(
+            float(min_compile_seconds)), states.persistent_cache_min_entry_size_bytes(1)):
+        yield folder

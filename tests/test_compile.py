@@ -43,13 +43,17 @@ def _python(code, **env):
 
 
 def test_cache_is_off_by_default_and_the_opt_in_writes_programs(tmp_path):
-    """Importing jaxmpc leaves JAX's persistent cache off; enable_compilation_cache turns
-    it on in the folder given, and a compiled program is written there (and found by a
-    second process, which then compiles nothing)."""
+    """Importing jaxmpc leaves JAX's persistent cache off; compilation_cache turns it on
+    in the folder given for its block alone (JAX's setting is back to None after it), a
+    program compiled inside is written there, and a second process finds it (and then
+    compiles nothing)."""
     assert _python("import jax, jaxmpc; print(jax.config.jax_compilation_cache_dir)") == "None"
-    code = ("import jax, numpy as np, jaxmpc as jm; print(jm.enable_compilation_cache({!r}, 0.0)); "
-            "jax.jit(lambda x: jax.numpy.sin(x) * 3)(np.ones(7)).block_until_ready()").format(str(tmp_path))
-    assert _python(code) == str(tmp_path)
+    code = ("import jax, numpy as np, jaxmpc as jm\n"
+            "with jm.compilation_cache({!r}, 0.0) as folder:\n"
+            "    jax.jit(lambda x: jax.numpy.sin(x) * 3)(np.ones(7)).block_until_ready()\n"
+            "    inside = jax.config.jax_compilation_cache_dir\n"
+            "print(inside == folder, jax.config.jax_compilation_cache_dir)").format(str(tmp_path))
+    assert _python(code) == "True None"
     written = sorted(os.listdir(tmp_path))
     assert any(name.startswith("jit__lambda") for name in written), written
     _python(code)
@@ -59,8 +63,10 @@ def test_cache_is_off_by_default_and_the_opt_in_writes_programs(tmp_path):
 def test_command_line_cache_is_on_unless_turned_off(tmp_path):
     """The command line keeps every program in JAXMPC_CACHE_DIR; JAXMPC_CACHE=0 (or
     --no-cache) turns that off."""
-    code = ("import jax, numpy as np; from jaxmpc.__main__ import enable_cache; print(enable_cache()); "
-            "jax.jit(lambda x: x + 1)(np.ones(3)).block_until_ready()")
+    code = ("import jax, numpy as np; from jaxmpc.__main__ import cache_scope\n"
+            "with cache_scope() as folder:\n"
+            "    jax.jit(lambda x: x + 1)(np.ones(3)).block_until_ready()\n"
+            "print(folder)")
     on, off = tmp_path / "on", tmp_path / "off"
     assert _python(code, JAXMPC_CACHE_DIR=str(on)) == str(on) and os.listdir(on)
     assert _python(code, JAXMPC_CACHE_DIR=str(off), JAXMPC_CACHE="0") == "None" and not off.exists()

@@ -88,9 +88,9 @@ def definite_setup(setup: QPSetup, eager: bool = False) -> bool:
     """Whether ``setup`` is concrete (not traced), its H positive definite (for every
     set-up of a stacked batch) and, unless the call is ``eager`` (its unsolved members
     then go to "ipm" afterwards), in float64: then ``method="auto"`` solves with the dual
-    active-set method alone. (In float32 its rank-one updates drift enough that about
-    2% of random dense QPs end off their tolerance, which the interior point behind it
-    solves.)"""
+    active-set method alone. (In float32 its rank-one updates drift enough that some
+    random dense QPs end off their tolerance, which the interior point behind it solves;
+    benchmarks/RESULTS.md.)"""
     H_inv = setup.H_inv
     return (_checks.is_concrete(H_inv) and (eager or H_inv.dtype == np.float64)
             and bool(np.all(np.asarray(H_inv)[..., 0, 0] > 0)))
