@@ -249,7 +249,8 @@ def in_parts(phase, *operands):
 
     A vmapped phase runs each operation over the whole batch before the next, so a
     batch larger than the caches streams from memory at every step; a part at a time
-    stays in cache. Elsewhere than on CPU the batch runs whole. ``phase`` must not close over traced values.
+    stays in cache. Elsewhere than on CPU the batch runs whole. ``phase`` must not close
+    over traced values.
     """
     @jax.custom_batching.custom_vmap
     def run(*operands):

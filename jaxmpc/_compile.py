@@ -87,9 +87,9 @@ class _FastCompiled:
 
 def jit(fun=None, /, *, level: int | None = 1, **jit_kwargs):
     """``jax.jit(fun, **jit_kwargs)`` compiled on CPU with :func:`fast_compile_options`
-    at LLVM optimisation ``level``: 1 (the default) about halves the compile time of
-    jaxmpc's closed loops with the same run speed; 0 halves it again and runs them
-    several times slower (a first answer, a short study, a test); ``None`` is plain
+    at LLVM optimisation ``level``: 1 (the default) shortens the compile of jaxmpc's
+    closed loops at the same run speed; 0 shortens it again and runs them several times
+    slower (a first answer, a short study, a test); ``None`` is plain
     ``jax.jit`` (XLA's level 2). The environment variable JAXMPC_XLA_LEVEL, read at a
     program's first call, sets the level of every such program (the test suite sets
     0). Usable as a decorator, with or without arguments.

@@ -417,7 +417,7 @@ def _unconstrained_first_move(setup: QPSetup, F, m: int):
     """The first move of the QP's unconstrained minimiser −H⁻¹F, from the set-up's scaled
     inverse (x = D x̃, x̃ = −H̃⁻¹ c D F; zero where H is not positive definite). The slack
     of a soft QP does not couple to the moves in H, so the moves are those of −H_uu⁻¹F_u."""
-    return (setup.D * -mv(setup.H_inv, setup.cost_scale * setup.D * F))[:m]
+    return -setup.D[:m] * mv(setup.H_inv[:m], setup.cost_scale * setup.D * F)
 
 
 class MPCGains(NamedTuple):
