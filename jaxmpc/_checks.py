@@ -103,6 +103,18 @@ def check_psd(name: str, x) -> None:
         raise ValueError(f"{name} must be positive semi-definite, but has the eigenvalue {lowest:.3g}")
 
 
+def check_pd(name: str, x, why: str) -> None:
+    """Raise if concrete symmetric ``x`` is not positive definite (its smallest eigenvalue
+    not above √eps·max|x|), saying ``why`` it must be."""
+    if not is_concrete(x):
+        return
+    a = np.asarray(x, np.float64)
+    lowest = float(np.linalg.eigvalsh(0.5 * (a + a.T))[0]) if a.size else 0.0
+    eps = float(np.finfo(np.asarray(x).dtype).eps) if np.issubdtype(np.asarray(x).dtype, np.floating) else 0.0
+    if not lowest > np.sqrt(eps) * float(np.max(np.abs(a), initial=0.0)):
+        raise ValueError(f"{name} must be positive definite ({why}), but has the eigenvalue {lowest:.3g}")
+
+
 def weight(name: str, x, size: int, dtype):
     """A size×size weight or covariance: finite, symmetric and positive semi-definite."""
     x = as_array(name, x, dtype, ndim=2)

@@ -23,10 +23,11 @@ from .model import AugmentedModel, LinearModel, Noise, validate_model, validate_
 from .prediction import (MPCWeights, Prediction, augmented_prediction, innovation_bias_prediction,
                          mpc_constraint_bounds, mpc_constraint_matrix, mpc_hessian, mpc_linear_term, mpc_weights,
                          reference_trajectory, soften_output_bounds, soften_output_rows,
-                         soften_qp_vectors)
+                         soften_qp_vectors, state_prediction)
 from .qp import QPSetup, QPWorkingSet, qp_setup, qp_solve_working, qp_working_set
 from .riccati import solve_lqr
 from .targets import TargetDesign, augmented_target, innovation_bias_target, target_design
+from .terminal import TerminalCost, terminal_cost_design, terminal_hessian, terminal_linear_term
 
 
 class LQGParams(NamedTuple):
@@ -178,7 +179,9 @@ class MPCParams(NamedTuple):
 
     The bounds are (low, high) pairs for u, Δu and ŷ; the QP set-up (scalings, step
     sizes, factor) is computed once here and carried through the loop. ``gamma`` holds
-    the reference-filter constants of eq. 163 (0: the setpoint itself).
+    the reference-filter constants of eq. 163 (0: the setpoint itself). ``terminal`` is
+    the terminal state weight of eq. 155 (:mod:`jaxmpc.terminal`) when the design
+    computed it, else None (an r×r w∞ in W_E).
     """
 
     Phi: jax.Array
@@ -195,6 +198,7 @@ class MPCParams(NamedTuple):
     y_bounds: tuple
     f_slack: jax.Array
     status: jax.Array
+    terminal: TerminalCost | None = None
 
     @property
     def soft(self) -> bool:
@@ -269,7 +273,11 @@ def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int,
     """Design conventional MPC: Kalman predictor gain L (eqs. 46–47), predictions with
     the innovation bias (eqs. 172–174), weights (178–179), the QP Hessian (183) and
     constraint rows (194, corrected) with its set-up. Bounds are (low, high) pairs per
-    step (m, m and r entries; ±inf for none), repeated over the horizons. Give the
+    step (m, m and r entries; ±inf for none), repeated over the horizons. ``w_inf`` is
+    an r×r weight on the last predicted error (eq. 178), or None for the terminal state
+    weight of eq. 155 computed by the design (:mod:`jaxmpc.terminal`: the LQ cost-to-go
+    on [x̂(k+p|k) − x_s; u(k+p−1|k) − u_s], which needs w_du positive definite); with
+    it and q = p, the unconstrained MPC is the infinite-horizon LQ law. Give the
     control horizon ``q`` or, with ``q=None``, input ``blocks`` (eqs. 147–150, Remark 7:
     u and Δu bounds then apply to the block moves). Output bounds hold over the window
     j = ``p1``…p (eq. 159). ``gamma`` (a scalar or one per output, 0 ≤ γ < 1) filters
@@ -293,8 +301,12 @@ def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int,
     Called eagerly, the design is one compiled program (its inputs are checked first)."""
     est = estimator_model(model, noise, alpha, "mpc_design")[0]
     m, r = est.m, est.r
-    for name, w, size in (("w_e", w_e, r), ("w_du", w_du, m), ("w_inf", w_inf, r)):
-        _checks.weight(name, w, size, est.Phi.dtype)
+    _checks.weight("w_e", w_e, r, est.Phi.dtype)
+    _checks.weight("w_du", w_du, m, est.Phi.dtype)
+    if w_inf is None:
+        _checks.check_pd("w_du", w_du, "w_inf=None makes the terminal weight an LQ cost-to-go with input weight w_du")
+    else:
+        _checks.weight("w_inf", w_inf, r, est.Phi.dtype)
     _checks.check_filter_constant("gamma", gamma, r)
     for name, pair, size in (("u_bounds", u_bounds, m), ("du_bounds", du_bounds, m), ("y_bounds", y_bounds, r)):
         _checks.check_bounds(name, pair, size)
@@ -306,17 +318,24 @@ def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int,
 def _mpc_design(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bounds, gamma, slack_weight, *,
                 p, q, blocks, p1, soft_outputs) -> MPCParams:
     augmented = isinstance(model, AugmentedModel)
-    model, noise, _, _ = estimator_model(model, noise, alpha, "mpc_design")
+    model, noise, Gamma_beta, _ = estimator_model(model, noise, alpha, "mpc_design")
     kf = solve_kalman_predictor(model.Phi, model.C, noise.R1, noise.R2, noise.R12)
     if augmented:
         pred = augmented_prediction(model.Phi, model.Gamma, model.C, kf.L, p, q, blocks=blocks)
     else:
         pred = innovation_bias_prediction(model.Phi, model.Gamma, model.C, p, q, blocks=blocks, L=kf.L)
+    dtype = model.Phi.dtype
+    terminal = None
+    if w_inf is None:
+        n = Gamma_beta.shape[0]
+        state_pred = state_prediction(model.Phi, model.Gamma, kf.L, p, q, blocks=blocks, first_step_only=augmented)
+        terminal = terminal_cost_design(model.Phi[:n, :n], model.Gamma[:n], model.C[:, :n], jnp.asarray(w_e, dtype),
+                                        jnp.asarray(w_du, dtype), state_pred, pred.expand)
+        w_inf = jnp.zeros((model.r, model.r), dtype)  # the terminal cost holds the stage at k+p
     weights = mpc_weights(w_e, w_du, w_inf, p, pred.S_u.shape[1] // model.m)
-    H = mpc_hessian(pred, weights)
+    H = move_hessian(pred, weights, terminal)
     rows = horizon_window(p, p1, model.r)
     A = mpc_constraint_matrix(pred, rows)
-    dtype = model.Phi.dtype
     u_bounds, du_bounds, y_bounds = (tuple(jnp.asarray(b, dtype) for b in pair)
                                      for pair in (u_bounds, du_bounds, y_bounds))
     zeros_x, zeros_r, zeros_m = jnp.zeros(model.n, dtype), jnp.zeros(model.r, dtype), jnp.zeros(model.m, dtype)
@@ -329,8 +348,24 @@ def _mpc_design(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bo
     setup = qp_setup(H, A, lower, upper)
     alpha = jnp.broadcast_to(jnp.asarray(0.0 if augmented else 1.0 if alpha is None else alpha, dtype), (model.r,))
     gamma = jnp.broadcast_to(jnp.asarray(gamma, dtype), (model.r,))
+    status = kf.status if terminal is None else jnp.maximum(kf.status, terminal.status)
     return MPCParams(model.Phi, model.Gamma, model.C, kf.L, alpha, gamma, pred, weights, setup,
-                     u_bounds, du_bounds, y_bounds, f_slack, kf.status)
+                     u_bounds, du_bounds, y_bounds, f_slack, status, terminal)
+
+
+def move_hessian(pred: Prediction, weights: MPCWeights, terminal: TerminalCost | None):
+    """The QP Hessian in the moves: eq. 183, plus the terminal cost's 2 Mᵀ P M."""
+    H = mpc_hessian(pred, weights)
+    return H if terminal is None else H + terminal_hessian(terminal)
+
+
+def linear_term(params: MPCParams, x_hat, d, u_prev, R):
+    """F(k) of eq. 184, plus the terminal cost's term for the target of y_r(k+p|k)."""
+    F = mpc_linear_term(params.prediction, params.weights, x_hat, d, u_prev, R)
+    if params.terminal is None:
+        return F
+    r = params.C.shape[0]
+    return F + terminal_linear_term(params.terminal, params.Phi, params.Gamma, params.C, params.L, x_hat, d, R[-r:])
 
 
 _mpc_design_jit = jit(_mpc_design, level=0, static_argnames=("p", "q", "blocks", "p1", "soft_outputs"))
@@ -376,7 +411,7 @@ def _qp_vectors(params: MPCParams, x_hat, e_f, u_prev, r, y):
     place of seven products with the prediction matrices and the bounds'
     concatenations."""
     R = reference_trajectory(r, y, params.gamma, params.prediction.S_x.shape[0] // r.shape[0])
-    F = mpc_linear_term(params.prediction, params.weights, x_hat, e_f, u_prev, R)
+    F = linear_term(params, x_hat, e_f, u_prev, R)
     rows = params.output_rows
     lower, upper = mpc_constraint_bounds(params.prediction, x_hat, e_f, u_prev, params.u_bounds, params.du_bounds,
                                          params.y_bounds, rows)
@@ -431,15 +466,25 @@ class MPCGains(NamedTuple):
 
 
 def mpc_unconstrained_gains(params: MPCParams) -> MPCGains:
-    """Gains of eq. 187 from eqs. 183–186 (with U_f = −H⁻¹F, ERRATA eq. 185):
-    with K = 2 Λ0ᵀ H⁻¹ (first move), G_r = K S_uᵀ W_E, G_x = G_r S_x, G_η = −G_r S_η,
-    G_u = K Λᵀ W_U Λ0."""
-    pred, W = params.prediction, params.weights
-    H = mpc_hessian(pred, W)
-    m = pred.Lambda0.shape[1]
-    K = 2.0 * jnp.linalg.solve(H, jnp.eye(H.shape[0], dtype=H.dtype))[:m]
-    G_r = K @ pred.S_u.T @ W.W_E
-    return MPCGains(K @ pred.Lambda.T @ W.W_U @ pred.Lambda0, G_r @ pred.S_x, -G_r @ pred.S_d, G_r)
+    """Gains of eq. 187 from eqs. 183–186 (with U_f = −H⁻¹F, ERRATA eq. 185): the first
+    move of −H⁻¹ F(k), F being linear in (x̂, e_f, u(k−1), R) — without a terminal cost,
+    K = 2 Λ0ᵀ H⁻¹, G_r = K S_uᵀ W_E, G_x = G_r S_x, G_η = −G_r S_η, G_u = K Λᵀ W_U Λ0.
+    Called eagerly, one compiled program."""
+    return _gains_jit(params)
+
+
+def _unconstrained_gains(params: MPCParams) -> MPCGains:
+    pred = params.prediction
+    H = move_hessian(pred, params.weights, params.terminal)
+    m, r, n = pred.Lambda0.shape[1], params.C.shape[0], params.Phi.shape[0]
+    first_rows = jnp.linalg.solve(H, jnp.eye(H.shape[0], dtype=H.dtype))[:m]
+    dtype = H.dtype
+    signals = (jnp.zeros(n, dtype), jnp.zeros(r, dtype), jnp.zeros(m, dtype), jnp.zeros(pred.S_x.shape[0], dtype))
+    J_x, J_d, J_u, J_R = jax.jacfwd(partial(linear_term, params), argnums=(0, 1, 2, 3))(*signals)
+    return MPCGains(-first_rows @ J_u, first_rows @ J_x, -first_rows @ J_d, -first_rows @ J_R)
+
+
+_gains_jit = jit(_unconstrained_gains, level=0)
 
 
 def mpc_unconstrained_step(params: tuple[MPCParams, MPCGains], state: MPCState, y, r):

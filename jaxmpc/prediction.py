@@ -148,13 +148,15 @@ def augmented_prediction(Phi_a, Gamma_a, C_a, L_a, p, q=None, *, blocks=None) ->
                       disturbance="augmented")
 
 
-def state_prediction(Phi, Gamma, L, p, q=None, *, blocks=None) -> Prediction:
+def state_prediction(Phi, Gamma, L, p, q=None, *, blocks=None, first_step_only=False) -> Prediction:
     """State predictions of the state-space MPC, eqs. 195–196:
 
     ẑ(k+j) = Φ ẑ(k+j−1) + Γ u(k+j−1|k) + L e_f(k),  ẑ(k) = x̂(k|k−1),
 
     stacked as Ẑ = S_x x̂ + S_u U_f + S_d e_f over j = 1…p (the prediction matrices
     with C = I; ``S_d`` = [(Φ^(j−1) + … + I) L]). ``L = None`` is the open-loop observer.
+    With ``first_step_only``, L e(k) enters at the first step alone: the states of the
+    augmented-model predictions (eqs. 142–145), ``S_d`` = [Φ^(j−1) L].
     """
     dtype = _checks.common_dtype(Phi, Gamma, L)
     Phi = _checks.as_array("Phi", Phi, dtype, ndim=2)
@@ -164,7 +166,8 @@ def state_prediction(Phi, Gamma, L, p, q=None, *, blocks=None) -> Prediction:
     if L.shape[0] != n:
         raise ValueError(f"L must have {n} rows (Phi is {n}x{n}), got shape {tuple(L.shape)}")
     p = _checks.check_positive_int("p", p)
-    return _build_jit(Phi, Gamma, C, L, p=p, blocks=_validate_blocks(p, q, blocks), disturbance="state")
+    return _build_jit(Phi, Gamma, C, L, p=p, blocks=_validate_blocks(p, q, blocks),
+                      disturbance="augmented" if first_step_only else "state")
 
 
 class MPCWeights(NamedTuple):

@@ -252,12 +252,15 @@ def test_an_augmented_model_takes_no_separate_noise_or_alpha():
         controllers.lqg_design(aug, np.eye(4), np.eye(2), estimator="smoother")
 
 
-@pytest.mark.parametrize("scheme", ["output", "input", "disturbance"])
-def test_state_augmentation_mpc_is_offset_free_within_input_bounds(scheme):
-    """MPC on the augmented predictions (eqs. 142–145) with input and rate bounds."""
+@pytest.mark.parametrize("scheme, w_inf", [("output", np.eye(2)), ("input", np.eye(2)), ("disturbance", np.eye(2)),
+                                           ("input", None)], ids=["output", "input", "disturbance", "input-eq155"])
+def test_state_augmentation_mpc_is_offset_free_within_input_bounds(scheme, w_inf):
+    """MPC on the augmented predictions (eqs. 142–145) with input and rate bounds; with
+    w_inf=None its terminal state weight (eq. 155) aims at the target of the estimated
+    disturbance states."""
     aug = _disturbance_model(scheme)
     box = (-3.0 * np.ones(2), 3.0 * np.ones(2))
-    params = controllers.mpc_design(aug, None, 12, 3, np.eye(2), 0.1 * np.eye(2), np.eye(2), None, box,
+    params = controllers.mpc_design(aug, None, 12, 3, np.eye(2), 0.1 * np.eye(2), w_inf, None, box,
                                     (-0.5 * np.ones(2), 0.5 * np.ones(2)), (np.full(2, -np.inf), np.full(2, np.inf)))
     assert params.prediction.S_x.shape == (24, 4 + 2)
     traj = _offset_run(controllers.mpc_step, params, controllers.mpc_init(params))

@@ -6,7 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import osqp
 import pytest
+import scipy.linalg
 import scipy.sparse as sp
+from conftest import TOL
 
 import jaxmpc as jm
 from jaxmpc import controllers, simulate
@@ -120,6 +122,38 @@ def test_unconstrained_gains_reproduce_the_unconstrained_law():
                                 controllers.mpc_init(params), jnp.zeros(4), setpoints)
     ref = _reference_loop(params, 40, (0.5, -0.3), lambda H, F, free, u_prev: -np.linalg.solve(H, F))
     np.testing.assert_allclose(traj.u, ref, rtol=1e-6, atol=1e-8)
+
+
+def test_terminal_state_weight_of_eq_155_gives_the_infinite_horizon_lq_law(dtype):
+    """With w_inf=None and q = p, the first move at random (x̂, e_f, u(k−1), r) is that of
+    the infinite-horizon LQ law on [x̃; ũ(k−1)] with input Δu (scipy's DARE), already at
+    p = 3; the QP of mpc_step, with no bound active, gives it too."""
+    tol = TOL[dtype]["design"]
+    model = jm.LinearModel(*(jnp.asarray(M, dtype) for M in quadruple_tank()[:3]))
+    n, m = model.Gamma.shape
+    Phi, Gamma, C = (np.asarray(M, np.float64) for M in model[:3])
+    A = np.block([[Phi, Gamma], [np.zeros((m, n)), np.eye(m)]])
+    B = np.vstack([Gamma, np.eye(m)])
+    X = scipy.linalg.solve_discrete_are(A, B, scipy.linalg.block_diag(C.T @ W_E @ C, np.zeros((m, m))), W_DU)
+    K = np.linalg.solve(W_DU + B.T @ X @ B, B.T @ X @ A)
+    rng = np.random.default_rng(3)
+    x_hat, e_f, u_prev, r = rng.normal(size=n), rng.normal(size=2), rng.normal(size=m), rng.normal(size=2)
+    params = controllers.mpc_design(model, NOISE, 3, 3, W_E, W_DU, None, 0.0, INF, INF, INF)
+    assert int(params.status) == 0 and params.terminal.P.shape == (n + m, n + m)
+    L = np.asarray(params.L, np.float64)
+    target = np.linalg.solve(np.block([[np.eye(n) - Phi, -Gamma], [C, np.zeros((2, m))]]),
+                             np.concatenate([L @ e_f, r - e_f]))  # x_s = Φx_s + Γu_s + Le_f, r = Cx_s + e_f
+    u_lq = u_prev - K @ (np.concatenate([x_hat, u_prev]) - target)
+    gains = controllers.mpc_unconstrained_gains(params)
+    u = gains.G_u @ u_prev - gains.G_x @ x_hat + gains.G_eta @ e_f + gains.G_r @ np.tile(r, 3)
+    np.testing.assert_allclose(u, u_lq, rtol=tol, atol=tol)
+    state = controllers.mpc_init(params, jnp.asarray(x_hat, dtype), jnp.asarray(u_prev, dtype))
+    y = jnp.asarray(C @ x_hat + e_f, dtype)  # α = 0: e_f(k) = e(k) = y − C x̂
+    u, _, info = controllers.mpc_step(params, state, y, jnp.asarray(r, dtype))
+    assert int(info.qp_status) == int(jm.Status.SOLVED)
+    np.testing.assert_allclose(u, u_lq, rtol=10 * tol, atol=10 * tol)
+    with pytest.raises(ValueError, match="w_du must be positive definite"):
+        controllers.mpc_design(model, NOISE, 3, 3, W_E, np.zeros((2, 2)), None, 0.0, INF, INF, INF)
 
 
 def test_soft_outputs_keep_the_qp_feasible_where_hard_bounds_cannot_be_met():

@@ -1,0 +1,89 @@
+"""The terminal state weight of conventional MPC (notes §4.2, eqs. 151 and 155).
+
+Eq. 155 weighs the terminal predicted state with the cost-to-go of the infinite-horizon
+problem, so that the finite horizon equals an infinite one (§4.2.1, §4.4). Eq. 151 also
+weighs the moves Δu, so the cost beyond k+p depends on the last input as well as on the
+state. In deviations from the steady-state target (x_s, u_s) of the last reference
+y_r(k+p|k) (eqs. 71–77 with the innovation bias or the disturbance states), the model
+x̃(j+1) = Φ x̃(j) + Γ ũ(j), ε(j) = −C x̃(j) is, with ξ(j) = [x̃(j); ũ(j−1)] and the move
+v(j) = Δu(j) as its input,
+
+    ξ(j+1) = A_ξ ξ(j) + B_ξ v(j),   A_ξ = [Φ Γ; 0 I],   B_ξ = [Γ; I],
+
+with the stage cost ξᵀ Q_ξ ξ + vᵀ w_Δu v, Q_ξ = blkdiag(Cᵀ w_e C, 0). Its cost-to-go
+ξᵀ P ξ, P the stabilising DARE solution, is the terminal cost: it holds the stage at
+k+p, so the last output block of W_E (eq. 178) is zero, and with q = p free moves the
+unconstrained MPC is the infinite-horizon LQ law Δu(k) = −K ξ(k). Eq. 155's Lyapunov
+equation on the state alone is the cost-to-go when the input returns to u_s at k+p,
+which leaves that last move's cost out and needs Φ stable; the DARE covers both, needs
+w_Δu ≻ 0 (the LQ input weight), and for unstable Φ is the route of Muske and Rawlings
+(1993) that the notes point to (ERRATA).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ._linalg import mm, mv
+from .prediction import Prediction
+from .riccati import solve_lqr
+from .targets import TargetDesign, steady_state_target, target_design
+
+
+class TerminalCost(NamedTuple):
+    """ξᵀ P ξ on ξ = [x̂(k+p|k) − x_s; u(k+p−1|k) − u_s] = M U_f + ξ0 (module docstring).
+
+    ``M`` maps the moves U_f to ξ; ``T_x`` and ``T_d`` give the estimator's state at k+p
+    without the moves, z = T_x x̂(k|k−1) + T_d d (its first n entries the plant state,
+    the rest the disturbance states of an augmented model, constant after k+1);
+    ``targets`` factors the target of the plant (Φ, Γ, C). ``status`` is the worst of
+    the DARE's and the target's."""
+
+    P: jax.Array
+    M: jax.Array
+    T_x: jax.Array
+    T_d: jax.Array
+    targets: TargetDesign
+    status: jax.Array
+
+
+def terminal_cost_design(Phi, Gamma, C, w_e, w_du, state_pred: Prediction, expand) -> TerminalCost:
+    """The terminal cost for the plant (Φ, Γ, C) (the first n states of the estimator),
+    from ``state_pred``, the predictions of the estimator's state (C = I) over the
+    horizon, and ``expand``, the map from U_f to the per-step inputs."""
+    n, m = Gamma.shape
+    dtype = Phi.dtype
+    A = jnp.block([[Phi, Gamma], [jnp.zeros((m, n), dtype), jnp.eye(m, dtype=dtype)]])
+    B = jnp.concatenate([Gamma, jnp.eye(m, dtype=dtype)])
+    Q = jax.scipy.linalg.block_diag(mm(mm(C.T, w_e), C), jnp.zeros((m, m), dtype))
+    lq = solve_lqr(A, B, Q, w_du)
+    n_est = state_pred.S_x.shape[1]
+    last = slice(state_pred.S_x.shape[0] - n_est, None)
+    M = jnp.concatenate([state_pred.S_u[last][:n], expand[-m:]])
+    targets = target_design(Phi, Gamma, C)
+    return TerminalCost(lq.S, M, state_pred.S_x[last], state_pred.S_d[last], targets,
+                        jnp.maximum(lq.status, targets.status))
+
+
+def terminal_hessian(terminal: TerminalCost):
+    """The terminal cost's part of the QP Hessian, 2 Mᵀ P M."""
+    return 2.0 * mm(mm(terminal.M.T, terminal.P), terminal.M)
+
+
+def terminal_linear_term(terminal: TerminalCost, Phi, Gamma, C, L, x_hat, d, r_last):
+    """The terminal cost's part of F(k), 2 Mᵀ P ξ0, with ξ0 = [z[:n] − x_s; −u_s] and the
+    target (x_s, u_s) of ``r_last`` = y_r(k+p|k) under the disturbances the estimator
+    predicts: w_s = L e_f, v_s = e_f with the innovation bias (eqs. 100–103), or the
+    couplings of the disturbance states z[n:] of an augmented model (eqs. 114–115)."""
+    n = terminal.targets.inv_I_minus_Phi.shape[0]
+    z = mv(terminal.T_x, x_hat) + mv(terminal.T_d, d)
+    if Phi.shape[0] > n:
+        w_s, v_s = mv(Phi[:n, n:], z[n:]), mv(C[:, n:], z[n:])
+    else:
+        w_s, v_s = mv(L, d), d
+    x_s, u_s = steady_state_target(terminal.targets, Gamma[:n], C[:, :n], r_last, w_s, v_s)
+    xi0 = jnp.concatenate([z[:n] - x_s, -u_s])
+    return 2.0 * mv(terminal.M.T, mv(terminal.P, xi0))
