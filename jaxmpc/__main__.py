@@ -4,8 +4,10 @@
 plant, as one Monte Carlo study: ``--runs`` plants drawn with parametric uncertainty
 around the nominal one, each with its own noise seed, a setpoint schedule that drives
 the inputs into their bounds. It prints the comparison table and writes the figures
-and ``summary.csv`` to ``--out``. ``--config FILE.json`` sets the same options
-(``runs``, ``steps``, ``seed``, ``spread``, ``horizon``, ``out``, ``float32``) from a file.
+and ``summary.csv`` to ``--out``; ``--save`` also writes the study's results
+(``results.npz``, :meth:`~jaxmpc.StudyResults.load` reads it). ``--config FILE.json``
+sets the same options (``runs``, ``steps``, ``seed``, ``spread``, ``horizon``, ``out``,
+``float32``, ``save``) from a file.
 
 ``design``: the batched LQG design demo (LQ gain + Kalman predictor for perturbed
 plants) against scipy.
@@ -33,7 +35,7 @@ import numpy as np
 
 LQG_NAME = "LQG (clipped u, du)"
 DEMO_DEFAULTS = dict(runs=1000, steps=100, seed=0, spread=0.05, horizon=20, out="jaxmpc-output",
-                     float32=False)
+                     float32=False, save=False)
 
 
 def demo_study(runs: int, steps: int, seed: int, spread: float, horizon: int, trajectories=True):
@@ -88,7 +90,11 @@ def run_main_job(options: dict) -> dict:
     except ImportError:
         print("matplotlib is not installed (pip install 'jaxmpc[plot]'): no figures written")
         figures = []
-    print(f"written: {', '.join(str(p) for p in [out / 'summary.csv', *figures])}")
+    written = [out / "summary.csv", *figures]
+    if options["save"]:
+        results.save(out / "results.npz")
+        written.append(out / "results.npz")
+    print(f"written: {', '.join(str(p) for p in written)}")
     return {"summary": summary, "figures": figures}
 
 
@@ -219,6 +225,8 @@ def main(argv=None) -> None:
     demo.add_argument("--horizon", type=int, help="MPC prediction horizon p (default 20)")
     demo.add_argument("--out", type=str, help="output folder (default jaxmpc-output)")
     demo.add_argument("--float32", action="store_true", default=None, help="float32 instead of float64")
+    demo.add_argument("--save", action="store_true", default=None,
+                      help="also write the study's results to results.npz (StudyResults.load reads it)")
     demo.add_argument("--config", type=pathlib.Path, help="JSON file with any of the options above")
     demo.add_argument("--no-cache", action="store_true", help="no persistent compilation cache")
     design = sub.add_parser("design", help="batched LQG design demo against scipy")

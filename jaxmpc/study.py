@@ -32,11 +32,11 @@ from ._compile import jit, stable
 from .controllers import lqg_init, lqg_step, mpc_init, mpc_step
 from .model import LinearModel, Noise
 from .qp import definite_setup
+from .results import AXES, StudyResults
 from .status import Status
 from .simulate import closed_loop, closed_loop_metrics, covariance_sqrt
 from .state_space_mpc import StateSpaceMPCParams, state_space_mpc_init, state_space_mpc_step
 
-AXES = ("plant", "x0", "scenario", "seed")
 USABLE = (Status.SOLVED, Status.SOLVED_INACCURATE)  # design status codes whose design may be used
 # A run has diverged when its cost is not finite or its tracking error exceeded this many
 # times the setpoints' scale (their largest magnitude, at least 1).
@@ -83,27 +83,6 @@ def _with_qp_method(step, qp_method):
     """``step`` with its QP method fixed; one function per pair, so that the study's
     compiled chunks are found again (the step is a static argument)."""
     return functools.partial(step, qp_method=qp_method)
-
-
-class StudyResults(NamedTuple):
-    """Per controller: :class:`~jaxmpc.simulate.Metrics` with leading run axes named by
-    ``axes[name]`` (``("tuning",)`` first when the controller has tunings, then the
-    study axes for a product, or ``("run",)`` for a zip), and when asked for, the
-    trajectories ``z`` (controlled outputs) and ``u`` with a time axis after the run
-    axes. ``setpoints`` and the bounds are kept for plots and tables; ``design_status``
-    holds each controller's design status code (one per tuning), where its params carry
-    one (:func:`design_status`)."""
-
-    metrics: dict
-    axes: dict
-    z: dict | None
-    u: dict | None
-    setpoints: jax.Array
-    u_bounds: tuple
-    y_bounds: tuple
-    seconds: dict
-    du_bounds: tuple | None = None
-    design_status: dict | None = None
 
 
 def _batched(model: LinearModel) -> bool:
@@ -385,7 +364,8 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
                         np.asarray(inputs.setpoints), tuple(map(np.asarray, inputs.u_bounds)),
                         tuple(map(np.asarray, inputs.y_bounds)), seconds,
                         None if inputs.du_bounds is None else tuple(map(np.asarray, inputs.du_bounds)),
-                        {name: s for name, s in statuses.items() if s is not None})
+                        {name: s for name, s in statuses.items() if s is not None}, shape.sizes,
+                        np.asarray(inputs.seeds))
 
 
 def design_status(params):

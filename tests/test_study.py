@@ -104,9 +104,46 @@ def test_chunked_and_zipped_studies_equal_the_full_product(setting, product_resu
     zipped = study.run_study(controllers, family, NOISE, setpoints, combine="zip",
                              **dict(kwargs, x0=kwargs["x0"][1]))
     assert zipped.axes["plain"] == ("run",)
+    ds = zipped.to_xarray()["plain"]  # the run's coordinates on the study axes
+    assert list(ds.plant.values) == [0, 1] and list(ds.x0.values) == [0, 0] and list(ds.seed.values) == [4, 11]
     for i in range(2):  # run i: plant i, x0 1, seed i
         np.testing.assert_allclose(zipped.metrics["plain"].cost[i],
                                    product_results.metrics["plain"].cost[i, 1, 0, i], rtol=1e-12)
+        assert ds.cost.sel(run=i) == zipped.metrics["plain"].cost[i]
+
+
+def test_results_round_trip_through_npz_and_label_their_axes(product_results, tmp_path):
+    res = product_results
+    res.save(tmp_path / "study.npz")
+    back = study.StudyResults.load(tmp_path / "study.npz")
+    for field in ("metrics", "z", "u", "design_status"):
+        a, b = getattr(res, field), getattr(back, field)
+        assert a.keys() == b.keys()
+        for name in a:
+            for x, y in zip(jax.tree_util.tree_leaves(a[name]), jax.tree_util.tree_leaves(b[name])):
+                assert np.asarray(x).dtype == y.dtype
+                np.testing.assert_array_equal(x, y)
+    assert back.axes == res.axes and back.seconds == res.seconds and back.sizes == res.sizes
+    for x, y in zip(jax.tree_util.tree_leaves((res.setpoints, res.u_bounds, res.y_bounds, res.seeds)),
+                    jax.tree_util.tree_leaves((back.setpoints, back.u_bounds, back.y_bounds, back.seeds))):
+        np.testing.assert_array_equal(x, y)
+    assert back.du_bounds is None and study.summarize(back).rows == study.summarize(res).rows
+    res.save(tmp_path / "metrics.npz", trajectories=False)
+    assert study.StudyResults.load(tmp_path / "metrics.npz").z is None
+    with pytest.raises(ValueError, match="not a saved StudyResults"):
+        np.savez(tmp_path / "other.npz", meta=np.array(json.dumps({"format": "other"})))
+        study.StudyResults.load(tmp_path / "other.npz")
+
+    ds = res.to_xarray()["tuned"]
+    assert ds.cost.dims == ("tuning", "plant", "x0", "scenario", "seed")
+    assert list(ds.seed.values) == [4, 11] and ds.z.dims[-2:] == ("time", "output")
+    assert ds.cost.sel(tuning=1, plant=0, x0=1, scenario=0, seed=11) == res.metrics["tuned"].cost[1, 0, 1, 0, 1]
+    np.testing.assert_array_equal(ds.iae.sel(seed=4).values, res.metrics["tuned"].iae[..., 0, :])
+    frame = res.to_dataframe()
+    assert len(frame) == 8 + 16 and {"iae_y1", "iae_y2", "tuning", "seed"} <= set(frame.columns)
+    row = frame[(frame.controller == "plain") & (frame.plant == 1) & (frame.x0 == 0) & (frame.seed == 11)]
+    assert row.cost.item() == res.metrics["plain"].cost[1, 0, 0, 1]
+    assert row.offset_y2.item() == res.metrics["plain"].offset[1, 0, 0, 1, 1]
 
 
 def test_plants_of_another_order_given_as_a_list():
@@ -194,9 +231,12 @@ def test_command_line_runs_end_to_end(tmp_path):
 
     config = tmp_path / "config.json"
     config.write_text(json.dumps({"runs": 3, "steps": 12, "horizon": 4}))
-    main(["demo", "--config", str(config), "--out", str(tmp_path / "out"), "--no-cache"])  # the session's cache stays
+    # --no-cache: the session's cache stays
+    main(["demo", "--config", str(config), "--out", str(tmp_path / "out"), "--no-cache", "--save"])
     for name in ("summary.csv", "bands.png", "cost.png", "constraints.png"):
         assert (tmp_path / "out" / name).stat().st_size > 0
+    saved = study.StudyResults.load(tmp_path / "out" / "results.npz")
+    assert all(met.cost.shape == (3,) for met in saved.metrics.values()) and saved.z is not None
     config.write_text(json.dumps({"runs": 3, "colour": "red"}))
     with pytest.raises(SystemExit, match="unknown option"):
         main(["demo", "--config", str(config)])
