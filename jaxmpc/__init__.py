@@ -15,6 +15,7 @@ from ._linalg import spectral_radius
 from .controllers import (LQGInfo, LQGParams, LQGState, MPCGains, MPCInfo, MPCParams, MPCState,
                           lqg_design, lqg_init, lqg_step, mpc_design, mpc_init, mpc_step,
                           mpc_unconstrained_gains, mpc_unconstrained_step, solve_move_plan)
+from .disturbances import RandomDisturbance, random_disturbance
 from .kalman import (KalmanFilterSolution, KalmanSolution, kalman_filter, kalman_predictor,
                      kalman_predictor_finite, lqg_closed_loop, solve_kalman_filter,
                      solve_kalman_predictor)
@@ -45,7 +46,7 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
 __all__ = [
     "AugmentedModel", "ConstrainedTarget", "Controller", "DesignReview", "KalmanFilterSolution", "KalmanSolution",
     "Knob", "LinearModel", "LQGInfo", "LQGParams", "LQGState", "LQRSolution", "Metrics", "MPCGains",
-    "MPCInfo", "MPCParams", "MPCState", "MPCWeights", "Noise", "Prediction", "QPSetup",
+    "MPCInfo", "MPCParams", "MPCState", "MPCWeights", "Noise", "Prediction", "QPSetup", "RandomDisturbance",
     "QPSolution", "QPWorkingSet", "RiccatiSolution", "StateSpaceMPCInfo", "StateSpaceMPCParams", "Status",
     "StudyResults", "Summary", "TargetDesign", "Trajectory", "TuneResult", "augment",
     "augmented_prediction", "augmented_target", "c2d", "closed_loop", "closed_loop_metrics",
@@ -58,8 +59,8 @@ __all__ = [
     "mpc_constraint_matrix", "mpc_controller", "mpc_design", "mpc_hessian", "mpc_init",
     "mpc_linear_term", "mpc_step", "mpc_unconstrained_gains", "mpc_unconstrained_step",
     "mpc_weights", "noise_from_disturbance", "noise_from_innovations", "output_bias", "qp_setup",
-    "qp_solve", "qp_solve_working", "qp_working_set", "reference_trajectory", "review", "run_study",
-    "saturated", "solve_box_qp", "solve_dare",
+    "qp_solve", "qp_solve_working", "qp_working_set", "random_disturbance", "reference_trajectory", "review",
+    "run_study", "saturated", "solve_box_qp", "solve_dare",
     "solve_kalman_filter", "solve_kalman_predictor", "solve_lqr", "solve_move_plan", "solve_qp",
     "spectral_radius", "state_prediction", "state_space_mpc_design", "state_space_mpc_init",
     "state_space_mpc_step", "status_name", "steady_state_target", "summarize", "target_design",

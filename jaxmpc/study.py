@@ -30,6 +30,7 @@ import numpy as np
 from . import _checks
 from ._compile import jit, stable
 from .controllers import lqg_init, lqg_step, mpc_init, mpc_step
+from .disturbances import RandomDisturbance, draw_for_seed
 from .model import LinearModel, Noise
 from .qp import definite_setup
 from .results import AXES, StudyResults
@@ -133,9 +134,14 @@ def _validate_study(controllers, plants, noise, setpoints, x0, disturbances, see
     if setpoints.ndim != 3 or setpoints.shape[2] != r or 0 in setpoints.shape[:2]:
         raise ValueError(f"setpoints must have shape (steps, {r}) or (scenarios, steps, {r}) with "
                          f"steps >= 1, got {tuple(np.shape(setpoints))}")
-    if disturbances is not None:
-        if plants.Gamma_d is None:
-            raise ValueError("disturbances given but the plants have no Gamma_d")
+    if disturbances is not None and plants.Gamma_d is None:
+        raise ValueError("disturbances given but the plants have no Gamma_d")
+    if isinstance(disturbances, RandomDisturbance):
+        if disturbances.channels != plants.Gamma_d.shape[-1]:
+            raise ValueError(f"disturbances has {disturbances.channels} channels, the plants' Gamma_d "
+                             f"{plants.Gamma_d.shape[-1]} columns")
+        disturbances = RandomDisturbance(*(jnp.asarray(a, dtype) for a in disturbances))
+    elif disturbances is not None:
         disturbances = jnp.asarray(disturbances, dtype)
         disturbances = disturbances[None] if disturbances.ndim == 2 else disturbances
         if disturbances.shape[:2] != setpoints.shape[:2] or disturbances.shape[2] != plants.Gamma_d.shape[-1]:
@@ -213,7 +219,7 @@ class StudyInputs(NamedTuple):
     noise_sqrt: tuple
     x0: jax.Array
     setpoints: jax.Array
-    disturbances: jax.Array | None
+    disturbances: jax.Array | RandomDisturbance | None
     seeds: jax.Array
     W_e: jax.Array
     W_du: jax.Array
@@ -269,7 +275,10 @@ def run_chunk(flat, params, inputs: StudyInputs, *, step, init, shape: StudyShap
         kw, kv = jax.random.split(jax.random.PRNGKey(inputs.seeds[k]))
         w = jax.random.normal(kw, (steps, noise_sqrt[0].shape[0]), r.dtype) @ noise_sqrt[0].T
         v = jax.random.normal(kv, (steps, noise_sqrt[1].shape[0]), r.dtype) @ noise_sqrt[1].T
-        d = None if inputs.disturbances is None else inputs.disturbances[s]
+        if isinstance(inputs.disturbances, RandomDisturbance):
+            d = draw_for_seed(inputs.disturbances, inputs.seeds[k], steps)
+        else:
+            d = None if inputs.disturbances is None else inputs.disturbances[s]
         traj = closed_loop(plant, step, ctrl, init(ctrl), inputs.x0[x], r, w=w, v=v, disturbances=d)
         Cr = plant.controlled
         metrics = closed_loop_metrics(traj, Cr, inputs.W_e, inputs.W_du, inputs.u_bounds, inputs.y_bounds,
@@ -305,7 +314,10 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
     or a list of them; they may differ from the controllers' models in parameters and
     order with
     ``noise`` its process and measurement covariances (R1 plant-sized); ``setpoints``
-    (steps, r) or (S, steps, r), with ``disturbances`` through the plants' Γd;
+    (steps, r) or (S, steps, r), with ``disturbances`` through the plants' Γd: fixed
+    (steps, n_d) or (S, steps, n_d) sequences, or a
+    :class:`~jaxmpc.disturbances.RandomDisturbance` from which each run draws its own
+    from its seed (:func:`~jaxmpc.disturbances.draw_for_seed`);
     ``x0`` (n,) or (X, n) plant initial states; ``seeds`` a count or a list of ints
     (run noise comes from ``jax.random.PRNGKey(seed)``). The evaluation cost uses
     ``W_e`` (r×r, identity by default) and ``W_du`` (m×m, zero by default) on the
