@@ -4,6 +4,7 @@ Example 1, and a seeded random-plant generator."""
 
 from __future__ import annotations
 
+import dataclasses
 from functools import partial
 from typing import Callable, NamedTuple
 
@@ -76,6 +77,86 @@ class NonlinearPlant(NamedTuple):
     u_eq: np.ndarray
 
 
+@partial(jax.tree_util.register_dataclass, data_fields=["params", "model"], meta_fields=["step", "output"])
+@dataclasses.dataclass(frozen=True)
+class NonlinearPlants:
+    """Nonlinear plants for a study (:func:`~jaxmpc.run_study`,
+    :func:`~jaxmpc.closed_loop_objective`), in deviation variables:
+    ``step(params, x, u, d) -> x(k+1)`` (d None without disturbances) and
+    ``output(params, x) -> y``, traceable JAX functions of one plant's ``params``;
+    ``params`` a pytree of arrays whose leading axis runs over the plants (the study's
+    plant axis: e.g. parameters drawn with uncertainty); ``model`` one
+    :class:`~jaxmpc.LinearModel` for the state, input and output sizes and the dtype,
+    the controlled outputs z = C_r x that the metrics measure, and Γd (its columns: the
+    disturbance channels; None for none). A pytree whose functions are static."""
+
+    step: Callable
+    output: Callable
+    params: object
+    model: LinearModel
+
+
+def _tank_rates(theta, h, volts, inflow):
+    """The tank levels' rates (Johansson 2000) for parameters ``theta`` (pump gains k,
+    valve splits gamma, outlet areas) and an inflow into the upper tanks."""
+    (k1, k2), (g1, g2) = theta["k"], theta["gamma"]
+    out = theta["outlet"] * jnp.sqrt(2 * _G * jnp.maximum(h, 0.0))
+    pump = jnp.stack([g1 * k1 * volts[0], g2 * k2 * volts[1], (1 - g2) * k2 * volts[1], (1 - g1) * k1 * volts[0]])
+    into = jnp.stack([out[2], out[3], inflow[0], inflow[1]])
+    return (into - out + pump) / jnp.asarray(_TANK_AREA, h.dtype)
+
+
+def _tank_step(theta, x, u, d=None, *, h_eq, u_eq, dt, substeps):
+    """One sample of the nonlinear tank, ``substeps`` RK4 steps, in deviations from
+    (h_eq, u_eq)."""
+    h, volts = jnp.asarray(h_eq, x.dtype) + x, jnp.asarray(u_eq, x.dtype) + u
+    inflow = jnp.zeros(2, x.dtype) if d is None else d
+    tau = dt / substeps
+    for _ in range(substeps):
+        s1 = _tank_rates(theta, h, volts, inflow)
+        s2 = _tank_rates(theta, h + 0.5 * tau * s1, volts, inflow)
+        s3 = _tank_rates(theta, h + 0.5 * tau * s2, volts, inflow)
+        s4 = _tank_rates(theta, h + tau * s3, volts, inflow)
+        h = h + tau / 6 * (s1 + 2 * s2 + 2 * s3 + s4)
+    return h - jnp.asarray(h_eq, x.dtype)
+
+
+def _tank_output(theta, x):
+    return _KC * x[:2]
+
+
+def _tank_equilibrium(setting):
+    """The nominal operating point: pump voltages that hold the upper levels of
+    ``setting``, and the lower levels they give."""
+    p = _SETTINGS[setting]
+    (k1, k2), (g1, g2) = p["k"], p["gamma"]
+    a, h0 = _OUTLET_AREA, np.asarray(p["h0"])
+    flow = lambda i, h: a[i] * np.sqrt(2 * _G * h)  # noqa: E731
+    v = np.array([flow(3, h0[3]) / ((1 - g1) * k1), flow(2, h0[2]) / ((1 - g2) * k2)])
+    level = lambda q, i: (q / a[i]) ** 2 / (2 * _G)  # noqa: E731
+    h_eq = np.array([level(flow(2, h0[2]) + g1 * k1 * v[0], 0), level(flow(3, h0[3]) + g2 * k2 * v[1], 1),
+                     h0[2], h0[3]])
+    return h_eq, v
+
+
+def _tank_parameters(setting, count, spread, rng):
+    """Pump gains, valve splits (kept in (0.05, 0.95)) and outlet areas, drawn as
+    :func:`quadruple_tank_family` draws them (the same numbers for the same seed)."""
+    p = _SETTINGS[setting]
+    drawn = []
+    for _ in range(count):
+        scale = lambda v: np.asarray(v) * (1 + spread * rng.standard_normal(np.shape(v)))  # noqa: E731
+        k, gamma = scale(p["k"]), np.clip(scale(p["gamma"]), 0.05, 0.95)
+        drawn.append({"k": k, "gamma": gamma, "outlet": scale(_OUTLET_AREA)})
+    return drawn
+
+
+def _check_tank_options(setting, substeps):
+    if setting not in _SETTINGS:
+        raise ValueError(f"setting must be one of {sorted(_SETTINGS)}, got {setting!r}")
+    _checks.check_positive_int("substeps", substeps)
+
+
 def quadruple_tank_nonlinear(setting: str = "minimum_phase", dt: float = 5.0, substeps: int = 10) -> NonlinearPlant:
     """The nonlinear quadruple tank (Johansson 2000, Torricelli outflows a√(2gh)),
     integrated over each sample ``dt`` by ``substeps`` fourth-order Runge–Kutta steps:
@@ -89,41 +170,37 @@ def quadruple_tank_nonlinear(setting: str = "minimum_phase", dt: float = 5.0, su
     :func:`quadruple_tank` linearises, up to the small difference in lower levels. The
     outputs are k_c·δh1, k_c·δh2; levels are clipped at 0 in the outflows.
     """
-    if setting not in _SETTINGS:
-        raise ValueError(f"setting must be one of {sorted(_SETTINGS)}, got {setting!r}")
-    _checks.check_positive_int("substeps", substeps)
+    _check_tank_options(setting, substeps)
     p = _SETTINGS[setting]
-    (k1, k2), (g1, g2) = p["k"], p["gamma"]
-    a, area, h0 = _OUTLET_AREA, _TANK_AREA, np.asarray(p["h0"])
-    flow = lambda i, h: a[i] * np.sqrt(2 * _G * h)  # noqa: E731
-    v = np.array([flow(3, h0[3]) / ((1 - g1) * k1), flow(2, h0[2]) / ((1 - g2) * k2)])
-    level = lambda q, i: (q / a[i]) ** 2 / (2 * _G)  # noqa: E731
-    h_eq = np.array([level(flow(2, h0[2]) + g1 * k1 * v[0], 0), level(flow(3, h0[3]) + g2 * k2 * v[1], 1),
-                     h0[2], h0[3]])
+    h_eq, v = _tank_equilibrium(setting)
+    theta = {"k": np.asarray(p["k"]), "gamma": np.asarray(p["gamma"]), "outlet": _OUTLET_AREA}
+    step = partial(_tank_step, theta, h_eq=h_eq, u_eq=v, dt=float(dt), substeps=int(substeps))
+    return NonlinearPlant(step, partial(_tank_output, theta), h_eq, v)
 
-    def rates(h, volts, inflow):
-        out = jnp.asarray(a) * jnp.sqrt(2 * _G * jnp.maximum(h, 0.0))
-        pump = jnp.stack([g1 * k1 * volts[0], g2 * k2 * volts[1], (1 - g2) * k2 * volts[1],
-                          (1 - g1) * k1 * volts[0]])
-        into = jnp.stack([out[2], out[3], inflow[0], inflow[1]])
-        return (into - out + pump) / jnp.asarray(area)
 
-    def step(x, u, d=None):
-        h, volts = jnp.asarray(h_eq) + x, jnp.asarray(v) + u
-        inflow = jnp.zeros(2, x.dtype) if d is None else d
-        tau = dt / substeps
-        for _ in range(substeps):
-            s1 = rates(h, volts, inflow)
-            s2 = rates(h + 0.5 * tau * s1, volts, inflow)
-            s3 = rates(h + 0.5 * tau * s2, volts, inflow)
-            s4 = rates(h + tau * s3, volts, inflow)
-            h = h + tau / 6 * (s1 + 2 * s2 + 2 * s3 + s4)
-        return h - jnp.asarray(h_eq, x.dtype)
-
-    def output(x):
-        return _KC * x[:2]
-
-    return NonlinearPlant(step, output, h_eq, v)
+def quadruple_tank_nonlinear_family(count: int, spread: float = 0.05, seed: int = 0, setting: str = "minimum_phase",
+                                    dt: float = 5.0, substeps: int = 10) -> NonlinearPlants:
+    """``count`` nonlinear quadruple tanks (:func:`quadruple_tank_nonlinear`) whose pump
+    gains, valve splits and outlet areas are drawn as :func:`quadruple_tank_family`
+    draws them (the same values for the same seed), for a study: deviations are taken
+    from the nominal operating point for every plant, so a drawn plant drifts from it at
+    the nominal inputs, as a mismatched plant does. ``model`` is the nominal
+    :func:`quadruple_tank` with Γd for the inflows d into the upper tanks."""
+    count = _checks.check_positive_int("count", count)
+    if not 0 <= spread < 1:
+        raise ValueError(f"spread must be in [0, 1), got {spread}")
+    _check_tank_options(setting, substeps)
+    drawn = _tank_parameters(setting, count, spread, np.random.default_rng(seed))
+    params = {key: np.stack([d[key] for d in drawn]) for key in drawn[0]}
+    h_eq, v = _tank_equilibrium(setting)
+    step = partial(_tank_step, h_eq=h_eq, u_eq=v, dt=float(dt), substeps=int(substeps))
+    p = _SETTINGS[setting]
+    A, B, C = _tank_continuous(np.asarray(p["h0"]), p["k"], p["gamma"], _OUTLET_AREA)
+    inflow = np.zeros((4, 2))
+    inflow[2, 0], inflow[3, 1] = 1 / _TANK_AREA[2], 1 / _TANK_AREA[3]
+    both = c2d(A, np.hstack([B, inflow]), C, float(dt))
+    model = LinearModel(both.Phi, both.Gamma[:, :2], both.C, Gamma_d=both.Gamma[:, 2:])
+    return NonlinearPlants(step, _tank_output, params, model)
 
 
 class PlantCase(NamedTuple):
@@ -158,12 +235,9 @@ def quadruple_tank_family(count: int, spread: float = 0.05, seed: int = 0,
         raise ValueError(f"spread must be in [0, 1), got {spread}")
     if setting not in _SETTINGS:
         raise ValueError(f"setting must be one of {sorted(_SETTINGS)}, got {setting!r}")
-    p, rng = _SETTINGS[setting], np.random.default_rng(seed)
-    systems = []
-    for _ in range(count):
-        scale = lambda v: np.asarray(v) * (1 + spread * rng.standard_normal(np.shape(v)))  # noqa: E731
-        k, gamma = scale(p["k"]), np.clip(scale(p["gamma"]), 0.05, 0.95)
-        systems.append(_tank_continuous(np.asarray(p["h0"]), k, gamma, scale(_OUTLET_AREA)))
+    h0 = np.asarray(_SETTINGS[setting]["h0"])
+    systems = [_tank_continuous(h0, d["k"], d["gamma"], d["outlet"])
+               for d in _tank_parameters(setting, count, spread, np.random.default_rng(seed))]
     A, B, C = (np.stack(M) for M in zip(*systems))
     family = _c2d_batch(A, B, C, float(dt))
     return LinearModel(*(np.asarray(M) for M in family[:3]))

@@ -31,7 +31,8 @@ from . import _checks
 from ._compile import jit, stable
 from .controllers import lqg_init, lqg_step, mpc_init, mpc_step
 from .disturbances import RandomDisturbance, draw_for_seed
-from .model import LinearModel, Noise
+from .model import LinearModel, Noise, validate_model
+from .plants import NonlinearPlants
 from .qp import definite_setup
 from .results import AXES, StudyResults
 from .status import Status
@@ -102,26 +103,9 @@ def _validate_study(controllers, plants, noise, setpoints, x0, disturbances, see
             raise ValueError(f"controllers[{name!r}].tunings must be a non-negative int, got {c.tunings!r}")
     if combine not in COMBINE:
         raise ValueError(f"combine must be one of {COMBINE}, got {combine!r}")
-    if isinstance(plants, (list, tuple)) and not isinstance(plants, LinearModel):
-        if not plants or not all(isinstance(p, LinearModel) for p in plants):
-            raise ValueError("plants given as a list must be a non-empty list of LinearModel")
-        if any((p.Gamma_d is None) != (plants[0].Gamma_d is None) or (p.Cr is None) != (plants[0].Cr is None)
-               or np.shape(p.Phi) != np.shape(plants[0].Phi) for p in plants):
-            raise ValueError("plants in a list must share their order and which of Gamma_d, Cr they have")
-        plants = jax.tree_util.tree_map(lambda *a: np.stack(a), *plants)
-    if not isinstance(plants, LinearModel):
-        raise ValueError(f"plants must be a LinearModel (stacked on a leading axis for several) or a "
-                         f"list of them, got {type(plants).__name__}")
-    dtype = _checks.common_dtype(plants.Phi, plants.Gamma, plants.C)
-    stacked = _batched(plants)
-    plants = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype) if stacked else jnp.asarray(a, dtype)[None],
-                                    plants)
-    if plants.Phi.shape[0] == 0:
-        raise ValueError("plants must not be empty")
-    n, r = plants.Phi.shape[-1], plants.C.shape[-2]
-    if plants.Phi.shape[1:] != (n, n) or plants.Gamma.shape[1] != n or plants.C.shape[2] != n:
-        raise ValueError(f"plants have inconsistent shapes: Phi {plants.Phi.shape[1:]}, Gamma "
-                         f"{plants.Gamma.shape[1:]}, C {plants.C.shape[1:]}")
+    plants, count, dtype = _validate_plants(plants)
+    linear = _linear(plants)
+    n, r = linear.Phi.shape[-1], linear.C.shape[-2]
     if not isinstance(noise, Noise):
         raise ValueError(f"noise must be a Noise for the plants, got {type(noise).__name__}")
     R1, R2 = jnp.asarray(noise.R1, dtype), jnp.asarray(noise.R2, dtype)
@@ -134,18 +118,18 @@ def _validate_study(controllers, plants, noise, setpoints, x0, disturbances, see
     if setpoints.ndim != 3 or setpoints.shape[2] != r or 0 in setpoints.shape[:2]:
         raise ValueError(f"setpoints must have shape (steps, {r}) or (scenarios, steps, {r}) with "
                          f"steps >= 1, got {tuple(np.shape(setpoints))}")
-    if disturbances is not None and plants.Gamma_d is None:
+    if disturbances is not None and linear.Gamma_d is None:
         raise ValueError("disturbances given but the plants have no Gamma_d")
     if isinstance(disturbances, RandomDisturbance):
-        if disturbances.channels != plants.Gamma_d.shape[-1]:
+        if disturbances.channels != linear.Gamma_d.shape[-1]:
             raise ValueError(f"disturbances has {disturbances.channels} channels, the plants' Gamma_d "
-                             f"{plants.Gamma_d.shape[-1]} columns")
+                             f"{linear.Gamma_d.shape[-1]} columns")
         disturbances = RandomDisturbance(*(jnp.asarray(a, dtype) for a in disturbances))
     elif disturbances is not None:
         disturbances = jnp.asarray(disturbances, dtype)
         disturbances = disturbances[None] if disturbances.ndim == 2 else disturbances
-        if disturbances.shape[:2] != setpoints.shape[:2] or disturbances.shape[2] != plants.Gamma_d.shape[-1]:
-            raise ValueError(f"disturbances must have shape {setpoints.shape[:2] + (plants.Gamma_d.shape[-1],)}, "
+        if disturbances.shape[:2] != setpoints.shape[:2] or disturbances.shape[2] != linear.Gamma_d.shape[-1]:
+            raise ValueError(f"disturbances must have shape {setpoints.shape[:2] + (linear.Gamma_d.shape[-1],)}, "
                              f"got {disturbances.shape}")
     x0 = jnp.zeros((1, n), dtype) if x0 is None else jnp.asarray(x0, dtype)
     x0 = x0[None] if x0.ndim == 1 else x0
@@ -160,15 +144,77 @@ def _validate_study(controllers, plants, noise, setpoints, x0, disturbances, see
         raise ValueError("seeds must be a positive count or a non-empty 1-D list of ints")
     if chunk_size is not None and (not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1):
         raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
-    sizes = (plants.Phi.shape[0], x0.shape[0], setpoints.shape[0], seeds.size)
+    sizes = (count, x0.shape[0], setpoints.shape[0], seeds.size)
     if combine == "zip":
         lengths = {s for s in sizes if s > 1}
         if len(lengths) > 1:
             raise ValueError(f"combine='zip' needs axes of one length (or 1): "
                              f"{dict(zip(AXES, sizes))}")
     for name, c in controllers.items():
-        _check_controller(name, c, plants, setpoints, dtype)
+        _check_controller(name, c, linear, setpoints, dtype)
     return plants, Noise(R1, R2), setpoints, disturbances, x0, seeds, sizes, dtype
+
+
+def _linear(plants):
+    """The linear model that gives a study's plant sizes (a nonlinear family's ``model``)."""
+    return plants.model if isinstance(plants, NonlinearPlants) else plants
+
+
+def _validate_plants(plants):
+    """(the plants as the runs read them, their count, the dtype): linear plants stacked
+    on a leading axis, or nonlinear plants with their params cast and their functions
+    traced abstractly against their model's sizes."""
+    if isinstance(plants, NonlinearPlants):
+        return _validate_nonlinear(plants)
+    if isinstance(plants, (list, tuple)) and not isinstance(plants, LinearModel):
+        if not plants or not all(isinstance(p, LinearModel) for p in plants):
+            raise ValueError("plants given as a list must be a non-empty list of LinearModel")
+        if any((p.Gamma_d is None) != (plants[0].Gamma_d is None) or (p.Cr is None) != (plants[0].Cr is None)
+               or np.shape(p.Phi) != np.shape(plants[0].Phi) for p in plants):
+            raise ValueError("plants in a list must share their order and which of Gamma_d, Cr they have")
+        plants = jax.tree_util.tree_map(lambda *a: np.stack(a), *plants)
+    if not isinstance(plants, LinearModel):
+        raise ValueError(f"plants must be a LinearModel (stacked on a leading axis for several), a list of "
+                         f"them, or NonlinearPlants, got {type(plants).__name__}")
+    dtype = _checks.common_dtype(plants.Phi, plants.Gamma, plants.C)
+    stacked = _batched(plants)
+    plants = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype) if stacked else jnp.asarray(a, dtype)[None],
+                                    plants)
+    if plants.Phi.shape[0] == 0:
+        raise ValueError("plants must not be empty")
+    n = plants.Phi.shape[-1]
+    if plants.Phi.shape[1:] != (n, n) or plants.Gamma.shape[1] != n or plants.C.shape[2] != n:
+        raise ValueError(f"plants have inconsistent shapes: Phi {plants.Phi.shape[1:]}, Gamma "
+                         f"{plants.Gamma.shape[1:]}, C {plants.C.shape[1:]}")
+    return plants, plants.Phi.shape[0], dtype
+
+
+def _validate_nonlinear(plants: NonlinearPlants):
+    if not isinstance(plants.model, LinearModel) or _batched(plants.model):
+        raise ValueError("plants.model must be one (unstacked) LinearModel giving the nonlinear plants' sizes")
+    dtype = _checks.common_dtype(plants.model.Phi, plants.model.Gamma, plants.model.C)
+    model = validate_model(jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), plants.model))
+    leaves = jax.tree_util.tree_leaves(plants.params)
+    counts = {np.shape(a)[0] if np.ndim(a) else 0 for a in leaves}
+    if not leaves or len(counts) != 1 or 0 in counts:
+        raise ValueError("plants.params must be a pytree of arrays with one leading axis (the plants) of "
+                         f"one positive length, got leading lengths {sorted(counts)}")
+    cast = lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a  # noqa: E731
+    plants = NonlinearPlants(plants.step, plants.output, jax.tree_util.tree_map(cast, plants.params), model)
+    (n, m), r = model.Gamma.shape, model.C.shape[0]
+    one = jax.tree_util.tree_map(lambda a: a[0], plants.params)
+    x, u = jax.ShapeDtypeStruct((n,), dtype), jax.ShapeDtypeStruct((m,), dtype)
+    d = None if model.Gamma_d is None else jax.ShapeDtypeStruct((model.Gamma_d.shape[1],), dtype)
+    try:
+        x_next = jax.eval_shape(plants.step, one, x, u, d)
+        y = jax.eval_shape(plants.output, one, x)
+    except (TypeError, ValueError, IndexError) as err:
+        raise ValueError(f"plants.step and plants.output must take (params, x, u, d) and (params, x) for one "
+                         f"plant of plants.model's sizes ({n} states, {m} inputs): {err}") from None
+    if getattr(x_next, "shape", None) != (n,) or getattr(y, "shape", None) != (r,):
+        raise ValueError(f"plants.step must return ({n},) and plants.output ({r},) (plants.model's sizes), got "
+                         f"{getattr(x_next, 'shape', x_next)} and {getattr(y, 'shape', y)}")
+    return plants, counts.pop(), dtype
 
 
 def _check_controller(name, c: Controller, plants, setpoints, dtype):
@@ -215,7 +261,7 @@ class StudyInputs(NamedTuple):
     stacked on a leading axis, the noise covariances' square roots, the x0, setpoint and
     disturbance axes, the seeds, and the evaluation weights and bounds."""
 
-    plants: LinearModel
+    plants: LinearModel | NonlinearPlants
     noise_sqrt: tuple
     x0: jax.Array
     setpoints: jax.Array
@@ -246,7 +292,7 @@ def prepare_study(controllers: dict, plants, noise, setpoints, *, x0=None, distu
     :class:`StudyShape`); :func:`~jaxmpc.closed_loop_objective` shares it."""
     plants, noise, setpoints, disturbances, x0, seeds, sizes, dtype = _validate_study(
         controllers, plants, noise, setpoints, x0, disturbances, seeds, combine, chunk_size)
-    r, m = plants.C.shape[-2], plants.Gamma.shape[-1]
+    r, m = _linear(plants).C.shape[-2], _linear(plants).Gamma.shape[-1]
     steps = setpoints.shape[1]
     settle = max(1, steps // 10) if settle is None else _checks.check_positive_int("settle", settle)
     if settle > steps:
@@ -268,7 +314,13 @@ def run_chunk(flat, params, inputs: StudyInputs, *, step, init, shape: StudyShap
 
     def one(i):
         t, p, x, s, k = _run_indices(i, shape.sizes, shape.combine, tunings)
-        plant = jax.tree_util.tree_map(lambda a: a[p], inputs.plants)
+        if isinstance(inputs.plants, NonlinearPlants):
+            one = jax.tree_util.tree_map(lambda a: a[p], inputs.plants.params)
+            plant = inputs.plants.model
+            dynamics = dict(plant_step=functools.partial(inputs.plants.step, one),
+                            plant_output=functools.partial(inputs.plants.output, one))
+        else:
+            plant, dynamics = jax.tree_util.tree_map(lambda a: a[p], inputs.plants), {}
         ctrl = jax.tree_util.tree_map(lambda a: a[t], params) if tunings else params
         r = inputs.setpoints[s]
         steps = r.shape[0]
@@ -279,7 +331,7 @@ def run_chunk(flat, params, inputs: StudyInputs, *, step, init, shape: StudyShap
             d = draw_for_seed(inputs.disturbances, inputs.seeds[k], steps)
         else:
             d = None if inputs.disturbances is None else inputs.disturbances[s]
-        traj = closed_loop(plant, step, ctrl, init(ctrl), inputs.x0[x], r, w=w, v=v, disturbances=d)
+        traj = closed_loop(plant, step, ctrl, init(ctrl), inputs.x0[x], r, w=w, v=v, disturbances=d, **dynamics)
         Cr = plant.controlled
         metrics = closed_loop_metrics(traj, Cr, inputs.W_e, inputs.W_du, inputs.u_bounds, inputs.y_bounds,
                                       shape.settle, du_bounds=inputs.du_bounds)
@@ -311,8 +363,10 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
     :class:`StudyResults`.
 
     ``plants`` is a :class:`~jaxmpc.LinearModel` (stacked on a leading axis for several)
-    or a list of them; they may differ from the controllers' models in parameters and
-    order with
+    or a list of them, or :class:`~jaxmpc.plants.NonlinearPlants` (a nonlinear step and
+    output with parameters per plant, e.g.
+    :func:`~jaxmpc.plants.quadruple_tank_nonlinear_family`); they may differ from the
+    controllers' models in parameters and order, with
     ``noise`` its process and measurement covariances (R1 plant-sized); ``setpoints``
     (steps, r) or (S, steps, r), with ``disturbances`` through the plants' Γd: fixed
     (steps, n_d) or (S, steps, n_d) sequences, or a

@@ -146,6 +146,41 @@ def test_results_round_trip_through_npz_and_label_their_axes(product_results, tm
     assert row.offset_y2.item() == res.metrics["plain"].offset[1, 0, 0, 1, 1]
 
 
+def test_nonlinear_plant_study_equals_a_loop_of_closed_loop_runs():
+    """Two nonlinear tanks with drawn parameters under random inflow disturbances: the
+    study equals closed_loop with each plant's step and output, run by run; the family
+    without spread is the nominal nonlinear tank."""
+    family = plants.quadruple_tank_nonlinear_family(2, 0.05, seed=1, substeps=2)
+    nominal = plants.quadruple_tank_nonlinear(substeps=2)
+    flat = plants.quadruple_tank_nonlinear_family(1, 0.0, substeps=2)
+    x, u = jnp.array([0.3, -0.2, 0.1, 0.4]), jnp.array([0.2, -0.1])
+    one = jax.tree_util.tree_map(lambda a: a[0], flat.params)
+    np.testing.assert_allclose(flat.step(one, x, u, None), nominal.step(x, u), rtol=1e-13)
+    dist = jm.random_disturbance(2, std=0.5, pole=0.9)
+    steps, seeds = 20, [2, 9]
+    setpoints = np.where(np.arange(steps)[:, None] >= 3, np.array([0.5, -0.3]), 0.0)
+    lqg = _lqg(0.8)
+    res = study.run_study({"lqg": study.lqg_controller(lqg)}, family, NOISE, setpoints, seeds=seeds,
+                          disturbances=dist, trajectories=True, u_bounds=U_B)
+    assert res.metrics["lqg"].cost.shape == (2, 1, 1, 2)
+    for p in range(2):
+        theta = jax.tree_util.tree_map(lambda a: a[p], family.params)
+        for k, seed in enumerate(seeds):
+            w, v = simulate.draw_noise(jax.random.PRNGKey(seed), steps, NOISE.R1, NOISE.R2)
+            traj = simulate.closed_loop(family.model, jm.lqg_step, lqg, jm.lqg_init(lqg), jnp.zeros(4),
+                                        jnp.asarray(setpoints), w=w, v=v,
+                                        disturbances=jm.disturbances.draw_for_seed(dist, seed, steps),
+                                        plant_step=lambda x, u, d: family.step(theta, x, u, d),
+                                        plant_output=lambda x: family.output(theta, x))
+            np.testing.assert_allclose(res.u["lqg"][p, 0, 0, k], traj.u, rtol=1e-10, atol=1e-12)
+            np.testing.assert_allclose(res.z["lqg"][p, 0, 0, k], traj.x @ np.asarray(family.model.C).T,
+                                       rtol=1e-10, atol=1e-12)
+    assert not np.allclose(res.u["lqg"][0, 0, 0, 0], res.u["lqg"][1, 0, 0, 0])  # the plants differ
+    bad = plants.NonlinearPlants(family.step, lambda theta, x: x, family.params, family.model)
+    with pytest.raises(ValueError, match=r"plants.output \(2,\)"):
+        study.run_study({"lqg": study.lqg_controller(lqg)}, bad, NOISE, setpoints)
+
+
 def test_plants_of_another_order_given_as_a_list():
     """A fifth-order plant (the tank with a first-order sensor lag on level 1) under a
     controller designed on the fourth-order model, against a NumPy loop."""
