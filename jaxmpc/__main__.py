@@ -54,12 +54,13 @@ def demo_study(runs: int, steps: int, seed: int, spread: float, horizon: int, tr
     setpoints = np.where(k >= steps // 10, np.array([2.0, 1.6]), 0.0)
     setpoints = np.where(k >= steps // 2, np.array([-1.0, 0.5]), setpoints)
     # The LQG behind an actuator that clips its moves and inputs to MPC's bounds, its
-    # estimator fed the applied input (anti-windup): the same limits for both.
+    # estimator fed the applied input (anti-windup): the same limits for both. Both are
+    # costed by eq. 151 with MPC's weights (the study's default).
     controllers = {LQG_NAME: study.saturated(study.lqg_controller(lqg), case.u_bounds, case.du_bounds),
                    "MPC": study.mpc_controller(mpc)}
     family = plants.quadruple_tank_family(runs, spread, seed)
     results = study.run_study(controllers, family, noise, setpoints, seeds=np.arange(runs) + seed,
-                              combine="zip", W_du=0.1 * np.eye(2), u_bounds=case.u_bounds,
+                              combine="zip", u_bounds=case.u_bounds,
                               du_bounds=case.du_bounds, y_bounds=case.y_bounds, trajectories=trajectories)
     return results, study.summarize(results)
 

@@ -31,7 +31,9 @@ class StudyResults(NamedTuple):
     axes. ``setpoints`` and the bounds are kept for plots and tables; ``design_status``
     holds each controller's design status code (one per tuning), where its params carry
     one (:func:`~jaxmpc.study.design_status`); ``sizes`` the sizes of the four study
-    axes (plant, x0, scenario, seed) and ``seeds`` the seed of each seed index."""
+    axes (plant, x0, scenario, seed), ``seeds`` the seed of each seed index, and
+    ``evaluation`` the line that names the evaluation cost's weights and their source
+    (:func:`~jaxmpc.study.evaluation_weights`)."""
 
     metrics: dict
     axes: dict
@@ -45,6 +47,7 @@ class StudyResults(NamedTuple):
     design_status: dict | None = None
     sizes: tuple | None = None
     seeds: np.ndarray | None = None
+    evaluation: str | None = None
 
     def save(self, path, trajectories: bool = True):
         """Write the results to one ``.npz`` file at ``path`` (``trajectories=False``:
@@ -66,7 +69,7 @@ class StudyResults(NamedTuple):
                 arrays[f"design_status.{i}"] = self.design_status[name]
         meta = {"format": FORMAT, "controllers": names, "axes": [list(self.axes[n]) for n in names],
                 "seconds": [self.seconds[n] for n in names], "trajectories": keep,
-                "sizes": None if self.sizes is None else list(self.sizes)}
+                "sizes": None if self.sizes is None else list(self.sizes), "evaluation": self.evaluation}
         np.savez_compressed(path, meta=np.array(json.dumps(meta)), **{k: np.asarray(v) for k, v in arrays.items()})
 
     @classmethod
@@ -89,7 +92,7 @@ class StudyResults(NamedTuple):
                        {name: data[f"design_status.{i}"] for i, name in enumerate(names)
                         if f"design_status.{i}" in data},
                        None if meta["sizes"] is None else tuple(meta["sizes"]),
-                       data["seeds"] if "seeds" in data else None)
+                       data["seeds"] if "seeds" in data else None, meta.get("evaluation"))
 
     def run_coordinates(self, name) -> dict:
         """Per run axis of controller ``name``, its coordinate: indices, the seed values

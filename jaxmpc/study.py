@@ -28,8 +28,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
+from ._checks import is_concrete
 from ._compile import jit, stable
-from .controllers import lqg_init, lqg_step, mpc_init, mpc_step
+from .controllers import MPCParams, lqg_init, lqg_step, mpc_init, mpc_step
 from .disturbances import RandomDisturbance, draw_for_seed
 from .model import LinearModel, Noise, validate_model
 from .plants import NonlinearPlants
@@ -286,10 +287,11 @@ class StudyShape(NamedTuple):
 
 def prepare_study(controllers: dict, plants, noise, setpoints, *, x0=None, disturbances=None, seeds=1,
                   combine="product", W_e=None, W_du=None, u_bounds=None, y_bounds=None, settle=None,
-                  chunk_size=None, du_bounds=None) -> tuple[StudyInputs, StudyShape]:
+                  chunk_size=None, du_bounds=None) -> tuple[StudyInputs, StudyShape, str]:
     """The arguments of :func:`run_study` checked before any tracing (each controller
     traced abstractly against the plants), as (:class:`StudyInputs`,
-    :class:`StudyShape`); :func:`~jaxmpc.closed_loop_objective` shares it."""
+    :class:`StudyShape`, the line naming the evaluation weights of
+    :func:`evaluation_weights`); :func:`~jaxmpc.closed_loop_objective` shares it."""
     plants, noise, setpoints, disturbances, x0, seeds, sizes, dtype = _validate_study(
         controllers, plants, noise, setpoints, x0, disturbances, seeds, combine, chunk_size)
     r, m = _linear(plants).C.shape[-2], _linear(plants).Gamma.shape[-1]
@@ -297,14 +299,50 @@ def prepare_study(controllers: dict, plants, noise, setpoints, *, x0=None, distu
     settle = max(1, steps // 10) if settle is None else _checks.check_positive_int("settle", settle)
     if settle > steps:
         raise ValueError(f"settle must be at most the number of steps ({steps}), got {settle}")
-    W_e = jnp.eye(r, dtype=dtype) if W_e is None else _checks.weight("W_e", W_e, r, dtype)
-    W_du = jnp.zeros((m, m), dtype) if W_du is None else _checks.weight("W_du", W_du, m, dtype)
+    W_e, W_du, evaluation = evaluation_weights(controllers, W_e, W_du, r, m, dtype)
     inputs = StudyInputs(plants, (covariance_sqrt(noise.R1), covariance_sqrt(noise.R2)), x0, setpoints, disturbances,
                          jnp.asarray(seeds, jnp.uint32), W_e, W_du, _bounds("u_bounds", u_bounds, m, dtype),
                          _bounds("y_bounds", y_bounds, r, dtype),
                          None if du_bounds is None else _bounds("du_bounds", du_bounds, m, dtype))
     runs = math.prod(sizes) if combine == "product" else max(sizes)
-    return inputs, StudyShape(sizes, combine, runs, settle)
+    return inputs, StudyShape(sizes, combine, runs, settle), evaluation
+
+
+def evaluation_weights(controllers: dict, W_e, W_du, r: int, m: int, dtype):
+    """The evaluation cost's weights (eq. 151) and a line that says where they came from.
+    Each one not given is that of the first conventional MPC among ``controllers`` whose
+    weights are the same in all its tunings (its w_e and w_Δu: the weights the user gave
+    its design), else I for W_e and 0 for W_du."""
+    source = None
+    for name, c in controllers.items():
+        params = design_params(c.params)
+        if isinstance(params, MPCParams) and is_concrete(params.weights.W_E):
+            W_E, W_U = np.asarray(params.weights.W_E), np.asarray(params.weights.W_U)
+            if c.tunings:
+                if not (np.all(W_E == W_E[:1]) and np.all(W_U == W_U[:1])):
+                    continue
+                W_E, W_U = W_E[0], W_U[0]
+            source = name, W_E[:r, :r], W_U[:m, :m]
+            break
+    parts = []
+    chosen = []
+    for label, given, size, fallback, index in (("W_e", W_e, r, np.eye(r), 1), ("W_du", W_du, m, np.zeros((m, m)), 2)):
+        if given is not None:
+            value, where = _checks.weight(label, given, size, dtype), "given"
+        elif source is not None:
+            value, where = jnp.asarray(source[index], dtype), f"{source[0]}'s design"
+        else:
+            value, where = jnp.asarray(fallback, dtype), "default"
+        chosen.append(value)
+        parts.append(f"{label} = {_matrix_text(value)} ({where})")
+    return chosen[0], chosen[1], "evaluation cost (eq. 151): " + ", ".join(parts)
+
+
+def _matrix_text(M) -> str:
+    M = np.asarray(M, np.float64)
+    if np.array_equal(M, np.diag(np.diag(M))):
+        return "diag(" + ", ".join(f"{v:.4g}" for v in np.diag(M)) + ")"
+    return np.array2string(M, precision=4, separator=", ").replace("\n", "")
 
 
 def run_chunk(flat, params, inputs: StudyInputs, *, step, init, shape: StudyShape, tunings, trajectories):
@@ -373,19 +411,21 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
     :class:`~jaxmpc.disturbances.RandomDisturbance` from which each run draws its own
     from its seed (:func:`~jaxmpc.disturbances.draw_for_seed`);
     ``x0`` (n,) or (X, n) plant initial states; ``seeds`` a count or a list of ints
-    (run noise comes from ``jax.random.PRNGKey(seed)``). The evaluation cost uses
-    ``W_e`` (r×r, identity by default) and ``W_du`` (m×m, zero by default) on the
-    controlled outputs; ``u_bounds``/``y_bounds`` ((low, high) per sample) and
-    ``du_bounds`` (on the moves Δu, none by default) are the limits whose violations are
-    counted; ``settle`` (default: the last tenth) the
-    window of the offset. ``chunk_size`` runs go through one compiled call at a time
-    (default: all), with a progress bar (tqdm, if installed) when there are several
-    chunks, unless ``progress=False``. ``devices`` (default ``jax.devices()``) shard
-    the run axis of each chunk.
+    (run noise comes from ``jax.random.PRNGKey(seed)``). The evaluation cost is eq. 151
+    on the controlled outputs with ``W_e`` (r×r) and ``W_du`` (m×m); by default those
+    of the first conventional MPC design among the controllers (the w_e and w_Δu given
+    to it), else I and 0 (:func:`evaluation_weights`; the summary says which);
+    ``u_bounds``/``y_bounds`` ((low, high) per sample) and ``du_bounds`` (on the moves
+    Δu, none by default) are the limits whose violations are counted; ``settle``
+    (default: the last tenth) the window of the offset. ``chunk_size`` runs go through
+    one compiled call at a time (default: all), with a progress bar (tqdm, if
+    installed) when there are several chunks, unless ``progress=False``. ``devices``
+    (default ``jax.devices()``) shard the run axis of each chunk.
     """
-    inputs, shape = prepare_study(controllers, plants, noise, setpoints, x0=x0, disturbances=disturbances,
-                                  seeds=seeds, combine=combine, W_e=W_e, W_du=W_du, u_bounds=u_bounds,
-                                  y_bounds=y_bounds, settle=settle, chunk_size=chunk_size, du_bounds=du_bounds)
+    inputs, shape, evaluation = prepare_study(
+        controllers, plants, noise, setpoints, x0=x0, disturbances=disturbances, seeds=seeds, combine=combine,
+        W_e=W_e, W_du=W_du, u_bounds=u_bounds, y_bounds=y_bounds, settle=settle, chunk_size=chunk_size,
+        du_bounds=du_bounds)
     devices = list(jax.devices() if devices is None else devices)
     runs = shape.runs
     study_axes = AXES if combine == "product" else ("run",)
@@ -431,15 +471,21 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
                         tuple(map(np.asarray, inputs.y_bounds)), seconds,
                         None if inputs.du_bounds is None else tuple(map(np.asarray, inputs.du_bounds)),
                         {name: s for name, s in statuses.items() if s is not None}, shape.sizes,
-                        np.asarray(inputs.seeds))
+                        np.asarray(inputs.seeds), evaluation)
+
+
+def design_params(params):
+    """A controller's design: its params, or the design inside a wrapped controller's
+    tuple (e.g. :func:`saturated`'s)."""
+    while isinstance(params, tuple) and not hasattr(params, "status") and params:
+        params = params[0]
+    return params
 
 
 def design_status(params):
-    """The design status codes of a controller's params (those of the design inside a
-    wrapped controller's tuple, e.g. :func:`saturated`'s), or None where there is none."""
-    while isinstance(params, tuple) and not hasattr(params, "status") and params:
-        params = params[0]
-    status = getattr(params, "status", None)
+    """The design status codes of a controller's params (:func:`design_params`), or None
+    where there is none."""
+    status = getattr(design_params(params), "status", None)
     return None if status is None else np.asarray(status)
 
 
@@ -463,6 +509,7 @@ class Summary(NamedTuple):
 
     rows: list
     controllers: tuple
+    evaluation: str = ""
 
     def records(self) -> list[dict]:
         keys = ("controller", "measure", "mean", "p5", "p50", "p95")
@@ -485,6 +532,8 @@ class Summary(NamedTuple):
                 _, _, mean, p5, _, p95 = cell[(c, measure)]
                 parts.append(f"{_fmt(mean)} [{_fmt(p5)}, {_fmt(p95)}]".rjust(30))
             lines.append(f"{measure:<{width}}" + "".join(parts))
+        if self.evaluation:
+            lines.append(self.evaluation)
         return "\n".join(lines)
 
 
@@ -531,7 +580,7 @@ def summarize(results: StudyResults) -> Summary:
                 continue
             p5, p50, p95 = np.percentile(values, [5, 50, 95])
             rows.append((name, measure, float(np.mean(values)), float(p5), float(p50), float(p95)))
-    return Summary(rows, tuple(results.metrics))
+    return Summary(rows, tuple(results.metrics), results.evaluation or "")
 
 
 OBSERVERS = ("applied", "commanded")

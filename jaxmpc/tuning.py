@@ -104,6 +104,9 @@ def closed_loop_objective(spec: dict, design: Callable, plants, noise, setpoints
     """θ ↦ J(θ) = mean over the runs of [cost + ``violation_weight`` · Σ_k (bound
     excess)²], the runs being those of :func:`~jaxmpc.run_study` with the same
     arguments. ``design(knobs)`` returns a :class:`~jaxmpc.Controller` (no tunings).
+    The evaluation weights ``W_e`` and ``W_du`` of eq. 151 not given are those of the
+    design at ``example_knobs`` when it is a conventional MPC (fixed while θ moves),
+    else I and 0.
     ``checkpoint=True`` recomputes each sample in the backward pass (memory ∝ steps
     instead of steps × controller internals). The inputs are checked once here, before
     any tracing, with ``design(example_knobs)`` (default: every knob 1, identity for
@@ -120,7 +123,7 @@ def closed_loop_objective(spec: dict, design: Callable, plants, noise, setpoints
         raise ValueError("design must return a Controller without tunings")
     if violation_weight < 0:
         raise ValueError(f"violation_weight must be non-negative, got {violation_weight}")
-    inputs, shape = _study.prepare_study({"design": example}, plants, noise, setpoints, x0=x0,
+    inputs, shape, _ = _study.prepare_study({"design": example}, plants, noise, setpoints, x0=x0,
                                          disturbances=disturbances, seeds=seeds, combine=combine, W_e=W_e,
                                          W_du=W_du, u_bounds=u_bounds, y_bounds=y_bounds, settle=settle,
                                          du_bounds=du_bounds)

@@ -80,12 +80,29 @@ def test_objective_gradients_match_finite_differences(design):
 
 
 def test_mpc_tuning_problem_has_active_input_and_output_constraints():
-    res = jm.run_study({"mpc": mpc({"wu": 0.1, "alpha": 0.8, "q": 0.01}, soft=False)},
-                       plants.quadruple_tank_family(2, 0.05), CASE.noise, SETPOINTS, seeds=2,
+    """... and its study, given no evaluation weights, costs the runs by eq. 151 with the
+    MPC design's w_e = I and w_Δu = 0.1 I (checked against the trajectories)."""
+    controller = mpc({"wu": 0.1, "alpha": 0.8, "q": 0.01}, soft=False)
+    res = jm.run_study({"mpc": controller}, plants.quadruple_tank_family(2, 0.05), CASE.noise, SETPOINTS, seeds=2,
                        trajectories=True)
     u, z = res.u["mpc"], res.z["mpc"]
     assert np.max(np.abs(u)) >= 1.5 - 1e-6  # an input at its bound
     assert np.max(z) >= 2.3 - 1e-3  # an output at its (hard) bound
+    e = z - SETPOINTS
+    du = np.diff(u, axis=-2, prepend=0.0)
+    cost = np.sum(e**2, axis=(-2, -1)) + 0.1 * np.sum(du**2, axis=(-2, -1))
+    np.testing.assert_allclose(res.metrics["mpc"].cost, cost, rtol=1e-10)
+    assert "W_e = diag(1, 1) (mpc's design), W_du = diag(0.1, 0.1) (mpc's design)" in jm.summarize(res).table()
+    # Given weights win; tunings with different weights are no source, nor is an LQG.
+    _, W_du, line = jm.study.evaluation_weights({"mpc": controller}, None, 0.5 * np.eye(2), 2, 2, np.float64)
+    np.testing.assert_array_equal(W_du, 0.5 * np.eye(2))
+    assert line.endswith("W_du = diag(0.5, 0.5) (given)")
+    other = mpc({"wu": 0.2, "alpha": 0.8, "q": 0.01}, soft=False)
+    tunings = jax.tree_util.tree_map(lambda *a: jnp.stack(a), controller.params, other.params)
+    controllers = {"lqg": lqg({"wu": 0.1, "alpha": 0.8, "q": 0.01}), "tuned": jm.mpc_controller(tunings, tunings=2)}
+    W_e, W_du, line = jm.study.evaluation_weights(controllers, None, None, 2, 2, np.float64)
+    np.testing.assert_array_equal(W_du, np.zeros((2, 2)))
+    assert "(default)" in line and "design" not in line
 
 
 def test_implicit_riccati_gradient_equals_unrolled_recursion():
