@@ -3,6 +3,7 @@ OSQP-in-a-Python-loop closed loop, and how the cost grows with p and n.
 
     python benchmarks/bench_study.py [--sizes 100,1000,10000] [--steps 100] [--float32]
     python benchmarks/bench_study.py --million      # 1,000,000 LQG runs x 200 steps, chunked
+    python benchmarks/bench_study.py --multihost [--runs 2000]   # 2 processes vs 1 (jax.distributed)
 
 Quadruple tank (n = 4, m = 2, r = 2), MPC p = 20, q = 5 with soft output bounds and hard
 u, Δu bounds (the main job's controller), Kalman predictor, noise, setpoint steps; and
@@ -11,10 +12,21 @@ compilation, the second is timed (compile = first − second). Peak memory is th
 high-water mark (ru_maxrss). The achieved floating-point rate counts the interior-point
 work per QP (forming and inverting the n_u × n_u system, two solves and the mat-vecs)
 over the measured iterations, against a large matrix product on this machine.
+
+``--multihost`` runs the MPC study of ``--runs`` runs in fresh processes: one process on
+one device, one process on two (forced host) devices, and two processes of one device
+each under ``jax.distributed`` (a coordinator on 127.0.0.1), and reports compile and run
+time and, for the two processes, the time to gather one chunk's metrics to every
+process (``study.gather``).
 """
 
 import argparse
+import json
+import os
 import resource
+import socket
+import subprocess
+import sys
 import time
 
 import jax
@@ -24,7 +36,13 @@ parser.add_argument("--sizes", default="100,1000,10000")
 parser.add_argument("--steps", type=int, default=100)
 parser.add_argument("--float32", action="store_true")
 parser.add_argument("--million", action="store_true")
+parser.add_argument("--multihost", action="store_true")
+parser.add_argument("--runs", type=int, default=2000)
+parser.add_argument("--worker", nargs=3, metavar=("PROCESS", "PROCESSES", "PORT"), help=argparse.SUPPRESS)
 args = parser.parse_args()
+if args.worker and int(args.worker[1]) > 1:
+    jax.distributed.initialize(f"127.0.0.1:{args.worker[2]}", num_processes=int(args.worker[1]),
+                               process_id=int(args.worker[0]))
 jax.config.update("jax_enable_x64", not args.float32)
 
 import jax.numpy as jnp  # noqa: E402
@@ -99,7 +117,54 @@ def osqp_reference(steps, runs=20):
     return per
 
 
+def worker():
+    """One configuration of --multihost: prints a JSON line (process 0)."""
+    mpc = {"MPC": study.mpc_controller(mpc_for(CASE.model))}
+    compile_s, run_s, res = timed_study(mpc, CASE.model, CASE.noise, args.runs, args.steps)
+    gather_s = 0.0
+    if jax.process_count() > 1:
+        mesh = jax.sharding.Mesh(np.array(jax.devices()), ("runs",))
+        sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("runs"))
+        metrics = np.zeros((args.runs, len(res.metrics["MPC"])))
+        spread = jax.make_array_from_callback(metrics.shape, sharding, lambda index: metrics[index])
+        study.gather(spread)
+        t0 = time.perf_counter()
+        study.gather(spread)
+        gather_s = time.perf_counter() - t0
+    if jax.process_index() == 0:
+        print(json.dumps({"devices": len(jax.devices()), "processes": jax.process_count(), "compile_s": compile_s,
+                          "run_s": run_s, "gather_s": gather_s,
+                          "mean_cost": float(np.mean(res.metrics["MPC"].cost))}), flush=True)
+
+
+def multihost():
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = str(probe.getsockname()[1])
+    base = [sys.executable, __file__, "--runs", str(args.runs), "--steps", str(args.steps)]
+    base += ["--float32"] if args.float32 else []
+    print(f"MPC study, {args.runs} runs x {args.steps} steps, fresh processes on this machine "
+          f"({os.cpu_count()} cores):")
+    print(f"{'configuration':<34}{'compile s':>10}{'run s':>8}{'us/run-step':>13}{'gather ms':>11}{'mean cost':>11}")
+    for label, processes, devices in (("1 process x 1 device", 1, 1), ("1 process x 2 devices", 1, 2),
+                                      ("2 processes x 1 device", 2, 1)):
+        env = dict(os.environ, JAX_PLATFORMS="cpu",
+                   XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+        procs = [subprocess.Popen(base + ["--worker", str(i), str(processes), port], env=env, text=True,
+                                  stdout=subprocess.PIPE) for i in range(processes)]
+        line = json.loads(procs[0].communicate(timeout=1200)[0].strip().splitlines()[-1])
+        for p in procs[1:]:
+            p.wait(timeout=600)
+        per = line["run_s"] / (args.runs * args.steps) * 1e6
+        print(f"{label:<34}{line['compile_s']:>10.1f}{line['run_s']:>8.2f}{per:>13.2f}"
+              f"{line['gather_s'] * 1e3:>11.2f}{line['mean_cost']:>11.4f}")
+
+
 def main():
+    if args.worker:
+        return worker()
+    if args.multihost:
+        return multihost()
     dtype = jnp.float32 if args.float32 else jnp.float64
     model, noise = CASE.model, CASE.noise
     if args.million:

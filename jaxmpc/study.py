@@ -11,9 +11,11 @@ and, per controller, over its tunings (T, a leading axis of its params). Each ru
 compiled once per controller and shape (the last partial chunk is padded), so a study
 larger than memory streams through the same executable and keeps only per-run metrics
 (and trajectories when asked for). The run axis of each chunk is sharded over the
-given devices (``jax.sharding``; every device by default); for several hosts start
-each process with ``jax.distributed.initialize()`` first, then ``jax.devices()``
-spans all hosts and the same call shards over them.
+given devices (``jax.sharding``; every device by default). For several hosts start
+each process with ``jax.distributed.initialize()`` first and make the same call in
+every process: ``jax.devices()`` then spans all hosts, each process runs its own
+devices' runs, and every process receives all results (the progress bar shows on
+process 0).
 """
 
 from __future__ import annotations
@@ -345,9 +347,19 @@ def _matrix_text(M) -> str:
     return np.array2string(M, precision=4, separator=", ").replace("\n", "")
 
 
-def run_chunk(flat, params, inputs: StudyInputs, *, step, init, shape: StudyShape, tunings, trajectories):
+def run_chunk(flat, params, inputs: StudyInputs, *, step, init, shape: StudyShape, tunings, trajectories,
+              mesh=None):
     """The runs numbered ``flat`` (tuning-major) of one controller: (metrics,), and the
-    controlled outputs and inputs when ``trajectories``; ``vmap`` over the runs."""
+    controlled outputs and inputs when ``trajectories``; ``vmap`` over the runs. With a
+    ``mesh`` (one axis, "runs"), each device maps over its own part of ``flat``
+    (``shard_map``): its solver loops then stop on its own runs' tests, with no
+    communication between devices or hosts inside the chunk."""
+    if mesh is not None:
+        local = functools.partial(run_chunk, step=step, init=init, shape=shape, tunings=tunings,
+                                  trajectories=trajectories)
+        spec = jax.sharding.PartitionSpec
+        return jax.shard_map(local, mesh=mesh, in_specs=(spec("runs"), spec(), spec()),
+                             out_specs=spec("runs"), check_vma=False)(flat, params, inputs)
     noise_sqrt = inputs.noise_sqrt
 
     def one(i):
@@ -383,7 +395,7 @@ def run_chunk(flat, params, inputs: StudyInputs, *, step, init, shape: StudyShap
 # runs together take at most QUICK_RUN_STEPS run-steps: there the compile saved outweighs
 # the slower run even for the costliest step (soft-output MPC; benchmarks/RESULTS.md).
 QUICK_RUN_STEPS = 50_000
-_CHUNK_STATIC = ("step", "init", "shape", "tunings", "trajectories")
+_CHUNK_STATIC = ("step", "init", "shape", "tunings", "trajectories", "mesh")
 _chunk_jits = {level: jit(run_chunk, level=level, static_argnames=_CHUNK_STATIC) for level in (0, 1)}
 
 
@@ -438,21 +450,18 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
         size = -(-size // len(devices)) * len(devices)
         chunks = -(-total // size)
         chunk_jit = _chunk_jit(total * inputs.setpoints.shape[1])
-        sharding = None
+        mesh = sharding = None
         if len(devices) > 1:
             mesh = jax.sharding.Mesh(np.array(devices), ("runs",))
             sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("runs"))
-        bar = progress_bar(chunks, f"study {name}", progress)
+        bar = progress_bar(chunks, f"study {name}", progress if jax.process_index() == 0 else False)
         outputs = []
         t0 = time.perf_counter()
         for j in range(chunks):
-            flat = np.arange(j * size, (j + 1) * size) % total  # the last chunk wraps (padding)
-            flat = jnp.asarray(flat, jnp.int32)
-            if sharding is not None:
-                flat = jax.device_put(flat, sharding)
-            out = chunk_jit(flat, c.params, inputs, step=c.step, init=c.init, shape=shape, tunings=c.tunings,
-                            trajectories=trajectories)
-            outputs.append(jax.tree_util.tree_map(np.asarray, out))
+            flat = (np.arange(j * size, (j + 1) * size) % total).astype(np.int32)  # the last chunk wraps (padding)
+            out = chunk_jit(run_numbers(flat, sharding), c.params, inputs, step=c.step, init=c.init, shape=shape,
+                            tunings=c.tunings, trajectories=trajectories, mesh=mesh)
+            outputs.append(gather(out))
             if bar is not None:
                 bar.update(1)
         if bar is not None:
@@ -472,6 +481,29 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
                         None if inputs.du_bounds is None else tuple(map(np.asarray, inputs.du_bounds)),
                         {name: s for name, s in statuses.items() if s is not None}, shape.sizes,
                         np.asarray(inputs.seeds), evaluation)
+
+
+def run_numbers(flat: np.ndarray, sharding):
+    """The chunk's run numbers as the compiled chunk takes them: on one device, or split
+    over ``sharding``'s devices, each process placing only its own devices' part (the
+    same numbers on every process, so it needs no communication)."""
+    if sharding is None:
+        return jnp.asarray(flat)
+    return jax.make_array_from_callback(flat.shape, sharding, lambda index: flat[index])
+
+
+def gather(tree):
+    """A chunk's outputs as NumPy arrays on this process: an output spread over several
+    processes' devices (``jax.distributed``) is gathered, so that every process
+    receives every run's outputs."""
+    def one(a):
+        if getattr(a, "is_fully_addressable", True):
+            return np.asarray(a)
+        from jax.experimental import multihost_utils
+
+        return multihost_utils.process_allgather(a, tiled=True)
+
+    return jax.tree_util.tree_map(one, tree)
 
 
 def design_params(params):

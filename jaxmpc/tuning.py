@@ -100,7 +100,7 @@ def _remat(step):
 def closed_loop_objective(spec: dict, design: Callable, plants, noise, setpoints, *, seeds=1,
                           x0=None, disturbances=None, combine="product", W_e=None, W_du=None,
                           u_bounds=None, y_bounds=None, violation_weight=0.0, settle=None, du_bounds=None,
-                          checkpoint=False, example_knobs=None) -> Callable:
+                          checkpoint=False, example_knobs=None, devices=None) -> Callable:
     """θ ↦ J(θ) = mean over the runs of [cost + ``violation_weight`` · Σ_k (bound
     excess)²], the runs being those of :func:`~jaxmpc.run_study` with the same
     arguments. ``design(knobs)`` returns a :class:`~jaxmpc.Controller` (no tunings).
@@ -112,7 +112,8 @@ def closed_loop_objective(spec: dict, design: Callable, plants, noise, setpoints
     any tracing, with ``design(example_knobs)`` (default: every knob 1, identity for
     "pd", 0.5 for "unit"). The returned function is pure and jitted (and jittable);
     use ``jax.value_and_grad`` on it, ideally inside :func:`jaxmpc.jit`, which compiles
-    the value and its gradient as one program.
+    the value and its gradient as one program. The runs are split over ``devices``
+    (default ``jax.devices()``: all hosts' under ``jax.distributed``), as in a study.
     """
     _check_knobs(spec)
     if example_knobs is None:
@@ -127,15 +128,19 @@ def closed_loop_objective(spec: dict, design: Callable, plants, noise, setpoints
                                          disturbances=disturbances, seeds=seeds, combine=combine, W_e=W_e,
                                          W_du=W_du, u_bounds=u_bounds, y_bounds=y_bounds, settle=settle,
                                          du_bounds=du_bounds)
-    flat = jnp.arange(shape.runs, dtype=jnp.int32)
+    devices = list(jax.devices() if devices is None else devices)
+    count = -(-shape.runs // len(devices)) * len(devices)  # padded to whole devices; the padding wraps
+    flat = np.arange(count, dtype=np.int32) % shape.runs
+    mesh = jax.sharding.Mesh(np.array(devices), ("runs",)) if len(devices) > 1 else None
+    padding = np.arange(count) >= shape.runs
 
     def objective(theta):
         c = design(to_knobs(spec, theta))
         step = _remat(c.step) if checkpoint else c.step
         metrics, = _study.run_chunk(flat, c.params, inputs, step=step, init=c.init, shape=shape, tunings=0,
-                                    trajectories=False)
+                                    trajectories=False, mesh=mesh)
         value = metrics.cost + violation_weight * metrics.squared_excess
-        valid = (metrics.fallbacks == 0) & jnp.isfinite(value)
+        valid = (metrics.fallbacks == 0) & jnp.isfinite(value) & ~padding
         return jnp.sum(jnp.where(valid, value, 0.0)) / jnp.maximum(jnp.sum(valid), 1)
 
     return jit(objective)

@@ -1,9 +1,11 @@
 """Monte Carlo studies: the vmapped study against a Python loop of single runs, chunking,
-sharding over forced host devices (in a subprocess), compile caching, the command
-line, the reference plants, and the errors for bad study inputs."""
+sharding over two processes' forced host devices (subprocesses under jax.distributed),
+compile caching, the command line, results on disk and in xarray, nonlinear plants, the
+reference plants, and the errors for bad study inputs."""
 
 import json
 import os
+import socket
 import subprocess
 import sys
 import textwrap
@@ -234,31 +236,63 @@ def test_summary_table_and_records(product_results):
     assert cost["p95"] == pytest.approx(np.percentile(values, 95))
 
 
-SHARDED = textwrap.dedent("""
+MULTIHOST = textwrap.dedent("""
+    import sys
     import jax
+    process, port = int(sys.argv[1]), sys.argv[2]
+    jax.distributed.initialize(f"127.0.0.1:{port}", num_processes=2, process_id=process)
     jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
     import numpy as np
     import jaxmpc as jm
-    from jaxmpc import plants, study
-    assert len(jax.devices()) == 4, jax.devices()
+    from jaxmpc import plants, study, tuning
+    assert jax.process_count() == 2 and len(jax.devices()) == 4, jax.devices()
     model = plants.quadruple_tank()
     C = np.asarray(model.C)
-    lqg = jm.lqg_design(model, C.T @ C, 0.1 * np.eye(2), jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2)), 0.9)
-    args = ({"lqg": study.lqg_controller(lqg)}, plants.quadruple_tank_family(3, 0.1),
-            jm.Noise(1e-3 * np.eye(4), 1e-4 * np.eye(2)), np.ones((20, 2)))
-    sharded = study.run_study(*args, seeds=5, chunk_size=8, progress=False)
-    single = study.run_study(*args, seeds=5, devices=jax.devices()[:1])
-    for a, b in zip(sharded.metrics["lqg"], single.metrics["lqg"]):
+    design = lambda k: study.lqg_controller(jm.lqg_design(model, C.T @ C, k["wu"] * jnp.eye(2),
+                                                          jm.Noise(0.01 * jnp.eye(4), 1e-3 * jnp.eye(2)), 0.9))
+    family, noise = plants.quadruple_tank_family(3, 0.1), jm.Noise(1e-3 * np.eye(4), 1e-4 * np.eye(2))
+    args = ({"lqg": design({"wu": 0.1})}, family, noise, np.ones((20, 2)))
+    # Both processes' devices, 8 runs a chunk (the last one padded), gathered to each process,
+    # against this process alone on one device.
+    spread = study.run_study(*args, seeds=5, chunk_size=8, progress=False, trajectories=True)
+    local = study.run_study(*args, seeds=5, devices=jax.local_devices()[:1], trajectories=True)
+    for a, b in zip(jax.tree_util.tree_leaves((spread.metrics, spread.u)),
+                    jax.tree_util.tree_leaves((local.metrics, local.u))):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
-    print("SHARDED OK")
+    # The tuning objective over the 4 devices (15 runs padded to 16): the mean cost, and
+    # its gradient against a central difference.
+    spec = {"wu": tuning.Knob("positive")}
+    objective = jax.jit(jax.value_and_grad(tuning.closed_loop_objective(spec, design, family, noise,
+                                                                        np.ones((20, 2)), seeds=5)))
+    theta = tuning.to_theta(spec, {"wu": 0.1})
+    value, grad = objective(theta)
+    np.testing.assert_allclose(np.asarray(value), np.mean(local.metrics["lqg"].cost), rtol=1e-12)
+    h = 1e-5
+    plus, minus = (np.asarray(objective({"wu": theta["wu"] + s})[0]) for s in (h, -h))
+    fd = (plus - minus) / (2 * h)
+    np.testing.assert_allclose(np.asarray(grad["wu"]), fd, rtol=1e-5)
+    print("MULTIHOST OK", process)
 """)
 
 
-def test_sharded_over_four_host_devices_equals_unsharded():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
-    out = subprocess.run([sys.executable, "-c", SHARDED], env=env, capture_output=True, text=True,
-                         timeout=300)
-    assert "SHARDED OK" in out.stdout, out.stderr[-2000:]
+def test_two_processes_with_two_devices_each_equal_one_process():
+    """jax.distributed on this machine: two CPU processes (a coordinator on 127.0.0.1),
+    each with two forced host devices, run the same study and tuning objective."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
+    workers = [subprocess.Popen([sys.executable, "-c", MULTIHOST, str(i), str(port)], env=env, text=True,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE) for i in range(2)]
+    try:
+        outputs = [w.communicate(timeout=300) for w in workers]
+    finally:
+        for w in workers:
+            w.kill()
+    for i, (out, err) in enumerate(outputs):
+        assert f"MULTIHOST OK {i}" in out, err[-3000:]
 
 
 def test_command_line_runs_end_to_end(tmp_path):
