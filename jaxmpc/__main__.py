@@ -5,9 +5,13 @@ plant, as one Monte Carlo study: ``--runs`` plants drawn with parametric uncerta
 around the nominal one, each with its own noise seed, a setpoint schedule that drives
 the inputs into their bounds. It prints the comparison table and writes the figures
 and ``summary.csv`` to ``--out``; ``--save`` also writes the study's results
-(``results.npz``, :meth:`~jaxmpc.StudyResults.load` reads it). ``--config FILE.json``
-sets the same options (``runs``, ``steps``, ``seed``, ``spread``, ``horizon``, ``out``,
-``float32``, ``save``) from a file.
+(``results.npz``, :meth:`~jaxmpc.StudyResults.load` reads it). ``--tune`` first tunes
+both designs' knobs (the weight on u or Δu, α, σ²) by gradient (L-BFGS, ``--tune-steps``)
+on one objective over training runs apart from the held-out ones, then compares the
+tuned pair beside the demo's on the held-out runs and draws the objective histories
+(``tuning.png``). ``--config FILE.json`` sets the same options (``runs``, ``steps``,
+``seed``, ``spread``, ``horizon``, ``out``, ``float32``, ``save``, ``tune``,
+``tune_steps``) from a file.
 
 ``design``: the batched LQG design demo (LQ gain + Kalman predictor for perturbed
 plants) against scipy.
@@ -35,41 +39,104 @@ import numpy as np
 
 LQG_NAME = "LQG (clipped u, du)"
 DEMO_DEFAULTS = dict(runs=1000, steps=100, seed=0, spread=0.05, horizon=20, out="jaxmpc-output",
-                     float32=False, save=False)
+                     float32=False, save=False, tune=False, tune_steps=10)
 
 
-def demo_study(runs: int, steps: int, seed: int, spread: float, horizon: int, trajectories=True):
-    """The main job's study: returns (results, summary)."""
+# The knobs of both designs: the input (LQG) or move (MPC) weight w, the innovation
+# filter α and the design's process-noise variance σ²; the demo's designs use these.
+DEMO_KNOBS = {"w": 0.1, "alpha": 0.9, "sigma2": 0.01}
+TUNE_TRAINING_RUNS = 32  # training runs of --tune (plants and seeds apart from the held-out ones)
+
+
+def demo_designs(horizon: int):
+    """(lqg, mpc): the demo's two controllers as functions of their knobs (DEMO_KNOBS),
+    traceable, so that --tune differentiates through them. The LQG sits behind an
+    actuator that clips its moves and inputs to MPC's bounds, its estimator fed the
+    applied input (anti-windup): the same limits for both."""
+    import jax.numpy as jnp
+
     import jaxmpc as jm
     from jaxmpc import plants, study
 
     case = plants.quadruple_tank_case()
-    model, noise = case.model, case.noise
-    C = np.asarray(model.C)
-    design_noise = jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2))
-    lqg = jm.lqg_design(model, C.T @ C, 0.1 * np.eye(2), design_noise, 0.9)
-    mpc = jm.mpc_design(model, design_noise, horizon, min(5, horizon), np.eye(2), 0.1 * np.eye(2), np.eye(2), 0.9,
-                        case.u_bounds, case.du_bounds, case.y_bounds)
+    C = jnp.asarray(case.model.C)
+    noise = lambda k: jm.Noise(k["sigma2"] * jnp.eye(4), 1e-3 * jnp.eye(2))  # noqa: E731
+
+    def lqg(k):
+        params = jm.lqg_design(case.model, C.T @ C, k["w"] * jnp.eye(2), noise(k), k["alpha"])
+        return study.saturated(study.lqg_controller(params), case.u_bounds, case.du_bounds)
+
+    def mpc(k):
+        params = jm.mpc_design(case.model, noise(k), horizon, min(5, horizon), jnp.eye(2), k["w"] * jnp.eye(2),
+                               jnp.eye(2), k["alpha"], case.u_bounds, case.du_bounds, case.y_bounds)
+        return study.mpc_controller(params, qp_method="dual")  # w > 0: a positive-definite Hessian
+
+    return lqg, mpc
+
+
+def demo_setpoints(steps: int):
     k = np.arange(steps)[:, None]
     setpoints = np.where(k >= steps // 10, np.array([2.0, 1.6]), 0.0)
-    setpoints = np.where(k >= steps // 2, np.array([-1.0, 0.5]), setpoints)
-    # The LQG behind an actuator that clips its moves and inputs to MPC's bounds, its
-    # estimator fed the applied input (anti-windup): the same limits for both. Both are
-    # costed by eq. 151 with MPC's weights (the study's default).
-    controllers = {LQG_NAME: study.saturated(study.lqg_controller(lqg), case.u_bounds, case.du_bounds),
-                   "MPC": study.mpc_controller(mpc)}
+    return np.where(k >= steps // 2, np.array([-1.0, 0.5]), setpoints)
+
+
+def demo_study(runs: int, steps: int, seed: int, spread: float, horizon: int, trajectories=True, tuned=None):
+    """The main job's study: returns (results, summary). ``tuned`` ({"LQG": knobs,
+    "MPC": knobs}, from :func:`tune_demo`) adds the tuned pair beside the demo's."""
+    from jaxmpc import plants, study
+
+    case = plants.quadruple_tank_case()
+    lqg, mpc = demo_designs(horizon)
+    controllers = {LQG_NAME: lqg(DEMO_KNOBS), "MPC": mpc(DEMO_KNOBS)}
+    if tuned is not None:
+        controllers.update({"LQG tuned": lqg(tuned["LQG"]), "MPC tuned": mpc(tuned["MPC"])})
     family = plants.quadruple_tank_family(runs, spread, seed)
-    results = study.run_study(controllers, family, noise, setpoints, seeds=np.arange(runs) + seed,
+    # Every controller is costed by eq. 151 with MPC's weights (the study's default).
+    results = study.run_study(controllers, family, case.noise, demo_setpoints(steps), seeds=np.arange(runs) + seed,
                               combine="zip", u_bounds=case.u_bounds,
                               du_bounds=case.du_bounds, y_bounds=case.y_bounds, trajectories=trajectories)
     return results, study.summarize(results)
 
 
+def tune_demo(steps: int, seed: int, spread: float, horizon: int, tune_steps: int) -> dict:
+    """--tune: both designs' knobs tuned by L-BFGS on one objective (eq. 151 with MPC's
+    weights, plus squared bound excess) over the same training runs, whose plants and
+    seeds are apart from the held-out study's. Returns {"LQG": result, "MPC": result}
+    (:class:`~jaxmpc.TuneResult`)."""
+    from jaxmpc import plants, tuning
+    from jaxmpc.tuning import Knob
+
+    case = plants.quadruple_tank_case()
+    spec = {"w": Knob("positive"), "alpha": Knob("unit"), "sigma2": Knob("positive")}
+    family = plants.quadruple_tank_family(TUNE_TRAINING_RUNS, spread, seed + 1)
+    seeds = np.arange(TUNE_TRAINING_RUNS) + 10**6 + seed
+    results = {}
+    for name, design in zip(("LQG", "MPC"), demo_designs(horizon)):
+        objective = tuning.closed_loop_objective(
+            spec, design, family, case.noise, demo_setpoints(steps), seeds=seeds, combine="zip",
+            W_e=np.eye(2), W_du=0.1 * np.eye(2), u_bounds=case.u_bounds, du_bounds=case.du_bounds,
+            y_bounds=case.y_bounds, violation_weight=10.0, example_knobs=DEMO_KNOBS)
+        results[name] = tuning.tune(spec, objective, [DEMO_KNOBS], steps=tune_steps, progress=False)
+    return results
+
+
 def run_main_job(options: dict) -> dict:
     out = pathlib.Path(options["out"])
+    tuned = histories = None
+    if options["tune"]:
+        t0 = time.perf_counter()
+        runs = tune_demo(options["steps"], options["seed"], options["spread"], options["horizon"],
+                         options["tune_steps"])
+        tuned = {name: {k: float(v[0]) for k, v in r.knobs.items()} for name, r in runs.items()}
+        histories = {name: r.history[:, 0] for name, r in runs.items()}
+        print(f"tuned on {TUNE_TRAINING_RUNS} training runs (other plants and seeds), {options['tune_steps']} L-BFGS "
+              f"steps, {time.perf_counter() - t0:.1f} s:")
+        for name, knobs in tuned.items():
+            text = ", ".join(f"{k} {DEMO_KNOBS[k]:.3g} -> {v:.3g}" for k, v in knobs.items())
+            print(f"  {name}: {text}; objective {histories[name][0]:.4g} -> {histories[name][-1]:.4g}")
     t0 = time.perf_counter()
     results, summary = demo_study(options["runs"], options["steps"], options["seed"],
-                                  options["spread"], options["horizon"])
+                                  options["spread"], options["horizon"], tuned=tuned)
     seconds = time.perf_counter() - t0
     print(f"LQG vs MPC on the quadruple tank: {options['runs']} runs x {options['steps']} steps, "
           f"{options['spread']:.0%} parameter spread, noise, u/du/y bounds "
@@ -88,6 +155,8 @@ def run_main_job(options: dict) -> dict:
         from jaxmpc import plots
 
         figures = plots.write_figures(results, out)
+        if histories is not None:
+            figures.append(plots.tuning_history(histories, out / "tuning.png"))
     except ImportError:
         print("matplotlib is not installed (pip install 'jaxmpc[plot]'): no figures written")
         figures = []
@@ -196,7 +265,7 @@ def _demo_options(args) -> dict:
         value = getattr(args, key, None)
         if value is not None and value is not False:
             options[key] = value
-    for key in ("runs", "steps", "horizon"):
+    for key in ("runs", "steps", "horizon", "tune_steps"):
         if not isinstance(options[key], int) or options[key] < 1:
             raise SystemExit(f"jaxmpc demo: {key} must be a positive integer, got {options[key]!r}")
     if options["steps"] < 10:
@@ -228,6 +297,11 @@ def main(argv=None) -> None:
     demo.add_argument("--float32", action="store_true", default=None, help="float32 instead of float64")
     demo.add_argument("--save", action="store_true", default=None,
                       help="also write the study's results to results.npz (StudyResults.load reads it)")
+    demo.add_argument("--tune", action="store_true", default=None,
+                      help="first tune both designs' knobs by gradient on training runs, then compare the "
+                           "tuned pair beside the demo's on the held-out runs")
+    demo.add_argument("--tune-steps", type=int, dest="tune_steps",
+                      help=f"L-BFGS steps of --tune (default {DEMO_DEFAULTS['tune_steps']})")
     demo.add_argument("--config", type=pathlib.Path, help="JSON file with any of the options above")
     demo.add_argument("--no-cache", action="store_true", help="no persistent compilation cache")
     design = sub.add_parser("design", help="batched LQG design demo against scipy")

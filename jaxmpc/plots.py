@@ -1,5 +1,6 @@
 """Figures of a study (matplotlib is optional: ``pip install 'jaxmpc[plot]'``), written
-as PNG files: trajectory bands, cost histograms, and constraint and QP activity."""
+as PNG files: trajectory bands, cost histograms, constraint and QP activity, and the
+objective history of a tuning run."""
 
 from __future__ import annotations
 
@@ -99,6 +100,20 @@ def constraint_activity(results: StudyResults, path) -> pathlib.Path:
         ax.bar(x + j * width, values, width, label=name)
     ax.set_xticks(x + width * (len(names) - 1) / 2, list(measures))
     ax.set_ylabel("fraction")
+    ax.legend()
+    return _save(fig, plt, path)
+
+
+def tuning_history(histories: dict, path) -> pathlib.Path:
+    """The objective over the L-BFGS steps of each tuned controller (``histories``: name
+    -> objective per step, e.g. one column of :attr:`~jaxmpc.TuneResult.history`)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for name, history in histories.items():
+        ax.plot(np.arange(len(history)), history, marker="o", label=name)
+    ax.set_xlabel("L-BFGS step")
+    ax.set_ylabel("objective (training runs)")
+    ax.set_yscale("log")
     ax.legend()
     return _save(fig, plt, path)
 

@@ -299,12 +299,13 @@ def test_command_line_runs_end_to_end(tmp_path):
     from jaxmpc.__main__ import main
 
     config = tmp_path / "config.json"
-    config.write_text(json.dumps({"runs": 3, "steps": 12, "horizon": 4}))
+    config.write_text(json.dumps({"runs": 3, "steps": 12, "horizon": 4, "tune_steps": 1}))
     # --no-cache: the session's cache stays
-    main(["demo", "--config", str(config), "--out", str(tmp_path / "out"), "--no-cache", "--save"])
-    for name in ("summary.csv", "bands.png", "cost.png", "constraints.png"):
+    main(["demo", "--config", str(config), "--out", str(tmp_path / "out"), "--no-cache", "--save", "--tune"])
+    for name in ("summary.csv", "bands.png", "cost.png", "constraints.png", "tuning.png"):
         assert (tmp_path / "out" / name).stat().st_size > 0
     saved = study.StudyResults.load(tmp_path / "out" / "results.npz")
+    assert list(saved.metrics) == ["LQG (clipped u, du)", "MPC", "LQG tuned", "MPC tuned"]
     assert all(met.cost.shape == (3,) for met in saved.metrics.values()) and saved.z is not None
     config.write_text(json.dumps({"runs": 3, "colour": "red"}))
     with pytest.raises(SystemExit, match="unknown option"):
