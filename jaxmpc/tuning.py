@@ -16,11 +16,14 @@ cost is not finite are left out of the mean, so they add nothing to the gradient
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
+from jax.flatten_util import ravel_pytree
 
 from . import study as _study
 from ._compile import jit, stable
@@ -161,51 +164,136 @@ class TuneResult(NamedTuple):
     evaluation_history: np.ndarray
 
 
+MEMORY = 10  # L-BFGS curvature pairs kept
+BACKTRACKS = 10  # halvings of the step a line search may take
+ARMIJO = 1e-4  # sufficient decrease: f(x + t d) <= f(x) + ARMIJO t ∇fᵀd
+
+
+class _LBFGS(NamedTuple):
+    """One start's L-BFGS state: the point, its value and gradient, the search direction
+    and trial step, the curvature pairs (a ring of MEMORY, ``stored`` of them, the newest
+    at ``newest``), and counters."""
+
+    x: jax.Array
+    value: jax.Array
+    grad: jax.Array
+    direction: jax.Array
+    step: jax.Array
+    S: jax.Array
+    Y: jax.Array
+    stored: jax.Array
+    newest: jax.Array
+    started: jax.Array
+    trials: jax.Array
+    evaluations: jax.Array
+    rejected: jax.Array
+
+
+def _two_loop(state: _LBFGS, g):
+    """−H g by the two-loop recursion over the stored pairs (H0 = sᵀy/yᵀy I)."""
+    order = (state.newest - jnp.arange(MEMORY)) % MEMORY  # newest first
+    valid = jnp.arange(MEMORY) < state.stored
+    rho = 1.0 / jnp.where(valid, jnp.sum(state.S[order] * state.Y[order], axis=1), 1.0)
+
+    def newest_first(i, carry):
+        q, alphas = carry
+        a = jnp.where(valid[i], rho[i] * state.S[order[i]] @ q, 0.0)
+        return q - a * state.Y[order[i]], alphas.at[i].set(a)
+
+    q, alphas = lax.fori_loop(0, MEMORY, newest_first, (g, jnp.zeros(MEMORY, g.dtype)))
+    s, y = state.S[state.newest], state.Y[state.newest]
+    r = q * jnp.where(state.stored > 0, (s @ y) / jnp.maximum(y @ y, jnp.finfo(g.dtype).tiny), 1.0)
+
+    def oldest_first(j, r):
+        i = MEMORY - 1 - j
+        beta = rho[i] * state.Y[order[i]] @ r
+        return r + jnp.where(valid[i], alphas[i] - beta, 0.0) * state.S[order[i]]
+
+    return -lax.fori_loop(0, MEMORY, oldest_first, r)
+
+
+def _trial(value_and_grad, s: _LBFGS, active):
+    """One evaluation of an L-BFGS step (the first: the start's own), for a start that
+    is ``active`` (else unchanged): (state, whether it is still active). A trial that is
+    not finite or does not decrease enough halves the step; after BACKTRACKS halvings
+    the step is given up (the point kept, the pairs dropped, the next direction the
+    steepest descent) and, where the last trial was not finite, counted as rejected."""
+    def trial(s: _LBFGS):
+        z = jnp.where(s.started, s.x + s.step * s.direction, s.x)
+        f, g = value_and_grad(z)
+        finite = jnp.isfinite(f) & jnp.all(jnp.isfinite(g))
+        decrease = finite & (f <= s.value + ARMIJO * s.step * (s.grad @ s.direction))
+        accept = ~s.started | decrease
+        give_up = s.started & ~decrease & (s.trials + 1 >= BACKTRACKS)
+        # Accepted: store the pair (where its curvature is positive), move, new direction.
+        pair_s, pair_y = z - s.x, g - s.grad
+        curved = s.started & accept & (pair_s @ pair_y > 1e-10 * jnp.linalg.norm(pair_s) * jnp.linalg.norm(pair_y))
+        newest = jnp.where(curved, (s.newest + 1) % MEMORY, s.newest)
+        S = jnp.where(curved, s.S.at[newest].set(pair_s), s.S)
+        Y = jnp.where(curved, s.Y.at[newest].set(pair_y), s.Y)
+        stored = jnp.where(give_up, 0, jnp.minimum(s.stored + curved, MEMORY))
+        x, f_new, g_new = (jnp.where(accept, a, b) for a, b in ((z, s.x), (f, s.value), (g, s.grad)))
+        moved = s._replace(x=x, value=f_new, grad=g_new, S=S, Y=Y, stored=stored, newest=newest)
+        fresh = ~s.started | give_up  # steepest descent, scaled to a unit first step
+        direction = jnp.where(fresh, -g_new, _two_loop(moved, g_new))
+        first = jnp.minimum(1.0, 1.0 / jnp.maximum(jnp.linalg.norm(g_new), jnp.finfo(g.dtype).tiny))
+        done = accept | give_up
+        return moved._replace(
+            direction=jnp.where(done, direction, s.direction),
+            step=jnp.where(done, jnp.where(fresh, first, 1.0), 0.5 * s.step),
+            started=jnp.ones_like(s.started), trials=jnp.where(done, 0, s.trials + 1),
+            evaluations=s.evaluations + 1, rejected=s.rejected + (give_up & ~finite)), done
+
+    new, done = trial(s)
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, s), active & ~done
+
+
 def tune(spec: dict, objective: Callable, starts: list[dict], *, steps: int = 20,
          progress: bool | None = None) -> TuneResult:
     """Minimise ``objective`` (from :func:`closed_loop_objective`) from each knob set in
-    ``starts`` with L-BFGS (jaxopt, behind this one function), all starts vmapped in one
-    compiled step. A step whose objective or gradient is not finite is rejected: that
-    start keeps its previous point and the rejection is counted. ``best`` is the index
+    ``starts`` with L-BFGS (two-loop recursion over the last MEMORY pairs, a
+    backtracking Armijo line search), all starts vmapped in one compiled program, one
+    evaluation of the objective and its gradient, called once per trial point. A step whose trials stay non-finite (or
+    do not decrease) through BACKTRACKS halvings is given up: that start keeps its
+    previous point, and a non-finite one is counted as rejected. ``best`` is the index
     of the start with the lowest final objective.
     """
-    import jaxopt
-
     if not starts:
         raise ValueError("starts must hold at least one dict of knob values")
     steps = int(steps)
     if steps < 1:
         raise ValueError(f"steps must be at least 1, got {steps}")
     thetas = [to_theta(spec, s) for s in starts]
-    theta = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *thetas)
-    solver = jaxopt.LBFGS(fun=objective, maxiter=steps, linesearch="backtracking", maxls=10)
-    state = jax.jit(jax.vmap(solver.init_state))(theta)
+    _, unravel = ravel_pytree(thetas[0])
+    x = jnp.stack([ravel_pytree(t)[0] for t in thetas])
+    value_and_grad = jax.value_and_grad(lambda z: objective(unravel(z)))
+    count, size = x.shape
+    zero, zeros = jnp.zeros(count, x.dtype), jnp.zeros((count, MEMORY, size), x.dtype)
+    ints = jnp.zeros(count, jnp.int32)
+    state = _LBFGS(x, zero, jnp.zeros_like(x), jnp.zeros_like(x), zero, zeros, zeros, ints, ints,
+                   jnp.zeros(count, bool), ints, ints, ints)
+    trial = jax.jit(jax.vmap(partial(_trial, value_and_grad)))
 
-    @jax.jit
-    @jax.vmap
-    def update(theta, state):
-        new_theta, new_state = solver.update(theta, state)
-        finite = jnp.isfinite(new_state.value) & jnp.all(jnp.stack(
-            [jnp.all(jnp.isfinite(g)) for g in jax.tree_util.tree_leaves(new_state.grad)]))
-        keep = lambda new, old: jnp.where(finite, new, old)  # noqa: E731
-        return (jax.tree_util.tree_map(keep, new_theta, theta),
-                jax.tree_util.tree_map(keep, new_state, state), ~finite)
+    def advance(state):  # until every start's step is done: one compiled evaluation a trial
+        active = jnp.ones(count, bool)
+        while np.any(active):
+            state, active = trial(state, active)
+        return state
 
-    history = [np.asarray(state.value)]
-    rejected = np.zeros(len(starts), int)
-    evaluations = [np.ones(len(starts), int)]
+    state = advance(state)
+    history, evaluations = [np.asarray(state.value)], [np.asarray(state.evaluations)]
     bar = _study.progress_bar(steps, "tune", progress, unit="step")
     for _ in range(steps):
-        theta, state, bad = update(theta, state)
-        rejected += np.asarray(bad)
+        state = advance(state)
         history.append(np.asarray(state.value))
-        evaluations.append(np.asarray(state.num_grad_eval) + 1)  # + the initial evaluation
+        evaluations.append(np.asarray(state.evaluations))
         if bar is not None:
             bar.update(1)
             bar.set_postfix(objective=f"{float(np.min(history[-1])):.5g}")
     if bar is not None:
         bar.close()
     history, evaluations = np.stack(history), np.stack(evaluations)
+    theta = jax.vmap(unravel)(state.x)
     knobs = jax.vmap(lambda t: to_knobs(spec, t))(theta)
-    return TuneResult(theta, knobs, history, rejected, evaluations[-1], int(np.argmin(history[-1])),
-                      evaluations)
+    return TuneResult(theta, knobs, history, np.asarray(state.rejected), evaluations[-1],
+                      int(np.argmin(history[-1])), evaluations)

@@ -135,6 +135,24 @@ def test_failed_runs_are_left_out_of_value_and_gradient():
         np.testing.assert_allclose(g3[k], g2[k], rtol=1e-10)
 
 
+def test_lbfgs_reaches_the_rosenbrock_minimum_and_rejects_non_finite_steps():
+    """tune's L-BFGS on the 4-D Rosenbrock function (minimum at x = 1) from two starts in
+    one call, and on a function that is NaN off its start point: every step is given up
+    and counted, and the start is kept."""
+    spec = {"x": Knob("real", (4,))}
+    rosen = lambda t: jnp.sum(100 * (t["x"][1:] - t["x"][:-1] ** 2) ** 2 + (1 - t["x"][:-1]) ** 2)  # noqa: E731
+    starts = [{"x": np.array([-1.2, 1.0, -1.2, 1.0])}, {"x": np.array([0.5, 0.5, 0.5, 0.5])}]
+    result = tuning.tune(spec, rosen, starts, steps=80, progress=False)
+    np.testing.assert_allclose(result.knobs["x"], np.ones((2, 4)), atol=1e-6)
+    assert np.all(np.diff(result.history, axis=0) <= 1e-12) and np.all(result.rejected == 0)
+    start = np.array([0.3, -0.2, 0.1, 0.4])
+    nowhere = lambda t: jnp.sum(t["x"] ** 2) + jnp.where(jnp.any(t["x"] != start), jnp.nan, 0.0)  # noqa: E731
+    stuck = tuning.tune(spec, nowhere, [{"x": start}], steps=3, progress=False)
+    assert stuck.rejected[0] == 3 and np.all(stuck.history == np.sum(start ** 2))
+    np.testing.assert_array_equal(stuck.knobs["x"][0], start)
+    assert stuck.evaluations[0] == 1 + 3 * tuning.BACKTRACKS
+
+
 def test_tune_lowers_the_objective_from_a_poor_start():
     obj = objective(lqg)
     starts = [{"wu": 5.0, "alpha": 0.99, "q": 1e-4}, {"wu": 0.01, "alpha": 0.3, "q": 1.0}]
