@@ -390,7 +390,10 @@ def mpc_step(params: MPCParams, state: MPCState, y, r, *, qp_method="auto"):
     U_f = argmin ½ Uᵀ H U + F(k)ᵀ U  s.t. the rows of eq. 194            (182–194)
     u(k) = first move of U_f;  x̂(k+1|k) = Φ x̂ + Γ u(k) + L e(k)           (45)
 
-    with R(k) the reference trajectory of eq. 163 (r(k) itself for γ = 0). The QP is warm-started from the previous plan
+    with R(k) the reference trajectory of eq. 163 (r(k) itself for γ = 0), or, given
+    ``r`` as a (p, r) array of the setpoints ahead r(k+1…k+p) (setpoint preview:
+    :func:`~jaxmpc.closed_loop`'s ``preview``, :func:`~jaxmpc.mpc_controller`'s),
+    R(k) = those setpoints (γ is not applied to a preview). The QP is warm-started from the previous plan
     shifted by one move. If it fails, ``info.fallback`` is set and the previous plan,
     shifted, is applied, or before any QP has solved the unconstrained move (and
     ``info.unplanned``), either clipped to the Δu and u bounds; u(k) is never NaN. ``qp_method`` is
@@ -410,7 +413,7 @@ def _qp_vectors(params: MPCParams, x_hat, e_f, u_prev, r, y):
     signals: the step forms them as one product (:func:`~jaxmpc._linalg.affine`) in
     place of seven products with the prediction matrices and the bounds'
     concatenations."""
-    R = reference_trajectory(r, y, params.gamma, params.prediction.S_x.shape[0] // r.shape[0])
+    R = reference(params, r, y)
     F = linear_term(params, x_hat, e_f, u_prev, R)
     rows = params.output_rows
     lower, upper = mpc_constraint_bounds(params.prediction, x_hat, e_f, u_prev, params.u_bounds, params.du_bounds,
@@ -418,6 +421,18 @@ def _qp_vectors(params: MPCParams, x_hat, e_f, u_prev, r, y):
     if params.soft:
         F, lower, upper = soften_qp_vectors(F, lower, upper, params.f_slack, rows.shape[0])
     return F, lower, upper
+
+
+def reference(params: MPCParams, r, y):
+    """R(k) over the horizon: eq. 163 from the setpoint r(k), or a (p, r) preview of the
+    setpoints ahead stacked as it is."""
+    outputs = params.C.shape[0]
+    p = params.prediction.S_x.shape[0] // outputs
+    if r.ndim == 2:
+        if r.shape != (p, outputs):
+            raise ValueError(f"a setpoint preview must have shape ({p}, {outputs}) (p, r), got {r.shape}")
+        return r.reshape(-1)
+    return reference_trajectory(r, y, params.gamma, p)
 
 
 def solve_move_plan(params, state: MPCState, e, F, lower, upper, qp_method="auto"):
@@ -491,7 +506,7 @@ def mpc_unconstrained_step(params: tuple[MPCParams, MPCGains], state: MPCState, 
     """:func:`mpc_step` without constraints: the closed-form law of eq. 187."""
     mpc, gains = params
     e, e_f = innovation(mpc, state, y)
-    R = reference_trajectory(r, y, mpc.gamma, mpc.prediction.S_x.shape[0] // r.shape[0])
+    R = reference(mpc, r, y)
     u = gains.G_u @ state.u_prev - gains.G_x @ state.x_hat + gains.G_eta @ e_f + gains.G_r @ R
     x_hat = predicted_state(mpc, state, u, e)
     info = MPCInfo(e, jnp.int32(Status.SOLVED), jnp.int32(0), jnp.array(False), jnp.zeros((), u.dtype),

@@ -62,7 +62,7 @@ def _signal(name, value, steps, size) -> int:
 
 def closed_loop(plant: LinearModel, step: Callable, params, state, x0, setpoints, *, w=None,
                 v=None, disturbances=None, plant_step: Callable | None = None,
-                plant_output: Callable | None = None) -> Trajectory:
+                plant_output: Callable | None = None, preview: int = 0) -> Trajectory:
     """Run plant and controller for ``len(setpoints)`` samples:
 
     y(k) = C̃ x(k) + v(k);  u(k), state = step(params, state, y(k), r(k));
@@ -72,8 +72,11 @@ def closed_loop(plant: LinearModel, step: Callable, params, state, x0, setpoints
     replaces the linear maps: ``plant_step(x, u, d) -> x(k+1)`` (before w(k) is added;
     d(k) is None without disturbances) and ``plant_output(x) -> y`` (before v(k)); both
     must be traceable JAX functions, and ``plant`` still gives the state size, dtype and
-    the linear map where one is not replaced. Pure and traceable: ``vmap`` it over
-    plants, initial states, parameters and noise.
+    the linear map where one is not replaced. With ``preview`` = P > 0 the controller
+    receives, in place of r(k), the setpoints ahead, r(k+1…k+P) as a (P, r) array (the
+    last setpoint repeated past the end): the setpoint preview of
+    :func:`~jaxmpc.mpc_step`. Pure and traceable: ``vmap`` it over plants, initial
+    states, parameters and noise.
     """
     n, r = plant.Phi.shape[-1], plant.C.shape[0]
     steps = _signal("setpoints", setpoints, None, plant.controlled.shape[0])
@@ -94,6 +97,11 @@ def closed_loop(plant: LinearModel, step: Callable, params, state, x0, setpoints
     advance = linear_step if plant_step is None else plant_step
     output = (lambda x: plant.C @ x) if plant_output is None else plant_output
 
+    preview = _checks.check_positive_int("preview", preview) if preview else 0
+    ahead = setpoints
+    if preview:  # row k: r(k+1), ..., r(k+P)
+        ahead = setpoints[np.minimum(np.arange(steps)[:, None] + 1 + np.arange(preview)[None, :], steps - 1)]
+
     def sample(carry, inputs):
         x, ctrl = carry
         r, w_k, v_k, d_k = inputs
@@ -103,7 +111,7 @@ def closed_loop(plant: LinearModel, step: Callable, params, state, x0, setpoints
 
     # Under vmap over runs the carry varies once a step has seen the run's inputs.
     carry = batched_like((jnp.asarray(x0, dtype), state), x0, setpoints, w, v, disturbances)
-    _, (x, y, u, info) = lax.scan(sample, carry, (setpoints, w, v, disturbances))
+    _, (x, y, u, info) = lax.scan(sample, carry, (ahead, w, v, disturbances))
     return Trajectory(x, y, u, setpoints, info)
 
 

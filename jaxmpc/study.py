@@ -51,13 +51,15 @@ COMBINE = ("product", "zip")
 
 class Controller(NamedTuple):
     """A controller for a study: ``step(params, state, y, r) -> (u, state, info)``,
-    ``init(params) -> state``, its ``params`` and the number of tunings stacked on a
-    leading axis of ``params`` (0 for a single design)."""
+    ``init(params) -> state``, its ``params``, the number of tunings stacked on a
+    leading axis of ``params`` (0 for a single design), and ``preview`` (P > 0: ``r`` is
+    the (P, r) array of the setpoints ahead, :func:`~jaxmpc.closed_loop`'s ``preview``)."""
 
     step: Callable
     init: Callable
     params: object
     tunings: int = 0
+    preview: int = 0
 
 
 def lqg_controller(params, tunings: int = 0) -> Controller:
@@ -66,7 +68,7 @@ def lqg_controller(params, tunings: int = 0) -> Controller:
     return Controller(lqg_step, lqg_init, params, tunings)
 
 
-def mpc_controller(params, tunings: int = 0, qp_method: str = "auto") -> Controller:
+def mpc_controller(params, tunings: int = 0, qp_method: str = "auto", *, preview: bool = False) -> Controller:
     """The conventional MPC of :func:`~jaxmpc.mpc_design` or the state-space MPC of
     :func:`~jaxmpc.state_space_mpc_design` (params stacked over ``tunings`` designs if
     nonzero). ``qp_method`` is :func:`~jaxmpc.qp_solve`'s ``method``, decided here:
@@ -75,12 +77,18 @@ def mpc_controller(params, tunings: int = 0, qp_method: str = "auto") -> Control
     tuning objective cannot be checked, so there "auto" is "ipm"; pass "dual" where the
     Hessian is positive definite for every knob value (a Δu weight w_Δu ≻ 0 makes it so,
     H ⪰ 2 Λᵀ W_Δu Λ with Λ invertible, eq. 183): the objective then compiles without
-    the interior point and ADMM, in far less time."""
+    the interior point and ADMM, in far less time. ``preview=True`` gives the
+    conventional MPC the setpoints ahead over its horizon instead of r(k) alone
+    (:func:`~jaxmpc.mpc_step`)."""
     if qp_method == "auto":
         qp_method = "dual" if definite_setup(params.qp) else "ipm"
     if isinstance(params, StateSpaceMPCParams):
+        if preview:
+            raise ValueError("preview is for the conventional MPC (mpc_design); the state-space MPC's targets "
+                             "follow r(k)")
         return Controller(_with_qp_method(state_space_mpc_step, qp_method), state_space_mpc_init, params, tunings)
-    return Controller(_with_qp_method(mpc_step, qp_method), mpc_init, params, tunings)
+    horizon = params.prediction.S_x.shape[-2] // params.C.shape[-2]
+    return Controller(_with_qp_method(mpc_step, qp_method), mpc_init, params, tunings, horizon if preview else 0)
 
 
 @stable
@@ -230,7 +238,8 @@ def _check_controller(name, c: Controller, plants, setpoints, dtype):
         lead = {np.shape(a)[0] for a in jax.tree_util.tree_leaves(c.params)} if c.tunings else {c.tunings}
         if c.tunings and lead != {c.tunings}:
             raise ValueError(f"params must have a leading axis of {c.tunings} tunings, got {sorted(lead)}")
-        u = jax.eval_shape(lambda p, y, s: c.step(p, c.init(p), y, s)[0], params, y, setpoints[0, 0])
+        ref = jnp.zeros((c.preview, r), dtype) if c.preview else setpoints[0, 0]
+        u = jax.eval_shape(lambda p, y, s: c.step(p, c.init(p), y, s)[0], params, y, ref)
     except (TypeError, ValueError, IndexError) as err:
         raise ValueError(f"controllers[{name!r}] does not fit the plants ({m} inputs, {r} outputs): "
                          f"{err}") from None
@@ -348,15 +357,16 @@ def _matrix_text(M) -> str:
 
 
 def run_chunk(flat, params, inputs: StudyInputs, *, step, init, shape: StudyShape, tunings, trajectories,
-              mesh=None):
+              mesh=None, preview=0):
     """The runs numbered ``flat`` (tuning-major) of one controller: (metrics,), and the
-    controlled outputs and inputs when ``trajectories``; ``vmap`` over the runs. With a
+    controlled outputs and inputs when ``trajectories``; ``vmap`` over the runs; the
+    controller sees ``preview`` setpoints ahead (:func:`~jaxmpc.closed_loop`). With a
     ``mesh`` (one axis, "runs"), each device maps over its own part of ``flat``
     (``shard_map``): its solver loops then stop on its own runs' tests, with no
     communication between devices or hosts inside the chunk."""
     if mesh is not None:
         local = functools.partial(run_chunk, step=step, init=init, shape=shape, tunings=tunings,
-                                  trajectories=trajectories)
+                                  trajectories=trajectories, preview=preview)
         spec = jax.sharding.PartitionSpec
         return jax.shard_map(local, mesh=mesh, in_specs=(spec("runs"), spec(), spec()),
                              out_specs=spec("runs"), check_vma=False)(flat, params, inputs)
@@ -381,7 +391,8 @@ def run_chunk(flat, params, inputs: StudyInputs, *, step, init, shape: StudyShap
             d = draw_for_seed(inputs.disturbances, inputs.seeds[k], steps)
         else:
             d = None if inputs.disturbances is None else inputs.disturbances[s]
-        traj = closed_loop(plant, step, ctrl, init(ctrl), inputs.x0[x], r, w=w, v=v, disturbances=d, **dynamics)
+        traj = closed_loop(plant, step, ctrl, init(ctrl), inputs.x0[x], r, w=w, v=v, disturbances=d,
+                           preview=preview, **dynamics)
         Cr = plant.controlled
         metrics = closed_loop_metrics(traj, Cr, inputs.W_e, inputs.W_du, inputs.u_bounds, inputs.y_bounds,
                                       shape.settle, du_bounds=inputs.du_bounds)
@@ -395,7 +406,7 @@ def run_chunk(flat, params, inputs: StudyInputs, *, step, init, shape: StudyShap
 # runs together take at most QUICK_RUN_STEPS run-steps: there the compile saved outweighs
 # the slower run even for the costliest step (soft-output MPC; benchmarks/RESULTS.md).
 QUICK_RUN_STEPS = 50_000
-_CHUNK_STATIC = ("step", "init", "shape", "tunings", "trajectories", "mesh")
+_CHUNK_STATIC = ("step", "init", "shape", "tunings", "trajectories", "mesh", "preview")
 _chunk_jits = {level: jit(run_chunk, level=level, static_argnames=_CHUNK_STATIC) for level in (0, 1)}
 
 
@@ -460,7 +471,7 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
         for j in range(chunks):
             flat = (np.arange(j * size, (j + 1) * size) % total).astype(np.int32)  # the last chunk wraps (padding)
             out = chunk_jit(run_numbers(flat, sharding), c.params, inputs, step=c.step, init=c.init, shape=shape,
-                            tunings=c.tunings, trajectories=trajectories, mesh=mesh)
+                            tunings=c.tunings, trajectories=trajectories, mesh=mesh, preview=c.preview)
             outputs.append(gather(out))
             if bar is not None:
                 bar.update(1)

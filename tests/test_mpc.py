@@ -32,9 +32,10 @@ def _run(params, plant=None, steps=80, setpoint=(0.5, -0.3), disturbances=None):
                                 jnp.zeros(4), setpoints, disturbances=disturbances)
 
 
-def _reference_loop(params, steps, setpoint, solve, gamma=0.0):
+def _reference_loop(params, steps, setpoint, solve, gamma=0.0, preview=False):
     """The same closed loop in NumPy: predictions from the definitions (eqs. 172–184),
-    the setpoint trajectory from the recursion of eq. 163."""
+    the setpoint trajectory from the recursion of eq. 163, or with ``preview`` the
+    setpoints r(k+1…k+p) themselves (the last one held past the end)."""
     Phi, Gamma, C, L = (np.asarray(M) for M in (params.Phi, params.Gamma, params.C, params.L))
     S_x, S_u, S_d, Lam, Lam0 = (np.asarray(M) for M in params.prediction[:5])
     W_E_blk, W_U_blk = (np.asarray(M) for M in params.weights)
@@ -48,9 +49,10 @@ def _reference_loop(params, steps, setpoint, solve, gamma=0.0):
         e_f = 0.9 * e_f + 0.1 * e
         free = S_x @ x_hat + S_d @ e_f
         x_r, R = np.zeros(2), []
-        for _ in range(P):  # eq. 163, x_r(k|k) = 0
+        for j in range(1, P + 1):  # eq. 163, x_r(k|k) = 0
             x_r = gamma * x_r + (1 - gamma) * (r - y)
-            R.append(y + x_r)
+            ahead = np.array(setpoint) if min(k + j, steps - 1) >= 5 else np.zeros(2)
+            R.append(ahead if preview else y + x_r)
         F = -2 * (S_u.T @ W_E_blk @ (np.concatenate(R) - free) + Lam.T @ W_U_blk @ Lam0 @ u_prev)
         U = solve(H, F, free, u_prev)
         u = U[:2]
@@ -203,6 +205,29 @@ def test_input_blocking_shrinks_the_plan_and_matches_osqp():
     ref = _reference_loop(params, steps, (0.5, -0.3), osqp_solve)
     np.testing.assert_allclose(traj.u, ref, atol=1e-6)
     assert np.any(np.isclose(np.abs(np.asarray(traj.u)), 0.4, atol=1e-9))  # input bounds active
+
+
+def test_setpoint_preview_matches_a_numpy_loop_and_acts_before_the_step():
+    """closed_loop(preview=p) hands mpc_step r(k+1…k+p): the moves equal the NumPy loop
+    whose R is those setpoints and start before the setpoint step (at k = 5; without
+    preview the plant sits at rest until then), and a study of
+    mpc_controller(preview=True) runs the same loop."""
+    params = _params()
+    steps = 30
+    setpoints = jnp.where(jnp.arange(steps)[:, None] >= 5, jnp.array((0.5, -0.3)), 0.0)
+    traj = simulate.closed_loop(quadruple_tank(), controllers.mpc_step, params, controllers.mpc_init(params),
+                                jnp.zeros(4), setpoints, preview=P)
+    ref = _reference_loop(params, steps, (0.5, -0.3), lambda H, F, free, u_prev: -np.linalg.solve(H, F),
+                          preview=True)
+    np.testing.assert_allclose(traj.u, ref, rtol=1e-6, atol=1e-8)
+    assert np.all(np.abs(np.asarray(traj.u[:4])) > 1e-3)  # moving ahead of the step
+    quiet = jm.Noise(np.zeros((4, 4)), np.zeros((2, 2)))
+    res = jm.run_study({"mpc": jm.mpc_controller(params, preview=True)}, quadruple_tank(), quiet, setpoints,
+                       trajectories=True)
+    np.testing.assert_allclose(res.u["mpc"][0, 0, 0, 0], traj.u, rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError, match="a setpoint preview must have shape"):
+        simulate.closed_loop(quadruple_tank(), controllers.mpc_step, params, controllers.mpc_init(params),
+                             jnp.zeros(4), setpoints, preview=P - 1)
 
 
 def test_reference_filter_of_eq_163_in_the_unconstrained_law():
