@@ -181,7 +181,9 @@ class MPCParams(NamedTuple):
     sizes, factor) is computed once here and carried through the loop. ``gamma`` holds
     the reference-filter constants of eq. 163 (0: the setpoint itself). ``terminal`` is
     the terminal state weight of eq. 155 (:mod:`jaxmpc.terminal`) when the design
-    computed it, else None (an r×r w∞ in W_E).
+    computed it, else None (an r×r w∞ in W_E). ``Gamma_m`` is Γd of measured
+    disturbances fed forward (None without): the prediction's S_d then has their
+    columns after S_η's, d(k) = [e_f(k); d_m(k)].
     """
 
     Phi: jax.Array
@@ -199,6 +201,7 @@ class MPCParams(NamedTuple):
     f_slack: jax.Array
     status: jax.Array
     terminal: TerminalCost | None = None
+    Gamma_m: jax.Array | None = None
 
     @property
     def soft(self) -> bool:
@@ -220,9 +223,11 @@ def innovation(params, state, y):
     return e, params.alpha * state.e_f + (1.0 - params.alpha) * e
 
 
-def predicted_state(params, state, u, e):
-    """x̂(k+1|k) = Φ x̂(k|k−1) + Γ u(k) + L e(k)  (eq. 45)."""
-    return params.Phi @ state.x_hat + params.Gamma @ u + params.L @ e
+def predicted_state(params, state, u, e, d_m=None):
+    """x̂(k+1|k) = Φ x̂(k|k−1) + Γ u(k) + L e(k)  (eq. 45), + Γd d_m(k) for a measured
+    disturbance d_m (eq. 6)."""
+    x_next = params.Phi @ state.x_hat + params.Gamma @ u + params.L @ e
+    return x_next if d_m is None else x_next + params.Gamma_m @ d_m
 
 
 def window_rows(rows: int, soft: bool, total: int) -> np.ndarray:
@@ -269,7 +274,7 @@ class MPCInfo(NamedTuple):
 
 def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int, q: int | None, w_e, w_du,
                w_inf, alpha, u_bounds, du_bounds, y_bounds, *, blocks=None, p1=1, gamma=0.0,
-               soft_outputs=True, slack_weight=1e2) -> MPCParams:
+               soft_outputs=True, slack_weight=1e2, feedforward=False) -> MPCParams:
     """Design conventional MPC: Kalman predictor gain L (eqs. 46–47), predictions with
     the innovation bias (eqs. 172–174), weights (178–179), the QP Hessian (183) and
     constraint rows (194, corrected) with its set-up. Bounds are (low, high) pairs per
@@ -298,7 +303,15 @@ def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int,
     (eqs. 142–145) driven by its raw innovation e_a(k) (α = 0), with the augmented
     Kalman gain (eqs. 110–113, corrected).
 
+    ``feedforward=True`` measures the disturbances d of the model's Γd (a
+    :class:`~jaxmpc.LinearModel` with ``Gamma_d``): the estimator adds Γd d(k) (eq. 6),
+    the predictions hold d(k) over the horizon (eqs. 6–7 with d known: S_m =
+    [C Σ_{i<j} Φⁱ Γd] beside S_η), and so do the targets; :func:`mpc_step` then takes
+    ``d=d(k)`` (:func:`~jaxmpc.closed_loop`'s ``measured=True``).
+
     Called eagerly, the design is one compiled program (its inputs are checked first)."""
+    if feedforward and (not isinstance(model, LinearModel) or model.Gamma_d is None):
+        raise ValueError("feedforward=True needs a LinearModel with Gamma_d (the measured disturbances' input)")
     est = estimator_model(model, noise, alpha, "mpc_design")[0]
     m, r = est.m, est.r
     _checks.weight("w_e", w_e, r, est.Phi.dtype)
@@ -312,11 +325,12 @@ def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int,
         _checks.check_bounds(name, pair, size)
     blocks = None if blocks is None else tuple(int(b) for b in blocks)
     return _mpc_design_jit(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bounds, gamma,
-                           slack_weight, p=p, q=q, blocks=blocks, p1=p1, soft_outputs=bool(soft_outputs))
+                           slack_weight, p=p, q=q, blocks=blocks, p1=p1, soft_outputs=bool(soft_outputs),
+                           feedforward=bool(feedforward))
 
 
 def _mpc_design(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bounds, gamma, slack_weight, *,
-                p, q, blocks, p1, soft_outputs) -> MPCParams:
+                p, q, blocks, p1, soft_outputs, feedforward) -> MPCParams:
     augmented = isinstance(model, AugmentedModel)
     model, noise, Gamma_beta, _ = estimator_model(model, noise, alpha, "mpc_design")
     kf = solve_kalman_predictor(model.Phi, model.C, noise.R1, noise.R2, noise.R12)
@@ -325,10 +339,18 @@ def _mpc_design(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bo
     else:
         pred = innovation_bias_prediction(model.Phi, model.Gamma, model.C, p, q, blocks=blocks, L=kf.L)
     dtype = model.Phi.dtype
+    Gamma_m = jnp.asarray(model.Gamma_d, dtype) if feedforward else None
+    disturbance_gain = kf.L  # how d(k) enters the state predictions: L e_f, and Γd d_m when measured
+    if feedforward:  # S_m = [C Σ_{i<j} Φⁱ Γd] beside S_η
+        S_m = state_prediction(model.Phi, model.Gamma, Gamma_m, p, q, blocks=blocks).S_d
+        S_m = (jnp.kron(jnp.eye(p, dtype=dtype), model.C) @ S_m)
+        pred = pred._replace(S_d=jnp.concatenate([pred.S_d, S_m], axis=1))
+        disturbance_gain = jnp.concatenate([kf.L, Gamma_m], axis=1)
     terminal = None
     if w_inf is None:
         n = Gamma_beta.shape[0]
-        state_pred = state_prediction(model.Phi, model.Gamma, kf.L, p, q, blocks=blocks, first_step_only=augmented)
+        state_pred = state_prediction(model.Phi, model.Gamma, disturbance_gain, p, q, blocks=blocks,
+                                      first_step_only=augmented)
         terminal = terminal_cost_design(model.Phi[:n, :n], model.Gamma[:n], model.C[:, :n], jnp.asarray(w_e, dtype),
                                         jnp.asarray(w_du, dtype), state_pred, pred.expand)
         w_inf = jnp.zeros((model.r, model.r), dtype)  # the terminal cost holds the stage at k+p
@@ -338,8 +360,8 @@ def _mpc_design(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bo
     A = mpc_constraint_matrix(pred, rows)
     u_bounds, du_bounds, y_bounds = (tuple(jnp.asarray(b, dtype) for b in pair)
                                      for pair in (u_bounds, du_bounds, y_bounds))
-    zeros_x, zeros_r, zeros_m = jnp.zeros(model.n, dtype), jnp.zeros(model.r, dtype), jnp.zeros(model.m, dtype)
-    lower, upper = mpc_constraint_bounds(pred, zeros_x, zeros_r, zeros_m, u_bounds, du_bounds, y_bounds, rows)
+    zeros_x, zeros_d, zeros_m = (jnp.zeros(size, dtype) for size in (model.n, pred.S_d.shape[1], model.m))
+    lower, upper = mpc_constraint_bounds(pred, zeros_x, zeros_d, zeros_m, u_bounds, du_bounds, y_bounds, rows)
     n_y = rows.shape[0]
     f_slack = jnp.zeros(H.shape[0], dtype)
     if soft_outputs:
@@ -350,7 +372,7 @@ def _mpc_design(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bo
     gamma = jnp.broadcast_to(jnp.asarray(gamma, dtype), (model.r,))
     status = kf.status if terminal is None else jnp.maximum(kf.status, terminal.status)
     return MPCParams(model.Phi, model.Gamma, model.C, kf.L, alpha, gamma, pred, weights, setup,
-                     u_bounds, du_bounds, y_bounds, f_slack, status, terminal)
+                     u_bounds, du_bounds, y_bounds, f_slack, status, terminal, Gamma_m)
 
 
 def move_hessian(pred: Prediction, weights: MPCWeights, terminal: TerminalCost | None):
@@ -365,10 +387,12 @@ def linear_term(params: MPCParams, x_hat, d, u_prev, R):
     if params.terminal is None:
         return F
     r = params.C.shape[0]
-    return F + terminal_linear_term(params.terminal, params.Phi, params.Gamma, params.C, params.L, x_hat, d, R[-r:])
+    gain = params.L if params.Gamma_m is None else jnp.concatenate([params.L, params.Gamma_m], axis=1)
+    return F + terminal_linear_term(params.terminal, params.Phi, params.Gamma, params.C, gain, x_hat, d, R[-r:])
 
 
-_mpc_design_jit = jit(_mpc_design, level=0, static_argnames=("p", "q", "blocks", "p1", "soft_outputs"))
+_mpc_design_jit = jit(_mpc_design, level=0, static_argnames=("p", "q", "blocks", "p1", "soft_outputs",
+                                                              "feedforward"))
 
 
 def mpc_init(params: MPCParams, x_hat0=None, u_prev=None) -> MPCState:
@@ -383,7 +407,7 @@ def mpc_init(params: MPCParams, x_hat0=None, u_prev=None) -> MPCState:
                     jnp.array(False))
 
 
-def mpc_step(params: MPCParams, state: MPCState, y, r, *, qp_method="auto"):
+def mpc_step(params: MPCParams, state: MPCState, y, r, *, qp_method="auto", d=None):
     """One sample of conventional MPC:
 
     e(k) = y(k) − C x̂(k|k−1);  e_f(k) = α e_f(k−1) + (1 − α) e(k)        (44, 95)
@@ -399,13 +423,29 @@ def mpc_step(params: MPCParams, state: MPCState, y, r, *, qp_method="auto"):
     ``info.unplanned``), either clipped to the Δu and u bounds; u(k) is never NaN. ``qp_method`` is
     :func:`~jaxmpc.qp_solve`'s ``method``: with "auto", a design that is a constant of
     the traced loop (closed over, as in the README) and has a positive-definite Hessian
-    compiles the dual active-set method alone, a fraction of the program.
+    compiles the dual active-set method alone, a fraction of the program. A design with
+    ``feedforward`` takes the measured disturbance ``d`` = d(k) (eqs. 6–7 with d known).
     """
     e, e_f = innovation(params, state, y)
-    F, lower, upper = affine(partial(_qp_vectors, params), state.x_hat, e_f, state.u_prev, r, y)
+    disturbance = _disturbance_signal(params, e_f, d)
+    F, lower, upper = affine(partial(_qp_vectors, params), state.x_hat, disturbance, state.u_prev, r, y)
     u, state, info = solve_move_plan(params, state, e, F, lower, upper, qp_method)
-    x_hat = predicted_state(params, state, u, e)
+    x_hat = predicted_state(params, state, u, e, d)
     return u, state._replace(x_hat=x_hat, e_f=e_f, u_prev=u), info
+
+
+def _disturbance_signal(params: MPCParams, e_f, d):
+    """The d(k) of the predictions: e_f(k), or [e_f(k); d_m(k)] with feedforward."""
+    if (params.Gamma_m is None) != (d is None):
+        raise ValueError("a design with feedforward=True takes the measured disturbance d=d(k); "
+                         "one without takes none" if d is None else
+                         "d (a measured disturbance) was given but the design has no feedforward")
+    if d is None:
+        return e_f
+    d = jnp.asarray(d, e_f.dtype)
+    if d.shape != (params.Gamma_m.shape[1],):
+        raise ValueError(f"d must have shape ({params.Gamma_m.shape[1]},) (the columns of Gamma_d), got {d.shape}")
+    return jnp.concatenate([e_f, d])
 
 
 def _qp_vectors(params: MPCParams, x_hat, e_f, u_prev, r, y):
@@ -472,12 +512,14 @@ def _unconstrained_first_move(setup: QPSetup, F, m: int):
 
 class MPCGains(NamedTuple):
     """Unconstrained MPC as linear feedback, eq. 187:
-    u(k) = G_u u(k−1) − G_x x̂(k|k−1) + G_η e_f(k) + G_r R(k)."""
+    u(k) = G_u u(k−1) − G_x x̂(k|k−1) + G_η e_f(k) + G_r R(k) (+ G_m d_m(k), the measured
+    disturbances of a design with feedforward; None without)."""
 
     G_u: jax.Array
     G_x: jax.Array
     G_eta: jax.Array
     G_r: jax.Array
+    G_m: jax.Array | None = None
 
 
 def mpc_unconstrained_gains(params: MPCParams) -> MPCGains:
@@ -494,21 +536,27 @@ def _unconstrained_gains(params: MPCParams) -> MPCGains:
     m, r, n = pred.Lambda0.shape[1], params.C.shape[0], params.Phi.shape[0]
     first_rows = jnp.linalg.solve(H, jnp.eye(H.shape[0], dtype=H.dtype))[:m]
     dtype = H.dtype
-    signals = (jnp.zeros(n, dtype), jnp.zeros(r, dtype), jnp.zeros(m, dtype), jnp.zeros(pred.S_x.shape[0], dtype))
+    signals = (jnp.zeros(n, dtype), jnp.zeros(pred.S_d.shape[1], dtype), jnp.zeros(m, dtype),
+               jnp.zeros(pred.S_x.shape[0], dtype))
     J_x, J_d, J_u, J_R = jax.jacfwd(partial(linear_term, params), argnums=(0, 1, 2, 3))(*signals)
-    return MPCGains(-first_rows @ J_u, first_rows @ J_x, -first_rows @ J_d, -first_rows @ J_R)
+    G_d = -first_rows @ J_d
+    return MPCGains(-first_rows @ J_u, first_rows @ J_x, G_d[:, :r], -first_rows @ J_R,
+                    None if params.Gamma_m is None else G_d[:, r:])
 
 
 _gains_jit = jit(_unconstrained_gains, level=0)
 
 
-def mpc_unconstrained_step(params: tuple[MPCParams, MPCGains], state: MPCState, y, r):
+def mpc_unconstrained_step(params: tuple[MPCParams, MPCGains], state: MPCState, y, r, *, d=None):
     """:func:`mpc_step` without constraints: the closed-form law of eq. 187."""
     mpc, gains = params
     e, e_f = innovation(mpc, state, y)
     R = reference(mpc, r, y)
     u = gains.G_u @ state.u_prev - gains.G_x @ state.x_hat + gains.G_eta @ e_f + gains.G_r @ R
-    x_hat = predicted_state(mpc, state, u, e)
+    _disturbance_signal(mpc, e_f, d)  # d fits the design
+    if d is not None:
+        u = u + gains.G_m @ d
+    x_hat = predicted_state(mpc, state, u, e, d)
     info = MPCInfo(e, jnp.int32(Status.SOLVED), jnp.int32(0), jnp.array(False), jnp.zeros((), u.dtype),
                    jnp.array(False))
     return u, state._replace(x_hat=x_hat, e_f=e_f, u_prev=u), info

@@ -62,7 +62,7 @@ def _signal(name, value, steps, size) -> int:
 
 def closed_loop(plant: LinearModel, step: Callable, params, state, x0, setpoints, *, w=None,
                 v=None, disturbances=None, plant_step: Callable | None = None,
-                plant_output: Callable | None = None, preview: int = 0) -> Trajectory:
+                plant_output: Callable | None = None, preview: int = 0, measured: bool = False) -> Trajectory:
     """Run plant and controller for ``len(setpoints)`` samples:
 
     y(k) = C̃ x(k) + v(k);  u(k), state = step(params, state, y(k), r(k));
@@ -75,7 +75,9 @@ def closed_loop(plant: LinearModel, step: Callable, params, state, x0, setpoints
     the linear map where one is not replaced. With ``preview`` = P > 0 the controller
     receives, in place of r(k), the setpoints ahead, r(k+1…k+P) as a (P, r) array (the
     last setpoint repeated past the end): the setpoint preview of
-    :func:`~jaxmpc.mpc_step`. Pure and traceable: ``vmap`` it over plants, initial
+    :func:`~jaxmpc.mpc_step`. With ``measured``, the controller measures the disturbances:
+    it is called as ``step(params, state, y, r, d=d(k))`` (the feedforward of
+    :func:`~jaxmpc.mpc_design`). Pure and traceable: ``vmap`` it over plants, initial
     states, parameters and noise.
     """
     n, r = plant.Phi.shape[-1], plant.C.shape[0]
@@ -89,6 +91,8 @@ def closed_loop(plant: LinearModel, step: Callable, params, state, x0, setpoints
     _signal("v", v, steps, r)
     if disturbances is not None:
         _signal("disturbances", disturbances, steps, None if plant.Gamma_d is None else plant.Gamma_d.shape[1])
+    elif measured:
+        raise ValueError("measured=True feeds the disturbances to the controller: give disturbances")
 
     def linear_step(x, u, d):
         x_next = plant.Phi @ x + plant.Gamma @ u
@@ -106,7 +110,7 @@ def closed_loop(plant: LinearModel, step: Callable, params, state, x0, setpoints
         x, ctrl = carry
         r, w_k, v_k, d_k = inputs
         y = output(x) + v_k
-        u, ctrl, info = step(params, ctrl, y, r)
+        u, ctrl, info = step(params, ctrl, y, r, d=d_k) if measured else step(params, ctrl, y, r)
         return (advance(x, u, d_k) + w_k, ctrl), (x, y, u, info)
 
     # Under vmap over runs the carry varies once a step has seen the run's inputs.

@@ -52,14 +52,16 @@ COMBINE = ("product", "zip")
 class Controller(NamedTuple):
     """A controller for a study: ``step(params, state, y, r) -> (u, state, info)``,
     ``init(params) -> state``, its ``params``, the number of tunings stacked on a
-    leading axis of ``params`` (0 for a single design), and ``preview`` (P > 0: ``r`` is
-    the (P, r) array of the setpoints ahead, :func:`~jaxmpc.closed_loop`'s ``preview``)."""
+    leading axis of ``params`` (0 for a single design), ``preview`` (P > 0: ``r`` is
+    the (P, r) array of the setpoints ahead, :func:`~jaxmpc.closed_loop`'s ``preview``)
+    and ``measured`` (the step takes the disturbances, ``d=d(k)``: feedforward)."""
 
     step: Callable
     init: Callable
     params: object
     tunings: int = 0
     preview: int = 0
+    measured: bool = False
 
 
 def lqg_controller(params, tunings: int = 0) -> Controller:
@@ -88,7 +90,8 @@ def mpc_controller(params, tunings: int = 0, qp_method: str = "auto", *, preview
                              "follow r(k)")
         return Controller(_with_qp_method(state_space_mpc_step, qp_method), state_space_mpc_init, params, tunings)
     horizon = params.prediction.S_x.shape[-2] // params.C.shape[-2]
-    return Controller(_with_qp_method(mpc_step, qp_method), mpc_init, params, tunings, horizon if preview else 0)
+    return Controller(_with_qp_method(mpc_step, qp_method), mpc_init, params, tunings, horizon if preview else 0,
+                      params.Gamma_m is not None)
 
 
 @stable
@@ -162,6 +165,8 @@ def _validate_study(controllers, plants, noise, setpoints, x0, disturbances, see
             raise ValueError(f"combine='zip' needs axes of one length (or 1): "
                              f"{dict(zip(AXES, sizes))}")
     for name, c in controllers.items():
+        if c.measured and disturbances is None:
+            raise ValueError(f"controllers[{name!r}] measures the disturbances (feedforward): give disturbances")
         _check_controller(name, c, linear, setpoints, dtype)
     return plants, Noise(R1, R2), setpoints, disturbances, x0, seeds, sizes, dtype
 
@@ -239,7 +244,11 @@ def _check_controller(name, c: Controller, plants, setpoints, dtype):
         if c.tunings and lead != {c.tunings}:
             raise ValueError(f"params must have a leading axis of {c.tunings} tunings, got {sorted(lead)}")
         ref = jnp.zeros((c.preview, r), dtype) if c.preview else setpoints[0, 0]
-        u = jax.eval_shape(lambda p, y, s: c.step(p, c.init(p), y, s)[0], params, y, ref)
+        if c.measured and plants.Gamma_d is None:
+            raise ValueError("it measures disturbances, but the plants have no Gamma_d")
+        d = jax.ShapeDtypeStruct((plants.Gamma_d.shape[-1],), dtype) if c.measured else None
+        signals = {"d": d} if c.measured else {}
+        u = jax.eval_shape(lambda p, y, s, kw: c.step(p, c.init(p), y, s, **kw)[0], params, y, ref, signals)
     except (TypeError, ValueError, IndexError) as err:
         raise ValueError(f"controllers[{name!r}] does not fit the plants ({m} inputs, {r} outputs): "
                          f"{err}") from None
@@ -357,16 +366,17 @@ def _matrix_text(M) -> str:
 
 
 def run_chunk(flat, params, inputs: StudyInputs, *, step, init, shape: StudyShape, tunings, trajectories,
-              mesh=None, preview=0):
+              mesh=None, preview=0, measured=False):
     """The runs numbered ``flat`` (tuning-major) of one controller: (metrics,), and the
     controlled outputs and inputs when ``trajectories``; ``vmap`` over the runs; the
-    controller sees ``preview`` setpoints ahead (:func:`~jaxmpc.closed_loop`). With a
+    controller sees ``preview`` setpoints ahead and, if ``measured``, the disturbances
+    (:func:`~jaxmpc.closed_loop`). With a
     ``mesh`` (one axis, "runs"), each device maps over its own part of ``flat``
     (``shard_map``): its solver loops then stop on its own runs' tests, with no
     communication between devices or hosts inside the chunk."""
     if mesh is not None:
         local = functools.partial(run_chunk, step=step, init=init, shape=shape, tunings=tunings,
-                                  trajectories=trajectories, preview=preview)
+                                  trajectories=trajectories, preview=preview, measured=measured)
         spec = jax.sharding.PartitionSpec
         return jax.shard_map(local, mesh=mesh, in_specs=(spec("runs"), spec(), spec()),
                              out_specs=spec("runs"), check_vma=False)(flat, params, inputs)
@@ -392,7 +402,7 @@ def run_chunk(flat, params, inputs: StudyInputs, *, step, init, shape: StudyShap
         else:
             d = None if inputs.disturbances is None else inputs.disturbances[s]
         traj = closed_loop(plant, step, ctrl, init(ctrl), inputs.x0[x], r, w=w, v=v, disturbances=d,
-                           preview=preview, **dynamics)
+                           preview=preview, measured=measured, **dynamics)
         Cr = plant.controlled
         metrics = closed_loop_metrics(traj, Cr, inputs.W_e, inputs.W_du, inputs.u_bounds, inputs.y_bounds,
                                       shape.settle, du_bounds=inputs.du_bounds)
@@ -406,7 +416,7 @@ def run_chunk(flat, params, inputs: StudyInputs, *, step, init, shape: StudyShap
 # runs together take at most QUICK_RUN_STEPS run-steps: there the compile saved outweighs
 # the slower run even for the costliest step (soft-output MPC; benchmarks/RESULTS.md).
 QUICK_RUN_STEPS = 50_000
-_CHUNK_STATIC = ("step", "init", "shape", "tunings", "trajectories", "mesh", "preview")
+_CHUNK_STATIC = ("step", "init", "shape", "tunings", "trajectories", "mesh", "preview", "measured")
 _chunk_jits = {level: jit(run_chunk, level=level, static_argnames=_CHUNK_STATIC) for level in (0, 1)}
 
 
@@ -471,7 +481,8 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
         for j in range(chunks):
             flat = (np.arange(j * size, (j + 1) * size) % total).astype(np.int32)  # the last chunk wraps (padding)
             out = chunk_jit(run_numbers(flat, sharding), c.params, inputs, step=c.step, init=c.init, shape=shape,
-                            tunings=c.tunings, trajectories=trajectories, mesh=mesh, preview=c.preview)
+                            tunings=c.tunings, trajectories=trajectories, mesh=mesh, preview=c.preview,
+                            measured=c.measured)
             outputs.append(gather(out))
             if bar is not None:
                 bar.update(1)
@@ -639,13 +650,13 @@ class Actuator(NamedTuple):
     du_high: jax.Array
 
 
-def _saturated_step(params, state, y, r, *, step, observer):
+def _saturated_step(params, state, y, r, *, step, observer, **signals):
     """u(k) = clip(u_c(k), u(k−1) + Δu_low, u(k−1) + Δu_high), then clipped to the input
     bounds; with observer "applied" the controller's prediction x̂(k+1|k), formed with
     its command u_c, is moved to the applied u: + Γ (u − u_c) (eq. 45 is linear in u)."""
     inner, actuator = params
     inner_state, u_prev = state
-    u_command, inner_state, info = step(inner, inner_state, y, r)
+    u_command, inner_state, info = step(inner, inner_state, y, r, **signals)
     u = jnp.clip(u_command, u_prev + actuator.du_low, u_prev + actuator.du_high)
     u = jnp.clip(u, actuator.low, actuator.high)
     if observer == "applied":
@@ -688,7 +699,7 @@ def saturated(controller: Controller, u_bounds, du_bounds=None, *, observer: str
     if controller.tunings:
         actuator = jax.tree_util.tree_map(lambda b: jnp.broadcast_to(b, (controller.tunings,) + b.shape), actuator)
     return Controller(_saturating(controller.step, observer), _init_inner(controller.init),
-                      (controller.params, actuator), controller.tunings)
+                      (controller.params, actuator), controller.tunings, controller.preview, controller.measured)
 
 
 @stable

@@ -141,7 +141,7 @@ def closed_loop_objective(spec: dict, design: Callable, plants, noise, setpoints
         c = design(to_knobs(spec, theta))
         step = _remat(c.step) if checkpoint else c.step
         metrics, = _study.run_chunk(flat, c.params, inputs, step=step, init=c.init, shape=shape, tunings=0,
-                                    trajectories=False, mesh=mesh, preview=c.preview)
+                                    trajectories=False, mesh=mesh, preview=c.preview, measured=c.measured)
         value = metrics.cost + violation_weight * metrics.squared_excess
         valid = (metrics.fallbacks == 0) & jnp.isfinite(value) & ~padding
         return jnp.sum(jnp.where(valid, value, 0.0)) / jnp.maximum(jnp.sum(valid), 1)

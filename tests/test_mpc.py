@@ -32,12 +32,18 @@ def _run(params, plant=None, steps=80, setpoint=(0.5, -0.3), disturbances=None):
                                 jnp.zeros(4), setpoints, disturbances=disturbances)
 
 
-def _reference_loop(params, steps, setpoint, solve, gamma=0.0, preview=False):
+def _reference_loop(params, steps, setpoint, solve, gamma=0.0, preview=False, Gamma_d=None, disturbances=None):
     """The same closed loop in NumPy: predictions from the definitions (eqs. 172–184),
     the setpoint trajectory from the recursion of eq. 163, or with ``preview`` the
-    setpoints r(k+1…k+p) themselves (the last one held past the end)."""
+    setpoints r(k+1…k+p) themselves (the last one held past the end); with ``Gamma_d``
+    the measured ``disturbances`` d(k) enter plant, estimator and predictions (held over
+    the horizon: block j of S_m is C Σ_{i<j} Φⁱ Γd)."""
     Phi, Gamma, C, L = (np.asarray(M) for M in (params.Phi, params.Gamma, params.C, params.L))
     S_x, S_u, S_d, Lam, Lam0 = (np.asarray(M) for M in params.prediction[:5])
+    S_d = S_d[:, :C.shape[0]]  # S_η (a feedforward design keeps S_m beside it)
+    n_d = 0 if Gamma_d is None else Gamma_d.shape[1]
+    Gamma_d = np.zeros((Phi.shape[0], 0)) if Gamma_d is None else np.asarray(Gamma_d)
+    S_m = np.vstack([C @ sum(np.linalg.matrix_power(Phi, i) for i in range(j)) @ Gamma_d for j in range(1, P + 1)])
     W_E_blk, W_U_blk = (np.asarray(M) for M in params.weights)
     H = 2 * (S_u.T @ W_E_blk @ S_u + Lam.T @ W_U_blk @ Lam)
     x, x_hat, e_f, u_prev = np.zeros(4), np.zeros(4), np.zeros(2), np.zeros(2)
@@ -47,7 +53,8 @@ def _reference_loop(params, steps, setpoint, solve, gamma=0.0, preview=False):
         y = C @ x
         e = y - C @ x_hat
         e_f = 0.9 * e_f + 0.1 * e
-        free = S_x @ x_hat + S_d @ e_f
+        d = np.asarray(disturbances[k]) if n_d else np.zeros(0)
+        free = S_x @ x_hat + S_d @ e_f + S_m @ d
         x_r, R = np.zeros(2), []
         for j in range(1, P + 1):  # eq. 163, x_r(k|k) = 0
             x_r = gamma * x_r + (1 - gamma) * (r - y)
@@ -57,8 +64,8 @@ def _reference_loop(params, steps, setpoint, solve, gamma=0.0, preview=False):
         U = solve(H, F, free, u_prev)
         u = U[:2]
         us.append(u)
-        x_hat = Phi @ x_hat + Gamma @ u + L @ e
-        x = Phi @ x + Gamma @ u
+        x_hat = Phi @ x_hat + Gamma @ u + Gamma_d @ d + L @ e
+        x = Phi @ x + Gamma @ u + Gamma_d @ d
         u_prev = u
     return np.array(us)
 
@@ -129,7 +136,8 @@ def test_unconstrained_gains_reproduce_the_unconstrained_law():
 def test_terminal_state_weight_of_eq_155_gives_the_infinite_horizon_lq_law(dtype):
     """With w_inf=None and q = p, the first move at random (x̂, e_f, u(k−1), r) is that of
     the infinite-horizon LQ law on [x̃; ũ(k−1)] with input Δu (scipy's DARE), already at
-    p = 3; the QP of mpc_step, with no bound active, gives it too."""
+    p = 3; the QP of mpc_step, with no bound active, gives it too; and so does the
+    design with a measured disturbance fed forward (float64)."""
     tol = TOL[dtype]["design"]
     model = jm.LinearModel(*(jnp.asarray(M, dtype) for M in quadruple_tank()[:3]))
     n, m = model.Gamma.shape
@@ -156,6 +164,17 @@ def test_terminal_state_weight_of_eq_155_gives_the_infinite_horizon_lq_law(dtype
     np.testing.assert_allclose(u, u_lq, rtol=10 * tol, atol=10 * tol)
     with pytest.raises(ValueError, match="w_du must be positive definite"):
         controllers.mpc_design(model, NOISE, 3, 3, W_E, np.zeros((2, 2)), None, 0.0, INF, INF, INF)
+    if dtype == np.float64:  # with a measured disturbance fed forward, its target holds Γd d too
+        Gamma_d = 0.7 * Gamma[:, ::-1]
+        params = controllers.mpc_design(model._replace(Gamma_d=jnp.asarray(Gamma_d)), NOISE, 3, 3, W_E, W_DU, None,
+                                        0.0, INF, INF, INF, feedforward=True)
+        d = rng.normal(size=2)
+        target = np.linalg.solve(np.block([[np.eye(n) - Phi, -Gamma], [C, np.zeros((2, m))]]),
+                                 np.concatenate([L @ e_f + Gamma_d @ d, r - e_f]))
+        u_lq = u_prev - K @ (np.concatenate([x_hat, u_prev]) - target)
+        gains = controllers.mpc_unconstrained_gains(params)
+        u = gains.G_u @ u_prev - gains.G_x @ x_hat + gains.G_eta @ e_f + gains.G_r @ np.tile(r, 3) + gains.G_m @ d
+        np.testing.assert_allclose(u, u_lq, rtol=tol, atol=tol)
 
 
 def test_soft_outputs_keep_the_qp_feasible_where_hard_bounds_cannot_be_met():
@@ -228,6 +247,36 @@ def test_setpoint_preview_matches_a_numpy_loop_and_acts_before_the_step():
     with pytest.raises(ValueError, match="a setpoint preview must have shape"):
         simulate.closed_loop(quadruple_tank(), controllers.mpc_step, params, controllers.mpc_init(params),
                              jnp.zeros(4), setpoints, preview=P - 1)
+
+
+def test_measured_disturbance_feedforward_matches_a_numpy_loop():
+    """feedforward=True on a model with Γd, the disturbance measured (closed_loop's
+    measured=True): mpc_step with loose bounds and the gains of eq. 187 (with G_m) both
+    equal the NumPy loop that adds Γd d(k) to plant, estimator and predictions, and a
+    study of the design feeds its disturbances to it the same way."""
+    model = quadruple_tank()
+    Gamma_d = 0.7 * np.asarray(model.Gamma)[:, ::-1]
+    plant = model._replace(Gamma_d=jnp.asarray(Gamma_d))
+    steps = 40
+    d = np.where(np.arange(steps)[:, None] >= 10, np.array([0.3, -0.2]), 0.0)
+    d = np.where(np.arange(steps)[:, None] >= 25, np.array([-0.1, 0.25]), d)
+    params = controllers.mpc_design(plant, NOISE, P, Q, W_E, W_DU, W_INF, 0.9, INF, INF, INF, feedforward=True)
+    assert params.prediction.S_d.shape == (2 * P, 4)
+    setpoints = jnp.where(jnp.arange(steps)[:, None] >= 5, jnp.array((0.5, -0.3)), 0.0)
+    ref = _reference_loop(params, steps, (0.5, -0.3), lambda H, F, free, u_prev: -np.linalg.solve(H, F),
+                          Gamma_d=Gamma_d, disturbances=d)
+    gains = controllers.mpc_unconstrained_gains(params)
+    for step, ctrl in ((controllers.mpc_unconstrained_step, (params, gains)), (controllers.mpc_step, params)):
+        traj = simulate.closed_loop(plant, step, ctrl, controllers.mpc_init(params), jnp.zeros(4), setpoints,
+                                    disturbances=jnp.asarray(d), measured=True)
+        np.testing.assert_allclose(traj.u, ref, rtol=1e-6, atol=1e-8)
+    res = jm.run_study({"mpc": jm.mpc_controller(params)}, plant, jm.Noise(np.zeros((4, 4)), np.zeros((2, 2))),
+                       setpoints, disturbances=d, trajectories=True)  # the study measures them too
+    np.testing.assert_allclose(res.u["mpc"][0, 0, 0, 0], traj.u, rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError, match="takes the measured disturbance d"):
+        controllers.mpc_step(params, controllers.mpc_init(params), jnp.zeros(2), jnp.zeros(2))
+    with pytest.raises(ValueError, match="feedforward=True needs a LinearModel with Gamma_d"):
+        controllers.mpc_design(model, NOISE, P, Q, W_E, W_DU, W_INF, 0.9, INF, INF, INF, feedforward=True)
 
 
 def test_reference_filter_of_eq_163_in_the_unconstrained_law():
