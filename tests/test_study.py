@@ -295,8 +295,18 @@ def test_two_processes_with_two_devices_each_equal_one_process():
         assert f"MULTIHOST OK {i}" in out, err[-3000:]
 
 
-def test_command_line_runs_end_to_end(tmp_path):
+def test_command_line_runs_end_to_end(tmp_path, monkeypatch):
+    """The demo with --save and --tune; tune itself (tested in test_tuning) is replaced
+    by one that returns its start, so that the command's own steps are what runs."""
+    from jaxmpc import tuning
     from jaxmpc.__main__ import main
+
+    def start_only(spec, objective, starts, *, steps, progress):
+        knobs = {k: np.array([v]) for k, v in starts[0].items()}
+        return tuning.TuneResult(None, knobs, np.linspace(2.0, 1.0, steps + 1)[:, None], np.zeros(1, int),
+                                 np.ones(1, int), 0, None)
+
+    monkeypatch.setattr(tuning, "tune", start_only)
 
     config = tmp_path / "config.json"
     config.write_text(json.dumps({"runs": 3, "steps": 12, "horizon": 4, "tune_steps": 1}))

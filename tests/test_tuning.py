@@ -2,6 +2,8 @@
 central finite differences (LQG, and MPC with active input and output constraints),
 implicit against unrolled Riccati gradients, masking of failed runs, and ``tune``."""
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -58,9 +60,11 @@ def test_knob_maps_round_trip():
         tuning.to_theta({"w": ("positive", ())}, knobs)
 
 
-@pytest.mark.parametrize("design", [lqg, mpc], ids=["lqg", "mpc-constrained"])
+@pytest.mark.parametrize("design", [lqg, partial(mpc, qp_method="dual")], ids=["lqg", "mpc-constrained"])
 def test_objective_gradients_match_finite_differences(design):
-    """Ten random tuning points and directions per controller, all in one vmapped call."""
+    """Ten random tuning points and directions per controller, all in one vmapped call
+    (the MPC's QPs by the dual method: w_Δu > 0 keeps their Hessians positive definite;
+    the QP's implicit gradient does not depend on the method that found the solution)."""
     obj = objective(design)
     rng = np.random.default_rng(1)
     count = 10
@@ -118,21 +122,31 @@ def test_implicit_riccati_gradient_equals_unrolled_recursion():
 
 def test_failed_runs_are_left_out_of_value_and_gradient():
     """Hard output bounds and a run started far outside them: its QPs are infeasible
-    (fallback), and the objective and gradient equal those of the batch without it. The
-    dual active-set method alone (w_Δu > 0 keeps every knob's Hessian positive definite)."""
+    (fallback), so the objective is the mean over the runs without fallbacks (their
+    costs from a study of the same runs), and the gradient is finite and that of the
+    same mean (a central difference of the objective, which leaves the failed runs out
+    throughout).
+    The dual active-set method alone (w_Δu > 0 keeps every knob's Hessian positive
+    definite)."""
     x_far = np.array([30.0, 30.0, 0.0, 0.0])
     family = plants.quadruple_tank_family(3, 0.05)
     hard = lambda k: mpc(k, soft=False, qp_method="dual")  # noqa: E731
-    three = objective(hard, family, combine="zip", seeds=[0, 1, 2], x0=np.stack([np.zeros(4), np.zeros(4), x_far]))
-    two = objective(hard, jax.tree_util.tree_map(lambda a: a[:2], family), combine="zip", seeds=[0, 1],
-                    x0=np.zeros((2, 4)))
+    x0 = np.stack([np.zeros(4), np.zeros(4), x_far])
+    three = objective(hard, family, combine="zip", seeds=[0, 1, 2], x0=x0)
     theta = tuning.to_theta(SPEC, {"wu": 0.2, "alpha": 0.7, "q": 0.01})
-    v3, g3 = jax.jit(jax.value_and_grad(three))(theta)
-    v2, g2 = jax.jit(jax.value_and_grad(two))(theta)
-    assert np.isfinite(v3) and all(np.isfinite(g) for g in g3.values())
-    np.testing.assert_allclose(v3, v2, rtol=1e-12)
+    value_and_grad = jax.jit(jax.value_and_grad(three))
+    value, grad = value_and_grad(theta)
+    assert np.isfinite(value) and all(np.isfinite(g) for g in grad.values())
+    res = jm.run_study({"mpc": hard(tuning.to_knobs(SPEC, theta))}, family, CASE.noise, SETPOINTS, seeds=[0, 1, 2],
+                       combine="zip", x0=x0, W_du=0.1 * np.eye(2), u_bounds=CASE.u_bounds, y_bounds=CASE.y_bounds)
+    met = res.metrics["mpc"]
+    valid = met.fallbacks == 0
+    assert not valid[2] and valid[0]
+    np.testing.assert_allclose(value, np.mean((met.cost + 10.0 * met.squared_excess)[valid]), rtol=1e-10)
+    h = 1e-5
     for k in SPEC:
-        np.testing.assert_allclose(g3[k], g2[k], rtol=1e-10)
+        plus, minus = (value_and_grad(dict(theta, **{k: theta[k] + s}))[0] for s in (h, -h))
+        np.testing.assert_allclose(grad[k], (plus - minus) / (2 * h), rtol=1e-4, atol=1e-6)
 
 
 def test_lbfgs_reaches_the_rosenbrock_minimum_and_rejects_non_finite_steps():
