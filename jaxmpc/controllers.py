@@ -26,7 +26,7 @@ from .prediction import (MPCWeights, Prediction, augmented_prediction, innovatio
                          soften_qp_vectors, state_prediction)
 from .qp import QPSetup, QPWorkingSet, qp_setup, qp_solve_working, qp_working_set
 from .riccati import solve_lqr
-from .targets import TargetDesign, augmented_target, innovation_bias_target, target_design
+from .targets import TargetDesign, measured_bias_map, steady_state_target, target_design
 from .terminal import TerminalCost, terminal_cost_design, terminal_hessian, terminal_linear_term
 
 
@@ -37,7 +37,9 @@ class LQGParams(NamedTuple):
     innovation-filter constants α (eq. 95), the disturbance couplings Γβ and Cη of the
     targets (eqs. 114–115; zero columns without a disturbance model), the target factors,
     and the design status (the worst of the LQR, Kalman and target statuses; 0 means
-    usable)."""
+    usable). ``Cr`` (on the plant states) and ``bias_map`` are set when the model's
+    controlled outputs are not its measured ones (:class:`~jaxmpc.LinearModel`'s
+    ``Cr``): the targets then place z = C_r x on r (:func:`~jaxmpc.targets.measured_bias_map`)."""
 
     Phi: jax.Array
     Gamma: jax.Array
@@ -50,6 +52,8 @@ class LQGParams(NamedTuple):
     Lc: jax.Array
     Gamma_beta: jax.Array
     C_eta: jax.Array
+    Cr: jax.Array | None = None
+    bias_map: jax.Array | None = None
 
 
 class LQGState(NamedTuple):
@@ -131,10 +135,12 @@ def _lqg_design(model, Wx, Wu, noise, alpha, *, estimator) -> LQGParams:
     else:
         kf = solve_kalman_predictor(est.Phi, est.C, est_noise.R1, est_noise.R2, est_noise.R12)
         L, Lc = kf.L, jnp.zeros_like(kf.L)
-    targets = target_design(Phi, Gamma, C)
+    Cr = None if est.Cr is None else est.Cr[:, :n]
+    targets = target_design(Phi, Gamma, C if Cr is None else Cr)
     alpha = jnp.broadcast_to(jnp.asarray(1.0 if alpha is None else alpha, dtype), (est.r,))
     status = jnp.maximum(jnp.maximum(lq.status, kf.status), targets.status)
-    return LQGParams(est.Phi, est.Gamma, est.C, lq.G, L, alpha, targets, status, Lc, Gamma_beta, C_eta)
+    return LQGParams(est.Phi, est.Gamma, est.C, lq.G, L, alpha, targets, status, Lc, Gamma_beta, C_eta, Cr,
+                     None if Cr is None else measured_bias_map(C, Cr))
 
 
 _lqg_design_jit = jit(_lqg_design, level=0, static_argnames=("estimator",))
@@ -158,17 +164,22 @@ def lqg_step(params: LQGParams, state: LQGState, y, r):
     x̂(k+1|k) = Φ x̂(k|k−1) + Γ u(k) + L e(k)                    (45, 111 corrected)
 
     The Lc e_f shift puts the target where the filtered estimate settles, so the filter
-    form is offset-free too.
+    form is offset-free too. With controlled outputs z = C_r x (the model's ``Cr``), r
+    is their setpoint and the targets solve r = C_r x_s + M v_s (eqs. 71–77 with K_u on
+    C_r; M of :func:`~jaxmpc.targets.measured_bias_map`).
     """
     n, s = params.Gamma_beta.shape
     e, e_f = innovation(params, state, y)
     x_now = state.x_hat + params.Lc @ e
     x, beta, eta = x_now[:n], x_now[n:n + s], x_now[n + s:]
     Gamma, C = params.Gamma[:n], params.C[:, :n]
-    if s + params.C_eta.shape[1]:
-        x_s, u_s = augmented_target(params.targets, Gamma, C, params.Gamma_beta, params.C_eta, r, beta, eta)
-    else:
-        x_s, u_s = innovation_bias_target(params.targets, Gamma, C, params.L[:n], r, e_f)
+    if s + params.C_eta.shape[1]:  # eqs. 114–115
+        w_s, v_s = params.Gamma_beta @ beta, params.C_eta @ eta
+    else:  # eqs. 100–103
+        w_s, v_s = params.L[:n] @ e_f, e_f
+    if params.Cr is not None:  # the controlled outputs z = C_r x on r
+        C, v_s = params.Cr, params.bias_map @ v_s
+    x_s, u_s = steady_state_target(params.targets, Gamma, C, r, w_s, v_s)
     u = u_s - params.G @ (x - x_s - params.Lc[:n] @ e_f)
     x_hat = predicted_state(params, state, u, e)
     return u, LQGState(x_hat, e_f), LQGInfo(e, x_s, u_s)

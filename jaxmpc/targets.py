@@ -76,6 +76,18 @@ def steady_state_target(design: TargetDesign, Gamma, C, r, w_s, v_s):
     return x_s, u_s
 
 
+def measured_bias_map(C, Cr):
+    """M (r_c × r): M[i, j] = 1 where controlled output i is measured output j (row i of
+    C_r equals row j of C, to rounding), else 0. It carries the measured outputs' offsets
+    (e_f, Cη η) over to the controlled outputs that are measured; a controlled output
+    that is not measured (Example 1's concentration) has no offset of its own, and its
+    target follows from the state disturbance alone."""
+    scale = jnp.maximum(jnp.max(jnp.abs(C)), jnp.max(jnp.abs(Cr)))
+    tol = 8 * jnp.finfo(C.dtype).eps * jnp.maximum(scale, 1.0)
+    same = jnp.all(jnp.abs(Cr[:, None, :] - C[None, :, :]) <= tol, axis=-1)
+    return (same & (jnp.cumsum(same, axis=1) == 1)).astype(C.dtype)
+
+
 def innovation_bias_target(design: TargetDesign, Gamma, C, L, r, e_f):
     """Eqs. 100–103: w_s = L e_f, v_s = e_f, so u_s = K_u† (r − K_e e_f) with
     K_e = C (I − Φ)⁻¹ L + I."""

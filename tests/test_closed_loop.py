@@ -75,6 +75,42 @@ def _mismatched_run(alpha, steps=400):
     return traj
 
 
+def test_lqg_tracks_controlled_outputs_that_are_not_measured():
+    """Example 1 (the CSTR, temperature measured, concentration controlled): the LQG's
+    targets put z = C_r x on r. Against a NumPy loop of eqs. 44–45 and 86 with targets
+    from x_s = Φ x_s + Γ u_s + L e_f, r = C_r x_s, and the concentration settles on its
+    setpoint on the nominal plant; a model whose C_r is its C runs as one without C_r
+    (its controlled output is measured and keeps the innovation bias), under mismatch."""
+    model = plants.cstr(measured="temperature")
+    C, Cr = np.asarray(model.C), np.asarray(model.Cr)
+    Phi, Gamma = np.asarray(model.Phi), np.asarray(model.Gamma)
+    noise = jm.Noise(1e-3 * np.eye(2), 1e-2 * np.eye(1))
+    lqg = controllers.lqg_design(model, Cr.T @ Cr, 0.1 * np.eye(1), noise, 0.8)
+    steps = 200
+    setpoints = np.where(np.arange(steps)[:, None] >= 5, -0.05, 0.0)
+    traj = simulate.closed_loop(model, controllers.lqg_step, lqg, controllers.lqg_init(lqg), jnp.zeros(2),
+                                jnp.asarray(setpoints))
+    L, G = np.asarray(lqg.L), np.asarray(lqg.G)
+    x, x_hat, e_f, us = np.zeros(2), np.zeros(2), np.zeros(1), []
+    for k in range(steps):
+        e = C @ x - C @ x_hat
+        e_f = 0.8 * e_f + 0.2 * e
+        x_s, u_s = np.split(np.linalg.solve(np.block([[np.eye(2) - Phi, -Gamma], [Cr, np.zeros((1, 1))]]),
+                                            np.concatenate([L @ e_f, setpoints[k]])), [2])
+        u = u_s - G @ (x_hat - x_s)
+        us.append(u)
+        x_hat, x = Phi @ x_hat + Gamma @ u + L @ e, Phi @ x + Gamma @ u
+    np.testing.assert_allclose(traj.u, np.array(us), rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(traj.x[-1] @ Cr.T, setpoints[-1], atol=1e-6)
+    measured = plants.cstr(measured="concentration")  # C_r = C
+    plant = measured._replace(Phi=measured.Phi * 1.02, Gamma=measured.Gamma * 0.9)
+    runs = [simulate.closed_loop(plant, controllers.lqg_step, p, controllers.lqg_init(p), jnp.zeros(2),
+                                 jnp.asarray(setpoints)).u
+            for p in (controllers.lqg_design(m, Cr.T @ Cr, 0.1 * np.eye(1), noise, 0.8)
+                      for m in (measured, measured._replace(Cr=None)))]
+    np.testing.assert_allclose(runs[0], runs[1], rtol=1e-12, atol=1e-14)
+
+
 def test_innovation_bias_lqg_is_offset_free_and_plain_lqg_is_not():
     biased = _mismatched_run(alpha=0.9)
     error = np.asarray(biased.y[-1] - biased.r[-1])
