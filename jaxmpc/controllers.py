@@ -23,7 +23,7 @@ from .model import AugmentedModel, LinearModel, Noise, validate_model, validate_
 from .prediction import (MPCWeights, Prediction, augmented_prediction, innovation_bias_prediction,
                          mpc_constraint_bounds, mpc_constraint_matrix, mpc_hessian, mpc_linear_term, mpc_weights,
                          reference_trajectory, soften_output_bounds, soften_output_rows,
-                         soften_qp_vectors, state_prediction)
+                         output_prediction, soften_qp_vectors, state_prediction)
 from .qp import QPSetup, QPWorkingSet, qp_setup, qp_solve_working, qp_working_set
 from .riccati import solve_lqr
 from .targets import TargetDesign, measured_bias_map, steady_state_target, target_design
@@ -194,7 +194,10 @@ class MPCParams(NamedTuple):
     the terminal state weight of eq. 155 (:mod:`jaxmpc.terminal`) when the design
     computed it, else None (an r×r w∞ in W_E). ``Gamma_m`` is Γd of measured
     disturbances fed forward (None without): the prediction's S_d then has their
-    columns after S_η's, d(k) = [e_f(k); d_m(k)].
+    columns after S_η's, d(k) = [e_f(k); d_m(k)]. With controlled outputs (the model's
+    ``Cr``), ``prediction`` and the weights are those of z = Cz x̂ + z_offset e_f (Cz on
+    the estimator's states), and ``bounds_prediction`` is that of the bounded outputs
+    when they are the measured ones (None: the bounds are on ``prediction``'s outputs).
     """
 
     Phi: jax.Array
@@ -213,6 +216,9 @@ class MPCParams(NamedTuple):
     status: jax.Array
     terminal: TerminalCost | None = None
     Gamma_m: jax.Array | None = None
+    Cz: jax.Array | None = None
+    z_offset: jax.Array | None = None
+    bounds_prediction: Prediction | None = None
 
     @property
     def soft(self) -> bool:
@@ -223,7 +229,17 @@ class MPCParams(NamedTuple):
     def output_rows(self) -> np.ndarray:
         """Indices of the bounded predictions ŷ(k+j|k), j = p1…p (eq. 159), in Ŷ."""
         return window_rows(self.qp.A.shape[0] - 2 * self.prediction.S_u.shape[1], self.soft,
-                           self.prediction.S_x.shape[0])
+                           self.bounded.S_x.shape[0])
+
+    @property
+    def bounded(self) -> Prediction:
+        """The predictions of the bounded outputs."""
+        return self.prediction if self.bounds_prediction is None else self.bounds_prediction
+
+    @property
+    def tracked(self) -> int:
+        """The number of tracked outputs (the controlled ones, r_c, or the measured, r)."""
+        return self.C.shape[0] if self.Cz is None else self.Cz.shape[0]
 
 
 def innovation(params, state, y):
@@ -285,7 +301,7 @@ class MPCInfo(NamedTuple):
 
 def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int, q: int | None, w_e, w_du,
                w_inf, alpha, u_bounds, du_bounds, y_bounds, *, blocks=None, p1=1, gamma=0.0,
-               soft_outputs=True, slack_weight=1e2, feedforward=False) -> MPCParams:
+               soft_outputs=True, slack_weight=1e2, feedforward=False, output_bounds="controlled") -> MPCParams:
     """Design conventional MPC: Kalman predictor gain L (eqs. 46–47), predictions with
     the innovation bias (eqs. 172–174), weights (178–179), the QP Hessian (183) and
     constraint rows (194, corrected) with its set-up. Bounds are (low, high) pairs per
@@ -320,11 +336,21 @@ def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int,
     [C Σ_{i<j} Φⁱ Γd] beside S_η), and so do the targets; :func:`mpc_step` then takes
     ``d=d(k)`` (:func:`~jaxmpc.closed_loop`'s ``measured=True``).
 
+    A model with controlled outputs z = C_r x (``Cr``; the notes' Example 1) is
+    controlled on z: ``w_e``, ``w_inf``, ``gamma`` and the setpoints are z's, the
+    predictions ẑ = C_r x̂ (+ e_f where a controlled output is measured, eq. 159), and
+    ``y_bounds`` hold on z (``output_bounds="controlled"``) or on the measured outputs
+    (``"measured"``).
+
     Called eagerly, the design is one compiled program (its inputs are checked first)."""
     if feedforward and (not isinstance(model, LinearModel) or model.Gamma_d is None):
         raise ValueError("feedforward=True needs a LinearModel with Gamma_d (the measured disturbances' input)")
+    if output_bounds not in OUTPUT_BOUNDS:
+        raise ValueError(f"output_bounds must be one of {OUTPUT_BOUNDS}, got {output_bounds!r}")
     est = estimator_model(model, noise, alpha, "mpc_design")[0]
-    m, r = est.m, est.r
+    m = est.m
+    r = est.r if est.Cr is None else est.Cr.shape[0]  # the tracked outputs
+    bounded = r if output_bounds == "controlled" else est.r
     _checks.weight("w_e", w_e, r, est.Phi.dtype)
     _checks.weight("w_du", w_du, m, est.Phi.dtype)
     if w_inf is None:
@@ -332,18 +358,22 @@ def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int,
     else:
         _checks.weight("w_inf", w_inf, r, est.Phi.dtype)
     _checks.check_filter_constant("gamma", gamma, r)
-    for name, pair, size in (("u_bounds", u_bounds, m), ("du_bounds", du_bounds, m), ("y_bounds", y_bounds, r)):
+    for name, pair, size in (("u_bounds", u_bounds, m), ("du_bounds", du_bounds, m),
+                             ("y_bounds", y_bounds, bounded)):
         _checks.check_bounds(name, pair, size)
     blocks = None if blocks is None else tuple(int(b) for b in blocks)
     return _mpc_design_jit(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bounds, gamma,
                            slack_weight, p=p, q=q, blocks=blocks, p1=p1, soft_outputs=bool(soft_outputs),
-                           feedforward=bool(feedforward))
+                           feedforward=bool(feedforward), output_bounds=output_bounds)
+
+
+OUTPUT_BOUNDS = ("controlled", "measured")
 
 
 def _mpc_design(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bounds, gamma, slack_weight, *,
-                p, q, blocks, p1, soft_outputs, feedforward) -> MPCParams:
+                p, q, blocks, p1, soft_outputs, feedforward, output_bounds) -> MPCParams:
     augmented = isinstance(model, AugmentedModel)
-    model, noise, Gamma_beta, _ = estimator_model(model, noise, alpha, "mpc_design")
+    model, noise, Gamma_beta, C_eta = estimator_model(model, noise, alpha, "mpc_design")
     kf = solve_kalman_predictor(model.Phi, model.C, noise.R1, noise.R2, noise.R12)
     if augmented:
         pred = augmented_prediction(model.Phi, model.Gamma, model.C, kf.L, p, q, blocks=blocks)
@@ -357,22 +387,37 @@ def _mpc_design(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bo
         S_m = (jnp.kron(jnp.eye(p, dtype=dtype), model.C) @ S_m)
         pred = pred._replace(S_d=jnp.concatenate([pred.S_d, S_m], axis=1))
         disturbance_gain = jnp.concatenate([kf.L, Gamma_m], axis=1)
+    n = Gamma_beta.shape[0]
+    states = None
+    if w_inf is None or model.Cr is not None:
+        states = state_prediction(model.Phi, model.Gamma, disturbance_gain, p, q, blocks=blocks,
+                                  first_step_only=augmented)
+    Cz = z_offset = bounds_pred = None
+    tracked = model.C[:, :n]
+    if model.Cr is not None:  # predictions and weights on z = C_r x̂ (+ the offsets of measured ones)
+        tracked = model.Cr[:, :n]
+        bias_map = measured_bias_map(model.C[:, :n], tracked)
+        Cz = model.Cr.at[:, n + Gamma_beta.shape[1]:].set(bias_map @ C_eta) if augmented else model.Cr
+        z_offset = jnp.zeros_like(bias_map) if augmented else bias_map
+        offset = jnp.concatenate([z_offset, jnp.zeros((z_offset.shape[0], disturbance_gain.shape[1] - model.r),
+                                                       dtype)], axis=1)
+        bounds_pred = pred if output_bounds == "measured" else None
+        pred = output_prediction(states, Cz, offset)
+    r_z = tracked.shape[0]
     terminal = None
     if w_inf is None:
-        n = Gamma_beta.shape[0]
-        state_pred = state_prediction(model.Phi, model.Gamma, disturbance_gain, p, q, blocks=blocks,
-                                      first_step_only=augmented)
-        terminal = terminal_cost_design(model.Phi[:n, :n], model.Gamma[:n], model.C[:, :n], jnp.asarray(w_e, dtype),
-                                        jnp.asarray(w_du, dtype), state_pred, pred.expand)
-        w_inf = jnp.zeros((model.r, model.r), dtype)  # the terminal cost holds the stage at k+p
+        terminal = terminal_cost_design(model.Phi[:n, :n], model.Gamma[:n], tracked, jnp.asarray(w_e, dtype),
+                                        jnp.asarray(w_du, dtype), states, pred.expand)
+        w_inf = jnp.zeros((r_z, r_z), dtype)  # the terminal cost holds the stage at k+p
     weights = mpc_weights(w_e, w_du, w_inf, p, pred.S_u.shape[1] // model.m)
     H = move_hessian(pred, weights, terminal)
-    rows = horizon_window(p, p1, model.r)
-    A = mpc_constraint_matrix(pred, rows)
+    bounded = pred if bounds_pred is None else bounds_pred
+    rows = horizon_window(p, p1, bounded.S_x.shape[0] // p)
+    A = mpc_constraint_matrix(bounded, rows)
     u_bounds, du_bounds, y_bounds = (tuple(jnp.asarray(b, dtype) for b in pair)
                                      for pair in (u_bounds, du_bounds, y_bounds))
     zeros_x, zeros_d, zeros_m = (jnp.zeros(size, dtype) for size in (model.n, pred.S_d.shape[1], model.m))
-    lower, upper = mpc_constraint_bounds(pred, zeros_x, zeros_d, zeros_m, u_bounds, du_bounds, y_bounds, rows)
+    lower, upper = mpc_constraint_bounds(bounded, zeros_x, zeros_d, zeros_m, u_bounds, du_bounds, y_bounds, rows)
     n_y = rows.shape[0]
     f_slack = jnp.zeros(H.shape[0], dtype)
     if soft_outputs:
@@ -380,10 +425,10 @@ def _mpc_design(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bo
         lower, upper = soften_output_bounds(lower, upper, n_y)
     setup = qp_setup(H, A, lower, upper)
     alpha = jnp.broadcast_to(jnp.asarray(0.0 if augmented else 1.0 if alpha is None else alpha, dtype), (model.r,))
-    gamma = jnp.broadcast_to(jnp.asarray(gamma, dtype), (model.r,))
+    gamma = jnp.broadcast_to(jnp.asarray(gamma, dtype), (r_z,))
     status = kf.status if terminal is None else jnp.maximum(kf.status, terminal.status)
     return MPCParams(model.Phi, model.Gamma, model.C, kf.L, alpha, gamma, pred, weights, setup,
-                     u_bounds, du_bounds, y_bounds, f_slack, status, terminal, Gamma_m)
+                     u_bounds, du_bounds, y_bounds, f_slack, status, terminal, Gamma_m, Cz, z_offset, bounds_pred)
 
 
 def move_hessian(pred: Prediction, weights: MPCWeights, terminal: TerminalCost | None):
@@ -397,13 +442,15 @@ def linear_term(params: MPCParams, x_hat, d, u_prev, R):
     F = mpc_linear_term(params.prediction, params.weights, x_hat, d, u_prev, R)
     if params.terminal is None:
         return F
-    r = params.C.shape[0]
     gain = params.L if params.Gamma_m is None else jnp.concatenate([params.L, params.Gamma_m], axis=1)
-    return F + terminal_linear_term(params.terminal, params.Phi, params.Gamma, params.C, gain, x_hat, d, R[-r:])
+    tracked, offset = ((params.C, jnp.eye(params.C.shape[0], dtype=params.C.dtype)) if params.Cz is None
+                       else (params.Cz, params.z_offset))
+    return F + terminal_linear_term(params.terminal, params.Phi, params.Gamma, tracked, gain, x_hat, d,
+                                    R[-params.tracked:], offset)
 
 
 _mpc_design_jit = jit(_mpc_design, level=0, static_argnames=("p", "q", "blocks", "p1", "soft_outputs",
-                                                              "feedforward"))
+                                                              "feedforward", "output_bounds"))
 
 
 def mpc_init(params: MPCParams, x_hat0=None, u_prev=None) -> MPCState:
@@ -445,6 +492,14 @@ def mpc_step(params: MPCParams, state: MPCState, y, r, *, qp_method="auto", d=No
     return u, state._replace(x_hat=x_hat, e_f=e_f, u_prev=u), info
 
 
+def tracked_output(params: MPCParams, x_hat, d, y):
+    """The tracked outputs now, for eq. 163's filter: y(k), or the estimate of the
+    controlled outputs Cz x̂(k|k−1) + z_offset e_f(k)."""
+    if params.Cz is None:
+        return y
+    return mv(params.Cz, x_hat) + mv(params.z_offset, d[:params.z_offset.shape[1]])
+
+
 def _disturbance_signal(params: MPCParams, e_f, d):
     """The d(k) of the predictions: e_f(k), or [e_f(k); d_m(k)] with feedforward."""
     if (params.Gamma_m is None) != (d is None):
@@ -464,10 +519,10 @@ def _qp_vectors(params: MPCParams, x_hat, e_f, u_prev, r, y):
     signals: the step forms them as one product (:func:`~jaxmpc._linalg.affine`) in
     place of seven products with the prediction matrices and the bounds'
     concatenations."""
-    R = reference(params, r, y)
+    R = reference(params, r, tracked_output(params, x_hat, e_f, y))
     F = linear_term(params, x_hat, e_f, u_prev, R)
     rows = params.output_rows
-    lower, upper = mpc_constraint_bounds(params.prediction, x_hat, e_f, u_prev, params.u_bounds, params.du_bounds,
+    lower, upper = mpc_constraint_bounds(params.bounded, x_hat, e_f, u_prev, params.u_bounds, params.du_bounds,
                                          params.y_bounds, rows)
     if params.soft:
         F, lower, upper = soften_qp_vectors(F, lower, upper, params.f_slack, rows.shape[0])
@@ -475,9 +530,9 @@ def _qp_vectors(params: MPCParams, x_hat, e_f, u_prev, r, y):
 
 
 def reference(params: MPCParams, r, y):
-    """R(k) over the horizon: eq. 163 from the setpoint r(k), or a (p, r) preview of the
-    setpoints ahead stacked as it is."""
-    outputs = params.C.shape[0]
+    """R(k) over the horizon: eq. 163 from the setpoint r(k) and the current tracked
+    output ``y``, or a (p, r) preview of the setpoints ahead stacked as it is."""
+    outputs = params.tracked
     p = params.prediction.S_x.shape[0] // outputs
     if r.ndim == 2:
         if r.shape != (p, outputs):
@@ -562,7 +617,7 @@ def mpc_unconstrained_step(params: tuple[MPCParams, MPCGains], state: MPCState, 
     """:func:`mpc_step` without constraints: the closed-form law of eq. 187."""
     mpc, gains = params
     e, e_f = innovation(mpc, state, y)
-    R = reference(mpc, r, y)
+    R = reference(mpc, r, tracked_output(mpc, state.x_hat, e_f, y))
     u = gains.G_u @ state.u_prev - gains.G_x @ state.x_hat + gains.G_eta @ e_f + gains.G_r @ R
     _disturbance_signal(mpc, e_f, d)  # d fits the design
     if d is not None:

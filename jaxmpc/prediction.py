@@ -170,6 +170,20 @@ def state_prediction(Phi, Gamma, L, p, q=None, *, blocks=None, first_step_only=F
                       disturbance="augmented" if first_step_only else "state")
 
 
+def output_prediction(states: Prediction, C, offset=None) -> Prediction:
+    """Predictions of the outputs C x̂(k+j|k) (+ ``offset`` d at every step) from the
+    state predictions ``states`` (:func:`state_prediction`): blkdiag(C) S_x, blkdiag(C)
+    S_u and blkdiag(C) S_d + [offset; …; offset]. The innovation-bias outputs are
+    C x̂ + e_f (offset I, eq. 172); controlled outputs z = C_r x̂ carry the offset of the
+    measured outputs they are (:func:`~jaxmpc.targets.measured_bias_map`)."""
+    p = states.S_x.shape[0] // states.S_x.shape[1]
+    blocks = jnp.kron(jnp.eye(p, dtype=C.dtype), C)
+    S_d = mm(blocks, states.S_d)
+    if offset is not None:
+        S_d = S_d + jnp.tile(offset, (p, 1))
+    return states._replace(S_x=mm(blocks, states.S_x), S_u=mm(blocks, states.S_u), S_d=S_d)
+
+
 class MPCWeights(NamedTuple):
     """Block weights W_E = blkdiag(w_e, …, w_e, w∞) and W_U = blkdiag(w_Δu, …) (eqs. 178–179)."""
 

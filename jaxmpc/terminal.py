@@ -73,18 +73,19 @@ def terminal_hessian(terminal: TerminalCost):
     return 2.0 * mm(mm(terminal.M.T, terminal.P), terminal.M)
 
 
-def terminal_linear_term(terminal: TerminalCost, Phi, Gamma, C, L, x_hat, d, r_last):
+def terminal_linear_term(terminal: TerminalCost, Phi, Gamma, C, L, x_hat, d, r_last, offset):
     """The terminal cost's part of F(k), 2 Mᵀ P ξ0, with ξ0 = [z[:n] − x_s; −u_s] and the
     target (x_s, u_s) of ``r_last`` = y_r(k+p|k) under the disturbances the estimator
-    predicts: w_s = L e_f (+ Γd d_m, measured), v_s = e_f with the innovation bias
-    (eqs. 100–103), or the couplings of the disturbance states z[n:] of an augmented
-    model (eqs. 114–115)."""
+    predicts: w_s = L e_f (+ Γd d_m, measured), v_s = ``offset`` e_f with the innovation
+    bias (eqs. 100–103; offset I, or the map of the controlled outputs that are measured),
+    or the couplings of the disturbance states z[n:] of an augmented model (eqs.
+    114–115). ``C`` gives the tracked outputs (C_r for controlled ones)."""
     n = terminal.targets.inv_I_minus_Phi.shape[0]
     z = mv(terminal.T_x, x_hat) + mv(terminal.T_d, d)
     if Phi.shape[0] > n:
         w_s, v_s = mv(Phi[:n, n:], z[n:]), mv(C[:, n:], z[n:])
     else:  # d = e_f, or [e_f; d_m] with measured disturbances (L then [L, Γd])
-        w_s, v_s = mv(L, d), d[:C.shape[0]]
+        w_s, v_s = mv(L, d), mv(offset, d[:offset.shape[1]])
     x_s, u_s = steady_state_target(terminal.targets, Gamma[:n], C[:, :n], r_last, w_s, v_s)
     xi0 = jnp.concatenate([z[:n] - x_s, -u_s])
     return 2.0 * mv(terminal.M.T, mv(terminal.P, xi0))

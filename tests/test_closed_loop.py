@@ -111,6 +111,48 @@ def test_lqg_tracks_controlled_outputs_that_are_not_measured():
     np.testing.assert_allclose(runs[0], runs[1], rtol=1e-12, atol=1e-14)
 
 
+def test_mpc_weighs_and_tracks_controlled_outputs_that_are_not_measured():
+    """Example 1 with conventional MPC: predictions, weights and setpoints on the
+    concentration z = C_r x while the temperature is measured. Against a NumPy loop that
+    minimises the same cost over moves held after q, its predictions simulated from the
+    state model with L e_f at every step (the concentration, unmeasured, carries no
+    output offset); the concentration settles on its setpoint on the nominal plant."""
+    model = plants.cstr(measured="temperature")
+    C, Cr = np.asarray(model.C), np.asarray(model.Cr)
+    Phi, Gamma = np.asarray(model.Phi), np.asarray(model.Gamma)
+    p, q, w_du = 10, 3, 1e-3
+    free = (np.full(1, -np.inf), np.full(1, np.inf))
+    params = controllers.mpc_design(model, jm.Noise(1e-3 * np.eye(2), 1e-2 * np.eye(1)), p, q, np.eye(1),
+                                    w_du * np.eye(1), np.eye(1), 0.8, free, free, free)
+    steps = 250
+    setpoints = np.where(np.arange(steps)[:, None] >= 5, -0.05, 0.0)
+    traj = simulate.closed_loop(model, controllers.mpc_step, params, controllers.mpc_init(params), jnp.zeros(2),
+                                jnp.asarray(setpoints))
+    L = np.asarray(params.L)
+
+    def predicted(x_hat, e_f, U):  # z(k+1…k+p) for moves U (held from q on)
+        x, zs = x_hat, []
+        for j in range(p):
+            x = Phi @ x + Gamma @ U[min(j, q - 1)] + L @ e_f
+            zs.append(Cr @ x)
+        return np.concatenate(zs)
+
+    D = np.eye(q) - np.eye(q, k=-1)  # moves of U from u(k-1): D U - e1 u(k-1)
+    x, x_hat, e_f, u_prev, us = np.zeros(2), np.zeros(2), np.zeros(1), np.zeros(1), []
+    for k in range(steps):
+        e = C @ x - C @ x_hat
+        e_f = 0.8 * e_f + 0.2 * e
+        z0 = predicted(x_hat, e_f, np.zeros((q, 1)))
+        S = np.stack([predicted(x_hat, e_f, np.eye(q)[i][:, None]) - z0 for i in range(q)], axis=1)
+        rhs = np.concatenate([np.full(p, setpoints[k, 0]) - z0, np.sqrt(w_du) * np.eye(q)[0] * u_prev])
+        U = np.linalg.lstsq(np.vstack([S, np.sqrt(w_du) * D]), rhs, rcond=None)[0]
+        u = U[:1]
+        us.append(u)
+        x_hat, x, u_prev = Phi @ x_hat + Gamma @ u + L @ e, Phi @ x + Gamma @ u, u
+    np.testing.assert_allclose(traj.u, np.array(us), rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(traj.x[-1] @ Cr.T, setpoints[-1], atol=1e-6)
+
+
 def test_innovation_bias_lqg_is_offset_free_and_plain_lqg_is_not():
     biased = _mismatched_run(alpha=0.9)
     error = np.asarray(biased.y[-1] - biased.r[-1])
