@@ -116,7 +116,8 @@ def test_mpc_weighs_and_tracks_controlled_outputs_that_are_not_measured():
     concentration z = C_r x while the temperature is measured. Against a NumPy loop that
     minimises the same cost over moves held after q, its predictions simulated from the
     state model with L e_f at every step (the concentration, unmeasured, carries no
-    output offset); the concentration settles on its setpoint on the nominal plant."""
+    output offset); the concentration settles on its setpoint on the nominal plant. With
+    output_bounds="measured" the bounds hold on the measured temperature."""
     model = plants.cstr(measured="temperature")
     C, Cr = np.asarray(model.C), np.asarray(model.Cr)
     Phi, Gamma = np.asarray(model.Phi), np.asarray(model.Gamma)
@@ -151,6 +152,19 @@ def test_mpc_weighs_and_tracks_controlled_outputs_that_are_not_measured():
         x_hat, x, u_prev = Phi @ x_hat + Gamma @ u + L @ e, Phi @ x + Gamma @ u, u
     np.testing.assert_allclose(traj.u, np.array(us), rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(traj.x[-1] @ Cr.T, setpoints[-1], atol=1e-6)
+    # Bounds on the measured temperature instead: the QP bounds the predictions of
+    # eq. 172 on C, and the nominal loop keeps the temperature under its (hard) bound.
+    hot = (np.full(1, -np.inf), np.full(1, 0.6))
+    bounded = controllers.mpc_design(model, jm.Noise(1e-3 * np.eye(2), 1e-2 * np.eye(1)), p, q, np.eye(1),
+                                     w_du * np.eye(1), np.eye(1), 0.8, free, free, hot, soft_outputs=False,
+                                     output_bounds="measured")
+    measured = jm.innovation_bias_prediction(Phi, Gamma, C, p, q, L=bounded.L)
+    for a, b in zip(bounded.bounds_prediction[:3], measured[:3]):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
+    traj = simulate.closed_loop(model, controllers.mpc_step, bounded, controllers.mpc_init(bounded), jnp.zeros(2),
+                                jnp.asarray(setpoints))
+    assert np.max(np.asarray(traj.y)) <= 0.6 + 1e-6 < np.max(np.asarray(traj.y)) + 1e-3  # active
+    assert not np.any(np.asarray(traj.info.fallback))
 
 
 def test_innovation_bias_lqg_is_offset_free_and_plain_lqg_is_not():
