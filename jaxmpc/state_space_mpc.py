@@ -36,7 +36,7 @@ from .prediction import (MPCWeights, Prediction, tile_over_horizon, mpc_constrai
                          soften_qp_vectors, state_prediction)
 from .qp import QPSetup, qp_setup
 from .riccati import dlyap, solve_lqr
-from .targets import ConstrainedTarget, constrained_target, constrained_target_design
+from .targets import ConstrainedTarget, constrained_target, constrained_target_design, measured_bias_map
 
 
 class StateSpaceMPCParams(NamedTuple):
@@ -127,7 +127,9 @@ def state_space_mpc_design(model: LinearModel, noise: Noise, p: int, q: int | No
     target out of reach, that QP fails and the fallback of
     :func:`~jaxmpc.solve_move_plan` is applied: the shifted plan of the last solved QP,
     or before any, the clipped unconstrained move (``info.unplanned``), which moves the
-    plant towards the target until the QP is feasible.
+    plant towards the target until the QP is feasible. With the model's ``Cr`` the
+    targets place the controlled outputs z = C_r x on r (r and ``target_weight`` are
+    z's; :func:`~jaxmpc.targets.measured_bias_map`).
     """
     model, noise, _, _ = estimator_model(model, noise, alpha, "state_space_mpc_design")
     n, m, r = model.n, model.m, model.r
@@ -162,9 +164,13 @@ def state_space_mpc_design(model: LinearModel, noise: Noise, p: int, q: int | No
     if soft_states and rows.shape[0]:
         H, A, f_slack = soften_output_rows(H, A, rows.shape[0], jnp.asarray(slack_weight, dtype))
         lower, upper = soften_output_bounds(lower, upper, rows.shape[0])
-    target_weight = jnp.eye(m if m > r else r, dtype=dtype) if target_weight is None else target_weight
-    target = constrained_target_design(model.Phi, model.Gamma, model.C, kf.L, (u_bounds[0][:m], u_bounds[1][:m]),
-                                       target_weight)
+    tracked, offset = model.C, None  # the targets put the controlled outputs on r
+    if model.Cr is not None:
+        tracked, offset = model.Cr, measured_bias_map(model.C, model.Cr)
+    r_z = tracked.shape[0]
+    target_weight = jnp.eye(m if m > r_z else r_z, dtype=dtype) if target_weight is None else target_weight
+    target = constrained_target_design(model.Phi, model.Gamma, tracked, kf.L, (u_bounds[0][:m], u_bounds[1][:m]),
+                                       target_weight, offset)
     alpha = jnp.broadcast_to(jnp.asarray(1.0 if alpha is None else alpha, dtype), (r,))
     status = jnp.maximum(kf.status, target.design.status)
     if terminal_equality:  # ẑ(k+p) = z_s for every target needs full row rank of its rows in U

@@ -119,7 +119,7 @@ class ConstrainedTarget(NamedTuple):
     qp: QPSetup
 
 
-def constrained_target_design(Phi, Gamma, C, L, u_bounds, weight) -> ConstrainedTarget:
+def constrained_target_design(Phi, Gamma, C, L, u_bounds, weight, offset=None) -> ConstrainedTarget:
     """Set up the constrained target problem of §4.3.1 for the innovation-bias model
     (eqs. 197–203), with y_s = K_u u_s + K_e e_f:
 
@@ -128,13 +128,18 @@ def constrained_target_design(Phi, Gamma, C, L, u_bounds, weight) -> Constrained
     * m > r (eqs. 200–203): min u_sᵀ W u_s s.t. K_u u_s = b, u^L ≤ u_s ≤ u^H,
       W = ``weight`` (m×m, the w_U of eq. 200);
 
-    with b = r − K_e e_f. ``u_bounds`` is a (low, high) pair of m-vectors.
+    with b = r − K_e e_f. ``u_bounds`` is a (low, high) pair of m-vectors. For
+    controlled outputs z = C_r x that are not the measured ones, pass C_r as ``C`` and
+    :func:`measured_bias_map`'s M as ``offset`` (the measured outputs' offsets that z
+    carries; identity by default): K_e = C (I − Φ)⁻¹ L + ``offset``.
     """
     dtype = _checks.common_dtype(Phi, Gamma, C, L)
     Phi, Gamma, C = _checks.state_space(("Phi", "Gamma", "C"), Phi, Gamma, C, dtype)
     (n, m), r = Gamma.shape, C.shape[0]
+    offset = jnp.eye(r, dtype=dtype) if offset is None else _checks.as_array("offset", offset, dtype, ndim=2)
     L = _checks.as_array("L", L, dtype, ndim=2)
-    _checks.check_shape("L", L, (n, r))
+    _checks.check_shape("offset", offset, (r, offset.shape[1]))
+    _checks.check_shape("L", L, (n, offset.shape[1]))
     size = m if m > r else r
     weight = _checks.as_array("weight", weight, dtype, ndim=2)
     _checks.check_shape("weight", weight, (size, size))
@@ -143,14 +148,14 @@ def constrained_target_design(Phi, Gamma, C, L, u_bounds, weight) -> Constrained
     if low.shape != (m,) or high.shape != (m,):
         raise ValueError(f"u_bounds must be a (low, high) pair of {m}-vectors, got shapes "
                          f"{low.shape}, {high.shape}")
-    return _constrained_target_design(Phi, Gamma, C, L, low, high, weight)
+    return _constrained_target_design(Phi, Gamma, C, L, low, high, weight, offset)
 
 
 @jit(level=0)
-def _constrained_target_design(Phi, Gamma, C, L, low, high, weight):
+def _constrained_target_design(Phi, Gamma, C, L, low, high, weight, offset):
     m, r = Gamma.shape[1], C.shape[0]
     design = target_design(Phi, Gamma, C)
-    K_e = mm(mm(C, design.inv_I_minus_Phi), L) + jnp.eye(r, dtype=Phi.dtype)
+    K_e = mm(mm(C, design.inv_I_minus_Phi), L) + offset
     Ku = design.Ku
     eye = jnp.eye(m, dtype=Phi.dtype)
     if m > r:

@@ -251,3 +251,26 @@ def test_float32_closed_loop_follows_float64():
     ref = jm.closed_loop(model, jm.state_space_mpc_step, ref_params, jm.state_space_mpc_init(ref_params),
                          jnp.zeros(4), jnp.asarray(setpoints, np.float64))
     np.testing.assert_allclose(traj.u, ref.u, atol=2e-3)
+
+
+def test_targets_place_controlled_outputs_that_are_not_measured():
+    """Example 1's CSTR (temperature measured, concentration controlled): the target QP
+    solves x_s = Φ x_s + Γ u_s + L e_f, r = C_r x_s (the unmeasured concentration has no
+    output offset; NumPy's solve), and the nominal loop settles on the concentration
+    setpoint."""
+    model = plants.cstr(measured="temperature")
+    Cr = np.asarray(model.Cr)
+    Phi, Gamma = np.asarray(model.Phi), np.asarray(model.Gamma)
+    wide = (np.full(1, -1e3), np.full(1, 1e3))
+    params = jm.state_space_mpc_design(model, jm.Noise(1e-3 * np.eye(2), 1e-2 * np.eye(1)), 10, 3,
+                                       np.diag([1.0, 1e-4]), 1e-4 * np.eye(1), None, 0.8, wide, wide)
+    e_f, r = np.array([0.3]), np.array([-0.05])
+    x_s, u_s, status = targets.constrained_target(params.target, params.Gamma, jnp.asarray(r), jnp.asarray(e_f))
+    L = np.asarray(params.L)
+    ref = np.linalg.solve(np.block([[np.eye(2) - Phi, -Gamma], [Cr, np.zeros((1, 1))]]), np.concatenate([L @ e_f, r]))
+    assert int(status) == 0
+    np.testing.assert_allclose(np.concatenate([x_s, u_s]), ref, rtol=1e-8, atol=1e-12)
+    setpoints = jnp.asarray(np.where(np.arange(250)[:, None] >= 5, -0.05, 0.0))
+    traj = jm.closed_loop(model, jm.state_space_mpc_step, params, jm.state_space_mpc_init(params), jnp.zeros(2),
+                          setpoints)
+    np.testing.assert_allclose(traj.x[-1] @ Cr.T, [-0.05], atol=1e-6)
