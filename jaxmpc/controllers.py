@@ -39,7 +39,8 @@ class LQGParams(NamedTuple):
     and the design status (the worst of the LQR, Kalman and target statuses; 0 means
     usable). ``Cr`` (on the plant states) and ``bias_map`` are set when the model's
     controlled outputs are not its measured ones (:class:`~jaxmpc.LinearModel`'s
-    ``Cr``): the targets then place z = C_r x on r (:func:`~jaxmpc.targets.measured_bias_map`)."""
+    ``Cr``): the targets then place z = C_r x on r (:func:`~jaxmpc.targets.measured_bias_map`).
+    ``Gamma_m`` is Γd of measured disturbances fed forward (None without)."""
 
     Phi: jax.Array
     Gamma: jax.Array
@@ -54,6 +55,7 @@ class LQGParams(NamedTuple):
     C_eta: jax.Array
     Cr: jax.Array | None = None
     bias_map: jax.Array | None = None
+    Gamma_m: jax.Array | None = None
 
 
 class LQGState(NamedTuple):
@@ -94,7 +96,7 @@ def estimator_model(model, noise, alpha, name):
 
 
 def lqg_design(model: LinearModel | AugmentedModel, Wx, Wu, noise: Noise | None = None, alpha=None, *,
-               estimator: str = "predictor") -> LQGParams:
+               estimator: str = "predictor", feedforward: bool = False) -> LQGParams:
     """Design an offset-free LQG controller of §3.5 (eqs. 44–57, 86–119).
 
     G from the LQ problem (Wx, Wu) on the plant states (eqs. 39–40) and the
@@ -111,19 +113,25 @@ def lqg_design(model: LinearModel | AugmentedModel, Wx, Wu, noise: Noise | None 
       ``alpha`` None: the augmented Kalman gain estimates β and η, and the targets are
       those of eqs. 114–115.
 
+    ``feedforward=True`` measures the disturbances d of the model's Γd: the estimator
+    adds Γd d(k) (eq. 6) and the targets hold it (w_s + Γd d, eqs. 84–85 with d known);
+    :func:`lqg_step` then takes ``d=d(k)`` (:func:`~jaxmpc.closed_loop`'s ``measured``).
+
     Called eagerly, the design is one compiled program (its inputs are checked first).
     """
     if estimator not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
-    estimator_model(model, noise, alpha, "lqg_design")
+    est = estimator_model(model, noise, alpha, "lqg_design")[0]
+    if feedforward and est.Gamma_d is None:
+        raise ValueError("feedforward=True needs a model with Gamma_d (the measured disturbances' input)")
     for name, weight in (("Wx", Wx), ("Wu", Wu)):
         weight = _checks.as_array(name, weight, None, ndim=2)
         _checks.check_symmetric(name, weight)
         _checks.check_psd(name, weight)
-    return _lqg_design_jit(model, Wx, Wu, noise, alpha, estimator=estimator)
+    return _lqg_design_jit(model, Wx, Wu, noise, alpha, estimator=estimator, feedforward=bool(feedforward))
 
 
-def _lqg_design(model, Wx, Wu, noise, alpha, *, estimator) -> LQGParams:
+def _lqg_design(model, Wx, Wu, noise, alpha, *, estimator, feedforward) -> LQGParams:
     est, est_noise, Gamma_beta, C_eta = estimator_model(model, noise, alpha, "lqg_design")
     dtype = est.Phi.dtype
     n = Gamma_beta.shape[0]
@@ -140,10 +148,11 @@ def _lqg_design(model, Wx, Wu, noise, alpha, *, estimator) -> LQGParams:
     alpha = jnp.broadcast_to(jnp.asarray(1.0 if alpha is None else alpha, dtype), (est.r,))
     status = jnp.maximum(jnp.maximum(lq.status, kf.status), targets.status)
     return LQGParams(est.Phi, est.Gamma, est.C, lq.G, L, alpha, targets, status, Lc, Gamma_beta, C_eta, Cr,
-                     None if Cr is None else measured_bias_map(C, Cr))
+                     None if Cr is None else measured_bias_map(C, Cr),
+                     jnp.asarray(est.Gamma_d, dtype) if feedforward else None)
 
 
-_lqg_design_jit = jit(_lqg_design, level=0, static_argnames=("estimator",))
+_lqg_design_jit = jit(_lqg_design, level=0, static_argnames=("estimator", "feedforward"))
 
 
 def lqg_init(params: LQGParams, x_hat0=None) -> LQGState:
@@ -153,7 +162,7 @@ def lqg_init(params: LQGParams, x_hat0=None) -> LQGState:
     return LQGState(x_hat0, jnp.zeros(r, params.Phi.dtype))
 
 
-def lqg_step(params: LQGParams, state: LQGState, y, r):
+def lqg_step(params: LQGParams, state: LQGState, y, r, *, d=None):
     """One sample of the offset-free LQG law:
 
     e(k) = y(k) − C x̂(k|k−1)                                   (44, 110 corrected)
@@ -166,9 +175,11 @@ def lqg_step(params: LQGParams, state: LQGState, y, r):
     The Lc e_f shift puts the target where the filtered estimate settles, so the filter
     form is offset-free too. With controlled outputs z = C_r x (the model's ``Cr``), r
     is their setpoint and the targets solve r = C_r x_s + M v_s (eqs. 71–77 with K_u on
-    C_r; M of :func:`~jaxmpc.targets.measured_bias_map`).
+    C_r; M of :func:`~jaxmpc.targets.measured_bias_map`). A design with ``feedforward``
+    takes the measured disturbance ``d`` = d(k): Γd d joins w_s and eq. 45.
     """
     n, s = params.Gamma_beta.shape
+    d = measured_disturbance(params, d)
     e, e_f = innovation(params, state, y)
     x_now = state.x_hat + params.Lc @ e
     x, beta, eta = x_now[:n], x_now[n:n + s], x_now[n + s:]
@@ -179,9 +190,11 @@ def lqg_step(params: LQGParams, state: LQGState, y, r):
         w_s, v_s = params.L[:n] @ e_f, e_f
     if params.Cr is not None:  # the controlled outputs z = C_r x on r
         C, v_s = params.Cr, params.bias_map @ v_s
+    if d is not None:
+        w_s = w_s + params.Gamma_m[:n] @ d
     x_s, u_s = steady_state_target(params.targets, Gamma, C, r, w_s, v_s)
     u = u_s - params.G @ (x - x_s - params.Lc[:n] @ e_f)
-    x_hat = predicted_state(params, state, u, e)
+    x_hat = predicted_state(params, state, u, e, d)
     return u, LQGState(x_hat, e_f), LQGInfo(e, x_s, u_s)
 
 
@@ -500,18 +513,25 @@ def tracked_output(params: MPCParams, x_hat, d, y):
     return mv(params.Cz, x_hat) + mv(params.z_offset, d[:params.z_offset.shape[1]])
 
 
-def _disturbance_signal(params: MPCParams, e_f, d):
-    """The d(k) of the predictions: e_f(k), or [e_f(k); d_m(k)] with feedforward."""
+def measured_disturbance(params, d):
+    """``d`` checked against a design's feedforward (``params.Gamma_m``): None for a
+    design without, d(k) as an array of Γd's columns for one with (ValueError else)."""
     if (params.Gamma_m is None) != (d is None):
         raise ValueError("a design with feedforward=True takes the measured disturbance d=d(k); "
                          "one without takes none" if d is None else
                          "d (a measured disturbance) was given but the design has no feedforward")
     if d is None:
-        return e_f
-    d = jnp.asarray(d, e_f.dtype)
+        return None
+    d = jnp.asarray(d, params.Gamma_m.dtype)
     if d.shape != (params.Gamma_m.shape[1],):
         raise ValueError(f"d must have shape ({params.Gamma_m.shape[1]},) (the columns of Gamma_d), got {d.shape}")
-    return jnp.concatenate([e_f, d])
+    return d
+
+
+def _disturbance_signal(params: MPCParams, e_f, d):
+    """The d(k) of the predictions: e_f(k), or [e_f(k); d_m(k)] with feedforward."""
+    d = measured_disturbance(params, d)
+    return e_f if d is None else jnp.concatenate([e_f, d])
 
 
 def _qp_vectors(params: MPCParams, x_hat, e_f, u_prev, r, y):
@@ -619,7 +639,7 @@ def mpc_unconstrained_step(params: tuple[MPCParams, MPCGains], state: MPCState, 
     e, e_f = innovation(mpc, state, y)
     R = reference(mpc, r, tracked_output(mpc, state.x_hat, e_f, y))
     u = gains.G_u @ state.u_prev - gains.G_x @ state.x_hat + gains.G_eta @ e_f + gains.G_r @ R
-    _disturbance_signal(mpc, e_f, d)  # d fits the design
+    d = measured_disturbance(mpc, d)
     if d is not None:
         u = u + gains.G_m @ d
     x_hat = predicted_state(mpc, state, u, e, d)

@@ -66,8 +66,9 @@ class Controller(NamedTuple):
 
 def lqg_controller(params, tunings: int = 0) -> Controller:
     """The innovation-bias LQG of :func:`~jaxmpc.lqg_design` (params stacked over
-    ``tunings`` designs if nonzero, e.g. from ``jax.vmap(lqg_design)``)."""
-    return Controller(lqg_step, lqg_init, params, tunings)
+    ``tunings`` designs if nonzero, e.g. from ``jax.vmap(lqg_design)``); a design with
+    feedforward measures the study's disturbances."""
+    return Controller(lqg_step, lqg_init, params, tunings, 0, params.Gamma_m is not None)
 
 
 def mpc_controller(params, tunings: int = 0, qp_method: str = "auto", *, preview: bool = False) -> Controller:

@@ -111,6 +111,42 @@ def test_lqg_tracks_controlled_outputs_that_are_not_measured():
     np.testing.assert_allclose(runs[0], runs[1], rtol=1e-12, atol=1e-14)
 
 
+def test_lqg_feedforward_of_a_measured_disturbance_matches_a_numpy_loop():
+    """lqg_design(feedforward=True): the estimator adds Γd d(k) and the targets solve
+    x_s = Φ x_s + Γ u_s + L e_f + Γd d, r = C x_s + e_f (NumPy loop); a study feeds the
+    design its disturbances the same way (also behind the saturating actuator)."""
+    model = quadruple_tank()
+    Gamma_d = 0.7 * np.asarray(model.Gamma)[:, ::-1]
+    plant = model._replace(Gamma_d=jnp.asarray(Gamma_d))
+    C, Phi, Gamma = (np.asarray(M) for M in (model.C, model.Phi, model.Gamma))
+    lqg = controllers.lqg_design(plant, C.T @ C, 0.1 * np.eye(2), jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2)), 0.9,
+                                 feedforward=True)
+    steps = 40
+    d = np.where(np.arange(steps)[:, None] >= 10, np.array([0.3, -0.2]), 0.0)
+    setpoints = np.where(np.arange(steps)[:, None] >= 5, np.array([0.5, -0.3]), 0.0)
+    traj = simulate.closed_loop(plant, controllers.lqg_step, lqg, controllers.lqg_init(lqg), jnp.zeros(4),
+                                jnp.asarray(setpoints), disturbances=jnp.asarray(d), measured=True)
+    L, G = np.asarray(lqg.L), np.asarray(lqg.G)
+    x, x_hat, e_f, us = np.zeros(4), np.zeros(4), np.zeros(2), []
+    for k in range(steps):
+        e = C @ x - C @ x_hat
+        e_f = 0.9 * e_f + 0.1 * e
+        x_s, u_s = np.split(np.linalg.solve(np.block([[np.eye(4) - Phi, -Gamma], [C, np.zeros((2, 2))]]),
+                                            np.concatenate([L @ e_f + Gamma_d @ d[k], setpoints[k] - e_f])), [4])
+        u = u_s - G @ (x_hat - x_s)
+        us.append(u)
+        x_hat = Phi @ x_hat + Gamma @ u + Gamma_d @ d[k] + L @ e
+        x = Phi @ x + Gamma @ u + Gamma_d @ d[k]
+    np.testing.assert_allclose(traj.u, np.array(us), rtol=1e-8, atol=1e-10)
+    quiet = jm.Noise(np.zeros((4, 4)), np.zeros((2, 2)))
+    wide = (-1e3 * np.ones(2), 1e3 * np.ones(2))
+    res = jm.run_study({"lqg": jm.saturated(jm.lqg_controller(lqg), wide)}, plant, quiet, setpoints, disturbances=d,
+                       trajectories=True)
+    np.testing.assert_allclose(res.u["lqg"][0, 0, 0, 0], traj.u, rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError, match="takes the measured disturbance d"):
+        controllers.lqg_step(lqg, controllers.lqg_init(lqg), jnp.zeros(2), jnp.zeros(2))
+
+
 def test_mpc_weighs_and_tracks_controlled_outputs_that_are_not_measured():
     """Example 1 with conventional MPC: predictions, weights and setpoints on the
     concentration z = C_r x while the temperature is measured. Against a NumPy loop that
