@@ -57,11 +57,24 @@ class DesignReview(NamedTuple):
         return "\n".join(lines)
 
 
+def _setpoints(params) -> int:
+    """How many setpoints the design tracks: its controlled outputs (``Cz``, ``Cr`` or
+    the state-space MPC's targets) or its measured ones."""
+    for tracked in (getattr(params, "Cz", None), getattr(params, "Cr", None)):
+        if tracked is not None:
+            return tracked.shape[0]
+    target = getattr(params, "target", None)
+    return params.C.shape[0] if target is None else target.K_e.shape[0]
+
+
 def _loop(step, init, params, plant: LinearModel):
-    """The loop map (x, controller state) ↦ next, at r = 0, as a function of the
-    floating-point leaves of the state (the integer working-set rows and flags stay)."""
+    """The loop map (x, controller state) ↦ next, at r = 0 (and a measured disturbance
+    d = 0 for a design with feedforward), as a function of the floating-point leaves of
+    the state (the integer working-set rows and flags stay)."""
     state = init(params)
-    n, r = plant.Phi.shape[0], plant.C.shape[0]
+    n, r = plant.Phi.shape[0], _setpoints(params)
+    Gamma_m = getattr(params, "Gamma_m", None)
+    signals = {} if Gamma_m is None else {"d": jnp.zeros(Gamma_m.shape[1], Gamma_m.dtype)}
     start = (jnp.zeros(n, plant.Phi.dtype), state)
     leaves, tree = jax.tree_util.tree_flatten(start)
     floating = [jnp.issubdtype(leaf.dtype, jnp.floating) for leaf in leaves]
@@ -73,7 +86,7 @@ def _loop(step, init, params, plant: LinearModel):
 
     def advance(values):
         x, ctrl = rebuild(values)
-        u, ctrl, _ = step(params, ctrl, plant.C @ x, jnp.zeros(r, x.dtype))
+        u, ctrl, _ = step(params, ctrl, plant.C @ x, jnp.zeros(r, x.dtype), **signals)
         next_leaves = jax.tree_util.tree_leaves((plant.Phi @ x + plant.Gamma @ u, ctrl))
         return ravel_pytree([leaf for leaf, f in zip(next_leaves, floating) if f])[0]
 

@@ -32,6 +32,21 @@ def test_lqg_review_is_the_separation_principle():
     assert "stable" in found.report() and "SOLVED" in found.report()
 
 
+def test_lqg_review_of_a_design_on_controlled_outputs_with_feedforward():
+    """Example 1's CSTR with a measured disturbance fed forward: the review runs the loop
+    at r = 0 and d = 0 (one setpoint, the concentration's), and the separation principle
+    still gives its radius."""
+    model = plants.cstr(measured="temperature")
+    model = model._replace(Gamma_d=model.Gamma)
+    Cr = np.asarray(model.Cr)
+    params = jm.lqg_design(model, Cr.T @ Cr, 1e-3 * np.eye(1), jm.Noise(1e-3 * np.eye(2), 1e-2 * np.eye(1)), 0.7,
+                           feedforward=True)
+    found = jm.review(params)
+    Phi, Gamma, G, L, Cm = (np.asarray(M) for M in (model.Phi, model.Gamma, params.G, params.L, model.C))
+    want = max(radius(Phi - Gamma @ G), radius(Phi - L @ Cm), 0.7)
+    np.testing.assert_allclose(found.closed_loop_radius, want, rtol=1e-9)
+
+
 def test_mpc_review_is_the_unconstrained_law_of_eq_187():
     params = jm.mpc_design(MODEL, NOISE, 10, 3, np.eye(2), 0.1 * np.eye(2), np.eye(2), 0.8, CASE.u_bounds,
                            CASE.du_bounds, CASE.y_bounds)
