@@ -118,7 +118,8 @@ def spectral_radius(M, squarings: int = 24):
     estimate never falls below ρ(M) (up to rounding) and exceeds it by a factor
     c^(2^-squarings), c the conditioning of M's eigenvectors (Jordan blocks included):
     with 24 squarings about 1e-6 relative for c = 1e7, so ρ(M) = 1 is never taken for
-    stable, while only loops slower than about 0.999999 can be taken for unstable.
+    stable, while only loops whose radius lies within about 1e-6 of 1 can be taken for
+    unstable.
     """
     dtype = M.dtype
     tiny = jnp.finfo(dtype).tiny

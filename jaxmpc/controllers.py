@@ -394,17 +394,16 @@ def _mpc_design(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bo
         pred = innovation_bias_prediction(model.Phi, model.Gamma, model.C, p, q, blocks=blocks, L=kf.L)
     dtype = model.Phi.dtype
     Gamma_m = jnp.asarray(model.Gamma_d, dtype) if feedforward else None
-    disturbance_gain = kf.L  # how d(k) enters the state predictions: L e_f, and Γd d_m when measured
-    if feedforward:  # S_m = [C Σ_{i<j} Φⁱ Γd] beside S_η
-        S_m = state_prediction(model.Phi, model.Gamma, Gamma_m, p, q, blocks=blocks).S_d
-        S_m = (jnp.kron(jnp.eye(p, dtype=dtype), model.C) @ S_m)
-        pred = pred._replace(S_d=jnp.concatenate([pred.S_d, S_m], axis=1))
-        disturbance_gain = jnp.concatenate([kf.L, Gamma_m], axis=1)
+    # How d(k) enters the state predictions: L e_f, and Γd d_m when measured.
+    disturbance_gain = kf.L if Gamma_m is None else jnp.concatenate([kf.L, Gamma_m], axis=1)
     n = Gamma_beta.shape[0]
     states = None
-    if w_inf is None or model.Cr is not None:
+    if w_inf is None or model.Cr is not None or feedforward:
         states = state_prediction(model.Phi, model.Gamma, disturbance_gain, p, q, blocks=blocks,
                                   first_step_only=augmented)
+    if feedforward:  # S_m = [C Σ_{i<j} Φⁱ Γd] beside S_η: the measured columns seen through C
+        S_m = output_prediction(states, model.C).S_d[:, model.r:]
+        pred = pred._replace(S_d=jnp.concatenate([pred.S_d, S_m], axis=1))
     Cz = z_offset = bounds_pred = None
     tracked = model.C[:, :n]
     if model.Cr is not None:  # predictions and weights on z = C_r x̂ (+ the offsets of measured ones)

@@ -75,6 +75,29 @@ def _mismatched_run(alpha, steps=400):
     return traj
 
 
+def _numpy_lqg(params, alpha, steps, target, state_input=lambda k: 0.0):
+    """The nominal loop of eqs. 44–45 and 86 in NumPy: ``target(e_f, k)`` gives
+    (x_s, u_s), ``state_input(k)`` what else enters plant and estimator (Γd d(k))."""
+    Phi, Gamma, C, L, G = (np.asarray(M) for M in (params.Phi, params.Gamma, params.C, params.L, params.G))
+    x, x_hat, e_f, us = np.zeros(Phi.shape[0]), np.zeros(Phi.shape[0]), np.zeros(C.shape[0]), []
+    for k in range(steps):
+        e = C @ x - C @ x_hat
+        e_f = alpha * e_f + (1 - alpha) * e
+        x_s, u_s = target(e_f, k)
+        u = u_s - G @ (x_hat - x_s)
+        us.append(u)
+        x_hat = Phi @ x_hat + Gamma @ u + state_input(k) + L @ e
+        x = Phi @ x + Gamma @ u + state_input(k)
+    return np.array(us)
+
+
+def _steady_state(Phi, Gamma, C_z, w_s, r_z):
+    """(x_s, u_s) of x_s = Φ x_s + Γ u_s + w_s, C_z x_s = r_z (m = rows of C_z)."""
+    n, m = Gamma.shape
+    return np.split(np.linalg.solve(np.block([[np.eye(n) - Phi, -Gamma], [C_z, np.zeros((m, m))]]),
+                                    np.concatenate([w_s, r_z])), [n])
+
+
 def test_lqg_tracks_controlled_outputs_that_are_not_measured():
     """Example 1 (the CSTR, temperature measured, concentration controlled): the LQG's
     targets put z = C_r x on r. Against a NumPy loop of eqs. 44–45 and 86 with targets
@@ -82,7 +105,7 @@ def test_lqg_tracks_controlled_outputs_that_are_not_measured():
     setpoint on the nominal plant; a model whose C_r is its C runs as one without C_r
     (its controlled output is measured and keeps the innovation bias), under mismatch."""
     model = plants.cstr(measured="temperature")
-    C, Cr = np.asarray(model.C), np.asarray(model.Cr)
+    Cr = np.asarray(model.Cr)
     Phi, Gamma = np.asarray(model.Phi), np.asarray(model.Gamma)
     noise = jm.Noise(1e-3 * np.eye(2), 1e-2 * np.eye(1))
     lqg = controllers.lqg_design(model, Cr.T @ Cr, 0.1 * np.eye(1), noise, 0.8)
@@ -90,17 +113,9 @@ def test_lqg_tracks_controlled_outputs_that_are_not_measured():
     setpoints = np.where(np.arange(steps)[:, None] >= 5, -0.05, 0.0)
     traj = simulate.closed_loop(model, controllers.lqg_step, lqg, controllers.lqg_init(lqg), jnp.zeros(2),
                                 jnp.asarray(setpoints))
-    L, G = np.asarray(lqg.L), np.asarray(lqg.G)
-    x, x_hat, e_f, us = np.zeros(2), np.zeros(2), np.zeros(1), []
-    for k in range(steps):
-        e = C @ x - C @ x_hat
-        e_f = 0.8 * e_f + 0.2 * e
-        x_s, u_s = np.split(np.linalg.solve(np.block([[np.eye(2) - Phi, -Gamma], [Cr, np.zeros((1, 1))]]),
-                                            np.concatenate([L @ e_f, setpoints[k]])), [2])
-        u = u_s - G @ (x_hat - x_s)
-        us.append(u)
-        x_hat, x = Phi @ x_hat + Gamma @ u + L @ e, Phi @ x + Gamma @ u
-    np.testing.assert_allclose(traj.u, np.array(us), rtol=1e-8, atol=1e-12)
+    L = np.asarray(lqg.L)
+    ref = _numpy_lqg(lqg, 0.8, steps, lambda e_f, k: _steady_state(Phi, Gamma, Cr, L @ e_f, setpoints[k]))
+    np.testing.assert_allclose(traj.u, ref, rtol=1e-8, atol=1e-12)
     np.testing.assert_allclose(traj.x[-1] @ Cr.T, setpoints[-1], atol=1e-6)
     measured = plants.cstr(measured="concentration")  # C_r = C
     plant = measured._replace(Phi=measured.Phi * 1.02, Gamma=measured.Gamma * 0.9)
@@ -126,18 +141,11 @@ def test_lqg_feedforward_of_a_measured_disturbance_matches_a_numpy_loop():
     setpoints = np.where(np.arange(steps)[:, None] >= 5, np.array([0.5, -0.3]), 0.0)
     traj = simulate.closed_loop(plant, controllers.lqg_step, lqg, controllers.lqg_init(lqg), jnp.zeros(4),
                                 jnp.asarray(setpoints), disturbances=jnp.asarray(d), measured=True)
-    L, G = np.asarray(lqg.L), np.asarray(lqg.G)
-    x, x_hat, e_f, us = np.zeros(4), np.zeros(4), np.zeros(2), []
-    for k in range(steps):
-        e = C @ x - C @ x_hat
-        e_f = 0.9 * e_f + 0.1 * e
-        x_s, u_s = np.split(np.linalg.solve(np.block([[np.eye(4) - Phi, -Gamma], [C, np.zeros((2, 2))]]),
-                                            np.concatenate([L @ e_f + Gamma_d @ d[k], setpoints[k] - e_f])), [4])
-        u = u_s - G @ (x_hat - x_s)
-        us.append(u)
-        x_hat = Phi @ x_hat + Gamma @ u + Gamma_d @ d[k] + L @ e
-        x = Phi @ x + Gamma @ u + Gamma_d @ d[k]
-    np.testing.assert_allclose(traj.u, np.array(us), rtol=1e-8, atol=1e-10)
+    L = np.asarray(lqg.L)
+    ref = _numpy_lqg(lqg, 0.9, steps,
+                     lambda e_f, k: _steady_state(Phi, Gamma, C, L @ e_f + Gamma_d @ d[k], setpoints[k] - e_f),
+                     lambda k: Gamma_d @ d[k])
+    np.testing.assert_allclose(traj.u, ref, rtol=1e-8, atol=1e-10)
     quiet = jm.Noise(np.zeros((4, 4)), np.zeros((2, 2)))
     wide = (-1e3 * np.ones(2), 1e3 * np.ones(2))
     res = jm.run_study({"lqg": jm.saturated(jm.lqg_controller(lqg), wide)}, plant, quiet, setpoints, disturbances=d,
