@@ -9,10 +9,10 @@ Cases (jaxmpc, then the peer it is measured against):
 - ``solve_qp``: one closed-loop MPC QP of ``_mpc_problems`` (10 variables, 60 rows),
   against qpax and jaxopt's BoxOSQP (float32: it fails under x64) on the same QP, each
   in its own process;
-- ``readme_closed_loop``: the README's 100-run MPC closed loop (100 steps, ``jm.jit``),
+- ``readme_closed_loop``: the README's 100-run MPC closed loop (100 steps, ``jm.jit`` at level 0),
   from the design to the first trajectories;
 - ``hard_study``: the hard-output loop of ``bench_closed_loop.py`` at 200 runs × 200
-  steps from its design to its trajectories (compiled by ``jm.jit``, as the README's), against the same
+  steps from its design to its trajectories (compiled by ``jm.jit`` at level 0, as the README's), against the same
   loop written in Python around DAQP (``daqp_study``, timed from the design's matrices on); the whole
   process's wall time is reported beside both;
 - ``demo``: ``python -m jaxmpc demo`` end to end, first with an empty persistent cache
@@ -48,7 +48,7 @@ import numpy as np
 """
 
 CASES = {}
-README_JIT = "jm.jit"  # the jit the README's closed loop is compiled with
+README_JIT = "(lambda f: jm.jit(f, level=0))"  # the jit the README's closed loop is compiled with
 
 
 def case(name):
