@@ -9,6 +9,8 @@ Cases (jaxmpc, then the peer it is measured against):
 - ``solve_qp``: one closed-loop MPC QP of ``_mpc_problems`` (10 variables, 60 rows),
   against qpax and jaxopt's BoxOSQP (float32: it fails under x64) on the same QP, each
   in its own process;
+- ``qp_shapes``: 40 eager ``solve_qp`` calls on QPs of random shapes (5-32 variables),
+  each padded to a shared size class (``jaxmpc.qp.api.padded_size``);
 - ``readme_closed_loop``: the README's 100-run MPC closed loop (100 steps, ``jm.jit`` at level 0),
   from the design to the first trajectories;
 - ``hard_study``: the hard-output loop of ``bench_closed_loop.py`` at 200 runs × 200
@@ -86,6 +88,25 @@ t = time.perf_counter(); jax.block_until_ready(jm.solve_qp(d["H"], d["f"], d["A"
 first = time.perf_counter() - t
 t = time.perf_counter(); jax.block_until_ready(jm.solve_qp(d["H"], d["f2"], d["A"], d["lower2"], d["upper2"]).x)
 print(json.dumps(dict(first=first, second=time.perf_counter() - t)))
+""")
+
+# 40 QPs of random shapes (n 5-32 variables, n-3n rows), one eager solve_qp each, as a
+# benchmark set or a test suite makes them: "first" is all 40, "second" the same shapes again.
+case("qp_shapes")(PRELUDE + """
+import jaxmpc as jm
+rng = np.random.default_rng(0)
+shapes = [(n, int(rng.integers(n, 3 * n))) for n in rng.integers(5, 33, 40)]
+def problem(n, m):
+    M = rng.normal(size=(n, n))
+    A = rng.normal(size=(m, n))
+    return M @ M.T + 0.1 * np.eye(n), rng.normal(size=n), A, -rng.uniform(0.1, 1, m), rng.uniform(0.1, 1, m)
+def sweep():
+    t = time.perf_counter()
+    for n, m in shapes:
+        jax.block_until_ready(jm.solve_qp(*problem(n, m)).x)
+    return time.perf_counter() - t
+first = sweep()
+print(json.dumps(dict(first=first, second=sweep())))
 """)
 
 case("qpax")(PRELUDE + f"""
@@ -243,7 +264,7 @@ def write_qp():
 
 def main():
     parser = argparse.ArgumentParser()
-    default = ("dare,lqr,kalman_predictor,solve_qp,qpax,boxosqp,readme_closed_loop,hard_study,daqp_study,"
+    default = ("dare,lqr,kalman_predictor,solve_qp,qpax,boxosqp,qp_shapes,readme_closed_loop,hard_study,daqp_study,"
                "small_study,small_study_level1,tuning,tuning_ipm,tuning_plain,demo")
     parser.add_argument("--cases", default=default)
     parser.add_argument("--repeats", type=int, default=1, help="fresh processes per case (medians)")

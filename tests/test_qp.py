@@ -89,6 +89,44 @@ def test_random_qps_match_clarabel(n, m, method):
         assert violation <= 1e-6, i
 
 
+def test_eager_solves_pad_to_shared_shapes_and_equal_the_unpadded_solve():
+    """An eager solve_qp pads its problem to padded_size variables and rows, so that two
+    shapes of one size class compile one program; the cut-back solution equals the same
+    problem solved as given (inside jit), for a solved, an infeasible and an unbounded
+    problem; an eager box QP (diagonal H: x = clip(-f / h)) likewise."""
+    from jaxmpc.qp.api import _solve_qp_diff_jit, padded_size
+
+    ladder = {2**j for j in range(10)} | {3 * 2**j for j in range(9)}
+    for k in range(1, 300):
+        assert padded_size(k) in ladder and k <= padded_size(k) and (k <= 4 or padded_size(k) < 1.5 * k)
+    rng = np.random.default_rng(21)
+    programs = _solve_qp_diff_jit._jitted()
+    before = programs._cache_size()
+    for n, m in ((5, 7), (6, 7)):  # both padded to 6 variables and 8 rows
+        sol = qp.solve_qp(*random_qp(rng, n, m, kinds=False), method="ipm")
+        assert sol.x.shape == (n,) and sol.y.shape == (m,) and int(sol.status) == jm.Status.SOLVED
+    assert programs._cache_size() == before + 1
+    solved = random_qp(rng, 5, 7)
+    H, f, A, lower, upper = random_qp(rng, 5, 7, kinds=False)
+    A[6], lower[6], upper[6] = A[5], upper[5] + 1.0, upper[5] + 2.0  # a row that contradicts another
+    infeasible = (H, f, A, lower, upper)
+    semidefinite = np.diag([0.0, 1.0, 1.0, 1.0, 1.0])
+    unbounded = (semidefinite, np.eye(5)[0], np.eye(7, 5, k=1), -np.ones(7), np.ones(7))  # x_0 free, slope 1
+    unpadded = jax.jit(partial(qp.solve_qp, method="ipm"))
+    for problem, status in ((solved, jm.Status.SOLVED), (infeasible, jm.Status.PRIMAL_INFEASIBLE),
+                            (unbounded, jm.Status.DUAL_INFEASIBLE)):
+        padded, ref = qp.solve_qp(*problem, method="ipm"), unpadded(*problem)
+        assert int(padded.status) == int(ref.status) == status
+        if status == jm.Status.SOLVED:
+            for field in ("x", "y", "z"):
+                np.testing.assert_allclose(getattr(padded, field), getattr(ref, field), rtol=1e-6, atol=1e-7)
+    h, f = rng.uniform(0.5, 2.0, 5), rng.normal(size=5)
+    lower, upper = -0.5 * np.ones(5), np.r_[np.inf, 0.5 * np.ones(4)]
+    box = qp.solve_box_qp(np.diag(h), f, lower, upper)
+    assert int(box.status) == jm.Status.SOLVED and box.x.shape == (5,)
+    np.testing.assert_allclose(box.x, np.clip(-f / h, lower, upper), atol=1e-9)
+
+
 def test_float32_well_conditioned():
     rng = np.random.default_rng(3)
     for _ in range(6):

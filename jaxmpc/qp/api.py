@@ -234,7 +234,10 @@ def solve_qp(H, f, A, lower=None, upper=None, x0=None, y0=None, *, method="auto"
     NON_FINITE. Differentiable in H, f, A, lower and upper through the solution ``x``
     (implicit differentiation on the active set). Options as in :func:`qp_solve`; with
     ``method="auto"`` an eager call on a positive-definite H compiles the dual
-    active-set method alone, and the interior point only when a QP needs it.
+    active-set method alone, and the interior point only when a QP needs it. An eager
+    call pads the problem to :func:`padded_size` variables and rows (decoupled variables
+    and free rows, cut off the solution), so QPs of nearby shapes share one compiled
+    program; inside ``jit``, ``vmap`` or ``grad`` the QP is solved as given.
 
     >>> import numpy as np
     >>> sol = solve_qp(np.eye(2), np.array([-1.0, -1.0]), np.eye(2), upper=np.array([0.5, 2.0]))
@@ -246,10 +249,11 @@ def solve_qp(H, f, A, lower=None, upper=None, x0=None, y0=None, *, method="auto"
     chosen = _auto_method(method, _concrete_definite(H, eager=_compile.top_level(())))
     cap = None if method == "auto" and chosen == "dual" else max_iter  # max_iter caps the ipm
     opts = qp_options(H.dtype, chosen, cap, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
-    sol = _solve_qp_diff_jit(H, f, A, lower, upper, x0, y0, opts)
+    solve = _padded(_solve_qp_diff_jit, H, f, A, lower, upper, x0, y0)
+    sol = solve(opts)
     if _needs_ipm(sol.status, chosen, method):
-        opts = qp_options(H.dtype, "ipm", max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
-        return _solve_qp_diff_jit(H, f, A, lower, upper, x0, y0, opts)
+        return solve(qp_options(H.dtype, "ipm", max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho,
+                                polish))
     return sol
 
 
@@ -265,7 +269,8 @@ def solve_box_qp(H, f, lower=None, upper=None, x0=None, y0=None, *, method="ipm"
     a semi-definite H, non-finite data) go to :func:`solve_qp` with A = I, whose
     options these are; under ``vmap`` only those members, compacted. The solution's x
     lies within the bounds and y is the bound multiplier (y < 0 at a lower bound).
-    Differentiable in H, f, lower and upper (implicitly, on the active set).
+    Differentiable in H, f, lower and upper (implicitly, on the active set). An eager
+    call pads n as :func:`solve_qp` does.
 
     >>> import numpy as np
     >>> sol = solve_box_qp(np.array([[2.0, 1.0], [1.0, 2.0]]), np.array([-4.0, 1.0]), -np.ones(2), np.ones(2))
@@ -279,7 +284,55 @@ def solve_box_qp(H, f, lower=None, upper=None, x0=None, y0=None, *, method="ipm"
     x0, y0 = _warm_start(x0, y0, n, n, H.dtype)
     method = "ipm" if method == "auto" else method  # the general path behind it is traced: no dual-only shortcut
     opts = qp_options(H.dtype, method, max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
-    return _solve_box_qp_diff_jit(H, f, lower, upper, x0, y0, opts)
+    return _padded(_solve_box_qp_diff_jit, H, f, None, lower, upper, x0, y0)(opts)
+
+
+def padded_size(k: int) -> int:
+    """The size an eager one-problem solve pads k variables or rows up to: the next of
+    1, 2, 3, 4, 6, 8, 12, 16, 24, ... (powers of two and their 1.5 multiples), so that
+    problems of nearby sizes share one compiled program at under 1.5 times the size."""
+    if k <= 4:
+        return k
+    power = 1 << (k - 1).bit_length()  # the power of two at or above k
+    return 3 * power // 4 if 3 * power // 4 >= k else power
+
+
+def _padded(solve, H, f, A, lower, upper, x0, y0):
+    """``options -> solve(H, f, [A,] lower, upper, x0, y0, options)``. On a top-level
+    call with concrete data (an eager one-problem solve, whose compile dominates its
+    time) the problem is padded to :func:`padded_size` variables and rows: each added
+    variable has H = 1, f = 0 and no row (so it is 0 at the solution), each added row is
+    zero and free (±inf bounds), and the solution is cut back. Elsewhere (traced, under
+    ``grad``, ``vmap`` or ``jit``) it is solved as given. ``A`` None: a box QP."""
+    data = (H, f, A, lower, upper, x0, y0)
+    n, m = H.shape[0], lower.shape[0]
+    size = (padded_size(n), padded_size(m) if A is not None else padded_size(n))
+    if size == (n, m) or not (_compile.top_level(data) and all(map(_checks.is_concrete, data))):
+        arrays = data if A is not None else (H, f, lower, upper, x0, y0)
+        return lambda options: solve(*arrays, options)
+    N, M = size
+    dtype = np.dtype(H.dtype)
+
+    def grown(v, length, fill):
+        out = np.full(length, fill, dtype)
+        out[:v.shape[0]] = np.asarray(v)
+        return out
+
+    H_pad = np.eye(N, dtype=dtype)
+    H_pad[:n, :n] = np.asarray(H)
+    arrays = [H_pad, grown(f, N, 0.0)]
+    if A is not None:
+        A_pad = np.zeros((M, N), dtype)
+        A_pad[:m, :n] = np.asarray(A)
+        arrays.append(A_pad)
+    arrays += [grown(lower, M, -np.inf), grown(upper, M, np.inf), grown(x0, N, 0.0), grown(y0, M, 0.0)]
+
+    def cut(options):
+        sol = solve(*arrays, options)
+        return sol._replace(**{k: jnp.asarray(np.asarray(getattr(sol, k))[:length])
+                               for k, length in (("x", n), ("y", m), ("z", m))})
+
+    return cut
 
 
 
