@@ -29,6 +29,8 @@ from importlib.metadata import version
 
 import jax
 
+from . import _programs
+
 
 def fast_compile_options(backend: str = "cpu", level: int = 0) -> dict:
     """The XLA options of :func:`jit` for ``backend`` (none but on CPU) and LLVM
@@ -68,18 +70,23 @@ class _FastCompiled:
         self._fun, self._level, self._jit_kwargs, self._by_backend = fun, level, jit_kwargs, {}
         self._nested = jax.jit(fun, **jit_kwargs)
 
+    def _options(self) -> dict:
+        return fast_compile_options(jax.default_backend(), int(os.environ.get("JAXMPC_XLA_LEVEL", self._level)))
+
     def _jitted(self):
         backend = jax.default_backend()
         jitted = self._by_backend.get(backend)
         if jitted is None:
-            options = fast_compile_options(backend, int(os.environ.get("JAXMPC_XLA_LEVEL", self._level)))
+            options = self._options()
             jitted = jax.jit(self._fun, compiler_options=options, **self._jit_kwargs) if options else self._nested
             self._by_backend[backend] = jitted
         return jitted
 
     def __call__(self, *args, **kwargs):
-        jitted = self._jitted() if top_level((args, kwargs)) else self._nested
-        return jitted(*args, **kwargs)
+        if not top_level((args, kwargs)):
+            return self._nested(*args, **kwargs)
+        out = _programs.stored_call(self._fun, self._jit_kwargs, self._options(), args, kwargs)
+        return self._jitted()(*args, **kwargs) if out is NotImplemented else out
 
     def __getattr__(self, name):  # lower, trace, eval_shape, ... of the jitted function
         return getattr(self._jitted(), name)
@@ -109,8 +116,16 @@ def jit(fun=None, /, *, level: int | None = 1, **jit_kwargs):
 def stable(factory):
     """``factory`` memoised, so that equal arguments give the same function object: jit's
     cache keys a static function argument on its identity, and a fresh partial or lambda
-    per call would compile the program again."""
-    return functools.lru_cache(maxsize=None)(factory)
+    per call would compile the program again. Each function made remembers the factory
+    and arguments that made it, which describe it to :mod:`jaxmpc._programs`."""
+    @functools.lru_cache(maxsize=None)
+    @functools.wraps(factory)
+    def made(*args, **kwargs):
+        fun = factory(*args, **kwargs)
+        fun._jaxmpc_made_by = (factory, args, kwargs)
+        return fun
+
+    return made
 
 
 def default_cache_dir() -> str:
@@ -130,7 +145,9 @@ def compilation_cache(path: str | os.PathLike | None = None, min_compile_seconds
     ``min_compile_seconds`` are not stored. JAX's cache settings are set for the block
     alone (its context-manager form of each), as ``jax.enable_x64`` sets 64-bit mode: no
     global setting changes. (JAX keeps the cache it opened for the rest of the
-    process.) Yields the folder.
+    process.) jaxmpc's own entry points also keep their traced programs there
+    (:mod:`jaxmpc._programs`), so a later process skips tracing and lowering them as
+    well. Yields the folder.
 
     >>> import jaxmpc as jm
     >>> with jm.compilation_cache():  # doctest: +SKIP
@@ -146,6 +163,10 @@ def compilation_cache(path: str | os.PathLike | None = None, min_compile_seconds
         yield folder
         return
     # A minimum entry size of 0 would make JAX set its default globally: 1 byte stores all.
-    with (states.compilation_cache_dir(folder), states.persistent_cache_min_compile_time_secs(
-            float(min_compile_seconds)), states.persistent_cache_min_entry_size_bytes(1)):
-        yield folder
+    token = _programs.FOLDER.set(os.path.join(folder, "jaxmpc-programs"))
+    try:
+        with (states.compilation_cache_dir(folder), states.persistent_cache_min_compile_time_secs(
+                float(min_compile_seconds)), states.persistent_cache_min_entry_size_bytes(1)):
+            yield folder
+    finally:
+        _programs.FOLDER.reset(token)

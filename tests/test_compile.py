@@ -35,8 +35,8 @@ def test_jit_levels_agree_with_jax_jit_and_nest():
     assert fast_compile_options("cpu", 1)["xla_backend_optimization_level"] == 1
 
 
-def _python(code, **env):
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=240,
+def _python(code, *args, **env):
+    out = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=240,
                          env={**{k: v for k, v in os.environ.items() if not k.startswith("JAX_")}, **env})
     assert out.returncode == 0, out.stderr[-2000:]
     return out.stdout.strip().splitlines()[-1]
@@ -58,6 +58,64 @@ def test_cache_is_off_by_default_and_the_opt_in_writes_programs(tmp_path):
     assert any(name.startswith("jit__lambda") for name in written), written
     _python(code)
     assert sorted(os.listdir(tmp_path)) == written
+
+
+STORED = """
+import sys, jax, numpy as np, jaxmpc as jm
+from jax import monitoring
+from jaxmpc import _batching, plants, study
+traced = set()
+monitoring.register_event_duration_secs_listener(
+    lambda event, _, **kw: traced.add(kw.get("fun_name")) if event.endswith("jaxpr_trace_duration") else None)
+folder, horizon, parts = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+_batching.COMPACT_PARTS = parts
+with jax.enable_x64(True), jm.compilation_cache(folder, 0.0):
+    case = plants.quadruple_tank_case()
+    mpc = jm.mpc_design(case.model, case.noise, horizon, 2, np.eye(2), 0.1 * np.eye(2), np.eye(2), 0.9,
+                        case.u_bounds, case.du_bounds, case.y_bounds)
+    res = study.run_study({"mpc": jm.mpc_controller(mpc)}, plants.quadruple_tank_family(2, 0.05), case.noise,
+                          np.ones((6, 2)), seeds=2, u_bounds=case.u_bounds, y_bounds=case.y_bounds)
+    mine = jm.jit(lambda x: 2 * x)(np.ones(3))  # a user's function: compiled as usual
+np.savez(folder + f"/out{horizon}-{parts}.npz", *jax.tree_util.tree_leaves((mpc, res.metrics)))
+print(sorted(name for name in traced if name not in ("<lambda>",) and not name.startswith("_threefry")))
+"""
+
+
+def test_compilation_cache_keeps_traced_programs_that_a_later_process_loads(tmp_path, monkeypatch):
+    """Inside compilation_cache, jaxmpc's own entry points (here a design and a study)
+    store their traced programs: a second process traces none of them again and gets
+    the same results to the bit. The key changes with a static argument, a module
+    constant and the arguments' shapes; a user's function, or a closure not made by a
+    stable factory, has none (it is compiled as usual)."""
+    folder = str(tmp_path)
+
+    def run():
+        traced = _python(STORED, folder, "5", "8")
+        saved = np.load(os.path.join(folder, "out5-8.npz"))
+        return traced, [saved[k] for k in saved.files]
+
+    first, reference = run()
+    assert "flat" in first  # exported: traced once, inside jax.export
+    stored = set(os.listdir(os.path.join(folder, "jaxmpc-programs")))
+    again, results = run()
+    assert "flat" not in again, again
+    assert set(os.listdir(os.path.join(folder, "jaxmpc-programs"))) == stored
+    for a, b in zip(results, reference):
+        np.testing.assert_array_equal(a, b)
+
+    from jaxmpc import _batching, _programs, riccati, study
+
+    leaves, tree = jax.tree_util.tree_flatten(((np.eye(3),) * 4, {}))
+    key = lambda static, leaves=leaves: _programs._key(riccati._solve_dare, static, leaves, tree, {})  # noqa: E731
+    base = key(({}, {"max_iter": 50, "tol": 1e-8}))
+    assert base is not None and base == key(({}, {"max_iter": 50, "tol": 1e-8}))
+    assert key(({}, {"max_iter": 40, "tol": 1e-8})) != base
+    assert key(({}, {"max_iter": 50, "tol": 1e-8}), [np.eye(3, dtype=np.float32)] * 4) != base
+    monkeypatch.setattr(_batching, "COMPACT_PARTS", _batching.COMPACT_PARTS + 1)
+    assert key(({}, {"max_iter": 50, "tol": 1e-8})) != base
+    assert _programs.describe(lambda x: x) is None and _programs.describe(study._with_qp_method(jm.mpc_step, "dual"))
+    scale = 2.0
+    assert _programs.describe(lambda x: scale * x) is None
 
 
 def test_command_line_cache_is_on_unless_turned_off(tmp_path):
