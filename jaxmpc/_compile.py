@@ -122,7 +122,8 @@ def stable(factory):
     @functools.wraps(factory)
     def made(*args, **kwargs):
         fun = factory(*args, **kwargs)
-        fun._jaxmpc_made_by = (factory, args, kwargs)
+        with contextlib.suppress(AttributeError):  # an object without attributes is not described
+            fun._jaxmpc_made_by = (factory, args, kwargs)
         return fun
 
     return made

@@ -26,6 +26,7 @@ import pickle
 import sys
 import tempfile
 import types
+from importlib.metadata import version
 
 import jax
 import numpy as np
@@ -99,7 +100,7 @@ def _key(fun, static, leaves, in_tree, options):
         if isinstance(leaf, jax.Array) and len(leaf.sharding.device_set) != 1:
             return None
         avals.append(str(jax.typeof(leaf)))
-    text = repr((_source_digest(), _constants(), jax.__version__, jax.lib.__version__, jax.default_backend(),
+    text = repr((_source_digest(), _constants(), jax.__version__, version("jaxlib"), jax.default_backend(),
                  str(jax.devices()), _settings(trace_context()), sorted(options.items()), described, str(in_tree),
                  avals))
     return hashlib.sha256(text.encode()).hexdigest()
@@ -108,7 +109,8 @@ def _key(fun, static, leaves, in_tree, options):
 def stored_call(fun, jit_kwargs: dict, options: dict, args: tuple, kwargs: dict):
     """``fun(*args, **kwargs)`` through its stored program (exported first if there is
     none yet), or ``NotImplemented`` where the call does not qualify (no folder set, an
-    undescribable function or static argument, several devices, or no serialisation)."""
+    undescribable function or static argument, several devices or processes, or a
+    program that ``jax.export`` cannot hold)."""
     folder = FOLDER.get()
     if folder is None or set(jit_kwargs) - {"static_argnames", "static_argnums"}:
         return NotImplemented
@@ -120,7 +122,10 @@ def stored_call(fun, jit_kwargs: dict, options: dict, args: tuple, kwargs: dict)
     dynamic = (tuple(a for i, a in enumerate(args) if i not in nums),
                {k: v for k, v in kwargs.items() if k not in names})
     leaves, in_tree = jax.tree_util.tree_flatten(dynamic)
-    key = _key(fun, (static_args, static_kwargs), leaves, in_tree, options)
+    try:
+        key = _key(fun, (static_args, static_kwargs), leaves, in_tree, options)
+    except Exception:  # an argument with no abstract value: the call goes as usual and says so
+        return NotImplemented
     if key is None:
         return NotImplemented
     path = os.path.join(folder, key + ".jaxmpc")
