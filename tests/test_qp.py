@@ -127,6 +127,19 @@ def test_eager_solves_pad_to_shared_shapes_and_equal_the_unpadded_solve():
     np.testing.assert_allclose(box.x, np.clip(-f / h, lower, upper), atol=1e-9)
 
 
+def test_a_qp_without_rows_is_the_unconstrained_minimum(dtype):
+    """A of shape (0, n): x = -H⁻¹ f (closed form), with empty multipliers; qp_setup,
+    whose set-up needs rows, refuses it by name."""
+    rng = np.random.default_rng(22)
+    M = rng.normal(size=(5, 5))
+    H, f = (M @ M.T + np.eye(5)).astype(dtype), rng.normal(size=5).astype(dtype)
+    sol = qp.solve_qp(H, f, np.zeros((0, 5), dtype), np.zeros(0, dtype), np.zeros(0, dtype))
+    assert int(sol.status) == jm.Status.SOLVED and sol.y.shape == sol.z.shape == (0,) and sol.x.dtype == dtype
+    np.testing.assert_allclose(sol.x, -np.linalg.solve(H.astype(np.float64), f), rtol=TOL[dtype]["loose"])
+    with pytest.raises(ValueError, match="A must have at least one row"):
+        qp.qp_setup(H, np.zeros((0, 5), dtype))
+
+
 def test_float32_well_conditioned():
     rng = np.random.default_rng(3)
     for _ in range(6):

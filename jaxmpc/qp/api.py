@@ -81,6 +81,8 @@ def qp_setup(H, A, lower=None, upper=None, *, rho=RHO, sigma=SIGMA, scaling_iter
     sizes; later solves may use any bounds.
     """
     H, f, A, lower, upper = _validate_qp(H, jnp.zeros(jnp.shape(H)[0], jnp.result_type(H)), A, lower, upper)
+    if A.shape[0] == 0:
+        raise ValueError("A must have at least one row (solve_qp takes a QP without constraints)")
     return _setup_jit(H, A, lower, upper, rho, sigma, scaling_iters=scaling_iters)
 
 
@@ -228,8 +230,8 @@ def solve_qp(H, f, A, lower=None, upper=None, x0=None, y0=None, *, method="auto"
              polish=True) -> QPSolution:
     """Solve min ½ xᵀHx + fᵀx s.t. lower ≤ A x ≤ upper (H positive semi-definite).
 
-    Bounds may be ±inf (``None`` means no bound) and rows with lower = upper are
-    equalities. Returns a :class:`QPSolution`; ``status`` says SOLVED,
+    Bounds may be ±inf (``None`` means no bound), rows with lower = upper are
+    equalities, and A may have no rows (an unconstrained QP). Returns a :class:`QPSolution`; ``status`` says SOLVED,
     SOLVED_INACCURATE, MAX_ITERATIONS, PRIMAL_INFEASIBLE, DUAL_INFEASIBLE or
     NON_FINITE. Differentiable in H, f, A, lower and upper through the solution ``x``
     (implicit differentiation on the active set). Options as in :func:`qp_solve`; with
@@ -246,6 +248,11 @@ def solve_qp(H, f, A, lower=None, upper=None, x0=None, y0=None, *, method="auto"
     """
     H, f, A, lower, upper = _validate_qp(H, f, A, lower, upper)
     x0, y0 = _warm_start(x0, y0, H.shape[0], A.shape[0], H.dtype)
+    if A.shape[0] == 0:  # no rows: solved with one free zero row, which the solver's phases need
+        sol = solve_qp(H, f, jnp.zeros((1, H.shape[0]), H.dtype), None, None, x0, None, method=method,
+                       max_iter=max_iter, check_every=check_every, eps_abs=eps_abs, eps_rel=eps_rel,
+                       eps_infeasible=eps_infeasible, adaptive_rho=adaptive_rho, polish=polish)
+        return sol._replace(y=sol.y[:0], z=sol.z[:0])
     chosen = _auto_method(method, _concrete_definite(H, eager=_compile.top_level(())))
     cap = None if method == "auto" and chosen == "dual" else max_iter  # max_iter caps the ipm
     opts = qp_options(H.dtype, chosen, cap, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
