@@ -67,23 +67,24 @@ from jaxmpc import _batching, plants, study
 traced = set()
 monitoring.register_event_duration_secs_listener(
     lambda event, _, **kw: traced.add(kw.get("fun_name")) if event.endswith("jaxpr_trace_duration") else None)
-folder, horizon, parts = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+folder, steps, parts = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 _batching.COMPACT_PARTS = parts
 with jax.enable_x64(True), jm.compilation_cache(folder, 0.0):
     case = plants.quadruple_tank_case()
-    mpc = jm.mpc_design(case.model, case.noise, horizon, 2, np.eye(2), 0.1 * np.eye(2), np.eye(2), 0.9,
-                        case.u_bounds, case.du_bounds, case.y_bounds)
-    res = study.run_study({"mpc": jm.mpc_controller(mpc)}, plants.quadruple_tank_family(2, 0.05), case.noise,
-                          np.ones((6, 2)), seeds=2, u_bounds=case.u_bounds, y_bounds=case.y_bounds)
+    C = np.asarray(case.model.C)
+    lqg = jm.lqg_design(case.model, C.T @ C, 0.1 * np.eye(2), case.noise, 0.9)
+    clipped = jm.saturated(jm.lqg_controller(lqg), case.u_bounds, case.du_bounds)  # a stable factory's step
+    res = study.run_study({"lqg": clipped}, plants.quadruple_tank_family(2, 0.05), case.noise, np.ones((steps, 2)),
+                          seeds=2, u_bounds=case.u_bounds, y_bounds=case.y_bounds)
     mine = jm.jit(lambda x: 2 * x)(np.ones(3))  # a user's function: compiled as usual
-np.savez(folder + f"/out{horizon}-{parts}.npz", *jax.tree_util.tree_leaves((mpc, res.metrics)))
+np.savez(folder + f"/out{steps}-{parts}.npz", *jax.tree_util.tree_leaves((lqg, res.metrics)))
 print(sorted(name for name in traced if name not in ("<lambda>",) and not name.startswith("_threefry")))
 """
 
 
 def test_compilation_cache_keeps_traced_programs_that_a_later_process_loads(tmp_path, monkeypatch):
-    """Inside compilation_cache, jaxmpc's own entry points (here a design and a study)
-    store their traced programs: a second process traces none of them again and gets
+    """Inside compilation_cache, jaxmpc's own entry points (here an LQG design and a
+    study of it behind saturation) store their traced programs: a second process traces none of them again and gets
     the same results to the bit. The key changes with a static argument, a module
     constant and the arguments' shapes; a user's function, or a closure not made by a
     stable factory, has none (it is compiled as usual)."""
