@@ -96,9 +96,11 @@ def test_eager_solves_pad_to_shared_shapes_and_equal_the_unpadded_solve():
     problem; an eager box QP (diagonal H: x = clip(-f / h)) likewise."""
     from jaxmpc.qp.api import _solve_qp_diff_jit, padded_size
 
-    ladder = {2**j for j in range(10)} | {3 * 2**j for j in range(9)}
+    ladder = {1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64}
     for k in range(1, 300):
-        assert padded_size(k) in ladder and k <= padded_size(k) and (k <= 4 or padded_size(k) < 1.5 * k)
+        size = padded_size(k)
+        assert (size in ladder and k <= size and (k <= 4 or size < 1.5 * k)) if k <= 64 else \
+            (size % 16 == 0 and k <= size < k + 16)
     rng = np.random.default_rng(21)
     programs = _solve_qp_diff_jit._jitted()
     before = programs._cache_size()

@@ -294,12 +294,19 @@ def solve_box_qp(H, f, lower=None, upper=None, x0=None, y0=None, *, method="ipm"
     return _padded(_solve_box_qp_diff_jit, H, f, None, lower, upper, x0, y0)(opts)
 
 
+PAD_STEP = 16  # above 64 variables or rows, eager solves pad to a multiple of this
+
+
 def padded_size(k: int) -> int:
-    """The size an eager one-problem solve pads k variables or rows up to: the next of
-    1, 2, 3, 4, 6, 8, 12, 16, 24, ... (powers of two and their 1.5 multiples), so that
-    problems of nearby sizes share one compiled program at under 1.5 times the size."""
+    """The size an eager one-problem solve pads k variables or rows up to, so that
+    problems of nearby sizes share one compiled program: up to 64 the next of 1, 2, 3,
+    4, 6, 8, 12, 16, 24, 32, 48, 64 (powers of two and their 1.5 multiples, under 1.5
+    times k), above it the next multiple of ``PAD_STEP`` (where the dense steps' cost,
+    not the compile, starts to dominate)."""
     if k <= 4:
         return k
+    if k > 64:
+        return -(-k // PAD_STEP) * PAD_STEP
     power = 1 << (k - 1).bit_length()  # the power of two at or above k
     return 3 * power // 4 if 3 * power // 4 >= k else power
 
