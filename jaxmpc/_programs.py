@@ -78,8 +78,9 @@ def _constants():
     found = []
     for name, module in sorted((n, m) for n, m in sys.modules.items() if n.startswith("jaxmpc") and m is not None):
         for attr, value in sorted(vars(module).items()):
-            if attr.isupper() and describe(value) is not None:
-                found.append((name, attr, describe(value)))
+            described = describe(value) if attr.isupper() else None
+            if described is not None:
+                found.append((name, attr, described))
     return tuple(found)
 
 
@@ -128,19 +129,20 @@ def stored_call(fun, jit_kwargs: dict, options: dict, args: tuple, kwargs: dict)
         return NotImplemented
     if key is None:
         return NotImplemented
-    path = os.path.join(folder, key + ".jaxmpc")
-    loaded = _LOADED.get(key) or _load(path, options)
-    if loaded is None:
-        loaded = _export(fun, static_args, static_kwargs, in_tree, leaves, path, options)
-    if not loaded:
-        return NotImplemented
-    _LOADED[key] = loaded
-    call, out_tree = loaded
+    if key not in _LOADED:
+        path = os.path.join(folder, key + ".jaxmpc")
+        loaded = _load(path, options)
+        if loaded is None:
+            loaded = _export(fun, static_args, static_kwargs, in_tree, leaves, path, options)
+        if not loaded:
+            return NotImplemented
+        _LOADED[key] = loaded
+    call, out_tree = _LOADED[key]
     return jax.tree_util.tree_unflatten(out_tree, call(*leaves))
 
 
 def _callable(exported, options):
-    return jax.jit(exported.call, compiler_options=options) if options else jax.jit(exported.call)
+    return jax.jit(exported.call, compiler_options=options or None)
 
 
 def _load(path, options):

@@ -61,48 +61,52 @@ def test_cache_is_off_by_default_and_the_opt_in_writes_programs(tmp_path):
 
 
 STORED = """
-import sys, jax, numpy as np, jaxmpc as jm
+import contextlib, sys, jax, numpy as np, jaxmpc as jm
 from jax import monitoring
-from jaxmpc import _batching, plants, study
+from jaxmpc import plants, study
 traced = set()
 monitoring.register_event_duration_secs_listener(
     lambda event, _, **kw: traced.add(kw.get("fun_name")) if event.endswith("jaxpr_trace_duration") else None)
-folder, steps, parts = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
-_batching.COMPACT_PARTS = parts
-with jax.enable_x64(True), jm.compilation_cache(folder, 0.0):
+folder, mode = sys.argv[1:]
+scope = jm.compilation_cache(folder, 0.0) if mode == "stored" else contextlib.nullcontext()
+with jax.enable_x64(True), scope:
     case = plants.quadruple_tank_case()
     C = np.asarray(case.model.C)
     lqg = jm.lqg_design(case.model, C.T @ C, 0.1 * np.eye(2), case.noise, 0.9)
     clipped = jm.saturated(jm.lqg_controller(lqg), case.u_bounds, case.du_bounds)  # a stable factory's step
-    res = study.run_study({"lqg": clipped}, plants.quadruple_tank_family(2, 0.05), case.noise, np.ones((steps, 2)),
+    res = study.run_study({"lqg": clipped}, plants.quadruple_tank_family(2, 0.05), case.noise, np.ones((5, 2)),
                           seeds=2, u_bounds=case.u_bounds, y_bounds=case.y_bounds)
     mine = jm.jit(lambda x: 2 * x)(np.ones(3))  # a user's function: compiled as usual
-np.savez(folder + f"/out{steps}-{parts}.npz", *jax.tree_util.tree_leaves((lqg, res.metrics)))
+np.savez(folder + f"/{mode}.npz", *jax.tree_util.tree_leaves((lqg, res.metrics)))
 print(sorted(name for name in traced if name not in ("<lambda>",) and not name.startswith("_threefry")))
 """
 
 
 def test_compilation_cache_keeps_traced_programs_that_a_later_process_loads(tmp_path, monkeypatch):
     """Inside compilation_cache, jaxmpc's own entry points (here an LQG design and a
-    study of it behind saturation) store their traced programs: a second process traces none of them again and gets
-    the same results to the bit. The key changes with a static argument, a module
+    study of it behind saturation) store their traced programs: a second process traces
+    none of them again, and both return what the same script computes without the cache
+    (the usual jit path), to the bit. The key changes with a static argument, a module
     constant and the arguments' shapes; a user's function, or a closure not made by a
     stable factory, has none (it is compiled as usual)."""
     folder = str(tmp_path)
 
-    def run():
-        traced = _python(STORED, folder, "5", "8")
-        saved = np.load(os.path.join(folder, "out5-8.npz"))
+    def run(mode):
+        traced = _python(STORED, folder, mode)
+        saved = np.load(os.path.join(folder, f"{mode}.npz"))
         return traced, [saved[k] for k in saved.files]
 
-    first, reference = run()
+    _, plain = run("plain")
+    assert not os.path.exists(os.path.join(folder, "jaxmpc-programs"))
+    first, stored_first = run("stored")
     assert "flat" in first  # exported: traced once, inside jax.export
     stored = set(os.listdir(os.path.join(folder, "jaxmpc-programs")))
-    again, results = run()
+    again, stored_again = run("stored")
     assert "flat" not in again, again
     assert set(os.listdir(os.path.join(folder, "jaxmpc-programs"))) == stored
-    for a, b in zip(results, reference):
-        np.testing.assert_array_equal(a, b)
+    for a, b, c in zip(stored_first, stored_again, plain, strict=True):
+        np.testing.assert_array_equal(a, c)
+        np.testing.assert_array_equal(b, c)
 
     from jaxmpc import _batching, _programs, riccati, study
 

@@ -300,9 +300,9 @@ PAD_STEP = 16  # above 64 variables or rows, eager solves pad to a multiple of t
 def padded_size(k: int) -> int:
     """The size an eager one-problem solve pads k variables or rows up to, so that
     problems of nearby sizes share one compiled program: up to 64 the next of 1, 2, 3,
-    4, 6, 8, 12, 16, 24, 32, 48, 64 (powers of two and their 1.5 multiples, under 1.5
-    times k), above it the next multiple of ``PAD_STEP`` (where the dense steps' cost,
-    not the compile, starts to dominate)."""
+    4, 6, 8, 12, 16, 24, 32, 48, 64 (powers of two and their 3/2 multiples: less than
+    half as many again), above it the next multiple of ``PAD_STEP`` (a large problem's
+    dense steps, not its compile, are then what padding would lengthen)."""
     if k <= 4:
         return k
     if k > 64:
@@ -325,21 +325,12 @@ def _padded(solve, H, f, A, lower, upper, x0, y0):
         arrays = data if A is not None else (H, f, lower, upper, x0, y0)
         return lambda options: solve(*arrays, options)
     N, M = size
-    dtype = np.dtype(H.dtype)
-
-    def grown(v, length, fill):
-        out = np.full(length, fill, dtype)
-        out[:v.shape[0]] = np.asarray(v)
-        return out
-
-    H_pad = np.eye(N, dtype=dtype)
-    H_pad[:n, :n] = np.asarray(H)
-    arrays = [H_pad, grown(f, N, 0.0)]
+    grown = lambda v, length, fill=0.0: np.pad(np.asarray(v), (0, length - v.shape[0]), constant_values=fill)  # noqa: E731
+    H_pad = np.pad(np.asarray(H), (0, N - n)) + np.diag(grown(np.zeros(n, H.dtype), N, 1.0))
+    arrays = [H_pad, grown(f, N)]
     if A is not None:
-        A_pad = np.zeros((M, N), dtype)
-        A_pad[:m, :n] = np.asarray(A)
-        arrays.append(A_pad)
-    arrays += [grown(lower, M, -np.inf), grown(upper, M, np.inf), grown(x0, N, 0.0), grown(y0, M, 0.0)]
+        arrays.append(np.pad(np.asarray(A), ((0, M - m), (0, N - n))))
+    arrays += [grown(lower, M, -np.inf), grown(upper, M, np.inf), grown(x0, N), grown(y0, M)]
 
     def cut(options):
         sol = solve(*arrays, options)
