@@ -11,14 +11,13 @@ from . import plants, plots  # noqa: F401  (module namespaces, as jm.qp, jm.stud
 
 from .status import Status, status_name
 from ._compile import compilation_cache, jit
-from ._linalg import spectral_radius
 from .controllers import (LQGInfo, LQGParams, LQGState, MPCGains, MPCInfo, MPCParams, MPCState,
                           lqg_design, lqg_init, lqg_step, mpc_design, mpc_init, mpc_step,
                           mpc_unconstrained_gains, mpc_unconstrained_step, solve_move_plan)
 from .disturbances import RandomDisturbance, random_disturbance
 from .kalman import (KalmanFilterSolution, KalmanSolution, kalman_filter, kalman_predictor,
                      kalman_predictor_finite, lqg_closed_loop, solve_kalman_filter,
-                     solve_kalman_predictor)
+                     solve_kalman_predictor, spectral_radius)
 from .model import (AugmentedModel, LinearModel, Noise, augment, c2d, disturbance_bias,
                     input_bias, noise_from_disturbance, noise_from_innovations, output_bias)
 from .prediction import (MPCWeights, Prediction, augmented_prediction, control_horizon_blocks,

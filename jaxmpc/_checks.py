@@ -59,9 +59,31 @@ def as_array(name: str, x, dtype, ndim: int | None = None):
         raise ValueError(f"{name} must be real numeric, got dtype {x.dtype}")
     if ndim is not None and x.ndim != ndim:
         raise ValueError(f"{name} must have {ndim} dimensions, got shape {tuple(x.shape)}")
-    if is_concrete(x) and not bool(np.all(np.isfinite(np.asarray(x)))):
+    if not is_concrete(x):
+        return jnp.asarray(x, dtype=dtype)
+    if not bool(np.all(np.isfinite(np.asarray(x)))):
         raise ValueError(f"{name} has non-finite entries (NaN or inf)")
-    return jnp.asarray(x, dtype=dtype)
+    return device_array(x, dtype)
+
+
+def host_array(x, dtype=None):
+    """``x`` as a NumPy array (of ``dtype``) where concrete, so that shaping and indexing
+    it on the host compile nothing; a traced ``x`` as a JAX array."""
+    return np.asarray(x, dtype) if is_concrete(x) else jnp.asarray(x, dtype)
+
+
+def transposed(M):
+    """Mᵀ; of a concrete M formed on the host (on the device a transpose compiles a program)."""
+    return jax.device_put(np.asarray(M).T) if is_concrete(M) else M.T
+
+
+def device_array(x, dtype):
+    """Concrete ``x`` as a JAX array of ``dtype``, converted on the host and transferred:
+    ``jnp.asarray`` of a NumPy array, and a dtype change on the device, compile a small
+    program for each new shape, which a first call pays for every argument."""
+    if isinstance(x, jax.Array) and x.dtype == dtype:
+        return x
+    return jax.device_put(np.asarray(x, dtype))
 
 
 def check_shape(name: str, x, shape: tuple[int, ...]) -> None:

@@ -29,7 +29,7 @@ from importlib.metadata import version
 
 import jax
 
-from . import _programs
+from . import _linalg, _programs
 
 
 def fast_compile_options(backend: str = "cpu", level: int = 0) -> dict:
@@ -63,12 +63,16 @@ class _FastCompiled:
     """A jitted function that compiles with :func:`fast_compile_options` of the default
     backend, chosen at the first call (so that creating one at import starts no backend).
     Called inside another transformation it is a plain ``jax.jit``: the outermost jit
-    compiles the whole program with its own options."""
+    compiles the whole program with its own options. With ``one_problem`` its own
+    top-level program is traced for one problem (:func:`jaxmpc._linalg.one_problem`)."""
 
-    def __init__(self, fun, level, jit_kwargs):
+    def __init__(self, fun, level, one_problem, jit_kwargs):
         functools.update_wrapper(self, fun, updated=())  # name and docs; not fun's __dict__
-        self._fun, self._level, self._jit_kwargs, self._by_backend = fun, level, jit_kwargs, {}
-        self._nested = jax.jit(fun, **jit_kwargs)
+        self._fun = _for_one_problem(fun) if one_problem else fun
+        self._level, self._jit_kwargs, self._by_backend = level, jit_kwargs, {}
+        # Inside another trace the function is traced as that trace is, for one problem
+        # or not. JAX caches traces by function, so the two are different functions.
+        self._nested = {False: jax.jit(fun, **jit_kwargs), True: jax.jit(_for_one_problem(fun), **jit_kwargs)}
 
     def _options(self) -> dict:
         return fast_compile_options(jax.default_backend(), int(os.environ.get("JAXMPC_XLA_LEVEL", self._level)))
@@ -77,14 +81,13 @@ class _FastCompiled:
         backend = jax.default_backend()
         jitted = self._by_backend.get(backend)
         if jitted is None:
-            options = self._options()
-            jitted = jax.jit(self._fun, compiler_options=options, **self._jit_kwargs) if options else self._nested
+            jitted = jax.jit(self._fun, compiler_options=self._options() or None, **self._jit_kwargs)
             self._by_backend[backend] = jitted
         return jitted
 
     def __call__(self, *args, **kwargs):
         if not top_level((args, kwargs)):
-            return self._nested(*args, **kwargs)
+            return self._nested[_linalg.tracing_one_problem()](*args, **kwargs)
         out = _programs.stored_call(self._fun, self._jit_kwargs, self._options(), args, kwargs)
         return self._jitted()(*args, **kwargs) if out is NotImplemented else out
 
@@ -92,14 +95,19 @@ class _FastCompiled:
         return getattr(self._jitted(), name)
 
 
-def jit(fun=None, /, *, level: int | None = 1, **jit_kwargs):
+def jit(fun=None, /, *, level: int | None = 1, one_problem: bool = False, **jit_kwargs):
     """``jax.jit(fun, **jit_kwargs)`` compiled on CPU with :func:`fast_compile_options`
     at LLVM optimisation ``level``: 1 (the default) shortens the compile of jaxmpc's
     closed loops at the same run speed; 0 shortens it again and runs them several times
     slower (a first answer, a short study, a test); ``None`` is plain
     ``jax.jit`` (XLA's level 2). The environment variable JAXMPC_XLA_LEVEL, read at a
     program's first call, sets the level of every such program (the test suite sets
-    0). Usable as a decorator, with or without arguments.
+    0). ``one_problem=True`` says that ``fun`` solves one problem, with no ``vmap`` over
+    many members inside (a design, one QP): called outside any transformation, its
+    program then writes jaxmpc's small products and solves as single ``dot`` and LAPACK
+    calls, which trace, lower and compile in fewer operations than the forms that
+    ``vmap`` wants (:func:`jaxmpc._linalg.one_problem`). Usable as a decorator, with
+    or without arguments.
 
     >>> import jax.numpy as jnp
     >>> double = jit(lambda x: 2 * x)
@@ -107,10 +115,12 @@ def jit(fun=None, /, *, level: int | None = 1, **jit_kwargs):
     42
     """
     if fun is None:
-        return functools.partial(jit, level=level, **jit_kwargs)
+        return functools.partial(jit, level=level, one_problem=one_problem, **jit_kwargs)
     if level is None:
+        if one_problem:
+            raise ValueError("one_problem needs a level (0 or 1): with level=None, jit is plain jax.jit")
         return jax.jit(fun, **jit_kwargs)
-    return _FastCompiled(fun, int(level), jit_kwargs)
+    return _FastCompiled(fun, int(level), one_problem, jit_kwargs)
 
 
 def stable(factory):
@@ -127,6 +137,17 @@ def stable(factory):
         return fun
 
     return made
+
+
+@stable
+def _for_one_problem(fun):
+    """``fun`` traced inside :func:`jaxmpc._linalg.one_problem`."""
+    @functools.wraps(fun)
+    def traced(*args, **kwargs):
+        with _linalg.one_problem():
+            return fun(*args, **kwargs)
+
+    return traced
 
 
 def default_cache_dir() -> str:

@@ -1,16 +1,46 @@
-"""Small dense linear-algebra kernels shared by the design code (one problem, no batch axis)."""
+"""Small dense linear-algebra kernels shared by the design code (one problem, no batch axis).
+
+Their forms are chosen for ``vmap`` over many members on CPU (products as sums of outer
+products, solves by a Gauss–Jordan loop). A program traced for one problem alone
+(:func:`one_problem`; jaxmpc's design entry points called eagerly) writes each product
+as one ``dot`` and each solve as LAPACK's LU instead: the same results to rounding, in
+fewer operations to trace, lower and compile.
+"""
 
 from __future__ import annotations
+
+import contextlib
+import contextvars
 
 import jax
 import jax.numpy as jnp
 from jax import lax
 from jax.flatten_util import ravel_pytree
+from jax.scipy.linalg import lu_factor, lu_solve
 
 HIGHEST = lax.Precision.HIGHEST
 
 
 _UNROLL_MAX = 16
+_ONE_PROBLEM = contextvars.ContextVar("jaxmpc_one_problem", default=False)
+
+
+@contextlib.contextmanager
+def one_problem():
+    """Trace what runs inside for one problem: :func:`mm` as one ``dot``, :func:`solve`
+    by LAPACK's LU. Only for programs that are not ``vmap``-ed over many members (there
+    the batched forms are faster, and LAPACK calls nested in loops under ``vmap`` can
+    deadlock: :func:`spd_inverse`)."""
+    token = _ONE_PROBLEM.set(True)
+    try:
+        yield
+    finally:
+        _ONE_PROBLEM.reset(token)
+
+
+def tracing_one_problem() -> bool:
+    """Whether the trace under way is inside :func:`one_problem`."""
+    return _ONE_PROBLEM.get()
 
 
 def materialize(x):
@@ -52,9 +82,9 @@ def mm(a, b):
     fuses into one elementwise loop; under ``vmap`` on CPU that beats a batch of tiny
     ``dot`` calls. The product is materialised (:func:`materialize`): the DARE's
     doubling nests products, which XLA would otherwise recompute inside their
-    consumers.
+    consumers. Traced for one problem (:func:`one_problem`) it is one ``dot``.
     """
-    if a.ndim == 2 and b.ndim == 2 and a.shape[1] <= _UNROLL_MAX:
+    if a.ndim == 2 and b.ndim == 2 and a.shape[1] <= _UNROLL_MAX and not _ONE_PROBLEM.get():
         acc = a[:, 0, None] * b[None, 0, :]
         for j in range(1, a.shape[1]):
             acc = acc + a[:, j, None] * b[None, j, :]
@@ -71,9 +101,13 @@ def solve(M, rhs):
     Up to ``SOLVE_ELIMINATE_MAX`` by Gauss–Jordan elimination with partial pivoting in
     array form: a loop over the pivots (one loop body in the program, whatever n), the
     pivot row swapped in by a one-hot update. Under ``vmap`` on CPU that beats LAPACK's
-    batched LU with 2n right-hand sides; larger systems go to ``jnp.linalg.solve``.
+    batched LU with 2n right-hand sides; larger systems go to ``jnp.linalg.solve``, and
+    a program traced for one problem (:func:`one_problem`) to LAPACK's LU directly.
+    A singular M gives non-finite entries either way.
     """
     n = M.shape[0]
+    if _ONE_PROBLEM.get():
+        return lu_solve(lu_factor(M), rhs)
     if n > SOLVE_ELIMINATE_MAX:
         return jnp.linalg.solve(M, rhs)
     rows = jnp.arange(n)

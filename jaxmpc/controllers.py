@@ -91,8 +91,8 @@ def estimator_model(model, noise, alpha, name):
     if alpha is not None:
         _checks.check_filter_constant("alpha", alpha, model.r)
     dtype = model.Phi.dtype
-    return model, validate_noise(noise, model.n, model.r, dtype=dtype), jnp.zeros((model.n, 0), dtype), \
-        jnp.zeros((model.r, 0), dtype)
+    return model, validate_noise(noise, model.n, model.r, dtype=dtype), np.zeros((model.n, 0), dtype), \
+        np.zeros((model.r, 0), dtype)
 
 
 def lqg_design(model: LinearModel | AugmentedModel, Wx, Wu, noise: Noise | None = None, alpha=None, *,
@@ -152,7 +152,7 @@ def _lqg_design(model, Wx, Wu, noise, alpha, *, estimator, feedforward) -> LQGPa
                      jnp.asarray(est.Gamma_d, dtype) if feedforward else None)
 
 
-_lqg_design_jit = jit(_lqg_design, level=0, static_argnames=("estimator", "feedforward"))
+_lqg_design_jit = jit(_lqg_design, level=0, one_problem=True, static_argnames=("estimator", "feedforward"))
 
 
 def lqg_init(params: LQGParams, x_hat0=None) -> LQGState:
@@ -461,7 +461,7 @@ def linear_term(params: MPCParams, x_hat, d, u_prev, R):
                                     R[-params.tracked:], offset)
 
 
-_mpc_design_jit = jit(_mpc_design, level=0, static_argnames=("p", "q", "blocks", "p1", "soft_outputs",
+_mpc_design_jit = jit(_mpc_design, level=0, one_problem=True, static_argnames=("p", "q", "blocks", "p1", "soft_outputs",
                                                               "feedforward", "output_bounds"))
 
 
@@ -629,7 +629,7 @@ def _unconstrained_gains(params: MPCParams) -> MPCGains:
                     None if params.Gamma_m is None else G_d[:, r:])
 
 
-_gains_jit = jit(_unconstrained_gains, level=0)
+_gains_jit = jit(_unconstrained_gains, level=0, one_problem=True)
 
 
 def mpc_unconstrained_step(params: tuple[MPCParams, MPCGains], state: MPCState, y, r, *, d=None):

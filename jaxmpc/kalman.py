@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from . import _checks
+from . import _checks, _linalg
 from ._compile import jit
 from ._linalg import mm, solve, symmetrize
 from .riccati import iteration_settings, solve_checked_dare, validate_dare, raise_if_failed
@@ -52,7 +52,7 @@ def _transpose(name, M):
     M = M if isinstance(M, jax.Array | np.ndarray) else np.asarray(M)
     if M.ndim != 2:
         raise ValueError(f"{name} must have 2 dimensions, got shape {tuple(M.shape)}")
-    return M.T
+    return _checks.transposed(M)
 
 
 def _validate_kalman(Phi, C, R1, R2, R12):
@@ -78,7 +78,7 @@ def solve_kalman_predictor(Phi, C, R1, R2, R12=None, *, max_iter=None, tol=None)
     A, B, Q, R, S = _validate_kalman(Phi, C, R1, R2, R12)
     max_iter, tol = iteration_settings(A.dtype, max_iter, tol)
     sol = solve_checked_dare(A, B, Q, R, S, max_iter=max_iter, tol=tol)
-    return KalmanSolution(sol.K.T, sol.X, sol.status, sol.iterations, sol.residual,
+    return KalmanSolution(_checks.transposed(sol.K), sol.X, sol.status, sol.iterations, sol.residual,
                           sol.closed_loop_radius)
 
 
@@ -102,7 +102,7 @@ def _filter_from_predictor(Phi, C, R2, R12, sol: KalmanSolution) -> KalmanFilter
                                 sol.closed_loop_radius)
 
 
-_filter_from_predictor_jit = jit(_filter_from_predictor, level=0)
+_filter_from_predictor_jit = jit(_filter_from_predictor, level=0, one_problem=True)
 
 
 def solve_kalman_filter(Phi, C, R1, R2, R12=None, *, max_iter=None, tol=None) -> KalmanFilterSolution:
@@ -118,9 +118,9 @@ def solve_kalman_filter(Phi, C, R1, R2, R12=None, *, max_iter=None, tol=None) ->
     A, B, Q, R, S = _validate_kalman(Phi, C, R1, R2, R12)
     max_iter, tol = iteration_settings(A.dtype, max_iter, tol)
     sol = solve_checked_dare(A, B, Q, R, S, max_iter=max_iter, tol=tol)
-    pred = KalmanSolution(sol.K.T, sol.X, sol.status, sol.iterations, sol.residual,
+    pred = KalmanSolution(_checks.transposed(sol.K), sol.X, sol.status, sol.iterations, sol.residual,
                           sol.closed_loop_radius)
-    return _filter_from_predictor_jit(A.T, B.T, R, S, pred)
+    return _filter_from_predictor_jit(_checks.transposed(A), _checks.transposed(B), R, S, pred)
 
 
 def kalman_filter(Phi, C, R1, R2, R12=None, *, max_iter=None, tol=None):
@@ -142,7 +142,7 @@ def _kalman_predictor_finite(Phi, C, R1, R2, R12, P_init, N):
     return L, jnp.concatenate([P_init[None], P], axis=0)
 
 
-_kalman_predictor_finite_jit = jit(_kalman_predictor_finite, level=0, static_argnames=("N",))
+_kalman_predictor_finite_jit = jit(_kalman_predictor_finite, level=0, one_problem=True, static_argnames=("N",))
 
 
 def kalman_predictor_finite(Phi, C, R1, R2, P_init, N, R12=None):
@@ -159,7 +159,15 @@ def kalman_predictor_finite(Phi, C, R1, R2, P_init, N, R12=None):
     _checks.check_shape("P_init", P_init, A.shape)
     _checks.check_symmetric("P_init", P_init)
     N = _checks.check_positive_int("N", N)
-    return _kalman_predictor_finite_jit(A.T, B.T, Q, R, S, P_init, N=N)
+    return _kalman_predictor_finite_jit(_checks.transposed(A), _checks.transposed(B), Q, R, S, P_init, N=N)
+
+
+@jit(level=0, one_problem=True)
+def _lqg_closed_loop(Phi, Gamma, C, G, L):
+    n = Phi.shape[0]
+    top = jnp.concatenate([Phi - mm(Gamma, G), mm(Gamma, G)], axis=1)
+    bottom = jnp.concatenate([jnp.zeros((n, n), Phi.dtype), Phi - mm(L, C)], axis=1)
+    return jnp.concatenate([top, bottom], axis=0)
 
 
 def lqg_closed_loop(Phi, Gamma, C, G, L):
@@ -169,9 +177,15 @@ def lqg_closed_loop(Phi, Gamma, C, G, L):
 
     Its eigenvalues are those of Φ − Γ G and Φ − L C (separation principle, eq. 64).
     """
-    Phi, Gamma, C, G, L = (jnp.asarray(M) for M in (Phi, Gamma, C, G, L))
-    n = Phi.shape[0]
-    top = jnp.concatenate([Phi - mm(Gamma, G), mm(Gamma, G)], axis=1)
-    bottom = jnp.concatenate([jnp.zeros((n, n), Phi.dtype), Phi - mm(L, C)], axis=1)
-    return jnp.concatenate([top, bottom], axis=0)
+    return _lqg_closed_loop(*(M if isinstance(M, jax.Array) else np.asarray(M) for M in (Phi, Gamma, C, G, L)))
+
+
+_spectral_radius = jit(_linalg.spectral_radius, level=0, one_problem=True, static_argnames=("squarings",))
+
+
+def spectral_radius(M, squarings: int = 24):
+    """Spectral radius ρ(M) from ‖M^(2^j)‖^(1/2^j) by repeated squaring (no
+    non-symmetric eigensolver, so it runs under ``jit``/``vmap`` on every backend); see
+    :func:`jaxmpc._linalg.spectral_radius` for its accuracy."""
+    return _spectral_radius(M if isinstance(M, jax.Array) else np.asarray(M), squarings=int(squarings))
 

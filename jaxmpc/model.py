@@ -7,6 +7,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import _checks
 from ._compile import jit
@@ -104,11 +105,14 @@ def noise_from_innovations(L, Ve) -> Noise:
 
 
 @jit(level=0)
-def _zoh_exponential(A, inputs, dt):
-    """expm([[A, inputs], [0, 0]]·dt): one compiled program for an eager call."""
-    n, k = A.shape[0], inputs.shape[1]
+def _zoh(A, B, Bd, dt):
+    """(Φ, Γ, Γd) of expm([[A, B, Bd], [0, 0, 0]]·dt), Γd None where Bd is: one compiled
+    program for an eager call."""
+    inputs = B if Bd is None else jnp.concatenate([B, Bd], axis=1)
+    n, k, m = A.shape[0], inputs.shape[1], B.shape[1]
     block = jnp.zeros((n + k, n + k), A.dtype).at[:n, :n].set(A).at[:n, n:].set(inputs)
-    return jax.scipy.linalg.expm(block * dt)
+    E = jax.scipy.linalg.expm(block * dt)
+    return E[:n, :n], E[:n, n:n + m], None if Bd is None else E[:n, n + m:]
 
 
 def c2d(A, B, C, dt, Bd=None, Cr=None) -> LinearModel:
@@ -122,15 +126,14 @@ def c2d(A, B, C, dt, Bd=None, Cr=None) -> LinearModel:
     n = A.shape[0]
     if _checks.is_concrete(dt) and not float(dt) > 0:
         raise ValueError(f"dt must be positive, got {dt}")
-    inputs = B if Bd is None else jnp.concatenate(
-        [B, _checks.as_array("Bd", Bd, dtype, ndim=2)], axis=1)
-    if inputs.shape[0] != n:
-        raise ValueError(f"Bd must have {n} rows, got shape {Bd.shape}")
-    E = _zoh_exponential(A, inputs, jnp.asarray(dt, dtype))
-    m = B.shape[1]
-    Gamma_d = None if Bd is None else E[:n, n + m:]
+    if Bd is not None:
+        Bd = _checks.as_array("Bd", Bd, dtype, ndim=2)
+        if Bd.shape[0] != n:
+            raise ValueError(f"Bd must have {n} rows, got shape {Bd.shape}")
+    dt = np.asarray(dt, dtype) if _checks.is_concrete(dt) else jnp.asarray(dt, dtype)
+    Phi, Gamma, Gamma_d = _zoh(A, B, Bd, dt)
     Cr = None if Cr is None else _checks.as_array("Cr", Cr, dtype, ndim=2)
-    return LinearModel(E[:n, :n], E[:n, n:n + m], C, Gamma_d, Cr)
+    return LinearModel(Phi, Gamma, C, Gamma_d, Cr)
 
 
 class AugmentedModel(NamedTuple):

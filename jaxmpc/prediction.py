@@ -108,7 +108,7 @@ def _build(Phi, Gamma, C, first_step, p, blocks, disturbance):
     return Prediction(S_x, S_u, S_d.reshape(p * r, -1), Lam, Lam0, expand)
 
 
-_build_jit = jit(_build, level=0, static_argnames=("p", "blocks", "disturbance"))
+_build_jit = jit(_build, level=0, one_problem=True, static_argnames=("p", "blocks", "disturbance"))
 
 
 def _validate_system(Phi, Gamma, C, gain, gain_name):

@@ -259,7 +259,7 @@ def _closed_loop_stability(A_cl, P, j):
 
 
 # The DARE on arguments already checked (validate_dare, iteration_settings): solve_dare, the LQR and the Kalman designs.
-solve_checked_dare = jit(_solve_dare, level=0, static_argnames=("max_iter", "tol"))
+solve_checked_dare = jit(_solve_dare, level=0, one_problem=True, static_argnames=("max_iter", "tol"))
 
 
 # ---------------------------------------------------------------------------------
@@ -282,7 +282,7 @@ def validate_dare(A, B, Q, R, S, names=("A", "B", "Q", "R", "S")):
     _checks.check_shape(nR, R, (m, m))
     _checks.check_symmetric(nR, R)
     if S is None:
-        S = jnp.zeros((n, m), dtype)
+        S = np.zeros((n, m), dtype)
     else:
         S = _checks.as_array(nS, S, dtype, ndim=2)
         _checks.check_shape(nS, S, (n, m))
@@ -380,7 +380,7 @@ def _lqr_finite(Phi, Gamma, Wx, Wu, WN, N):
     return G, jnp.concatenate([S, WN[None]], axis=0)
 
 
-_lqr_finite_jit = jit(_lqr_finite, level=0, static_argnames=("N",))
+_lqr_finite_jit = jit(_lqr_finite, level=0, one_problem=True, static_argnames=("N",))
 
 
 def lqr_finite(Phi, Gamma, Wx, Wu, WN, N):
@@ -407,7 +407,7 @@ def _dlyap(A, Q):
     return jnp.linalg.solve(lhs, Q.reshape(-1)).reshape(n, n)
 
 
-_dlyap_jit = jit(_dlyap, level=0)
+_dlyap_jit = jit(_dlyap, level=0, one_problem=True)
 
 
 def dlyap(A, Q):

@@ -18,6 +18,7 @@ from jax import lax
 
 from . import _checks
 from ._batching import batched_like
+from ._compile import jit
 from .model import LinearModel
 
 
@@ -31,6 +32,7 @@ class Trajectory(NamedTuple):
     info: object
 
 
+@jit(level=0, one_problem=True)
 def covariance_sqrt(R):
     """A square root S with S Sᵀ = R for symmetric PSD R (eigen-decomposition, so
     singular covariances work)."""

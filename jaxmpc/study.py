@@ -123,12 +123,12 @@ def _validate_study(controllers, plants, noise, setpoints, x0, disturbances, see
     n, r = linear.Phi.shape[-1], linear.C.shape[-2]
     if not isinstance(noise, Noise):
         raise ValueError(f"noise must be a Noise for the plants, got {type(noise).__name__}")
-    R1, R2 = jnp.asarray(noise.R1, dtype), jnp.asarray(noise.R2, dtype)
+    R1, R2 = _checks.host_array(noise.R1, dtype), _checks.host_array(noise.R2, dtype)
     if R1.shape != (n, n) or R2.shape != (r, r):
         raise ValueError(f"noise.R1 must be {n}x{n} and noise.R2 {r}x{r} (the plants' sizes), "
                          f"got {R1.shape} and {R2.shape}")
     R1, R2 = _checks.weight("noise.R1", R1, n, dtype), _checks.weight("noise.R2", R2, r, dtype)
-    setpoints = jnp.asarray(setpoints, dtype)
+    setpoints = _checks.host_array(setpoints, dtype)
     setpoints = setpoints[None] if setpoints.ndim == 2 else setpoints
     if setpoints.ndim != 3 or setpoints.shape[2] != r or 0 in setpoints.shape[:2]:
         raise ValueError(f"setpoints must have shape (steps, {r}) or (scenarios, steps, {r}) with "
@@ -139,14 +139,14 @@ def _validate_study(controllers, plants, noise, setpoints, x0, disturbances, see
         if disturbances.channels != linear.Gamma_d.shape[-1]:
             raise ValueError(f"disturbances has {disturbances.channels} channels, the plants' Gamma_d "
                              f"{linear.Gamma_d.shape[-1]} columns")
-        disturbances = RandomDisturbance(*(jnp.asarray(a, dtype) for a in disturbances))
+        disturbances = RandomDisturbance(*(_checks.host_array(a, dtype) for a in disturbances))
     elif disturbances is not None:
-        disturbances = jnp.asarray(disturbances, dtype)
+        disturbances = _checks.host_array(disturbances, dtype)
         disturbances = disturbances[None] if disturbances.ndim == 2 else disturbances
         if disturbances.shape[:2] != setpoints.shape[:2] or disturbances.shape[2] != linear.Gamma_d.shape[-1]:
             raise ValueError(f"disturbances must have shape {setpoints.shape[:2] + (linear.Gamma_d.shape[-1],)}, "
                              f"got {disturbances.shape}")
-    x0 = jnp.zeros((1, n), dtype) if x0 is None else jnp.asarray(x0, dtype)
+    x0 = np.zeros((1, n), dtype) if x0 is None else _checks.host_array(x0, dtype)
     x0 = x0[None] if x0.ndim == 1 else x0
     if x0.ndim != 2 or x0.shape[1] != n or x0.shape[0] == 0:
         raise ValueError(f"x0 must have shape ({n},) or (count, {n}), got {tuple(x0.shape)}")
@@ -195,8 +195,8 @@ def _validate_plants(plants):
                          f"them, or NonlinearPlants, got {type(plants).__name__}")
     dtype = _checks.common_dtype(plants.Phi, plants.Gamma, plants.C)
     stacked = _batched(plants)
-    plants = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype) if stacked else jnp.asarray(a, dtype)[None],
-                                    plants)
+    plants = jax.tree_util.tree_map(lambda a: _checks.host_array(a, dtype) if stacked else
+                                    _checks.host_array(a, dtype)[None], plants)
     if plants.Phi.shape[0] == 0:
         raise ValueError("plants must not be empty")
     n = plants.Phi.shape[-1]
@@ -210,16 +210,16 @@ def _validate_nonlinear(plants: NonlinearPlants):
     if not isinstance(plants.model, LinearModel) or _batched(plants.model):
         raise ValueError("plants.model must be one (unstacked) LinearModel giving the nonlinear plants' sizes")
     dtype = _checks.common_dtype(plants.model.Phi, plants.model.Gamma, plants.model.C)
-    model = validate_model(jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), plants.model))
+    model = validate_model(jax.tree_util.tree_map(lambda a: _checks.host_array(a, dtype), plants.model))
     leaves = jax.tree_util.tree_leaves(plants.params)
     counts = {np.shape(a)[0] if np.ndim(a) else 0 for a in leaves}
     if not leaves or len(counts) != 1 or 0 in counts:
         raise ValueError("plants.params must be a pytree of arrays with one leading axis (the plants) of "
                          f"one positive length, got leading lengths {sorted(counts)}")
-    cast = lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a  # noqa: E731
+    cast = lambda a: _checks.host_array(a, dtype) if jnp.issubdtype(jnp.result_type(a), jnp.floating) else a  # noqa: E731
     plants = NonlinearPlants(plants.step, plants.output, jax.tree_util.tree_map(cast, plants.params), model)
     (n, m), r = model.Gamma.shape, model.C.shape[0]
-    one = jax.tree_util.tree_map(lambda a: a[0], plants.params)
+    one = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(np.shape(a)[1:], jnp.result_type(a)), plants.params)
     x, u = jax.ShapeDtypeStruct((n,), dtype), jax.ShapeDtypeStruct((m,), dtype)
     d = None if model.Gamma_d is None else jax.ShapeDtypeStruct((model.Gamma_d.shape[1],), dtype)
     try:
@@ -238,13 +238,14 @@ def _check_controller(name, c: Controller, plants, setpoints, dtype):
     """Trace one step abstractly (no compilation) to check the controller against the
     plants' input and output sizes."""
     m, r = plants.Gamma.shape[-1], plants.C.shape[-2]
-    params = jax.tree_util.tree_map(lambda a: a[0], c.params) if c.tunings else c.params
+    params = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(np.shape(a)[1:], jnp.result_type(a)),
+                                    c.params) if c.tunings else c.params
     y = jax.ShapeDtypeStruct((r,), dtype)
     try:
         lead = {np.shape(a)[0] for a in jax.tree_util.tree_leaves(c.params)} if c.tunings else {c.tunings}
         if c.tunings and lead != {c.tunings}:
             raise ValueError(f"params must have a leading axis of {c.tunings} tunings, got {sorted(lead)}")
-        ref = jnp.zeros((c.preview, r), dtype) if c.preview else setpoints[0, 0]
+        ref = jax.ShapeDtypeStruct((c.preview, r) if c.preview else (r,), dtype)
         if c.measured and plants.Gamma_d is None:
             raise ValueError("it measures disturbances, but the plants have no Gamma_d")
         d = jax.ShapeDtypeStruct((plants.Gamma_d.shape[-1],), dtype) if c.measured else None
@@ -260,9 +261,10 @@ def _check_controller(name, c: Controller, plants, setpoints, dtype):
 def _bounds(name, bounds, size, dtype):
     """A study's (low, high) pair of ``size`` entries (scalars broadcast; ±inf where none)."""
     if bounds is None:
-        return (jnp.full(size, -jnp.inf, dtype), jnp.full(size, jnp.inf, dtype))
+        return (np.full(size, -np.inf, dtype), np.full(size, np.inf, dtype))
     _checks.check_bounds(name, bounds, size, scalars=True)
-    return tuple(jnp.broadcast_to(jnp.asarray(b, dtype), (size,)) for b in bounds)
+    return tuple((np if _checks.is_concrete(b) else jnp).broadcast_to(_checks.host_array(b, dtype), (size,))
+                 for b in bounds)
 
 
 def _run_indices(flat, sizes, combine, tunings):
@@ -322,9 +324,11 @@ def prepare_study(controllers: dict, plants, noise, setpoints, *, x0=None, distu
         raise ValueError(f"settle must be at most the number of steps ({steps}), got {settle}")
     W_e, W_du, evaluation = evaluation_weights(controllers, W_e, W_du, r, m, dtype)
     inputs = StudyInputs(plants, (covariance_sqrt(noise.R1), covariance_sqrt(noise.R2)), x0, setpoints, disturbances,
-                         jnp.asarray(seeds, jnp.uint32), W_e, W_du, _bounds("u_bounds", u_bounds, m, dtype),
+                         np.asarray(seeds, np.uint32), W_e, W_du, _bounds("u_bounds", u_bounds, m, dtype),
                          _bounds("y_bounds", y_bounds, r, dtype),
                          None if du_bounds is None else _bounds("du_bounds", du_bounds, m, dtype))
+    # Shaped on the host; a run indexes them with traced numbers, so they go to the device.
+    inputs = jax.tree_util.tree_map(lambda a: jax.device_put(a) if isinstance(a, np.ndarray) else a, inputs)
     runs = math.prod(sizes) if combine == "product" else max(sizes)
     return inputs, StudyShape(sizes, combine, runs, settle), evaluation
 
@@ -351,9 +355,9 @@ def evaluation_weights(controllers: dict, W_e, W_du, r: int, m: int, dtype):
         if given is not None:
             value, where = _checks.weight(label, given, size, dtype), "given"
         elif source is not None:
-            value, where = jnp.asarray(source[index], dtype), f"{source[0]}'s design"
+            value, where = np.asarray(source[index], dtype), f"{source[0]}'s design"
         else:
-            value, where = jnp.asarray(fallback, dtype), "default"
+            value, where = np.asarray(fallback, dtype), "default"
         chosen.append(value)
         parts.append(f"{label} = {_matrix_text(value)} ({where})")
     return chosen[0], chosen[1], "evaluation cost (eq. 151): " + ", ".join(parts)
@@ -511,7 +515,7 @@ def run_numbers(flat: np.ndarray, sharding):
     over ``sharding``'s devices, each process placing only its own devices' part (the
     same numbers on every process, so it needs no communication)."""
     if sharding is None:
-        return jnp.asarray(flat)
+        return jax.device_put(flat)
     return jax.make_array_from_callback(flat.shape, sharding, lambda index: flat[index])
 
 
@@ -689,16 +693,19 @@ def saturated(controller: Controller, u_bounds, du_bounds=None, *, observer: str
             jax.eval_shape(lambda p: controller.init(one(p)), controller.params), "x_hat")):
         raise ValueError("observer='applied' needs a controller whose params have Gamma and whose state has "
                          "x_hat (lqg_controller, mpc_controller); pass observer='commanded' for others")
-    low, high = (jnp.asarray(b) for b in u_bounds)
+    low, high = (_checks.host_array(b) for b in u_bounds)
     m = low.shape[-1]
-    du = (jnp.full(m, -jnp.inf, low.dtype), jnp.full(m, jnp.inf, low.dtype)) if du_bounds is None else \
-        tuple(jnp.asarray(b, low.dtype) for b in du_bounds)
+    du = (np.full(m, -np.inf, low.dtype), np.full(m, np.inf, low.dtype)) if du_bounds is None else \
+        tuple(_checks.host_array(b, low.dtype) for b in du_bounds)
     actuator = Actuator(low, high, *du)
     for name, b in zip(Actuator._fields, actuator):
         if b.shape != (m,):
             raise ValueError(f"saturated: {name} must have shape ({m},), got {b.shape}")
     if controller.tunings:
-        actuator = jax.tree_util.tree_map(lambda b: jnp.broadcast_to(b, (controller.tunings,) + b.shape), actuator)
+        actuator = jax.tree_util.tree_map(
+            lambda b: (np if _checks.is_concrete(b) else jnp).broadcast_to(b, (controller.tunings,) + b.shape),
+            actuator)
+    actuator = Actuator(*(jax.device_put(b) if isinstance(b, np.ndarray) else b for b in actuator))
     return Controller(_saturating(controller.step, observer), _init_inner(controller.init),
                       (controller.params, actuator), controller.tunings, controller.preview, controller.measured)
 

@@ -151,7 +151,7 @@ def constrained_target_design(Phi, Gamma, C, L, u_bounds, weight, offset=None) -
     return _constrained_target_design(Phi, Gamma, C, L, low, high, weight, offset)
 
 
-@jit(level=0)
+@jit(level=0, one_problem=True)
 def _constrained_target_design(Phi, Gamma, C, L, low, high, weight, offset):
     m, r = Gamma.shape[1], C.shape[0]
     design = target_design(Phi, Gamma, C)

@@ -7,8 +7,13 @@ import sys
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
+import scipy.linalg
+import scipy.signal
+from conftest import TOL, random_dare_problem, rel_err
 
 import jaxmpc as jm
+from jaxmpc import riccati
 
 
 def _loop(x):
@@ -33,6 +38,73 @@ def test_jit_levels_agree_with_jax_jit_and_nest():
 
     assert fast_compile_options("gpu") == {}  # XLA's defaults off CPU
     assert fast_compile_options("cpu", 1)["xla_backend_optimization_level"] == 1
+
+
+def test_an_eager_design_is_traced_for_one_problem_and_leaves_vmap_its_batched_forms(dtype):
+    """A top-level call of a ``one_problem`` entry point writes the products and solves
+    of its program, nested entry points' included, as ``dot`` and LAPACK's LU
+    (triangular solves); the nested entry point (the DARE) under ``vmap``, traced after
+    that call on the same shapes, keeps the batched forms (no ``dot``, no triangular
+    solve): the two traces share no cache entry. Both give scipy's X, and one_problem
+    without a level is refused."""
+    rng = np.random.default_rng(11)
+    problems = [random_dare_problem(rng, 3, 2, unstable=k == 1)[:4] for k in range(3)]
+    expected = [scipy.linalg.solve_discrete_are(*problem) for problem in problems]
+    tol = 1e-8 if dtype == np.float64 else 1e-4
+    solve = lambda A, B, Q, R: riccati.solve_checked_dare(A, B, Q, R, 0 * B, max_iter=50, tol=tol)  # noqa: E731
+    design = jm.jit(solve, level=0, one_problem=True)
+    for problem, X in zip(problems, expected):
+        assert rel_err(design(*(M.astype(dtype) for M in problem)).X, X) <= TOL[dtype]["design"] * 10
+    stacked = [np.stack([p[i] for p in problems]).astype(dtype) for i in range(4)]
+    batched = jax.vmap(solve)(*stacked)
+    for k, X in enumerate(expected):
+        assert rel_err(batched.X[k], X) <= TOL[dtype]["design"] * 10
+
+    one_text = str(design.trace(*(M.astype(dtype) for M in problems[0])).jaxpr)
+    batched_text = str(jax.make_jaxpr(jax.vmap(solve))(*stacked))
+    assert "triangular_solve" in one_text and "dot_general" in one_text
+    assert "triangular_solve" not in batched_text and "dot_general" not in batched_text
+    with pytest.raises(ValueError, match="one_problem"):
+        jm.jit(_loop, level=None, one_problem=True)
+
+
+def test_eager_calls_compile_only_their_own_programs(caplog):
+    """Eager library calls validate, convert, transpose and slice their arguments and
+    results on the host, so a first call on new shapes compiles jaxmpc's program and no
+    per-argument operations (a conversion, a transpose, a zeros, a slice, each a
+    program of its own): every program compiled is one of the entry points. Their
+    results agree with scipy."""
+    import logging
+    import re
+
+    rng = np.random.default_rng(3)
+    A = -np.eye(5) + 0.3 * rng.normal(size=(5, 5))
+    B, C = rng.normal(size=(5, 3)), rng.normal(size=(2, 5))
+    with caplog.at_level(logging.WARNING, logger="jax"), jax.log_compiles():
+        model = jm.c2d(A, B, C, 0.1, Bd=rng.normal(size=(5, 1)))
+        X = jm.dare(model.Phi, model.Gamma, np.eye(5), np.eye(3))
+        L, P = jm.kalman_predictor(model.Phi, model.C, np.eye(5), 0.1 * np.eye(2))
+        filter_gains = jm.kalman_filter(model.Phi, model.C, np.eye(5), 0.1 * np.eye(2))
+        G, _ = jm.lqr(model.Phi, model.Gamma, np.eye(5), np.eye(3))
+        radius = jm.spectral_radius(jm.lqg_closed_loop(model.Phi, model.Gamma, model.C, G, L))
+        S = jm.covariance_sqrt(np.diag([1.0, 0.0, 4.0]))
+    compiled = {m.group(1) for r in caplog.records if (m := re.match(r"Compiling jit\((\w+)\)", r.getMessage()))}
+    assert compiled <= {"_zoh", "_solve_dare", "_filter_from_predictor", "_lqg_closed_loop", "spectral_radius",
+                        "covariance_sqrt"}, compiled
+
+    expected = scipy.signal.cont2discrete((A, np.hstack([B, np.zeros((5, 1))]), C, 0), 0.1)[:2]
+    np.testing.assert_allclose(model.Phi, expected[0], rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(model.Gamma, expected[1][:, :3], rtol=1e-10, atol=1e-12)
+    Phi, Gamma = np.asarray(model.Phi), np.asarray(model.Gamma)
+    np.testing.assert_allclose(X, scipy.linalg.solve_discrete_are(Phi, Gamma, np.eye(5), np.eye(3)), rtol=1e-8)
+    P_ref = scipy.linalg.solve_discrete_are(Phi.T, np.asarray(model.C).T, np.eye(5), 0.1 * np.eye(2))
+    np.testing.assert_allclose(P, P_ref, rtol=1e-8)
+    np.testing.assert_allclose(filter_gains[0], P_ref @ C.T @ np.linalg.inv(C @ P_ref @ C.T + 0.1 * np.eye(2)),
+                               rtol=1e-8)
+    closed = np.block([[Phi - Gamma @ np.asarray(G), Gamma @ np.asarray(G)],
+                       [np.zeros((5, 5)), Phi - np.asarray(L) @ C]])
+    np.testing.assert_allclose(radius, np.max(np.abs(np.linalg.eigvals(closed))), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(S) @ np.asarray(S).T, np.diag([1.0, 0.0, 4.0]), atol=1e-12)
 
 
 def _python(code, *args, **env):
