@@ -53,22 +53,22 @@ def demo_designs(horizon: int):
     traceable, so that --tune differentiates through them. The LQG sits behind an
     actuator that clips its moves and inputs to MPC's bounds, its estimator fed the
     applied input (anti-windup): the same limits for both."""
-    import jax.numpy as jnp
-
     import jaxmpc as jm
     from jaxmpc import plants, study
 
     case = plants.quadruple_tank_case()
-    C = jnp.asarray(case.model.C)
-    noise = lambda k: jm.Noise(k["sigma2"] * jnp.eye(4), 1e-3 * jnp.eye(2))  # noqa: E731
+    # NumPy where the knobs are numbers (an eager JAX operation compiles a program), JAX where they are traced.
+    C = np.asarray(case.model.C)
+    eye = lambda n: np.eye(n, dtype=C.dtype)  # noqa: E731
+    noise = lambda k: jm.Noise(k["sigma2"] * eye(4), 1e-3 * eye(2))  # noqa: E731
 
     def lqg(k):
-        params = jm.lqg_design(case.model, C.T @ C, k["w"] * jnp.eye(2), noise(k), k["alpha"])
+        params = jm.lqg_design(case.model, C.T @ C, k["w"] * eye(2), noise(k), k["alpha"])
         return study.saturated(study.lqg_controller(params), case.u_bounds, case.du_bounds)
 
     def mpc(k):
-        params = jm.mpc_design(case.model, noise(k), horizon, min(5, horizon), jnp.eye(2), k["w"] * jnp.eye(2),
-                               jnp.eye(2), k["alpha"], case.u_bounds, case.du_bounds, case.y_bounds)
+        params = jm.mpc_design(case.model, noise(k), horizon, min(5, horizon), eye(2), k["w"] * eye(2),
+                               eye(2), k["alpha"], case.u_bounds, case.du_bounds, case.y_bounds)
         return study.mpc_controller(params, qp_method="dual")  # w > 0: a positive-definite Hessian
 
     return lqg, mpc

@@ -85,6 +85,22 @@ def test_warm_start_from_the_solution_takes_one_step_and_unbounded_goes_to_the_f
     assert int(sol.status) == jm.Status.DUAL_INFEASIBLE
 
 
+def test_an_eager_solve_falls_back_only_where_the_active_set_method_fails():
+    """An eager solve_box_qp runs the active-set method alone, and the whole path (the
+    general solver behind it, compiled then) only where that leaves the QP unsolved:
+    on well-conditioned, ill-conditioned and singular QPs it returns the status and x
+    of the jitted whole path and Clarabel's optimum."""
+    rng = np.random.default_rng(41)
+    problems = [random_box_qp(rng, N, ill_conditioned=i % 3 == 2, singular=i % 6 == 5) for i in range(BATCH)]
+    whole = batched_box(*[np.stack(p) for p in zip(*problems)])
+    eager = [qp.solve_box_qp(*problem) for problem in problems]
+    np.testing.assert_array_equal([int(sol.status) for sol in eager], np.asarray(whole.status))
+    np.testing.assert_allclose(np.stack([sol.x for sol in eager]), whole.x, rtol=1e-6, atol=1e-7)  # solver tolerance
+    _check_against_clarabel(jax.tree.map(lambda *v: np.stack(v), *eager), problems)
+    _, solved = active_set_only(*[np.stack(p) for p in zip(*problems)])
+    assert not np.all(solved)  # some went to the general solver
+
+
 def test_batch_isolation_with_nan_and_crossed_members():
     """Inside jit nothing validates the data: NaN in f or a bound, and crossed bounds,
     get their status from the fallback without touching the other members."""

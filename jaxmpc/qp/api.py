@@ -3,6 +3,7 @@ method, and the compiled entry points."""
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -10,6 +11,7 @@ from .. import _checks, _compile
 from ..status import Status
 from .._compile import jit
 from .adjoint import qp_solve_diff, solve_box_qp_diff, solve_qp_diff
+from .box import solve_box_active_set
 from .pipeline import METHODS
 from .scaling import RHO, SCALING_ITERS, SIGMA, build_setup
 from .types import QPOptions, QPSetup, QPSolution, QPWorkingSet, empty_working_set
@@ -30,7 +32,7 @@ def _validate_qp(H, f, A, lower, upper):
     upper = _bound("upper", upper, dtype, m, jnp.inf)
     concrete = _checks.is_concrete(lower) and _checks.is_concrete(upper)
     if concrete and bool(np.any(np.asarray(lower) > np.asarray(upper))):
-        i = int(jnp.argmax(lower > upper))
+        i = int(np.argmax(np.asarray(lower) > np.asarray(upper)))
         raise ValueError(f"lower must not exceed upper: lower[{i}] = {float(lower[i])} > "
                          f"upper[{i}] = {float(upper[i])}")
     return H, f, A, lower, upper
@@ -38,8 +40,8 @@ def _validate_qp(H, f, A, lower, upper):
 
 def _bound(name, value, dtype, m, default):
     if value is None:
-        return jnp.full((m,), default, dtype)
-    b = jnp.asarray(value, dtype)
+        return np.full((m,), default, dtype)
+    b = _checks.host_array(value, dtype)
     if b.ndim != 1 or b.shape[0] != m:
         raise ValueError(f"{name} must have shape ({m},), got {tuple(b.shape)}")
     if _checks.is_concrete(b) and bool(np.any(np.isnan(np.asarray(b)))):
@@ -49,8 +51,8 @@ def _bound(name, value, dtype, m, default):
 
 def _warm_start(x0, y0, n, m, dtype):
     """(x0, y0) as arrays of shapes (n,) and (m,); zeros where not given."""
-    x0 = jnp.zeros(n, dtype) if x0 is None else jnp.asarray(x0, dtype)
-    y0 = jnp.zeros(m, dtype) if y0 is None else jnp.asarray(y0, dtype)
+    x0 = np.zeros(n, dtype) if x0 is None else _checks.host_array(x0, dtype)
+    y0 = np.zeros(m, dtype) if y0 is None else _checks.host_array(y0, dtype)
     _checks.check_shape("x0", x0, (n,))
     _checks.check_shape("y0", y0, (m,))
     return x0, y0
@@ -111,7 +113,7 @@ def _needs_ipm(status, method: str, requested: str) -> bool:
     unsolved without a certificate: it is then solved again by the "ipm" pipeline
     (compiled only then), whose dual phase is the same, so the answer is that of "ipm"."""
     return (requested == "auto" and method == "dual" and _compile.top_level(status)
-            and int(jnp.max(status)) == Status.MAX_ITERATIONS)
+            and int(np.max(np.asarray(status))) == Status.MAX_ITERATIONS)
 
 
 def _solve_inputs(setup, f, lower, upper, x0, y0, method="auto", max_iter=None, check_every=25, eps_abs=None,
@@ -249,7 +251,7 @@ def solve_qp(H, f, A, lower=None, upper=None, x0=None, y0=None, *, method="auto"
     H, f, A, lower, upper = _validate_qp(H, f, A, lower, upper)
     x0, y0 = _warm_start(x0, y0, H.shape[0], A.shape[0], H.dtype)
     if A.shape[0] == 0:  # no rows: solved with one free zero row, which the solver's phases need
-        sol = solve_qp(H, f, jnp.zeros((1, H.shape[0]), H.dtype), None, None, x0, None, method=method,
+        sol = solve_qp(H, f, np.zeros((1, H.shape[0]), H.dtype), None, None, x0, None, method=method,
                        max_iter=max_iter, check_every=check_every, eps_abs=eps_abs, eps_rel=eps_rel,
                        eps_infeasible=eps_infeasible, adaptive_rho=adaptive_rho, polish=polish)
         return sol._replace(y=sol.y[:0], z=sol.z[:0])
@@ -291,6 +293,10 @@ def solve_box_qp(H, f, lower=None, upper=None, x0=None, y0=None, *, method="ipm"
     x0, y0 = _warm_start(x0, y0, n, n, H.dtype)
     method = "ipm" if method == "auto" else method  # the general path behind it is traced: no dual-only shortcut
     opts = qp_options(H.dtype, method, max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish)
+    if _eager((H, f, lower, upper, x0, y0)):  # the general solver behind it is compiled only where it is needed
+        sol = _padded(_box_active_set_jit, H, f, None, lower, upper, x0, y0)(opts)
+        if int(np.max(np.asarray(sol.status))) == Status.SOLVED:
+            return sol
     return _padded(_solve_box_qp_diff_jit, H, f, None, lower, upper, x0, y0)(opts)
 
 
@@ -311,6 +317,11 @@ def padded_size(k: int) -> int:
     return 3 * power // 4 if 3 * power // 4 >= k else power
 
 
+def _eager(data) -> bool:
+    """Whether a solve on ``data`` is an eager one-problem call: top level, concrete."""
+    return _compile.top_level(data) and all(map(_checks.is_concrete, data))
+
+
 def _padded(solve, H, f, A, lower, upper, x0, y0):
     """``options -> solve(H, f, [A,] lower, upper, x0, y0, options)``. On a top-level
     call with concrete data (an eager one-problem solve, whose compile dominates its
@@ -321,7 +332,7 @@ def _padded(solve, H, f, A, lower, upper, x0, y0):
     data = (H, f, A, lower, upper, x0, y0)
     n, m = H.shape[0], lower.shape[0]
     size = (padded_size(n), padded_size(m) if A is not None else padded_size(n))
-    if size == (n, m) or not (_compile.top_level(data) and all(map(_checks.is_concrete, data))):
+    if size == (n, m) or not _eager(data):
         arrays = data if A is not None else (H, f, lower, upper, x0, y0)
         return lambda options: solve(*arrays, options)
     N, M = size
@@ -334,7 +345,7 @@ def _padded(solve, H, f, A, lower, upper, x0, y0):
 
     def cut(options):
         sol = solve(*arrays, options)
-        return sol._replace(**{k: jnp.asarray(np.asarray(getattr(sol, k))[:length])
+        return sol._replace(**{k: jax.device_put(np.asarray(getattr(sol, k))[:length])
                                for k, length in (("x", n), ("y", m), ("z", m))})
 
     return cut
@@ -343,3 +354,4 @@ def _padded(solve, H, f, A, lower, upper, x0, y0):
 
 
 _solve_box_qp_diff_jit = jit(solve_box_qp_diff, level=0, static_argnums=(6,))
+_box_active_set_jit = jit(solve_box_active_set, level=0, static_argnums=(6,))

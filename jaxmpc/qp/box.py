@@ -21,10 +21,6 @@ BOX_MAX_STEPS = 50  # active-set steps before a box QP goes to the general solve
 BOX_BATCH_STEPS = 3  # steps a whole batch takes; members still changing then go on compacted
 
 
-BOX_MAX_STEPS = 50  # active-set steps before a box QP goes to the general solver
-BOX_BATCH_STEPS = 3  # steps a whole batch takes; members still changing then go on compacted
-
-
 def _box_equality_qp(H, f, lower, upper, at_lower, at_upper):
     """(x, y) with x fixed at the bounds marked and H x + f + y = 0, y = 0 on the rest:
     the free block solves H_FF x_F = −f_F − H_FA x_A (Jacobi-scaled inverse, one
@@ -128,6 +124,13 @@ def _box_active_set(H, f, lower, upper, x0, y0, *, eps_abs, eps_rel):
     sol = QPSolution(x, y, x, jnp.where(solved, Status.SOLVED, Status.MAX_ITERATIONS).astype(jnp.int32),
                      k, r_prim, r_dual)
     return sol, solved
+
+
+def solve_box_active_set(H, f, lower, upper, x0, y0, options: QPOptions) -> QPSolution:
+    """The active-set method alone; a member it leaves unsolved has status MAX_ITERATIONS
+    (an eager call then solves the problem again with :func:`solve_box`, compiling the
+    general solver only where it is needed)."""
+    return _box_active_set(H, f, lower, upper, x0, y0, eps_abs=options.eps_abs, eps_rel=options.eps_rel)[0]
 
 
 def solve_box(H, f, lower, upper, x0, y0, options: QPOptions):
