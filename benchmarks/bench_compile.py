@@ -144,7 +144,7 @@ mpc = jm.mpc_design(plant, jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2)), p=20, q
                     u_bounds=(-1.5 * np.ones(2), 1.5 * np.ones(2)),
                     du_bounds=(-0.3 * np.ones(2), 0.3 * np.ones(2)),
                     y_bounds=(-2.5 * np.ones(2), 2.5 * np.ones(2)))
-setpoints = jnp.tile(jnp.array([1.0, -0.5]), (100, 1))
+setpoints = np.tile([1.0, -0.5], (100, 1))
 def run(key):
     w, v = jm.draw_noise(key, 100, 1e-4 * jnp.eye(4), 1e-4 * jnp.eye(2))
     return jm.closed_loop(plant, jm.mpc_step, mpc, jm.mpc_init(mpc), jnp.zeros(4), setpoints, w=w, v=v)

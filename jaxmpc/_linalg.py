@@ -169,6 +169,36 @@ def spectral_radius(M, squarings: int = 24):
     return jnp.exp(log_scale / 2.0**squarings)
 
 
+# [13/13] Padé coefficients b_0 … b_13 and the 1-norm θ13 up to which the approximant is
+# exact to double precision (Higham, 2005, Table 2.3 and eq. 2.3).
+_PADE13 = (64764752532480000.0, 32382376266240000.0, 7771770303897600.0, 1187353796428800.0, 129060195264000.0,
+           10559470521600.0, 670442572800.0, 33522128640.0, 1323241920.0, 40840800.0, 960960.0, 16380.0, 182.0, 1.0)
+_THETA13 = 5.371920351148152
+EXPM_MAX_SQUARINGS = 16  # as jax.scipy.linalg.expm: a larger 1-norm than θ13 · 2^16 gives NaN
+
+
+def expm(M):
+    """exp(M) by scaling and squaring with the [13/13] Padé approximant (Higham, 2005,
+    Algorithm 2.3 at its largest degree): A = M / 2^s with ‖A‖₁ ≤ θ13, exp(A) ≈ (V − U)⁻¹(V + U),
+    then s squarings. The lower degrees that scipy and JAX take for small norms only save
+    products; one branch for every norm is a much shorter program to trace and compile.
+    The squarings are a loop of fixed length (so reverse-mode differentiation works);
+    NaN where s would exceed ``EXPM_MAX_SQUARINGS``."""
+    b = _PADE13
+    norm = jnp.max(jnp.sum(jnp.abs(M), axis=0))
+    s = jnp.maximum(jnp.ceil(jnp.log2(jnp.maximum(norm, jnp.finfo(M.dtype).tiny) / _THETA13)), 0.0)
+    A = M / 2.0 ** s
+    eye = jnp.eye(M.shape[0], dtype=M.dtype)
+    A2 = mm(A, A)
+    A4 = mm(A2, A2)
+    A6 = mm(A4, A2)
+    U = mm(A, mm(A6, b[13] * A6 + b[11] * A4 + b[9] * A2) + b[7] * A6 + b[5] * A4 + b[3] * A2 + b[1] * eye)
+    V = mm(A6, b[12] * A6 + b[10] * A4 + b[8] * A2) + b[6] * A6 + b[4] * A4 + b[2] * A2 + b[0] * eye
+    R = solve(V - U, V + U)
+    R = lax.fori_loop(0, EXPM_MAX_SQUARINGS, lambda k, R: jnp.where(k < s, mm(R, R), R), R)
+    return jnp.where(s <= EXPM_MAX_SQUARINGS, R, jnp.nan)
+
+
 def stein_doubling(A, Q, max_iter: int = 60):
     """Solve X = A X Aᵀ + Q (Q symmetric) for stable A by Smith's doubling.
 

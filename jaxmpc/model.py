@@ -11,7 +11,7 @@ import numpy as np
 
 from . import _checks
 from ._compile import jit
-from ._linalg import mm
+from ._linalg import expm, mm
 
 
 class LinearModel(NamedTuple):
@@ -104,14 +104,14 @@ def noise_from_innovations(L, Ve) -> Noise:
     return Noise(mm(mm(L, Ve), L.T), Ve, mm(L, Ve))
 
 
-@jit(level=0)
+@jit(level=0, one_problem=True)
 def _zoh(A, B, Bd, dt):
     """(Φ, Γ, Γd) of expm([[A, B, Bd], [0, 0, 0]]·dt), Γd None where Bd is: one compiled
     program for an eager call."""
     inputs = B if Bd is None else jnp.concatenate([B, Bd], axis=1)
     n, k, m = A.shape[0], inputs.shape[1], B.shape[1]
     block = jnp.zeros((n + k, n + k), A.dtype).at[:n, :n].set(A).at[:n, n:].set(inputs)
-    E = jax.scipy.linalg.expm(block * dt)
+    E = expm(block * dt)
     return E[:n, :n], E[:n, n:n + m], None if Bd is None else E[:n, n + m:]
 
 

@@ -42,7 +42,11 @@ def quadruple_tank(setting: str = "minimum_phase", dt: float = 5.0) -> LinearMod
 
 
 def _tank(h0, k, gamma, outlet, dt) -> LinearModel:
-    return c2d(*_tank_continuous(h0, k, gamma, outlet), dt)
+    """The tank discretised, in JAX's default float dtype; as NumPy arrays (as the
+    families are), so that host-side arithmetic on them compiles nothing."""
+    dtype = jax.dtypes.canonicalize_dtype(np.float64)
+    model = c2d(*(M.astype(dtype) for M in _tank_continuous(h0, k, gamma, outlet)), dt)
+    return jax.tree_util.tree_map(np.asarray, model)
 
 
 def _tank_continuous(h0, k, gamma, outlet):

@@ -3,6 +3,7 @@
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import scipy.linalg
 import scipy.signal
 
 import jaxmpc as jm
@@ -27,6 +28,25 @@ def test_c2d_matches_scipy(dtype):
         assert rel_err(model.Phi, Ad) <= tol
         assert rel_err(model.Gamma, Bd_all[:, :m]) <= tol
         assert rel_err(model.Gamma_d, Bd_all[:, m:]) <= tol
+
+
+def test_expm_matches_scipy_across_norms_and_differentiates(dtype):
+    """The one-branch [13/13] Padé expm (c2d's) equals scipy's from a zero matrix to
+    1-norms needing several squarings, in both dtypes; its gradient equals central
+    differences; past θ13 · 2^16 it gives NaN, not a wrong matrix."""
+    import jax
+    from jaxmpc._linalg import expm
+
+    rng = np.random.default_rng(8)
+    for n in (1, 3, 7):
+        for scale in (0.0, 1e-6, 0.1, 1.0, 5.0, 20.0):
+            M = scale * rng.normal(size=(n, n))
+            assert rel_err(expm(M.astype(dtype)), scipy.linalg.expm(M)) <= TOL[dtype]["design"] * 100, (n, scale)
+    direction = np.array([[0.0, 1.0], [-2.0, -0.3]])
+    value = lambda t: float(np.sum(scipy.linalg.expm(t * direction)))  # noqa: E731
+    grad = jax.grad(lambda t: expm(t * direction).sum())(1.3)
+    assert abs(float(grad) - (value(1.3 + 1e-6) - value(1.3 - 1e-6)) / 2e-6) <= 1e-6
+    assert np.all(np.isnan(np.asarray(expm(np.eye(2) * 1e7))))
 
 
 def test_noise_from_innovations_is_covariance_of_stacked_noise():
