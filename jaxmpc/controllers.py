@@ -461,8 +461,8 @@ def linear_term(params: MPCParams, x_hat, d, u_prev, R):
                                     R[-params.tracked:], offset)
 
 
-_mpc_design_jit = jit(_mpc_design, level=0, one_problem=True, static_argnames=("p", "q", "blocks", "p1", "soft_outputs",
-                                                              "feedforward", "output_bounds"))
+_mpc_design_jit = jit(_mpc_design, level=0, one_problem=True,
+                      static_argnames=("p", "q", "blocks", "p1", "soft_outputs", "feedforward", "output_bounds"))
 
 
 def mpc_init(params: MPCParams, x_hat0=None, u_prev=None) -> MPCState:
