@@ -35,8 +35,9 @@ def test_expm_matches_scipy_across_norms_and_differentiates(dtype):
     1-norms needing several squarings, in both dtypes; its gradient equals central
     differences; past θ13 · 2^16 it gives NaN, not a wrong matrix."""
     import jax
-    from jaxmpc._linalg import expm
+    from jaxmpc import _linalg
 
+    expm = jax.jit(_linalg.expm)
     rng = np.random.default_rng(8)
     for n in (1, 3, 7):
         for scale in (0.0, 1e-6, 0.1, 1.0, 5.0, 20.0):
@@ -44,7 +45,7 @@ def test_expm_matches_scipy_across_norms_and_differentiates(dtype):
             assert rel_err(expm(M.astype(dtype)), scipy.linalg.expm(M)) <= TOL[dtype]["design"] * 100, (n, scale)
     direction = np.array([[0.0, 1.0], [-2.0, -0.3]])
     value = lambda t: float(np.sum(scipy.linalg.expm(t * direction)))  # noqa: E731
-    grad = jax.grad(lambda t: expm(t * direction).sum())(1.3)
+    grad = jax.jit(jax.grad(lambda t: expm(t * direction).sum()))(1.3)
     assert abs(float(grad) - (value(1.3 + 1e-6) - value(1.3 - 1e-6)) / 2e-6) <= 1e-6
     assert np.all(np.isnan(np.asarray(expm(np.eye(2) * 1e7))))
 
