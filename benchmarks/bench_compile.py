@@ -11,6 +11,8 @@ Cases (jaxmpc, then the peer it is measured against):
   in its own process;
 - ``qp_shapes``: 40 eager ``solve_qp`` calls on QPs of random shapes (5-32 variables),
   each padded to a shared size class (``jaxmpc.qp.api.padded_size``);
+- ``qp_batch_cold``: ``jax.jit`` of a vmapped ``qp_solve_working`` over 1,000 QPs (30
+  variables, 200 rows) that share a set-up, started cold from ``qp_working_set``;
 - ``readme_closed_loop``: the README's 100-run MPC closed loop (100 steps, ``jm.jit`` at level 0),
   from the design to the first trajectories;
 - ``hard_study``: the hard-output loop of ``bench_closed_loop.py`` at 200 runs × 200
@@ -107,6 +109,23 @@ def sweep():
     return time.perf_counter() - t
 first = sweep()
 print(json.dumps(dict(first=first, second=sweep())))
+""")
+
+# A batch of cold solves (1,000 QPs of 30 variables and 200 rows sharing one set-up) started
+# from the empty working set, as qp_solve_working's docstring starts a sequence, under jax.jit.
+case("qp_batch_cold")(PRELUDE + """
+import jax.numpy as jnp
+from jaxmpc import qp
+rng = np.random.default_rng(0)
+M = rng.normal(size=(30, 30))
+setup = qp.qp_setup(M @ M.T + 30 * np.eye(30), rng.normal(size=(200, 30)))
+lower, upper = -np.ones((1000, 200)), np.ones((1000, 200))
+cold = qp.qp_working_set(setup)
+solve = jax.jit(jax.vmap(lambda f, l, u: qp.qp_solve_working(setup, f, l, u, cold)[0].x))
+t = time.perf_counter(); jax.block_until_ready(solve(3 * rng.normal(size=(1000, 30)), lower, upper))
+first = time.perf_counter() - t
+t = time.perf_counter(); jax.block_until_ready(solve(3 * rng.normal(size=(1000, 30)), lower, upper))
+print(json.dumps(dict(first=first, second=time.perf_counter() - t)))
 """)
 
 case("qpax")(PRELUDE + f"""
@@ -264,8 +283,8 @@ def write_qp():
 
 def main():
     parser = argparse.ArgumentParser()
-    default = ("dare,lqr,kalman_predictor,solve_qp,qpax,boxosqp,qp_shapes,readme_closed_loop,hard_study,daqp_study,"
-               "small_study,small_study_level1,tuning,tuning_ipm,tuning_plain,demo")
+    default = ("dare,lqr,kalman_predictor,solve_qp,qpax,boxosqp,qp_shapes,qp_batch_cold,readme_closed_loop,"
+               "hard_study,daqp_study,small_study,small_study_level1,tuning,tuning_ipm,tuning_plain,demo")
     parser.add_argument("--cases", default=default)
     parser.add_argument("--repeats", type=int, default=1, help="fresh processes per case (medians)")
     args = parser.parse_args()

@@ -135,7 +135,7 @@ def _next_row(d: _Dual, q: _DualData, eps_abs, eps_rel) -> _Dual:
     """After a row has entered (or at the start): the next step restores dual
     feasibility (row −1) while some λ < 0, else adds the most violated row; with
     neither, a running member is optimal."""
-    working = jnp.any((jnp.arange(d.Ax.shape[0])[:, None] == d.slot_row) & (d.slot_side != 0), axis=1)
+    working = jnp.zeros(d.Ax.shape[0], bool).at[d.slot_row].max(d.slot_side != 0)
     p, p_side, violated, size = _most_violated(d.Ax, q, eps_abs, eps_rel, working)
     negative = jnp.any(_negative(d))
     optimal = (d.status == _Phase.RUNNING) & ~negative & ~violated
