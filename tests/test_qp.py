@@ -393,6 +393,23 @@ def test_working_set_sequence_matches_clarabel(dtype):
     assert carried_steps < cold_steps
 
 
+def test_cold_batch_forms_no_member_by_row_by_variable_array():
+    """A batch of cold solves from one closed-over set-up and qp_working_set (a
+    constant working set) must not form a B × m × n array: XLA folds such a constant
+    with its evaluator, which took 26 s of the compile for 1,000 QPs of 60 variables and
+    400 rows when the dual method marked the working rows by an m × n comparison. The
+    lowered program is searched for the boolean array of that shape (trace and lowering
+    only)."""
+    rng = np.random.default_rng(0)
+    n, m, members = 3, 7, 5
+    M = rng.normal(size=(n, n))
+    setup = jm.qp_setup(M @ M.T + np.eye(n), rng.normal(size=(m, n)))
+    cold = jm.qp_working_set(setup)
+    solve = jax.vmap(lambda f: jm.qp_solve_working(setup, f, -np.ones(m), np.ones(m), cold)[0].x)
+    text = jax.jit(solve).lower(np.zeros((members, n))).as_text()
+    assert f"tensor<{members}x{m}x{n}xi1>" not in text
+
+
 def test_first_max_matches_argmax():
     """The first largest entry, as numpy's argmax finds it: ties, −inf entries, a
     vector of −inf only (index 0)."""
