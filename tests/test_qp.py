@@ -68,7 +68,7 @@ batched_admm = jax.jit(jax.vmap(lambda H, f, A, l, u: qp.solve_qp(H, f, A, l, u,
 def test_random_qps_match_clarabel(n, m, method):
     """Each member against Clarabel (a quarter with a singular H, a quarter with H of
     condition number 1e6); with the batch reordered (other companions in the compacted
-    phases) every member gets the same answer."""
+    phases and ADMM's work queue) every member gets the same answer."""
     rng = np.random.default_rng(n * 100 + m)
     problems = [random_qp(rng, n, m, singular=i % 4 == 3, ill_conditioned=i % 4 == 1) for i in range(48)]
     stacked = [np.stack(p) for p in zip(*problems)]
@@ -77,6 +77,8 @@ def test_random_qps_match_clarabel(n, m, method):
     assert np.all(np.asarray(sol.status) == jm.Status.SOLVED)
     if method == "ipm":  # no member needed the ADMM continuation
         assert np.max(np.asarray(sol.iterations)) <= qp_dual.DUAL_STEPS * n + qp_pipeline.METHODS["ipm"]
+    else:  # members stop at different checks: the queue, not the whole batch, runs the later ones
+        assert len(np.unique(np.asarray(sol.iterations))) > 1
     order = rng.permutation(len(problems))
     reordered = solve(*(v[order] for v in stacked))
     np.testing.assert_allclose(reordered.x, np.asarray(sol.x)[order], rtol=1e-9, atol=1e-10)

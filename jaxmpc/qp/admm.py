@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from .._batching import iterate
 from ..status import Status
 from .kkt import UNDECIDED, accept_polish, dual_infeasible, finish, primal_infeasible, residuals
 from .scaling import RHO_MAX, RHO_MIN, kkt_inverse, scaled_inputs
@@ -46,17 +47,23 @@ class _Loop(NamedTuple):
 
 
 def admm(setup: QPSetup, f, lower, upper, x0, y0, *, max_iter, check_every, eps_abs, eps_rel,
-          eps_infeasible, adaptive_rho, polish):
-    s = setup
+          eps_infeasible, adaptive_rho, polish, queued=False):
+    """OSQP's iteration from (x0, y0), its residuals and certificates checked every
+    ``check_every`` steps, up to ``max_iter``. With ``queued`` the checks are the steps
+    of a work queue (:func:`~jaxmpc._batching.iterate`): under ``vmap`` a batch then pays
+    for the iterations its members take, not for its slowest member's times the batch
+    (ADMM's counts vary by orders of magnitude), at the cost of a second copy of the
+    loop in the program. The rescue behind the interior point, which runs on the few
+    members left over, does without."""
     crossed = jnp.any(lower > upper)
-    finite_in, (fs, ls, us, xs, ys) = scaled_inputs(s, f, lower, upper, x0, y0,
-                                                     jnp.all(jnp.isfinite(s.K_inv)))
-    zs = jnp.clip(s.A @ xs, ls, us)
+    finite_in, (fs, ls, us, xs, ys) = scaled_inputs(setup, f, lower, upper, x0, y0,
+                                                     jnp.all(jnp.isfinite(setup.K_inv)))
+    zs = jnp.clip(setup.A @ xs, ls, us)
     zero_x, zero_y = jnp.zeros_like(xs), jnp.zeros_like(ys)
-    state = _State(xs, zs, ys, zero_x, zero_y, s.rho, s.K_inv)
-    base_rho = s.rho
+    state = _State(xs, zs, ys, zero_x, zero_y, setup.rho, setup.K_inv)
 
-    def check(st: _State):
+    def check(s: QPSetup, fs, ls, us, st: _State):
+        base_rho = s.rho
         r_prim, r_dual, p_scale, d_scale = residuals(s, fs, st.x, st.z, st.y)
         solved = (r_prim <= eps_abs + eps_rel * p_scale) & (r_dual <= eps_abs + eps_rel * d_scale)
         if polish:
@@ -78,17 +85,21 @@ def admm(setup: QPSetup, f, lower, upper, x0, y0, *, max_iter, check_every, eps_
             st = st._replace(rho=rho, K_inv=jnp.where(jnp.all(jnp.isfinite(K_inv)), K_inv, st.K_inv))
         return st, status.astype(jnp.int32)
 
-    def cond(loop: _Loop):
+    def running(loop: _Loop):
         return (loop.k < max_iter) & (loop.status == UNDECIDED)
 
-    def body(loop: _Loop):
+    def body(loop: _Loop, s, fs, ls, us):
         st = lax.fori_loop(0, check_every, lambda _, st: _admm_step(s, fs, ls, us, st), loop.state)
-        st, status = check(st)
+        st, status = check(s, fs, ls, us, st)
         return _Loop(loop.k + check_every, st, status)
 
     init_status = jnp.where(finite_in, jnp.where(crossed, Status.PRIMAL_INFEASIBLE, UNDECIDED),
                             Status.NON_FINITE).astype(jnp.int32)
-    loop = lax.while_loop(cond, body, _Loop(jnp.int32(0), state, init_status))
+    loop = _Loop(jnp.int32(0), state, init_status)
+    if queued:
+        loop = iterate(running, body, loop, setup, fs, ls, us)
+    else:
+        loop = lax.while_loop(running, lambda loop: body(loop, setup, fs, ls, us), loop)
     st = loop.state
-    return finish(s, fs, st.x, st.z, st.y, loop.status, loop.k, eps_abs, eps_rel)
+    return finish(setup, fs, st.x, st.z, st.y, loop.status, loop.k, eps_abs, eps_rel)
 

@@ -27,7 +27,8 @@ def solve(setup, f, lower, upper, x0, y0, working, options: QPOptions):
     admm_phase = partial(admm, check_every=o.check_every, adaptive_rho=o.adaptive_rho, polish=o.polish,
                          **tolerances)
     if o.method == "admm":
-        return admm_phase(setup, f, lower, upper, x0, y0, max_iter=o.max_iter), empty_working_set(f.shape[0], f.dtype)
+        sol = admm_phase(setup, f, lower, upper, x0, y0, max_iter=o.max_iter, queued=True)
+        return sol, empty_working_set(f.shape[0], f.dtype)
     accuracy = dict(eps_abs=o.eps_abs, eps_rel=o.eps_rel)
     if o.method == "dual":
         sol, _, working = dual_active_set(setup, f, lower, upper, x0, y0, working, max_steps=o.max_iter,
