@@ -114,7 +114,6 @@ print(json.dumps(dict(first=first, second=sweep())))
 # A batch of cold solves (1,000 QPs of 30 variables and 200 rows sharing one set-up) started
 # from the empty working set, as qp_solve_working's docstring starts a sequence, under jax.jit.
 case("qp_batch_cold")(PRELUDE + """
-import jax.numpy as jnp
 from jaxmpc import qp
 rng = np.random.default_rng(0)
 M = rng.normal(size=(30, 30))
