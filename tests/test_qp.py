@@ -91,6 +91,24 @@ def test_random_qps_match_clarabel(n, m, method):
         assert violation <= 1e-6, i
 
 
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_admm_from_a_set_up_without_bounds_matches_clarabel(dtype):
+    """qp_setup(H, A) takes every row as free (ADMM's minimum step size); a later solve
+    with bounds gives those rows the default step size and factors K afresh, so ADMM
+    converges: at the free rows' step size every member stopped at the iteration cap."""
+    rng = np.random.default_rng(5)
+    H, f, A, lower, upper = random_qp(rng, 6, 15, kinds=False)
+    setup = jm.qp_setup(H.astype(dtype), A.astype(dtype))
+    F = (f + rng.normal(size=(4, 6))).astype(dtype)
+    sol = jax.jit(jax.vmap(lambda f: jm.qp_solve(setup, f, lower.astype(dtype), upper.astype(dtype),
+                                                 method="admm")))(F)
+    np.testing.assert_array_equal(sol.status, jm.Status.SOLVED)
+    tol = TOL[dtype]["loose"] if dtype == np.float32 else 1e-6
+    for f_i, x in zip(F.astype(np.float64), np.asarray(sol.x, np.float64)):
+        ref = clarabel(H, f_i, A, lower, upper)
+        assert abs(0.5 * x @ H @ x + f_i @ x - ref) <= tol * max(1.0, abs(ref))
+
+
 def test_eager_solves_pad_to_shared_shapes_and_equal_the_unpadded_solve():
     """An eager solve_qp pads its problem to padded_size variables and rows, so that two
     shapes of one size class compile one program; the cut-back solution equals the same

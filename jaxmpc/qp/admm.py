@@ -7,12 +7,14 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from .._batching import iterate
+from .._checks import is_concrete
 from ..status import Status
 from .kkt import UNDECIDED, accept_polish, dual_infeasible, finish, primal_infeasible, residuals
-from .scaling import RHO_MAX, RHO_MIN, kkt_inverse, scaled_inputs
+from .scaling import RHO, RHO_MAX, RHO_MIN, kkt_inverse, row_rho, scaled_inputs
 from .types import QPSetup
 
 ALPHA = 1.6
@@ -40,6 +42,21 @@ def _admm_step(s: QPSetup, f, lower, upper, st: _State) -> _State:
 
 
 
+def _solve_rho(s: QPSetup, ls, us):
+    """The step sizes and KKT inverse of a solve on bounds (ls, us): the set-up's, except
+    on rows that the set-up took as free (made without bounds, or with infinite ones)
+    and that this solve bounds. Those get the default step size (times the equality
+    scale on equality rows), and K is factored afresh: at the free rows' minimum step
+    size the iteration would barely move their multipliers. A concrete set-up without
+    free rows is used as it is."""
+    if is_concrete(s.rho) and not np.any(np.asarray(s.rho) == RHO_MIN):
+        return s.rho, s.K_inv
+    retyped = (s.rho == RHO_MIN) & (jnp.isfinite(ls) | jnp.isfinite(us))
+    rho = jnp.where(retyped, row_rho(jnp.asarray(RHO, s.rho.dtype), ls, us), s.rho)
+    K_inv = lax.cond(jnp.any(retyped), lambda: kkt_inverse(s.H, s.A, rho, s.sigma), lambda: s.K_inv)
+    return rho, K_inv
+
+
 class _Loop(NamedTuple):
     k: jax.Array
     state: _State
@@ -60,10 +77,10 @@ def admm(setup: QPSetup, f, lower, upper, x0, y0, *, max_iter, check_every, eps_
                                                      jnp.all(jnp.isfinite(setup.K_inv)))
     zs = jnp.clip(setup.A @ xs, ls, us)
     zero_x, zero_y = jnp.zeros_like(xs), jnp.zeros_like(ys)
-    state = _State(xs, zs, ys, zero_x, zero_y, setup.rho, setup.K_inv)
+    base_rho, K_inv = _solve_rho(setup, ls, us)
+    state = _State(xs, zs, ys, zero_x, zero_y, base_rho, K_inv)
 
-    def check(s: QPSetup, fs, ls, us, st: _State):
-        base_rho = s.rho
+    def check(s: QPSetup, fs, ls, us, base_rho, st: _State):
         r_prim, r_dual, p_scale, d_scale = residuals(s, fs, st.x, st.z, st.y)
         solved = (r_prim <= eps_abs + eps_rel * p_scale) & (r_dual <= eps_abs + eps_rel * d_scale)
         if polish:
@@ -88,18 +105,18 @@ def admm(setup: QPSetup, f, lower, upper, x0, y0, *, max_iter, check_every, eps_
     def running(loop: _Loop):
         return (loop.k < max_iter) & (loop.status == UNDECIDED)
 
-    def body(loop: _Loop, s, fs, ls, us):
+    def body(loop: _Loop, s, fs, ls, us, base_rho):
         st = lax.fori_loop(0, check_every, lambda _, st: _admm_step(s, fs, ls, us, st), loop.state)
-        st, status = check(s, fs, ls, us, st)
+        st, status = check(s, fs, ls, us, base_rho, st)
         return _Loop(loop.k + check_every, st, status)
 
     init_status = jnp.where(finite_in, jnp.where(crossed, Status.PRIMAL_INFEASIBLE, UNDECIDED),
                             Status.NON_FINITE).astype(jnp.int32)
     loop = _Loop(jnp.int32(0), state, init_status)
     if queued:
-        loop = iterate(running, body, loop, setup, fs, ls, us)
+        loop = iterate(running, body, loop, setup, fs, ls, us, base_rho)
     else:
-        loop = lax.while_loop(running, lambda loop: body(loop, setup, fs, ls, us), loop)
+        loop = lax.while_loop(running, lambda loop: body(loop, setup, fs, ls, us, base_rho), loop)
     st = loop.state
     return finish(setup, fs, st.x, st.z, st.y, loop.status, loop.k, eps_abs, eps_rel)
 

@@ -16,7 +16,9 @@ RHO_MIN, RHO_MAX = 1e-6, 1e6
 RHO, SIGMA, SCALING_ITERS = 0.1, 1e-6, 10  # set-up defaults (qp_setup and the one-shot solvers)
 
 
-def _row_rho(rho, lower, upper):
+def row_rho(rho, lower, upper):
+    """ADMM's step size per row: the minimum on free rows, ``RHO_EQ_SCALE`` times ``rho``
+    on equality rows, ``rho`` elsewhere (OSQP §5.2)."""
     free = jnp.isinf(lower) & jnp.isinf(upper)
     equality = lower == upper
     return jnp.where(free, RHO_MIN, jnp.where(equality, RHO_EQ_SCALE * rho, rho))
@@ -105,7 +107,7 @@ def _dual_data(H, A):
 def build_setup(H, A, lower, upper, rho=RHO, sigma=SIGMA, scaling_iters=SCALING_ITERS):
     H = 0.5 * (H + H.T)
     D, E, c, Hs, As = _ruiz(H, A, scaling_iters)
-    rho_vec = _row_rho(jnp.asarray(rho, H.dtype), lower, upper)
+    rho_vec = row_rho(jnp.asarray(rho, H.dtype), lower, upper)
     sigma = jnp.asarray(sigma, H.dtype)
     return QPSetup(Hs, As, D, E, c, rho_vec, sigma, kkt_inverse(Hs, As, rho_vec, sigma), *_dual_data(Hs, As))
 
