@@ -80,7 +80,8 @@ def qp_setup(H, A, lower=None, upper=None, *, rho=RHO, sigma=SIGMA, scaling_iter
     """Factor-once data for :func:`qp_solve`: scalings, step sizes and the KKT inverse.
 
     ``lower``/``upper`` only set the row types (equality rows, free rows) for the step
-    sizes; later solves may use any bounds.
+    sizes; later solves may use any bounds (ADMM gives a row taken as free here the
+    default step size in a solve that bounds it).
     """
     H, f, A, lower, upper = _validate_qp(H, jnp.zeros(jnp.shape(H)[0], jnp.result_type(H)), A, lower, upper)
     if A.shape[0] == 0:
