@@ -41,7 +41,6 @@ def _admm_step(s: QPSetup, f, lower, upper, st: _State) -> _State:
     return _State(x_new, z_new, y_new, x_new - st.x, y_new - st.y, st.rho, st.K_inv)
 
 
-
 def _solve_rho(s: QPSetup, ls, us):
     """The step sizes and KKT inverse of a solve on bounds (ls, us): the set-up's, except
     on rows that the set-up took as free (made without bounds, or with infinite ones)
