@@ -17,7 +17,7 @@ from .types import QPSetup
 
 WARM_EQ_QP_ITERS = 4  # equality-QP steps of the interior point's polish (ADMM's: EQ_QP_ITERS)
 IPM_STALL = 4
-IPM_STALL_MERIT = 1e4  # stalls count once the best merit is within 1e4x the tolerances
+IPM_STALL_MERIT = 1e4  # stalls count once the best merit is within a factor 1e4 of the tolerances
 STALLED = -2  # loop status: no progress, leave with the best iterate
 
 

@@ -131,7 +131,7 @@ def accept_polish(s, f, lower, upper, x, z, y, eps_abs, eps_rel, iters=EQ_QP_ITE
 
 def finish(s: QPSetup, fs, x, z, y, status, iterations, eps_abs, eps_rel) -> QPSolution:
     """Unscale (x, y, z); an UNDECIDED status becomes SOLVED_INACCURATE when the
-    residuals are within 10× the tolerances, else MAX_ITERATIONS."""
+    residuals are within ten times the tolerances, else MAX_ITERATIONS."""
     r_prim, r_dual, p_scale, d_scale = residuals(s, fs, x, z, y)
     near = (r_prim <= 10 * (eps_abs + eps_rel * p_scale)) & (r_dual <= 10 * (eps_abs + eps_rel * d_scale))
     status = jnp.where(status >= 0, status, jnp.where(near, Status.SOLVED_INACCURATE, Status.MAX_ITERATIONS))
