@@ -3,7 +3,7 @@
 Their forms are chosen for ``vmap`` over many members on CPU (products as sums of outer
 products, solves by a Gauss–Jordan loop). A program traced for one problem alone
 (:func:`one_problem`; jaxmpc's design entry points called eagerly) writes each product
-as one ``dot`` and each solve as LAPACK's LU instead: the same results to rounding, in
+as one ``dot`` and each solve by LAPACK's QR instead: the same results to rounding, in
 fewer operations to trace, lower and compile.
 """
 
@@ -16,7 +16,6 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 from jax.flatten_util import ravel_pytree
-from jax.scipy.linalg import lu_factor, lu_solve
 
 HIGHEST = lax.Precision.HIGHEST
 
@@ -28,7 +27,7 @@ _ONE_PROBLEM = contextvars.ContextVar("jaxmpc_one_problem", default=False)
 @contextlib.contextmanager
 def one_problem():
     """Trace what runs inside for one problem: :func:`mm` as one ``dot``, :func:`solve`
-    by LAPACK's LU. Only for programs that are not ``vmap``-ed over many members (there
+    by LAPACK's QR. Only for programs that are not ``vmap``-ed over many members (there
     the batched forms are faster, and LAPACK calls nested in loops under ``vmap`` can
     deadlock: :func:`spd_inverse`)."""
     token = _ONE_PROBLEM.set(True)
@@ -101,13 +100,16 @@ def solve(M, rhs):
     Up to ``SOLVE_ELIMINATE_MAX`` by Gauss–Jordan elimination with partial pivoting in
     array form: a loop over the pivots (one loop body in the program, whatever n), the
     pivot row swapped in by a one-hot update. Under ``vmap`` on CPU that beats LAPACK's
-    batched LU with 2n right-hand sides; larger systems go to ``jnp.linalg.solve``, and
-    a program traced for one problem (:func:`one_problem`) to LAPACK's LU directly.
-    A singular M gives non-finite entries either way.
+    batched LU with 2n right-hand sides; larger systems go to ``jnp.linalg.solve``. A
+    program traced for one problem (:func:`one_problem`) solves R x = Qᵀ rhs with
+    LAPACK's QR of M: its two calls and a triangular solve hold no loop, where LU's
+    pivots become a permutation by a loop in the program (one solve of n = 4 compiles
+    in about half the time). A singular M gives non-finite entries either way.
     """
     n = M.shape[0]
     if _ONE_PROBLEM.get():
-        return lu_solve(lu_factor(M), rhs)
+        q, r = lax.linalg.qr(M, full_matrices=False)
+        return lax.linalg.triangular_solve(r, q.T @ rhs, left_side=True, lower=False)
     if n > SOLVE_ELIMINATE_MAX:
         return jnp.linalg.solve(M, rhs)
     rows = jnp.arange(n)

@@ -42,7 +42,7 @@ def test_jit_levels_agree_with_jax_jit_and_nest():
 
 def test_an_eager_design_is_traced_for_one_problem_and_leaves_vmap_its_batched_forms(dtype):
     """A top-level call of a ``one_problem`` entry point writes the products and solves
-    of its program, nested entry points' included, as ``dot`` and LAPACK's LU
+    of its program, nested entry points' included, as ``dot`` and LAPACK's QR
     (triangular solves); the nested entry point (the DARE) under ``vmap``, traced after
     that call on the same shapes, keeps the batched forms (no ``dot``, no triangular
     solve): the two traces share no cache entry. Both give scipy's X, and one_problem
@@ -63,6 +63,7 @@ def test_an_eager_design_is_traced_for_one_problem_and_leaves_vmap_its_batched_f
     one_text = str(design.trace(*(M.astype(dtype) for M in problems[0])).jaxpr)
     batched_text = str(jax.make_jaxpr(jax.vmap(solve))(*stacked))
     assert "triangular_solve" in one_text and "dot_general" in one_text
+    assert "lu_pivots_to_permutation" not in one_text  # QR: no pivot loop to compile
     assert "triangular_solve" not in batched_text and "dot_general" not in batched_text
     with pytest.raises(ValueError, match="one_problem"):
         jm.jit(_loop, level=None, one_problem=True)
