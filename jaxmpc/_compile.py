@@ -3,12 +3,14 @@
 jaxmpc's programs are loop-heavy (solver phases inside a closed-loop scan), and on CPU
 XLA spends most of their first call compiling them, most of it in LLVM's optimisation
 of each kernel and, in jaxlib 0.10, in the MLIR fusion emitters, which put each fusion
-through a pipeline of its own. Two options cut that with the same results: a lower
+through a pipeline of its own. These options cut that with the same results: a lower
 LLVM optimisation level, and (jaxlib 0.10) the CPU kernel emitters that preceded the
-fusion emitters. At level 1 jaxmpc's closed loops compile faster than at XLA's
-default (2) and run as fast; at level 0 they compile faster again and run several
-times slower (loops are not vectorised), which a one-problem call never notices
-(figures in benchmarks/RESULTS.md).
+fusion emitters. At level 0 the kernels are also compiled as one LLVM module: XLA
+splits a module into parts that compile in parallel, which pays where LLVM optimises
+(level 1) but at level 0 each part's fixed cost outweighs it on small programs. At
+level 1 jaxmpc's closed loops compile faster than at XLA's default (2) and run as fast;
+at level 0 they compile faster again and run several times slower (loops are not
+vectorised), which a one-problem call never notices (figures in benchmarks/RESULTS.md).
 
 :func:`jit` is ``jax.jit`` with those options on CPU, given per program (as
 ``compiler_options``), so no global setting changes: jaxmpc's own entry points
@@ -38,6 +40,8 @@ def fast_compile_options(backend: str = "cpu", level: int = 0) -> dict:
     if backend != "cpu":
         return {}
     options = {"xla_backend_optimization_level": level}
+    if level == 0:  # unoptimised kernels compile in one LLVM module, not XLA's default split into parts
+        options["xla_cpu_parallel_codegen_split_count"] = 1
     if version("jaxlib").startswith("0.10."):  # XLA rejects an option it does not know
         options["xla_cpu_use_fusion_emitters"] = False
     return options
