@@ -13,11 +13,17 @@ members, one set-up at a time, so that each one's members share its matrices."""
 
 from __future__ import annotations
 
-from functools import partial
+from functools import partial, wraps
 
 import jax
 import jax.numpy as jnp
 from jax import lax
+
+try:  # vmap's trace, read by custom_vmap to call a rule at once (elsewhere it defers to JAX's)
+    from jax._src import core as _core
+    from jax._src.interpreters import batching as _vmap
+except ImportError:  # pragma: no cover - another JAX layout
+    _core = _vmap = None
 
 COMPACT_PARTS = 8
 QUEUE_PARTS = 32  # iterate's lanes: ceil(B / QUEUE_PARTS)
@@ -29,13 +35,59 @@ PART_BYTES = 4 * 2**20  # into parts of at most about these bytes of operands
 SEQUENCE_FROM = 16
 
 
-def _axes(batched):
+def axes(batched):
     return tuple(jax.tree_util.tree_map(lambda b: 0 if b else None, tuple(batched)))
 
 
-def _broadcast(tree, batched, axis_size):
+def broadcast(tree, batched, axis_size):
     return jax.tree_util.tree_map(
         lambda v, b: v if b else jnp.broadcast_to(v, (axis_size,) + jnp.shape(v)), tree, batched)
+
+
+def vmap_trace(leaves):
+    """The ``vmap`` being traced (JAX's batch trace) when some of ``leaves`` are values it
+    batches, else None (also where this JAX's internals are not the ones read here)."""
+    try:
+        trace = _core.trace_ctx.trace
+        if (not isinstance(trace, _vmap.BatchTrace) or trace.axis_data.spmd_name is not None
+                or getattr(trace.axis_data, "explicit_mesh_axis", None) is not None):
+            return None
+        tag = trace.tag
+    except AttributeError:
+        return None
+    return trace if any(isinstance(v, _vmap.BatchTracer) and v._trace.tag is tag for v in leaves) else None
+
+
+def call_rule(trace, rule, args):
+    """``rule(axis_size, in_batched, *args)`` for ``args`` batched by ``trace``
+    (:func:`vmap_trace`), run at the level above it and its results batched by it again:
+    what ``vmap`` does with a ``custom_vmap`` function, less the trace of the function
+    for one member that ``custom_vmap`` makes first (for its use outside ``vmap``)."""
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    values, dims = zip(*map(trace.to_batch_info, leaves)) if leaves else ((), ())
+    with _core.set_current_trace(trace.parent_trace):
+        values = [v if d is None else jnp.moveaxis(v, d, 0) for v, d in zip(values, dims)]
+        in_batched = list(tree.unflatten([d is not None for d in dims]))
+        out, out_batched = rule(trace.axis_data.size, in_batched, *tree.unflatten(values))
+    flat, out_tree = jax.tree_util.tree_flatten(out)
+    return out_tree.unflatten([_vmap.BatchTracer(trace, v, 0) if b else v
+                               for v, b in zip(flat, out_tree.flatten_up_to(out_batched))])
+
+
+def custom_vmap(fun, rule):
+    """``fun`` with the ``vmap`` rule ``rule`` (``jax.custom_batching.custom_vmap``); called
+    with arguments that the ``vmap`` being traced batches, the rule runs at once
+    (:func:`call_rule`): the closed loop under ``vmap`` reaches the solvers' phases with
+    batched values, and each phase is traced once, batched, not first for one member."""
+    plain = jax.custom_batching.custom_vmap(fun)
+    plain.def_vmap(rule)
+
+    @wraps(fun)
+    def call(*args):
+        trace = vmap_trace(jax.tree_util.tree_leaves(args))
+        return plain(*args) if trace is None else call_rule(trace, rule, args)
+
+    return call
 
 
 def _one_pass(done, phase, given, *operands):
@@ -61,7 +113,6 @@ def unless(done, phase, given, *operands):
     pending. ``phase`` must not close over traced values (``custom_vmap`` cannot lift
     them): pass them in ``operands``.
     """
-    @jax.custom_batching.custom_vmap
     def run(done, given, *operands):
         return _one_pass(done, phase, given, *operands)
 
@@ -79,17 +130,16 @@ def unless(done, phase, given, *operands):
 
         return lax.while_loop(lambda c: jnp.any(c[0]), body, (~done, given))[1]
 
-    @run.def_vmap
     def run_batch(axis_size, in_batched, done, given, *operands):
-        done, given = _broadcast((done, given), tuple(in_batched[:2]), axis_size)
+        done, given = broadcast((done, given), tuple(in_batched[:2]), axis_size)
         operand_batched = tuple(in_batched[2:])
         if not any(jax.tree_util.tree_leaves(operand_batched)):
-            operands = _broadcast(operands, operand_batched, axis_size)
+            operands = broadcast(operands, operand_batched, axis_size)
             operand_batched = jax.tree_util.tree_map(lambda _: True, operand_batched)
         out = _over_members(compact, (done, given), operands, operand_batched)
         return out, jax.tree_util.tree_map(lambda _: True, out)
 
-    return run(done, given, *operands)
+    return custom_vmap(run, run_batch)(done, given, *operands)
 
 
 def batched_like(tree, *inputs):
@@ -112,18 +162,16 @@ def steps_then_while(running, body, state, steps, taken):
     carried array at every step), then the members still running go on alone
     (:func:`unless`): the same steps, so a member's result equals its solo run.
     ``running``, ``body`` and ``taken`` must not close over traced values."""
-    @jax.custom_batching.custom_vmap
     def run(state):
         return lax.while_loop(lambda s: (taken(s) < steps) | running(s), body, state)
 
-    @run.def_vmap
     def run_batch(axis_size, in_batched, state):
-        state = _broadcast(state, in_batched[0], axis_size)
+        state = broadcast(state, in_batched[0], axis_size)
         state = jax.vmap(lambda s: lax.fori_loop(0, steps, lambda _, c: body(c), s))(state)
         out = jax.vmap(lambda s: unless(~running(s), partial(lax.while_loop, running, body), s, s))(state)
         return out, jax.tree_util.tree_map(lambda _: True, out)
 
-    return run(state)
+    return custom_vmap(run, run_batch)(state)
 
 
 def iterate(running, step, state, *operands):
@@ -142,7 +190,6 @@ def iterate(running, step, state, *operands):
     """
     tree_map = jax.tree_util.tree_map
 
-    @jax.custom_batching.custom_vmap
     def run(state, *operands):
         return lax.while_loop(running, lambda s: step(s, *operands), state)
 
@@ -170,18 +217,17 @@ def iterate(running, step, state, *operands):
         return lax.while_loop(lambda c: jnp.any(c[1] < count), body,
                               (state, index, take(index), jnp.minimum(waiting, lanes)))[0]
 
-    @run.def_vmap
     def run_batch(axis_size, in_batched, state, *operands):
-        state = _broadcast(state, in_batched[0], axis_size)
+        state = broadcast(state, in_batched[0], axis_size)
         operand_batched = tuple(in_batched[1:])
         batch_step = jax.vmap(lambda s, *ops: tree_map(partial(jnp.where, running(s)), step(s, *ops), s),
-                              in_axes=(0,) + _axes(operand_batched))
+                              in_axes=(0,) + axes(operand_batched))
         state = lax.while_loop(lambda s: jnp.sum(jax.vmap(running)(s)) * BATCH_WHILE > axis_size,
                                lambda s: batch_step(s, *operands), state)
         out = _over_members(queue, state, operands, operand_batched)
         return out, tree_map(lambda _: True, out)
 
-    return run(state, *operands)
+    return custom_vmap(run, run_batch)(state, *operands)
 
 
 def _over_members(kernel, members, operands, batched):
@@ -216,11 +262,8 @@ def _flat_batch(kernel, tree, gathered, members, leaves, rows):
 
         return kernel(members, operands_at, tuple(tree.unflatten([0 if g else None for g in gathered])))
 
-    run = jax.custom_batching.custom_vmap(flat)
-
-    @run.def_vmap
     def run_batch(outer, in_batched, members, leaves, rows):
-        members = _broadcast(members, in_batched[0], outer)
+        members = broadcast(members, in_batched[0], outer)
         count = jax.tree_util.tree_leaves(members)[0].shape[1]
         merge = lambda v: v.reshape((-1,) + v.shape[2:])  # noqa: E731
         row = iter(rows)
@@ -239,7 +282,7 @@ def _flat_batch(kernel, tree, gathered, members, leaves, rows):
         out = tree_map(lambda v: v.reshape((outer, count) + v.shape[1:]), out)
         return out, tree_map(lambda _: True, out)
 
-    return run(members, leaves, rows)
+    return custom_vmap(flat, run_batch)(members, leaves, rows)
 
 
 def in_parts(phase, *operands):
@@ -252,11 +295,9 @@ def in_parts(phase, *operands):
     stays in cache. Elsewhere than on CPU the batch runs whole. ``phase`` must not close
     over traced values.
     """
-    @jax.custom_batching.custom_vmap
     def run(*operands):
         return phase(*operands)
 
-    @run.def_vmap
     def run_batch(axis_size, in_batched, *operands):
         tree_map = jax.tree_util.tree_map
         leaves, tree = jax.tree_util.tree_flatten(operands)
@@ -286,7 +327,7 @@ def in_parts(phase, *operands):
         out = tree_map(lambda v: v.reshape((parts * size,) + v.shape[2:])[:axis_size], out)
         return out, tree_map(lambda _: True, out)
 
-    return run(*operands)
+    return custom_vmap(run, run_batch)(*operands)
 
 
 def per_setup(phase, setup, *operands):
@@ -302,20 +343,18 @@ def per_setup(phase, setup, *operands):
     operands (one set-up per member), it is a vmap over both. A member's result does
     not depend on the others. ``phase`` must not close over traced values.
     """
-    @jax.custom_batching.custom_vmap
     def run(setup, *operands):
         return phase(setup, *operands)
 
-    @run.def_vmap
     def run_batch(axis_size, in_batched, setup, *operands):
         tree_map = jax.tree_util.tree_map
         if any(jax.tree_util.tree_leaves(in_batched[0])):  # a set-up per member
-            out = jax.vmap(phase, in_axes=_axes(in_batched))(setup, *operands)
+            out = jax.vmap(phase, in_axes=axes(in_batched))(setup, *operands)
         else:
-            out = _shared_setup(phase, setup, *_broadcast(operands, tuple(in_batched[1:]), axis_size))
+            out = _shared_setup(phase, setup, *broadcast(operands, tuple(in_batched[1:]), axis_size))
         return out, tree_map(lambda _: True, out)
 
-    return run(setup, *operands)
+    return custom_vmap(run, run_batch)(setup, *operands)
 
 
 def _shared_setup(phase, setup, *operands):
@@ -324,23 +363,20 @@ def _shared_setup(phase, setup, *operands):
     def members(setup, *operands):
         return jax.vmap(phase, in_axes=(None,) + (0,) * len(operands))(setup, *operands)
 
-    run = jax.custom_batching.custom_vmap(members)
-
-    @run.def_vmap
     def run_batch(axis_size, in_batched, setup, *operands):
         tree_map = jax.tree_util.tree_map
-        operands = _broadcast(operands, tuple(in_batched[1:]), axis_size)
+        operands = broadcast(operands, tuple(in_batched[1:]), axis_size)
         count = jax.tree_util.tree_leaves(operands)[0].shape[1]
         if not any(jax.tree_util.tree_leaves(in_batched[0])):  # one set-up for all: one batch
             flat = tree_map(lambda v: v.reshape((-1,) + v.shape[2:]), operands)
             out = jax.vmap(lambda *ops: per_setup(phase, setup, *ops))(*flat)
             out = tree_map(lambda v: v.reshape((axis_size, count) + v.shape[1:]), out)
         else:
-            setup = _broadcast(setup, in_batched[0], axis_size)
+            setup = broadcast(setup, in_batched[0], axis_size)
             if count >= SEQUENCE_FROM:
                 out = lax.map(lambda a: members(*a), (setup, *operands))
             else:
                 out = jax.vmap(members)(setup, *operands)
         return out, tree_map(lambda _: True, out)
 
-    return run(setup, *operands)
+    return custom_vmap(members, run_batch)(setup, *operands)

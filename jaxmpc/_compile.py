@@ -31,7 +31,7 @@ from importlib.metadata import version
 
 import jax
 
-from . import _linalg, _programs
+from . import _batching, _linalg, _programs
 
 
 def fast_compile_options(backend: str = "cpu", level: int = 0) -> dict:
@@ -66,8 +66,9 @@ def top_level(args) -> bool:
 class _FastCompiled:
     """A jitted function that compiles with :func:`fast_compile_options` of the default
     backend, chosen at the first call (so that creating one at import starts no backend).
-    Called inside another transformation it is a plain ``jax.jit``: the outermost jit
-    compiles the whole program with its own options. With ``one_problem`` its own
+    Called inside another transformation it is a plain ``jax.jit`` (the outermost jit
+    compiles the whole program with its own options), or under ``vmap`` the function
+    itself. With ``one_problem`` its own
     top-level program is traced for one problem (:func:`jaxmpc._linalg.one_problem`)."""
 
     def __init__(self, fun, level, one_problem, jit_kwargs):
@@ -77,6 +78,7 @@ class _FastCompiled:
         # Inside another trace the function is traced as that trace is, for one problem
         # or not. JAX caches traces by function, so the two are different functions.
         self._nested = {False: jax.jit(fun, **jit_kwargs), True: jax.jit(_for_one_problem(fun), **jit_kwargs)}
+        self._inline = {False: fun, True: _for_one_problem(fun)}
 
     def _options(self) -> dict:
         return fast_compile_options(jax.default_backend(), int(os.environ.get("JAXMPC_XLA_LEVEL", self._level)))
@@ -91,7 +93,10 @@ class _FastCompiled:
 
     def __call__(self, *args, **kwargs):
         if not top_level((args, kwargs)):
-            return self._nested[_linalg.tracing_one_problem()](*args, **kwargs)
+            # Under vmap a nested jit is traced for one member and then batched; called
+            # inline, its solver phases see the batch at once (_batching.custom_vmap).
+            inline = _batching.vmap_trace(jax.tree_util.tree_leaves((args, kwargs))) is not None
+            return (self._inline if inline else self._nested)[_linalg.tracing_one_problem()](*args, **kwargs)
         out = _programs.stored_call(self._fun, self._jit_kwargs, self._options(), args, kwargs)
         return self._jitted()(*args, **kwargs) if out is NotImplemented else out
 

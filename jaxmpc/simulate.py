@@ -9,6 +9,7 @@ draws them (:func:`draw_noise`).
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Callable, NamedTuple
 
 import jax
@@ -16,9 +17,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from . import _checks
+from . import _batching, _checks
 from ._batching import batched_like
 from ._compile import jit
+from ._programs import describe
 from .model import LinearModel
 
 
@@ -96,29 +98,54 @@ def closed_loop(plant: LinearModel, step: Callable, params, state, x0, setpoints
     elif measured:
         raise ValueError("measured=True feeds the disturbances to the controller: give disturbances")
 
-    def linear_step(x, u, d):
+    def advance(plant, x, u, d):
+        if plant_step is not None:
+            return plant_step(x, u, d)
         x_next = plant.Phi @ x + plant.Gamma @ u
         return x_next if d is None else x_next + plant.Gamma_d @ d
 
-    advance = linear_step if plant_step is None else plant_step
-    output = (lambda x: plant.C @ x) if plant_output is None else plant_output
+    def output(plant, x):
+        return plant.C @ x if plant_output is None else plant_output(x)
 
     preview = _checks.check_positive_int("preview", preview) if preview else 0
     ahead = setpoints
     if preview:  # row k: r(k+1), ..., r(k+P)
         ahead = setpoints[np.minimum(np.arange(steps)[:, None] + 1 + np.arange(preview)[None, :], steps - 1)]
 
-    def sample(carry, inputs):
+    def sample(fixed, carry, inputs):
+        plant, params = fixed
         x, ctrl = carry
         r, w_k, v_k, d_k = inputs
-        y = output(x) + v_k
+        y = output(plant, x) + v_k
         u, ctrl, info = step(params, ctrl, y, r, d=d_k) if measured else step(params, ctrl, y, r)
-        return (advance(x, u, d_k) + w_k, ctrl), (x, y, u, info)
+        return (advance(plant, x, u, d_k) + w_k, ctrl), (x, y, u, info)
 
-    # Under vmap over runs the carry varies once a step has seen the run's inputs.
-    carry = batched_like((jnp.asarray(x0, dtype), state), x0, setpoints, w, v, disturbances)
-    _, (x, y, u, info) = lax.scan(sample, carry, (ahead, w, v, disturbances))
+    inputs = (ahead, w, v, disturbances)
+    carry = (jnp.asarray(x0, dtype), state)
+    trace = _batching.vmap_trace(jax.tree_util.tree_leaves((plant, params, carry, inputs)))
+    if trace is not None and all(f is None or describe(f) is not None for f in (step, plant_step, plant_output)):
+        x, y, u, info = _batching.call_rule(trace, partial(_scan_of_vmap, sample), ((plant, params), carry, inputs))
+    else:
+        # Under vmap over runs the carry varies once a step has seen the run's inputs.
+        carry = batched_like(carry, x0, setpoints, w, v, disturbances)
+        x, y, u, info = lax.scan(partial(sample, (plant, params)), carry, inputs)[1]
     return Trajectory(x, y, u, setpoints, info)
+
+
+def _scan_of_vmap(sample, axis_size, in_batched, fixed, carry, inputs):
+    """The closed loop's ``vmap`` rule (:func:`jaxmpc._batching.call_rule`): one scan over
+    time of ``sample`` vmapped over the runs, where ``vmap`` of the scan would trace
+    ``sample`` for one run and then batch it. Taken where the controller's and plant's
+    functions close over no traced value (:func:`jaxmpc._programs.describe` describes
+    them), since the rule runs above the ``vmap``."""
+    fixed_batched, carry_batched, inputs_batched = in_batched
+    carry = _batching.broadcast(carry, carry_batched, axis_size)
+    time_major = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1),
+                                        _batching.broadcast(inputs, inputs_batched, axis_size))
+    step = jax.vmap(sample, in_axes=(_batching.axes(fixed_batched), 0, 0))
+    outputs = lax.scan(partial(step, fixed), carry, time_major)[1]
+    outputs = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), outputs)
+    return outputs, jax.tree_util.tree_map(lambda _: True, outputs)
 
 
 class Metrics(NamedTuple):

@@ -168,3 +168,31 @@ def test_per_setup_over_setups_and_members_equals_one_at_a_time_loops(monkeypatc
     k, value, _ = jax.jit(jax.vmap(lambda a, x, k: per_setup(_multiplier_phase, a, x, k)))(
         np.repeat(a, members), np.tile(x, 2), np.tile(limit, 2))
     np.testing.assert_array_equal(np.stack([k, value], axis=-1), expected.reshape(-1, 2))
+
+
+def test_a_rule_under_vmap_runs_at_once_so_the_step_is_traced_batched_only():
+    """``_batching.custom_vmap`` called with arguments that the ``vmap`` being traced
+    batches runs its rule straight away: ``iterate``'s step is traced by the rule alone
+    (the whole-batch phase and the queue's lanes), not first for one member as JAX's
+    ``custom_vmap`` does, which it still is behind a nested ``jit`` (traced for one member,
+    then batched). Outside ``vmap`` the step is traced once, in its ``while_loop``. Each
+    against the Python loops."""
+    traced = []
+
+    def counted(state, a):
+        traced.append(1)
+        return step(state, a)
+
+    def solve(x, limit):
+        return iterate(running, counted, (jnp.int32(0), x, limit), np.int32(3))
+
+    k, x, _ = jax.jit(jax.vmap(solve))(STARTS, LIMITS)
+    np.testing.assert_array_equal(np.stack([k, x], axis=1), EXPECTED)
+    assert len(traced) == 2
+    traced.clear()
+    k, x, _ = jax.jit(jax.vmap(jax.jit(solve)))(STARTS, LIMITS)
+    np.testing.assert_array_equal(np.stack([k, x], axis=1), EXPECTED)
+    assert len(traced) == 3
+    traced.clear()
+    k, x, _ = jax.jit(lambda x, limit: solve(x, limit))(np.int32(27), np.int32(200))  # not the jit above's cache
+    assert (int(k), int(x)) == collatz(27, 200) and len(traced) == 1

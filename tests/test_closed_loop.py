@@ -466,3 +466,37 @@ def test_vmapped_closed_loop_traces_a_batching_rule_once():
             y = x + float(noise[i, k, 0])
             np.testing.assert_allclose(traj.u[i, k, 0], -y, rtol=1e-12)
             x = 0.5 * x - y
+
+
+def test_vmapped_closed_loop_of_a_jaxmpc_step_scans_the_vmapped_step(dtype, monkeypatch):
+    """Under ``vmap`` over runs, ``closed_loop`` with one of jaxmpc's steps (a function
+    that closes over no traced value) is one scan of the step vmapped over the runs: the
+    MPC's dual active-set step is traced by its work queue's two phases alone, where
+    ``vmap`` of the scan, taken for a step that closes over its design, traces the
+    loop's body for one run first (a third trace). Both give the same trajectories."""
+    from jaxmpc.qp import dual
+
+    case = plants.quadruple_tank_case()
+    model = jax.tree_util.tree_map(lambda a: np.asarray(a, dtype), case.model)
+    params = jm.mpc_design(model, jm.Noise(0.01 * np.eye(4, dtype=dtype), 1e-3 * np.eye(2, dtype=dtype)), 6, 2,
+                           np.eye(2, dtype=dtype), 0.1 * np.eye(2, dtype=dtype), np.eye(2, dtype=dtype), 0.9,
+                           case.u_bounds, case.du_bounds, case.y_bounds)
+    traced = []
+    step = dual._dual_step
+    monkeypatch.setattr(dual, "_dual_step", lambda *a, **k: traced.append(1) or step(*a, **k))
+    v = 0.03 * jax.random.normal(jax.random.PRNGKey(2), (3, 8, 2), dtype)
+    setpoints = np.tile(np.array([2.0, 1.6], dtype), (8, 1))
+
+    def run(controller):
+        return jax.jit(jax.vmap(lambda v: simulate.closed_loop(model, controller, params, jm.mpc_init(params),
+                                                               np.zeros(4, dtype), setpoints, v=v)))
+
+    fast = run(jm.mpc_step)(v)
+    assert len(traced) == 2
+    traced.clear()
+    plain = run(lambda p, s, y, r: jm.mpc_step(params, s, y, r))(v)
+    assert len(traced) == 3
+    tol = 1e-10 if dtype == np.float64 else 1e-4
+    for a, b in zip((fast.u, fast.y, fast.x), (plain.u, plain.y, plain.x)):
+        np.testing.assert_allclose(a, b, rtol=tol, atol=tol)
+    assert np.all(np.asarray(fast.info.qp_status) == 0) and not np.allclose(fast.u[:, -1], fast.u[:, 0])

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from .._batching import custom_vmap
 from .._linalg import HIGHEST, inf_norm, spd_inverse
 from .types import QPSetup
 
@@ -50,12 +51,6 @@ def _weighted_gram_jvp(primals, tangents):
     return weighted_gram(A, w), AtWdA + AtWdA.T + _scaled_gram(A, dw)
 
 
-@jax.custom_batching.custom_vmap
-def _gram_by_batching(A, w):
-    return _scaled_gram(A, w)
-
-
-@_gram_by_batching.def_vmap
 def _gram_by_batching_rule(axis_size, in_batched, A, w):
     A_batched, w_batched = in_batched
     m, n = A.shape[-2:]
@@ -63,6 +58,9 @@ def _gram_by_batching_rule(axis_size, in_batched, A, w):
         return jax.vmap(_scaled_gram, in_axes=(0 if A_batched else None, 0 if w_batched else None))(A, w), True
     outer = (A[:, :, None] * A[:, None, :]).reshape(m, n * n)
     return jnp.matmul(w, outer, precision=HIGHEST).reshape(axis_size, n, n), True
+
+
+_gram_by_batching = custom_vmap(_scaled_gram, _gram_by_batching_rule)
 
 
 def kkt_inverse(H, A, rho, sigma):
