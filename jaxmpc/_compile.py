@@ -68,8 +68,8 @@ class _FastCompiled:
     backend, chosen at the first call (so that creating one at import starts no backend).
     Called inside another transformation it is a plain ``jax.jit`` (the outermost jit
     compiles the whole program with its own options), or under ``vmap`` the function
-    itself. With ``one_problem`` its own
-    top-level program is traced for one problem (:func:`jaxmpc._linalg.one_problem`)."""
+    itself. With ``one_problem`` its own top-level program is traced for one problem
+    (:func:`jaxmpc._linalg.one_problem`)."""
 
     def __init__(self, fun, level, one_problem, jit_kwargs):
         functools.update_wrapper(self, fun, updated=())  # name and docs; not fun's __dict__

@@ -103,8 +103,8 @@ def solve(M, rhs):
     batched LU with 2n right-hand sides; larger systems go to ``jnp.linalg.solve``. A
     program traced for one problem (:func:`one_problem`) solves R x = Qᵀ rhs with
     LAPACK's QR of M: its two calls and a triangular solve hold no loop, where LU's
-    pivots become a permutation by a loop in the program (one solve of n = 4 compiles
-    in about half the time). A singular M gives non-finite entries either way.
+    pivots become a permutation by a loop in the program, so it lowers and compiles in
+    less. A singular M gives non-finite entries either way.
     """
     n = M.shape[0]
     if _ONE_PROBLEM.get():

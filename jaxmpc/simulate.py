@@ -122,8 +122,10 @@ def closed_loop(plant: LinearModel, step: Callable, params, state, x0, setpoints
 
     inputs = (ahead, w, v, disturbances)
     carry = (jnp.asarray(x0, dtype), state)
-    trace = _batching.vmap_trace(jax.tree_util.tree_leaves((plant, params, carry, inputs)))
-    if trace is not None and all(f is None or describe(f) is not None for f in (step, plant_step, plant_output)):
+    leaves = jax.tree_util.tree_leaves((plant, params, carry, inputs))
+    trace = _batching.vmap_trace(leaves)
+    if (trace is not None and all(f is None or describe(f) is not None for f in (step, plant_step, plant_output))
+            and all(isinstance(a, (jax.Array, np.ndarray, np.generic, int, float, bool)) for a in leaves)):
         x, y, u, info = _batching.call_rule(trace, partial(_scan_of_vmap, sample), ((plant, params), carry, inputs))
     else:
         # Under vmap over runs the carry varies once a step has seen the run's inputs.
@@ -137,7 +139,8 @@ def _scan_of_vmap(sample, axis_size, in_batched, fixed, carry, inputs):
     time of ``sample`` vmapped over the runs, where ``vmap`` of the scan would trace
     ``sample`` for one run and then batch it. Taken where the controller's and plant's
     functions close over no traced value (:func:`jaxmpc._programs.describe` describes
-    them), since the rule runs above the ``vmap``."""
+    them), since the rule runs above the ``vmap``, and the plant and parameters are
+    arrays, which the rule passes to ``vmap``."""
     fixed_batched, carry_batched, inputs_batched = in_batched
     carry = _batching.broadcast(carry, carry_batched, axis_size)
     time_major = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1),
