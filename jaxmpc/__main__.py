@@ -32,6 +32,7 @@ import csv
 import json
 import os
 import pathlib
+import sys
 import time
 
 import jax
@@ -328,5 +329,18 @@ def main(argv=None) -> None:
         run_main_job(options)
 
 
-if __name__ == "__main__":
+
+def cli() -> None:
+    """``python -m jaxmpc`` and the ``jaxmpc`` script: :func:`main`, then the process ends
+    without the interpreter's teardown (JAX's and every module's finalisation, a
+    noticeable part of a second run's wall time). By then the command has written and
+    closed every file (figures, CSV, results, the persistent cache's entries, which JAX
+    and jaxmpc write as they compile); an error still exits as Python does."""
     main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
+
+
+if __name__ == "__main__":
+    cli()

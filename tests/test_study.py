@@ -324,6 +324,20 @@ def test_command_line_runs_end_to_end(tmp_path, monkeypatch):
         main(["demo", "--runs", "-2"])
 
 
+def test_command_line_process_flushes_its_output_and_exits_with_python_codes(tmp_path):
+    """``python -m jaxmpc`` ends its process without the interpreter's teardown
+    (``__main__.cli``): its printed table, piped, and its figure are complete and it
+    exits 0; a bad argument still exits 2 with argparse's message."""
+    env = {k: v for k, v in os.environ.items() if k != "JAXMPC_CACHE_DIR"}
+    command = [sys.executable, "-m", "jaxmpc", "design", "--runs", "3", "--out", str(tmp_path), "--no-cache"]
+    done = subprocess.run(command, capture_output=True, text=True, env=env, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "designs solved" in done.stdout and done.stdout.rstrip().endswith(f"{tmp_path / 'design_demo.png'}")
+    assert (tmp_path / "design_demo.png").stat().st_size > 0
+    bad = subprocess.run(command[:5] + ["0"], capture_output=True, text=True, env=env, timeout=300)
+    assert bad.returncode == 2 and "--runs must be at least 1" in bad.stderr
+
+
 def test_reference_plants():
     nominal = plants.quadruple_tank()
     same = plants.quadruple_tank_family(2, 0.0)
