@@ -141,6 +141,39 @@ def stored_call(fun, jit_kwargs: dict, options: dict, args: tuple, kwargs: dict)
     return jax.tree_util.tree_unflatten(out_tree, call(*leaves))
 
 
+def stored_shape(fun, args, evaluate):
+    """``evaluate()``, the abstract result of ``fun`` on ``args`` (a pytree of
+    ``jax.ShapeDtypeStruct``, from ``jax.eval_shape``), kept beside the stored programs
+    under the key a program of ``fun`` on ``args`` would have, so that a later process
+    reads it instead of tracing ``fun`` (a study's check of its controllers). Outside
+    :func:`jaxmpc.compilation_cache`, or where the call does not qualify, it evaluates."""
+    folder = FOLDER.get()
+    leaves, in_tree = jax.tree_util.tree_flatten(args)
+    try:
+        key = None if folder is None else _key(fun, "eval_shape", leaves, in_tree, {})
+    except Exception:  # an argument with no abstract value
+        key = None
+    if key is None:
+        return evaluate()
+    path = os.path.join(folder, key + ".shape")
+    try:
+        with open(path, "rb") as file:
+            shapes, tree = pickle.load(file)
+        return tree.unflatten([jax.ShapeDtypeStruct(shape, np.dtype(dtype)) for shape, dtype in shapes])
+    except Exception:  # none stored yet, or unreadable
+        pass
+    out = evaluate()
+    flat, tree = jax.tree_util.tree_flatten(out)
+    try:
+        os.makedirs(folder, exist_ok=True)
+        with tempfile.NamedTemporaryFile("wb", dir=folder, delete=False) as file:
+            pickle.dump(([(tuple(v.shape), str(v.dtype)) for v in flat], tree), file)
+        os.replace(file.name, path)
+    except (OSError, pickle.PicklingError):
+        pass
+    return out
+
+
 def _callable(exported, options):
     return jax.jit(exported.call, compiler_options=options or None)
 

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _checks
+from . import _checks, _programs
 from ._checks import is_concrete
 from ._compile import jit, stable
 from .controllers import MPCParams, lqg_init, lqg_step, mpc_init, mpc_step
@@ -250,7 +250,9 @@ def _check_controller(name, c: Controller, plants, setpoints, dtype):
             raise ValueError("it measures disturbances, but the plants have no Gamma_d")
         d = jax.ShapeDtypeStruct((plants.Gamma_d.shape[-1],), dtype) if c.measured else None
         signals = {"d": d} if c.measured else {}
-        u = jax.eval_shape(lambda p, y, s, kw: c.step(p, c.init(p), y, s, **kw)[0], params, y, ref, signals)
+        u = _programs.stored_shape(  # a later process in compilation_cache reads the shape, not the trace
+            (c.step, c.init), (params, y, ref, signals),
+            lambda: jax.eval_shape(lambda p, y, s, kw: c.step(p, c.init(p), y, s, **kw)[0], params, y, ref, signals))
     except (TypeError, ValueError, IndexError) as err:
         raise ValueError(f"controllers[{name!r}] does not fit the plants ({m} inputs, {r} outputs): "
                          f"{err}") from None

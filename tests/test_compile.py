@@ -13,7 +13,7 @@ import scipy.signal
 from conftest import TOL, random_dare_problem, rel_err
 
 import jaxmpc as jm
-from jaxmpc import riccati
+from jaxmpc import plants, riccati, study
 
 
 def _loop(x):
@@ -194,6 +194,50 @@ def test_compilation_cache_keeps_traced_programs_that_a_later_process_loads(tmp_
     assert _programs.describe(lambda x: x) is None and _programs.describe(study._with_qp_method(jm.mpc_step, "dual"))
     scale = 2.0
     assert _programs.describe(lambda x: scale * x) is None
+
+
+def test_a_study_checks_its_controllers_once_inside_compilation_cache(tmp_path):
+    """A study's check of each controller (``jax.eval_shape`` of its step) is kept beside
+    the stored programs: inside ``compilation_cache`` a second check of the same
+    controller on the same shapes reads the stored shape, where outside it, and for a
+    function with no description, each check traces the step again. The stored shape is
+    the traced one, and a study of a controller that does not fit still fails."""
+    from jaxmpc import _linalg, _programs
+
+    evaluations = []
+
+    def evaluate(fun, *args):
+        def run():
+            evaluations.append(1)
+            return jax.eval_shape(fun, *args)
+        return run
+
+    args = (np.ones((3, 3)), 2.0 * np.ones((3, 3)))
+    check = lambda fun: _programs.stored_shape(fun, args, evaluate(fun, *args))  # noqa: E731
+    traced = check(_linalg.mm)
+    with jm.compilation_cache(tmp_path):
+        first, again = check(_linalg.mm), check(_linalg.mm)
+        check(lambda a, b: _linalg.mm(a, b))
+        check(lambda a, b: _linalg.mm(a, b))
+    assert len(evaluations) == 4  # outside; the first inside; the closure twice
+    assert jax.tree_util.tree_structure(again) == jax.tree_util.tree_structure(traced)
+    for a, b, c in zip(*(jax.tree_util.tree_leaves(t) for t in (traced, first, again))):
+        assert a.shape == b.shape == c.shape and a.dtype == b.dtype == c.dtype
+
+    case = plants.quadruple_tank_case()
+    model = case.model
+    three_outputs = jm.LinearModel(model.Phi, model.Gamma, np.vstack([model.C, model.C[:1]]))
+    wrong = jm.lqg_design(three_outputs, np.eye(4), np.eye(2), jm.Noise(np.eye(4), np.eye(3)))
+    right = jm.lqg_design(model, np.eye(4), np.eye(2), jm.Noise(np.eye(4), np.eye(2)))
+    family, setpoints = plants.quadruple_tank_family(2, 0.0), np.zeros((5, 2))
+    with jm.compilation_cache(tmp_path):
+        for _ in range(2):  # a failed check stores nothing
+            with pytest.raises(ValueError, match="does not fit the plants"):
+                study.run_study({"LQG": study.lqg_controller(wrong)}, family, case.noise, setpoints,
+                                seeds=np.arange(2))
+        results = study.run_study({"LQG": study.lqg_controller(right)}, family, case.noise, setpoints,
+                                  seeds=np.arange(2))
+    assert np.all(np.isfinite(results.metrics["LQG"].cost)) and results.metrics["LQG"].cost.size == 4
 
 
 def test_command_line_cache_is_on_unless_turned_off(tmp_path):
