@@ -13,7 +13,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
-from ._compile import jit
 from .model import LinearModel, Noise, c2d
 
 # Johansson (2000), "The quadruple-tank process", IEEE Trans. Control Syst. Technol. 8(3).
@@ -42,11 +41,24 @@ def quadruple_tank(setting: str = "minimum_phase", dt: float = 5.0) -> LinearMod
 
 
 def _tank(h0, k, gamma, outlet, dt) -> LinearModel:
-    """The tank discretised, in JAX's default float dtype; as NumPy arrays (as the
-    families are), so that host-side arithmetic on them compiles nothing."""
+    """The tank discretised (:func:`_host_zoh`)."""
+    family = _host_zoh(*(M[None] for M in _tank_continuous(h0, k, gamma, outlet)), dt)
+    return LinearModel(*(M[0] for M in family[:3]))
+
+
+def _host_zoh(A, B, C, dt) -> LinearModel:
+    """Stacked plants discretised by zero-order hold on the host: the exponential of
+    [[A, B], [0, 0]]·dt (:func:`~jaxmpc.c2d`'s, by scipy), as NumPy arrays in JAX's
+    default float dtype, so that a fresh process compiles no program for the embedded
+    plants and host-side arithmetic on them compiles nothing."""
+    import scipy.linalg
+
+    n, m = B.shape[-2:]
+    augmented = np.zeros(A.shape[:-2] + (n + m, n + m))
+    augmented[..., :n, :n], augmented[..., :n, n:] = A, B
+    E = scipy.linalg.expm(augmented * dt)
     dtype = jax.dtypes.canonicalize_dtype(np.float64)
-    model = c2d(*(M.astype(dtype) for M in _tank_continuous(h0, k, gamma, outlet)), dt)
-    return jax.tree_util.tree_map(np.asarray, model)
+    return LinearModel(*(np.ascontiguousarray(M, dtype) for M in (E[..., :n, :n], E[..., :n, n:], C)))
 
 
 def _tank_continuous(h0, k, gamma, outlet):
@@ -242,15 +254,7 @@ def quadruple_tank_family(count: int, spread: float = 0.05, seed: int = 0,
     h0 = np.asarray(_SETTINGS[setting]["h0"])
     systems = [_tank_continuous(h0, d["k"], d["gamma"], d["outlet"])
                for d in _tank_parameters(setting, count, spread, np.random.default_rng(seed))]
-    A, B, C = (np.stack(M) for M in zip(*systems))
-    family = _c2d_batch(A, B, C, float(dt))
-    return LinearModel(*(np.asarray(M) for M in family[:3]))
-
-
-@partial(jit, level=0, static_argnames=("dt",))  # a one-off design computation, as c2d
-def _c2d_batch(A, B, C, dt):
-    """:func:`~jaxmpc.c2d` of stacked plants, as one compiled program."""
-    return jax.vmap(lambda A, B, C: c2d(A, B, C, dt))(A, B, C)
+    return _host_zoh(*(np.stack(M) for M in zip(*systems)), float(dt))
 
 
 def cstr(dt: float = 0.1, measured: str = "temperature") -> LinearModel:

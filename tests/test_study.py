@@ -339,9 +339,21 @@ def test_command_line_process_flushes_its_output_and_exits_with_python_codes(tmp
 
 
 def test_reference_plants():
+    """The embedded plants (the quadruple tank discretised on the host) against the
+    library's c2d and scipy's zero-order hold, and the other reference plants' shapes."""
+    import scipy.signal
+
     nominal = plants.quadruple_tank()
     same = plants.quadruple_tank_family(2, 0.0)
     np.testing.assert_allclose(same.Phi[1], nominal.Phi, rtol=1e-14)
+    setting = plants._SETTINGS["minimum_phase"]
+    A, B, C = plants._tank_continuous(np.asarray(setting["h0"]), setting["k"], setting["gamma"], plants._OUTLET_AREA)
+    library = jm.c2d(A, B, C, 5.0)
+    Phi, Gamma, *_ = scipy.signal.cont2discrete((A, B, C, np.zeros((2, 2))), 5.0, method="zoh")
+    for M, expected in ((nominal.Phi, library.Phi), (nominal.Gamma, library.Gamma), (nominal.Phi, Phi),
+                        (nominal.Gamma, Gamma), (nominal.C, C)):
+        assert isinstance(M, np.ndarray) and M.dtype == np.float64
+        np.testing.assert_allclose(M, expected, rtol=1e-12, atol=1e-14)
     rand = plants.random_plant(7, 5, 2, 3, radius=0.9)
     assert np.max(np.abs(np.linalg.eigvals(rand.Phi))) <= 0.9 + 1e-9
     assert np.linalg.matrix_rank(np.hstack([np.linalg.matrix_power(rand.Phi, i) @ rand.Gamma
