@@ -16,6 +16,7 @@ cost is not finite are left out of the mean, so they add nothing to the gradient
 
 from __future__ import annotations
 
+import functools
 from functools import partial
 from typing import Callable, NamedTuple
 
@@ -146,7 +147,9 @@ def closed_loop_objective(spec: dict, design: Callable, plants, noise, setpoints
         valid = (metrics.fallbacks == 0) & jnp.isfinite(value) & ~padding
         return jnp.sum(jnp.where(valid, value, 0.0)) / jnp.maximum(jnp.sum(valid), 1)
 
-    return jit(objective)
+    compiled = jit(objective)
+    compiled.run_steps = shape.runs * inputs.setpoints.shape[1]  # per evaluation: what tune sizes its compile by
+    return compiled
 
 
 class TuneResult(NamedTuple):
@@ -248,6 +251,36 @@ def _trial(value_and_grad, s: _LBFGS, active):
     return jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, s), active & ~done
 
 
+def _tune_level(objective, steps: int) -> int:
+    """The LLVM level of tune's program: 0 (a shorter compile, a slower run) where the
+    objective's runs (its ``run_steps``, set by :func:`closed_loop_objective`) times the
+    L-BFGS steps are at most ``study.QUICK_RUN_STEPS`` run-steps, as for a study; else 1."""
+    run_steps = getattr(objective, "run_steps", None)
+    return 0 if run_steps is not None and run_steps * steps <= _study.QUICK_RUN_STEPS else 1
+
+
+def _trial_program(objective, tree, leaves, level):
+    """tune's compiled trial (:func:`_trial` over the starts) for ``objective`` on knob
+    sets of the pytree ``tree`` with ``leaves`` ((shape, dtype) each), kept per objective
+    (:func:`_kept_trial_program`), so that tuning it again (other starts, more steps)
+    compiles nothing; an objective that cannot be a key gets a fresh one."""
+    try:
+        return _kept_trial_program(objective, tree, leaves, level)
+    except TypeError:  # an unhashable objective
+        return _kept_trial_program.__wrapped__(objective, tree, leaves, level)
+
+
+@functools.lru_cache(maxsize=16)
+def _kept_trial_program(objective, tree, leaves, level):
+    def unravel(z):  # the knobs from their flat vector (ravel_pytree's order: leaf by leaf)
+        ends = np.cumsum([int(np.prod(shape)) for shape, _ in leaves])
+        parts = jnp.split(z, ends[:-1])
+        return tree.unflatten([p.reshape(shape).astype(dtype) for p, (shape, dtype) in zip(parts, leaves)])
+
+    value_and_grad = jax.value_and_grad(lambda z: objective(unravel(z)))
+    return jit(jax.vmap(partial(_trial, value_and_grad)), level=level)
+
+
 def tune(spec: dict, objective: Callable, starts: list[dict], *, steps: int = 20,
          progress: bool | None = None) -> TuneResult:
     """Minimise ``objective`` (from :func:`closed_loop_objective`) from each knob set in
@@ -256,7 +289,10 @@ def tune(spec: dict, objective: Callable, starts: list[dict], *, steps: int = 20
     evaluation of the objective and its gradient, called once per trial point. A step whose trials stay non-finite (or
     do not decrease) through BACKTRACKS halvings is given up: that start keeps its
     previous point, and a non-finite one is counted as rejected. ``best`` is the index
-    of the start with the lowest final objective.
+    of the start with the lowest final objective. The program is compiled by
+    :func:`jaxmpc.jit`, at level 0 for an objective whose runs times ``steps`` are few
+    (:func:`_tune_level`), and kept for the objective: tuning it again from as many
+    starts compiles nothing.
     """
     if not starts:
         raise ValueError("starts must hold at least one dict of knob values")
@@ -266,13 +302,14 @@ def tune(spec: dict, objective: Callable, starts: list[dict], *, steps: int = 20
     thetas = [to_theta(spec, s) for s in starts]
     _, unravel = ravel_pytree(thetas[0])
     x = jnp.stack([ravel_pytree(t)[0] for t in thetas])
-    value_and_grad = jax.value_and_grad(lambda z: objective(unravel(z)))
     count, size = x.shape
     zero, zeros = jnp.zeros(count, x.dtype), jnp.zeros((count, MEMORY, size), x.dtype)
     ints = jnp.zeros(count, jnp.int32)
     state = _LBFGS(x, zero, jnp.zeros_like(x), jnp.zeros_like(x), zero, zeros, zeros, ints, ints,
                    jnp.zeros(count, bool), ints, ints, ints)
-    trial = jax.jit(jax.vmap(partial(_trial, value_and_grad)))
+    trial = _trial_program(objective, jax.tree_util.tree_structure(thetas[0]),
+                           tuple((np.shape(t), jnp.result_type(t)) for t in jax.tree_util.tree_leaves(thetas[0])),
+                           _tune_level(objective, steps))
 
     def advance(state):  # until every start's step is done: one compiled evaluation a trial
         active = jnp.ones(count, bool)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import jaxmpc as jm
-from jaxmpc import plants, tuning
+from jaxmpc import plants, study, tuning
 from jaxmpc.tuning import Knob
 
 CASE = plants.quadruple_tank_case()
@@ -165,6 +165,41 @@ def test_lbfgs_reaches_the_rosenbrock_minimum_and_rejects_non_finite_steps():
     assert stuck.rejected[0] == 3 and np.all(stuck.history == np.sum(start ** 2))
     np.testing.assert_array_equal(stuck.knobs["x"][0], start)
     assert stuck.evaluations[0] == 1 + 3 * tuning.BACKTRACKS
+
+
+def test_tune_compiles_once_per_objective_at_a_level_for_its_size():
+    """tune keeps its compiled program per objective: a second call (as many starts,
+    other values, other steps) traces the objective no more and reaches the minimum too.
+    An objective from closed_loop_objective carries its run-steps, and tune compiles at
+    level 0 where they times the steps are at most study.QUICK_RUN_STEPS, else at 1
+    (also for an objective without them); an unhashable objective still tunes."""
+    spec = {"x": Knob("real", (2,)), "s": Knob("positive")}
+    traced = []
+
+    def bowl(t):
+        traced.append(1)
+        return jnp.sum((t["x"] - 1.0) ** 2) + (t["s"] - 2.0) ** 2
+
+    first = tuning.tune(spec, bowl, [{"x": np.zeros(2), "s": 1.0}], steps=30, progress=False)
+    count = len(traced)
+    again = tuning.tune(spec, bowl, [{"x": np.full(2, 3.0), "s": 0.5}], steps=40, progress=False)
+    assert len(traced) == count > 0
+    np.testing.assert_allclose(first.knobs["x"][0], [1.0, 1.0], atol=1e-6)
+    np.testing.assert_allclose(again.theta["s"], [2.0], atol=1e-6)  # bowl reads theta (log s)
+
+    class Unhashable:
+        __hash__ = None
+
+        def __call__(self, t):
+            return bowl(t)
+
+    np.testing.assert_allclose(tuning.tune(spec, Unhashable(), [{"x": np.zeros(2), "s": 1.0}], steps=30,
+                                           progress=False).knobs["x"][0], [1.0, 1.0], atol=1e-6)
+    obj = objective(lqg)
+    assert obj.run_steps > 0
+    quick = study.QUICK_RUN_STEPS // obj.run_steps
+    assert tuning._tune_level(obj, quick) == 0 and tuning._tune_level(obj, quick + 1) == 1
+    assert tuning._tune_level(bowl, 1) == 1
 
 
 def test_tune_lowers_the_objective_from_a_poor_start():
