@@ -329,7 +329,6 @@ def main(argv=None) -> None:
         run_main_job(options)
 
 
-
 def cli() -> None:
     """``python -m jaxmpc`` and the ``jaxmpc`` script: :func:`main`, then the process ends
     without the interpreter's teardown (JAX's and every module's finalisation, a
