@@ -143,9 +143,10 @@ def _scan_of_vmap(sample, axis_size, in_batched, fixed, carry, inputs):
     arrays, which the rule passes to ``vmap``."""
     fixed_batched, carry_batched, inputs_batched = in_batched
     carry = _batching.broadcast(carry, carry_batched, axis_size)
-    time_major = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1),
-                                        _batching.broadcast(inputs, inputs_batched, axis_size))
-    step = jax.vmap(sample, in_axes=(_batching.axes(fixed_batched), 0, 0))
+    # Time leads each input; the runs' axis follows where an input has one (an input
+    # shared by the runs, such as zero noise, is not copied per run).
+    time_major = jax.tree_util.tree_map(lambda a, b: jnp.swapaxes(a, 0, 1) if b else a, inputs, inputs_batched)
+    step = jax.vmap(sample, in_axes=(_batching.axes(fixed_batched), 0, _batching.axes(inputs_batched)))
     outputs = lax.scan(partial(step, fixed), carry, time_major)[1]
     outputs = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), outputs)
     return outputs, jax.tree_util.tree_map(lambda _: True, outputs)

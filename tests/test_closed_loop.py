@@ -500,3 +500,29 @@ def test_vmapped_closed_loop_of_a_jaxmpc_step_scans_the_vmapped_step(dtype, monk
     for a, b in zip((fast.u, fast.y, fast.x), (plain.u, plain.y, plain.x)):
         np.testing.assert_allclose(a, b, rtol=tol, atol=tol)
     assert np.all(np.asarray(fast.info.qp_status) == 0) and not np.allclose(fast.u[:, -1], fast.u[:, 0])
+
+
+def test_vmapped_closed_loop_scans_shared_inputs_once():
+    """Under ``vmap`` over initial states alone, the scan of the vmapped step takes the
+    inputs the runs share (setpoints, zero noise) as they are, with no copy per run (a
+    study of many runs and long horizons would hold one), and each run equals its own
+    loop."""
+    model = quadruple_tank()
+    params = _design(model, 0.9)
+    steps, runs = 12, 5
+    setpoints = np.tile(np.array([0.3, 0.1]), (steps, 1))
+    x0 = np.random.default_rng(3).normal(size=(runs, 4))
+
+    def run(x):
+        return simulate.closed_loop(model, controllers.lqg_step, params, controllers.lqg_init(params), x,
+                                    setpoints).u
+
+    jaxpr = jax.make_jaxpr(jax.vmap(run))(x0).jaxpr
+    scans = [e for e in jaxpr.eqns if e.primitive.name == "scan"]
+    assert len(scans) == 1
+    scan = scans[0]
+    xs = scan.invars[scan.params["num_consts"] + scan.params["num_carry"]:]
+    assert xs and all(v.aval.shape[0] == steps and runs not in v.aval.shape[1:] for v in xs)
+    batch = jax.jit(jax.vmap(run))(x0)
+    for i in range(runs):
+        np.testing.assert_allclose(batch[i], run(x0[i]), rtol=1e-10, atol=1e-12)
