@@ -9,7 +9,10 @@ QP's dual active-set steps), to :func:`iterate`, a work queue whose lanes take t
 next pending member as soon as theirs stops. Either way a few slow members no longer
 make the whole batch pay for them. :func:`in_parts` runs a batch too large for the
 CPU's caches a part at a time. :func:`per_setup` runs many set-ups, each with many
-members, one set-up at a time, so that each one's members share its matrices."""
+members, one set-up at a time, so that each one's members share its matrices. Each
+gives its ``vmap`` rule through :func:`custom_vmap`, which calls the rule at once on
+arguments that the ``vmap`` being traced batches (:func:`call_rule`, also the closed
+loop's), so a phase is traced once, batched, and not first for one member."""
 
 from __future__ import annotations
 
