@@ -9,8 +9,8 @@ fusion emitters. At level 0 the kernels are also compiled as one LLVM module: XL
 splits a module into parts that compile in parallel, which pays where LLVM optimises
 (level 1) but at level 0 each part's fixed cost outweighs it on small programs. At
 level 1 jaxmpc's closed loops compile faster than at XLA's default (2) and run as fast;
-at level 0 they compile faster again and run several times slower (loops are not
-vectorised), which a one-problem call never notices (figures in benchmarks/RESULTS.md).
+at level 0 they compile faster again and run slower (loops are not vectorised), which
+a one-problem call never notices (figures in benchmarks/RESULTS.md).
 
 :func:`jit` is ``jax.jit`` with those options on CPU, given per program (as
 ``compiler_options``), so no global setting changes: jaxmpc's own entry points

@@ -419,7 +419,7 @@ def run_chunk(flat, params, inputs: StudyInputs, *, step, init, shape: StudyShap
 
 
 # A controller's chunks compile at LLVM level 1 (jaxmpc.jit: a shorter compile at XLA's
-# run speed), or at level 0 (shorter again, several times slower to run) when all its
+# run speed), or at level 0 (shorter again, slower to run) when all its
 # runs together take at most QUICK_RUN_STEPS run-steps: there the compile saved outweighs
 # the slower run even for the costliest step (soft-output MPC; benchmarks/RESULTS.md).
 QUICK_RUN_STEPS = 50_000

@@ -272,13 +272,17 @@ def _trial_program(objective, tree, leaves, level):
 
 @functools.lru_cache(maxsize=16)
 def _kept_trial_program(objective, tree, leaves, level):
-    def unravel(z):  # the knobs from their flat vector (ravel_pytree's order: leaf by leaf)
-        ends = np.cumsum([int(np.prod(shape)) for shape, _ in leaves])
-        parts = jnp.split(z, ends[:-1])
-        return tree.unflatten([p.reshape(shape).astype(dtype) for p, (shape, dtype) in zip(parts, leaves)])
-
+    unravel = partial(_unravel, tree, leaves)
     value_and_grad = jax.value_and_grad(lambda z: objective(unravel(z)))
     return jit(jax.vmap(partial(_trial, value_and_grad)), level=level)
+
+
+def _unravel(tree, leaves, z):
+    """The knobs θ (pytree ``tree``, ``leaves`` (shape, dtype) each) from their flat
+    vector ``z``, in ``ravel_pytree``'s order (leaf by leaf)."""
+    ends = np.cumsum([int(np.prod(shape)) for shape, _ in leaves])
+    parts = jnp.split(z, ends[:-1])
+    return tree.unflatten([p.reshape(shape).astype(dtype) for p, (shape, dtype) in zip(parts, leaves)])
 
 
 def tune(spec: dict, objective: Callable, starts: list[dict], *, steps: int = 20,
@@ -300,16 +304,15 @@ def tune(spec: dict, objective: Callable, starts: list[dict], *, steps: int = 20
     if steps < 1:
         raise ValueError(f"steps must be at least 1, got {steps}")
     thetas = [to_theta(spec, s) for s in starts]
-    _, unravel = ravel_pytree(thetas[0])
+    tree = jax.tree_util.tree_structure(thetas[0])
+    leaves = tuple((np.shape(t), jnp.result_type(t)) for t in jax.tree_util.tree_leaves(thetas[0]))
     x = jnp.stack([ravel_pytree(t)[0] for t in thetas])
     count, size = x.shape
     zero, zeros = jnp.zeros(count, x.dtype), jnp.zeros((count, MEMORY, size), x.dtype)
     ints = jnp.zeros(count, jnp.int32)
     state = _LBFGS(x, zero, jnp.zeros_like(x), jnp.zeros_like(x), zero, zeros, zeros, ints, ints,
                    jnp.zeros(count, bool), ints, ints, ints)
-    trial = _trial_program(objective, jax.tree_util.tree_structure(thetas[0]),
-                           tuple((np.shape(t), jnp.result_type(t)) for t in jax.tree_util.tree_leaves(thetas[0])),
-                           _tune_level(objective, steps))
+    trial = _trial_program(objective, tree, leaves, _tune_level(objective, steps))
 
     def advance(state):  # until every start's step is done: one compiled evaluation a trial
         active = jnp.ones(count, bool)
@@ -330,7 +333,7 @@ def tune(spec: dict, objective: Callable, starts: list[dict], *, steps: int = 20
     if bar is not None:
         bar.close()
     history, evaluations = np.stack(history), np.stack(evaluations)
-    theta = jax.vmap(unravel)(state.x)
+    theta = jax.vmap(partial(_unravel, tree, leaves))(state.x)
     knobs = jax.vmap(lambda t: to_knobs(spec, t))(theta)
     return TuneResult(theta, knobs, history, np.asarray(state.rejected), evaluations[-1],
                       int(np.argmin(history[-1])), evaluations)
