@@ -29,8 +29,8 @@ except ImportError:  # pragma: no cover - another JAX layout
     _core = _vmap = None
 
 COMPACT_PARTS = 8
-QUEUE_PARTS = 32  # iterate's lanes: ceil(B / QUEUE_PARTS)
-BATCH_WHILE = 4  # iterate steps the whole batch while more than 1 / BATCH_WHILE of it is running
+QUEUE_PARTS = 32  # iterate's lanes: ceil(B / QUEUE_PARTS), but at least MIN_LANES (or B)
+MIN_LANES = 8
 PARTS_ABOVE = 8 * 2**20  # in_parts splits a batch whose batched operands exceed these bytes (CPU)
 PART_BYTES = 4 * 2**20  # into parts of at most about these bytes of operands
 # per_setup runs set-ups in sequence when each has at least this many members: with
@@ -180,16 +180,18 @@ def steps_then_while(running, body, state, steps, taken):
 def iterate(running, step, state, *operands):
     """``state ← step(state, *operands)`` while ``running(state)``.
 
-    On one problem this is a ``while_loop``. Under ``vmap`` the whole batch steps while
-    more than ``1 / BATCH_WHILE`` of it is running; then it is a work queue: the
-    members still running are queued, and ``ceil(B / QUEUE_PARTS)`` lanes step
-    them; a lane whose member stops writes it back and takes the next from the queue.
-    Under nested ``vmap`` the queue holds the members of all levels
-    (:func:`_over_members`). The batch then pays for the steps its members take (plus
-    one member's tail), where a loop over the whole batch, or over fixed parts of it
-    (:func:`unless`), pays for its slowest member's steps times the batch. ``step`` may
-    see a finished member's state in an idle lane (its result is dropped) and must not
-    close over traced values: pass them in ``operands``.
+    On one problem this is a ``while_loop``. Under ``vmap`` it is a work queue: the
+    members running at the start are queued, and ``ceil(B / QUEUE_PARTS)`` lanes (at
+    least ``MIN_LANES``, at most B) step them; a lane whose member stops writes it back
+    and takes the next from the queue. ``step`` is traced once, for the lanes: a
+    whole-batch loop ahead of the queue would put a second copy of it in the program,
+    which compiles slower and runs no faster. Under nested ``vmap`` the queue holds
+    the members of all levels (:func:`_over_members`). The batch then pays for the
+    steps its members take (plus one member's tail), where a loop over the whole batch,
+    or over fixed parts of it (:func:`unless`), pays for its slowest member's steps
+    times the batch. ``step`` may see a finished member's state in an idle lane (its
+    result is dropped) and must not close over traced values: pass them in
+    ``operands``.
     """
     tree_map = jax.tree_util.tree_map
 
@@ -198,7 +200,7 @@ def iterate(running, step, state, *operands):
 
     def queue(state, operands_at, in_axes):
         count = jax.tree_util.tree_leaves(state)[0].shape[0]
-        lanes = max(1, -(-count // QUEUE_PARTS))
+        lanes = max(-(-count // QUEUE_PARTS), min(count, MIN_LANES))
         pending = jax.vmap(running)(state)
         waiting = jnp.sum(pending)
         order = jnp.nonzero(pending, size=count, fill_value=count)[0]
@@ -222,12 +224,7 @@ def iterate(running, step, state, *operands):
 
     def run_batch(axis_size, in_batched, state, *operands):
         state = broadcast(state, in_batched[0], axis_size)
-        operand_batched = tuple(in_batched[1:])
-        batch_step = jax.vmap(lambda s, *ops: tree_map(partial(jnp.where, running(s)), step(s, *ops), s),
-                              in_axes=(0,) + axes(operand_batched))
-        state = lax.while_loop(lambda s: jnp.sum(jax.vmap(running)(s)) * BATCH_WHILE > axis_size,
-                               lambda s: batch_step(s, *operands), state)
-        out = _over_members(queue, state, operands, operand_batched)
+        out = _over_members(queue, state, operands, tuple(in_batched[1:]))
         return out, tree_map(lambda _: True, out)
 
     return custom_vmap(run, run_batch)(state, *operands)

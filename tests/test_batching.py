@@ -115,8 +115,8 @@ def test_iterate_under_nested_vmap_equals_one_at_a_time_loops():
     run = nested(lambda o, a, limit, x: iterate(running, step, (jnp.int32(0), x + o, limit), a))
     k, value, _ = run(offset, NESTED_A, NESTED_LIMIT, NESTED_X)
     expected = nested_expected(offset + NESTED_X, np.zeros(offset.shape, bool))
-    # One queue for the 42 members, with ceil(42 / 32) lanes.
-    assert (2,) in loop_shapes(jax.make_jaxpr(run)(offset, NESTED_A, NESTED_LIMIT, NESTED_X).jaxpr)
+    # One queue for the 42 members, with max(ceil(42 / 32), MIN_LANES) lanes.
+    assert (_batching.MIN_LANES,) in loop_shapes(jax.make_jaxpr(run)(offset, NESTED_A, NESTED_LIMIT, NESTED_X).jaxpr)
     np.testing.assert_array_equal(np.stack([k, value], axis=-1), expected)
 
 
@@ -172,11 +172,11 @@ def test_per_setup_over_setups_and_members_equals_one_at_a_time_loops(monkeypatc
 
 def test_a_rule_under_vmap_runs_at_once_so_the_step_is_traced_batched_only():
     """``_batching.custom_vmap`` called with arguments that the ``vmap`` being traced
-    batches runs its rule straight away: ``iterate``'s step is traced by the rule alone
-    (the whole-batch phase and the queue's lanes), not first for one member as JAX's
-    ``custom_vmap`` does, which it still is behind a nested ``jit`` (traced for one member,
-    then batched). Outside ``vmap`` the step is traced once, in its ``while_loop``. Each
-    against the Python loops."""
+    batches runs its rule straight away: ``iterate``'s step is traced by the rule alone,
+    once, for the queue's lanes (the program holds one copy of it), not first for one
+    member as JAX's ``custom_vmap`` does, which it still is behind a nested ``jit`` (traced
+    for one member, then batched). Outside ``vmap`` the step is traced once, in its
+    ``while_loop``. Each against the Python loops."""
     traced = []
 
     def counted(state, a):
@@ -188,11 +188,11 @@ def test_a_rule_under_vmap_runs_at_once_so_the_step_is_traced_batched_only():
 
     k, x, _ = jax.jit(jax.vmap(solve))(STARTS, LIMITS)
     np.testing.assert_array_equal(np.stack([k, x], axis=1), EXPECTED)
-    assert len(traced) == 2
+    assert len(traced) == 1
     traced.clear()
     k, x, _ = jax.jit(jax.vmap(jax.jit(solve)))(STARTS, LIMITS)
     np.testing.assert_array_equal(np.stack([k, x], axis=1), EXPECTED)
-    assert len(traced) == 3
+    assert len(traced) == 2
     traced.clear()
     k, x, _ = jax.jit(lambda x, limit: solve(x, limit))(np.int32(27), np.int32(200))  # not the jit above's cache
     assert (int(k), int(x)) == collatz(27, 200) and len(traced) == 1

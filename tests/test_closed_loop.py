@@ -474,9 +474,9 @@ def test_vmapped_closed_loop_traces_a_batching_rule_once():
 def test_vmapped_closed_loop_of_a_jaxmpc_step_scans_the_vmapped_step(dtype, monkeypatch):
     """Under ``vmap`` over runs, ``closed_loop`` with one of jaxmpc's steps (a function
     that closes over no traced value) is one scan of the step vmapped over the runs: the
-    MPC's dual active-set step is traced by its work queue's two phases alone, where
-    ``vmap`` of the scan, taken for a step that closes over its design, traces the
-    loop's body for one run first (a third trace). Both give the same trajectories. The
+    MPC's dual active-set step is traced once, by its work queue, where ``vmap`` of the
+    scan, taken for a step that closes over its design, traces the loop's body for one
+    run first (a second trace). Both give the same trajectories. The
     QP method is "dual" in both dtypes ("auto" is "dual" for a float64 design; the
     float32 interior point behind it is tested in test_qp)."""
     from jaxmpc.qp import dual
@@ -497,10 +497,10 @@ def test_vmapped_closed_loop_of_a_jaxmpc_step_scans_the_vmapped_step(dtype, monk
                                                                np.zeros(4, dtype), setpoints, v=v)))
 
     fast = run(functools.partial(jm.mpc_step, qp_method="dual"))(v)
-    assert len(traced) == 2
+    assert len(traced) == 1
     traced.clear()
     plain = run(lambda p, s, y, r: jm.mpc_step(params, s, y, r, qp_method="dual"))(v)
-    assert len(traced) == 3
+    assert len(traced) == 2
     tol = 1e-10 if dtype == np.float64 else 1e-4
     for a, b in zip((fast.u, fast.y, fast.x), (plain.u, plain.y, plain.x)):
         np.testing.assert_allclose(a, b, rtol=tol, atol=tol)
@@ -574,9 +574,9 @@ def test_gradient_with_respect_to_the_initial_state_alone(dtype):
 
 def test_gradient_of_a_vmapped_mpc_loop_traces_the_qp_forward_once():
     """The same for the scan of the vmapped step (jaxmpc's MPC, under ``vmap`` over
-    runs): the dual active-set step is traced by the loop's two queue phases and once
-    more by each in the QP's forward pass, 4 times, where the scan's second
-    linearisation traced the forward pass again (6). Traced only, not compiled."""
+    runs): the dual active-set step is traced by the loop's work queue and once more in
+    the QP's forward pass, 2 times, where the scan's second linearisation traced the
+    forward pass again (3). Traced only, not compiled."""
     from jaxmpc.qp import dual
 
     case = plants.quadruple_tank_case()
@@ -595,7 +595,7 @@ def test_gradient_of_a_vmapped_mpc_loop_traces_the_qp_forward_once():
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(dual, "_dual_step", lambda *a, **k: traced.append(1) or step(*a, **k))
         jax.make_jaxpr(jax.value_and_grad(cost))(1.0)
-    assert len(traced) == 4
+    assert len(traced) == 2
 
 
 def test_vmapped_closed_loop_scans_shared_inputs_once():
