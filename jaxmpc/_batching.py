@@ -22,6 +22,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from . import _linalg
+
 try:  # vmap's trace, read by custom_vmap to call a rule at once (elsewhere it defers to JAX's)
     from jax._src import core as _core
     from jax._src.interpreters import batching as _vmap
@@ -128,8 +130,8 @@ def unless(done, phase, given, *operands):
             pending, out = carry
             index = jnp.nonzero(pending, size=size, fill_value=count)[0]
             new = jax.vmap(phase, in_axes=in_axes)(*operands_at(index))
-            out = jax.tree_util.tree_map(lambda o, v: o.at[index].set(v, mode="drop"), out, new)
-            return pending.at[index].set(False, mode="drop"), out
+            out = jax.tree_util.tree_map(lambda o, v: _linalg.put_rows(o, index, v), out, new)
+            return _linalg.put_rows(pending, index, False), out
 
         return lax.while_loop(lambda c: jnp.any(c[0]), body, (~done, given))[1]
 
@@ -204,13 +206,14 @@ def iterate(running, step, state, *operands):
         pending = jax.vmap(running)(state)
         waiting = jnp.sum(pending)
         order = jnp.nonzero(pending, size=count, fill_value=count)[0]
-        take = lambda index: tree_map(lambda v: jnp.take(v, index, axis=0, mode="clip"), state)  # noqa: E731
+        take = lambda index: tree_map(lambda v: _linalg.rows(v, index), state)  # noqa: E731
 
         def body(carry):
             out, index, lane_state, served = carry
             lane_state = jax.vmap(step, in_axes=(0,) + in_axes)(lane_state, *operands_at(index))
             stopped = (index < count) & ~jax.vmap(running)(lane_state)
-            out = tree_map(lambda o, v: o.at[jnp.where(stopped, index, count)].set(v, mode="drop"), out, lane_state)
+            written = jnp.where(stopped, index, count)  # the rows of the members that stopped (others dropped)
+            out = tree_map(lambda o, v: _linalg.put_rows(o, written, v), out, lane_state)
             place = served + jnp.cumsum(stopped) - 1
             refill = jnp.where(place < waiting, order[jnp.minimum(place, count - 1)], count)
             index = jnp.where(stopped, refill, index)
@@ -257,7 +260,7 @@ def _flat_batch(kernel, tree, gathered, members, leaves, rows):
         def operands_at(index):
             member = jnp.minimum(index, jax.tree_util.tree_leaves(members)[0].shape[0] - 1)
             row = iter(rows)
-            return tree.unflatten([jnp.take(v, next(row)[member], axis=0) if g else v
+            return tree.unflatten([_linalg.rows(v, _linalg.rows(next(row), member)) if g else v
                                    for v, g in zip(leaves, gathered)])
 
         return kernel(members, operands_at, tuple(tree.unflatten([0 if g else None for g in gathered])))

@@ -57,8 +57,11 @@ def mv(M, v):
     transposes it back to the batch-major layout of the other operands. With M
     batched too it is a batched ``dot``, faster on CPU for the QP's per-member
     mat-vecs than an elementwise product and row sums. (Products of two matrices are
-    another matter: :func:`mm`.)"""
-    return jnp.matmul(v, M.T, precision=HIGHEST)
+    another matter: :func:`mm`.) One ``dot_general`` contracting v's last axis with
+    M's columns, which traces no transpose of M."""
+    dtype = jnp.result_type(M, v)
+    return lax.dot_general(jnp.asarray(v, dtype), jnp.asarray(M, dtype), (((jnp.ndim(v) - 1,), (1,)), ((), ())),
+                           precision=HIGHEST)
 
 
 def affine(fn, *args):
@@ -140,6 +143,29 @@ def default_tol(dtype, float64: float, float32: float) -> float:
 
 def fro(x):
     return jnp.sqrt(jnp.sum(x * x))
+
+
+def rows(a, index):
+    """``a[index]`` on the first axis, for indices (of any shape) known to be in range:
+    one gather, which clamps. Plain indexing also wraps negative indices, and under
+    ``vmap`` the operations for that, which are traced, lowered and compiled, outnumber
+    the gather."""
+    index = jnp.asarray(index)
+    numbers = lax.GatherDimensionNumbers(offset_dims=tuple(range(index.ndim, index.ndim + a.ndim - 1)),
+                                         collapsed_slice_dims=(0,), start_index_map=(0,))
+    return lax.gather(a, index[..., None], numbers, (1,) + a.shape[1:], mode=lax.GatherScatterMode.CLIP)
+
+
+def put_rows(a, index, values, add=False):
+    """``a.at[index].set(values, mode="drop")`` on the first axis (``.add`` with
+    ``add``), for non-negative indices (of any shape; rows past the end are dropped):
+    one scatter, without the negative-index wrap of ``.at``."""
+    index = jnp.asarray(index)
+    values = jnp.broadcast_to(jnp.asarray(values, a.dtype), index.shape + a.shape[1:])
+    numbers = lax.ScatterDimensionNumbers(update_window_dims=tuple(range(index.ndim, index.ndim + a.ndim - 1)),
+                                          inserted_window_dims=(0,), scatter_dims_to_operand_dims=(0,))
+    return (lax.scatter_add if add else lax.scatter)(a, index[..., None], values, numbers,
+                                                     mode=lax.GatherScatterMode.FILL_OR_DROP)
 
 
 def inf_norm(v):

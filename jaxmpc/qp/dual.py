@@ -13,7 +13,7 @@ import jax.numpy as jnp
 
 from .._batching import iterate, unless
 from ..status import Status
-from .._linalg import inf_norm, mm, mv, spd_inverse
+from .._linalg import inf_norm, mm, mv, put_rows, rows, spd_inverse
 from .kkt import dual_residual, primal_infeasible, solution
 from .scaling import scaled
 from .types import QPSetup, QPWorkingSet, empty_working_set
@@ -60,8 +60,8 @@ def _slot_update(G_inv, slot, add, r, zz):
     set leaves G⁻¹ as it is."""
     e = slot.astype(G_inv.dtype)
     index = jnp.argmax(slot)
-    c = G_inv[index]
-    c_s = c[index]
+    c = rows(G_inv, index)
+    c_s = rows(c, index)
     w = jnp.where(add, r - e, c)
     scale = jnp.where(add, 1.0 / zz, -1.0 / jnp.where(c_s != 0, c_s, 1.0))
     return G_inv + jnp.where(jnp.any(slot), scale, 0.0) * jnp.outer(w, w) - jnp.where(add, 1.0, -1.0) * jnp.diag(e)
@@ -100,8 +100,9 @@ def _most_violated(Ax, q: _DualData, eps_abs, eps_rel, working):
     size = inf_norm(Ax / q.E)
     violated = over / q.E > jnp.maximum(1e-3 * (eps_abs + eps_rel * size), 100 * eps * (1.0 + size))
     p = _first_max(jnp.where(violated, over / q.row_norm, -jnp.inf))
-    side = jnp.where(Ax[p] - q.upper[p] >= q.lower[p] - Ax[p], 1.0, -1.0).astype(Ax.dtype)
-    return p, side, violated[p], size
+    Ax_p = rows(Ax, p)
+    side = jnp.where(Ax_p - rows(q.upper, p) >= rows(q.lower, p) - Ax_p, 1.0, -1.0).astype(Ax.dtype)
+    return p, side, rows(violated, p), size
 
 
 def _first_max(v):
@@ -135,7 +136,8 @@ def _next_row(d: _Dual, q: _DualData, eps_abs, eps_rel) -> _Dual:
     """After a row has entered (or at the start): the next step restores dual
     feasibility (row −1) while some λ < 0, else adds the most violated row; with
     neither, a running member is optimal."""
-    working = jnp.zeros(d.Ax.shape[0], bool).at[d.slot_row].max(d.slot_side != 0)
+    m = d.Ax.shape[0]
+    working = put_rows(jnp.zeros(m, bool), jnp.where(d.slot_side != 0, d.slot_row, m), True)  # empty slots dropped
     p, p_side, violated, size = _most_violated(d.Ax, q, eps_abs, eps_rel, working)
     negative = jnp.any(_negative(d))
     optimal = (d.status == _Phase.RUNNING) & ~negative & ~violated
@@ -162,10 +164,10 @@ def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
     restore = d.row < 0
     dropped = slots == jnp.argmin(jnp.where(_negative(d), d.lam, jnp.inf))
     row, side = jnp.maximum(d.row, 0), d.row_side
-    n_p, Hn_p = side * q.A[row], side * q.AH[row]
-    l_p, u_p = q.lower[row], q.upper[row]
+    n_p, Hn_p = side * rows(q.A, row), side * rows(q.AH, row)
+    l_p, u_p = rows(q.lower, row), rows(q.upper, row)
     b_p = _slot_bounds(side, l_p, u_p)
-    AH_slots = q.AH[d.slot_row]
+    AH_slots = rows(q.AH, d.slot_row)
     r = mv(d.G_inv, jnp.where(restore, dropped.astype(dtype), d.slot_side * mv(AH_slots, n_p)))
     z = jnp.where(restore, 0.0, Hn_p) - mv(AH_slots.T, d.slot_side * r)
     zz = jnp.sum(n_p * z)
@@ -175,10 +177,11 @@ def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
     droppable = d.slot_inequality & (r > 10 * eps * inf_norm(r))
     ratios = jnp.where(droppable, d.lam / jnp.where(droppable, r, 1.0), jnp.inf)
     j = jnp.argmin(ratios)
+    ratio_j = rows(ratios, j)
     r_j = jnp.sum(jnp.where(dropped, r, 0.0))
     t = jnp.where(restore, jnp.sum(jnp.where(dropped, d.lam, 0.0)) / jnp.where(r_j != 0, r_j, 1.0),
-                  jnp.minimum(ratios[j], t_add))
-    add = ~restore & (t_add <= ratios[j])
+                  jnp.minimum(ratio_j, t_add))
+    add = ~restore & (t_add <= ratio_j)
     stuck = ~restore & (~jnp.isfinite(t) | (add & ~jnp.any(empty)))
     go = ~stuck  # a stuck member keeps its state: no step, no slot change
     t = jnp.where(go, t, 0.0)
@@ -192,13 +195,14 @@ def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
     lam = jnp.where(at, jnp.where(add, d.row_lam + t, 0.0), d.lam - t * r)
     x = d.x - t * z
     Ax = mv(q.A, x)
-    b = _slot_bounds(slot_side, q.lower[slot_row], q.upper[slot_row])
+    b = _slot_bounds(slot_side, rows(q.lower, slot_row), rows(q.upper, slot_row))
     d = d._replace(k=d.k + go, x=x, Ax=Ax, G_inv=G_inv, slot_row=slot_row, slot_side=slot_side,
                    slot_inequality=slot_inequality, lam=lam, row_side=side, row_lam=d.row_lam + t,
-                   bound_gap=_bound_gap(slot_side, Ax[slot_row], b, q.E[slot_row]),
+                   bound_gap=_bound_gap(slot_side, rows(Ax, slot_row), b, rows(q.E, slot_row)),
                    status=jnp.where(stuck, _Phase.STUCK, d.status).astype(jnp.int32))
     chosen = _next_row(d, q, eps_abs, eps_rel)
-    return jax.tree_util.tree_map(lambda a, b: jnp.where(go & (add | restore), a, b), chosen, d)
+    moved = go & (add | restore)
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(moved, a, b), chosen, d)
 
 
 def _guessed_working_set(s: QPSetup, q: _DualData, xs, ys) -> QPWorkingSet:
@@ -215,9 +219,9 @@ def _guessed_working_set(s: QPSetup, q: _DualData, xs, ys) -> QPWorkingSet:
     side = jnp.where(jnp.isfinite(jnp.where(side > 0, q.upper, q.lower)), side, 0.0)
     count = jnp.sum(side != 0)
     slot_row = jnp.nonzero(side != 0, size=n, fill_value=0)[0].astype(jnp.int32)
-    slot_side = jnp.where((jnp.arange(n) < count) & (count <= n), side[slot_row], 0.0)
-    N = slot_side[:, None] * s.A[slot_row]
-    NH = slot_side[:, None] * q.AH[slot_row]
+    slot_side = jnp.where((jnp.arange(n) < count) & (count <= n), rows(side, slot_row), 0.0)
+    N = slot_side[:, None] * rows(s.A, slot_row)
+    NH = slot_side[:, None] * rows(q.AH, slot_row)
     G = mm(N, NH.T) + jnp.diag((slot_side == 0).astype(dtype))
     return QPWorkingSet(slot_row, slot_side, spd_inverse(G))
 
@@ -238,16 +242,16 @@ def _dual_start(s: QPSetup, q: _DualData, fs, working: QPWorkingSet, usable, *, 
     eps = jnp.finfo(dtype).eps
     slot_row, slot_side, G_inv = working
     AHf = mv(q.AH, fs)
-    l_slots, u_slots = q.lower[slot_row], q.upper[slot_row]
+    l_slots, u_slots = rows(q.lower, slot_row), rows(q.upper, slot_row)
     b = _slot_bounds(slot_side, l_slots, u_slots)
-    lam = -mv(G_inv, b + slot_side * AHf[slot_row])
+    lam = -mv(G_inv, b + slot_side * rows(AHf, slot_row))
     x_free = -mv(s.H_inv, fs)
-    x = x_free - mv(q.AH.T, jnp.zeros(m, dtype).at[slot_row].add(slot_side * lam))
+    x = x_free - mv(q.AH.T, put_rows(jnp.zeros(m, dtype), slot_row, slot_side * lam, add=True))
     Ax = mv(q.A, x)
-    slot_Ax = Ax[slot_row]
+    slot_Ax = rows(Ax, slot_row)
     on_bound = inf_norm(slot_side * slot_Ax - b) <= jnp.sqrt(eps) * (1.0 + inf_norm(b))
     valid = jnp.all(jnp.isfinite(lam)) & on_bound & jnp.any(slot_side != 0)
-    gap = jnp.where(valid, _bound_gap(slot_side, slot_Ax, b, q.E[slot_row]), 0.0)
+    gap = jnp.where(valid, _bound_gap(slot_side, slot_Ax, b, rows(q.E, slot_row)), 0.0)
     empty = empty_working_set(n, dtype)
     slot_side, G_inv = jnp.where(valid, slot_side, empty.side), jnp.where(valid, G_inv, empty.G_inv)
     lam, x, Ax = jnp.where(valid, lam, 0.0), jnp.where(valid, x, x_free), jnp.where(valid, Ax, -AHf)
@@ -278,16 +282,18 @@ def _dual_ray_certifies(s: QPSetup, q: _DualData, d: _Dual, eps) -> jax.Array:
     that step, δy = σ_p e_p − Σ σ_i r_i e_(row i) with r = G⁻¹ N H⁻¹ n_p (the
     multipliers' rates as λ_p grows), passes OSQP's certificate test (§3.3, as
     :func:`primal_infeasible`). Goldfarb and Idnani's infeasibility test, checked."""
-    def certifies(s, q, d):
-        row = jnp.maximum(d.row, 0)
-        n_p = d.row_side * q.A[row]
-        r = mv(d.G_inv, d.slot_side * mv(q.AH[d.slot_row], n_p))
-        ray = jnp.zeros(q.A.shape[0], d.x.dtype).at[d.slot_row].add(-d.slot_side * r).at[row].add(d.row_side)
+    def certifies(s, q, row, row_side, slot_row, slot_side, G_inv):
+        row = jnp.maximum(row, 0)
+        n_p = row_side * rows(q.A, row)
+        r = mv(G_inv, slot_side * mv(rows(q.AH, slot_row), n_p))
+        ray = put_rows(put_rows(jnp.zeros(q.A.shape[0], G_inv.dtype), slot_row, -slot_side * r, add=True), row,
+                       row_side, add=True)
         return primal_infeasible(s, q.lower, q.upper, ray, eps)
 
     stuck = (d.status == _Phase.STUCK) & (d.row >= 0)
-    # Under vmap only the stuck members (rare) form their ray.
-    return stuck & unless(~stuck, certifies, jnp.zeros((), bool), s, q, d)
+    # Under vmap only the stuck members (rare) form their ray, from the state it reads.
+    return stuck & unless(~stuck, certifies, jnp.zeros((), bool), s, q, d.row, d.row_side, d.slot_row, d.slot_side,
+                          d.G_inv)
 
 
 def _entry_within_tolerance(dtype, eps_abs, eps_rel) -> bool:
@@ -339,7 +345,7 @@ def dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_ab
     limit = DUAL_STEPS * n if max_steps is None else max_steps
     d = iterate(partial(_dual_running, limit=limit), partial(_dual_step, **accuracy), d, q)
     d = d._replace(lam=jnp.where(d.slot_inequality, jnp.maximum(d.lam, 0.0), d.lam))
-    y = jnp.zeros(m, dtype).at[d.slot_row].add(jnp.where(d.slot_side != 0, d.slot_side * d.lam, 0.0))
+    y = put_rows(jnp.zeros(m, dtype), d.slot_row, jnp.where(d.slot_side != 0, d.slot_side * d.lam, 0.0), add=True)
     r_prim, r_dual, p_scale, d_scale = _dual_phase_residuals(s, q, fs, d, y)
     primal = eps_abs + eps_rel * p_scale
     # An optimal member's rows are within the entry threshold outside their bounds:
