@@ -196,3 +196,31 @@ def test_a_rule_under_vmap_runs_at_once_so_the_step_is_traced_batched_only():
     traced.clear()
     k, x, _ = jax.jit(lambda x, limit: solve(x, limit))(np.int32(27), np.int32(200))  # not the jit above's cache
     assert (int(k), int(x)) == collatz(27, 200) and len(traced) == 1
+
+
+def test_row_gather_and_scatter_equal_numpy_indexing_under_vmap():
+    """``_linalg.rows`` and ``put_rows`` (the dual active-set method's and the queue's
+    gathers and scatters) against NumPy's indexing, one member at a time: rows of any
+    index shape, a scalar index, a set whose rows past the end are dropped, and an add
+    that sums repeated rows."""
+    from jaxmpc._linalg import put_rows, rows
+
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(5, 6, 3))
+    index = rng.integers(0, 6, size=(5, 4))
+    values = rng.normal(size=(5, 4, 3))
+    np.testing.assert_array_equal(jax.vmap(rows)(a, index), [m[i] for m, i in zip(a, index)])
+    np.testing.assert_array_equal(jax.vmap(rows)(a, index[:, 0]), [m[i] for m, i in zip(a, index[:, 0])])
+    dropped = np.where(np.arange(4) % 2 == 0, 6, index)  # every other row past the end
+    expected_set = a.copy()
+    for m, i, v in zip(expected_set, dropped, values):
+        for row, value in zip(i, v):
+            if row < 6:
+                m[row] = value
+    np.testing.assert_array_equal(jax.vmap(put_rows)(a, dropped, values), expected_set)
+    expected_add = a.copy()
+    for m, i, v in zip(expected_add, index, values):
+        np.add.at(m, i, v)
+    np.testing.assert_allclose(jax.vmap(lambda a, i, v: put_rows(a, i, v, add=True))(a, index, values), expected_add,
+                               rtol=1e-12)
+    np.testing.assert_array_equal(put_rows(np.zeros(4, bool), np.array([1, 4, 1]), True), [False, True, False, False])
