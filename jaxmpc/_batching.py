@@ -31,7 +31,7 @@ except ImportError:  # pragma: no cover - another JAX layout
     _core = _vmap = None
 
 COMPACT_PARTS = 8
-QUEUE_PARTS = 32  # iterate's lanes: ceil(B / QUEUE_PARTS), but at least MIN_LANES (or B)
+QUEUE_PARTS = 32  # iterate's lanes on CPU: ceil(B / QUEUE_PARTS), but at least MIN_LANES (or B)
 MIN_LANES = 8
 PARTS_ABOVE = 8 * 2**20  # in_parts splits a batch whose batched operands exceed these bytes (CPU)
 PART_BYTES = 4 * 2**20  # into parts of at most about these bytes of operands
@@ -183,17 +183,18 @@ def iterate(running, step, state, *operands):
     """``state ← step(state, *operands)`` while ``running(state)``.
 
     On one problem this is a ``while_loop``. Under ``vmap`` it is a work queue: the
-    members running at the start are queued, and ``ceil(B / QUEUE_PARTS)`` lanes (at
-    least ``MIN_LANES``, at most B) step them; a lane whose member stops writes it back
-    and takes the next from the queue. ``step`` is traced once, for the lanes: a
+    members running at the start are queued, and lanes step them; a lane whose member
+    stops writes it back and takes the next from the queue. On CPU there are
+    ``ceil(B / QUEUE_PARTS)`` lanes (at least ``MIN_LANES``, at most B); elsewhere, where
+    a step over the whole batch costs about what one over a few members does, there are
+    B, and the queue is a loop over the batch. ``step`` is traced once, for the lanes: a
     whole-batch loop ahead of the queue would put a second copy of it in the program,
-    which compiles slower and runs no faster. Under nested ``vmap`` the queue holds
-    the members of all levels (:func:`_over_members`). The batch then pays for the
+    which compiles slower and runs no faster. Under nested ``vmap`` the queue holds the
+    members of all levels (:func:`_over_members`). On CPU the batch then pays for the
     steps its members take (plus one member's tail), where a loop over the whole batch,
-    or over fixed parts of it (:func:`unless`), pays for its slowest member's steps
-    times the batch. ``step`` may see a finished member's state in an idle lane (its
-    result is dropped) and must not close over traced values: pass them in
-    ``operands``.
+    or over fixed parts of it (:func:`unless`), pays for its slowest member's steps times
+    the batch. ``step`` may see a finished member's state in an idle lane (its result is
+    dropped) and must not close over traced values: pass them in ``operands``.
     """
     tree_map = jax.tree_util.tree_map
 
@@ -202,7 +203,7 @@ def iterate(running, step, state, *operands):
 
     def queue(state, operands_at, in_axes):
         count = jax.tree_util.tree_leaves(state)[0].shape[0]
-        lanes = max(-(-count // QUEUE_PARTS), min(count, MIN_LANES))
+        lanes = max(-(-count // QUEUE_PARTS), min(count, MIN_LANES)) if jax.default_backend() == "cpu" else count
         pending = jax.vmap(running)(state)
         waiting = jnp.sum(pending)
         order = jnp.nonzero(pending, size=count, fill_value=count)[0]

@@ -120,6 +120,22 @@ def test_iterate_under_nested_vmap_equals_one_at_a_time_loops():
     np.testing.assert_array_equal(np.stack([k, value], axis=-1), expected)
 
 
+def test_iterate_elsewhere_than_on_cpu_steps_the_whole_batch(monkeypatch):
+    """Off CPU (a GPU, where a step over the whole batch costs about what one over a few
+    members does) the queue has a lane per member: one loop over the 42 members, and the
+    same results as the Python loops (run on CPU; the backend is only reported as "gpu"
+    while the program is traced)."""
+    offset = np.broadcast_to(4 * np.arange(3)[:, None, None], (3, 2, 7)).astype(np.int32)
+    run = nested(lambda o, a, limit, x: iterate(running, step, (jnp.int32(0), x + o, limit), a))
+    with monkeypatch.context() as patch:
+        patch.setattr(jax, "default_backend", lambda: "gpu")
+        jaxpr = jax.make_jaxpr(run)(offset, NESTED_A, NESTED_LIMIT, NESTED_X)
+    assert (42,) in loop_shapes(jaxpr.jaxpr) and (_batching.MIN_LANES,) not in loop_shapes(jaxpr.jaxpr)
+    k, value, _ = jax.core.eval_jaxpr(jaxpr.jaxpr, jaxpr.consts, offset, NESTED_A, NESTED_LIMIT, NESTED_X)
+    expected = nested_expected(offset + NESTED_X, np.zeros(offset.shape, bool))
+    np.testing.assert_array_equal(np.stack([k, value], axis=-1), expected)
+
+
 @pytest.mark.parametrize("shared", [True, False], ids=["shared-operand", "batched-operand"])
 def test_in_parts_under_vmap_equals_one_at_a_time_loops(monkeypatch, shared):
     # 97 members of 8 batched bytes (12 with a batched a) in parts of at most 100 bytes:
