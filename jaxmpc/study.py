@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checks, _programs
+from ._linalg import rows
 from ._checks import is_concrete
 from ._compile import jit, stable
 from .controllers import MPCParams, lqg_init, lqg_step, mpc_init, mpc_step
@@ -392,23 +393,23 @@ def run_chunk(flat, params, inputs: StudyInputs, *, step, init, shape: StudyShap
     def one(i):
         t, p, x, s, k = _run_indices(i, shape.sizes, shape.combine, tunings)
         if isinstance(inputs.plants, NonlinearPlants):
-            one = jax.tree_util.tree_map(lambda a: a[p], inputs.plants.params)
+            one = jax.tree_util.tree_map(lambda a: rows(a, p), inputs.plants.params)
             plant = inputs.plants.model
             dynamics = dict(plant_step=functools.partial(inputs.plants.step, one),
                             plant_output=functools.partial(inputs.plants.output, one))
         else:
-            plant, dynamics = jax.tree_util.tree_map(lambda a: a[p], inputs.plants), {}
-        ctrl = jax.tree_util.tree_map(lambda a: a[t], params) if tunings else params
-        r = inputs.setpoints[s]
+            plant, dynamics = jax.tree_util.tree_map(lambda a: rows(a, p), inputs.plants), {}
+        ctrl = jax.tree_util.tree_map(lambda a: rows(a, t), params) if tunings else params
+        r = rows(inputs.setpoints, s)
         steps = r.shape[0]
-        kw, kv = jax.random.split(jax.random.PRNGKey(inputs.seeds[k]))
+        kw, kv = jax.random.split(jax.random.PRNGKey(rows(inputs.seeds, k)))
         w = jax.random.normal(kw, (steps, noise_sqrt[0].shape[0]), r.dtype) @ noise_sqrt[0].T
         v = jax.random.normal(kv, (steps, noise_sqrt[1].shape[0]), r.dtype) @ noise_sqrt[1].T
         if isinstance(inputs.disturbances, RandomDisturbance):
-            d = draw_for_seed(inputs.disturbances, inputs.seeds[k], steps)
+            d = draw_for_seed(inputs.disturbances, rows(inputs.seeds, k), steps)
         else:
-            d = None if inputs.disturbances is None else inputs.disturbances[s]
-        traj = closed_loop(plant, step, ctrl, init(ctrl), inputs.x0[x], r, w=w, v=v, disturbances=d,
+            d = None if inputs.disturbances is None else rows(inputs.disturbances, s)
+        traj = closed_loop(plant, step, ctrl, init(ctrl), rows(inputs.x0, x), r, w=w, v=v, disturbances=d,
                            preview=preview, measured=measured, **dynamics)
         Cr = plant.controlled
         metrics = closed_loop_metrics(traj, Cr, inputs.W_e, inputs.W_du, inputs.u_bounds, inputs.y_bounds,
