@@ -268,9 +268,15 @@ def spd_inverse(K):
     ``SPLIT_ABOVE`` the elimination is one loop over the pivots (one loop body in the
     program, whatever n, where an unrolled elimination compiled n copies); a larger K is
     split in halves [[A, B], [Bᵀ, D]] and inverted through the Schur complement
-    S = D − Bᵀ A⁻¹ B (SPD too), so most of the work is matrix products.
+    S = D − Bᵀ A⁻¹ B (SPD too), so most of the work is matrix products. A program traced
+    for one problem (:func:`one_problem`) takes LAPACK's Cholesky factor L and
+    L⁻ᵀ L⁻¹ (no loop in the program; a K that is not positive definite gives NaN).
     """
     n = K.shape[0]
+    if _ONE_PROBLEM.get():
+        L_inv = lax.linalg.triangular_solve(lax.linalg.cholesky(K), jnp.eye(n, dtype=K.dtype), left_side=True,
+                                            lower=True)
+        return symmetrize(jnp.matmul(L_inv.T, L_inv, precision=HIGHEST))
     if n > SPLIT_ABOVE:
         h = n // 2
         A_inv = spd_inverse(K[:h, :h])

@@ -92,6 +92,29 @@ def test_an_eager_design_is_traced_for_one_problem_and_leaves_vmap_its_batched_f
         jm.jit(_loop, level=None, one_problem=True)
 
 
+def test_spd_inverse_for_one_problem_is_a_cholesky_without_a_loop(dtype):
+    """Traced for one problem, ``_linalg.spd_inverse`` (the QP set-up's H⁻¹ and KKT
+    inverse) is LAPACK's Cholesky factor and a triangular solve, with no loop in the
+    program (the design's); under ``vmap`` it keeps its Gauss–Jordan loop. Both equal
+    NumPy's inverse of a positive-definite K; for one problem an indefinite K gives NaN."""
+    from jaxmpc import _linalg
+
+    rng = np.random.default_rng(4)
+    M = rng.normal(size=(3, 6, 6))
+    K = (M @ np.swapaxes(M, 1, 2) + 6 * np.eye(6)).astype(dtype)
+    tol = 1e-12 if dtype == np.float64 else 1e-5
+    one = jm.jit(_linalg.spd_inverse, level=0, one_problem=True)
+    for k in K:
+        np.testing.assert_allclose(one(k), np.linalg.inv(k.astype(np.float64)), rtol=tol, atol=tol)
+    np.testing.assert_allclose(jax.vmap(_linalg.spd_inverse)(K), np.linalg.inv(K.astype(np.float64)), rtol=tol,
+                               atol=tol)
+    one_text, batched_text = str(one.trace(K[0]).jaxpr), str(jax.make_jaxpr(jax.vmap(_linalg.spd_inverse))(K))
+    assert "cholesky" in one_text and "scan" not in one_text and "while" not in one_text
+    assert "cholesky" not in batched_text and "scan" in batched_text
+    indefinite = np.diag([2.0, -1.0, 3.0, 1.0, 1.0, 1.0]).astype(dtype)
+    assert np.all(np.isnan(one(indefinite)))
+
+
 def test_eager_calls_compile_only_their_own_programs(caplog):
     """Eager library calls validate, convert, transpose and slice their arguments and
     results on the host, so a first call on new shapes compiles jaxmpc's program and no
