@@ -575,8 +575,8 @@ def test_gradient_with_respect_to_the_initial_state_alone(dtype):
 def test_gradient_of_a_vmapped_mpc_loop_traces_the_qp_forward_once():
     """The same for the scan of the vmapped step (jaxmpc's MPC, under ``vmap`` over
     runs): the dual active-set step is traced by the loop's work queue and once more in
-    the QP's forward pass, 2 times, where the scan's second linearisation traced the
-    forward pass again (3). Traced only, not compiled."""
+    the QP's forward pass, 2 times; a second linearisation of the scan would trace the
+    forward pass again. Traced only, not compiled."""
     from jaxmpc.qp import dual
 
     case = plants.quadruple_tank_case()
