@@ -3,8 +3,10 @@
 Their forms are chosen for ``vmap`` over many members on CPU (products as sums of outer
 products, solves by a Gauss–Jordan loop). A program traced for one problem alone
 (:func:`one_problem`; jaxmpc's design entry points called eagerly) writes each product
-as one ``dot`` and each solve by LAPACK's QR instead: the same results to rounding, in
-fewer operations to trace, lower and compile.
+as one ``dot``, each solve by LAPACK's QR and each SPD inverse by its Cholesky factor
+instead: the same results to rounding, in fewer operations to trace, lower and compile.
+The module also holds the row gather and scatter (:func:`rows`, :func:`put_rows`) of
+the solvers' batched state.
 """
 
 from __future__ import annotations
@@ -27,9 +29,9 @@ _ONE_PROBLEM = contextvars.ContextVar("jaxmpc_one_problem", default=False)
 @contextlib.contextmanager
 def one_problem():
     """Trace what runs inside for one problem: :func:`mm` as one ``dot``, :func:`solve`
-    by LAPACK's QR. Only for programs that are not ``vmap``-ed over many members (there
-    the batched forms are faster, and LAPACK calls nested in loops under ``vmap`` can
-    deadlock: :func:`spd_inverse`)."""
+    by LAPACK's QR, :func:`spd_inverse` by its Cholesky factor. Only for programs that
+    are not ``vmap``-ed over many members (there the batched forms are faster, and
+    LAPACK calls nested in loops under ``vmap`` can deadlock: :func:`spd_inverse`)."""
     token = _ONE_PROBLEM.set(True)
     try:
         yield

@@ -26,7 +26,7 @@ class Status(enum.IntEnum):
 
 _MESSAGES = {
     Status.SOLVED: "solved to the tolerances",
-    Status.SOLVED_INACCURATE: "solved, but only to within 10x the tolerances (or a DARE residual above √eps)",
+    Status.SOLVED_INACCURATE: "solved, but only to within ten times the tolerances (or a DARE residual above √eps)",
     Status.MAX_ITERATIONS: "stopped at the iteration cap without a solution or a certificate; the result is not "
                            "valid",
     Status.PRIMAL_INFEASIBLE: "no point meets the constraints (an infeasibility certificate was found)",

@@ -372,7 +372,7 @@ def test_working_set_sequence_matches_clarabel(dtype):
     sides and G⁻¹), which the start must reject; member 2 from an emptied one (every
     side 0, as an unsolved member leaves it, with a random G⁻¹ that must not be read),
     which must take the cold start's steps. float32 promises its own tolerances, not
-    the last bit: a solve that rounding leaves within 10x of them (SOLVED_INACCURATE,
+    the last bit: a solve that rounding leaves within ten times them (SOLVED_INACCURATE,
     which another CPU's rounding gave a cold start here) passes when its objective and
     feasibility match Clarabel's at float32's tolerance."""
     rng = np.random.default_rng(12)
