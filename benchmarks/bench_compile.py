@@ -19,8 +19,9 @@ Cases (jaxmpc, then the peer it is measured against):
   from the design to the first trajectories;
 - ``hard_study``: the hard-output loop of ``bench_closed_loop.py`` at 200 runs × 200
   steps from its design to its trajectories (compiled by ``jm.jit`` at level 0, as the README's), against the same
-  loop written in Python around DAQP (``daqp_study``, timed from the design's matrices on); the whole
-  process's wall time is reported beside both;
+  loop written in Python around DAQP (``daqp_study``, timed from the design's matrices on); the
+  design and the loop are reported apart, and the whole process's wall time beside both; with both
+  cases, the ratios of the two in each round follow the table;
 - ``demo``: ``python -m jaxmpc demo`` end to end, first with an empty persistent cache
   (the command line's default), then a second time with that cache;
 - ``small_study``: ``run_study`` of the hard-output MPC over 100 plants × 100 steps (at
@@ -33,7 +34,8 @@ Cases (jaxmpc, then the peer it is measured against):
 
 "first" is the first call's wall time (trace, compile, run), "second" a second call
 on new values of the same shapes. Each process is started with XLA_FLAGS and the
-compilation-cache variables removed from its environment.
+compilation-cache variables removed from its environment. ``--repeats N`` runs N rounds,
+each of them every case once in turn, and reports medians over the rounds.
 """
 
 import argparse
@@ -192,13 +194,18 @@ sys.path.insert(0, {HERE!r})
 import jaxmpc as jm
 import bench_closed_loop as b
 setpoints, w, v = b.scenario(200, 200)
+extra = dict()
 {{body}}
-print(json.dumps(dict(first=time.perf_counter() - t)))
+print(json.dumps(dict(first=time.perf_counter() - t, **extra)))
 """
 
-# jaxmpc's time includes its design; DAQP's loop is timed from the design's matrices on.
+# jaxmpc's time includes its design (its loop alone is reported too); DAQP's loop is timed
+# from the design's matrices on.
 case("hard_study")(HARD_STUDY.format(
-    body=f"t = time.perf_counter(); b.jaxmpc_loop(b.design(False), setpoints, w, v, jit={README_JIT})"))
+    body=("t = time.perf_counter(); params = b.design(False); jax.block_until_ready(params); "
+          "design = time.perf_counter() - t; "
+          f"b.jaxmpc_loop(params, setpoints, w, v, jit={README_JIT}); "
+          "extra = dict(design=design, loop=time.perf_counter() - t - design)")))
 case("daqp_study")(HARD_STUDY.format(
     body=('params = b.design(False); t = time.perf_counter(); '
           'b.python_loop(params, setpoints, w, v, "daqp", repeats=1)')))
@@ -300,49 +307,83 @@ def write_qp():
              upper2=upper[51])
 
 
+def run_round(cases, demo_dir):
+    """One fresh process per case (two for the demo), in order: {case: timings or the error's last line}."""
+    out = {}
+    for name in cases:
+        try:
+            if name == "demo":
+                with tempfile.TemporaryDirectory(dir=demo_dir) as cache_dir:
+                    out[name] = dict(first=run_demo(cache_dir), second=run_demo(cache_dir))
+            else:
+                out[name] = run_case(name)
+        except RuntimeError as error:
+            out[name] = str(error).strip().splitlines()[-1]
+    return out
+
+
+def report(name, results):
+    """One line of the table: medians over the rounds of ``name``'s timings."""
+    import numpy as np
+
+    failed = [r for r in results if isinstance(r, str)]
+    if failed:
+        return f"{name:<22}  failed: {failed[0]}"
+    med = lambda key: np.median([r.get(key, np.nan) for r in results])  # noqa: E731
+    notes = []
+    if name == "demo":
+        notes.append("python -m jaxmpc demo; second run with the first's persistent cache")
+    if "jax" in results[0]:
+        notes.append(f"import jax alone {med('jax'):.2f} s, ml_dtypes {results[0]['ml_dtypes']}")
+    if "peer" in results[0]:
+        notes.append(f"scipy {1e3 * med('peer'):.2f} ms")
+    if "setup" in results[0]:
+        notes.append(f"closed_loop_objective itself {med('setup'):.2f} s, J = {results[0]['value']:.10g}")
+    if "loop" in results[0]:
+        notes.append(f"design {med('design'):.2f} s, loop {med('loop'):.2f} s")
+    if name.endswith("study"):
+        notes.append(f"whole process {med('process'):.2f} s")
+    return f"{name:<22}{med('first'):>11.2f}{med('second'):>12.3f}  {', '.join(notes)}"
+
+
+def compare_studies(rounds):
+    """The hard study against DAQP's loop, round by round (each round runs both under the
+    same machine load): jaxmpc's time over DAQP's, from the design on (DAQP's loop from
+    the design's matrices on), for jaxmpc's loop alone, and for the whole processes."""
+    import numpy as np
+
+    pairs = [(r["hard_study"], r["daqp_study"]) for r in rounds
+             if not isinstance(r["hard_study"], str) and not isinstance(r["daqp_study"], str)]
+    if not pairs:
+        return
+    print(f"hard_study / daqp_study over {len(pairs)} rounds (below 1: jaxmpc sooner)")
+    for label, key in (("from the design on", "first"), ("jaxmpc's loop alone", "loop"),
+                       ("whole process", "process")):
+        ratios = np.array([jaxmpc[key] / daqp["first" if key == "loop" else key] for jaxmpc, daqp in pairs])
+        print(f"  {label:<22} median {np.median(ratios):.2f}, range {ratios.min():.2f}-{ratios.max():.2f}, "
+              f"jaxmpc sooner in {int(np.sum(ratios < 1))} of {len(ratios)}")
+
+
 def main():
     parser = argparse.ArgumentParser()
     default = ("import,dare,lqr,kalman_predictor,solve_qp,qpax,boxosqp,qp_shapes,qp_batch_cold,readme_closed_loop,"
                "hard_study,daqp_study,small_study,small_study_level1,tuning,tuning_ipm,tuning_plain,tune,demo")
     parser.add_argument("--cases", default=default)
-    parser.add_argument("--repeats", type=int, default=1, help="fresh processes per case (medians)")
+    parser.add_argument("--repeats", type=int, default=1,
+                        help="rounds, each a fresh process per case in turn (medians over the rounds)")
     args = parser.parse_args()
     cases = args.cases.split(",")
     if {"solve_qp", "qpax", "boxosqp"} & set(cases):
         write_qp()
-    import numpy as np
-
+    # Rounds, not repeats of one case in a row: the machine's speed drifts, and a case
+    # compared with its peer should have run beside it.
+    with tempfile.TemporaryDirectory() as demo_dir:
+        rounds = [run_round(cases, demo_dir) for _ in range(args.repeats)]
     print(f"{'case':<22}{'first (s)':>11}{'second (s)':>12}  notes")
     for name in cases:
-        if name == "demo":
-            firsts, seconds = [], []
-            for _ in range(args.repeats):
-                with tempfile.TemporaryDirectory() as cache_dir:
-                    firsts.append(run_demo(cache_dir))
-                    seconds.append(run_demo(cache_dir))
-            print(f"{'demo (end to end)':<22}{np.median(firsts):>11.2f}{np.median(seconds):>12.2f}  "
-                  "python -m jaxmpc demo; second run with the first's persistent cache")
-            continue
-        try:
-            results = [run_case(name) for _ in range(args.repeats)]
-        except RuntimeError as error:
-            print(f"{name:<22}  failed: {str(error).strip().splitlines()[-1]}", flush=True)
-            continue
-        first = np.median([r["first"] for r in results])
-        second = np.median([r.get("second", np.nan) for r in results])
-        notes = []
-        if "jax" in results[0]:
-            notes.append(f"import jax alone {np.median([r['jax'] for r in results]):.2f} s, "
-                         f"ml_dtypes {results[0]['ml_dtypes']}")
-        if "peer" in results[0]:
-            notes.append(f"scipy {1e3 * np.median([r['peer'] for r in results]):.2f} ms")
-        if "setup" in results[0]:
-            notes.append(f"closed_loop_objective itself {np.median([r['setup'] for r in results]):.2f} s, "
-                         f"J = {results[0]['value']:.10g}")
-        if name.endswith("study"):
-            notes.append(f"whole process {np.median([r['process'] for r in results]):.2f} s")
-        print(f"{name:<22}{first:>11.2f}{second:>12.3f}  {', '.join(notes)}", flush=True)
-
+        print(report(name, [r[name] for r in rounds]))
+    if {"hard_study", "daqp_study"} <= set(cases):
+        compare_studies(rounds)
 
 if __name__ == "__main__":
     main()
