@@ -26,12 +26,17 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
+import time
 import warnings
 from importlib.metadata import version
 
 import jax
+import numpy as np
 
-from . import _batching, _linalg, _programs
+from . import _batching, _eager, _linalg, _programs
+
+
+EAGER_SECONDS = 0.2  # NumPy evaluation of a one-problem signature, in all, before it is compiled
 
 
 def fast_compile_options(backend: str = "cpu", level: int = 0) -> dict:
@@ -76,6 +81,7 @@ class _FastCompiled:
         functools.update_wrapper(self, fun, updated=())  # name and docs; not fun's __dict__
         self._fun = _for_one_problem(fun) if one_problem else fun
         self._level, self._jit_kwargs, self._by_backend = level, jit_kwargs, {}
+        self._one_problem, self._evaluating = one_problem, {}  # signature -> seconds spent evaluating it
         # Inside another trace the function is traced as that trace is, for one problem
         # or not. JAX caches traces by function, so the two are different functions.
         self._nested = {False: jax.jit(fun, **jit_kwargs), True: jax.jit(_for_one_problem(fun), **jit_kwargs)}
@@ -99,7 +105,34 @@ class _FastCompiled:
             inline = _batching.vmap_trace(jax.tree_util.tree_leaves((args, kwargs))) is not None
             return (self._inline if inline else self._nested)[_linalg.tracing_one_problem()](*args, **kwargs)
         out = _programs.stored_call(self._fun, self._jit_kwargs, self._options(), args, kwargs)
+        if out is NotImplemented and self._one_problem:
+            out = self._evaluated(args, kwargs)
         return self._jitted()(*args, **kwargs) if out is NotImplemented else out
+
+    def _evaluated(self, args, kwargs):
+        """The call evaluated by NumPy from its traced program (:mod:`jaxmpc._eager`)
+        without compiling it, while the evaluations of its argument signature (shapes
+        and dtypes, static arguments) have taken less than ``EAGER_SECONDS`` in all;
+        ``NotImplemented`` after that, or for a program with an operation that has no
+        NumPy rule: then it is compiled. A design called once answers without XLA's
+        compile; one called in a loop is compiled after a few calls."""
+        start = time.perf_counter()
+        static_args, static_kwargs, dynamic = _programs.split_static(self._fun, self._jit_kwargs, args, kwargs)
+        leaves, tree = jax.tree_util.tree_flatten(dynamic)
+        try:
+            signature = (tree, tuple(static_args.items()), tuple(sorted(static_kwargs.items())),
+                         tuple((np.shape(v), np.result_type(v)) for v in leaves))
+            spent = self._evaluating.setdefault(signature, 0.0)
+        except TypeError:  # an unhashable static argument or a leaf without a dtype: jit says what is wrong
+            return NotImplemented
+        if spent >= EAGER_SECONDS:
+            return NotImplemented
+        traced = self._jitted().trace(*args, **kwargs)
+        out = None
+        if traced.in_tree == tree and len(traced.jaxpr.in_avals) == len(leaves):
+            out = _eager.evaluate(traced.jaxpr, leaves)
+        self._evaluating[signature] = spent + time.perf_counter() - start if out is not None else EAGER_SECONDS
+        return NotImplemented if out is None else jax.tree_util.tree_unflatten(traced.out_tree, jax.device_put(out))
 
     def __getattr__(self, name):  # lower, trace, eval_shape, ... of the jitted function
         return getattr(self._jitted(), name)

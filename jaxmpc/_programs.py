@@ -20,6 +20,7 @@ import contextvars
 import enum
 import functools
 import hashlib
+import inspect
 import os
 import pathlib
 import pickle
@@ -107,6 +108,26 @@ def _key(fun, static, leaves, in_tree, options):
     return hashlib.sha256(text.encode()).hexdigest()
 
 
+def split_static(fun, jit_kwargs: dict, args: tuple, kwargs: dict):
+    """(static positional arguments by position, static keyword arguments, the dynamic
+    (args, kwargs)) of a call of ``jax.jit(fun, **jit_kwargs)``: ``static_argnums``, and
+    ``static_argnames`` whether given by keyword or by position, as ``jax.jit`` reads them."""
+    names, nums = jit_kwargs.get("static_argnames", ()), jit_kwargs.get("static_argnums", ())
+    names = (names,) if isinstance(names, str) else tuple(names)
+    nums = {nums} if isinstance(nums, int) else set(nums)
+    try:
+        positional = [p.name for p in inspect.signature(fun).parameters.values()
+                      if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
+    except (TypeError, ValueError):  # no signature: names are keywords alone
+        positional = []
+    nums |= {i for i, name in enumerate(positional) if name in names}
+    static_args = {i: a for i, a in enumerate(args) if i in nums}
+    static_kwargs = {k: v for k, v in kwargs.items() if k in names}
+    dynamic = (tuple(a for i, a in enumerate(args) if i not in nums),
+               {k: v for k, v in kwargs.items() if k not in names})
+    return static_args, static_kwargs, dynamic
+
+
 def stored_call(fun, jit_kwargs: dict, options: dict, args: tuple, kwargs: dict):
     """``fun(*args, **kwargs)`` through its stored program (exported first if there is
     none yet), or ``NotImplemented`` where the call does not qualify (no folder set, an
@@ -115,13 +136,7 @@ def stored_call(fun, jit_kwargs: dict, options: dict, args: tuple, kwargs: dict)
     folder = FOLDER.get()
     if folder is None or set(jit_kwargs) - {"static_argnames", "static_argnums"}:
         return NotImplemented
-    names, nums = jit_kwargs.get("static_argnames", ()), jit_kwargs.get("static_argnums", ())
-    names = (names,) if isinstance(names, str) else tuple(names)
-    nums = (nums,) if isinstance(nums, int) else tuple(nums)
-    static_args = {i: a for i, a in enumerate(args) if i in nums}
-    static_kwargs = {k: v for k, v in kwargs.items() if k in names}
-    dynamic = (tuple(a for i, a in enumerate(args) if i not in nums),
-               {k: v for k, v in kwargs.items() if k not in names})
+    static_args, static_kwargs, dynamic = split_static(fun, jit_kwargs, args, kwargs)
     leaves, in_tree = jax.tree_util.tree_flatten(dynamic)
     try:
         key = _key(fun, (static_args, static_kwargs), leaves, in_tree, options)

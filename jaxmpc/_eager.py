@@ -1,0 +1,365 @@
+"""A one-problem program's first call evaluated by NumPy, without compiling it.
+
+A design (``mpc_design``, ``dare``, ``kalman_predictor``, ...) is usually called once per
+plant and tuning, and XLA's compile of its program (lowering, passes, code generation)
+takes most of that call. :func:`evaluate` runs the program's traced jaxpr instead,
+equation by equation, with NumPy and LAPACK: the same operations in the same order, so
+the same results to rounding. :class:`jaxmpc._compile.jit` does so on the first call of
+each argument signature of its ``one_problem`` programs and compiles from the second
+(a design called in a loop then runs compiled). A program with an operation outside
+:data:`RULES` (or a form of one that is not covered, see :func:`supported`) is compiled
+as before.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg
+from jax.extend import core
+from jax.lax import GatherScatterMode
+
+
+def _elementwise(fn):
+    return lambda eqn, *x: fn(*x)
+
+
+def _logical(logical, bitwise):
+    return lambda eqn, *x: (logical if x[0].dtype == np.bool_ else bitwise)(*x)
+
+
+def _div(eqn, x, y):
+    if np.issubdtype(x.dtype, np.integer):  # rounds towards zero, as C and XLA do
+        q = np.floor_divide(x, y)
+        return np.where((q < 0) & (q * y != x), q + 1, q)
+    return np.divide(x, y)
+
+
+def _select_n(eqn, which, *cases):
+    if len(cases) == 2:
+        return np.where(which, cases[1], cases[0])
+    return np.choose(np.asarray(which, int), np.broadcast_arrays(*cases))
+
+
+def _iota(eqn):
+    p = eqn.params
+    shape = [1] * len(p["shape"])
+    shape[p["dimension"]] = p["shape"][p["dimension"]]
+    return np.broadcast_to(np.arange(p["shape"][p["dimension"]], dtype=p["dtype"]).reshape(shape), p["shape"])
+
+
+def _broadcast_in_dim(eqn, x):
+    p = eqn.params
+    shape = [1] * len(p["shape"])
+    for axis, dim in zip(p["broadcast_dimensions"], x.shape):
+        shape[axis] = dim
+    return np.broadcast_to(x.reshape(shape), p["shape"])
+
+
+def _pad(eqn, x, value):
+    for axis, (low, high, interior) in enumerate(eqn.params["padding_config"]):
+        n = x.shape[axis]
+        if interior and n > 1:
+            spread = np.full(x.shape[:axis] + (n + (n - 1) * interior,) + x.shape[axis + 1:], value, x.dtype)
+            spread[(slice(None),) * axis + (slice(None, None, interior + 1),)] = x
+            x = spread
+        width = [(0, 0)] * x.ndim
+        width[axis] = (max(low, 0), max(high, 0))
+        x = np.pad(x, width, constant_values=value)
+        stop = x.shape[axis] - max(-high, 0)
+        x = x[(slice(None),) * axis + (slice(max(-low, 0), stop),)]
+    return x
+
+
+def _slice(eqn, x):
+    p = eqn.params
+    strides = p["strides"] or (1,) * x.ndim
+    return x[tuple(slice(a, b, s) for a, b, s in zip(p["start_indices"], p["limit_indices"], strides))]
+
+
+def _starts(x_shape, sizes, starts):
+    return tuple(int(min(max(int(s), 0), n - k)) for n, k, s in zip(x_shape, sizes, starts))
+
+
+def _dynamic_slice(eqn, x, *starts):
+    sizes = eqn.params["slice_sizes"]
+    at = _starts(x.shape, sizes, starts)
+    return x[tuple(slice(a, a + k) for a, k in zip(at, sizes))]
+
+
+def _dynamic_update_slice(eqn, x, update, *starts):
+    at = _starts(x.shape, update.shape, starts)
+    out = np.array(x)
+    out[tuple(slice(a, a + k) for a, k in zip(at, update.shape))] = update
+    return out
+
+
+def _reduce(fn, initial=None):
+    def rule(eqn, x):
+        if initial is None:
+            return fn(x, axis=tuple(eqn.params["axes"]))
+        start = initial(x.dtype)
+        return fn(x, axis=tuple(eqn.params["axes"]), initial=start)
+    return rule
+
+
+def _lowest(dtype):
+    if dtype == np.bool_:
+        return False
+    return -np.inf if np.issubdtype(dtype, np.inexact) else np.iinfo(dtype).min
+
+
+def _highest(dtype):
+    if dtype == np.bool_:
+        return True
+    return np.inf if np.issubdtype(dtype, np.inexact) else np.iinfo(dtype).max
+
+
+def _arg(fn):
+    return lambda eqn, x: fn(x, axis=eqn.params["axes"][0]).astype(eqn.params["index_dtype"])
+
+
+def _cumulative(fn):
+    def rule(eqn, x):
+        axis = eqn.params["axis"]
+        if eqn.params["reverse"]:
+            return np.flip(fn(np.flip(x, axis), axis=axis), axis)
+        return fn(x, axis=axis)
+    return rule
+
+
+def _dot_general(eqn, x, y):
+    (x_contract, y_contract), (x_batch, y_batch) = eqn.params["dimension_numbers"]
+    letters = iter("abcdefghijklmnopqrstuvwxyz")
+    x_sub, y_sub = [None] * x.ndim, [None] * y.ndim
+    for i, j in zip(x_batch, y_batch):
+        x_sub[i] = y_sub[j] = next(letters)
+    for i, j in zip(x_contract, y_contract):
+        x_sub[i] = y_sub[j] = next(letters)
+    x_sub = [s or next(letters) for s in x_sub]
+    y_sub = [s or next(letters) for s in y_sub]
+    out = ([x_sub[i] for i in x_batch] + [s for i, s in enumerate(x_sub) if i not in x_batch + x_contract]
+           + [s for j, s in enumerate(y_sub) if j not in y_batch + y_contract])
+    return np.einsum(f"{''.join(x_sub)},{''.join(y_sub)}->{''.join(out)}", x, y)
+
+
+def _per_matrix(fn, *arrays):
+    """``fn`` on each matrix of the ``arrays`` (leading axes shared), stacked; ``fn``'s
+    result has the shape of the last array's matrices."""
+    batch = arrays[0].shape[:-2]
+    flat = [a.reshape((-1,) + a.shape[-2:]) for a in arrays]
+    outs = [fn(*(a[i] for a in flat)) for i in range(flat[0].shape[0])]
+    return np.stack(outs).reshape(batch + outs[0].shape) if outs else np.zeros(arrays[-1].shape, arrays[-1].dtype)
+
+
+def _cholesky(eqn, x):
+    """Lower factor (its upper triangle is not read: the caller takes ``tril``), NaN
+    where the matrix is not positive definite, as JAX's CPU lowering."""
+    def one(a):
+        try:
+            return np.linalg.cholesky(a)
+        except np.linalg.LinAlgError:
+            return np.full_like(a, np.nan)
+    return _per_matrix(one, x)
+
+
+def _qr(eqn, x):
+    return list(np.linalg.qr(x, mode="complete" if eqn.params["full_matrices"] else "reduced"))
+
+
+def _triangular_solve(eqn, a, b):
+    """op(a) x = b (or x op(a) = b) by BLAS ``trsm``, which, like XLA, substitutes
+    through a zero pivot (inf / NaN) where LAPACK's solvers stop."""
+    p = eqn.params
+    trsm = scipy.linalg.get_blas_funcs("trsm", (a, b))
+    return _per_matrix(lambda a, b: trsm(1.0, a, b, side=0 if p["left_side"] else 1, lower=p["lower"],
+                                         trans_a=1 if p["transpose_a"] else 0, diag=p["unit_diagonal"]), a, b)
+
+
+def _gather(eqn, x, index):
+    """Whole rows on the leading axes (the form :func:`_gather_supported` admits)."""
+    k = index.shape[-1]
+    index = [np.clip(index[..., i], 0, x.shape[i] - 1) for i in range(k)]  # CLIP and PROMISE_IN_BOUNDS alike
+    return x[tuple(index)]
+
+
+def _gather_supported(eqn):
+    p, (x, index) = eqn.params, (v.aval for v in eqn.invars)
+    n = p["dimension_numbers"]
+    k = index.shape[-1]
+    return (not n.operand_batching_dims and tuple(n.collapsed_slice_dims) == tuple(range(k))
+            and tuple(n.start_index_map) == tuple(range(k)) and tuple(p["slice_sizes"]) == (1,) * k + x.shape[k:]
+            and tuple(n.offset_dims) == tuple(range(index.ndim - 1, index.ndim - 1 + x.ndim - k))
+            and p["mode"] != GatherScatterMode.FILL_OR_DROP)
+
+
+def _scatter(add):
+    def rule(eqn, x, index, update):
+        n = eqn.params["dimension_numbers"]
+        out = np.array(x)
+        if n.inserted_window_dims:  # rows: each index row addresses axes 0..k-1; out of range is dropped
+            k = index.shape[-1]
+            flat = index.reshape(-1, k)
+            rows = update.reshape((-1,) + update.shape[index.ndim - 1:])
+            keep = np.all((flat >= 0) & (flat < np.array(x.shape[:k])), axis=1)
+            at = tuple(flat[keep].T)
+            if add:
+                np.add.at(out, at, rows[keep])
+            else:
+                out[at] = rows[keep]
+            return out
+        # one window at the offsets ``index``, dropped whole if it does not fit
+        at = [int(i) for i in index]
+        if all(0 <= a <= m - u for a, m, u in zip(at, x.shape, update.shape)):
+            window = tuple(slice(a, a + u) for a, u in zip(at, update.shape))
+            out[window] = out[window] + update if add else update
+        return out
+    return rule
+
+
+def _scatter_supported(eqn):
+    p, (x, index, update) = eqn.params, (v.aval for v in eqn.invars)
+    n = p["dimension_numbers"]
+    if n.operand_batching_dims or p["mode"] not in (GatherScatterMode.FILL_OR_DROP,
+                                                    GatherScatterMode.PROMISE_IN_BOUNDS):
+        return False
+    k = index.shape[-1] if index.ndim else 0
+    if n.inserted_window_dims:
+        return (tuple(n.inserted_window_dims) == tuple(range(k)) and tuple(n.scatter_dims_to_operand_dims)
+                == tuple(range(k)) and tuple(n.update_window_dims) == tuple(range(index.ndim - 1, update.ndim))
+                and update.shape[index.ndim - 1:] == x.shape[k:])
+    return (index.ndim == 1 and tuple(n.scatter_dims_to_operand_dims) == tuple(range(x.ndim))
+            and tuple(n.update_window_dims) == tuple(range(x.ndim)) and update.ndim == x.ndim)
+
+
+def _call(name):
+    return lambda eqn, *x: _run_closed(eqn.params[name], x)
+
+
+def _while(eqn, *x):
+    p = eqn.params
+    cond_consts, body_consts = x[:p["cond_nconsts"]], x[p["cond_nconsts"]:p["cond_nconsts"] + p["body_nconsts"]]
+    carry = list(x[p["cond_nconsts"] + p["body_nconsts"]:])
+    while _run_closed(p["cond_jaxpr"], cond_consts + tuple(carry))[0]:
+        carry = _run_closed(p["body_jaxpr"], body_consts + tuple(carry))
+    return carry
+
+
+def _scan(eqn, *x):
+    p = eqn.params
+    consts, carry, xs = x[:p["num_consts"]], list(x[p["num_consts"]:p["num_consts"] + p["num_carry"]]), \
+        x[p["num_consts"] + p["num_carry"]:]
+    ys = []
+    steps = range(p["length"] - 1, -1, -1) if p["reverse"] else range(p["length"])
+    for i in steps:
+        out = _run_closed(p["jaxpr"], consts + tuple(carry) + tuple(a[i] for a in xs))
+        carry, y = out[:p["num_carry"]], out[p["num_carry"]:]
+        ys.append(y)
+    if p["reverse"]:
+        ys.reverse()
+    stacked = [np.stack(column) if ys else np.zeros(v.aval.shape, v.aval.dtype)
+               for column, v in zip(zip(*ys) if ys else [()] * (len(eqn.outvars) - p["num_carry"]),
+                                    eqn.outvars[p["num_carry"]:])]
+    return list(carry) + stacked
+
+
+def _cond(eqn, index, *x):
+    branches = eqn.params["branches"]
+    return _run_closed(branches[int(np.clip(index, 0, len(branches) - 1))], x)
+
+
+_identity = _elementwise(lambda x: x)
+
+RULES = {
+    "abs": _elementwise(np.abs), "neg": _elementwise(np.negative), "sign": _elementwise(np.sign),
+    "floor": _elementwise(np.floor), "ceil": _elementwise(np.ceil), "is_finite": _elementwise(np.isfinite),
+    "exp": _elementwise(np.exp), "log": _elementwise(np.log), "sqrt": _elementwise(np.sqrt),
+    "rsqrt": _elementwise(lambda x: 1 / np.sqrt(x)), "log1p": _elementwise(np.log1p),
+    "expm1": _elementwise(np.expm1), "tanh": _elementwise(np.tanh), "square": _elementwise(np.square),
+    "not": _logical(np.logical_not, np.invert),
+    "add": _elementwise(np.add), "sub": _elementwise(np.subtract), "mul": _elementwise(np.multiply),
+    "div": _div, "rem": _elementwise(np.fmod), "pow": _elementwise(np.power),
+    "max": _elementwise(np.maximum), "min": _elementwise(np.minimum),
+    "eq": _elementwise(np.equal), "ne": _elementwise(np.not_equal), "lt": _elementwise(np.less),
+    "le": _elementwise(np.less_equal), "gt": _elementwise(np.greater), "ge": _elementwise(np.greater_equal),
+    "and": _logical(np.logical_and, np.bitwise_and), "or": _logical(np.logical_or, np.bitwise_or),
+    "xor": _logical(np.logical_xor, np.bitwise_xor),
+    "integer_pow": lambda eqn, x: np.power(x, eqn.params["y"]),
+    "select_n": _select_n, "clamp": _elementwise(lambda lo, x, hi: np.minimum(np.maximum(x, lo), hi)),
+    "convert_element_type": lambda eqn, x: x.astype(eqn.params["new_dtype"]),
+    "iota": _iota, "broadcast_in_dim": _broadcast_in_dim,
+    "reshape": lambda eqn, x: np.reshape(x, eqn.params["new_sizes"]),
+    "squeeze": lambda eqn, x: np.squeeze(x, axis=tuple(eqn.params["dimensions"])),
+    "transpose": lambda eqn, x: np.transpose(x, eqn.params["permutation"]),
+    "concatenate": lambda eqn, *x: np.concatenate(x, axis=eqn.params["dimension"]),
+    "stack": lambda eqn, *x: np.stack(x, axis=eqn.params["axis"]),
+    "tile": lambda eqn, x: np.tile(x, eqn.params["reps"]),
+    "split": lambda eqn, x: np.split(x, np.cumsum(eqn.params["sizes"])[:-1], axis=eqn.params["axis"]),
+    "pad": _pad, "slice": _slice, "dynamic_slice": _dynamic_slice, "dynamic_update_slice": _dynamic_update_slice,
+    "reduce_sum": _reduce(np.sum), "reduce_prod": _reduce(np.prod), "reduce_max": _reduce(np.max, _lowest),
+    "reduce_min": _reduce(np.min, _highest), "reduce_and": _reduce(np.all), "reduce_or": _reduce(np.any),
+    "argmax": _arg(np.argmax), "argmin": _arg(np.argmin),
+    "cumsum": _cumulative(np.cumsum), "cumprod": _cumulative(np.cumprod),
+    "cummax": _cumulative(np.maximum.accumulate), "cummin": _cumulative(np.minimum.accumulate),
+    "dot_general": _dot_general, "cholesky": _cholesky, "qr": _qr, "triangular_solve": _triangular_solve,
+    "gather": _gather, "scatter": _scatter(False), "scatter-add": _scatter(True), "scatter_add": _scatter(True),
+    "stop_gradient": _identity, "copy": _identity, "copy_p": _identity,
+    "optimization_barrier": lambda eqn, *x: list(x),
+    "jit": _call("jaxpr"), "pjit": _call("jaxpr"), "closed_call": _call("call_jaxpr"),
+    "custom_jvp_call": _call("call_jaxpr"), "custom_vjp_call": _call("call_jaxpr"),
+    "custom_vmap_call": _call("call"), "while": _while, "scan": _scan, "cond": _cond,
+}
+
+_SUPPORTED_FORM = {
+    "gather": _gather_supported, "scatter": _scatter_supported, "scatter-add": _scatter_supported,
+    "scatter_add": _scatter_supported,
+    "qr": lambda eqn: not eqn.params["pivoting"],
+    "reshape": lambda eqn: eqn.params.get("dimensions") is None,
+}
+
+
+def supported(jaxpr) -> bool:
+    """Whether every equation of ``jaxpr`` (and of the jaxprs inside it) has a rule, in
+    a covered form, with real (not complex) values."""
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name not in RULES or not _SUPPORTED_FORM.get(eqn.primitive.name, lambda e: True)(eqn):
+            return False
+        if any(np.issubdtype(v.aval.dtype, np.complexfloating) for v in eqn.outvars if hasattr(v.aval, "dtype")):
+            return False
+        if not all(supported(sub) for sub in core.jaxprs_in_params(eqn.params)):
+            return False
+    return True
+
+
+def _run(jaxpr, consts, args):
+    env = {}
+
+    def read(v):
+        return np.asarray(v.val, v.aval.dtype) if isinstance(v, core.Literal) else env[v]
+
+    for v, x in zip(jaxpr.constvars, consts):
+        env[v] = np.asarray(x)
+    for v, x in zip(jaxpr.invars, args):
+        env[v] = x
+    for eqn in jaxpr.eqns:
+        outs = RULES[eqn.primitive.name](eqn, *(read(v) for v in eqn.invars))
+        if not eqn.primitive.multiple_results:
+            outs = [outs]
+        for v, x in zip(eqn.outvars, outs):
+            env[v] = np.asarray(x, v.aval.dtype)  # NumPy's result in the equation's dtype
+    return [read(v) for v in jaxpr.outvars]
+
+
+def _run_closed(closed, args):
+    return _run(closed.jaxpr, closed.consts, tuple(args))
+
+
+def evaluate(closed, args):
+    """The outputs of the ``ClosedJaxpr`` ``closed`` on ``args`` (flat, in its input
+    order), computed by NumPy, or None where :func:`supported` says it has an
+    operation without a rule. Floating-point exceptions give inf and NaN silently, as
+    in XLA."""
+    if not supported(closed.jaxpr):
+        return None
+    args = [np.asarray(x, v.aval.dtype) for x, v in zip(args, closed.jaxpr.invars)]
+    with np.errstate(all="ignore"):
+        return _run_closed(closed, args)
