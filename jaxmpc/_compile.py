@@ -15,7 +15,9 @@ a one-problem call never notices (figures in benchmarks/RESULTS.md).
 :func:`jit` is ``jax.jit`` with those options on CPU, given per program (as
 ``compiler_options``), so no global setting changes: jaxmpc's own entry points
 compile with it (level 0 for one-problem calls and designs, level 1 for studies and
-tuning objectives), and a user may wrap a closed loop in it. :func:`fast_compile_flags`
+tuning objectives), and a user may wrap a closed loop in it. A one-problem program's
+first calls on a signature are not compiled but evaluated by NumPy
+(:mod:`jaxmpc._eager`) until they have taken ``EAGER_SECONDS``. :func:`fast_compile_flags`
 is the same as XLA_FLAGS, for processes that compile only small programs (the test
 suite). :func:`compilation_cache` is the scoped opt-in to JAX's persistent cache,
 which the command line turns on by default.
