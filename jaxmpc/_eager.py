@@ -4,11 +4,11 @@ A design (``mpc_design``, ``dare``, ``kalman_predictor``, ...) is usually called
 plant and tuning, and XLA's compile of its program (lowering, passes, code generation)
 takes most of that call. :func:`evaluate` runs the program's traced jaxpr instead,
 equation by equation, with NumPy and LAPACK: the same operations in the same order, so
-the same results to rounding. :class:`jaxmpc._compile.jit` does so on the first call of
-each argument signature of its ``one_problem`` programs and compiles from the second
-(a design called in a loop then runs compiled). A program with an operation outside
-:data:`RULES` (or a form of one that is not covered, see :func:`supported`) is compiled
-as before.
+the same results to rounding. :func:`jaxmpc._compile.jit` does so for its
+``one_problem`` programs on the first calls of each argument signature, until they have
+taken ``EAGER_SECONDS`` in all, and then compiles (a design called in a loop runs
+compiled after a few calls). A program with an operation outside :data:`RULES` (or a
+form of one that is not covered, see :func:`supported`) is compiled as before.
 """
 
 from __future__ import annotations
