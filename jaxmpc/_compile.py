@@ -38,7 +38,10 @@ import numpy as np
 from . import _batching, _eager, _linalg, _programs
 
 
-EAGER_SECONDS = 0.2  # NumPy evaluation of a one-problem signature, in all, before it is compiled
+# How long a one-problem signature's NumPy evaluations may take, in all, before it is
+# compiled: a budget of the order of one compile, so that a loop of calls never pays
+# much more than twice what compiling at once would have cost.
+EAGER_SECONDS = 0.2
 
 
 def fast_compile_options(backend: str = "cpu", level: int = 0) -> dict:

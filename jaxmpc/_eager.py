@@ -304,10 +304,16 @@ RULES = {
     "gather": _gather, "scatter": _scatter(False), "scatter-add": _scatter(True), "scatter_add": _scatter(True),
     "stop_gradient": _identity, "copy": _identity, "copy_p": _identity,
     "optimization_barrier": lambda eqn, *x: list(x),
-    "jit": _call("jaxpr"), "pjit": _call("jaxpr"), "closed_call": _call("call_jaxpr"),
-    "custom_jvp_call": _call("call_jaxpr"), "custom_vjp_call": _call("call_jaxpr"),
-    "custom_vmap_call": _call("call"), "while": _while, "scan": _scan, "cond": _cond,
+    "while": _while, "scan": _scan, "cond": _cond,
 }
+# Calls of a jaxpr, by the parameter that holds it (as this JAX names it).
+_CALLS = {"jit": "jaxpr", "pjit": "jaxpr", "closed_call": "call_jaxpr", "custom_jvp_call": "call_jaxpr",
+          "custom_vjp_call": "call_jaxpr", "custom_vmap_call": "call"}
+RULES.update({name: _call(param) for name, param in _CALLS.items()})
+# The parameters each higher-order rule reads: another JAX that names them otherwise is compiled.
+_PARAMS = {"while": ("cond_jaxpr", "body_jaxpr", "cond_nconsts", "body_nconsts"),
+           "scan": ("jaxpr", "num_consts", "num_carry", "length", "reverse"), "cond": ("branches",),
+           **{name: (param,) for name, param in _CALLS.items()}}
 
 _SUPPORTED_FORM = {
     "gather": _gather_supported, "scatter": _scatter_supported, "scatter-add": _scatter_supported,
@@ -321,7 +327,9 @@ def supported(jaxpr) -> bool:
     """Whether every equation of ``jaxpr`` (and of the jaxprs inside it) has a rule, in
     a covered form, with real (not complex) values."""
     for eqn in jaxpr.eqns:
-        if eqn.primitive.name not in RULES or not _SUPPORTED_FORM.get(eqn.primitive.name, lambda e: True)(eqn):
+        name = eqn.primitive.name
+        if (name not in RULES or not all(k in eqn.params for k in _PARAMS.get(name, ()))
+                or not _SUPPORTED_FORM.get(name, lambda e: True)(eqn)):
             return False
         if any(np.issubdtype(v.aval.dtype, np.complexfloating) for v in eqn.outvars if hasattr(v.aval, "dtype")):
             return False

@@ -18,7 +18,7 @@ from .kkt import dual_residual, primal_infeasible, solution
 from .scaling import scaled
 from .types import QPSetup, QPWorkingSet, empty_working_set
 
-DUAL_STEPS = 4  # the step cap, per variable (random dense QPs with about n active rows take up to 3.8n)
+DUAL_STEPS = 4  # the step cap, per variable: above the steps random dense QPs take from cold (RESULTS.md)
 
 
 class _Phase(IntEnum):
