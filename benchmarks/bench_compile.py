@@ -57,7 +57,7 @@ import numpy as np
 """
 
 CASES = {}
-README_JIT = "(lambda f: jm.jit(f, level=0))"  # the jit the README's closed loop is compiled with
+README_JIT = "(lambda f: jm.jit(f, level=0, split_batch=True))"  # the jit the README's closed loop is compiled with
 
 
 def case(name):

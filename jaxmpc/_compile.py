@@ -35,7 +35,7 @@ from importlib.metadata import version
 import jax
 import numpy as np
 
-from . import _batching, _eager, _linalg, _programs
+from . import _batching, _eager, _linalg, _programs, _split
 
 
 # How long a one-problem signature's NumPy evaluations may take, in all, before it is
@@ -82,10 +82,11 @@ class _FastCompiled:
     itself. With ``one_problem`` its own top-level program is traced for one problem
     (:func:`jaxmpc._linalg.one_problem`)."""
 
-    def __init__(self, fun, level, one_problem, jit_kwargs):
+    def __init__(self, fun, level, one_problem, split_batch, jit_kwargs):
         functools.update_wrapper(self, fun, updated=())  # name and docs; not fun's __dict__
         self._fun = _for_one_problem(fun) if one_problem else fun
         self._level, self._jit_kwargs, self._by_backend = level, jit_kwargs, {}
+        self._split_batch = split_batch
         self._one_problem, self._evaluating = one_problem, {}  # signature -> seconds spent evaluating it
         # Inside another trace the function is traced as that trace is, for one problem
         # or not. JAX caches traces by function, so the two are different functions.
@@ -109,10 +110,47 @@ class _FastCompiled:
             # inline, its solver phases see the batch at once (_batching.custom_vmap).
             inline = _batching.vmap_trace(jax.tree_util.tree_leaves((args, kwargs))) is not None
             return (self._inline if inline else self._nested)[_linalg.tracing_one_problem()](*args, **kwargs)
-        out = _programs.stored_call(self._fun, self._jit_kwargs, self._options(), args, kwargs)
+        out = self._split_call(args, kwargs) if self._split_batch else NotImplemented
+        if out is NotImplemented:
+            out = _programs.stored_call(self._fun, self._jit_kwargs, self._options(), args, kwargs)
         if out is NotImplemented and self._one_problem:
             out = self._evaluated(args, kwargs)
         return self._jitted()(*args, **kwargs) if out is NotImplemented else out
+
+    def _split_call(self, args, kwargs):
+        """The call with its batch split into one part per core, the parts run at once
+        on threads (:mod:`jaxmpc._split`); ``NotImplemented`` (the call goes whole) on
+        one core, off CPU, on several devices or processes, or for a batch of one."""
+        static_args, static_kwargs, _ = _programs.split_static(self._fun, self._jit_kwargs, args, kwargs)
+        chosen = self._split_batch
+        split = [i for i in range(len(args)) if i not in static_args and (chosen is True or i in chosen)]
+        names = [k for k in kwargs if k not in static_kwargs and chosen is True]
+        size = _split.batch_size([(f"argument {i}", args[i]) for i in split] +
+                                 [(f"argument {k!r}", kwargs[k]) for k in names])
+        parts = _split.cores()
+        if (size is None or size < 2 or parts < 2 or jax.default_backend() != "cpu" or jax.device_count() != 1
+                or jax.process_count() != 1 or not _split.plain([args[i] for i in split] + [kwargs[k] for k in names])):
+            return NotImplemented
+        calls = []
+        for members in _split.part_indices(size, parts):
+            part_args = [_split.take(a, members) if i in split else a for i, a in enumerate(args)]
+            part_kwargs = {k: _split.take(v, members) if k in names else v for k, v in kwargs.items()}
+            calls.append((tuple(part_args), part_kwargs))
+        # Placed here, under this thread's settings (enable_x64 is thread-local), not the workers'.
+        dynamics = jax.device_put([_programs.split_static(self._fun, self._jit_kwargs, *call)[2] for call in calls])
+        program = _programs.stored_program(self._fun, self._jit_kwargs, self._options(), *calls[0])
+        if program is NotImplemented:
+            compiled = self._jitted().trace(*calls[0][0], **calls[0][1]).lower().compile()
+
+            def run(dynamic):
+                return compiled(*dynamic[0], **dynamic[1])
+        else:
+            stored, out_tree, leaves = program
+            compiled = stored.trace(*leaves).lower().compile()
+
+            def run(dynamic):
+                return jax.tree_util.tree_unflatten(out_tree, compiled(*jax.tree_util.tree_leaves(dynamic)))
+        return _split.joined(_split.run_parts(run, dynamics), size)
 
     def _evaluated(self, args, kwargs):
         """The call evaluated by NumPy from its traced program (:mod:`jaxmpc._eager`)
@@ -143,7 +181,8 @@ class _FastCompiled:
         return getattr(self._jitted(), name)
 
 
-def jit(fun=None, /, *, level: int | None = 1, one_problem: bool = False, **jit_kwargs):
+def jit(fun=None, /, *, level: int | None = 1, one_problem: bool = False, split_batch: bool | tuple = False,
+        **jit_kwargs):
     """``jax.jit(fun, **jit_kwargs)`` compiled on CPU with :func:`fast_compile_options`
     at LLVM optimisation ``level``: 1 (the default) shortens the compile of jaxmpc's
     closed loops at the same run speed; 0 shortens it again and runs them several times
@@ -154,21 +193,32 @@ def jit(fun=None, /, *, level: int | None = 1, one_problem: bool = False, **jit_
     many members inside (a design, one QP): called outside any transformation, its
     program then writes jaxmpc's small products and solves as single ``dot`` and LAPACK
     calls, which trace, lower and compile in fewer operations than the forms that
-    ``vmap`` wants (:func:`jaxmpc._linalg.one_problem`). Usable as a decorator, with
-    or without arguments.
+    ``vmap`` wants (:func:`jaxmpc._linalg.one_problem`). ``split_batch`` says that
+    ``fun`` maps axis 0 of its arguments to axis 0 of its outputs member by member (a
+    ``jax.vmap``): ``True`` for every non-static argument, or a tuple of the positions of
+    those that carry the batch (the others go whole to each part). A top-level call on a
+    CPU with several cores then runs one part of the batch per core, at once, from one
+    compiled program (:mod:`jaxmpc._split`). Usable as a decorator, with or without
+    arguments.
 
     >>> import jax.numpy as jnp
     >>> double = jit(lambda x: 2 * x)
     >>> int(double(jnp.int32(21)))
     42
     """
+    if not (isinstance(split_batch, bool) or isinstance(split_batch, tuple) and all(
+            isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in split_batch)):
+        raise ValueError(f"split_batch must be True, False or a tuple of argument positions, got {split_batch!r}")
     if fun is None:
-        return functools.partial(jit, level=level, one_problem=one_problem, **jit_kwargs)
+        return functools.partial(jit, level=level, one_problem=one_problem, split_batch=split_batch, **jit_kwargs)
+    for name, value in (("one_problem", one_problem), ("split_batch", split_batch)):
+        if level is None and value:
+            raise ValueError(f"{name} needs a level (0 or 1): with level=None, jit is plain jax.jit")
+    if one_problem and split_batch:
+        raise ValueError("split_batch is for a batched function, one_problem for one problem: give one of them")
     if level is None:
-        if one_problem:
-            raise ValueError("one_problem needs a level (0 or 1): with level=None, jit is plain jax.jit")
         return jax.jit(fun, **jit_kwargs)
-    return _FastCompiled(fun, int(level), one_problem, jit_kwargs)
+    return _FastCompiled(fun, int(level), one_problem, split_batch, jit_kwargs)
 
 
 def stable(factory):

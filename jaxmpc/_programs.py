@@ -133,6 +133,16 @@ def stored_call(fun, jit_kwargs: dict, options: dict, args: tuple, kwargs: dict)
     none yet), or ``NotImplemented`` where the call does not qualify (no folder set, an
     undescribable function or static argument, several devices or processes, or a
     program that ``jax.export`` cannot hold)."""
+    program = stored_program(fun, jit_kwargs, options, args, kwargs)
+    if program is NotImplemented:
+        return NotImplemented
+    call, out_tree, leaves = program
+    return jax.tree_util.tree_unflatten(out_tree, call(*leaves))
+
+
+def stored_program(fun, jit_kwargs: dict, options: dict, args: tuple, kwargs: dict):
+    """(the jitted stored program, its output tree, the call's dynamic leaves it takes)
+    for :func:`stored_call`, or ``NotImplemented`` where the call does not qualify."""
     folder = FOLDER.get()
     if folder is None or set(jit_kwargs) - {"static_argnames", "static_argnums"}:
         return NotImplemented
@@ -152,8 +162,7 @@ def stored_call(fun, jit_kwargs: dict, options: dict, args: tuple, kwargs: dict)
         if not loaded:
             return NotImplemented
         _LOADED[key] = loaded
-    call, out_tree = _LOADED[key]
-    return jax.tree_util.tree_unflatten(out_tree, call(*leaves))
+    return _LOADED[key] + (leaves,)
 
 
 def stored_shape(fun, args, evaluate):

@@ -11,7 +11,8 @@ and, per controller, over its tunings (T, a leading axis of its params). Each ru
 compiled once per controller and shape (the last partial chunk is padded), so a study
 larger than memory streams through the same executable and keeps only per-run metrics
 (and trajectories when asked for). The run axis of each chunk is sharded over the
-given devices (``jax.sharding``; every device by default). For several hosts start
+given devices (``jax.sharding``; every device by default); on one CPU device it is
+split across the CPU's cores, one part per core run at once. For several hosts start
 each process with ``jax.distributed.initialize()`` first and make the same call in
 every process: ``jax.devices()`` then spans all hosts, each process runs its own
 devices' runs, and every process receives all results (the progress bar shows on
@@ -423,9 +424,10 @@ def run_chunk(flat, params, inputs: StudyInputs, *, step, init, shape: StudyShap
 # run speed), or at level 0 (shorter again, slower to run) when all its
 # runs together take at most QUICK_RUN_STEPS run-steps: there the compile saved outweighs
 # the slower run even for the costliest step (soft-output MPC; benchmarks/RESULTS.md).
+# On one CPU device a chunk's runs are split across the cores (jaxmpc.jit's split_batch).
 QUICK_RUN_STEPS = 50_000
 _CHUNK_STATIC = ("step", "init", "shape", "tunings", "trajectories", "mesh", "preview", "measured")
-_chunk_jits = {level: jit(run_chunk, level=level, static_argnames=_CHUNK_STATIC) for level in (0, 1)}
+_chunk_jits = {level: jit(run_chunk, level=level, static_argnames=_CHUNK_STATIC, split_batch=(0,)) for level in (0, 1)}
 
 
 def _chunk_jit(run_steps: int):

@@ -11,7 +11,7 @@ from jax import lax
 import jaxmpc as jm
 from jaxmpc import _compile, _eager, _linalg
 from jaxmpc.plants import quadruple_tank
-from conftest import TOL
+from conftest import TOL, compiles
 
 
 @jax.custom_jvp
@@ -115,49 +115,33 @@ def _design(dtype):
                          y_bounds=(-2 * np.ones(2), 2 * np.ones(2)))
 
 
-def test_jit_evaluates_a_signatures_first_calls_and_then_compiles(monkeypatch):
+def test_jit_evaluates_a_signatures_first_calls_and_then_compiles(monkeypatch, jax_events):
     """A one-problem entry point's first call on a new signature compiles nothing and
     equals the compiled call that follows once the signature's NumPy time is spent
     (``EAGER_SECONDS``): the whole MPC design, every leaf, to float64 rounding. A
     program without rules for all its operations compiles on its first call."""
-    from jax._src import monitoring
-
-    compiles = []
-
-    def listen(name, *_, **__):
-        if name == "/jax/core/compile/backend_compile_duration":
-            compiles.append(name)
-
-    monitoring.register_event_duration_secs_listener(listen)
-    try:
-        _first_calls_then_compiled(monkeypatch, compiles)
-    finally:
-        monitoring.unregister_event_duration_listener(listen)
-
-
-def _first_calls_then_compiled(monkeypatch, compiles):
     design = jm.jit(lambda Q, R: jm.dare(jnp.eye(3) * 0.9, jnp.ones((3, 1)), Q, R), level=0, one_problem=True)
     first = design(np.eye(3), np.eye(1))
-    assert compiles == []
+    assert compiles(jax_events) == 0
     monkeypatch.setattr(_compile, "EAGER_SECONDS", 0.0)
     second = design(np.eye(3), np.eye(1))
-    assert len(compiles) == 1
+    assert compiles(jax_events) == 1
     np.testing.assert_allclose(first, second, rtol=1e-12, atol=1e-12)
 
     monkeypatch.setattr(_compile, "EAGER_SECONDS", 10.0)
-    compiles.clear()
+    jax_events.clear()
     evaluated = _design(np.float64)
-    assert compiles == []
+    assert compiles(jax_events) == 0
     monkeypatch.setattr(_compile, "EAGER_SECONDS", 0.0)
     compiled = _design(np.float64)
-    assert compiles
+    assert compiles(jax_events)
     for a, b in zip(jax.tree_util.tree_leaves(evaluated), jax.tree_util.tree_leaves(compiled)):
         a, b = np.asarray(a), np.asarray(b)
         assert a.dtype == b.dtype and a.shape == b.shape
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
 
     monkeypatch.setattr(_compile, "EAGER_SECONDS", 10.0)
-    compiles.clear()
+    jax_events.clear()
     sorted_ = jm.jit(lambda x: jnp.sort(x) * 2, level=0, one_problem=True)
     np.testing.assert_array_equal(sorted_(np.array([3.0, 1.0, 2.0])), [2.0, 4.0, 6.0])
-    assert len(compiles) == 1
+    assert compiles(jax_events) == 1

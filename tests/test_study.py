@@ -17,6 +17,7 @@ import pytest
 
 import jaxmpc as jm
 from jaxmpc import plants, simulate, study
+from conftest import compiles
 
 STEPS = 30
 NOISE = jm.Noise(1e-3 * np.eye(4), 1e-4 * np.eye(2))
@@ -214,14 +215,14 @@ def test_plants_of_another_order_given_as_a_list():
     np.testing.assert_allclose(res.u["lqg"][1, 0, 0, 0], np.array(us), rtol=1e-9, atol=1e-12)
 
 
-def test_second_study_call_does_not_recompile(setting):
+def test_second_study_call_does_not_recompile(setting, jax_events):
     controllers, family, setpoints, kwargs = setting
     run = lambda: study.run_study(controllers, family, NOISE, setpoints, **kwargs)  # noqa: E731
     run()
-    cache_sizes = lambda: [jitted._cache_size() for jitted in study._chunk_jits.values()]  # noqa: E731
-    before = cache_sizes()
+    assert ("/jax/core/compile/jaxpr_trace_duration", "run_chunk") in jax_events
+    jax_events.clear()
     again = run()
-    assert cache_sizes() == before and sum(before) > 0
+    assert compiles(jax_events) == 0 and all(fun != "run_chunk" for _, fun in jax_events)
     assert np.all(np.isfinite(again.metrics["plain"].cost))
 
 

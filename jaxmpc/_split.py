@@ -1,0 +1,94 @@
+"""A batch of independent members split across the CPU's cores.
+
+XLA's CPU runtime runs a program's operations one after another, so a batched closed
+loop (a chain of small operations, ``vmap`` over runs) keeps one core busy however
+many the machine has. A :func:`jaxmpc.jit` with ``split_batch`` cuts the batch axis
+into one equal part per core, compiles the program once, for a part, and runs the
+parts at once on threads (XLA releases Python's lock while it runs); the result is the
+parts' outputs joined along the batch axis. The members of a ``vmap`` do not interact,
+so each is computed as in the whole batch. The last part is padded by repeating
+members from the start, whose outputs are dropped.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+import jax
+import numpy as np
+
+_POOL: list = []  # the thread pool, made at the first split call
+
+
+def cores() -> int:
+    """The CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # no affinity on this platform
+        return os.cpu_count() or 1
+
+
+def batch_size(named_arguments) -> int | None:
+    """The common length of axis 0 of every array in ``named_arguments`` ((name, pytree)
+    pairs), or None where they hold no array; a ``ValueError`` naming the argument where
+    one has no batch axis or another length."""
+    size = None
+    for name, tree in named_arguments:
+        for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+            where = f"{name}{jax.tree_util.keystr(path)}"
+            shape = np.shape(leaf)
+            if not shape:
+                raise ValueError(f"split_batch: {where} has no batch axis (shape {shape}); every array of a split "
+                                 "argument needs one, as axis 0")
+            if size is None:
+                size = shape[0]
+            elif shape[0] != size:
+                raise ValueError(f"split_batch: {where} has {shape[0]} members on axis 0 where the arguments before "
+                                 f"it have {size}")
+    return size
+
+
+def plain(tree) -> bool:
+    """Whether every leaf of ``tree`` is an array that NumPy reads as JAX does: not a
+    weakly typed JAX array (whose type promotion a NumPy copy would change) and not a
+    typed PRNG key."""
+    for leaf in jax.tree_util.tree_leaves(tree):
+        if isinstance(leaf, jax.Array) and (jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.extended) or leaf.weak_type):
+            return False
+    return True
+
+
+def part_indices(size: int, parts: int) -> list[np.ndarray]:
+    """The members of each of ``parts`` equal parts of a batch of ``size``; the last is
+    filled by wrapping around to the first members."""
+    per = -(-size // parts)
+    return [np.arange(j * per, (j + 1) * per) % size for j in range(-(-size // per))]
+
+
+def take(tree, members: np.ndarray):
+    """``tree``'s arrays at ``members`` of axis 0, by NumPy (a ``jax.numpy`` slice would
+    compile a program per shape)."""
+    return jax.tree_util.tree_map(lambda leaf: np.asarray(leaf)[members], tree)
+
+
+def run_parts(call, parts: list) -> list:
+    """``call(part)`` for every part, at once on threads, each waited for."""
+    if not _POOL:
+        _POOL.append(ThreadPoolExecutor(max_workers=cores(), thread_name_prefix="jaxmpc-split"))
+    return list(_POOL[0].map(lambda part: jax.block_until_ready(call(part)), parts))
+
+
+def joined(outputs: list, size: int):
+    """The parts' outputs joined along axis 0 and cut to the batch's ``size``, as
+    arrays on the default device; a ``ValueError`` where an output has no batch axis."""
+    per = -(-size // len(outputs))
+
+    def join(*leaves):
+        if np.ndim(leaves[0]) == 0 or np.shape(leaves[0])[0] != per:
+            raise ValueError(f"split_batch: an output of shape {np.shape(leaves[0])} has no batch axis of the "
+                             f"part's {per} members; the function must map axis 0 of its inputs to axis 0 of "
+                             "every output (as jax.vmap does)")
+        return np.concatenate([np.asarray(leaf) for leaf in leaves])[:size]
+
+    return jax.device_put(jax.tree_util.tree_map(join, *outputs))
