@@ -53,9 +53,16 @@ def fast_compile_options(backend: str = "cpu", level: int = 0) -> dict:
     # XLA's default. Given at both levels, so that a level-1 program never takes the
     # level-0 value that fast_compile_flags puts in XLA_FLAGS.
     options = {"xla_backend_optimization_level": level, "xla_cpu_parallel_codegen_split_count": 1 if level == 0 else 32}
-    if version("jaxlib").startswith("0.10."):  # XLA rejects an option it does not know
+    if _jaxlib_0_10():  # XLA rejects an option it does not know
         options["xla_cpu_use_fusion_emitters"] = False
     return options
+
+
+@functools.lru_cache(maxsize=None)
+def _jaxlib_0_10() -> bool:
+    """Whether jaxlib is 0.10 (read once: the metadata lookup costs about a millisecond,
+    and every top-level call of a :func:`jit` program reads its options)."""
+    return version("jaxlib").startswith("0.10.")
 
 
 def fast_compile_flags() -> str:
