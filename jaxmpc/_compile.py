@@ -205,8 +205,9 @@ def jit(fun=None, /, *, level: int | None = 1, one_problem: bool = False, split_
     ``jax.vmap``): ``True`` for every non-static argument, or a tuple of the positions of
     those that carry the batch (the others go whole to each part). A top-level call on a
     CPU with several cores then runs one part of the batch per core, at once, from one
-    compiled program (:mod:`jaxmpc._split`). Usable as a decorator, with or without
-    arguments.
+    compiled program (:mod:`jaxmpc._split`); the split itself costs of the order of a
+    millisecond a call, which pays for calls that run longer. Usable as a decorator,
+    with or without arguments.
 
     >>> import jax.numpy as jnp
     >>> double = jit(lambda x: 2 * x)

@@ -274,7 +274,7 @@ def _trial_program(objective, tree, leaves, level):
 def _kept_trial_program(objective, tree, leaves, level):
     unravel = partial(_unravel, tree, leaves)
     value_and_grad = jax.value_and_grad(lambda z: objective(unravel(z)))
-    return jit(jax.vmap(partial(_trial, value_and_grad)), level=level)
+    return jit(jax.vmap(partial(_trial, value_and_grad)), level=level, split_batch=True)
 
 
 def _unravel(tree, leaves, z):
@@ -289,7 +289,8 @@ def tune(spec: dict, objective: Callable, starts: list[dict], *, steps: int = 20
          progress: bool | None = None) -> TuneResult:
     """Minimise ``objective`` (from :func:`closed_loop_objective`) from each knob set in
     ``starts`` with L-BFGS (two-loop recursion over the last MEMORY pairs, a
-    backtracking Armijo line search), all starts vmapped in one compiled program, one
+    backtracking Armijo line search), all starts vmapped in one compiled program (on a
+    CPU, split across its cores: :func:`jaxmpc.jit`'s ``split_batch``), one
     evaluation of the objective and its gradient, called once per trial point. A step whose trials stay non-finite (or
     do not decrease) through BACKTRACKS halvings is given up: that start keeps its
     previous point, and a non-finite one is counted as rejected. ``best`` is the index
