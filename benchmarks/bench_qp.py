@@ -45,6 +45,7 @@ import osqp  # noqa: E402
 import scipy.sparse as sp  # noqa: E402
 
 import jaxmpc as jm  # noqa: E402
+from jaxmpc import _split  # noqa: E402
 from jaxmpc.plants import quadruple_tank_family  # noqa: E402
 from _flops import count_flops  # noqa: E402
 from _mpc_problems import closed_loop_qps  # noqa: E402
@@ -293,6 +294,11 @@ def main():
                      f"compile {compile_s:.1f} s, {int(np.sum(np.asarray(sol.status) == 0))}/{batch} "
                      f"solved, iterations median {np.median(sol.iterations):.0f} max "
                      f"{np.max(sol.iterations)}"))
+    # The same cold solves split across the CPU's cores (DAQP's loop above runs on one).
+    split = jm.jit(jax.vmap(lambda f, lo, up: jm.qp_solve(setup, f, lo, up)), split_batch=True)
+    compile_s, run_s = time_compiled(split, F, L, U, repeats=3)
+    rows.append((f"jaxmpc auto, {_split.cores()} cores", run_s / batch, gap_of(np.asarray(split(F, L, U).x)),
+                 f"compile {compile_s:.1f} s, jm.jit(..., split_batch=True)"))
     # The closed-loop case: each QP warm-started from the previous step's solution of its
     # run (as OSQP's warm start does in its loop), the first step of a run cold.
     cold = jax.jit(jax.vmap(lambda f, lo, up: jm.qp_solve(setup, f, lo, up)))(F, L, U)

@@ -127,7 +127,9 @@ class _FastCompiled:
     def _split_call(self, args, kwargs):
         """The call with its batch split into one part per core, the parts run at once
         on threads (:mod:`jaxmpc._split`); ``NotImplemented`` (the call goes whole) on
-        one core, off CPU, on several devices or processes, or for a batch of one."""
+        one core, off CPU, on several devices or processes, for a batch of one, for jit
+        options other than static arguments, or for arguments NumPy cannot copy as
+        they are (:func:`jaxmpc._split.plain`)."""
         static_args, static_kwargs, _ = _programs.split_static(self._fun, self._jit_kwargs, args, kwargs)
         chosen = self._split_batch
         split = [i for i in range(len(args)) if i not in static_args and (chosen is True or i in chosen)]
@@ -135,8 +137,10 @@ class _FastCompiled:
         size = _split.batch_size([(f"argument {i}", args[i]) for i in split] +
                                  [(f"argument {k!r}", kwargs[k]) for k in names])
         parts = _split.cores()
-        if (size is None or size < 2 or parts < 2 or jax.default_backend() != "cpu" or jax.device_count() != 1
-                or jax.process_count() != 1 or not _split.plain([args[i] for i in split] + [kwargs[k] for k in names])):
+        whole = (size is None or size < 2 or parts < 2 or jax.default_backend() != "cpu" or jax.device_count() != 1
+                 or jax.process_count() != 1 or set(self._jit_kwargs) - {"static_argnames", "static_argnums"}
+                 or not _split.plain([args[i] for i in split] + [kwargs[k] for k in names]))
+        if whole:  # (shardings or donations given to jit go as jit says)
             return NotImplemented
         calls = []
         for members in _split.part_indices(size, parts):

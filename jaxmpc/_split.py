@@ -1,13 +1,16 @@
 """A batch of independent members split across the CPU's cores.
 
-XLA's CPU runtime runs a program's operations one after another, so a batched closed
-loop (a chain of small operations, ``vmap`` over runs) keeps one core busy however
-many the machine has. A :func:`jaxmpc.jit` with ``split_batch`` cuts the batch axis
+XLA's CPU runtime runs a program's operations one after another and spreads only large
+ones over threads, so a batched closed loop (a chain of small operations, ``vmap`` over
+runs) keeps about one core busy however many the machine has. A :func:`jaxmpc.jit` with
+``split_batch`` cuts the batch axis
 into one equal part per core, compiles the program once, for a part, and runs the
 parts at once on threads (XLA releases Python's lock while it runs); the result is the
 parts' outputs joined along the batch axis. The members of a ``vmap`` do not interact,
 so each is computed as in the whole batch. The last part is padded by repeating
-members from the start, whose outputs are dropped.
+members from the start, whose outputs are dropped. A batch whose operations are large
+enough for XLA to spread them already (a thousand cold QPs in one call) gains little or
+loses (benchmarks/bench_qp.py); closed loops and studies gain.
 """
 
 from __future__ import annotations
@@ -89,6 +92,8 @@ def joined(outputs: list, size: int):
             raise ValueError(f"split_batch: an output of shape {np.shape(leaves[0])} has no batch axis of the "
                              f"part's {per} members; the function must map axis 0 of its inputs to axis 0 of "
                              "every output (as jax.vmap does)")
+        if jax.dtypes.issubdtype(leaves[0].dtype, jax.dtypes.extended):  # typed PRNG keys: not NumPy arrays
+            return jax.numpy.concatenate(leaves)[:size]
         return np.concatenate([np.asarray(leaf) for leaf in leaves])[:size]
 
     return jax.device_put(jax.tree_util.tree_map(join, *outputs))

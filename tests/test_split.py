@@ -61,10 +61,20 @@ def test_parts_take_the_callers_thread_local_settings(parts):
     np.testing.assert_array_equal(out, 2.0 * np.arange(6.0))
 
 
+def test_typed_key_outputs_are_joined(parts):
+    """Typed PRNG keys made inside the parts (NumPy cannot hold them) join as keys, the
+    whole batch's keys."""
+    next_key = jax.vmap(lambda raw: jax.random.split(jax.random.wrap_key_data(raw))[0])
+    raw = jax.random.key_data(jax.random.split(jax.random.key(3), 7))
+    out = jm.jit(next_key, level=0, split_batch=True)(raw)
+    assert parts == [3] and jax.dtypes.issubdtype(out.dtype, jax.dtypes.prng_key)
+    np.testing.assert_array_equal(jax.random.key_data(out), jax.random.key_data(next_key(raw)))
+
+
 def test_a_split_call_goes_whole_where_it_cannot_split(parts, monkeypatch):
     """One member, typed PRNG keys, a weakly typed argument (whose dtype promotion a
-    NumPy copy would change), a call inside another transformation and one core: the
-    batch goes whole, with the whole batch's result."""
+    NumPy copy would change), a call inside another transformation, a jit option other
+    than static arguments and one core: the batch goes whole, with its result."""
     f = jm.jit(jax.vmap(lambda v: 3.0 * v + 1.0), level=0, split_batch=True)
     v = np.arange(6.0).reshape(3, 2)
     np.testing.assert_allclose(f(v[:1]), 3.0 * v[:1] + 1.0)
@@ -76,6 +86,8 @@ def test_a_split_call_goes_whole_where_it_cannot_split(parts, monkeypatch):
     assert weak.weak_type
     product = jm.jit(jax.vmap(lambda a, b: a * b), level=0, split_batch=True)(np.ones(3, np.float32), weak)
     assert product.dtype == np.float32
+    kept = jm.jit(jax.vmap(lambda v: 3.0 * v + 1.0), level=0, split_batch=True, keep_unused=True)
+    np.testing.assert_allclose(kept(v), 3.0 * v + 1.0)  # a jit option beyond static arguments
     monkeypatch.setattr(_split, "cores", lambda: 1)
     np.testing.assert_allclose(f(v), 3.0 * v + 1.0)
     assert parts == []
