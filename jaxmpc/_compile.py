@@ -137,10 +137,10 @@ class _FastCompiled:
         size = _split.batch_size([(f"argument {i}", args[i]) for i in split] +
                                  [(f"argument {k!r}", kwargs[k]) for k in names])
         parts = _split.cores()
-        whole = (size is None or size < 2 or parts < 2 or jax.default_backend() != "cpu" or jax.device_count() != 1
-                 or jax.process_count() != 1 or set(self._jit_kwargs) - {"static_argnames", "static_argnums"}
-                 or not _split.plain([args[i] for i in split] + [kwargs[k] for k in names]))
-        if whole:  # (shardings or donations given to jit go as jit says)
+        other_options = set(self._jit_kwargs) - {"static_argnames", "static_argnums"}  # shardings, donation, ...
+        if (size is None or size < 2 or parts < 2 or jax.default_backend() != "cpu" or jax.device_count() != 1
+                or jax.process_count() != 1 or other_options
+                or not _split.plain([args[i] for i in split] + [kwargs[k] for k in names])):
             return NotImplemented
         calls = []
         for members in _split.part_indices(size, parts):

@@ -3,14 +3,14 @@
 XLA's CPU runtime runs a program's operations one after another and spreads only large
 ones over threads, so a batched closed loop (a chain of small operations, ``vmap`` over
 runs) keeps about one core busy however many the machine has. A :func:`jaxmpc.jit` with
-``split_batch`` cuts the batch axis
-into one equal part per core, compiles the program once, for a part, and runs the
-parts at once on threads (XLA releases Python's lock while it runs); the result is the
-parts' outputs joined along the batch axis. The members of a ``vmap`` do not interact,
-so each is computed as in the whole batch. The last part is padded by repeating
-members from the start, whose outputs are dropped. A batch whose operations are large
-enough for XLA to spread them already (a thousand cold QPs in one call) gains little or
-loses (benchmarks/bench_qp.py); closed loops and studies gain.
+``split_batch`` cuts the batch axis into one equal part per core, compiles the program
+once, for a part, and runs the parts at once on threads (XLA releases Python's lock
+while it runs); the result is the parts' outputs joined along the batch axis. The
+members of a ``vmap`` do not interact, so each is computed as in the whole batch. The
+last part is padded by repeating members from the start, whose outputs are dropped. A
+batch whose operations are large enough for XLA to spread them already (a thousand cold
+QPs in one call) gains little or loses (benchmarks/bench_qp.py); closed loops and
+studies gain.
 """
 
 from __future__ import annotations

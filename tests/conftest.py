@@ -47,24 +47,28 @@ def _release_compiled_code():
 
 @pytest.fixture
 def jax_events():
-    """The (event, function name) pairs of JAX's traces and backend compiles while the
-    test runs, e.g. ("/jax/core/compile/backend_compile_duration", None)."""
+    """The (event, function name) pairs of JAX's traces, backend compiles and
+    persistent-cache hits while the test runs, e.g.
+    ("/jax/core/compile/backend_compile_duration", None)."""
     from jax._src import monitoring
 
     events = []
 
     def listen(name, *_, **kwargs):
-        if name.endswith(("jaxpr_trace_duration", "backend_compile_duration")):
+        if name.endswith(("jaxpr_trace_duration", "backend_compile_duration", "compilation_cache/cache_hits")):
             events.append((name, kwargs.get("fun_name")))
 
     monitoring.register_event_duration_secs_listener(listen)
+    monitoring.register_event_listener(listen)
     yield events
     monitoring.unregister_event_duration_listener(listen)
+    monitoring.unregister_event_listener(listen)
 
 
 def compiles(events) -> int:
-    """How many backend compiles ``events`` (of the ``jax_events`` fixture) hold."""
-    return sum(name.endswith("backend_compile_duration") for name, _ in events)
+    """How many programs ``events`` (of the ``jax_events`` fixture) show compiled, or
+    loaded from the suite's persistent cache in place of a compile."""
+    return sum(name.endswith(("backend_compile_duration", "cache_hits")) for name, _ in events)
 
 
 @pytest.fixture(params=[np.float64, np.float32], ids=["float64", "float32"])
