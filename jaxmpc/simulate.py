@@ -49,10 +49,16 @@ def draw_noise(key, steps: int, R1, R2):
     dtype = _checks.common_dtype(R1, R2)
     R1, R2 = (_checks.weight(name, R, np.shape(R)[0] if np.ndim(R) else 0, dtype)
               for name, R in (("R1", R1), ("R2", R2)))
+    return _draw_noise(key, R1, R2, steps=steps)
+
+
+@partial(jit, level=0, static_argnames=("steps",))
+def _draw_noise(key, R1, R2, steps):
+    """:func:`draw_noise` after its checks, one program (eager, each operation of the
+    draw would compile apart, under ``vmap`` too)."""
     kw, kv = jax.random.split(key)
-    n, r = R1.shape[0], R2.shape[0]
-    w = jax.random.normal(kw, (steps, n), dtype) @ covariance_sqrt(R1).T
-    v = jax.random.normal(kv, (steps, r), dtype) @ covariance_sqrt(R2).T
+    w = jax.random.normal(kw, (steps, R1.shape[0]), R1.dtype) @ covariance_sqrt(R1).T
+    v = jax.random.normal(kv, (steps, R2.shape[0]), R2.dtype) @ covariance_sqrt(R2).T
     return w, v
 
 

@@ -622,3 +622,19 @@ def test_vmapped_closed_loop_scans_shared_inputs_once():
     batch = jax.jit(jax.vmap(run))(x0)
     for i in range(runs):
         np.testing.assert_allclose(batch[i], run(x0[i]), rtol=1e-10, atol=1e-12)
+
+
+def test_draw_noise_has_the_given_covariances(dtype):
+    """Sample covariances of a long draw against R1 (correlated) and R2 (singular: one
+    direction without noise), within sampling error, in the requested dtype."""
+    rng = np.random.default_rng(5)
+    F = rng.normal(size=(3, 3))
+    R1 = (F @ F.T + 0.1 * np.eye(3)).astype(dtype)
+    R2 = (np.outer([1.0, 2.0], [1.0, 2.0])).astype(dtype)
+    steps = 20_000
+    w, v = simulate.draw_noise(jax.random.PRNGKey(7), steps, R1, R2)
+    assert w.shape == (steps, 3) and v.shape == (steps, 2) and w.dtype == dtype and v.dtype == dtype
+    scale = 5 / np.sqrt(steps)  # five standard errors of a sample covariance, relative to its size
+    np.testing.assert_allclose(np.cov(np.asarray(w, np.float64).T), R1, atol=scale * np.max(np.abs(R1)))
+    np.testing.assert_allclose(np.cov(np.asarray(v, np.float64).T), R2, atol=scale * np.max(np.abs(R2)))
+    np.testing.assert_allclose(np.asarray(v) @ np.array([2.0, -1.0]), 0.0, atol=1e-3)  # the null direction
