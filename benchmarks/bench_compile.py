@@ -21,7 +21,9 @@ Cases (jaxmpc, then the peer it is measured against):
   steps from its design to its trajectories (compiled by ``jm.jit`` at level 0, as the README's), against the same
   loop written in Python around DAQP (``daqp_study``, timed from the design's matrices on); the
   design and the loop are reported apart, and the whole process's wall time beside both; with both
-  cases, the ratios of the two in each round follow the table;
+  cases, the ratios of the two in each round follow the table; ``daqp_script`` runs the same
+  DAQP loop as a user's own script would, NumPy and DAQP alone with the design's arrays from a
+  file (no JAX imported in its process), for a whole-process ratio;
 - ``demo``: ``python -m jaxmpc demo`` end to end, first with an empty persistent cache
   (the command line's default), then a second time with that cache;
 - ``small_study``: ``run_study`` of the hard-output MPC over 100 plants × 100 steps (at
@@ -189,11 +191,15 @@ t = time.perf_counter(); jax.block_until_ready(loop(jax.random.split(jax.random.
 print(json.dumps(dict(first=first, second=time.perf_counter() - t)))
 """.replace("JIT", README_JIT))
 
+# The hard study's scenario (setpoints and noise) and, for daqp_script, its design's
+# arrays, written once by write_study: every study case reads the same inputs from it.
+STUDY_FILE = os.path.join(tempfile.gettempdir(), "jaxmpc_bench_compile_study.npz")
 HARD_STUDY = PRELUDE + f"""
 sys.path.insert(0, {HERE!r})
 import jaxmpc as jm
 import bench_closed_loop as b
-setpoints, w, v = b.scenario(200, 200)
+d = np.load({STUDY_FILE!r})
+setpoints, w, v = d["setpoints"], d["w"], d["v"]
 extra = dict()
 {{body}}
 print(json.dumps(dict(first=time.perf_counter() - t, **extra)))
@@ -209,6 +215,22 @@ case("hard_study")(HARD_STUDY.format(
 case("daqp_study")(HARD_STUDY.format(
     body=('params = b.design(False); t = time.perf_counter(); '
           'b.python_loop(params, setpoints, w, v, "daqp", repeats=1)')))
+
+# The same DAQP loop as a user's own script would run it: NumPy, DAQP and the design's
+# arrays from STUDY_FILE, no JAX imported in the process.
+case("daqp_script")(f"""
+import time, json, sys
+sys.path.insert(0, {HERE!r})
+from types import SimpleNamespace
+import numpy as np
+import _python_loops
+d = np.load({STUDY_FILE!r})
+params = SimpleNamespace(**{{k: d[k] for k in ("Phi", "Gamma", "C", "L")}},
+                         prediction=tuple(d[f"prediction{{i}}"] for i in range(5)), weights=(d["W_E"], d["W_U"]))
+t = time.perf_counter()
+_python_loops.python_loop(params, d["setpoints"], d["w"], d["v"], "daqp", repeats=1)
+print(json.dumps(dict(first=time.perf_counter() - t, jax_imported="jax" in sys.modules)))
+""")
 
 SMALL_STUDY = PRELUDE + """
 import jaxmpc as jm
@@ -293,6 +315,23 @@ def run_demo(cache_dir):
     return wall
 
 
+def write_study():
+    """The hard study's scenario, and its design's arrays for ``daqp_script``."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    sys.path.insert(0, HERE)
+    import numpy as np
+
+    import bench_closed_loop as b
+
+    params = b.design(False)
+    setpoints, w, v = b.scenario(200, 200)
+    np.savez(STUDY_FILE, setpoints=setpoints, w=w, v=v, W_E=params.weights[0], W_U=params.weights[1],
+             **{k: getattr(params, k) for k in ("Phi", "Gamma", "C", "L")},
+             **{f"prediction{i}": params.prediction[i] for i in range(5)})
+
+
 def write_qp():
     """One closed-loop QP and a second of the same shapes, for the solve_qp cases."""
     import jax
@@ -341,8 +380,10 @@ def report(name, results):
         notes.append(f"closed_loop_objective itself {med('setup'):.2f} s, J = {results[0]['value']:.10g}")
     if "loop" in results[0]:
         notes.append(f"design {med('design'):.2f} s, loop {med('loop'):.2f} s")
-    if name.endswith("study"):
+    if name.endswith(("study", "script")):
         notes.append(f"whole process {med('process'):.2f} s")
+    if "jax_imported" in results[0]:
+        notes.append("JAX imported" if results[0]["jax_imported"] else "JAX never imported")
     return f"{name:<22}{med('first'):>11.2f}{med('second'):>12.3f}  {', '.join(notes)}"
 
 
@@ -352,16 +393,19 @@ def compare_studies(rounds):
     the design's matrices on), for jaxmpc's loop alone, and for the whole processes."""
     import numpy as np
 
-    pairs = [(r["hard_study"], r["daqp_study"]) for r in rounds
-             if not isinstance(r["hard_study"], str) and not isinstance(r["daqp_study"], str)]
-    if not pairs:
-        return
-    print(f"hard_study / daqp_study over {len(pairs)} rounds (below 1: jaxmpc sooner)")
-    for label, key in (("from the design on", "first"), ("jaxmpc's loop alone", "loop"),
-                       ("whole process", "process")):
-        ratios = np.array([jaxmpc[key] / daqp["first" if key == "loop" else key] for jaxmpc, daqp in pairs])
-        print(f"  {label:<22} median {np.median(ratios):.2f}, range {ratios.min():.2f}-{ratios.max():.2f}, "
-              f"jaxmpc sooner in {int(np.sum(ratios < 1))} of {len(ratios)}")
+    def ratios(peer, keys):
+        pairs = [(r["hard_study"], r[peer]) for r in rounds
+                 if peer in r and not isinstance(r["hard_study"], str) and not isinstance(r[peer], str)]
+        for label, key, peer_key in keys:
+            if pairs:
+                ratio = np.array([jaxmpc[key] / other[peer_key] for jaxmpc, other in pairs])
+                print(f"  {label:<34} median {np.median(ratio):.2f}, range {ratio.min():.2f}-{ratio.max():.2f}, "
+                      f"jaxmpc sooner in {int(np.sum(ratio < 1))} of {len(ratio)}")
+
+    print(f"hard_study / DAQP's loop over {len(rounds)} rounds (below 1: jaxmpc sooner)")
+    ratios("daqp_study", (("from the design on", "first", "first"), ("jaxmpc's loop alone", "loop", "first"),
+                          ("whole process", "process", "process")))
+    ratios("daqp_script", (("whole process, DAQP without JAX", "process", "process"),))
 
 
 def main():
@@ -375,6 +419,8 @@ def main():
     cases = args.cases.split(",")
     if {"solve_qp", "qpax", "boxosqp"} & set(cases):
         write_qp()
+    if {"hard_study", "daqp_study", "daqp_script"} & set(cases):
+        write_study()
     # Rounds, not repeats of one case in a row: the machine's speed drifts, and a case
     # compared with its peer should have run beside it.
     with tempfile.TemporaryDirectory() as demo_dir:
@@ -382,7 +428,7 @@ def main():
     print(f"{'case':<22}{'first (s)':>11}{'second (s)':>12}  notes")
     for name in cases:
         print(report(name, [r[name] for r in rounds]))
-    if {"hard_study", "daqp_study"} <= set(cases):
+    if "hard_study" in cases and {"daqp_study", "daqp_script"} & set(cases):
         compare_studies(rounds)
 
 if __name__ == "__main__":

@@ -108,12 +108,13 @@ def osqp_reference(steps, runs=20):
     import sys
 
     sys.path.insert(0, __file__.rsplit("/", 1)[0])
-    from bench_closed_loop import osqp_loop, scenario
+    from _python_loops import python_loop
+    from bench_closed_loop import scenario
 
     params = jm.mpc_design(CASE.model, DESIGN_NOISE, 20, 5, np.eye(2), 0.1 * np.eye(2), np.eye(2), 0.9,
                            CASE.u_bounds, CASE.du_bounds, CASE.y_bounds, soft_outputs=False)
     sp, w, v = scenario(runs, steps)
-    per, *_ = osqp_loop(params, sp, w, v)
+    per, *_ = python_loop(params, sp, w, v, "osqp")
     return per
 
 
