@@ -405,7 +405,8 @@ def compare_studies(rounds):
     print(f"hard_study / DAQP's loop over {len(rounds)} rounds (below 1: jaxmpc sooner)")
     ratios("daqp_study", (("from the design on", "first", "first"), ("jaxmpc's loop alone", "loop", "first"),
                           ("whole process", "process", "process")))
-    ratios("daqp_script", (("whole process, DAQP without JAX", "process", "process"),))
+    ratios("daqp_script", (("from the design on, DAQP without JAX", "first", "first"),
+                           ("whole process, DAQP without JAX", "process", "process")))
 
 
 def main():
