@@ -26,7 +26,7 @@ import numpy as np  # noqa: E402
 import jaxmpc as jm  # noqa: E402
 from jaxmpc import controllers, simulate  # noqa: E402
 from jaxmpc.plants import quadruple_tank  # noqa: E402
-from _python_loops import DU_B, P, Q, U_B, Y_B, python_loop  # noqa: E402, F401 (python_loop: bench_compile's peer)
+from _python_loops import DU_B, P, Q, U_B, Y_B, python_loop  # noqa: E402
 from _util import time_interleaved  # noqa: E402
 
 NOISE = jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2))
