@@ -39,8 +39,9 @@ from . import _batching, _eager, _linalg, _programs, _split
 
 
 # How long a one-problem signature's NumPy evaluations may take, in all, before it is
-# compiled: a budget of the order of one compile, so that a loop of calls never pays
-# much more than twice what compiling at once would have cost.
+# compiled (an evaluation that would run past it stops and compiles): a budget of the
+# order of one compile, so that a loop of calls never pays much more than twice what
+# compiling at once would have cost.
 EAGER_SECONDS = 0.2
 
 
@@ -168,9 +169,10 @@ class _FastCompiled:
         without compiling it, while the evaluations of its argument signature (shapes
         and dtypes, static arguments) have taken less than ``EAGER_SECONDS`` in all;
         ``NotImplemented`` after that, or for a program with an operation that has no
-        NumPy rule: then it is compiled. A design called once answers without XLA's
-        compile; one called in a loop is compiled after a few calls."""
-        start = time.perf_counter()
+        NumPy rule, or one whose evaluation runs past what is left of that budget:
+        then it is compiled. The budget counts the NumPy evaluations alone (the trace
+        serves the compile too). A design called once answers without XLA's compile;
+        one called in a loop is compiled after a few calls."""
         static_args, static_kwargs, dynamic = _programs.split_static(self._fun, self._jit_kwargs, args, kwargs)
         leaves, tree = jax.tree_util.tree_flatten(dynamic)
         try:
@@ -182,9 +184,9 @@ class _FastCompiled:
         if spent >= EAGER_SECONDS:
             return NotImplemented
         traced = self._jitted().trace(*args, **kwargs)
-        out = None
+        start, out = time.perf_counter(), None
         if traced.in_tree == tree and len(traced.jaxpr.in_avals) == len(leaves):
-            out = _eager.evaluate(traced.jaxpr, leaves)
+            out = _eager.evaluate(traced.jaxpr, leaves, EAGER_SECONDS - spent)
         self._evaluating[signature] = spent + time.perf_counter() - start if out is not None else EAGER_SECONDS
         return NotImplemented if out is None else jax.tree_util.tree_unflatten(traced.out_tree, jax.device_put(out))
 

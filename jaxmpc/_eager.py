@@ -1,17 +1,23 @@
 """A one-problem program's first call evaluated by NumPy, without compiling it.
 
 A design (``mpc_design``, ``dare``, ``kalman_predictor``, ...) is usually called once per
-plant and tuning, and XLA's compile of its program (lowering, passes, code generation)
-takes most of that call. :func:`evaluate` runs the program's traced jaxpr instead,
-equation by equation, with NumPy and LAPACK: the same operations in the same order, so
-the same results to rounding. :func:`jaxmpc._compile.jit` does so for its
-``one_problem`` programs on the first calls of each argument signature, until they have
-taken ``EAGER_SECONDS`` in all, and then compiles (a design called in a loop runs
-compiled after a few calls). A program with an operation outside :data:`RULES` (or a
-form of one that is not covered, see :func:`supported`) is compiled as before.
+plant and tuning, an eager QP solve (``solve_qp``, ``qp_solve``) once per problem, and
+XLA's compile of the program (lowering, passes, code generation) takes most of that
+call. :func:`evaluate` runs the program's traced jaxpr instead, equation by equation,
+with NumPy and LAPACK: the same operations in the same order, so the same results to
+rounding. :func:`jaxmpc._compile.jit` does so for its ``one_problem`` programs on the
+first calls of each argument signature, until they have taken ``EAGER_SECONDS`` in all,
+and then compiles (a design called in a loop runs compiled after a few calls); an
+evaluation whose loops would run past what is left of that budget stops and compiles
+(a solver's many iterations run faster compiled). A program with an operation outside
+:data:`RULES` (or a form of one that is not covered, see :func:`supported`) is compiled
+as before.
 """
 
 from __future__ import annotations
+
+import contextvars
+import time
 
 import numpy as np
 import scipy.linalg
@@ -235,11 +241,26 @@ def _call(name):
     return lambda eqn, *x: _run_closed(eqn.params[name], x)
 
 
+# The perf_counter time by which an evaluation gives up (see evaluate), checked once
+# per loop iteration.
+_DEADLINE = contextvars.ContextVar("jaxmpc_eager_deadline", default=float("inf"))
+
+
+class _OutOfTime(Exception):
+    pass
+
+
+def _in_time():
+    if time.perf_counter() > _DEADLINE.get():
+        raise _OutOfTime
+
+
 def _while(eqn, *x):
     p = eqn.params
     cond_consts, body_consts = x[:p["cond_nconsts"]], x[p["cond_nconsts"]:p["cond_nconsts"] + p["body_nconsts"]]
     carry = list(x[p["cond_nconsts"] + p["body_nconsts"]:])
     while _run_closed(p["cond_jaxpr"], cond_consts + tuple(carry))[0]:
+        _in_time()
         carry = _run_closed(p["body_jaxpr"], body_consts + tuple(carry))
     return carry
 
@@ -251,6 +272,7 @@ def _scan(eqn, *x):
     ys = []
     steps = range(p["length"] - 1, -1, -1) if p["reverse"] else range(p["length"])
     for i in steps:
+        _in_time()
         out = _run_closed(p["jaxpr"], consts + tuple(carry) + tuple(a[i] for a in xs))
         carry, y = out[:p["num_carry"]], out[p["num_carry"]:]
         ys.append(y)
@@ -265,6 +287,14 @@ def _scan(eqn, *x):
 def _cond(eqn, index, *x):
     branches = eqn.params["branches"]
     return _run_closed(branches[int(np.clip(index, 0, len(branches) - 1))], x)
+
+
+def _platform_index(eqn):
+    """The branch of ``lax.platform_dependent`` that CPU lowering takes (NumPy runs on the
+    CPU): the group naming "cpu", else the default (None)."""
+    groups = eqn.params["platforms"]
+    return np.int32(next((i for i, names in enumerate(groups) if names is not None and "cpu" in names),
+                         groups.index(None)))
 
 
 _identity = _elementwise(lambda x: x)
@@ -304,7 +334,7 @@ RULES = {
     "gather": _gather, "scatter": _scatter(False), "scatter-add": _scatter(True), "scatter_add": _scatter(True),
     "stop_gradient": _identity, "copy": _identity, "copy_p": _identity,
     "optimization_barrier": lambda eqn, *x: list(x),
-    "while": _while, "scan": _scan, "cond": _cond,
+    "while": _while, "scan": _scan, "cond": _cond, "platform_index": _platform_index,
 }
 # Calls of a jaxpr, by the parameter that holds it (as this JAX names it).
 _CALLS = {"jit": "jaxpr", "pjit": "jaxpr", "closed_call": "call_jaxpr", "custom_jvp_call": "call_jaxpr",
@@ -313,9 +343,11 @@ RULES.update({name: _call(param) for name, param in _CALLS.items()})
 # The parameters each higher-order rule reads: another JAX that names them otherwise is compiled.
 _PARAMS = {"while": ("cond_jaxpr", "body_jaxpr", "cond_nconsts", "body_nconsts"),
            "scan": ("jaxpr", "num_consts", "num_carry", "length", "reverse"), "cond": ("branches",),
+           "platform_index": ("platforms",),
            **{name: (param,) for name, param in _CALLS.items()}}
 
 _SUPPORTED_FORM = {
+    "platform_index": lambda eqn: any(names is None or "cpu" in names for names in eqn.params["platforms"]),
     "gather": _gather_supported, "scatter": _scatter_supported, "scatter-add": _scatter_supported,
     "scatter_add": _scatter_supported,
     "qr": lambda eqn: not eqn.params["pivoting"],
@@ -361,13 +393,20 @@ def _run_closed(closed, args):
     return _run(closed.jaxpr, closed.consts, tuple(args))
 
 
-def evaluate(closed, args):
+def evaluate(closed, args, seconds: float = float("inf")):
     """The outputs of the ``ClosedJaxpr`` ``closed`` on ``args`` (flat, in its input
     order), computed by NumPy, or None where :func:`supported` says it has an
-    operation without a rule. Floating-point exceptions give inf and NaN silently, as
-    in XLA."""
+    operation without a rule, or where its loops run past ``seconds`` (a solver's many
+    iterations, which compiled code runs much faster). Floating-point exceptions give
+    inf and NaN silently, as in XLA."""
     if not supported(closed.jaxpr):
         return None
     args = [np.asarray(x, v.aval.dtype) for x, v in zip(args, closed.jaxpr.invars)]
-    with np.errstate(all="ignore"):
-        return _run_closed(closed, args)
+    token = _DEADLINE.set(time.perf_counter() + seconds)
+    try:
+        with np.errstate(all="ignore"):
+            return _run_closed(closed, args)
+    except _OutOfTime:
+        return None
+    finally:
+        _DEADLINE.reset(token)

@@ -72,18 +72,21 @@ def _cases(dtype):
                              lax.while_loop(lambda c: c[0] < 5, lambda c: (c[0] + 1, c[1] * 1.5), (0, a)),
                              lax.switch(1, [lambda v: v + 1, lambda v: v * 3, jnp.tanh], a[0])), (x,)),
         ("custom derivatives", lambda a: (_softplus(a), _scaled(a)), (x,)),
+        ("platform_dependent", lambda a: (lax.platform_dependent(a, cpu=lambda v: 2 * v, default=jnp.tanh),
+                                          lax.platform_dependent(a, cuda=lambda v: 2 * v, default=jnp.tanh)), (x,)),
     ]
 
 
-@pytest.mark.parametrize("index", range(19))
+@pytest.mark.parametrize("index", range(20))
 def test_rules_match_the_compiled_program(dtype, index):
     """Each case's jaxpr is supported, and NumPy's outputs match XLA's compiled program
     (integers and booleans exactly, floats to the dtype's tolerance, NaN where XLA
     gives NaN): paddings with negative and interior widths, batched products and
     triangular solves, a failed Cholesky, truncating integer division, clamped dynamic
-    slices, gathers and scatters that drop rows past the end, loops, custom derivatives."""
+    slices, gathers and scatters that drop rows past the end, loops, custom derivatives,
+    the CPU's branch of a platform-dependent choice (or its default)."""
     cases = _cases(dtype)
-    assert len(cases) == 19
+    assert len(cases) == 20
     name, fn, args = cases[index]
     closed = jax.make_jaxpr(fn)(*args)
     assert _eager.supported(closed.jaxpr), name
@@ -106,6 +109,21 @@ def test_an_operation_without_a_rule_is_not_evaluated():
     closed = jax.make_jaxpr(lambda x: jnp.sort(x) + 1)(np.arange(3.0))
     assert not _eager.supported(closed.jaxpr)
     assert _eager.evaluate(closed, [np.arange(3.0)]) is None
+
+
+def test_an_evaluation_past_its_time_gives_up(monkeypatch, jax_events):
+    """An evaluation whose loops run past its seconds returns None, and a one-problem
+    call whose evaluation would run past the budget compiles instead, with the same
+    result."""
+    def count(n):
+        return lax.while_loop(lambda c: c[0] < n, lambda c: (c[0] + 1, c[1] + 0.5), (0, 0.0))[1]
+
+    closed = jax.make_jaxpr(count)(np.int32(1000))
+    assert _eager.evaluate(closed, [np.int32(1000)], seconds=0.0) is None
+    assert float(_eager.evaluate(closed, [np.int32(1000)])[0]) == 500.0
+    monkeypatch.setattr(_compile, "EAGER_SECONDS", 1e-9)
+    assert float(jm.jit(count, level=0, one_problem=True)(np.int32(1000))) == 500.0
+    assert compiles(jax_events) == 1
 
 
 def _design(dtype):
