@@ -109,11 +109,13 @@ def test_admm_from_a_set_up_without_bounds_matches_clarabel(dtype):
         assert abs(0.5 * x @ H @ x + f_i @ x - ref) <= tol * max(1.0, abs(ref))
 
 
-def test_eager_solves_pad_to_shared_shapes_and_equal_the_unpadded_solve():
+def test_eager_solves_pad_to_shared_shapes_and_equal_the_unpadded_solve(monkeypatch):
     """An eager solve_qp pads its problem to padded_size variables and rows, so that two
-    shapes of one size class compile one program; the cut-back solution equals the same
+    shapes of one size class compile one program (once its first calls' NumPy budget is
+    spent, here at once); the cut-back solution, evaluated by NumPy, equals the same
     problem solved as given (inside jit), for a solved, an infeasible and an unbounded
     problem; an eager box QP (diagonal H: x = clip(-f / h)) likewise."""
+    from jaxmpc import _compile
     from jaxmpc.qp.api import _solve_qp_diff_jit, padded_size
 
     ladder = {1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64}
@@ -124,10 +126,13 @@ def test_eager_solves_pad_to_shared_shapes_and_equal_the_unpadded_solve():
     rng = np.random.default_rng(21)
     programs = _solve_qp_diff_jit._jitted()
     before = programs._cache_size()
+    budget = _compile.EAGER_SECONDS
+    monkeypatch.setattr(_compile, "EAGER_SECONDS", 0.0)
     for n, m in ((5, 7), (6, 7)):  # both padded to 6 variables and 8 rows
         sol = qp.solve_qp(*random_qp(rng, n, m, kinds=False), method="ipm")
         assert sol.x.shape == (n,) and sol.y.shape == (m,) and int(sol.status) == jm.Status.SOLVED
     assert programs._cache_size() == before + 1
+    monkeypatch.setattr(_compile, "EAGER_SECONDS", budget)
     solved = random_qp(rng, 5, 7)
     H, f, A, lower, upper = random_qp(rng, 5, 7, kinds=False)
     A[6], lower[6], upper[6] = A[5], upper[5] + 1.0, upper[5] + 2.0  # a row that contradicts another

@@ -73,7 +73,7 @@ def qp_options(dtype, method, max_iter=None, check_every=25, eps_abs=None, eps_r
                      eps_infeasible, bool(adaptive_rho), bool(polish))
 
 
-_setup_jit = jit(build_setup, level=0, static_argnames=("scaling_iters",))
+_setup_jit = jit(build_setup, level=0, one_problem=True, static_argnames=("scaling_iters",))
 
 
 def qp_setup(H, A, lower=None, upper=None, *, rho=RHO, sigma=SIGMA, scaling_iters=SCALING_ITERS) -> QPSetup:
@@ -208,11 +208,12 @@ def qp_solve_working(setup: QPSetup, f, lower, upper, working: QPWorkingSet, x0=
 
 
 _qp_solve_jit = jit(lambda setup, f, lower, upper, x0, y0, options:
-                        qp_solve_diff(setup, f, lower, upper, x0, y0, None, options)[0], level=0, static_argnums=(6,))
-_qp_solve_working_jit = jit(qp_solve_diff, level=0, static_argnums=(7,))
+                        qp_solve_diff(setup, f, lower, upper, x0, y0, None, options)[0], level=0, one_problem=True,
+                    static_argnums=(6,))
+_qp_solve_working_jit = jit(qp_solve_diff, level=0, one_problem=True, static_argnums=(7,))
 
 
-_solve_qp_diff_jit = jit(solve_qp_diff, level=0, static_argnums=(7,))
+_solve_qp_diff_jit = jit(solve_qp_diff, level=0, one_problem=True, static_argnums=(7,))
 
 
 def _concrete_definite(H, eager: bool) -> bool:
@@ -242,7 +243,9 @@ def solve_qp(H, f, A, lower=None, upper=None, x0=None, y0=None, *, method="auto"
     active-set method alone, and the interior point only when a QP needs it. An eager
     call pads the problem to :func:`padded_size` variables and rows (decoupled variables
     and free rows, cut off the solution), so QPs of nearby shapes share one compiled
-    program; inside ``jit``, ``vmap`` or ``grad`` the QP is solved as given.
+    program, and its first calls on a padded shape are evaluated by NumPy without
+    compiling (:func:`jaxmpc.jit`'s ``one_problem``); inside ``jit``, ``vmap`` or
+    ``grad`` the QP is solved as given.
 
     >>> import numpy as np
     >>> sol = solve_qp(np.eye(2), np.array([-1.0, -1.0]), np.eye(2), upper=np.array([0.5, 2.0]))
@@ -354,5 +357,5 @@ def _padded(solve, H, f, A, lower, upper, x0, y0):
 
 
 
-_solve_box_qp_diff_jit = jit(solve_box_qp_diff, level=0, static_argnums=(6,))
-_box_active_set_jit = jit(solve_box_active_set, level=0, static_argnums=(6,))
+_solve_box_qp_diff_jit = jit(solve_box_qp_diff, level=0, one_problem=True, static_argnums=(6,))
+_box_active_set_jit = jit(solve_box_active_set, level=0, one_problem=True, static_argnums=(6,))
