@@ -15,7 +15,10 @@ studies gain.
 
 from __future__ import annotations
 
+import functools
+import math
 import os
+import pathlib
 from concurrent.futures import ThreadPoolExecutor
 
 import jax
@@ -25,11 +28,31 @@ _POOL: list = []  # the thread pool, made at the first split call
 
 
 def cores() -> int:
-    """The CPU cores this process may run on."""
+    """The CPU cores this process may run on: its affinity, capped by its cgroup's CPU
+    quota (a container's ``--cpus``, which the affinity does not show)."""
     try:
-        return len(os.sched_getaffinity(0))
+        count = len(os.sched_getaffinity(0))
     except AttributeError:  # no affinity on this platform
-        return os.cpu_count() or 1
+        count = os.cpu_count() or 1
+    quota = cgroup_cpus()
+    return count if quota is None else max(1, min(count, quota))
+
+
+@functools.lru_cache(maxsize=None)
+def cgroup_cpus(root: str = "/sys/fs/cgroup") -> int | None:
+    """The CPUs that the cgroup's quota allows, rounded up (cgroup v2's ``cpu.max``, else
+    v1's ``cpu.cfs_quota_us`` over ``cpu.cfs_period_us``), or None without a quota."""
+    folder = pathlib.Path(root)
+    try:
+        quota, period = (folder / "cpu.max").read_text().split()[:2]
+        return None if quota == "max" else math.ceil(int(quota) / int(period))
+    except (OSError, ValueError):
+        pass
+    try:
+        quota, period = (int((folder / "cpu" / name).read_text()) for name in ("cpu.cfs_quota_us", "cpu.cfs_period_us"))
+    except (OSError, ValueError):
+        return None
+    return math.ceil(quota / period) if quota > 0 and period > 0 else None
 
 
 def batch_size(named_arguments) -> int | None:

@@ -128,3 +128,21 @@ def test_a_study_in_parts_equals_the_study_whole(monkeypatch):
     for a, b in zip(jax.tree_util.tree_leaves((whole.metrics, whole.z, whole.u)),
                     jax.tree_util.tree_leaves((split.metrics, split.z, split.u))):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_cores_are_capped_by_a_cgroup_cpu_quota(tmp_path, monkeypatch):
+    """A container's CPU quota (cgroup v2 cpu.max, or v1's quota over period, rounded up)
+    caps the parts, which the affinity alone would not: no quota, no cap."""
+    v2, v1, none = tmp_path / "v2", tmp_path / "v1", tmp_path / "none"
+    for folder in (v2, v1 / "cpu", none):
+        folder.mkdir(parents=True)
+    (v2 / "cpu.max").write_text("150000 100000\n")
+    (v1 / "cpu" / "cpu.cfs_quota_us").write_text("250000\n")
+    (v1 / "cpu" / "cpu.cfs_period_us").write_text("100000\n")
+    assert _split.cgroup_cpus(str(v2)) == 2 and _split.cgroup_cpus(str(v1)) == 3
+    assert _split.cgroup_cpus(str(none)) is None
+    (v2 / "cpu.max").write_text("max 100000\n")
+    (v1 / "cpu" / "cpu.cfs_quota_us").write_text("-1\n")
+    assert _split.cgroup_cpus.__wrapped__(str(v2)) is None and _split.cgroup_cpus.__wrapped__(str(v1)) is None
+    monkeypatch.setattr(_split, "cgroup_cpus", lambda: 1)
+    assert _split.cores() == 1
