@@ -61,8 +61,8 @@ def fast_compile_options(backend: str = "cpu", level: int = 0) -> dict:
 
 @functools.lru_cache(maxsize=None)
 def _jaxlib_0_10() -> bool:
-    """Whether jaxlib is 0.10 (read once: the metadata lookup costs about a millisecond,
-    and every top-level call of a :func:`jit` program reads its options)."""
+    """Whether jaxlib is 0.10, read once: a package-metadata lookup is slow next to a
+    compiled call, and every top-level call of a :func:`jit` program reads its options."""
     return version("jaxlib").startswith("0.10.")
 
 
@@ -211,9 +211,9 @@ def jit(fun=None, /, *, level: int | None = 1, one_problem: bool = False, split_
     ``jax.vmap``): ``True`` for every non-static argument, or a tuple of the positions of
     those that carry the batch (the others go whole to each part). A top-level call on a
     CPU with several cores then runs one part of the batch per core, at once, from one
-    compiled program (:mod:`jaxmpc._split`); the split itself costs of the order of a
-    millisecond a call, which pays for calls that run longer. Usable as a decorator,
-    with or without arguments.
+    compiled program (:mod:`jaxmpc._split`); the split itself (copies, a thread
+    hand-off, the join) pays only for calls that run much longer than a dispatch (the
+    cost is in benchmarks/RESULTS.md). Usable as a decorator, with or without arguments.
 
     >>> import jax.numpy as jnp
     >>> double = jit(lambda x: 2 * x)

@@ -54,8 +54,8 @@ def draw_noise(key, steps: int, R1, R2):
 
 @partial(jit, level=0, static_argnames=("steps",))
 def _draw_noise(key, R1, R2, steps):
-    """:func:`draw_noise` after its checks, one program (eager, each operation of the
-    draw would compile apart, under ``vmap`` too)."""
+    """:func:`draw_noise` after its checks, as one program: called eagerly, each
+    operation of the draw would otherwise compile a program of its own."""
     kw, kv = jax.random.split(key)
     w = jax.random.normal(kw, (steps, R1.shape[0]), R1.dtype) @ covariance_sqrt(R1).T
     v = jax.random.normal(kv, (steps, R2.shape[0]), R2.dtype) @ covariance_sqrt(R2).T
