@@ -16,7 +16,7 @@ tuned pair beside the demo's on the held-out runs and draws the objective histor
 ``design``: the batched LQG design demo (LQ gain + Kalman predictor for perturbed
 plants) against scipy.
 
-Float64 is used inside a scoped ``jax.enable_x64`` context, never set globally. ``demo``
+Float64 is used inside a scoped ``enable_x64`` context, never set globally. ``demo``
 sets XLA's compile-time flags (:mod:`jaxmpc._compile`) unless XLA_FLAGS is set. Both
 commands keep JAX's persistent compilation cache in a per-user folder
 (:func:`jaxmpc.compilation_cache`, for the command's run; JAXMPC_CACHE_DIR moves it), so a second run
@@ -37,6 +37,8 @@ import time
 
 import jax
 import numpy as np
+
+from ._internals import enable_x64
 
 LQG_NAME = "LQG (clipped u, du)"
 DEMO_DEFAULTS = dict(runs=1000, steps=100, seed=0, spread=0.05, horizon=20, out="jaxmpc-output",
@@ -316,7 +318,7 @@ def main(argv=None) -> None:
     if args.command == "design":
         if args.runs < 1:
             parser.error("--runs must be at least 1")
-        with cache_scope(args.no_cache), jax.enable_x64(not args.float32):
+        with cache_scope(args.no_cache), enable_x64(not args.float32):
             run_design_demo(args.runs, args.seed, args.out, args.spread)
         return
     options = _demo_options(args)
@@ -325,7 +327,7 @@ def main(argv=None) -> None:
     # before JAX starts its backend (a later setting has no effect).
     from ._compile import fast_compile_flags
     os.environ.setdefault("XLA_FLAGS", fast_compile_flags())
-    with cache_scope(args.no_cache), jax.enable_x64(not options["float32"]):
+    with cache_scope(args.no_cache), enable_x64(not options["float32"]):
         run_main_job(options)
 
 

@@ -11,8 +11,9 @@ make the whole batch pay for them. :func:`in_parts` runs a batch too large for t
 CPU's caches a part at a time. :func:`per_setup` runs many set-ups, each with many
 members, one set-up at a time, so that each one's members share its matrices. Each
 gives its ``vmap`` rule through :func:`custom_vmap`, which calls the rule at once on
-arguments that the ``vmap`` being traced batches (:func:`call_rule`, also the closed
-loop's), so a phase is traced once, batched, and not first for one member."""
+arguments that the ``vmap`` being traced batches (:func:`jaxmpc._internals.call_rule`,
+also the closed loop's), so a phase is traced once, batched, and not first for one
+member; where that fast path is off, ``jax.custom_batching.custom_vmap`` calls it."""
 
 from __future__ import annotations
 
@@ -22,13 +23,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from . import _linalg
-
-try:  # vmap's trace, read by custom_vmap to call a rule at once (elsewhere it defers to JAX's)
-    from jax._src import core as _core
-    from jax._src.interpreters import batching as _vmap
-except ImportError:  # pragma: no cover - another JAX layout
-    _core = _vmap = None
+from . import _internals, _linalg
+from ._internals import call_rule, vmap_trace  # noqa: F401  (the closed loop's too)
 
 COMPACT_PARTS = 8
 QUEUE_PARTS = 32  # iterate's lanes on CPU: ceil(B / QUEUE_PARTS), but at least MIN_LANES (or B)
@@ -49,48 +45,21 @@ def broadcast(tree, batched, axis_size):
         lambda v, b: v if b else jnp.broadcast_to(v, (axis_size,) + jnp.shape(v)), tree, batched)
 
 
-def vmap_trace(leaves):
-    """The ``vmap`` being traced (JAX's batch trace) when some of ``leaves`` are values it
-    batches, else None (also where this JAX's internals are not the ones read here)."""
-    try:
-        trace = _core.trace_ctx.trace
-        if (not isinstance(trace, _vmap.BatchTrace) or trace.axis_data.spmd_name is not None
-                or getattr(trace.axis_data, "explicit_mesh_axis", None) is not None):
-            return None
-        tag = trace.tag
-    except AttributeError:
-        return None
-    return trace if any(isinstance(v, _vmap.BatchTracer) and v._trace.tag is tag for v in leaves) else None
-
-
-def call_rule(trace, rule, args):
-    """``rule(axis_size, in_batched, *args)`` for ``args`` batched by ``trace``
-    (:func:`vmap_trace`), run at the level above it and its results batched by it again:
-    what ``vmap`` does with a ``custom_vmap`` function, less the trace of the function
-    for one member that ``custom_vmap`` makes first (for its use outside ``vmap``)."""
-    leaves, tree = jax.tree_util.tree_flatten(args)
-    values, dims = zip(*map(trace.to_batch_info, leaves)) if leaves else ((), ())
-    with _core.set_current_trace(trace.parent_trace):
-        values = [v if d is None else jnp.moveaxis(v, d, 0) for v, d in zip(values, dims)]
-        in_batched = list(tree.unflatten([d is not None for d in dims]))
-        out, out_batched = rule(trace.axis_data.size, in_batched, *tree.unflatten(values))
-    flat, out_tree = jax.tree_util.tree_flatten(out)
-    return out_tree.unflatten([_vmap.BatchTracer(trace, v, 0) if b else v
-                               for v, b in zip(flat, out_tree.flatten_up_to(out_batched))])
-
-
 def custom_vmap(fun, rule):
     """``fun`` with the ``vmap`` rule ``rule`` (``jax.custom_batching.custom_vmap``); called
     with arguments that the ``vmap`` being traced batches, the rule runs at once
-    (:func:`call_rule`): the closed loop under ``vmap`` reaches the solvers' phases with
-    batched values, and each phase is traced once, batched, not first for one member."""
+    (the ``vmap_rules`` fast path, :func:`jaxmpc._internals.call_rule`): the closed loop
+    under ``vmap`` reaches the solvers' phases with batched values, and each phase is
+    traced once, batched, not first for one member."""
     plain = jax.custom_batching.custom_vmap(fun)
     plain.def_vmap(rule)
 
     @wraps(fun)
     def call(*args):
         trace = vmap_trace(jax.tree_util.tree_leaves(args))
-        return plain(*args) if trace is None else call_rule(trace, rule, args)
+        if trace is None:
+            return plain(*args)
+        return _internals.guarded("vmap_rules", lambda: call_rule(trace, rule, args), lambda: plain(*args))
 
     return call
 

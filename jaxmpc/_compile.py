@@ -2,12 +2,14 @@
 
 jaxmpc's programs are loop-heavy (solver phases inside a closed-loop scan), and on CPU
 XLA spends most of their first call compiling them, most of it in LLVM's optimisation
-of each kernel and, in jaxlib 0.10, in the MLIR fusion emitters, which put each fusion
-through a pipeline of its own. These options cut that with the same results: a lower
-LLVM optimisation level, and (jaxlib 0.10) the CPU kernel emitters that preceded the
-fusion emitters. At level 0 the kernels are also compiled as one LLVM module: XLA
-splits a module into parts that compile in parallel, which pays where LLVM optimises
-(level 1) but at level 0 each part's fixed cost outweighs it on small programs. At
+of each kernel and, where XLA uses them (jaxlib 0.10), in the MLIR fusion emitters,
+which put each fusion through a pipeline of its own. These options cut that with the
+same results: a lower LLVM optimisation level, and the CPU kernel emitters that preceded
+the fusion emitters. Each is given only where this XLA knows it (the ``xla_options``
+fast path of :mod:`jaxmpc._internals` compiles a trivial program to find out). At
+level 0 the kernels are also compiled as one LLVM module: XLA splits a module into
+parts that compile in parallel, which pays where LLVM optimises (level 1) but at level
+0 each part's fixed cost outweighs it on small programs. At
 level 1 jaxmpc's closed loops compile faster than at XLA's default level and run as fast;
 at level 0 they compile faster again and run slower (loops are not vectorised), which
 a one-problem call never notices (figures in benchmarks/RESULTS.md).
@@ -30,12 +32,11 @@ import functools
 import os
 import time
 import warnings
-from importlib.metadata import version
 
 import jax
 import numpy as np
 
-from . import _batching, _eager, _linalg, _programs, _split
+from . import _batching, _eager, _internals, _linalg, _programs, _split
 
 
 # How long a one-problem signature's NumPy evaluations may take, in all, before it is
@@ -47,48 +48,47 @@ EAGER_SECONDS = 0.2
 
 def fast_compile_options(backend: str = "cpu", level: int = 0) -> dict:
     """The XLA options of :func:`jit` for ``backend`` (none but on CPU) and LLVM
-    optimisation ``level``."""
+    optimisation ``level``, as jaxmpc asks for them (:func:`program_options` gives those
+    that this XLA knows)."""
     if backend != "cpu":
         return {}
     # Unoptimised kernels compile in one LLVM module, optimised ones in as many parts as
     # XLA's default. Given at both levels, so that a level-1 program never takes the
     # level-0 value that fast_compile_flags puts in XLA_FLAGS.
-    options = {"xla_backend_optimization_level": level, "xla_cpu_parallel_codegen_split_count": 1 if level == 0 else 32}
-    if _jaxlib_0_10():  # XLA rejects an option it does not know
-        options["xla_cpu_use_fusion_emitters"] = False
-    return options
+    return {"xla_backend_optimization_level": level, "xla_cpu_parallel_codegen_split_count": 1 if level == 0 else 32,
+            "xla_cpu_use_fusion_emitters": False}
 
 
-@functools.lru_cache(maxsize=None)
-def _jaxlib_0_10() -> bool:
-    """Whether jaxlib is 0.10, read once: a package-metadata lookup is slow next to a
-    compiled call, and every top-level call of a :func:`jit` program reads its options."""
-    return version("jaxlib").startswith("0.10.")
+def program_options(backend: str, level: int) -> dict:
+    """:func:`fast_compile_options` less those this XLA rejects (the ``xla_options`` fast
+    path, :func:`jaxmpc._internals.known_compile_options`); none where that is off."""
+    options = fast_compile_options(backend, level)
+    if not options or not _internals.on("xla_options"):
+        return {}
+    return _internals.known_compile_options(backend, options)
 
 
 def fast_compile_flags() -> str:
     """:func:`fast_compile_options` at level 0 as XLA_FLAGS (read once, when JAX starts
-    its backend)."""
+    its backend), for a process that compiles only small programs (the test suite). XLA
+    stops the process at an XLA_FLAGS entry it does not know, and no probe can ask it
+    before its backend starts: only the options that every tested jaxlib knows."""
     return " ".join(f"--{k}={str(v).lower()}" for k, v in fast_compile_options().items())
 
 
-def top_level(args) -> bool:
-    """Whether a call with ``args`` happens outside any JAX transformation (only there
-    may a jit carry compiler options). JAX's own test where it has one, else whether no
-    argument is a tracer."""
-    clean = getattr(getattr(getattr(jax, "_src", None), "core", None), "trace_state_clean", None)
-    if clean is not None:
-        return clean()
-    return not any(isinstance(v, jax.core.Tracer) for v in jax.tree_util.tree_leaves(args))
+top_level = _internals.top_level
 
 
 class _FastCompiled:
-    """A jitted function that compiles with :func:`fast_compile_options` of the default
+    """A jitted function that compiles with :func:`program_options` of the default
     backend, chosen at the first call (so that creating one at import starts no backend).
     Called inside another transformation it is a plain ``jax.jit`` (the outermost jit
     compiles the whole program with its own options), or under ``vmap`` the function
     itself. With ``one_problem`` its own top-level program is traced for one problem
-    (:func:`jaxmpc._linalg.one_problem`)."""
+    (:func:`jaxmpc._linalg.one_problem`). A top-level call tries the fast paths in turn
+    (the batch split, the stored program, the NumPy evaluation), each of which may pass
+    the call on or fail towards the next (:func:`jaxmpc._internals.guarded`), and the
+    compiled program last."""
 
     def __init__(self, fun, level, one_problem, split_batch, jit_kwargs):
         functools.update_wrapper(self, fun, updated=())  # name and docs; not fun's __dict__
@@ -96,19 +96,25 @@ class _FastCompiled:
         self._level, self._jit_kwargs, self._by_backend = level, jit_kwargs, {}
         self._split_batch = split_batch
         self._one_problem, self._evaluating = one_problem, {}  # signature -> seconds spent evaluating it
+        self._plain = jax.jit(self._fun, **jit_kwargs)  # the route of last resort: no XLA options
         # Inside another trace the function is traced as that trace is, for one problem
         # or not. JAX caches traces by function, so the two are different functions.
         self._nested = {False: jax.jit(fun, **jit_kwargs), True: jax.jit(_for_one_problem(fun), **jit_kwargs)}
         self._inline = {False: fun, True: _for_one_problem(fun)}
+        self.evaluations = 0  # top-level calls that NumPy answered (the eager fast path)
+        self.program_name = _program_name(fun)
+        if one_problem:
+            one_problem_programs.append(self)
 
     def _options(self) -> dict:
-        return fast_compile_options(jax.default_backend(), int(os.environ.get("JAXMPC_XLA_LEVEL", self._level)))
+        return program_options(jax.default_backend(), int(os.environ.get("JAXMPC_XLA_LEVEL", self._level)))
 
     def _jitted(self):
         backend = jax.default_backend()
         jitted = self._by_backend.get(backend)
         if jitted is None:
-            jitted = jax.jit(self._fun, compiler_options=self._options() or None, **self._jit_kwargs)
+            options = self._options()
+            jitted = jax.jit(self._fun, compiler_options=options, **self._jit_kwargs) if options else self._plain
             self._by_backend[backend] = jitted
         return jitted
 
@@ -118,12 +124,23 @@ class _FastCompiled:
             # inline, its solver phases see the batch at once (_batching.custom_vmap).
             inline = _batching.vmap_trace(jax.tree_util.tree_leaves((args, kwargs))) is not None
             return (self._inline if inline else self._nested)[_linalg.tracing_one_problem()](*args, **kwargs)
-        out = self._split_call(args, kwargs) if self._split_batch else NotImplemented
-        if out is NotImplemented:
-            out = _programs.stored_call(self._fun, self._jit_kwargs, self._options(), args, kwargs)
-        if out is NotImplemented and self._one_problem:
-            out = self._evaluated(args, kwargs)
-        return self._jitted()(*args, **kwargs) if out is NotImplemented else out
+        guarded = _internals.guarded
+
+        def compiled():
+            return guarded("xla_options", lambda: self._jitted()(*args, **kwargs), lambda: self._plain(*args, **kwargs))
+
+        def evaluated():
+            if not self._one_problem:
+                return compiled()
+            return guarded("eager", lambda: self._evaluated(args, kwargs), compiled)
+
+        def stored():
+            return guarded("stored", lambda: _programs.stored_call(self._fun, self._jit_kwargs, self._options(), args,
+                                                                   kwargs), evaluated)
+
+        if self._split_batch:
+            return guarded("split", lambda: self._split_call(args, kwargs), stored)
+        return stored()
 
     def _split_call(self, args, kwargs):
         """The call with its batch split into one part per core, the parts run at once
@@ -150,8 +167,9 @@ class _FastCompiled:
             calls.append((tuple(part_args), part_kwargs))
         # Placed here, under this thread's settings (enable_x64 is thread-local), not the workers'.
         dynamics = jax.device_put([_programs.split_static(self._fun, self._jit_kwargs, *call)[2] for call in calls])
-        program = _programs.stored_program(self._fun, self._jit_kwargs, self._options(), *calls[0])
-        if program is NotImplemented:
+        program = _internals.guarded("stored", lambda: _programs.stored_program(
+            self._fun, self._jit_kwargs, self._options(), *calls[0]), lambda: None)
+        if program is None:
             compiled = self._jitted().trace(*calls[0][0], **calls[0][1]).lower().compile()
 
             def run(dynamic):
@@ -177,9 +195,9 @@ class _FastCompiled:
         leaves, tree = jax.tree_util.tree_flatten(dynamic)
         try:
             signature = (tree, tuple(static_args.items()), tuple(sorted(static_kwargs.items())),
-                         tuple((np.shape(v), np.result_type(v)) for v in leaves))
+                         tuple(map(_leaf_signature, leaves)))
             spent = self._evaluating.setdefault(signature, 0.0)
-        except TypeError:  # an unhashable static argument or a leaf without a dtype: jit says what is wrong
+        except TypeError:  # an unhashable static argument: jit says what is wrong
             return NotImplemented
         if spent >= EAGER_SECONDS:
             return NotImplemented
@@ -188,10 +206,34 @@ class _FastCompiled:
         if traced.in_tree == tree and len(traced.jaxpr.in_avals) == len(leaves):
             out = _eager.evaluate(traced.jaxpr, leaves, EAGER_SECONDS - spent)
         self._evaluating[signature] = spent + time.perf_counter() - start if out is not None else EAGER_SECONDS
-        return NotImplemented if out is None else jax.tree_util.tree_unflatten(traced.out_tree, jax.device_put(out))
+        if out is None:
+            return NotImplemented
+        self.evaluations += 1
+        return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(traced.out_info), jax.device_put(out))
 
     def __getattr__(self, name):  # lower, trace, eval_shape, ... of the jitted function
         return getattr(self._jitted(), name)
+
+
+# Every one-problem program (jit(..., one_problem=True)), in the order made: the programs
+# whose first calls the eager fast path evaluates by NumPy.
+one_problem_programs: list = []
+
+
+def _program_name(fun) -> str:
+    """``module.qualname`` of ``fun``, of a custom derivative's function, or of a partial's
+    function and arguments."""
+    if isinstance(fun, functools.partial):
+        return f"{_program_name(fun.func)}({', '.join(map(_program_name, fun.args))})"
+    inner = getattr(fun, "fun", fun)
+    return f"{getattr(inner, '__module__', None)}.{getattr(inner, '__qualname__', repr(inner))}"
+
+
+def _leaf_signature(leaf):
+    """What a jit cache key reads of an argument leaf: shape, dtype (a Python number's
+    type) and weak type."""
+    dtype = getattr(leaf, "dtype", None)
+    return np.shape(leaf), type(leaf).__name__ if dtype is None else str(dtype), getattr(leaf, "weak_type", False)
 
 
 def jit(fun=None, /, *, level: int | None = 1, one_problem: bool = False, split_batch: bool | tuple = False,
@@ -289,18 +331,15 @@ def compilation_cache(path: str | os.PathLike | None = None, min_compile_seconds
     """
     folder = os.fspath(path) if path is not None else default_cache_dir()
     os.makedirs(folder, exist_ok=True)
-    states = getattr(getattr(jax, "_src", None), "config", None)
-    names = ("compilation_cache_dir", "persistent_cache_min_compile_time_secs", "persistent_cache_min_entry_size_bytes")
-    if not all(callable(getattr(states, name, None)) for name in names):
+    settings = _internals.scoped_cache_settings(folder, min_compile_seconds)
+    if settings is None:
         warnings.warn("this JAX has no scoped persistent-cache settings; programs are compiled without the cache",
                       stacklevel=3)
         yield folder
         return
-    # A minimum entry size of 0 would make JAX set its default globally: 1 byte stores all.
     token = _programs.FOLDER.set(os.path.join(folder, "jaxmpc-programs"))
     try:
-        with (states.compilation_cache_dir(folder), states.persistent_cache_min_compile_time_secs(
-                float(min_compile_seconds)), states.persistent_cache_min_entry_size_bytes(1)):
+        with settings:
             yield folder
     finally:
         _programs.FOLDER.reset(token)

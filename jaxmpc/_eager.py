@@ -21,8 +21,9 @@ import time
 
 import numpy as np
 import scipy.linalg
-from jax.extend import core
 from jax.lax import GatherScatterMode
+
+from ._internals import jaxpr_types, sub_jaxprs
 
 
 def _elementwise(fn):
@@ -333,6 +334,7 @@ RULES = {
     "dot_general": _dot_general, "cholesky": _cholesky, "qr": _qr, "triangular_solve": _triangular_solve,
     "gather": _gather, "scatter": _scatter(False), "scatter-add": _scatter(True), "scatter_add": _scatter(True),
     "stop_gradient": _identity, "copy": _identity, "copy_p": _identity,
+    "device_put": lambda eqn, *x: list(x) if eqn.primitive.multiple_results else x[0],  # one device: NumPy's
     "optimization_barrier": lambda eqn, *x: list(x),
     "while": _while, "scan": _scan, "cond": _cond, "platform_index": _platform_index,
 }
@@ -340,11 +342,26 @@ RULES = {
 _CALLS = {"jit": "jaxpr", "pjit": "jaxpr", "closed_call": "call_jaxpr", "custom_jvp_call": "call_jaxpr",
           "custom_vjp_call": "call_jaxpr", "custom_vmap_call": "call"}
 RULES.update({name: _call(param) for name, param in _CALLS.items()})
-# The parameters each higher-order rule reads: another JAX that names them otherwise is compiled.
-_PARAMS = {"while": ("cond_jaxpr", "body_jaxpr", "cond_nconsts", "body_nconsts"),
-           "scan": ("jaxpr", "num_consts", "num_carry", "length", "reverse"), "cond": ("branches",),
-           "platform_index": ("platforms",),
-           **{name: (param,) for name, param in _CALLS.items()}}
+# The parameters each rule reads, as this JAX names them: an equation without one of
+# them (a JAX that renamed it) is not evaluated, and its program compiles.
+_REDUCE = ("axes",)
+PARAMS = {
+    "integer_pow": ("y",), "convert_element_type": ("new_dtype",), "iota": ("shape", "dimension", "dtype"),
+    "broadcast_in_dim": ("shape", "broadcast_dimensions"), "reshape": ("new_sizes",), "squeeze": ("dimensions",),
+    "transpose": ("permutation",), "concatenate": ("dimension",), "stack": ("axis",), "tile": ("reps",),
+    "split": ("sizes", "axis"), "pad": ("padding_config",), "slice": ("start_indices", "limit_indices", "strides"),
+    "dynamic_slice": ("slice_sizes",), **{name: _REDUCE for name in RULES if name.startswith("reduce_")},
+    "argmax": ("axes", "index_dtype"), "argmin": ("axes", "index_dtype"),
+    **{name: ("axis", "reverse") for name in ("cumsum", "cumprod", "cummax", "cummin")},
+    "dot_general": ("dimension_numbers",), "qr": ("full_matrices", "pivoting"),
+    "triangular_solve": ("left_side", "lower", "transpose_a", "unit_diagonal"),
+    "gather": ("dimension_numbers", "slice_sizes", "mode"),
+    **{name: ("dimension_numbers", "mode") for name in ("scatter", "scatter-add", "scatter_add")},
+    "while": ("cond_jaxpr", "body_jaxpr", "cond_nconsts", "body_nconsts"),
+    "scan": ("jaxpr", "num_consts", "num_carry", "length", "reverse"), "cond": ("branches",),
+    "platform_index": ("platforms",),
+    **{name: (param,) for name, param in _CALLS.items()},
+}
 
 _SUPPORTED_FORM = {
     "platform_index": lambda eqn: any(names is None or "cpu" in names for names in eqn.params["platforms"]),
@@ -355,26 +372,34 @@ _SUPPORTED_FORM = {
 }
 
 
-def supported(jaxpr) -> bool:
-    """Whether every equation of ``jaxpr`` (and of the jaxprs inside it) has a rule, in
-    a covered form, with real (not complex) values."""
+def unsupported(jaxpr) -> set:
+    """The primitives of ``jaxpr`` (and of the jaxprs inside it) that have no rule, or not
+    in a covered form, with the parameters that the rule reads, and real (not complex)
+    values."""
+    found = set()
     for eqn in jaxpr.eqns:
         name = eqn.primitive.name
-        if (name not in RULES or not all(k in eqn.params for k in _PARAMS.get(name, ()))
-                or not _SUPPORTED_FORM.get(name, lambda e: True)(eqn)):
-            return False
-        if any(np.issubdtype(v.aval.dtype, np.complexfloating) for v in eqn.outvars if hasattr(v.aval, "dtype")):
-            return False
-        if not all(supported(sub) for sub in core.jaxprs_in_params(eqn.params)):
-            return False
-    return True
+        complex_ = any(np.issubdtype(v.aval.dtype, np.complexfloating) for v in eqn.outvars if hasattr(v.aval, "dtype"))
+        if (name not in RULES or not all(k in eqn.params for k in PARAMS.get(name, ()))
+                or not _SUPPORTED_FORM.get(name, lambda e: True)(eqn) or complex_):
+            found.add(name)
+        else:
+            for sub in sub_jaxprs(eqn.params):
+                found |= unsupported(sub)
+    return found
+
+
+def supported(jaxpr) -> bool:
+    """Whether :func:`evaluate` can evaluate ``jaxpr``: no primitive is :func:`unsupported`."""
+    return not unsupported(jaxpr)
 
 
 def _run(jaxpr, consts, args):
     env = {}
+    literal = jaxpr_types()[0]
 
     def read(v):
-        return np.asarray(v.val, v.aval.dtype) if isinstance(v, core.Literal) else env[v]
+        return np.asarray(v.val, v.aval.dtype) if isinstance(v, literal) else env[v]
 
     for v, x in zip(jaxpr.constvars, consts):
         env[v] = np.asarray(x)

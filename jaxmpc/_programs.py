@@ -12,6 +12,15 @@ key loads the program and calls it. Only functions whose behaviour the key captu
 qualify: jaxmpc's own (module-level functions, or those built by
 :func:`jaxmpc._compile.stable` factories from describable arguments), on one device
 and one process; anything else is compiled as usual.
+
+A stored file holds a JSON header (the key, the format, JAX's version, the output's
+tree structure, a SHA-256 of the rest) and ``jax.export``'s serialisation of the
+program: no pickle, so a file in a folder that others can write (a shared cluster
+cache) can hold no Python code to run. A file that is foreign, truncated, altered, or
+written by another format or JAX is ignored: the call compiles and answers, and
+stores its own program in its place. The output tree is described by its containers
+(tuples, lists, dicts with string keys, None, and jaxmpc's own named tuples, found
+among its imported modules by name); a program with another output is not stored.
 """
 
 from __future__ import annotations
@@ -21,9 +30,9 @@ import enum
 import functools
 import hashlib
 import inspect
+import json
 import os
 import pathlib
-import pickle
 import sys
 import tempfile
 import types
@@ -32,8 +41,10 @@ from importlib.metadata import version
 import jax
 import numpy as np
 
+from . import _internals
+
 FOLDER = contextvars.ContextVar("jaxmpc_program_folder", default=None)  # set by compilation_cache
-_LOADED: dict = {}  # key -> (jitted call of the exported program, output tree)
+_loaded: dict = {}  # key -> (jitted call of the exported program, output tree)
 SIMPLE = (type(None), bool, int, float, complex, str, bytes)
 
 
@@ -93,9 +104,9 @@ def _settings(context):
 
 def _key(fun, static, leaves, in_tree, options):
     """The stored program's file name, or None where the call does not qualify."""
-    trace_context = getattr(getattr(jax._src, "config", None), "trace_context", None)
+    settings = _internals.trace_settings()
     described = describe((fun, static))
-    if described is None or trace_context is None or jax.process_count() != 1 or len(jax.devices()) != 1:
+    if described is None or settings is None or jax.process_count() != 1 or len(jax.devices()) != 1:
         return None
     avals = []
     for leaf in leaves:
@@ -103,7 +114,7 @@ def _key(fun, static, leaves, in_tree, options):
             return None
         avals.append(str(jax.typeof(leaf)))
     text = repr((_source_digest(), _constants(), jax.__version__, version("jaxlib"), jax.default_backend(),
-                 str(jax.devices()), _settings(trace_context()), sorted(options.items()), described, str(in_tree),
+                 str(jax.devices()), _settings(settings), sorted(options.items()), described, str(in_tree),
                  avals))
     return hashlib.sha256(text.encode()).hexdigest()
 
@@ -150,19 +161,19 @@ def stored_program(fun, jit_kwargs: dict, options: dict, args: tuple, kwargs: di
     leaves, in_tree = jax.tree_util.tree_flatten(dynamic)
     try:
         key = _key(fun, (static_args, static_kwargs), leaves, in_tree, options)
-    except Exception:  # an argument with no abstract value: the call goes as usual and says so
+    except TypeError:  # an argument with no abstract value: the call goes as usual and says so
         return NotImplemented
     if key is None:
         return NotImplemented
-    if key not in _LOADED:
+    if key not in _loaded:
         path = os.path.join(folder, key + ".jaxmpc")
-        loaded = _load(path, options)
+        loaded = _load(path, options, key, leaves)
         if loaded is None:
-            loaded = _export(fun, static_args, static_kwargs, in_tree, leaves, path, options)
+            loaded = _export(fun, static_args, static_kwargs, in_tree, leaves, path, options, key)
         if not loaded:
             return NotImplemented
-        _LOADED[key] = loaded
-    return _LOADED[key] + (leaves,)
+        _loaded[key] = loaded
+    return _loaded[key] + (leaves,)
 
 
 def stored_shape(fun, args, evaluate):
@@ -171,54 +182,181 @@ def stored_shape(fun, args, evaluate):
     under the key a program of ``fun`` on ``args`` would have, so that a later process
     reads it instead of tracing ``fun`` (a study's check of its controllers). Outside
     :func:`jaxmpc.compilation_cache`, or where the call does not qualify, it evaluates."""
-    folder = FOLDER.get()
-    leaves, in_tree = jax.tree_util.tree_flatten(args)
-    try:
-        key = None if folder is None else _key(fun, "eval_shape", leaves, in_tree, {})
-    except Exception:  # an argument with no abstract value
-        key = None
+    key = _internals.guarded("stored", lambda: _shape_key(fun, args), lambda: None)
     if key is None:
         return evaluate()
-    path = os.path.join(folder, key + ".shape")
-    try:
-        with open(path, "rb") as file:
-            shapes, tree = pickle.load(file)
-        return tree.unflatten([jax.ShapeDtypeStruct(shape, np.dtype(dtype)) for shape, dtype in shapes])
-    except Exception:  # none stored yet, or unreadable
-        pass
+    path = os.path.join(FOLDER.get(), key + ".shape")
+    stored = _read(path, key)
+    if stored is not None:
+        try:
+            header = stored[0]
+            shapes = [jax.ShapeDtypeStruct(tuple(shape), np.dtype(dtype)) for shape, dtype in header["shapes"]]
+            return jax.tree_util.tree_unflatten(_tree_from_json(header["tree"]), shapes)
+        except Exception:  # a header of another form: evaluated and written anew
+            pass
     out = evaluate()
     flat, tree = jax.tree_util.tree_flatten(out)
-    try:
-        os.makedirs(folder, exist_ok=True)
-        with tempfile.NamedTemporaryFile("wb", dir=folder, delete=False) as file:
-            pickle.dump(([(tuple(v.shape), str(v.dtype)) for v in flat], tree), file)
-        os.replace(file.name, path)
-    except (OSError, pickle.PicklingError):
-        pass
+    shapes = [(list(v.shape), str(v.dtype)) for v in flat]
+    described = _tree_to_json(tree)
+    if described is not None and all(_plain_dtype(dtype) for _, dtype in shapes):
+        _write(path, {"key": key, "shapes": shapes, "tree": described})
     return out
+
+
+def _shape_key(fun, args):
+    if FOLDER.get() is None:
+        return None
+    leaves, in_tree = jax.tree_util.tree_flatten(args)
+    try:
+        return _key(fun, "eval_shape", leaves, in_tree, {})
+    except TypeError:  # an argument with no abstract value
+        return None
+
+
+def _plain_dtype(name: str) -> bool:
+    try:
+        return str(np.dtype(name)) == name
+    except TypeError:
+        return False
+
+
+# -- Stored files: a JSON header and a blob, no pickle ------------------------------------
+
+_MAGIC = b"jaxmpc stored program\n"
+_FORMAT = 1
+
+
+def _write(path: str, header: dict, blob: bytes = b"") -> None:
+    """``header`` (with the format, JAX's version and the blob's digest) and ``blob`` at
+    ``path``, written whole or not at all (a folder that cannot be written stores nothing)."""
+    header = dict(header, format=_FORMAT, jax=jax.__version__, sha256=hashlib.sha256(blob).hexdigest())
+    text = json.dumps(header).encode()
+    try:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        with tempfile.NamedTemporaryFile("wb", dir=os.path.dirname(path), delete=False) as file:
+            file.write(_MAGIC + len(text).to_bytes(8, "little") + text + blob)
+        os.replace(file.name, path)
+    except OSError:
+        pass
+
+
+def _read(path: str, key: str):
+    """(header, blob) of the file at ``path`` where it is one that :func:`_write` wrote for
+    ``key`` with this format and JAX, whole and unaltered; None otherwise (no file, a
+    foreign or truncated one, another version)."""
+    try:
+        with open(path, "rb") as file:
+            data = file.read()
+        if not data.startswith(_MAGIC):
+            return None
+        start = len(_MAGIC) + 8
+        end = start + int.from_bytes(data[len(_MAGIC):start], "little")
+        header, blob = json.loads(data[start:end]), data[end:]
+    except (OSError, ValueError):
+        return None
+    if (not isinstance(header, dict) or header.get("format") != _FORMAT or header.get("jax") != jax.__version__
+            or header.get("key") != key or header.get("sha256") != hashlib.sha256(blob).hexdigest()):
+        return None
+    return header, blob
+
+
+class _Leaf:
+    pass
+
+
+def _tree_to_json(tree):
+    """A JSON description of the pytree structure ``tree``, or None where it holds a node
+    :func:`_tree_from_json` does not rebuild (then nothing is stored)."""
+    def walk(node):
+        if isinstance(node, _Leaf):
+            return "*"
+        if node is None:
+            return None
+        if type(node) in (tuple, list):
+            return [type(node).__name__, [walk(v) for v in node]]
+        if type(node) is dict and all(isinstance(k, str) for k in node):
+            return ["dict", [[k, walk(v)] for k, v in node.items()]]
+        cls = type(node)
+        if isinstance(node, tuple) and hasattr(cls, "_fields") and _jaxmpc_class(cls.__module__, cls.__qualname__):
+            return ["namedtuple", cls.__module__, cls.__qualname__, [walk(v) for v in node]]
+        raise TypeError(f"no description of {cls}")
+
+    try:
+        described = walk(jax.tree_util.tree_unflatten(tree, [_Leaf() for _ in range(tree.num_leaves)]))
+        return described if _tree_from_json(json.loads(json.dumps(described))) == tree else None
+    except (TypeError, ValueError):
+        return None
+
+
+def _tree_from_json(described):
+    """The pytree structure that :func:`_tree_to_json` described; a ``ValueError`` for a
+    description of anything else."""
+    def build(node):
+        if node == "*":
+            return _Leaf()
+        if node is None:
+            return None
+        kind = node[0]
+        if kind in ("tuple", "list"):
+            return (tuple if kind == "tuple" else list)(build(v) for v in node[1])
+        if kind == "dict":
+            return {str(k): build(v) for k, v in node[1]}
+        if kind == "namedtuple":
+            cls = _jaxmpc_class(node[1], node[2])
+            if cls is not None:
+                return cls(*(build(v) for v in node[3]))
+        raise ValueError(f"not a stored tree: {node!r}")
+
+    try:
+        return jax.tree_util.tree_structure(build(described))
+    except (TypeError, IndexError, KeyError) as error:
+        raise ValueError(f"not a stored tree: {error}") from None
+
+
+def _jaxmpc_class(module: str, qualname: str):
+    """The named-tuple class ``module.qualname`` of one of jaxmpc's imported modules, or
+    None (nothing is imported: a stored file names classes, it cannot load code)."""
+    if not isinstance(module, str) or not isinstance(qualname, str) or module.split(".")[0] != "jaxmpc":
+        return None
+    found = sys.modules.get(module)
+    for part in qualname.split("."):
+        found = getattr(found, part, None)
+    return found if isinstance(found, type) and issubclass(found, tuple) and hasattr(found, "_fields") else None
 
 
 def _callable(exported, options):
     return jax.jit(exported.call, compiler_options=options or None)
 
 
-def _load(path, options):
-    """The stored program at ``path``; None where there is none or it cannot be read
-    (another JAX, a partial file); ``False`` where an earlier process could not export it."""
+def _load(path, options, key, leaves):
+    """The stored program at ``path`` for ``key``, taking ``leaves`` (its jitted call and
+    output tree); None where there is none or it is not one this process wrote for the
+    call (another JAX, a partial or foreign file); ``False`` where an earlier process
+    could not export it."""
     if os.path.exists(path + ".unexportable"):
         return False
-    try:
-        with open(path, "rb") as file:
-            blob, out_tree = pickle.load(file)
-        return _callable(jax.export.deserialize(blob), options), out_tree
-    except Exception:
+    stored = _read(path, key)
+    if stored is None:
         return None
+    header, blob = stored
+    _internals.prepare_exported_calls()
+    try:
+        exported = jax.export.deserialize(bytearray(blob))
+        out_tree = _tree_from_json(header["tree"])
+        avals = [jax.typeof(leaf) for leaf in leaves]
+        if ([(tuple(a.shape), a.dtype) for a in exported.in_avals] != [(tuple(a.shape), a.dtype) for a in avals]
+                or len(exported.out_avals) != out_tree.num_leaves):
+            return None
+    except Exception:  # a blob that jax.export does not read, a header of another form
+        return None
+    return _callable(exported, options), out_tree
 
 
-def _export(fun, static_args, static_kwargs, in_tree, leaves, path, options):
+def _export(fun, static_args, static_kwargs, in_tree, leaves, path, options, key):
     """Export the call, store it at ``path`` and return it; where ``jax.export`` cannot
     hold the program, mark it so (later processes then compile it as usual) and return
-    None. Without serialisation (no ``flatbuffers``) the program still serves this process."""
+    None. A program whose serialisation or output tree cannot be stored still serves
+    this process."""
     out_tree = []
 
     def flat(*leaves):
@@ -236,11 +374,11 @@ def _export(fun, static_args, static_kwargs, in_tree, leaves, path, options):
     except Exception:
         pathlib.Path(path + ".unexportable").touch()
         return None
+    described = _tree_to_json(out_tree[0])
     try:
-        blob = (bytes(exported.serialize()), out_tree[0])
-        with tempfile.NamedTemporaryFile("wb", dir=os.path.dirname(path), delete=False) as file:
-            pickle.dump(blob, file)
-        os.replace(file.name, path)
-    except (ImportError, OSError, pickle.PicklingError):
-        pass
+        blob = bytes(exported.serialize())
+    except ImportError:  # no flatbuffers: serves this process alone
+        blob = None
+    if described is not None and blob is not None:
+        _write(path, {"key": key, "tree": described}, blob)
     return _callable(exported, options), out_tree[0]

@@ -24,7 +24,9 @@ from concurrent.futures import ThreadPoolExecutor
 import jax
 import numpy as np
 
-_POOL: list = []  # the thread pool, made at the first split call
+from ._internals import ArgumentError
+
+_pool: list = []  # the thread pool, made at the first split call
 
 
 def cores() -> int:
@@ -65,12 +67,12 @@ def batch_size(named_arguments) -> int | None:
             where = f"{name}{jax.tree_util.keystr(path)}"
             shape = np.shape(leaf)
             if not shape:
-                raise ValueError(f"split_batch: {where} has no batch axis (shape {shape}); every array of a split "
+                raise ArgumentError(f"split_batch: {where} has no batch axis (shape {shape}); every array of a split "
                                  "argument needs one, as axis 0")
             if size is None:
                 size = shape[0]
             elif shape[0] != size:
-                raise ValueError(f"split_batch: {where} has {shape[0]} members on axis 0 where the arguments before "
+                raise ArgumentError(f"split_batch: {where} has {shape[0]} members on axis 0 where the arguments before "
                                  f"it have {size}")
     return size
 
@@ -100,9 +102,9 @@ def take(tree, members: np.ndarray):
 
 def run_parts(call, parts: list) -> list:
     """``call(part)`` for every part, at once on threads, each waited for."""
-    if not _POOL:
-        _POOL.append(ThreadPoolExecutor(max_workers=cores(), thread_name_prefix="jaxmpc-split"))
-    return list(_POOL[0].map(lambda part: jax.block_until_ready(call(part)), parts))
+    if not _pool:
+        _pool.append(ThreadPoolExecutor(max_workers=cores(), thread_name_prefix="jaxmpc-split"))
+    return list(_pool[0].map(lambda part: jax.block_until_ready(call(part)), parts))
 
 
 def joined(outputs: list, size: int):
@@ -112,7 +114,7 @@ def joined(outputs: list, size: int):
 
     def join(*leaves):
         if np.ndim(leaves[0]) == 0 or np.shape(leaves[0])[0] != per:
-            raise ValueError(f"split_batch: an output of shape {np.shape(leaves[0])} has no batch axis of the "
+            raise ArgumentError(f"split_batch: an output of shape {np.shape(leaves[0])} has no batch axis of the "
                              f"part's {per} members; the function must map axis 0 of its inputs to axis 0 of "
                              "every output (as jax.vmap does)")
         if jax.dtypes.issubdtype(leaves[0].dtype, jax.dtypes.extended):  # typed PRNG keys: not NumPy arrays

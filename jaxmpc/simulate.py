@@ -21,6 +21,7 @@ from jax.custom_derivatives import SymbolicZero
 from . import _batching, _checks
 from ._batching import batched_like
 from ._compile import jit
+from ._internals import guarded
 from ._programs import describe
 from .model import LinearModel
 
@@ -131,13 +132,18 @@ def closed_loop(plant: LinearModel, step: Callable, params, state, x0, setpoints
     carry = _with_tangents((jnp.asarray(x0, dtype), state), (plant, params, inputs))
     leaves = jax.tree_util.tree_leaves((plant, params, carry, inputs))
     trace = _batching.vmap_trace(leaves)
+
+    def scan():
+        # Under vmap over runs the carry varies once a step has seen the run's inputs.
+        start = batched_like(carry, x0, setpoints, w, v, disturbances)
+        return lax.scan(partial(sample, (plant, params)), start, inputs)[1]
+
     if (trace is not None and all(f is None or describe(f) is not None for f in (step, plant_step, plant_output))
             and all(isinstance(a, (jax.Array, np.ndarray, np.generic, int, float, bool)) for a in leaves)):
-        x, y, u, info = _batching.call_rule(trace, partial(_scan_of_vmap, sample), ((plant, params), carry, inputs))
+        x, y, u, info = guarded("vmap_rules", lambda: _batching.call_rule(
+            trace, partial(_scan_of_vmap, sample), ((plant, params), carry, inputs)), scan)
     else:
-        # Under vmap over runs the carry varies once a step has seen the run's inputs.
-        carry = batched_like(carry, x0, setpoints, w, v, disturbances)
-        x, y, u, info = lax.scan(partial(sample, (plant, params)), carry, inputs)[1]
+        x, y, u, info = scan()
     return Trajectory(x, y, u, setpoints, info)
 
 

@@ -31,6 +31,8 @@ def pytest_configure(config):
     module drops JAX's in-memory caches (below), and a program compiled in one module or
     in the other xdist worker (a design's Riccati solve, a QP set-up, a closed loop on
     the same shapes) then loads from disk instead of compiling again."""
+    config.addinivalue_line("markers", "fast_path(name): a test of that fast path's own behaviour (its traces, "
+                                       "compiles, parts), skipped where it is off (JAXMPC_FAST_PATHS_OFF)")
     if getattr(config, "cache", None) is not None:
         jax.config.update("jax_compilation_cache_dir", str(config.cache.mkdir("jax-compilation")))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
@@ -45,30 +47,37 @@ def _release_compiled_code():
     jax.clear_caches()
 
 
+_listening: list = []  # the event lists of the jax_events fixtures now running
+
+
+def _listen(name, *_, **kwargs):
+    if name.endswith(("jaxpr_trace_duration", "backend_compile_duration", "compilation_cache/cache_hits")):
+        for events in _listening:
+            events.append((name, kwargs.get("fun_name")))
+
+
+# Registered once with JAX's public listeners (releases before 0.8 cannot unregister one).
+jax.monitoring.register_event_duration_secs_listener(_listen)
+jax.monitoring.register_event_listener(_listen)
+
+
 @pytest.fixture
 def jax_events():
     """The (event, function name) pairs of JAX's traces, backend compiles and
     persistent-cache hits while the test runs, e.g.
     ("/jax/core/compile/backend_compile_duration", None)."""
-    from jax._src import monitoring
-
     events = []
-
-    def listen(name, *_, **kwargs):
-        if name.endswith(("jaxpr_trace_duration", "backend_compile_duration", "compilation_cache/cache_hits")):
-            events.append((name, kwargs.get("fun_name")))
-
-    monitoring.register_event_duration_secs_listener(listen)
-    monitoring.register_event_listener(listen)
+    _listening.append(events)
     yield events
-    monitoring.unregister_event_duration_listener(listen)
-    monitoring.unregister_event_listener(listen)
+    _listening.remove(events)
 
 
 def compiles(events) -> int:
     """How many programs ``events`` (of the ``jax_events`` fixture) show compiled, or
-    loaded from the suite's persistent cache in place of a compile."""
-    return sum(name.endswith(("backend_compile_duration", "cache_hits")) for name, _ in events)
+    loaded from the suite's persistent cache in place of a compile (not counting the
+    probe of the compile options that XLA knows, which a process's first compile runs)."""
+    return sum(name.endswith(("backend_compile_duration", "cache_hits")) and "_compile_options_probe" not in str(fun)
+               for name, fun in events)
 
 
 @pytest.fixture(params=[np.float64, np.float32], ids=["float64", "float32"])
@@ -115,6 +124,14 @@ def random_dare_problem(rng, n, m, *, unstable=False, rank_q=None, cross=False):
 HEAVIEST_FIRST = ["test_qp.py", "test_tuning.py", "test_state_space_mpc.py", "test_riccati.py",
                   "test_box_qp.py", "test_mpc.py", "test_study.py", "test_closed_loop.py", "test_design_review.py",
                   "test_kalman.py", "test_prediction.py", "test_model.py"]
+
+
+def pytest_runtest_setup(item):
+    from jaxmpc import _internals
+
+    for mark in item.iter_markers("fast_path"):
+        if not _internals.on(mark.args[0]):
+            pytest.skip(f"the fast path {mark.args[0]!r} is off")
 
 
 def pytest_collection_modifyitems(items):

@@ -186,6 +186,7 @@ def test_per_setup_over_setups_and_members_equals_one_at_a_time_loops(monkeypatc
     np.testing.assert_array_equal(np.stack([k, value], axis=-1), expected.reshape(-1, 2))
 
 
+@pytest.mark.fast_path("vmap_rules")
 def test_a_rule_under_vmap_runs_at_once_so_the_step_is_traced_batched_only():
     """``_batching.custom_vmap`` called with arguments that the ``vmap`` being traced
     batches runs its rule straight away: ``iterate``'s step is traced by the rule alone,

@@ -40,23 +40,23 @@ def test_jit_levels_agree_with_jax_jit_and_nest():
     assert fast_compile_options("cpu", 1)["xla_backend_optimization_level"] == 1
 
 
+@pytest.mark.fast_path("xla_options")
 def test_level_1_programs_take_none_of_the_level_0_flags(monkeypatch):
     """fast_compile_flags puts level 0's settings in XLA_FLAGS (the command line, the
     suite); a level-1 program is compiled with its own value of each, so none reaches it
     (level 0's one-module codegen made the demo's level-1 programs compile slower)."""
-    from jax._src import compiler
-
     from jaxmpc._compile import fast_compile_flags
 
     flags = dict(flag[2:].split("=") for flag in fast_compile_flags().split())
     seen = []
-    compile_and_load = compiler.backend_compile_and_load
+    jit = jax.jit
 
-    def spy(backend, module, devices, options, *rest):
-        seen.append(dict(options.env_option_overrides))
-        return compile_and_load(backend, module, devices, options, *rest)
+    def spy(fun, *args, **kwargs):
+        if kwargs.get("compiler_options") and fun.__name__ != "_compile_options_probe":
+            seen.append(kwargs["compiler_options"])
+        return jit(fun, *args, **kwargs)
 
-    monkeypatch.setattr(compiler, "backend_compile_and_load", spy)
+    monkeypatch.setattr(jax, "jit", spy)
     monkeypatch.setenv("JAXMPC_XLA_LEVEL", "1")  # the suite compiles every jaxmpc program at level 0
     np.testing.assert_allclose(jm.jit(lambda x: 3.0 * x + 1.0)(np.arange(3.0)), [1.0, 4.0, 7.0])
     assert len(seen) == 1 and set(flags) <= set(seen[0])
@@ -183,12 +183,13 @@ STORED = """
 import contextlib, sys, jax, numpy as np, jaxmpc as jm
 from jax import monitoring
 from jaxmpc import plants, study
+from jaxmpc._internals import enable_x64
 traced = set()
 monitoring.register_event_duration_secs_listener(
     lambda event, _, **kw: traced.add(kw.get("fun_name")) if event.endswith("jaxpr_trace_duration") else None)
 folder, mode = sys.argv[1:]
 scope = jm.compilation_cache(folder, 0.0) if mode == "stored" else contextlib.nullcontext()
-with jax.enable_x64(True), scope:
+with enable_x64(True), scope:
     case = plants.quadruple_tank_case()
     C = np.asarray(case.model.C)
     lqg = jm.lqg_design(case.model, C.T @ C, 0.1 * np.eye(2), case.noise, 0.9)
@@ -201,6 +202,7 @@ print(sorted(name for name in traced if name not in ("<lambda>",) and not name.s
 """
 
 
+@pytest.mark.fast_path("stored")
 def test_compilation_cache_keeps_traced_programs_that_a_later_process_loads(tmp_path, monkeypatch):
     """Inside compilation_cache, jaxmpc's own entry points (here an LQG design and a
     study of it behind saturation) store their traced programs: a second process traces
@@ -242,6 +244,7 @@ def test_compilation_cache_keeps_traced_programs_that_a_later_process_loads(tmp_
     assert _programs.describe(lambda x: scale * x) is None
 
 
+@pytest.mark.fast_path("stored")
 def test_a_study_checks_its_controllers_once_inside_compilation_cache(tmp_path):
     """A study's check of each controller (``jax.eval_shape`` of its step) is kept beside
     the stored programs: inside ``compilation_cache`` a second check of the same

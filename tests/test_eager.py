@@ -133,6 +133,7 @@ def _design(dtype):
                          y_bounds=(-2 * np.ones(2), 2 * np.ones(2)))
 
 
+@pytest.mark.fast_path("eager")
 def test_jit_evaluates_a_signatures_first_calls_and_then_compiles(monkeypatch, jax_events):
     """A one-problem entry point's first call on a new signature compiles nothing and
     equals the compiled call that follows once the signature's NumPy time is spent

@@ -8,11 +8,15 @@ import pytest
 
 import jaxmpc as jm
 from jaxmpc import _split, plants, study
+from jaxmpc._internals import enable_x64
 from conftest import TOL, compiles
 
 
 def _member(x, A, scale):
     return {"Ax": scale * (A @ x["v"]) + x["c"], "norm": jnp.sum(x["v"] ** 2)}
+
+
+pytestmark = pytest.mark.fast_path("split")
 
 
 @pytest.fixture
@@ -55,7 +59,7 @@ def test_parts_take_the_callers_thread_local_settings(parts):
     thread's settings (here float64 off inside the suite's float64 mode), as the whole
     call would place them."""
     f = jm.jit(lambda v, s: jax.vmap(lambda x: x * s)(v), level=0, split_batch=(0,))
-    with jax.enable_x64(False):
+    with enable_x64(False):
         out = f(np.arange(6.0), 2.0)
     assert parts == [3] and out.dtype == np.float32
     np.testing.assert_array_equal(out, 2.0 * np.arange(6.0))

@@ -207,9 +207,11 @@ def qp_solve_working(setup: QPSetup, f, lower, upper, working: QPWorkingSet, x0=
 
 
 
-_qp_solve_jit = jit(lambda setup, f, lower, upper, x0, y0, options:
-                        qp_solve_diff(setup, f, lower, upper, x0, y0, None, options)[0], level=0, one_problem=True,
-                    static_argnums=(6,))
+def _qp_solve_cold(setup, f, lower, upper, x0, y0, options):
+    return qp_solve_diff(setup, f, lower, upper, x0, y0, None, options)[0]
+
+
+_qp_solve_jit = jit(_qp_solve_cold, level=0, one_problem=True, static_argnums=(6,))
 _qp_solve_working_jit = jit(qp_solve_diff, level=0, one_problem=True, static_argnums=(7,))
 
 
