@@ -5,8 +5,9 @@ XLA spends most of their first call compiling them, most of it in LLVM's optimis
 of each kernel and, where XLA uses them (jaxlib 0.10), in the MLIR fusion emitters,
 which put each fusion through a pipeline of its own. These options cut that with the
 same results: a lower LLVM optimisation level, and the CPU kernel emitters that preceded
-the fusion emitters. Each is given only where this XLA knows it (the ``xla_options``
-fast path of :mod:`jaxmpc._internals` compiles a trivial program to find out). At
+the fusion emitters. A compile that fails on an option this XLA does not know is
+compiled again without it (the ``xla_options`` fast path of :mod:`jaxmpc._internals`
+compiles a trivial program with each option to find out). At
 level 0 the kernels are also compiled as one LLVM module: XLA splits a module into
 parts that compile in parallel, which pays where LLVM optimises (level 1) but at level
 0 each part's fixed cost outweighs it on small programs. At
@@ -60,8 +61,8 @@ def fast_compile_options(backend: str = "cpu", level: int = 0) -> dict:
 
 
 def program_options(backend: str, level: int) -> dict:
-    """:func:`fast_compile_options` less those this XLA rejects (the ``xla_options`` fast
-    path, :func:`jaxmpc._internals.known_compile_options`); none where that is off."""
+    """:func:`fast_compile_options` less those this XLA has rejected (the ``xla_options``
+    fast path, :func:`jaxmpc._internals.known_compile_options`); none where that is off."""
     options = fast_compile_options(backend, level)
     if not options or not _internals.on("xla_options"):
         return {}
@@ -106,6 +107,9 @@ class _FastCompiled:
         if one_problem:
             one_problem_programs.append(self)
 
+    def _requested_options(self) -> dict:
+        return fast_compile_options(jax.default_backend(), int(os.environ.get("JAXMPC_XLA_LEVEL", self._level)))
+
     def _options(self) -> dict:
         return program_options(jax.default_backend(), int(os.environ.get("JAXMPC_XLA_LEVEL", self._level)))
 
@@ -127,7 +131,8 @@ class _FastCompiled:
         guarded = _internals.guarded
 
         def compiled():
-            return guarded("xla_options", lambda: self._jitted()(*args, **kwargs), lambda: self._plain(*args, **kwargs))
+            return guarded("xla_options", lambda: self._with_options(lambda jitted: jitted(*args, **kwargs)),
+                           lambda: self._plain(*args, **kwargs))
 
         def evaluated():
             if not self._one_problem:
@@ -135,12 +140,26 @@ class _FastCompiled:
             return guarded("eager", lambda: self._evaluated(args, kwargs), compiled)
 
         def stored():
+            if _programs.FOLDER.get() is None:  # outside compilation_cache
+                return evaluated()
             return guarded("stored", lambda: _programs.stored_call(self._fun, self._jit_kwargs, self._options(), args,
                                                                    kwargs), evaluated)
 
         if self._split_batch:
             return guarded("split", lambda: self._split_call(args, kwargs), stored)
         return stored()
+
+    def _with_options(self, use):
+        """``use(jitted)`` for the jitted function with this XLA's options; where its
+        compile fails on an option this XLA rejects, again without it
+        (:func:`jaxmpc._internals.drop_rejected_options`)."""
+        try:
+            return use(self._jitted())
+        except Exception:
+            if not _internals.drop_rejected_options(jax.default_backend(), self._requested_options()):
+                raise
+            self._by_backend.clear()
+            return use(self._jitted())
 
     def _split_call(self, args, kwargs):
         """The call with its batch split into one part per core, the parts run at once
@@ -170,7 +189,7 @@ class _FastCompiled:
         program = _internals.guarded("stored", lambda: _programs.stored_program(
             self._fun, self._jit_kwargs, self._options(), *calls[0]), lambda: None)
         if program is None:
-            compiled = self._jitted().trace(*calls[0][0], **calls[0][1]).lower().compile()
+            compiled = self._with_options(lambda jitted: jitted.trace(*calls[0][0], **calls[0][1]).lower().compile())
 
             def run(dynamic):
                 return compiled(*dynamic[0], **dynamic[1])

@@ -49,6 +49,10 @@ try:  # JAX's settings: trace-affecting context (stored), scoped persistent-cach
     from jax._src import config as _config
 except ImportError:  # pragma: no cover
     _config = None
+try:  # jaxprs' types (eager), imported with jaxmpc so that a first answer does not pay for it
+    from jax.extend import core as _jaxpr_core
+except ImportError:  # pragma: no cover
+    _jaxpr_core = None
 
 FAST_PATHS = {
     "eager": "first calls of one-problem programs evaluated by NumPy",
@@ -297,32 +301,39 @@ def _probe_split():
 
 # -- xla_options: the compile options this XLA knows --------------------------------------
 
-_known_options: dict = {}  # (backend, option names) -> the names XLA accepts
+_known_options: dict = {}  # (backend, option names) -> the names this XLA accepts
 
 
 def known_compile_options(backend: str, options: dict) -> dict:
-    """``options`` less those that this backend's XLA rejects, found by compiling a
-    trivial program with them (together, and where that fails, one at a time), once per
-    backend and set of names; all of them where the fast path is off (the caller then
-    gives none)."""
-    key = (backend, tuple(sorted(options)))
-    if key not in _known_options:
-        def compiles(chosen):
-            try:
-                jax.jit(_compile_options_probe, compiler_options=chosen).lower(np.float32(1)).compile()
-                return True
-            except Exception:
-                return False
+    """``options`` less those that :func:`drop_rejected_options` found this backend's XLA
+    to reject (all of them until a compile with them has failed)."""
+    known = _known_options.get((backend, tuple(sorted(options))))
+    return dict(options) if known is None else {name: options[name] for name in known}
 
-        if compiles(options):
-            _known_options[key] = tuple(options)
-        else:
-            known = tuple(name for name in options if compiles({name: options[name]}))
-            _known_options[key] = known
-            rejected = sorted(set(options) - set(known))
-            warnings.warn(f"this XLA (JAX {jax.__version__}) rejects the compile options {rejected}; jaxmpc "
-                          "compiles without them", FastPathWarning, stacklevel=2)
-    return {name: options[name] for name in _known_options[key]}
+
+def drop_rejected_options(backend: str, options: dict) -> bool:
+    """After a compile with ``options`` failed: find those this XLA rejects by compiling a
+    trivial program with each (once per backend and set of names), warn naming them and
+    leave them out of :func:`known_compile_options` from now on. Whether any was
+    rejected (if none, the failure was not the options')."""
+    key = (backend, tuple(sorted(options)))
+    if key in _known_options:
+        return False
+
+    def compiles(chosen):
+        try:
+            jax.jit(_compile_options_probe, compiler_options=chosen).lower(np.float32(1)).compile()
+            return True
+        except Exception:
+            return False
+
+    known = tuple(name for name in sorted(options) if compiles({name: options[name]}))
+    _known_options[key] = known
+    rejected = sorted(set(options) - set(known))
+    if rejected:
+        warnings.warn(f"this XLA (JAX {jax.__version__}) rejects the compile options {rejected}; jaxmpc "
+                      "compiles without them", FastPathWarning, stacklevel=3)
+    return bool(rejected)
 
 
 def _compile_options_probe(x):
@@ -343,8 +354,7 @@ def _probe_xla_options():
 @functools.lru_cache(maxsize=None)
 def jaxpr_types():
     """(``Literal``, ``Jaxpr``, ``ClosedJaxpr``) of ``jax.extend.core``."""
-    from jax.extend import core
-    return core.Literal, core.Jaxpr, core.ClosedJaxpr
+    return _jaxpr_core.Literal, _jaxpr_core.Jaxpr, _jaxpr_core.ClosedJaxpr
 
 
 def sub_jaxprs(params: dict) -> list:

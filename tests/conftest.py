@@ -74,10 +74,8 @@ def jax_events():
 
 def compiles(events) -> int:
     """How many programs ``events`` (of the ``jax_events`` fixture) show compiled, or
-    loaded from the suite's persistent cache in place of a compile (not counting the
-    probe of the compile options that XLA knows, which a process's first compile runs)."""
-    return sum(name.endswith(("backend_compile_duration", "cache_hits")) and "_compile_options_probe" not in str(fun)
-               for name, fun in events)
+    loaded from the suite's persistent cache in place of a compile."""
+    return sum(name.endswith(("backend_compile_duration", "cache_hits")) for name, _ in events)
 
 
 @pytest.fixture(params=[np.float64, np.float32], ids=["float64", "float32"])
@@ -121,8 +119,9 @@ def random_dare_problem(rng, n, m, *, unstable=False, rank_q=None, cross=False):
 # The heaviest test files first (by measured time), so that the two workers finish
 # together: xdist hands out whole files in collection order (``--no-loadscope-reorder``
 # in addopts; its default order, by number of tests, put heavy files of few tests last).
-HEAVIEST_FIRST = ["test_qp.py", "test_tuning.py", "test_state_space_mpc.py", "test_riccati.py",
-                  "test_box_qp.py", "test_mpc.py", "test_study.py", "test_closed_loop.py", "test_design_review.py",
+HEAVIEST_FIRST = ["test_qp.py", "test_tuning.py", "test_state_space_mpc.py", "test_internals.py", "test_riccati.py",
+                  "test_box_qp.py", "test_mpc.py", "test_study.py", "test_closed_loop.py", "test_entry_points.py",
+                  "test_design_review.py",
                   "test_kalman.py", "test_prediction.py", "test_model.py"]
 
 
