@@ -6,7 +6,7 @@ persistent compilation cache, first and second call, peers in the same run.
 Cases (jaxmpc, then the peer it is measured against):
 
 - ``import``: ``import jaxmpc`` (JAX with it), ``import jax`` alone beside it, and the
-  ml_dtypes that JAX imports (0.7.0 takes most of a second: pyproject.toml);
+  ml_dtypes that JAX imports (0.7.0 registers its ufunc loops one by one: most of a second);
 - ``dare``, ``lqr``, ``kalman_predictor``: the quadruple tank (n = 4), against scipy;
 - ``solve_qp``: one closed-loop MPC QP of ``_mpc_problems`` (10 variables, 60 rows),
   against qpax and jaxopt's BoxOSQP (float32: it fails under x64) on the same QP, each

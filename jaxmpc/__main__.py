@@ -16,8 +16,7 @@ tuned pair beside the demo's on the held-out runs and draws the objective histor
 ``design``: the batched LQG design demo (LQ gain + Kalman predictor for perturbed
 plants) against scipy.
 
-Float64 is used inside a scoped ``enable_x64`` context, never set globally. ``demo``
-sets XLA's compile-time flags (:mod:`jaxmpc._compile`) unless XLA_FLAGS is set. Both
+Float64 is used inside a scoped ``enable_x64`` context, never set globally. Both
 commands keep JAX's persistent compilation cache in a per-user folder
 (:func:`jaxmpc.compilation_cache`, for the command's run; JAXMPC_CACHE_DIR moves it), so a second run
 loads its programs instead of compiling them; ``--no-cache`` or JAXMPC_CACHE=0 turns
@@ -322,11 +321,8 @@ def main(argv=None) -> None:
             run_design_demo(args.runs, args.seed, args.out, args.spread)
         return
     options = _demo_options(args)
-    # The study is compile-bound, and XLA's compile-time settings (jaxmpc._compile) cut
-    # its compile with the same results. Only where the user set no XLA_FLAGS, and only
-    # before JAX starts its backend (a later setting has no effect).
-    from ._compile import fast_compile_flags
-    os.environ.setdefault("XLA_FLAGS", fast_compile_flags())
+    # No XLA_FLAGS: jaxmpc's programs carry their own compile options, which a JAX that
+    # does not know one drops, where XLA stops the process at a flag it does not know.
     with cache_scope(args.no_cache), enable_x64(not options["float32"]):
         run_main_job(options)
 

@@ -71,9 +71,10 @@ def program_options(backend: str, level: int) -> dict:
 
 def fast_compile_flags() -> str:
     """:func:`fast_compile_options` at level 0 as XLA_FLAGS (read once, when JAX starts
-    its backend), for a process that compiles only small programs (the test suite). XLA
-    stops the process at an XLA_FLAGS entry it does not know, and no probe can ask it
-    before its backend starts: only the options that every tested jaxlib knows."""
+    its backend), for a process on a tested JAX release that compiles many small
+    programs of its own (the test suite). XLA stops the process at an XLA_FLAGS entry it
+    does not know, and no probe can ask it before its backend starts, so the library
+    and its command line never set them."""
     return " ".join(f"--{k}={str(v).lower()}" for k, v in fast_compile_options().items())
 
 

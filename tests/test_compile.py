@@ -42,9 +42,9 @@ def test_jit_levels_agree_with_jax_jit_and_nest():
 
 @pytest.mark.fast_path("xla_options")
 def test_level_1_programs_take_none_of_the_level_0_flags(monkeypatch):
-    """fast_compile_flags puts level 0's settings in XLA_FLAGS (the command line, the
-    suite); a level-1 program is compiled with its own value of each, so none reaches it
-    (level 0's one-module codegen made the demo's level-1 programs compile slower)."""
+    """fast_compile_flags puts level 0's settings in XLA_FLAGS (the suite); a level-1
+    program is compiled with its own value of each, so none reaches it (level 0's
+    one-module codegen made the demo's level-1 programs compile slower)."""
     from jaxmpc._compile import fast_compile_flags
 
     flags = dict(flag[2:].split("=") for flag in fast_compile_flags().split())
