@@ -182,21 +182,98 @@ def _triangular_solve(eqn, a, b):
                                          trans_a=1 if p["transpose_a"] else 0, diag=p["unit_diagonal"]), a, b)
 
 
+def _per_matrix_outputs(fn, x, shapes):
+    """``fn`` on each matrix of ``x`` (leading axes batched), its outputs stacked, each
+    with the trailing ``shapes`` given (for an empty batch)."""
+    batch = x.shape[:-2]
+    outs = [fn(a) for a in x.reshape((-1,) + x.shape[-2:])]
+    return [np.stack(column).reshape(batch + shape) if outs else np.zeros(batch + shape, x.dtype)
+            for column, shape in zip(zip(*outs) if outs else [()] * len(shapes), shapes)]
+
+
+def _lu(eqn, x):
+    """(LU factor, pivots, permutation) by LAPACK's ``getrf``, as JAX's CPU lowering."""
+    m, n = x.shape[-2:]
+    k = min(m, n)
+
+    def one(a):
+        getrf, = scipy.linalg.get_lapack_funcs(("getrf",), (a,))
+        lu, pivots, _ = getrf(a)  # a singular factor is returned as it is, as XLA does
+        permutation = np.arange(m)
+        for i, p in enumerate(pivots[:k]):
+            permutation[[i, p]] = permutation[[p, i]]
+        return lu, pivots[:k], permutation
+
+    return _per_matrix_outputs(one, x, [(m, n), (k,), (m,)])
+
+
+def _svd(eqn, x):
+    """(s, u, vᵀ), or (s,), by LAPACK's ``gesdd``, as JAX's CPU lowering; NaN where it
+    does not converge."""
+    p = eqn.params
+    m, n = x.shape[-2:]
+    k = min(m, n)
+    shapes = [(k,)] + ([(m, m if p["full_matrices"] else k), (n if p["full_matrices"] else k, n)]
+                       if p["compute_uv"] else [])
+
+    def one(a):
+        try:
+            if not p["compute_uv"]:
+                return (scipy.linalg.svd(a, compute_uv=False, check_finite=False, lapack_driver="gesdd"),)
+            u, s, vt = scipy.linalg.svd(a, full_matrices=p["full_matrices"], check_finite=False, lapack_driver="gesdd")
+            return s, u, vt
+        except np.linalg.LinAlgError:
+            return tuple(np.full(shape, np.nan, a.dtype) for shape in shapes)
+
+    return _per_matrix_outputs(one, x, shapes)
+
+
+def _linear_solve(eqn, *x):
+    """``custom_linear_solve``: its ``solve`` jaxpr on its constants and the right-hand
+    side (the operands are the matvec, vecmat, solve and transpose-solve constants, then b)."""
+    lengths = eqn.params["const_lengths"]
+    start = lengths.matvec + lengths.vecmat
+    b = x[start + lengths.solve + lengths.transpose_solve:]
+    return _run_closed(eqn.params["jaxprs"].solve, x[start:start + lengths.solve] + b)
+
+
 def _gather(eqn, x, index):
-    """Whole rows on the leading axes (the form :func:`_gather_supported` admits)."""
+    """Whole slices along one axis (``np.take``'s layout) or whole rows on the leading
+    axes (the forms :func:`_gather_supported` admits); indices clamped, as CLIP and
+    PROMISE_IN_BOUNDS alike."""
+    axis = _gather_axis(eqn)
+    if axis is not None:
+        return np.take(x, np.clip(index[..., 0], 0, x.shape[axis] - 1), axis=axis)
     k = index.shape[-1]
-    index = [np.clip(index[..., i], 0, x.shape[i] - 1) for i in range(k)]  # CLIP and PROMISE_IN_BOUNDS alike
+    index = [np.clip(index[..., i], 0, x.shape[i] - 1) for i in range(k)]
     return x[tuple(index)]
+
+
+def _gather_axis(eqn):
+    """The axis of a gather of whole slices along one axis whose output is laid out as
+    ``np.take``'s (the index's batch axes where the axis was), else None."""
+    p, (x, index) = eqn.params, (v.aval for v in eqn.invars)
+    n = p["dimension_numbers"]
+    if (n.operand_batching_dims or index.ndim == 0 or index.shape[-1] != 1 or len(n.collapsed_slice_dims) != 1
+            or tuple(n.start_index_map) != tuple(n.collapsed_slice_dims)):
+        return None
+    axis, batch = int(n.collapsed_slice_dims[0]), index.ndim - 1
+    sizes = tuple(1 if i == axis else d for i, d in enumerate(x.shape))
+    offsets = tuple(range(axis)) + tuple(range(axis + batch, batch + x.ndim - 1))
+    return axis if tuple(p["slice_sizes"]) == sizes and tuple(n.offset_dims) == offsets else None
 
 
 def _gather_supported(eqn):
     p, (x, index) = eqn.params, (v.aval for v in eqn.invars)
     n = p["dimension_numbers"]
+    if p["mode"] == GatherScatterMode.FILL_OR_DROP or n.operand_batching_dims:
+        return False
+    if _gather_axis(eqn) is not None:
+        return True
     k = index.shape[-1]
-    return (not n.operand_batching_dims and tuple(n.collapsed_slice_dims) == tuple(range(k))
-            and tuple(n.start_index_map) == tuple(range(k)) and tuple(p["slice_sizes"]) == (1,) * k + x.shape[k:]
-            and tuple(n.offset_dims) == tuple(range(index.ndim - 1, index.ndim - 1 + x.ndim - k))
-            and p["mode"] != GatherScatterMode.FILL_OR_DROP)
+    return (tuple(n.collapsed_slice_dims) == tuple(range(k)) and tuple(n.start_index_map) == tuple(range(k))
+            and tuple(p["slice_sizes"]) == (1,) * k + x.shape[k:]
+            and tuple(n.offset_dims) == tuple(range(index.ndim - 1, index.ndim - 1 + x.ndim - k)))
 
 
 def _scatter(add):
@@ -332,6 +409,7 @@ RULES = {
     "cumsum": _cumulative(np.cumsum), "cumprod": _cumulative(np.cumprod),
     "cummax": _cumulative(np.maximum.accumulate), "cummin": _cumulative(np.minimum.accumulate),
     "dot_general": _dot_general, "cholesky": _cholesky, "qr": _qr, "triangular_solve": _triangular_solve,
+    "lu": _lu, "svd": _svd, "custom_linear_solve": _linear_solve,
     "gather": _gather, "scatter": _scatter(False), "scatter-add": _scatter(True), "scatter_add": _scatter(True),
     "stop_gradient": _identity, "copy": _identity, "copy_p": _identity,
     "device_put": lambda eqn, *x: list(x) if eqn.primitive.multiple_results else x[0],  # one device: NumPy's
@@ -354,6 +432,8 @@ PARAMS = {
     "argmax": ("axes", "index_dtype"), "argmin": ("axes", "index_dtype"),
     **{name: ("axis", "reverse") for name in ("cumsum", "cumprod", "cummax", "cummin")},
     "dot_general": ("dimension_numbers",), "qr": ("full_matrices", "pivoting"),
+    "svd": ("full_matrices", "compute_uv", "subset_by_index", "algorithm"),
+    "custom_linear_solve": ("const_lengths", "jaxprs"),
     "triangular_solve": ("left_side", "lower", "transpose_a", "unit_diagonal"),
     "gather": ("dimension_numbers", "slice_sizes", "mode"),
     **{name: ("dimension_numbers", "mode") for name in ("scatter", "scatter-add", "scatter_add")},
@@ -363,11 +443,18 @@ PARAMS = {
     **{name: (param,) for name, param in _CALLS.items()},
 }
 
+_SOLVE_PARTS = ("matvec", "vecmat", "solve", "transpose_solve")
+# The jaxprs that a rule runs, where it runs only some of those its parameters hold.
+_RUN_JAXPRS = {"custom_linear_solve": lambda params: [params["jaxprs"].solve.jaxpr]}
+
 _SUPPORTED_FORM = {
     "platform_index": lambda eqn: any(names is None or "cpu" in names for names in eqn.params["platforms"]),
     "gather": _gather_supported, "scatter": _scatter_supported, "scatter-add": _scatter_supported,
     "scatter_add": _scatter_supported,
     "qr": lambda eqn: not eqn.params["pivoting"],
+    "svd": lambda eqn: eqn.params["subset_by_index"] is None and eqn.params["algorithm"] is None,
+    "custom_linear_solve": lambda eqn: all(hasattr(eqn.params["const_lengths"], name) for name in _SOLVE_PARTS)
+    and getattr(eqn.params["jaxprs"], "solve", None) is not None,
     "reshape": lambda eqn: eqn.params.get("dimensions") is None,
 }
 
@@ -384,7 +471,7 @@ def unsupported(jaxpr) -> set:
                 or not _SUPPORTED_FORM.get(name, lambda e: True)(eqn) or complex_):
             found.add(name)
         else:
-            for sub in sub_jaxprs(eqn.params):
+            for sub in _RUN_JAXPRS.get(name, sub_jaxprs)(eqn.params):
                 found |= unsupported(sub)
     return found
 

@@ -259,10 +259,16 @@ def scoped_cache_settings(folder: str, min_compile_seconds: float):
     states = [getattr(_config, name, None) for name in _CACHE_SETTINGS]
     if not all(callable(state) for state in states):
         return None
-    stack = contextlib.ExitStack()
     # A minimum entry size of 0 would make JAX set its default globally: 1 byte stores all.
-    for state, value in zip(states, (folder, float(min_compile_seconds), 1)):
-        stack.enter_context(state(value))
+    try:
+        scopes = [state(value) for state, value in zip(states, (folder, float(min_compile_seconds), 1))]
+        if not all(hasattr(scope, "__enter__") and hasattr(scope, "__exit__") for scope in scopes):
+            return None
+    except Exception:  # another signature
+        return None
+    stack = contextlib.ExitStack()
+    for scope in scopes:
+        stack.enter_context(scope)
     return stack
 
 

@@ -189,7 +189,7 @@ _instantiate_tangents.defjvp(_instantiate_tangents_jvp, symbolic_zeros=True)
 
 
 def _scan_of_vmap(sample, axis_size, in_batched, fixed, carry, inputs):
-    """The closed loop's ``vmap`` rule (:func:`jaxmpc._batching.call_rule`): one scan over
+    """The closed loop's ``vmap`` rule (:func:`jaxmpc._internals.call_rule`): one scan over
     time of ``sample`` vmapped over the runs, where ``vmap`` of the scan would trace
     ``sample`` for one run and then batch it. Taken where the controller's and plant's
     functions close over no traced value (:func:`jaxmpc._programs.describe` describes

@@ -74,10 +74,16 @@ def _cases(dtype):
         ("custom derivatives", lambda a: (_softplus(a), _scaled(a)), (x,)),
         ("platform_dependent", lambda a: (lax.platform_dependent(a, cpu=lambda v: 2 * v, default=jnp.tanh),
                                           lax.platform_dependent(a, cuda=lambda v: 2 * v, default=jnp.tanh)), (x,)),
+        ("lu, batched and rectangular", lambda a, b: (lax.linalg.lu(a), lax.linalg.lu(b)),
+         (M, rng.normal(size=(4, 3)).astype(dtype))),
+        ("solve: custom_linear_solve, a gather along axis 1", lambda a, b: (jnp.linalg.solve(a[0], b),
+                                                                         jnp.linalg.solve(a[0], a[1])), (spd, x[:, 0])),
+        ("svd, pinv", lambda a: (lax.linalg.svd(a, full_matrices=False), lax.linalg.svd(a, compute_uv=False),
+                                 jnp.linalg.pinv(a)), (rng.normal(size=(4, 3)).astype(dtype),)),
     ]
 
 
-@pytest.mark.parametrize("index", range(20))
+@pytest.mark.parametrize("index", range(23))
 def test_rules_match_the_compiled_program(dtype, index):
     """Each case's jaxpr is supported, and NumPy's outputs match XLA's compiled program
     (integers and booleans exactly, floats to the dtype's tolerance, NaN where XLA
@@ -86,7 +92,7 @@ def test_rules_match_the_compiled_program(dtype, index):
     slices, gathers and scatters that drop rows past the end, loops, custom derivatives,
     the CPU's branch of a platform-dependent choice (or its default)."""
     cases = _cases(dtype)
-    assert len(cases) == 20
+    assert len(cases) == 23
     name, fn, args = cases[index]
     closed = jax.make_jaxpr(fn)(*args)
     assert _eager.supported(closed.jaxpr), name

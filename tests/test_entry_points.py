@@ -16,11 +16,7 @@ from conftest import TOL, random_dare_problem
 # The one-problem programs that NumPy does not evaluate today, each for an operation
 # without a rule; every other one-problem program has its first calls evaluated.
 COMPILED_ALWAYS = {
-    "jaxmpc.simulate.covariance_sqrt": {"eigh"},
-    "jaxmpc.riccati._dlyap": {"lu", "custom_linear_solve"},  # jnp.linalg.solve
-    "jaxmpc.controllers._unconstrained_gains": {"lu", "custom_linear_solve"},
-    "jaxmpc.controllers._lqg_design": {"lu", "custom_linear_solve", "svd"},  # and a least-squares target
-    "jaxmpc.targets._constrained_target_design": {"lu", "custom_linear_solve", "svd"},
+    "jaxmpc.simulate.covariance_sqrt": {"eigh"},  # LAPACK's eigenvectors' signs are its own
 }
 
 
