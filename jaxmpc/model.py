@@ -206,6 +206,12 @@ def augment(model: LinearModel, noise: Noise, Gamma_beta, C_eta, Q_beta, Q_eta) 
 
 
 def _variance_matrix(name, sigma2, size, dtype):
+    """σ² I (a scalar) or diag(σ²) (a vector of ``size``); concrete variances must be finite
+    and non-negative (traced ones, tuning knobs, are the caller's to keep so)."""
+    if _checks.is_concrete(sigma2):
+        values = np.asarray(sigma2, dtype=float)
+        if not np.all(np.isfinite(values)) or np.any(values < 0):
+            raise ValueError(f"{name} must be finite and non-negative (a variance), got {values.tolist()}")
     sigma2 = jnp.asarray(sigma2, dtype)
     if sigma2.ndim == 0:
         return sigma2 * jnp.eye(size, dtype=dtype)

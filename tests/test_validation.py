@@ -64,6 +64,10 @@ DESIGN_CASES = {
     "H": lambda: jm.solve_qp(ASYMMETRIC, np.zeros(2), np.eye(2)),
     "lower": lambda: jm.solve_qp(np.eye(2), np.zeros(2), np.eye(2), np.ones(2), -np.ones(2)),
     "dt": lambda: jm.c2d(np.eye(2), np.ones((2, 1)), np.ones((1, 2)), -1.0),
+    "sigma2 of output_bias": lambda: jm.output_bias(MODEL, NOISE, -0.1),
+    "sigma2 of input_bias": lambda: jm.input_bias(MODEL, NOISE, np.array([0.1, np.nan])),
+    "sigma2 of disturbance_bias": lambda: jm.disturbance_bias(
+        jm.LinearModel(MODEL.Phi, MODEL.Gamma, MODEL.C, Gamma_d=MODEL.Gamma), NOISE, np.array([0.1, -1.0])),
 }
 
 
