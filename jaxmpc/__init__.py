@@ -11,6 +11,7 @@ from . import plants, plots  # noqa: F401  (module namespaces, as jm.qp, jm.stud
 
 from .status import Status, status_name
 from ._compile import compilation_cache, jit
+from ._internals import FastPathWarning
 from .controllers import (LQGInfo, LQGParams, LQGState, MPCGains, MPCInfo, MPCParams, MPCState,
                           lqg_design, lqg_init, lqg_step, mpc_design, mpc_init, mpc_step,
                           mpc_unconstrained_gains, mpc_unconstrained_step, solve_move_plan)
@@ -43,7 +44,8 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
     __version__ = "0.0.0+unknown"
 
 __all__ = [
-    "AugmentedModel", "ConstrainedTarget", "Controller", "DesignReview", "KalmanFilterSolution", "KalmanSolution",
+    "AugmentedModel", "ConstrainedTarget", "Controller", "DesignReview", "FastPathWarning", "KalmanFilterSolution",
+    "KalmanSolution",
     "Knob", "LinearModel", "LQGInfo", "LQGParams", "LQGState", "LQRSolution", "Metrics", "MPCGains",
     "MPCInfo", "MPCParams", "MPCState", "MPCWeights", "Noise", "Prediction", "QPSetup", "RandomDisturbance",
     "QPSolution", "QPWorkingSet", "RiccatiSolution", "StateSpaceMPCInfo", "StateSpaceMPCParams", "Status",

@@ -20,7 +20,12 @@ each rests on something that JAX does not promise to keep:
     JAX's batch trace (:func:`vmap_trace`, :func:`call_rule`).
 ``xla_options``
     Per-program XLA options (:mod:`jaxmpc._compile`): the compile options this XLA knows
-    (:func:`known_compile_options`).
+    (:func:`drop_rejected_options` finds those it rejects once a compile has failed).
+
+Also here, each with a public fallback: whether a call is outside every transformation
+(:func:`top_level`), JAX's scoped 64-bit mode (:func:`enable_x64`), JAX's scoped
+persistent-cache settings (:func:`scoped_cache_settings`), and the binding of LAPACK's
+kernels before a deserialised program calls them (:func:`prepare_exported_calls`).
 
 A fast path runs where its probe, run once per process at its first use, finds what it
 needs. It is off where the environment variable ``JAXMPC_FAST_PATHS_OFF`` names it

@@ -59,7 +59,7 @@ def test_a_raising_fast_path_falls_back_once_and_a_callers_error_still_raises():
         calls.append("fast")
         raise KeyError("renamed_parameter")
 
-    with pytest.warns(_internals.FastPathWarning, match="'eager'.*KeyError.*renamed_parameter"):
+    with pytest.warns(jm.FastPathWarning, match="'eager'.*KeyError.*renamed_parameter"):
         assert _internals.guarded("eager", broken, lambda: 42) == 42
     with warnings.catch_warnings():
         warnings.simplefilter("error", _internals.FastPathWarning)

@@ -6,8 +6,8 @@ import jaxmpc as jm
 MODULES = [jm.model, jm.riccati, jm.kalman, jm.prediction, jm.targets, jm.qp, jm.controllers, jm.design_review,
            jm.results, jm.terminal, jm.disturbances, jm.state_space_mpc, jm.simulate, jm.study, jm.tuning,
            jm.plants, jm.plots, jm.status]
-# Helpers whose modules are internal (_compile, _linalg): reached through the flat names only.
-FLAT_ONLY = {"jit", "compilation_cache", "spectral_radius"}
+# Helpers whose modules are internal (_compile, _linalg, _internals): reached through the flat names only.
+FLAT_ONLY = {"jit", "compilation_cache", "spectral_radius", "FastPathWarning"}
 
 
 def test_every_flat_name_is_also_a_module_name():
