@@ -206,8 +206,9 @@ print(sorted(name for name in traced if name not in ("<lambda>",) and not name.s
 def test_compilation_cache_keeps_traced_programs_that_a_later_process_loads(tmp_path, monkeypatch):
     """Inside compilation_cache, jaxmpc's own entry points (here an LQG design and a
     study of it behind saturation) store their traced programs: a second process traces
-    none of them again, and both return what the same script computes without the cache
-    (the usual jit path), to the bit. The key changes with a static argument, a module
+    none of them again, and both return the same, to the bit, and what the same script
+    computes without the cache, to rounding (there the design's first call is evaluated
+    by NumPy, not compiled). The key changes with a static argument, a module
     constant and the arguments' shapes; a user's function, or a closure not made by a
     stable factory, has none (it is compiled as usual)."""
     folder = str(tmp_path)
@@ -226,8 +227,8 @@ def test_compilation_cache_keeps_traced_programs_that_a_later_process_loads(tmp_
     assert "flat" not in again, again
     assert set(os.listdir(os.path.join(folder, "jaxmpc-programs"))) == stored
     for a, b, c in zip(stored_first, stored_again, plain, strict=True):
-        np.testing.assert_array_equal(a, c)
-        np.testing.assert_array_equal(b, c)
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_allclose(a, c, rtol=1e-10, atol=1e-14)
 
     from jaxmpc import _batching, _programs, riccati, study
 
