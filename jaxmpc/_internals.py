@@ -282,7 +282,7 @@ def prepare_exported_calls() -> None:
     """Let a deserialised program call LAPACK: jaxlib binds its LAPACK kernels at the
     first lowering of a linear-algebra operation, and a process whose first such
     program is a stored one called them unbound (a segmentation fault, JAX 0.7 to 0.9;
-    later releases bind them when they call an exported program). Lowering a 1×1
+    later releases bind them when they call an exported program). Lowering a one-by-one
     Cholesky factor binds them; nothing is compiled."""
     import jax.numpy as jnp
 
