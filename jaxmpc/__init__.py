@@ -19,7 +19,7 @@ from .disturbances import RandomDisturbance, random_disturbance
 from .kalman import (KalmanFilterSolution, KalmanSolution, kalman_filter, kalman_predictor,
                      kalman_predictor_finite, lqg_closed_loop, solve_kalman_filter,
                      solve_kalman_predictor, spectral_radius)
-from .model import (AugmentedModel, LinearModel, Noise, augment, c2d, disturbance_bias,
+from .model import (AugmentedModel, LinearModel, Noise, augment, c2d, disturbance_bias, disturbance_status,
                     input_bias, noise_from_disturbance, noise_from_innovations, output_bias)
 from .prediction import (MPCWeights, Prediction, augmented_prediction, control_horizon_blocks,
                          innovation_bias_prediction, mpc_constraint_bounds, mpc_constraint_matrix,
@@ -32,8 +32,8 @@ from .riccati import (LQRSolution, RiccatiSolution, dare, dlyap, lqr, lqr_finite
 from .simulate import Metrics, Trajectory, closed_loop, closed_loop_metrics, covariance_sqrt, draw_noise
 from .state_space_mpc import (StateSpaceMPCInfo, StateSpaceMPCParams, state_space_mpc_design,
                               state_space_mpc_init, state_space_mpc_step)
-from .study import (Controller, StudyResults, Summary, lqg_controller, mpc_controller, run_study,
-                    saturated, summarize)
+from .study import (Controller, StudyResults, Summary, diverged_runs, lqg_controller, mpc_controller,
+                    run_study, saturated, summarize)
 from .targets import (ConstrainedTarget, TargetDesign, augmented_target, constrained_target,
                       constrained_target_design, innovation_bias_target, steady_state_target, target_design)
 from .tuning import Knob, TuneResult, closed_loop_objective, to_knobs, to_theta, tune
@@ -52,7 +52,9 @@ __all__ = [
     "StudyResults", "Summary", "TargetDesign", "Trajectory", "TuneResult", "augment",
     "augmented_prediction", "augmented_target", "c2d", "closed_loop", "closed_loop_metrics",
     "closed_loop_objective", "constrained_target", "constrained_target_design",
-    "control_horizon_blocks", "covariance_sqrt", "dare", "disturbance_bias", "dlyap", "draw_noise",
+    "control_horizon_blocks", "covariance_sqrt", "dare", "disturbance_bias", "disturbance_status", "diverged_runs",
+    "dlyap",
+    "draw_noise",
     "compilation_cache",
     "innovation_bias_prediction", "innovation_bias_target", "input_bias", "jit", "kalman_filter",
     "kalman_predictor", "kalman_predictor_finite", "lqg_closed_loop", "lqg_controller",

@@ -19,7 +19,7 @@ from .status import Status
 from ._compile import jit
 from ._linalg import affine, mv
 from .kalman import solve_kalman_filter, solve_kalman_predictor
-from .model import AugmentedModel, LinearModel, Noise, validate_model, validate_noise
+from .model import AugmentedModel, LinearModel, Noise, disturbance_status, validate_model, validate_noise
 from .prediction import (MPCWeights, Prediction, augmented_prediction, innovation_bias_prediction,
                          mpc_constraint_bounds, mpc_constraint_matrix, mpc_hessian, mpc_linear_term, mpc_weights,
                          reference_trajectory, soften_output_bounds, soften_output_rows,
@@ -27,7 +27,7 @@ from .prediction import (MPCWeights, Prediction, augmented_prediction, innovatio
 from .qp import QPSetup, QPWorkingSet, qp_setup, qp_solve_working, qp_working_set
 from .riccati import solve_lqr
 from .targets import TargetDesign, measured_bias_map, steady_state_target, target_design
-from .terminal import TerminalCost, terminal_cost_design, terminal_hessian, terminal_linear_term
+from .terminal import TERMINALS, TerminalCost, terminal_cost_design, terminal_hessian, terminal_linear_term
 
 
 class LQGParams(NamedTuple):
@@ -147,6 +147,8 @@ def _lqg_design(model, Wx, Wu, noise, alpha, *, estimator, feedforward) -> LQGPa
     targets = target_design(Phi, Gamma, C if Cr is None else Cr)
     alpha = jnp.broadcast_to(jnp.asarray(1.0 if alpha is None else alpha, dtype), (est.r,))
     status = jnp.maximum(jnp.maximum(lq.status, kf.status), targets.status)
+    if isinstance(model, AugmentedModel):
+        status = jnp.maximum(status, disturbance_status(model))
     return LQGParams(est.Phi, est.Gamma, est.C, lq.G, L, alpha, targets, status, Lc, Gamma_beta, C_eta, Cr,
                      None if Cr is None else measured_bias_map(C, Cr),
                      jnp.asarray(est.Gamma_d, dtype) if feedforward else None)
@@ -204,8 +206,8 @@ class MPCParams(NamedTuple):
     The bounds are (low, high) pairs for u, Δu and ŷ; the QP set-up (scalings, step
     sizes, factor) is computed once here and carried through the loop. ``gamma`` holds
     the reference-filter constants of eq. 163 (0: the setpoint itself). ``terminal`` is
-    the terminal state weight of eq. 155 (:mod:`jaxmpc.terminal`) when the design
-    computed it, else None (an r×r w∞ in W_E). ``Gamma_m`` is Γd of measured
+    the terminal cost the design computed (:mod:`jaxmpc.terminal`: the LQ cost-to-go or
+    eq. 155's weight), else None (an r×r w∞ in W_E). ``Gamma_m`` is Γd of measured
     disturbances fed forward (None without): the prediction's S_d then has their
     columns after S_η's, d(k) = [e_f(k); d_m(k)]. With controlled outputs (the model's
     ``Cr``), ``prediction`` and the weights are those of z = Cz x̂ + z_offset e_f (Cz on
@@ -314,15 +316,19 @@ class MPCInfo(NamedTuple):
 
 def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int, q: int | None, w_e, w_du,
                w_inf, alpha, u_bounds, du_bounds, y_bounds, *, blocks=None, p1=1, gamma=0.0,
-               soft_outputs=True, slack_weight=1e2, feedforward=False, output_bounds="controlled") -> MPCParams:
+               soft_outputs=True, slack_weight=1e2, feedforward=False, output_bounds="controlled",
+               terminal: str | None = None) -> MPCParams:
     """Design conventional MPC: Kalman predictor gain L (eqs. 46–47), predictions with
     the innovation bias (eqs. 172–174), weights (178–179), the QP Hessian (183) and
     constraint rows (194, corrected) with its set-up. Bounds are (low, high) pairs per
-    step (m, m and r entries; ±inf for none), repeated over the horizons. ``w_inf`` is
-    an r×r weight on the last predicted error (eq. 178), or None for the terminal state
-    weight of eq. 155 computed by the design (:mod:`jaxmpc.terminal`: the LQ cost-to-go
-    on [x̂(k+p|k) − x_s; u(k+p−1|k) − u_s], which needs w_du positive definite); with
-    it and q = p, the unconstrained MPC is the infinite-horizon LQ law. Give the
+    step (m, m and r entries; ±inf for none), repeated over the horizons. ``terminal``
+    names the terminal weight (:mod:`jaxmpc.terminal`): ``"output"``, the r×r weight
+    ``w_inf`` on the last predicted error (eq. 178; the default when ``w_inf`` is
+    given); ``"lq"``, the LQ cost-to-go on [x̂(k+p|k) − x_s; u(k+p−1|k) − u_s] computed
+    by the design (the default with ``w_inf=None``; needs w_du positive definite, not
+    Φ stable; with q = p the unconstrained MPC is the infinite-horizon LQ law); or
+    ``"lyapunov"``, the state weight of eq. 155, w∞ = Cᵀ w_e C + Φᵀ w∞ Φ (Φ stable).
+    The computed ones take ``w_inf=None``. Give the
     control horizon ``q`` or, with ``q=None``, input ``blocks`` (eqs. 147–150, Remark 7:
     u and Δu bounds then apply to the block moves). Output bounds hold over the window
     j = ``p1``…p (eq. 159). ``gamma`` (a scalar or one per output, 0 ≤ γ < 1) filters
@@ -366,9 +372,11 @@ def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int,
     bounded = r if output_bounds == "controlled" else est.r
     _checks.weight("w_e", w_e, r, est.Phi.dtype)
     _checks.weight("w_du", w_du, m, est.Phi.dtype)
-    if w_inf is None:
-        _checks.check_pd("w_du", w_du, "w_inf=None makes the terminal weight an LQ cost-to-go with input weight w_du")
-    else:
+    terminal = terminal_kind(terminal, w_inf)
+    if terminal == "lq":
+        _checks.check_pd("w_du", w_du, "terminal='lq' makes the terminal weight an LQ cost-to-go with input "
+                         "weight w_du")
+    elif terminal == "output":
         _checks.weight("w_inf", w_inf, r, est.Phi.dtype)
     _checks.check_filter_constant("gamma", gamma, r)
     for name, pair, size in (("u_bounds", u_bounds, m), ("du_bounds", du_bounds, m),
@@ -377,15 +385,31 @@ def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int,
     blocks = None if blocks is None else tuple(int(b) for b in blocks)
     return _mpc_design_jit(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bounds, gamma,
                            slack_weight, p=p, q=q, blocks=blocks, p1=p1, soft_outputs=bool(soft_outputs),
-                           feedforward=bool(feedforward), output_bounds=output_bounds)
+                           feedforward=bool(feedforward), output_bounds=output_bounds, terminal=terminal)
 
 
 OUTPUT_BOUNDS = ("controlled", "measured")
 
 
+def terminal_kind(terminal, w_inf) -> str:
+    """The terminal weight's name (:data:`~jaxmpc.terminal.TERMINALS`), checked against
+    ``w_inf``: given for "output" (its default), None for the computed "lq" (the
+    default without it) and "lyapunov"."""
+    if terminal is None:
+        return "lq" if w_inf is None else "output"
+    if terminal not in TERMINALS:
+        raise ValueError(f"terminal must be one of {TERMINALS}, got {terminal!r}")
+    if (terminal == "output") == (w_inf is None):
+        need = "an r×r w_inf" if terminal == "output" else "w_inf=None (the design computes the weight)"
+        raise ValueError(f"terminal={terminal!r} takes {need}")
+    return terminal
+
+
 def _mpc_design(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bounds, gamma, slack_weight, *,
-                p, q, blocks, p1, soft_outputs, feedforward, output_bounds) -> MPCParams:
+                p, q, blocks, p1, soft_outputs, feedforward, output_bounds, terminal=None) -> MPCParams:
+    terminal = terminal_kind(terminal, w_inf)
     augmented = isinstance(model, AugmentedModel)
+    disturbances = disturbance_status(model) if augmented else Status.SOLVED
     model, noise, Gamma_beta, C_eta = estimator_model(model, noise, alpha, "mpc_design")
     kf = solve_kalman_predictor(model.Phi, model.C, noise.R1, noise.R2, noise.R12)
     if augmented:
@@ -398,7 +422,7 @@ def _mpc_design(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bo
     disturbance_gain = kf.L if Gamma_m is None else jnp.concatenate([kf.L, Gamma_m], axis=1)
     n = Gamma_beta.shape[0]
     states = None
-    if w_inf is None or model.Cr is not None or feedforward:
+    if terminal != "output" or model.Cr is not None or feedforward:
         states = state_prediction(model.Phi, model.Gamma, disturbance_gain, p, q, blocks=blocks,
                                   first_step_only=augmented)
     if feedforward:  # S_m = [C Σ_{i<j} Φⁱ Γd] beside S_η: the measured columns seen through C
@@ -416,13 +440,13 @@ def _mpc_design(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bo
         bounds_pred = pred if output_bounds == "measured" else None
         pred = output_prediction(states, Cz, offset)
     r_z = tracked.shape[0]
-    terminal = None
-    if w_inf is None:
-        terminal = terminal_cost_design(model.Phi[:n, :n], model.Gamma[:n], tracked, jnp.asarray(w_e, dtype),
-                                        jnp.asarray(w_du, dtype), states, pred.expand)
+    terminal_cost = None
+    if terminal != "output":
+        terminal_cost = terminal_cost_design(model.Phi[:n, :n], model.Gamma[:n], tracked, jnp.asarray(w_e, dtype),
+                                             jnp.asarray(w_du, dtype), states, pred.expand, terminal)
         w_inf = jnp.zeros((r_z, r_z), dtype)  # the terminal cost holds the stage at k+p
     weights = mpc_weights(w_e, w_du, w_inf, p, pred.S_u.shape[1] // model.m)
-    H = move_hessian(pred, weights, terminal)
+    H = move_hessian(pred, weights, terminal_cost)
     bounded = pred if bounds_pred is None else bounds_pred
     rows = horizon_window(p, p1, bounded.S_x.shape[0] // p)
     A = mpc_constraint_matrix(bounded, rows)
@@ -438,9 +462,10 @@ def _mpc_design(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bo
     setup = qp_setup(H, A, lower, upper)
     alpha = jnp.broadcast_to(jnp.asarray(0.0 if augmented else 1.0 if alpha is None else alpha, dtype), (model.r,))
     gamma = jnp.broadcast_to(jnp.asarray(gamma, dtype), (r_z,))
-    status = kf.status if terminal is None else jnp.maximum(kf.status, terminal.status)
+    status = jnp.maximum(kf.status, disturbances)
+    status = status if terminal_cost is None else jnp.maximum(status, terminal_cost.status)
     return MPCParams(model.Phi, model.Gamma, model.C, kf.L, alpha, gamma, pred, weights, setup,
-                     u_bounds, du_bounds, y_bounds, f_slack, status, terminal, Gamma_m, Cz, z_offset, bounds_pred)
+                     u_bounds, du_bounds, y_bounds, f_slack, status, terminal_cost, Gamma_m, Cz, z_offset, bounds_pred)
 
 
 def move_hessian(pred: Prediction, weights: MPCWeights, terminal: TerminalCost | None):
@@ -462,7 +487,8 @@ def linear_term(params: MPCParams, x_hat, d, u_prev, R):
 
 
 _mpc_design_jit = jit(_mpc_design, level=0, one_problem=True,
-                      static_argnames=("p", "q", "blocks", "p1", "soft_outputs", "feedforward", "output_bounds"))
+                      static_argnames=("p", "q", "blocks", "p1", "soft_outputs", "feedforward", "output_bounds",
+                                       "terminal"))
 
 
 def mpc_init(params: MPCParams, x_hat0=None, u_prev=None) -> MPCState:

@@ -12,6 +12,7 @@ import numpy as np
 from . import _checks
 from ._compile import jit
 from ._linalg import expm, mm
+from .status import Status
 
 
 class LinearModel(NamedTuple):
@@ -160,6 +161,24 @@ class AugmentedModel(NamedTuple):
         """(x, β, η) from an augmented state vector."""
         n, s, _ = self.sizes
         return xa[..., :n], xa[..., n:n + s], xa[..., n + s:]
+
+
+def disturbance_status(model: AugmentedModel) -> jax.Array:
+    """``Status.SOLVED`` where the disturbance states are told apart from the plant's at
+    steady state, rank [I − Φ, −Γβ, 0; C, 0, Cη] = n + s + t (which, with (Φ, C)
+    detectable, makes the augmented model of eqs. 108–109 detectable), else
+    ``Status.NOT_STABILIZABLE``. An output bias on an integrating plant fails it: no
+    measurement separates the level from the bias, so a Kalman gain cannot estimate
+    both; an input bias there passes."""
+    n, s, t = model.sizes
+    Phi, C = model.model.Phi[:n, :n], model.model.C[:, :n]
+    dtype = Phi.dtype
+    r = C.shape[0]
+    M = jnp.block([[jnp.eye(n, dtype=dtype) - Phi, -model.Gamma_beta, jnp.zeros((n, t), dtype)],
+                   [C, jnp.zeros((r, s), dtype), model.C_eta]])
+    sv = jnp.linalg.svd(M, compute_uv=False)
+    full = sv[-1] > jnp.sqrt(jnp.finfo(dtype).eps) * jnp.maximum(sv[0], 1.0)
+    return jnp.where(full, Status.SOLVED, Status.NOT_STABILIZABLE).astype(jnp.int32)
 
 
 def augment(model: LinearModel, noise: Noise, Gamma_beta, C_eta, Q_beta, Q_eta) -> AugmentedModel:

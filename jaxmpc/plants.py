@@ -257,19 +257,28 @@ def quadruple_tank_family(count: int, spread: float = 0.05, seed: int = 0,
     return _host_zoh(*(np.stack(M) for M in zip(*systems)), float(dt))
 
 
-def cstr(dt: float = 0.1, measured: str = "temperature") -> LinearModel:
+CSTR_STEADY_STATES = ("middle", "low", "high")
+
+
+def cstr(dt: float = 0.1, measured: str = "temperature", steady_state: str = "middle") -> LinearModel:
     """The CSTR of Example 1 (exothermic A → B, the Henson–Seborg parameters: V = 100 L,
     q = 100 L/min, C_Af = 1 mol/L, T_f = 350 K, k0 = 7.2e10 /min, E/R = 8750 K,
-    ΔH = −5e4 J/mol, ρ C_p = 239 J/(L K), UA = 5e4 J/(min K)), linearised at the
-    steady state C_A ≈ 0.5 mol/L, T ≈ 350 K, T_c = 300 K and discretised with ``dt``
-    minutes. States δC_A, δT; input the coolant temperature δT_c. With
-    ``measured="temperature"`` y = δT (C = [0 1]) and the controlled output is
-    δC_A (C_r = [1 0]), as in Example 1; ``measured="concentration"`` gives C = C_r = [1 0].
+    ΔH = −5e4 J/mol, ρ C_p = 239 J/(L K), UA = 5e4 J/(min K), T_c = 300 K), linearised
+    at a steady state and discretised with ``dt`` minutes. The energy balance has three
+    steady states in 300–400 K: ``steady_state="middle"`` (the default) is Example 1's
+    C_A ≈ 0.5 mol/L, T ≈ 350 K, a saddle (one real pole of Φ outside the unit circle);
+    ``"low"`` (T ≈ 324.5 K, C_A ≈ 0.88) is the stable one and ``"high"`` (T ≈ 369.7 K,
+    C_A ≈ 0.21) an unstable focus (a complex pair outside). States δC_A, δT; input the coolant temperature
+    δT_c. With ``measured="temperature"`` y = δT (C = [0 1]) and the controlled output
+    is δC_A (C_r = [1 0]), as in Example 1; ``measured="concentration"`` gives
+    C = C_r = [1 0].
     """
     if measured not in ("temperature", "concentration"):
         raise ValueError(f"measured must be 'temperature' or 'concentration', got {measured!r}")
+    if steady_state not in CSTR_STEADY_STATES:
+        raise ValueError(f"steady_state must be one of {CSTR_STEADY_STATES}, got {steady_state!r}")
     V, q, CAf, Tf, k0, ER, dH, rhoCp, UA, Tc = 100.0, 100.0, 1.0, 350.0, 7.2e10, 8750.0, -5e4, 239.0, 5e4, 300.0
-    # Steady state: solve the temperature balance for T with C_A from the mass balance.
+    # Steady states: the roots of the temperature balance, C_A from the mass balance.
     from scipy.optimize import brentq
 
     def balance(T):
@@ -277,7 +286,10 @@ def cstr(dt: float = 0.1, measured: str = "temperature") -> LinearModel:
         CA = q * CAf / (q + V * k)
         return q * (Tf - T) * rhoCp + (-dH) * V * k * CA + UA * (Tc - T)
 
-    T = brentq(balance, 300.0, 400.0)
+    grid = np.linspace(300.0, 400.0, 201)
+    signs = np.sign(balance(grid))
+    roots = [brentq(balance, a, b) for a, b, sa, sb in zip(grid, grid[1:], signs, signs[1:]) if sa != sb]
+    T = dict(zip(("low", "middle", "high"), roots))[steady_state]
     k = k0 * np.exp(-ER / T)
     CA = q * CAf / (q + V * k)
     dk = k * ER / T**2

@@ -100,7 +100,9 @@ class StateSpaceMPCInfo(NamedTuple):
 
 def _terminal_weight(Phi, Gamma, w_x, w_u):
     """w∞ of eq. 206 (w∞ = w_x + Φᵀ w∞ Φ) for stable Φ; for unstable Φ the DARE
-    solution, the LQ cost-to-go (Muske and Rawlings 1993; ERRATA). Stability by
+    solution, the LQ cost-to-go (the terminal weight of constrained LQR, Scokaert and
+    Rawlings 1998; Muske and Rawlings 1993, whom the notes cite, instead zero the
+    unstable modes at k+p, as ``terminal_equality`` does for all of them). Stability by
     :func:`~jaxmpc._linalg.spectral_radius` (no non-symmetric eigensolver, which JAX
     has on CPU only)."""
     stable = spectral_radius(Phi) < 1.0

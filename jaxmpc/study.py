@@ -605,6 +605,16 @@ def _fmt(v) -> str:
     return f"{v:.4g}" if abs(v) >= 1e-3 or v == 0 else f"{v:.2e}"
 
 
+def diverged_runs(results: StudyResults) -> dict:
+    """For each controller, whether each run diverged (flattened over its runs and
+    tunings, the order of :func:`summarize`): a cost that is not finite, or a tracking
+    error beyond ``DIVERGED_ERROR`` times the setpoints' scale (their largest magnitude,
+    at least 1)."""
+    scale = max(1.0, float(np.max(np.abs(results.setpoints), initial=0.0)))
+    return {name: ~np.isfinite(np.reshape(met.cost, -1)) | ~(np.reshape(met.peak_error, -1) <= DIVERGED_ERROR * scale)
+            for name, met in results.metrics.items()}
+
+
 def summarize(results: StudyResults) -> Summary:
     """Mean and 5/50/95th percentiles over all runs (and tunings) of each controller:
     cost, IAE and |offset| per output, the fraction of runs that violate the u, Δu (where
@@ -615,11 +625,9 @@ def summarize(results: StudyResults) -> Summary:
     counted first and kept out of the other measures, so that they do not set the means
     (NaN where every run diverged)."""
     rows = []
-    scale = max(1.0, float(np.max(np.abs(results.setpoints), initial=0.0)))
-    for name, met in results.metrics.items():
+    for (name, met), diverged in zip(results.metrics.items(), diverged_runs(results).values()):
         flat = jax.tree_util.tree_map(lambda a: np.reshape(a, (-1,) + a.shape[len(results.axes[name]):]),
                                       met)
-        diverged = ~np.isfinite(flat.cost) | ~(flat.peak_error <= DIVERGED_ERROR * scale)
         flat = jax.tree_util.tree_map(lambda a: a[~diverged], flat)
         measures = [("diverged (fraction of runs)", diverged.astype(float)), ("cost", flat.cost)]
         for i in range(flat.iae.shape[1]):

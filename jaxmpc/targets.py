@@ -1,22 +1,28 @@
 """Steady-state targets for tracking and offset-free regulation (notes §3.5, eqs. 71–77,
-84–86, 100–103, 114–119).
+84–86, 100–103, 114–119; §4.3.1, eqs. 197–203).
 
-All targets solve the steady state of the model driven by a constant disturbance,
+A target is a steady state of the model driven by constant offsets w_s (on the state)
+and v_s (on the output):
 
-    x_s = Φ x_s + Γ u_s + w_s,   r = C x_s + v_s,
+    (I − Φ) x_s − Γ u_s = w_s,   C x_s = r − v_s.
 
-through the steady-state gain K_u = C (I − Φ)⁻¹ Γ:
+The notes solve it through K_u = C (I − Φ)⁻¹ Γ (eqs. 75, 102), which needs I − Φ
+invertible and so fails for integrating plants (a level, a position) and for any pole
+of Φ at 1. Here the equations are solved as the equality system they are, with no
+inverse of I − Φ: the steady states of the dynamics are z = [x_s; u_s] = N⁺ w_s + Z t,
+N = [I − Φ, −Γ] and Z a basis of its null space (m columns), and t puts the outputs
+K t = r − v_s − C N⁺ w_s, K = [C 0] Z, on the setpoint. Where m = r the solution is
+unique; where m < r it is the least-squares one, and where m > r the one of least
+‖u_s‖ (the pseudo-inverse solutions after eq. 119, which this reproduces exactly for
+stable Φ). The design is ``Status.SINGULAR`` only where the target system itself is:
+a pole of Φ at 1 that no input moves (N without full row rank) or outputs that the
+steady states cannot place (K of lower rank than min(m, r)).
 
-    u_s = K_u† [r − v_s − C (I − Φ)⁻¹ w_s],   x_s = (I − Φ)⁻¹ (Γ u_s + w_s),
-
-with K_u† the inverse when m = r and the pseudo-inverse otherwise (after eq. 119).
 Innovation bias (100–103): w_s = L e_f, v_s = e_f. Known or estimated disturbances
-(84–85, 114–115): w_s = Γβ β, v_s = Cη η. A pole of Φ at 1 makes I − Φ singular: the
-design reports ``Status.SINGULAR`` instead of returning garbage.
-
-The constrained targets of the state-space MPC (eqs. 197–203) keep u_s within the
-input bounds; they are QPs solved by :mod:`jaxmpc.qp` (:func:`constrained_target_design`
-sets one up, :func:`constrained_target` solves it for each r and e_f).
+(84–85, 114–115): w_s = Γβ β, v_s = Cη η. The constrained targets of the state-space
+MPC (eqs. 197–203) keep u_s within the input bounds; they are QPs in t solved by
+:mod:`jaxmpc.qp` (:func:`constrained_target_design` sets one up,
+:func:`constrained_target` solves it for each r and e_f).
 """
 
 from __future__ import annotations
@@ -34,46 +40,70 @@ from .qp import QPSetup, qp_setup, qp_solve
 
 
 class TargetDesign(NamedTuple):
-    """Factors for repeated target computation: (I − Φ)⁻¹, K_u, K_u†, and a status."""
+    """The target equations factored once (module docstring).
 
-    inv_I_minus_Phi: jax.Array
-    Ku: jax.Array
-    Ku_pinv: jax.Array
+    ``solution`` maps [r − v_s; w_s] to [x_s; u_s] (an (n+m) × (r+n) matrix);
+    ``particular`` is N⁺ ((n+m) × n), ``basis`` Z ((n+m) × m, orthonormal columns) and
+    ``gain`` K = [C 0] Z (r × m), the steady-state gain in the coordinates t, which the
+    constrained targets use; ``status`` is SOLVED or SINGULAR."""
+
+    solution: jax.Array
+    particular: jax.Array
+    basis: jax.Array
+    gain: jax.Array
     status: jax.Array
 
 
-def target_design(Phi, Gamma, C) -> TargetDesign:
-    """K_u = C (I − Φ)⁻¹ Γ and its (pseudo-)inverse (eqs. 75, 102).
+def _pinv_rank(M, tol):
+    """(M⁺ with singular values below ``tol`` · max(σ₁, 1) dropped, numerical rank)."""
+    U, s, Vh = jnp.linalg.svd(M, full_matrices=False)
+    keep = s > tol * jnp.maximum(s[0], 1.0)
+    inv_s = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)
+    return mm(Vh.T * inv_s, U.T), jnp.sum(keep)
 
-    ``status`` is ``SINGULAR`` when I − Φ is singular to working precision (an
-    integrating plant) or K_u has lower rank than min(m, r); the matrices are then zeros.
-    """
-    n = Phi.shape[0]
-    eye = jnp.eye(n, dtype=Phi.dtype)
-    I_minus_Phi = eye - Phi
-    # Relative reciprocal condition estimate from singular values (n is small).
-    sv = jnp.linalg.svd(I_minus_Phi, compute_uv=False)
-    tol = jnp.sqrt(jnp.finfo(Phi.dtype).eps)
-    regular = sv[-1] > tol * jnp.maximum(sv[0], 1.0)
-    inv = jnp.linalg.solve(jnp.where(regular, I_minus_Phi, eye), eye)
-    Ku = mm(mm(C, inv), Gamma)
-    sk = jnp.linalg.svd(Ku, compute_uv=False)
-    full_rank = sk[-1] > tol * jnp.maximum(sk[0], 1.0)
-    ok = regular & full_rank
-    Ku_pinv = jnp.linalg.pinv(jnp.where(ok, Ku, jnp.zeros_like(Ku)))
+
+def target_design(Phi, Gamma, C) -> TargetDesign:
+    """Factor the target equations of (Φ, Γ, C) (eqs. 71–77, 100–103; module docstring).
+
+    No inverse of I − Φ: integrating plants and poles at 1 get targets wherever the
+    equations have a steady state. For m > r, among the outputs' exact solutions the
+    one of least ‖u_s‖ is taken (least ‖t‖ if that still leaves a choice). ``status``
+    is SINGULAR when a pole of Φ at 1 is not moved by any input or the outputs cannot
+    all be placed (rank of K below min(m, r)); the maps are then the least-squares,
+    least-norm ones, finite but not a steady state."""
+    (n, m), r = Gamma.shape, C.shape[0]
+    dtype = Phi.dtype
+    tol = jnp.sqrt(jnp.finfo(dtype).eps)
+    N = jnp.concatenate([jnp.eye(n, dtype=dtype) - Phi, -Gamma], axis=1)
+    U, s, Vh = jnp.linalg.svd(N, full_matrices=True)
+    keep = s > tol * jnp.maximum(s[0], 1.0)
+    inv_s = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)
+    particular = mm(Vh[:n].T * inv_s, U.T)
+    basis = Vh[n:].T
+    E = jnp.concatenate([C, jnp.zeros((r, m), dtype)], axis=1)
+    gain = mm(E, basis)
+    gain_pinv, gain_rank = _pinv_rank(gain, tol)
+    # t = K⁺ b with b = r − v_s − [C 0] N⁺ w_s; for m > r, among the t with K t = b the
+    # one of least ‖u_s‖ = ‖N⁺_u w_s + Z_u t‖, a move s along null(K) = span(Q).
+    from_output, from_state = gain_pinv, -mm(gain_pinv, mm(E, particular))
+    if m > r:
+        null_K = jnp.linalg.svd(gain, full_matrices=True)[2][r:].T
+        correction = mm(null_K, _pinv_rank(mm(basis[n:], null_K), tol)[0])  # s = −P (Z_u t + N⁺_u w_s)
+        from_output = from_output - mm(correction, mm(basis[n:], from_output))
+        from_state = from_state - mm(correction, mm(basis[n:], from_state) + particular[n:])
+    from_output, from_state = mm(basis, from_output), particular + mm(basis, from_state)
+    ok = jnp.all(keep) & (gain_rank == min(m, r))
     status = jnp.where(ok, Status.SOLVED, Status.SINGULAR).astype(jnp.int32)
-    zero = lambda M: jnp.where(ok, M, jnp.zeros_like(M))  # noqa: E731
-    return TargetDesign(zero(inv), zero(Ku), zero(Ku_pinv), status)
+    return TargetDesign(jnp.concatenate([from_output, from_state], axis=1), particular, basis, gain, status)
 
 
 def steady_state_target(design: TargetDesign, Gamma, C, r, w_s, v_s):
-    """(x_s, u_s) for setpoint r under constant state and output offsets w_s, v_s.
-
-    u_s = K_u† [r − v_s − C (I − Φ)⁻¹ w_s],  x_s = (I − Φ)⁻¹ (Γ u_s + w_s).
-    """
-    u_s = design.Ku_pinv @ (r - v_s - C @ (design.inv_I_minus_Phi @ w_s))
-    x_s = design.inv_I_minus_Phi @ (Gamma @ u_s + w_s)
-    return x_s, u_s
+    """(x_s, u_s) for setpoint r under constant state and output offsets w_s, v_s: the
+    solution of (I − Φ) x_s − Γ u_s = w_s, C x_s = r − v_s factored by
+    :func:`target_design` (``Gamma`` and ``C`` give the sizes n and m)."""
+    n = Gamma.shape[0]
+    z = design.solution @ jnp.concatenate([r - v_s, w_s])
+    return z[:n], z[n:]
 
 
 def measured_bias_map(C, Cr):
@@ -89,27 +119,29 @@ def measured_bias_map(C, Cr):
 
 
 def innovation_bias_target(design: TargetDesign, Gamma, C, L, r, e_f):
-    """Eqs. 100–103: w_s = L e_f, v_s = e_f, so u_s = K_u† (r − K_e e_f) with
-    K_e = C (I − Φ)⁻¹ L + I."""
+    """Eqs. 100–103: the target under w_s = L e_f, v_s = e_f (for stable Φ,
+    u_s = K_u† (r − K_e e_f) with K_e = C (I − Φ)⁻¹ L + I)."""
     return steady_state_target(design, Gamma, C, r, L @ e_f, e_f)
 
 
 def augmented_target(design: TargetDesign, Gamma, C, Gamma_beta, C_eta, r, beta, eta):
-    """Eqs. 114–115 with the estimated disturbances β̂, η̂ of the augmented model:
-
-    u_s = K_u† [r − K_β β̂ − Cη η̂],  K_β = C (I − Φ)⁻¹ Γβ,  x_s = (I − Φ)⁻¹ (Γ u_s + Γβ β̂);
-
-    output bias (Γβ = 0, Cη = I) gives eqs. 116–117, input bias (Γβ = Γ, Cη = 0)
-    eqs. 118–119."""
+    """Eqs. 114–115 with the estimated disturbances β̂, η̂ of the augmented model: the
+    target under w_s = Γβ β̂, v_s = Cη η̂ (for stable Φ, u_s = K_u† [r − K_β β̂ − Cη η̂],
+    K_β = C (I − Φ)⁻¹ Γβ, x_s = (I − Φ)⁻¹ (Γ u_s + Γβ β̂)). Output bias (Γβ = 0,
+    Cη = I) gives eqs. 116–117, input bias (Γβ = Γ, Cη = 0) eqs. 118–119."""
     return steady_state_target(design, Gamma, C, r, Gamma_beta @ beta, C_eta @ eta)
 
 
 class ConstrainedTarget(NamedTuple):
-    """The target QP of eqs. 197–203, set up once: the factors of :func:`target_design`,
-    K_e = C (I − Φ)⁻¹ L + I, the map ``f_map`` from b = r − K_e e_f to the QP's linear
-    term, the input bounds, and the QP set-up. With m ≤ r the QP is the box-bounded least
-    squares of eqs. 197–199; with m > r its first r rows are the equalities
-    K_u u_s = b of eqs. 201–202."""
+    """The target QP of eqs. 197–203 in the coordinates t of the steady states,
+    z_s = [x_s; u_s] = N⁺ L e_f + Z t (:class:`TargetDesign`), set up once. Its outputs
+    are y_s = K t + K_e e_f, K_e = [C 0] N⁺ L + ``offset``, and its input
+    u_s = Z_u t + U_e e_f, U_e the input rows of N⁺ L. ``f_map`` and ``f_input`` map
+    b = r − K_e e_f and U_e e_f to the QP's linear term; ``u_bounds`` are the input
+    bounds; ``free_map`` and ``free_offset`` give the unconstrained target's t from b
+    and e_f, and ``input_pinv`` is Z_u⁺, for the fallback of :func:`constrained_target`.
+    With m ≤ r the QP is the bounded least squares of eqs. 197–199; with m > r its
+    first r rows are the equalities K t = b of eqs. 201–202."""
 
     design: TargetDesign
     L: jax.Array
@@ -117,21 +149,27 @@ class ConstrainedTarget(NamedTuple):
     f_map: jax.Array
     u_bounds: tuple
     qp: QPSetup
+    U_e: jax.Array
+    f_input: jax.Array
+    free_map: jax.Array
+    free_offset: jax.Array
+    input_pinv: jax.Array
 
 
 def constrained_target_design(Phi, Gamma, C, L, u_bounds, weight, offset=None) -> ConstrainedTarget:
     """Set up the constrained target problem of §4.3.1 for the innovation-bias model
-    (eqs. 197–203), with y_s = K_u u_s + K_e e_f:
+    (eqs. 197–203), with y_s the steady outputs under e_f:
 
-    * m ≤ r (eqs. 197–199): min (b − K_u u_s)ᵀ W (b − K_u u_s) s.t. u^L ≤ u_s ≤ u^H,
+    * m ≤ r (eqs. 197–199): min (r − y_s)ᵀ W (r − y_s) s.t. u^L ≤ u_s ≤ u^H,
       W = ``weight`` (r×r, the w_e of eq. 197);
-    * m > r (eqs. 200–203): min u_sᵀ W u_s s.t. K_u u_s = b, u^L ≤ u_s ≤ u^H,
+    * m > r (eqs. 200–203): min u_sᵀ W u_s s.t. y_s = r, u^L ≤ u_s ≤ u^H,
       W = ``weight`` (m×m, the w_U of eq. 200);
 
-    with b = r − K_e e_f. ``u_bounds`` is a (low, high) pair of m-vectors. For
-    controlled outputs z = C_r x that are not the measured ones, pass C_r as ``C`` and
-    :func:`measured_bias_map`'s M as ``offset`` (the measured outputs' offsets that z
-    carries; identity by default): K_e = C (I − Φ)⁻¹ L + ``offset``.
+    over the steady states of the model, so that integrating plants have targets too
+    (:class:`ConstrainedTarget`; for stable Φ, y_s = K_u u_s + K_e e_f as printed).
+    ``u_bounds`` is a (low, high) pair of m-vectors. For controlled outputs z = C_r x
+    that are not the measured ones, pass C_r as ``C`` and :func:`measured_bias_map`'s M
+    as ``offset`` (the measured outputs' offsets that z carries; identity by default).
     """
     dtype = _checks.common_dtype(Phi, Gamma, C, L)
     Phi, Gamma, C = _checks.state_space(("Phi", "Gamma", "C"), Phi, Gamma, C, dtype)
@@ -153,35 +191,59 @@ def constrained_target_design(Phi, Gamma, C, L, u_bounds, weight, offset=None) -
 
 @jit(level=0, one_problem=True)
 def _constrained_target_design(Phi, Gamma, C, L, low, high, weight, offset):
-    m, r = Gamma.shape[1], C.shape[0]
+    n, m, r = Phi.shape[0], Gamma.shape[1], C.shape[0]
     design = target_design(Phi, Gamma, C)
-    K_e = mm(mm(C, design.inv_I_minus_Phi), L) + offset
-    Ku = design.Ku
-    eye = jnp.eye(m, dtype=Phi.dtype)
+    K, Z_u = design.gain, design.basis[n:]
+    particular = mm(design.particular, L)
+    K_e = mm(C, particular[:n]) + offset
+    U_e = particular[n:]
     if m > r:
-        H, A, f_map = 2.0 * weight, jnp.concatenate([Ku, eye]), jnp.zeros((m, r), Phi.dtype)
+        # On the feasible set K t = b, so adding ‖K t − b‖² (scaled like the objective)
+        # changes nothing there and makes the Hessian definite where W alone is flat in
+        # t (a state of Φ's poles at 1 that no input holds).
+        H_u = mm(mm(Z_u.T, weight), Z_u)
+        scale = jnp.trace(H_u) / jnp.maximum(jnp.trace(mm(K.T, K)), jnp.finfo(Phi.dtype).tiny)
+        H = 2.0 * (H_u + scale * mm(K.T, K))
+        f_map, f_input = -2.0 * scale * K.T, 2.0 * mm(Z_u.T, weight)
+        A = jnp.concatenate([K, Z_u])
         zeros = jnp.zeros(r, Phi.dtype)
         lower, upper = jnp.concatenate([zeros, low]), jnp.concatenate([zeros, high])
     else:
-        H, A, f_map = 2.0 * mm(mm(Ku.T, weight), Ku), eye, -2.0 * mm(Ku.T, weight)
+        H, A, f_map = 2.0 * mm(mm(K.T, weight), K), Z_u, -2.0 * mm(K.T, weight)
+        f_input = jnp.zeros((m, m), Phi.dtype)
         lower, upper = low, high
-    return ConstrainedTarget(design, L, K_e, f_map, (low, high), qp_setup(H, A, lower, upper))
+    # The unconstrained target's t = free_map b + free_offset e_f, from z_s of
+    # [r − offset e_f; L e_f] with r − offset e_f = b + C N⁺_x L e_f.
+    from_output, from_state = design.solution[:, :r], design.solution[:, r:]
+    free_map = mm(design.basis.T, from_output)
+    free_offset = mm(design.basis.T, mm(from_output, mm(C, particular[:n])) + mm(from_state, L) - particular)
+    return ConstrainedTarget(design, L, K_e, f_map, (low, high), qp_setup(H, A, lower, upper), U_e, f_input,
+                             free_map, free_offset, jnp.linalg.pinv(Z_u))
 
 
 def constrained_target(target: ConstrainedTarget, Gamma, r, e_f):
     """(x_s, u_s, status) of eqs. 197–203 for setpoint r and filtered innovation e_f:
-    u_s from the target QP, x_s = (I − Φ)⁻¹ (Γ u_s + L e_f) (eq. 197/201). If the QP
-    fails (e.g. the setpoint is unreachable within the bounds when m > r), u_s is the
-    unconstrained target of eq. 102 clipped to the bounds and ``status`` says why."""
+    t from the target QP and z_s = N⁺ L e_f + Z t (eq. 197/201). If the QP fails (e.g.
+    the setpoint is unreachable within the bounds when m > r), u_s is the unconstrained
+    target of eq. 102 clipped to the bounds, x_s its steady state (for stable Φ), and
+    ``status`` says why."""
+    n = Gamma.shape[0]
+    design = target.design
     b = r - target.K_e @ e_f
+    u_p = target.U_e @ e_f
     low, high = target.u_bounds
-    m = low.shape[0]
-    if target.qp.A.shape[0] > m:
-        lower, upper = jnp.concatenate([b, low]), jnp.concatenate([b, high])
+    Z_u = design.basis[n:]
+    if target.qp.A.shape[0] > low.shape[0]:
+        lower, upper = jnp.concatenate([b, low - u_p]), jnp.concatenate([b, high - u_p])
     else:
-        lower, upper = low, high
-    sol = qp_solve(target.qp, target.f_map @ b, lower, upper)
+        lower, upper = low - u_p, high - u_p
+    sol = qp_solve(target.qp, target.f_map @ b + target.f_input @ u_p, lower, upper)
     ok = (sol.status == Status.SOLVED) | (sol.status == Status.SOLVED_INACCURATE)
-    u_s = jnp.where(ok, sol.x, jnp.clip(target.design.Ku_pinv @ b, low, high))
-    x_s = target.design.inv_I_minus_Phi @ (Gamma @ u_s + target.L @ e_f)
-    return x_s, u_s, sol.status
+    # The fallback: the unconstrained t, its input clipped and moved back into t along
+    # the directions that change u_s (all of them for stable Φ).
+    t_free = target.free_map @ b + target.free_offset @ e_f
+    u_clipped = jnp.clip(Z_u @ t_free + u_p, low, high)
+    t_fallback = t_free + target.input_pinv @ (u_clipped - u_p - Z_u @ t_free)
+    t = jnp.where(ok, sol.x, t_fallback)
+    z = design.particular @ (target.L @ e_f) + design.basis @ t
+    return z[:n], jnp.where(ok, z[n:], u_clipped), sol.status

@@ -56,11 +56,36 @@ def test_targets_with_m_not_r_are_least_squares(m, r):
     np.testing.assert_allclose(x_s, inv @ (Gamma @ want + L @ e_f), rtol=1e-9, atol=1e-12)
 
 
-def test_targets_flag_an_integrating_plant():
+INTEGRATING = {  # (Φ, Γ, C): a tank level and a double integrator
+    "tank": (np.array([[1.0, 0.5], [0.0, 0.8]]), np.array([[0.0], [0.2]]), np.array([[1.0, 0.0]])),
+    "double_integrator": (np.array([[1.0, 0.1], [0.0, 1.0]]), np.array([[0.005], [0.1]]), np.array([[1.0, 0.0]])),
+}
+
+
+@pytest.mark.parametrize("plant", sorted(INTEGRATING))
+def test_integrating_plants_have_the_kkt_targets(plant, dtype):
+    """With a pole at 1, I − Φ has no inverse, yet the target equations (eqs. 100–101)
+    have one solution: numpy's solve of the square system [I − Φ, −Γ; C, 0]."""
+    Phi, Gamma, C = (M.astype(dtype) for M in INTEGRATING[plant])
+    rng = np.random.default_rng(1)
+    L = rng.normal(size=(2, 1)).astype(dtype)
+    design = targets.target_design(Phi, Gamma, C)
+    r, e_f = np.array([0.7], dtype), np.array([0.2], dtype)
+    x_s, u_s = (np.asarray(v, np.float64) for v in targets.innovation_bias_target(design, Gamma, C, L, r, e_f))
+    M = np.block([[np.eye(2) - Phi, -Gamma], [C, np.zeros((1, 1))]]).astype(np.float64)
+    want = np.linalg.solve(M, np.concatenate([L @ e_f, r - e_f]).astype(np.float64))
+    tol = 1e-10 if dtype == np.float64 else 2e-4
+    assert int(design.status) == jm.Status.SOLVED
+    np.testing.assert_allclose(np.concatenate([x_s, u_s]), want, atol=tol * 10, rtol=tol)
+
+
+def test_targets_flag_a_pole_at_one_that_no_input_moves():
     Phi = np.diag([1.0, 0.5])
-    design = targets.target_design(Phi, np.ones((2, 1)), np.ones((1, 2)))
+    design = targets.target_design(Phi, np.array([[0.0], [1.0]]), np.ones((1, 2)))
     assert int(design.status) == jm.Status.SINGULAR
-    assert np.all(np.isfinite(design.Ku_pinv))
+    assert np.all(np.isfinite(design.solution))
+    unmeasured = targets.target_design(np.diag([0.5, 0.3]), np.ones((2, 1)), np.zeros((1, 2)))
+    assert int(unmeasured.status) == jm.Status.SINGULAR
 
 
 def _mismatched_run(alpha, steps=400):
@@ -112,7 +137,7 @@ def test_lqg_tracks_controlled_outputs_that_are_not_measured():
     Phi, Gamma = np.asarray(model.Phi), np.asarray(model.Gamma)
     noise = jm.Noise(1e-3 * np.eye(2), 1e-2 * np.eye(1))
     lqg = controllers.lqg_design(model, Cr.T @ Cr, 0.1 * np.eye(1), noise, 0.8)
-    steps = 200
+    steps = 400  # the stable pole of the reactor, 0.955, is left slow
     setpoints = np.where(np.arange(steps)[:, None] >= 5, -0.05, 0.0)
     traj = simulate.closed_loop(model, controllers.lqg_step, lqg, controllers.lqg_init(lqg), jnp.zeros(2),
                                 jnp.asarray(setpoints))

@@ -78,7 +78,9 @@ def test_mpc_review_is_the_unconstrained_law_of_eq_187():
 def test_review_flags_singular_targets_bounds_off_rest_and_bad_calls():
     integrating = jm.LinearModel(np.diag([1.0, 0.5]), np.array([[1.0], [0.5]]), np.array([[1.0, 0.0]]))
     lqg = jm.lqg_design(integrating, np.eye(2), np.eye(1), jm.Noise(np.eye(2), np.eye(1)), 0.9)
-    found = jm.review(lqg)
+    assert jm.review(lqg).targets_singular is False  # an integrator that the input moves has targets
+    stuck = integrating._replace(Gamma=np.array([[0.0], [1.0]]))  # one that no input moves has none
+    found = jm.review(jm.lqg_design(stuck, np.eye(2), np.eye(1), jm.Noise(np.eye(2), np.eye(1)), 0.9))
     assert found.targets_singular is True and found.status == jm.Status.SINGULAR
     assert "SINGULAR" in found.report()
     off = jm.state_space_mpc_design(MODEL, NOISE, 4, 1, C.T @ C, 0.1 * np.eye(2), None, 0.9,

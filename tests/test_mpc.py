@@ -133,8 +133,57 @@ def test_unconstrained_gains_reproduce_the_unconstrained_law():
     np.testing.assert_allclose(traj.u, ref, rtol=1e-6, atol=1e-8)
 
 
-def test_terminal_state_weight_of_eq_155_gives_the_infinite_horizon_lq_law(dtype):
-    """With w_inf=None and q = p, the first move at random (x̂, e_f, u(k−1), r) is that of
+def test_terminal_weight_of_eq_155_is_the_lyapunov_solution_and_sets_the_first_move():
+    """terminal="lyapunov": w∞ = Cᵀ w_e C + Φᵀ w∞ Φ (scipy.linalg.solve_discrete_lyapunov
+    with Φᵀ) on x̂(k+p|k) − x_s, nothing on the last input; with no bound active the first
+    move minimises Σ_{j<p} ε_jᵀ w_e ε_j + Σ Δuᵀ w_Δu Δu + x̃_pᵀ w∞ x̃_p (NumPy least squares
+    over predictions x̂(j+1) = Φ x̂(j) + Γ u(j) + L e_f). An unstable Φ is flagged."""
+    model = quadruple_tank()
+    Phi, Gamma, C = (np.asarray(M) for M in model[:3])
+    n, m = Gamma.shape
+    p = 4
+    params = controllers.mpc_design(model, NOISE, p, p, W_E, W_DU, None, 0.0, INF, INF, INF, terminal="lyapunov")
+    W_inf = scipy.linalg.solve_discrete_lyapunov(Phi.T, C.T @ W_E @ C)
+    assert int(params.status) == jm.Status.SOLVED
+    np.testing.assert_allclose(params.terminal.P, scipy.linalg.block_diag(W_inf, np.zeros((m, m))),
+                               rtol=1e-9, atol=1e-10)
+    rng = np.random.default_rng(5)
+    x_hat, e_f, u_prev, r = rng.normal(size=n), rng.normal(size=2), rng.normal(size=m), rng.normal(size=2)
+    L = np.asarray(params.L)
+    s = np.linalg.solve(np.block([[np.eye(n) - Phi, -Gamma], [C, np.zeros((2, m))]]),
+                        np.concatenate([L @ e_f, r - e_f]))
+
+    def residuals(U):  # weighted residuals of the cost, affine in the moves U (p×m)
+        x, out, u_last = x_hat, [], u_prev
+        for j in range(p):
+            x = Phi @ x + Gamma @ U[j] + L @ e_f
+            if j < p - 1:
+                out.append(np.linalg.cholesky(W_E).T @ (r - C @ x - e_f))
+            out.append(np.linalg.cholesky(W_DU).T @ (U[j] - u_last))
+            u_last = U[j]
+        out.append(np.linalg.cholesky(W_inf).T @ (x - s[:n]))
+        return np.concatenate(out)
+
+    base = residuals(np.zeros((p, m)))
+    J = np.stack([residuals(e.reshape(p, m)) - base for e in np.eye(p * m)], axis=1)
+    U = np.linalg.lstsq(J, -base, rcond=None)[0]
+    state = controllers.mpc_init(params, jnp.asarray(x_hat), jnp.asarray(u_prev))
+    u, _, info = controllers.mpc_step(params, state, jnp.asarray(C @ x_hat + e_f), jnp.asarray(r))
+    assert int(info.qp_status) == int(jm.Status.SOLVED)
+    np.testing.assert_allclose(u, U[:m], rtol=1e-6, atol=1e-8)
+    unstable = jm.plants.cstr()
+    bounds = (np.full(1, -np.inf), np.full(1, np.inf))
+    flagged = controllers.mpc_design(unstable, jm.Noise(np.eye(2), np.eye(1)), p, p, np.eye(1), np.eye(1), None, 0.0,
+                                     bounds, bounds, bounds, terminal="lyapunov")
+    assert int(flagged.status) == jm.Status.NOT_STABILIZABLE
+    for terminal, w_inf, match in (("output", None, "takes an r×r w_inf"), ("lq", W_INF, "takes w_inf=None"),
+                                   ("dare", None, "terminal must be one of")):
+        with pytest.raises(ValueError, match=match):
+            controllers.mpc_design(model, NOISE, p, p, W_E, W_DU, w_inf, 0.0, INF, INF, INF, terminal=terminal)
+
+
+def test_lq_terminal_cost_gives_the_infinite_horizon_lq_law(dtype):
+    """With w_inf=None (terminal="lq") and q = p, the first move at random (x̂, e_f, u(k−1), r) is that of
     the infinite-horizon LQ law on [x̃; ũ(k−1)] with input Δu (scipy's DARE), already at
     p = 3; the QP of mpc_step, with no bound active, gives it too; and so does the
     design with a measured disturbance fed forward (float64)."""

@@ -199,9 +199,9 @@ def test_plants_of_another_order_given_as_a_list():
     noise = jm.Noise(np.zeros((5, 5)), np.zeros((2, 2)))
     res = study.run_study({"lqg": study.lqg_controller(params)}, [lag, lag], noise, setpoints, trajectories=True)
     assert res.metrics["lqg"].cost.shape == (2, 1, 1, 1)
-    G, L, Ku = (np.asarray(M) for M in (params.G, params.L, params.targets.Ku_pinv))
-    inv = np.asarray(params.targets.inv_I_minus_Phi)
-    P, Gm, Cm = (np.asarray(M) for M in (params.Phi, params.Gamma, params.C))
+    G, L, P, Gm, Cm = (np.asarray(M) for M in (params.G, params.L, params.Phi, params.Gamma, params.C))
+    inv = np.linalg.inv(np.eye(P.shape[0]) - P)
+    Ku = np.linalg.pinv(Cm @ inv @ Gm)
     x, x_hat, e_f, us = np.zeros(5), np.zeros(4), np.zeros(2), []
     for k in range(25):
         e = C @ x - Cm @ x_hat
@@ -361,7 +361,8 @@ def test_reference_plants():
                                             for i in range(5)])) == 5
     reactor = plants.cstr()
     assert reactor.C.shape == (1, 2) and reactor.Cr is not None
-    assert np.max(np.abs(np.linalg.eigvals(np.asarray(reactor.Phi)))) < 1.0
+    assert np.max(np.abs(np.linalg.eigvals(np.asarray(reactor.Phi)))) > 1.0  # Example 1's 350 K point: a saddle
+    assert np.max(np.abs(np.linalg.eigvals(np.asarray(plants.cstr(steady_state="low").Phi)))) < 1.0
 
 
 @pytest.mark.parametrize("change,match", [
@@ -392,9 +393,9 @@ def _numpy_saturated_lqg(params, plant, setpoints, u_bounds, du_bounds, observer
     """The innovation-bias LQG (eqs. 44–45, 95–103, 86) behind an actuator that clips
     each move, then each input; the estimate is propagated with the applied or the
     commanded input."""
-    G, L, Ku = (np.asarray(M) for M in (params.G, params.L, params.targets.Ku_pinv))
-    inv = np.asarray(params.targets.inv_I_minus_Phi)
-    P, Gm, Cm = (np.asarray(M) for M in (params.Phi, params.Gamma, params.C))
+    G, L, P, Gm, Cm = (np.asarray(M) for M in (params.G, params.L, params.Phi, params.Gamma, params.C))
+    inv = np.linalg.inv(np.eye(P.shape[0]) - P)
+    Ku = np.linalg.pinv(Cm @ inv @ Gm)
     alpha = np.asarray(params.alpha)
     x, x_hat, e_f, u_prev, us = np.zeros(4), np.zeros(4), np.zeros(2), np.zeros(2), []
     for r in setpoints:
