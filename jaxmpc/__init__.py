@@ -21,6 +21,7 @@ from .kalman import (KalmanFilterSolution, KalmanSolution, kalman_filter, kalman
                      solve_kalman_predictor, spectral_radius)
 from .model import (AugmentedModel, LinearModel, Noise, augment, c2d, disturbance_bias, disturbance_status,
                     input_bias, noise_from_disturbance, noise_from_innovations, output_bias)
+from .observers import ObserverSolution, Poles, solve_pole_placement
 from .prediction import (MPCWeights, Prediction, augmented_prediction, control_horizon_blocks,
                          innovation_bias_prediction, mpc_constraint_bounds, mpc_constraint_matrix,
                          mpc_hessian, mpc_linear_term, mpc_weights, reference_trajectory, state_prediction)
@@ -47,7 +48,8 @@ __all__ = [
     "AugmentedModel", "ConstrainedTarget", "Controller", "DesignReview", "FastPathWarning", "KalmanFilterSolution",
     "KalmanSolution",
     "Knob", "LinearModel", "LQGInfo", "LQGParams", "LQGState", "LQRSolution", "Metrics", "MPCGains",
-    "MPCInfo", "MPCParams", "MPCState", "MPCWeights", "Noise", "Prediction", "QPSetup", "RandomDisturbance",
+    "MPCInfo", "MPCParams", "MPCState", "MPCWeights", "Noise", "ObserverSolution", "Poles", "Prediction", "QPSetup",
+    "RandomDisturbance",
     "QPSolution", "QPWorkingSet", "RiccatiSolution", "StateSpaceMPCInfo", "StateSpaceMPCParams", "Status",
     "StudyResults", "Summary", "TargetDesign", "Trajectory", "TuneResult", "augment",
     "augmented_prediction", "augmented_target", "c2d", "closed_loop", "closed_loop_metrics",
@@ -64,7 +66,8 @@ __all__ = [
     "mpc_weights", "noise_from_disturbance", "noise_from_innovations", "output_bias", "qp_setup",
     "qp_solve", "qp_solve_working", "qp_working_set", "random_disturbance", "reference_trajectory", "review",
     "run_study", "saturated", "solve_box_qp", "solve_dare",
-    "solve_kalman_filter", "solve_kalman_predictor", "solve_lqr", "solve_move_plan", "solve_qp",
+    "solve_kalman_filter", "solve_kalman_predictor", "solve_lqr", "solve_move_plan", "solve_pole_placement",
+    "solve_qp",
     "spectral_radius", "state_prediction", "state_space_mpc_design", "state_space_mpc_init",
     "state_space_mpc_step", "status_name", "steady_state_target", "summarize", "target_design",
     "to_knobs", "to_theta", "tune",

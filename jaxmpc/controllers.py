@@ -20,6 +20,7 @@ from ._compile import jit
 from ._linalg import affine, mv
 from .kalman import solve_kalman_filter, solve_kalman_predictor
 from .model import AugmentedModel, LinearModel, Noise, disturbance_status, validate_model, validate_noise
+from .observers import estimator_gain, observer_spec
 from .prediction import (MPCWeights, Prediction, augmented_prediction, innovation_bias_prediction,
                          mpc_constraint_bounds, mpc_constraint_matrix, mpc_hessian, mpc_linear_term, mpc_weights,
                          reference_trajectory, soften_output_bounds, soften_output_rows,
@@ -75,28 +76,52 @@ class LQGInfo(NamedTuple):
 ESTIMATORS = ("predictor", "filter")
 
 
-def estimator_model(model, noise, alpha, name):
+def estimator_model(model, noise, alpha, name, needs_noise=True):
     """(model, noise, Γβ, Cη) of the estimator for a plain or augmented model.
 
     An :class:`AugmentedModel` carries its noise, and its disturbance states replace the
-    innovation bias, so ``noise`` and ``alpha`` must then be None."""
+    innovation bias, so ``noise`` and ``alpha`` must then be None. A LinearModel needs
+    ``noise`` where the estimator is a Kalman gain (``needs_noise``); otherwise it may
+    be None."""
     if isinstance(model, AugmentedModel):
         if noise is not None or alpha is not None:
             raise ValueError(f"{name}: an AugmentedModel carries its noise and estimates its "
                              "disturbances; pass noise=None and alpha=None")
         return model.model, model.noise, model.Gamma_beta, model.C_eta
-    if noise is None:
-        raise ValueError(f"{name}: noise is required with a LinearModel")
+    if noise is None and needs_noise:
+        raise ValueError(f"{name}: noise is required with a LinearModel and a Kalman observer")
     model = validate_model(model)
     if alpha is not None:
         _checks.check_filter_constant("alpha", alpha, model.r)
     dtype = model.Phi.dtype
-    return model, validate_noise(noise, model.n, model.r, dtype=dtype), np.zeros((model.n, 0), dtype), \
-        np.zeros((model.r, 0), dtype)
+    noise = None if noise is None else validate_noise(noise, model.n, model.r, dtype=dtype)
+    return model, noise, np.zeros((model.n, 0), dtype), np.zeros((model.r, 0), dtype)
+
+
+def design_observer(observer, model, noise, alpha, name, estimator="predictor"):
+    """(kind, value) of a design's ``observer`` (:func:`~jaxmpc.observers.observer_spec`)
+    for the estimator of ``model``, checked before tracing."""
+    kalman = observer is None or (isinstance(observer, str) and observer == "kalman")
+    est = estimator_model(model, noise, alpha, name, needs_noise=kalman)[0]
+    kind, value = observer_spec(observer, est.n, est.r, est.Phi.dtype)
+    if kind != "kalman" and estimator != "predictor":
+        raise ValueError(f"{name}: observer={kind!r} gives a predictor gain L; estimator='filter' needs the "
+                         "Kalman filter (observer='kalman')")
+    return kind, value
+
+
+def predictor_gain(kind, value, model: LinearModel, noise: Noise | None):
+    """(L, status) of the estimator's predictor: the Kalman gain (eqs. 46–47) or the
+    observer of :func:`~jaxmpc.observers.estimator_gain`."""
+    if kind == "kalman":
+        kf = solve_kalman_predictor(model.Phi, model.C, noise.R1, noise.R2, noise.R12)
+    else:
+        kf = estimator_gain(kind, value, model.Phi, model.C)
+    return kf.L, kf.status
 
 
 def lqg_design(model: LinearModel | AugmentedModel, Wx, Wu, noise: Noise | None = None, alpha=None, *,
-               estimator: str = "predictor", feedforward: bool = False) -> LQGParams:
+               estimator: str = "predictor", feedforward: bool = False, observer=None) -> LQGParams:
     """Design an offset-free LQG controller of §3.5 (eqs. 44–57, 86–119).
 
     G from the LQ problem (Wx, Wu) on the plant states (eqs. 39–40) and the
@@ -117,36 +142,44 @@ def lqg_design(model: LinearModel | AugmentedModel, Wx, Wu, noise: Noise | None 
     adds Γd d(k) (eq. 6) and the targets hold it (w_s + Γd d, eqs. 84–85 with d known);
     :func:`lqg_step` then takes ``d=d(k)`` (:func:`~jaxmpc.closed_loop`'s ``measured``).
 
+    ``observer`` replaces the Kalman gain (:mod:`jaxmpc.observers`; ``noise`` may then be
+    None): a given predictor gain L (an identified innovations model, eqs. 10–16),
+    ``jm.Poles([...])`` for the estimator poles of eq. 65, or ``"open_loop"`` for L = 0
+    (eq. 66, Φ stable); the status says where Φ − L C is not stable.
+
     Called eagerly, the design is one compiled program (its inputs are checked first).
     """
     if estimator not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
-    est = estimator_model(model, noise, alpha, "lqg_design")[0]
+    kind, gain = design_observer(observer, model, noise, alpha, "lqg_design", estimator)
+    est = estimator_model(model, noise, alpha, "lqg_design", needs_noise=kind == "kalman")[0]
     if feedforward and est.Gamma_d is None:
         raise ValueError("feedforward=True needs a model with Gamma_d (the measured disturbances' input)")
     for name, weight in (("Wx", Wx), ("Wu", Wu)):
         weight = _checks.as_array(name, weight, None, ndim=2)
         _checks.check_symmetric(name, weight)
         _checks.check_psd(name, weight)
-    return _lqg_design_jit(model, Wx, Wu, noise, alpha, estimator=estimator, feedforward=bool(feedforward))
+    return _lqg_design_jit(model, Wx, Wu, noise, alpha, gain, estimator=estimator, feedforward=bool(feedforward),
+                           observer=kind)
 
 
-def _lqg_design(model, Wx, Wu, noise, alpha, *, estimator, feedforward) -> LQGParams:
-    est, est_noise, Gamma_beta, C_eta = estimator_model(model, noise, alpha, "lqg_design")
+def _lqg_design(model, Wx, Wu, noise, alpha, gain=None, *, estimator, feedforward, observer="kalman") -> LQGParams:
+    est, est_noise, Gamma_beta, C_eta = estimator_model(model, noise, alpha, "lqg_design",
+                                                        needs_noise=observer == "kalman")
     dtype = est.Phi.dtype
     n = Gamma_beta.shape[0]
     Phi, Gamma, C = est.Phi[:n, :n], est.Gamma[:n], est.C[:, :n]
     lq = solve_lqr(Phi, Gamma, Wx, Wu)
     if estimator == "filter":
         kf = solve_kalman_filter(est.Phi, est.C, est_noise.R1, est_noise.R2, est_noise.R12)
-        L, Lc = kf.L, kf.Lc
+        L, Lc, observer_status = kf.L, kf.Lc, kf.status
     else:
-        kf = solve_kalman_predictor(est.Phi, est.C, est_noise.R1, est_noise.R2, est_noise.R12)
-        L, Lc = kf.L, jnp.zeros_like(kf.L)
+        L, observer_status = predictor_gain(observer, gain, est, est_noise)
+        Lc = jnp.zeros_like(L)
     Cr = None if est.Cr is None else est.Cr[:, :n]
     targets = target_design(Phi, Gamma, C if Cr is None else Cr)
     alpha = jnp.broadcast_to(jnp.asarray(1.0 if alpha is None else alpha, dtype), (est.r,))
-    status = jnp.maximum(jnp.maximum(lq.status, kf.status), targets.status)
+    status = jnp.maximum(jnp.maximum(lq.status, observer_status), targets.status)
     if isinstance(model, AugmentedModel):
         status = jnp.maximum(status, disturbance_status(model))
     return LQGParams(est.Phi, est.Gamma, est.C, lq.G, L, alpha, targets, status, Lc, Gamma_beta, C_eta, Cr,
@@ -154,7 +187,7 @@ def _lqg_design(model, Wx, Wu, noise, alpha, *, estimator, feedforward) -> LQGPa
                      jnp.asarray(est.Gamma_d, dtype) if feedforward else None)
 
 
-_lqg_design_jit = jit(_lqg_design, level=0, one_problem=True, static_argnames=("estimator", "feedforward"))
+_lqg_design_jit = jit(_lqg_design, level=0, one_problem=True, static_argnames=("estimator", "feedforward", "observer"))
 
 
 def lqg_init(params: LQGParams, x_hat0=None) -> LQGState:
@@ -317,7 +350,7 @@ class MPCInfo(NamedTuple):
 def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int, q: int | None, w_e, w_du,
                w_inf, alpha, u_bounds, du_bounds, y_bounds, *, blocks=None, p1=1, gamma=0.0,
                soft_outputs=True, slack_weight=1e2, feedforward=False, output_bounds="controlled",
-               terminal: str | None = None) -> MPCParams:
+               terminal: str | None = None, observer=None) -> MPCParams:
     """Design conventional MPC: Kalman predictor gain L (eqs. 46–47), predictions with
     the innovation bias (eqs. 172–174), weights (178–179), the QP Hessian (183) and
     constraint rows (194, corrected) with its set-up. Bounds are (low, high) pairs per
@@ -361,12 +394,16 @@ def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int,
     ``y_bounds`` hold on z (``output_bounds="controlled"``) or on the measured outputs
     (``"measured"``).
 
+    ``observer`` replaces the Kalman predictor gain, as in :func:`lqg_design` (a given
+    L, ``jm.Poles``, or ``"open_loop"``; ``noise`` may then be None).
+
     Called eagerly, the design is one compiled program (its inputs are checked first)."""
     if feedforward and (not isinstance(model, LinearModel) or model.Gamma_d is None):
         raise ValueError("feedforward=True needs a LinearModel with Gamma_d (the measured disturbances' input)")
     if output_bounds not in OUTPUT_BOUNDS:
         raise ValueError(f"output_bounds must be one of {OUTPUT_BOUNDS}, got {output_bounds!r}")
-    est = estimator_model(model, noise, alpha, "mpc_design")[0]
+    kind, gain = design_observer(observer, model, noise, alpha, "mpc_design")
+    est = estimator_model(model, noise, alpha, "mpc_design", needs_noise=kind == "kalman")[0]
     m = est.m
     r = est.r if est.Cr is None else est.Cr.shape[0]  # the tracked outputs
     bounded = r if output_bounds == "controlled" else est.r
@@ -385,7 +422,8 @@ def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int,
     blocks = None if blocks is None else tuple(int(b) for b in blocks)
     return _mpc_design_jit(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bounds, gamma,
                            slack_weight, p=p, q=q, blocks=blocks, p1=p1, soft_outputs=bool(soft_outputs),
-                           feedforward=bool(feedforward), output_bounds=output_bounds, terminal=terminal)
+                           feedforward=bool(feedforward), output_bounds=output_bounds, terminal=terminal,
+                           observer=kind, gain=gain)
 
 
 OUTPUT_BOUNDS = ("controlled", "measured")
@@ -406,20 +444,22 @@ def terminal_kind(terminal, w_inf) -> str:
 
 
 def _mpc_design(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bounds, gamma, slack_weight, *,
-                p, q, blocks, p1, soft_outputs, feedforward, output_bounds, terminal=None) -> MPCParams:
+                p, q, blocks, p1, soft_outputs, feedforward, output_bounds, terminal=None, observer="kalman",
+                gain=None) -> MPCParams:
     terminal = terminal_kind(terminal, w_inf)
     augmented = isinstance(model, AugmentedModel)
     disturbances = disturbance_status(model) if augmented else Status.SOLVED
-    model, noise, Gamma_beta, C_eta = estimator_model(model, noise, alpha, "mpc_design")
-    kf = solve_kalman_predictor(model.Phi, model.C, noise.R1, noise.R2, noise.R12)
+    model, noise, Gamma_beta, C_eta = estimator_model(model, noise, alpha, "mpc_design",
+                                                      needs_noise=observer == "kalman")
+    L, observer_status = predictor_gain(observer, gain, model, noise)
     if augmented:
-        pred = augmented_prediction(model.Phi, model.Gamma, model.C, kf.L, p, q, blocks=blocks)
+        pred = augmented_prediction(model.Phi, model.Gamma, model.C, L, p, q, blocks=blocks)
     else:
-        pred = innovation_bias_prediction(model.Phi, model.Gamma, model.C, p, q, blocks=blocks, L=kf.L)
+        pred = innovation_bias_prediction(model.Phi, model.Gamma, model.C, p, q, blocks=blocks, L=L)
     dtype = model.Phi.dtype
     Gamma_m = jnp.asarray(model.Gamma_d, dtype) if feedforward else None
     # How d(k) enters the state predictions: L e_f, and Γd d_m when measured.
-    disturbance_gain = kf.L if Gamma_m is None else jnp.concatenate([kf.L, Gamma_m], axis=1)
+    disturbance_gain = L if Gamma_m is None else jnp.concatenate([L, Gamma_m], axis=1)
     n = Gamma_beta.shape[0]
     states = None
     if terminal != "output" or model.Cr is not None or feedforward:
@@ -462,9 +502,9 @@ def _mpc_design(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bo
     setup = qp_setup(H, A, lower, upper)
     alpha = jnp.broadcast_to(jnp.asarray(0.0 if augmented else 1.0 if alpha is None else alpha, dtype), (model.r,))
     gamma = jnp.broadcast_to(jnp.asarray(gamma, dtype), (r_z,))
-    status = jnp.maximum(kf.status, disturbances)
+    status = jnp.maximum(observer_status, disturbances)
     status = status if terminal_cost is None else jnp.maximum(status, terminal_cost.status)
-    return MPCParams(model.Phi, model.Gamma, model.C, kf.L, alpha, gamma, pred, weights, setup,
+    return MPCParams(model.Phi, model.Gamma, model.C, L, alpha, gamma, pred, weights, setup,
                      u_bounds, du_bounds, y_bounds, f_slack, status, terminal_cost, Gamma_m, Cz, z_offset, bounds_pred)
 
 
@@ -488,7 +528,7 @@ def linear_term(params: MPCParams, x_hat, d, u_prev, R):
 
 _mpc_design_jit = jit(_mpc_design, level=0, one_problem=True,
                       static_argnames=("p", "q", "blocks", "p1", "soft_outputs", "feedforward", "output_bounds",
-                                       "terminal"))
+                                       "terminal", "observer"))
 
 
 def mpc_init(params: MPCParams, x_hat0=None, u_prev=None) -> MPCState:

@@ -1,6 +1,8 @@
 """A designed controller's review, as MATLAB's ``review`` gives one: is the nominal loop
 stable, is the estimator, how well conditioned is the QP, can the targets be formed, do
-the hard bounds hold at rest, and what the design status means.
+the hard bounds hold at rest, what the design status means, and where the tuning leaves
+the ranges the notes suggest (§4.2.1: p close to the open-loop settling time, q between
+1 and 5, α and γ between 0.8 and 0.99), as notes to read rather than errors.
 
 The nominal closed loop is the controller's own step on its model, linearised at rest
 (x = 0, r = 0) by reverse-mode differentiation: for the LQG that is its (linear) law
@@ -30,7 +32,8 @@ class DesignReview(NamedTuple):
     stable) and of the estimator, Φ − L C; the condition number of the QP Hessian (None
     for the LQG); whether the steady-state targets are singular (None where the design
     forms none); whether the hard bounds hold at rest, u = Δu = 0 and zero outputs or
-    states (None for the LQG)."""
+    states (None for the LQG); and ``notes``, the tuning guidance of §4.2.1 that the
+    design departs from (:func:`tuning_notes`)."""
 
     status: int
     message: str
@@ -39,6 +42,7 @@ class DesignReview(NamedTuple):
     hessian_condition: float | None
     targets_singular: bool | None
     bounds_hold_at_rest: bool | None
+    notes: tuple[str, ...] = ()
 
     def report(self) -> str:
         """The review in words, one line a finding."""
@@ -54,7 +58,60 @@ class DesignReview(NamedTuple):
                                                      if self.targets_singular else "regular"))
         if self.bounds_hold_at_rest is not None:
             lines.append("hard bounds at rest: " + ("hold" if self.bounds_hold_at_rest else "VIOLATED at u = 0"))
+        lines += [f"note: {note}" for note in self.notes]
         return "\n".join(lines)
+
+
+SETTLED = 0.02  # the open-loop settling time: samples until the slowest mode is within 2%
+SUGGESTED_FILTER = (0.8, 0.99)  # α (eq. 95) and γ (eq. 163), §4.2.1
+SUGGESTED_MOVES = (1, 5)  # q, §4.2.1
+
+
+def settling_samples(Phi) -> float:
+    """Samples until the slowest mode of a stable Φ has decayed to 2%, ln 0.02 / ln ρ(Φ);
+    inf where ρ(Φ) ≥ 1 (an integrating or unstable plant settles on its own never)."""
+    radius = _radius(Phi)
+    return float(np.ceil(np.log(SETTLED) / np.log(radius))) if radius < 1.0 else float("inf")
+
+
+def tuning_notes(kind: str, params, plant: LinearModel) -> tuple[str, ...]:
+    """The notes' tuning guidance (§4.2.1) that a design departs from: the prediction
+    horizon p far from the open-loop settling time of ``plant`` (outside half to twice
+    it), a
+    control horizon q above 5, innovation-filter constants α (eq. 95) and reference-
+    filter constants γ (eq. 163, where used) outside 0.8–0.99."""
+    notes = []
+    alpha = np.atleast_1d(np.asarray(params.alpha, np.float64))
+    if kind == "lqg" and params.Gamma_beta.shape[1] + params.C_eta.shape[1] == 0 or kind != "lqg" and np.any(alpha):
+        low, high = SUGGESTED_FILTER
+        if np.all(alpha == 1.0):
+            notes.append("alpha = 1 switches the innovation bias off: the loop keeps an offset under plant mismatch")
+        elif np.any((alpha < low) | (alpha > high)):
+            notes.append(f"alpha {np.round(alpha, 3).tolist()} lies outside the 0.8-0.99 the notes suggest "
+                         "(eq. 95): lower filters the innovation less, for faster but noisier offset removal")
+    if kind == "lqg":
+        return tuple(notes)
+    m = params.Gamma.shape[1]
+    n = params.Phi.shape[0]
+    if kind == "mpc":
+        p = params.prediction.S_x.shape[0] // params.tracked
+        q = params.prediction.S_u.shape[1] // m
+        gamma = np.asarray(params.gamma, np.float64)
+        if np.any((gamma > 0) & ((gamma < SUGGESTED_FILTER[0]) | (gamma > SUGGESTED_FILTER[1]))):
+            notes.append(f"gamma {np.round(gamma, 3).tolist()} lies outside the 0.8-0.99 the notes suggest for the "
+                         "reference filter (eq. 163; 0 follows the setpoint itself)")
+    else:
+        p, q = params.prediction.S_x.shape[0] // n, params.W_u.shape[0] // m
+    if q > SUGGESTED_MOVES[1]:
+        notes.append(f"q = {q} free moves: the notes suggest 1-5 (§4.2.1); each adds {m} variables to every QP")
+    settle = settling_samples(np.asarray(plant.Phi))
+    if not np.isfinite(settle):
+        notes.append(f"the model does not settle on its own (spectral radius of Phi >= 1), so the guide p ≈ open-loop "
+                     f"settling time does not apply: check that p = {p} covers the closed loop's settling")
+    elif not 0.5 * settle <= p <= 2.0 * settle:
+        notes.append(f"p = {p} is far from the open-loop settling time, {settle:.0f} samples (§4.2.1 suggests p "
+                     "close to it)")
+    return tuple(notes)
 
 
 def _setpoints(params) -> int:
@@ -162,4 +219,5 @@ def review(params, plant: LinearModel | None = None) -> DesignReview:
         targets = int(params.targets.status) == Status.SINGULAR
     elif kind == "state_space_mpc":
         targets = int(params.target.design.status) == Status.SINGULAR
-    return DesignReview(status, Status(status).message, loop, estimator, hessian, targets, at_rest)
+    return DesignReview(status, Status(status).message, loop, estimator, hessian, targets, at_rest,
+                        tuning_notes(kind, params, plant))

@@ -27,9 +27,8 @@ import numpy as np
 from . import _checks
 from ._linalg import spectral_radius
 from .status import Status
-from .controllers import (MPCState, estimator_model, horizon_window, innovation, mpc_init, predicted_state,
-                          solve_move_plan, window_rows)
-from .kalman import solve_kalman_predictor
+from .controllers import (MPCState, design_observer, estimator_model, horizon_window, innovation, mpc_init,
+                          predicted_state, predictor_gain, solve_move_plan, window_rows)
 from .model import LinearModel, Noise
 from .prediction import (MPCWeights, Prediction, tile_over_horizon, mpc_constraint_matrix, mpc_hessian, mpc_linear_term,
                          mpc_weights, soften_output_bounds, soften_output_rows,
@@ -114,7 +113,7 @@ def _terminal_weight(Phi, Gamma, w_x, w_u):
 def state_space_mpc_design(model: LinearModel, noise: Noise, p: int, q: int | None, w_x, w_u, w_inf, alpha,
                            u_bounds, du_bounds, x_bounds=None, *, blocks=None, p1=1, w_du=None,
                            terminal_equality=False, target_weight=None, soft_states=True,
-                           slack_weight=1e2) -> StateSpaceMPCParams:
+                           slack_weight=1e2, observer=None) -> StateSpaceMPCParams:
     """Design the state-space MPC of §4.3–§4.4 (module docstring).
 
     ``w_x`` (n×n), ``w_u`` (m×m) and ``w_inf`` (n×n; None: eq. 206 for stable Φ, the
@@ -131,13 +130,16 @@ def state_space_mpc_design(model: LinearModel, noise: Noise, p: int, q: int | No
     or before any, the clipped unconstrained move (``info.unplanned``), which moves the
     plant towards the target until the QP is feasible. With the model's ``Cr`` the
     targets place the controlled outputs z = C_r x on r (r and ``target_weight`` are
-    z's; :func:`~jaxmpc.targets.measured_bias_map`).
+    z's; :func:`~jaxmpc.targets.measured_bias_map`). ``observer`` replaces the Kalman
+    predictor gain, as in :func:`~jaxmpc.lqg_design` (a given L, ``jm.Poles``, or
+    ``"open_loop"``; ``noise`` may then be None).
     """
-    model, noise, _, _ = estimator_model(model, noise, alpha, "state_space_mpc_design")
+    kind, gain = design_observer(observer, model, noise, alpha, "state_space_mpc_design")
+    model, noise, _, _ = estimator_model(model, noise, alpha, "state_space_mpc_design", needs_noise=kind == "kalman")
     n, m, r = model.n, model.m, model.r
     dtype = model.Phi.dtype
-    kf = solve_kalman_predictor(model.Phi, model.C, noise.R1, noise.R2, noise.R12)
-    pred = state_prediction(model.Phi, model.Gamma, kf.L, p, q, blocks=blocks)
+    L, observer_status = predictor_gain(kind, gain, model, noise)
+    pred = state_prediction(model.Phi, model.Gamma, L, p, q, blocks=blocks)
     n_moves = pred.S_u.shape[1] // m
     w_x, w_u = _checks.weight("w_x", w_x, n, dtype), _checks.weight("w_u", w_u, m, dtype)
     if w_inf is None:
@@ -171,14 +173,14 @@ def state_space_mpc_design(model: LinearModel, noise: Noise, p: int, q: int | No
         tracked, offset = model.Cr, measured_bias_map(model.C, model.Cr)
     r_z = tracked.shape[0]
     target_weight = jnp.eye(m if m > r_z else r_z, dtype=dtype) if target_weight is None else target_weight
-    target = constrained_target_design(model.Phi, model.Gamma, tracked, kf.L, (u_bounds[0][:m], u_bounds[1][:m]),
+    target = constrained_target_design(model.Phi, model.Gamma, tracked, L, (u_bounds[0][:m], u_bounds[1][:m]),
                                        target_weight, offset)
     alpha = jnp.broadcast_to(jnp.asarray(1.0 if alpha is None else alpha, dtype), (r,))
-    status = jnp.maximum(kf.status, target.design.status)
+    status = jnp.maximum(observer_status, target.design.status)
     if terminal_equality:  # ẑ(k+p) = z_s for every target needs full row rank of its rows in U
         reachable = jnp.linalg.matrix_rank(pred.S_u[-n:]) == n
         status = jnp.where(reachable, status, jnp.maximum(status, Status.PRIMAL_INFEASIBLE)).astype(status.dtype)
-    return StateSpaceMPCParams(model.Phi, model.Gamma, model.C, kf.L, alpha, pred, weights, W_u,
+    return StateSpaceMPCParams(model.Phi, model.Gamma, model.C, L, alpha, pred, weights, W_u,
                                qp_setup(H, A, lower, upper), u_bounds, du_bounds, x_bounds, f_slack, target,
                                status)
 

@@ -97,3 +97,30 @@ def test_study_carries_design_status_into_its_summary():
     assert int(res.design_status["lqg"]) == jm.Status.SOLVED
     row = [r for r in study.summarize(res).rows if r[1] == "design usable (fraction)"]
     assert row and row[0][2] == 1.0
+
+
+def test_review_notes_tuning_outside_the_notes_ranges():
+    """§4.2.1: p near the open-loop settling time (here the first k with the slowest
+    mode, Φᵏ v, within 2%, by matrix powers), q ≤ 5, α and γ in 0.8–0.99. A design inside
+    the ranges gets no note; one outside gets one a departure; an unstable plant gets the
+    note that it has no settling time."""
+    Phi = np.asarray(MODEL.Phi)
+    values, vectors = np.linalg.eig(Phi)
+    slow = vectors[:, np.argmax(np.abs(values))]
+    settle = next(k for k in range(1, 1000) if np.linalg.norm(np.linalg.matrix_power(Phi, k) @ slow) <= 0.02)
+    bounds = CASE.u_bounds, CASE.du_bounds, CASE.y_bounds
+    inside = jm.mpc_design(MODEL, NOISE, settle, 3, np.eye(2), 0.1 * np.eye(2), None, 0.9, *bounds, gamma=0.9)
+    assert jm.review(inside).notes == ()
+    outside = jm.mpc_design(MODEL, NOISE, settle // 4, 8, np.eye(2), 0.1 * np.eye(2), None, 0.5, *bounds, gamma=0.5)
+    notes = jm.review(outside).notes
+    assert len(notes) == 4
+    for word, note in zip(("alpha", "gamma", "q = 8", f"{settle} samples"), notes):
+        assert word in note, (word, note)
+    assert "note: q = 8" in jm.review(outside).report()
+    plain = jm.lqg_design(MODEL, C.T @ C, 0.1 * np.eye(2), NOISE)
+    assert any("switches the innovation bias off" in note for note in jm.review(plain).notes)
+    reactor = plants.cstr()
+    free = (np.full(1, -np.inf), np.full(1, np.inf))
+    unstable = jm.mpc_design(reactor, jm.Noise(np.eye(2), np.eye(1)), 20, 3, np.eye(1), np.eye(1), None, 0.9,
+                             free, free, free)
+    assert any("does not settle on its own" in note for note in jm.review(unstable).notes)

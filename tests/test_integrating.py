@@ -124,3 +124,39 @@ def test_state_space_mpc_on_an_integrating_plant_has_the_kkt_targets(name):
         np.testing.assert_allclose(np.asarray(traj.info.x_s[k]), x_s, rtol=1e-6, atol=1e-8)
         np.testing.assert_allclose(np.asarray(traj.info.u_s[k]), u_s, rtol=1e-6, atol=1e-8)
     _assert_offset_free(traj, 1e-5)
+
+
+TARGET_CASES = {  # (Φ, Γ, C, input bound) with a pole at 1: more inputs than outputs, and fewer
+    "more_inputs": (PLANTS["tank"][0], np.array([[0.0, 0.1], [0.2, 0.0]]), np.array([[1.0, 0.0]]), 0.017),
+    "fewer_inputs": (np.array([[1.0, 0.5, 0.3], [0.0, 0.8, 0.0], [0.0, 0.0, 0.6]]),
+                     np.array([[0.0, 0.0], [0.2, 0.0], [0.0, 0.3]]), np.eye(3), 0.2),
+}
+
+
+@pytest.mark.parametrize("case", sorted(TARGET_CASES))
+def test_constrained_targets_of_an_integrating_plant_against_cvxpy(case):
+    """Eqs. 197–203 with binding input bounds, posed by cvxpy/Clarabel in (x_s, u_s) with
+    the steady state as equalities: m > r, the least-weighted input that meets the
+    setpoint; m < r, the bounded weighted least squares of the outputs."""
+    import cvxpy as cp
+
+    Phi, Gamma, C, bound = TARGET_CASES[case]
+    (n, m), r = Gamma.shape, C.shape[0]
+    rng = np.random.default_rng(m)
+    L = 0.1 * rng.normal(size=(n, r))
+    W = np.diag([1.0, 2.0, 0.5])[:max(m, r), :max(m, r)]
+    setpoint, e_f = np.array([1.0, 0.4, -0.3])[:r], 0.2 * rng.normal(size=r)
+    hi = np.full(m, bound)
+    target = jm.constrained_target_design(Phi, Gamma, C, L, (-hi, hi), W)
+    x_s, u_s, status = jm.constrained_target(target, Gamma, setpoint, e_f)
+    x, u = cp.Variable(n), cp.Variable(m)
+    steady = [(np.eye(n) - Phi) @ x - Gamma @ u == L @ e_f, u >= -hi, u <= hi]
+    if m > r:
+        problem = cp.Problem(cp.Minimize(cp.quad_form(u, W)), steady + [C @ x + e_f == setpoint])
+    else:
+        problem = cp.Problem(cp.Minimize(cp.quad_form(C @ x + e_f - setpoint, W)), steady)
+    problem.solve(solver=cp.CLARABEL)
+    assert int(status) == jm.Status.SOLVED
+    np.testing.assert_allclose(u_s, u.value, atol=1e-6)
+    np.testing.assert_allclose(x_s, x.value, atol=1e-5)
+    assert np.max(np.abs(u.value)) > bound - 1e-6  # a bound binds

@@ -3,7 +3,8 @@ package's ``__all__`` names what it has."""
 
 import jaxmpc as jm
 
-MODULES = [jm.model, jm.riccati, jm.kalman, jm.prediction, jm.targets, jm.qp, jm.controllers, jm.design_review,
+MODULES = [jm.model, jm.riccati, jm.kalman, jm.observers, jm.prediction, jm.targets, jm.qp, jm.controllers,
+           jm.design_review,
            jm.results, jm.terminal, jm.disturbances, jm.state_space_mpc, jm.simulate, jm.study, jm.tuning,
            jm.plants, jm.plots, jm.status]
 # Helpers whose modules are internal (_compile, _linalg, _internals): reached through the flat names only.
