@@ -99,15 +99,15 @@ def estimator_model(model, noise, alpha, name, needs_noise=True):
 
 
 def design_observer(observer, model, noise, alpha, name, estimator="predictor"):
-    """(kind, value) of a design's ``observer`` (:func:`~jaxmpc.observers.observer_spec`)
-    for the estimator of ``model``, checked before tracing."""
+    """(kind, value, estimator's model) of a design's ``observer``
+    (:func:`~jaxmpc.observers.observer_spec`), checked before tracing."""
     kalman = observer is None or (isinstance(observer, str) and observer == "kalman")
     est = estimator_model(model, noise, alpha, name, needs_noise=kalman)[0]
     kind, value = observer_spec(observer, est.n, est.r, est.Phi.dtype)
     if kind != "kalman" and estimator != "predictor":
         raise ValueError(f"{name}: observer={kind!r} gives a predictor gain L; estimator='filter' needs the "
                          "Kalman filter (observer='kalman')")
-    return kind, value
+    return kind, value, est
 
 
 def predictor_gain(kind, value, model: LinearModel, noise: Noise | None):
@@ -151,8 +151,7 @@ def lqg_design(model: LinearModel | AugmentedModel, Wx, Wu, noise: Noise | None 
     """
     if estimator not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
-    kind, gain = design_observer(observer, model, noise, alpha, "lqg_design", estimator)
-    est = estimator_model(model, noise, alpha, "lqg_design", needs_noise=kind == "kalman")[0]
+    kind, gain, est = design_observer(observer, model, noise, alpha, "lqg_design", estimator)
     if feedforward and est.Gamma_d is None:
         raise ValueError("feedforward=True needs a model with Gamma_d (the measured disturbances' input)")
     for name, weight in (("Wx", Wx), ("Wu", Wu)):
@@ -402,8 +401,7 @@ def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int,
         raise ValueError("feedforward=True needs a LinearModel with Gamma_d (the measured disturbances' input)")
     if output_bounds not in OUTPUT_BOUNDS:
         raise ValueError(f"output_bounds must be one of {OUTPUT_BOUNDS}, got {output_bounds!r}")
-    kind, gain = design_observer(observer, model, noise, alpha, "mpc_design")
-    est = estimator_model(model, noise, alpha, "mpc_design", needs_noise=kind == "kalman")[0]
+    kind, gain, est = design_observer(observer, model, noise, alpha, "mpc_design")
     m = est.m
     r = est.r if est.Cr is None else est.Cr.shape[0]  # the tracked outputs
     bounded = r if output_bounds == "controlled" else est.r
@@ -444,9 +442,7 @@ def terminal_kind(terminal, w_inf) -> str:
 
 
 def _mpc_design(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bounds, gamma, slack_weight, *,
-                p, q, blocks, p1, soft_outputs, feedforward, output_bounds, terminal=None, observer="kalman",
-                gain=None) -> MPCParams:
-    terminal = terminal_kind(terminal, w_inf)
+                p, q, blocks, p1, soft_outputs, feedforward, output_bounds, terminal, observer, gain=None) -> MPCParams:
     augmented = isinstance(model, AugmentedModel)
     disturbances = disturbance_status(model) if augmented else Status.SOLVED
     model, noise, Gamma_beta, C_eta = estimator_model(model, noise, alpha, "mpc_design",

@@ -134,7 +134,7 @@ def state_space_mpc_design(model: LinearModel, noise: Noise, p: int, q: int | No
     predictor gain, as in :func:`~jaxmpc.lqg_design` (a given L, ``jm.Poles``, or
     ``"open_loop"``; ``noise`` may then be None).
     """
-    kind, gain = design_observer(observer, model, noise, alpha, "state_space_mpc_design")
+    kind, gain, _ = design_observer(observer, model, noise, alpha, "state_space_mpc_design")
     model, noise, _, _ = estimator_model(model, noise, alpha, "state_space_mpc_design", needs_noise=kind == "kalman")
     n, m, r = model.n, model.m, model.r
     dtype = model.Phi.dtype

@@ -100,7 +100,7 @@ def target_design(Phi, Gamma, C) -> TargetDesign:
 def steady_state_target(design: TargetDesign, Gamma, C, r, w_s, v_s):
     """(x_s, u_s) for setpoint r under constant state and output offsets w_s, v_s: the
     solution of (I − Φ) x_s − Γ u_s = w_s, C x_s = r − v_s factored by
-    :func:`target_design` (``Gamma`` and ``C`` give the sizes n and m)."""
+    :func:`target_design` (``Gamma`` gives n; the factors hold C)."""
     n = Gamma.shape[0]
     z = design.solution @ jnp.concatenate([r - v_s, w_s])
     return z[:n], z[n:]
@@ -198,9 +198,9 @@ def _constrained_target_design(Phi, Gamma, C, L, low, high, weight, offset):
     K_e = mm(C, particular[:n]) + offset
     U_e = particular[n:]
     if m > r:
-        # On the feasible set K t = b, so adding ‖K t − b‖² (scaled like the objective)
-        # changes nothing there and makes the Hessian definite where W alone is flat in
-        # t (a state of Φ's poles at 1 that no input holds).
+        # K t = b on the feasible set, so adding ‖K t − b‖² (scaled like the objective)
+        # changes nothing there and makes the Hessian definite along the directions of t
+        # that Z_uᵀ W Z_u leaves flat (a state at a pole of 1 that moves with no input).
         H_u = mm(mm(Z_u.T, weight), Z_u)
         scale = jnp.trace(H_u) / jnp.maximum(jnp.trace(mm(K.T, K)), jnp.finfo(Phi.dtype).tiny)
         H = 2.0 * (H_u + scale * mm(K.T, K))
