@@ -33,8 +33,10 @@ from .riccati import (LQRSolution, RiccatiSolution, dare, dlyap, lqr, lqr_finite
 from .simulate import Metrics, Trajectory, closed_loop, closed_loop_metrics, covariance_sqrt, draw_noise
 from .state_space_mpc import (StateSpaceMPCInfo, StateSpaceMPCParams, state_space_mpc_design,
                               state_space_mpc_init, state_space_mpc_step)
-from .study import (Controller, StudyResults, Summary, diverged_runs, lqg_controller, mpc_controller,
-                    run_study, saturated, summarize)
+from .study import Controller, StudyResults, lqg_controller, mpc_controller, run_study, saturated
+from .summary import PairedDifference, Summary, diverged_runs, paired_difference, summarize
+from .sweep import (Sweep, bound_distance_sweep, condition_sweep, disturbance_step_sweep, stack_sweeps,
+                    sweep_summaries)
 from .targets import (ConstrainedTarget, TargetDesign, augmented_target, constrained_target,
                       constrained_target_design, innovation_bias_target, steady_state_target, target_design)
 from .tuning import Knob, TuneResult, closed_loop_objective, to_knobs, to_theta, tune
@@ -48,27 +50,29 @@ __all__ = [
     "AugmentedModel", "ConstrainedTarget", "Controller", "DesignReview", "FastPathWarning", "KalmanFilterSolution",
     "KalmanSolution",
     "Knob", "LinearModel", "LQGInfo", "LQGParams", "LQGState", "LQRSolution", "Metrics", "MPCGains",
-    "MPCInfo", "MPCParams", "MPCState", "MPCWeights", "Noise", "ObserverSolution", "Poles", "Prediction", "QPSetup",
+    "MPCInfo", "MPCParams", "MPCState", "MPCWeights", "Noise", "ObserverSolution", "PairedDifference", "Poles",
+    "Prediction", "QPSetup",
     "RandomDisturbance",
     "QPSolution", "QPWorkingSet", "RiccatiSolution", "StateSpaceMPCInfo", "StateSpaceMPCParams", "Status",
-    "StudyResults", "Summary", "TargetDesign", "Trajectory", "TuneResult", "augment",
-    "augmented_prediction", "augmented_target", "c2d", "closed_loop", "closed_loop_metrics",
+    "StudyResults", "Summary", "Sweep", "TargetDesign", "Trajectory", "TuneResult", "augment",
+    "augmented_prediction", "augmented_target", "bound_distance_sweep", "c2d", "condition_sweep", "closed_loop",
+    "closed_loop_metrics",
     "closed_loop_objective", "constrained_target", "constrained_target_design",
     "control_horizon_blocks", "covariance_sqrt", "dare", "disturbance_bias", "disturbance_status", "diverged_runs",
     "dlyap",
-    "draw_noise",
+    "disturbance_step_sweep", "draw_noise",
     "compilation_cache",
     "innovation_bias_prediction", "innovation_bias_target", "input_bias", "jit", "kalman_filter",
     "kalman_predictor", "kalman_predictor_finite", "lqg_closed_loop", "lqg_controller",
     "lqg_design", "lqg_init", "lqg_step", "lqr", "lqr_finite", "mpc_constraint_bounds",
     "mpc_constraint_matrix", "mpc_controller", "mpc_design", "mpc_hessian", "mpc_init",
     "mpc_linear_term", "mpc_step", "mpc_unconstrained_gains", "mpc_unconstrained_step",
-    "mpc_weights", "noise_from_disturbance", "noise_from_innovations", "output_bias", "qp_setup",
+    "mpc_weights", "noise_from_disturbance", "noise_from_innovations", "output_bias", "paired_difference", "qp_setup",
     "qp_solve", "qp_solve_working", "qp_working_set", "random_disturbance", "reference_trajectory", "review",
     "run_study", "saturated", "solve_box_qp", "solve_dare",
     "solve_kalman_filter", "solve_kalman_predictor", "solve_lqr", "solve_move_plan", "solve_pole_placement",
     "solve_qp",
-    "spectral_radius", "state_prediction", "state_space_mpc_design", "state_space_mpc_init",
-    "state_space_mpc_step", "status_name", "steady_state_target", "summarize", "target_design",
+    "spectral_radius", "stack_sweeps", "state_prediction", "state_space_mpc_design", "state_space_mpc_init",
+    "state_space_mpc_step", "status_name", "steady_state_target", "summarize", "sweep_summaries", "target_design",
     "to_knobs", "to_theta", "tune",
 ]

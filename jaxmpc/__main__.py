@@ -9,9 +9,12 @@ and ``summary.csv`` to ``--out``; ``--save`` also writes the study's results
 both designs' knobs (the weight on u or Δu, α, σ²) by gradient (L-BFGS, ``--tune-steps``)
 on one objective over training runs apart from the held-out ones, then compares the
 tuned pair beside the demo's on the held-out runs and draws the objective histories
-(``tuning.png``). ``--config FILE.json`` sets the same options (``runs``, ``steps``,
-``seed``, ``spread``, ``horizon``, ``out``, ``float32``, ``save``, ``tune``,
-``tune_steps``) from a file.
+(``tuning.png``). ``--sweep`` runs instead the sweep of operating conditions
+(:func:`sweep_study`): where MPC pays off over the clipped LQG, as the setpoint nears
+the level bound and as a disturbance step grows, paired run by run, with
+``sweep_*.png`` and ``sweep.csv``. ``--config FILE.json`` sets the same options
+(``runs``, ``steps``, ``seed``, ``spread``, ``horizon``, ``out``, ``float32``, ``save``,
+``tune``, ``tune_steps``, ``sweep``, ``sweep_runs``) from a file.
 
 ``design``: the batched LQG design demo (LQ gain + Kalman predictor for perturbed
 plants) against scipy.
@@ -41,13 +44,22 @@ from ._internals import enable_x64
 
 LQG_NAME = "LQG (clipped u, du)"
 DEMO_DEFAULTS = dict(runs=1000, steps=100, seed=0, spread=0.05, horizon=20, out="jaxmpc-output",
-                     float32=False, save=False, tune=False, tune_steps=10)
+                     float32=False, save=False, tune=False, tune_steps=10, sweep=False, sweep_runs=200)
 
 
 # The knobs of both designs: the input (LQG) or move (MPC) weight w, the innovation
 # filter α and the design's process-noise variance σ²; the demo's designs use these.
 DEMO_KNOBS = {"w": 0.1, "alpha": 0.9, "sigma2": 0.01}
 TUNE_TRAINING_RUNS = 32  # training runs of --tune (plants and seeds apart from the held-out ones)
+
+
+def tuning_spec() -> dict:
+    """The knobs of --tune and the ranges they stay in: the weight w and σ² within two
+    decades either side of their start (DEMO_KNOBS), α within 0.5–0.99."""
+    from jaxmpc.tuning import Knob
+
+    return {"w": Knob("positive", low=1e-3, high=10.0), "alpha": Knob("unit", low=0.5, high=0.99),
+            "sigma2": Knob("positive", low=1e-4, high=1.0)}
 
 
 def demo_designs(horizon: int):
@@ -100,16 +112,88 @@ def demo_study(runs: int, steps: int, seed: int, spread: float, horizon: int, tr
     return results, study.summarize(results)
 
 
+SWEEP_DU = 0.15  # the sweep's actuator: at most 0.15 V a sample on each pump (the case allows 0.3)
+SWEEP_DISTANCES = (1.5, 1.0, 0.6, 0.3, 0.15)  # setpoint of level 1 below its upper bound, V
+SWEEP_STEPS = (0.0, 0.25, 0.5, 0.75, 1.0)  # disturbance steps on the pumps' inflows, V (opposite signs)
+
+
+def sweep_study(runs: int, steps: int, seed: int, spread: float, horizon: int):
+    """The demo's sweep of operating conditions, one compiled study: ``runs`` plants and
+    seeds (zipped) under every value of two sweeps, the setpoint's distance to the level
+    bound (level 1 stepping to 2.5 − d V, level 2 to 1 V) and the size of a disturbance
+    step into the pumps' inflows half way (levels held at 1.5 V). Both controllers drive
+    a slower actuator (Δu within ±SWEEP_DU): the LQG behind the clipping actuator, and
+    MPC with the LQ terminal cost (``w_inf=None``) and those bounds in its QP. Returns
+    (results, sweeps, summaries per sweep)."""
+    import jaxmpc as jm
+    from jaxmpc import plants, study, sweep
+
+    case = plants.quadruple_tank_case()
+    C = np.asarray(case.model.C)
+    eye = lambda n: np.eye(n, dtype=C.dtype)  # noqa: E731
+    du_bounds = (-SWEEP_DU * np.ones(2), SWEEP_DU * np.ones(2))
+    noise = jm.Noise(DEMO_KNOBS["sigma2"] * eye(4), 1e-3 * eye(2))
+    lqg = jm.lqg_design(case.model, C.T @ C, DEMO_KNOBS["w"] * eye(2), noise, DEMO_KNOBS["alpha"])
+    mpc = jm.mpc_design(case.model, noise, horizon, min(5, horizon), eye(2), DEMO_KNOBS["w"] * eye(2), None,
+                        DEMO_KNOBS["alpha"], case.u_bounds, du_bounds, case.y_bounds)
+    controllers = {LQG_NAME: study.saturated(study.lqg_controller(lqg), case.u_bounds, du_bounds),
+                   "MPC": study.mpc_controller(mpc, qp_method="dual")}
+    family = plants.quadruple_tank_family(runs, spread, seed)
+    family = family._replace(Gamma_d=family.Gamma)  # disturbances enter as the pumps' inflows do
+    distance = sweep.bound_distance_sweep(SWEEP_DISTANCES, case.y_bounds[1], steps, others=[1.0, 1.0])
+    held = sweep.step_schedule(steps, steps // 10, [0.0, 0.0], [1.5, 1.5])
+    step = sweep.disturbance_step_sweep(SWEEP_STEPS, [1.0, -1.0], held)
+    sweeps, setpoints, disturbances = sweep.stack_sweeps(distance, step)
+    results = study.run_study(controllers, family, case.noise, setpoints, disturbances=disturbances,
+                              seeds=np.arange(runs) + seed, combine="sweep", u_bounds=case.u_bounds,
+                              du_bounds=du_bounds, y_bounds=case.y_bounds)
+    return results, sweeps, [sweep.sweep_summaries(results, s) for s in sweeps]
+
+
+def run_sweep_job(options: dict) -> dict:
+    from jaxmpc import sweep
+
+    out = pathlib.Path(options["out"])
+    t0 = time.perf_counter()
+    results, sweeps, summaries = sweep_study(options["sweep_runs"], options["steps"], options["seed"],
+                                             options["spread"], options["horizon"])
+    seconds = time.perf_counter() - t0
+    print(f"Where MPC pays off over the clipped LQG, quadruple tank: {options['sweep_runs']} runs (plants and seeds) "
+          f"under each of {results.setpoints.shape[0]} conditions x {options['steps']} steps, "
+          f"{options['spread']:.0%} parameter spread, moves within ±{SWEEP_DU} V a sample")
+    for s, rows in zip(sweeps, summaries):
+        print()
+        print(sweep.sweep_table(rows, s))
+    print(f"\nstudy time {seconds:.1f} s (compile included); negative differences: MPC cheaper")
+    out.mkdir(parents=True, exist_ok=True)
+    records = [{"sweep": s.name, "value": float(v), **record}
+               for s, rows in zip(sweeps, summaries) for v, summary in zip(s.values, rows)
+               for record in summary.paired_records()]
+    with open(out / "sweep.csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(records[0]))
+        writer.writeheader()
+        writer.writerows(records)
+    figures = []
+    try:
+        from jaxmpc import plots
+
+        figures = [plots.sweep_figure(rows, s, out / f"sweep_{i + 1}.png")
+                   for i, (s, rows) in enumerate(zip(sweeps, summaries))]
+    except ImportError:
+        print("matplotlib is not installed (pip install 'jaxmpc[plot]'): no figures written")
+    print(f"written: {', '.join(str(p) for p in [out / 'sweep.csv', *figures])}")
+    return {"summaries": summaries, "figures": figures}
+
+
 def tune_demo(steps: int, seed: int, spread: float, horizon: int, tune_steps: int) -> dict:
     """--tune: both designs' knobs tuned by L-BFGS on one objective (eq. 151 with MPC's
     weights, plus squared bound excess) over the same training runs, whose plants and
     seeds are apart from the held-out study's. Returns {"LQG": result, "MPC": result}
     (:class:`~jaxmpc.TuneResult`)."""
     from jaxmpc import plants, tuning
-    from jaxmpc.tuning import Knob
 
     case = plants.quadruple_tank_case()
-    spec = {"w": Knob("positive"), "alpha": Knob("unit"), "sigma2": Knob("positive")}
+    spec = tuning_spec()
     family = plants.quadruple_tank_family(TUNE_TRAINING_RUNS, spread, seed + 1)
     seeds = np.arange(TUNE_TRAINING_RUNS) + 10**6 + seed
     results = {}
@@ -120,6 +204,31 @@ def tune_demo(steps: int, seed: int, spread: float, horizon: int, tune_steps: in
             y_bounds=case.y_bounds, violation_weight=10.0, example_knobs=DEMO_KNOBS)
         results[name] = tuning.tune(spec, objective, [DEMO_KNOBS], steps=tune_steps, progress=False)
     return results
+
+
+def at_bound(knob, value: float) -> bool:
+    """Whether a tuned knob ended within 1% of its range's ends (log range for "positive")."""
+    if not knob.bounded:
+        return False
+    scale = np.log if knob.kind == "positive" else (lambda v: v)
+    low, high, v = scale(knob.low), scale(knob.high), scale(value)
+    return bool(min(v - low, high - v) <= 0.01 * (high - low))
+
+
+def held_out_gains(results) -> str:
+    """Each tuned design against its own untuned one on the held-out runs (paired, the
+    runs where neither diverged): what the tuning bought on runs it did not see."""
+    from jaxmpc.summary import diverged_runs, paired_difference
+
+    lost = diverged_runs(results)
+    lines = ["tuned against untuned on the held-out runs (paired, eq. 151 cost; negative: tuning helped):"]
+    for base, tuned in ((LQG_NAME, "LQG tuned"), ("MPC", "MPC tuned")):
+        keep = ~lost[base] & ~lost[tuned]
+        cost = {name: np.reshape(results.metrics[name].cost, -1)[keep] for name in (base, tuned)}
+        p = paired_difference(cost[tuned], cost[base])
+        lines.append(f"  {tuned} − {base}: mean {p.mean:.4g} [{p.mean_low:.4g}, {p.mean_high:.4g}], "
+                     f"tuned cheaper in {p.better:.0%} of {p.runs} runs")
+    return "\n".join(lines)
 
 
 def run_main_job(options: dict) -> dict:
@@ -133,8 +242,10 @@ def run_main_job(options: dict) -> dict:
         histories = {name: r.history[:, 0] for name, r in runs.items()}
         print(f"tuned on {TUNE_TRAINING_RUNS} training runs (other plants and seeds), {options['tune_steps']} L-BFGS "
               f"steps, {time.perf_counter() - t0:.1f} s:")
+        spec = tuning_spec()
         for name, knobs in tuned.items():
-            text = ", ".join(f"{k} {DEMO_KNOBS[k]:.3g} -> {v:.3g}" for k, v in knobs.items())
+            text = ", ".join(f"{k} {DEMO_KNOBS[k]:.3g} -> {v:.3g}" + (" (at its bound)" if at_bound(spec[k], v) else "")
+                             for k, v in knobs.items())
             print(f"  {name}: {text}; objective {histories[name][0]:.4g} -> {histories[name][-1]:.4g}")
     t0 = time.perf_counter()
     results, summary = demo_study(options["runs"], options["steps"], options["seed"],
@@ -146,6 +257,8 @@ def run_main_job(options: dict) -> dict:
     print(f"{LQG_NAME}: the LQG of the same weights behind an actuator that clips its moves and inputs to "
           "MPC's bounds, its estimator fed the applied input")
     print(summary.table())
+    if tuned is not None:
+        print(held_out_gains(results))
     per = ", ".join(f"{n} {s:.1f} s" for n, s in results.seconds.items())
     print(f"study time {seconds:.1f} s (compile included; {per})")
     out.mkdir(parents=True, exist_ok=True)
@@ -153,6 +266,11 @@ def run_main_job(options: dict) -> dict:
         writer = csv.DictWriter(fh, fieldnames=list(summary.records()[0]))
         writer.writeheader()
         writer.writerows(summary.records())
+    if summary.paired:
+        with open(out / "paired.csv", "w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=list(summary.paired_records()[0]))
+            writer.writeheader()
+            writer.writerows(summary.paired_records())
     try:
         from jaxmpc import plots
 
@@ -162,7 +280,7 @@ def run_main_job(options: dict) -> dict:
     except ImportError:
         print("matplotlib is not installed (pip install 'jaxmpc[plot]'): no figures written")
         figures = []
-    written = [out / "summary.csv", *figures]
+    written = [out / "summary.csv", *([out / "paired.csv"] if summary.paired else []), *figures]
     if options["save"]:
         results.save(out / "results.npz")
         written.append(out / "results.npz")
@@ -257,7 +375,12 @@ def run_design_demo(runs: int, seed: int, out: pathlib.Path, spread: float) -> d
 def _demo_options(args) -> dict:
     options = dict(DEMO_DEFAULTS)
     if args.config is not None:
-        loaded = json.loads(pathlib.Path(args.config).read_text())
+        try:
+            loaded = json.loads(pathlib.Path(args.config).read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            raise SystemExit(f"jaxmpc demo: cannot read the config file {args.config}: {err}") from err
+        if not isinstance(loaded, dict):
+            raise SystemExit(f"jaxmpc demo: {args.config} must hold a JSON object of options")
         unknown = sorted(set(loaded) - set(DEMO_DEFAULTS))
         if unknown:
             raise SystemExit(f"jaxmpc demo: unknown option(s) in {args.config}: {', '.join(unknown)} "
@@ -267,11 +390,23 @@ def _demo_options(args) -> dict:
         value = getattr(args, key, None)
         if value is not None and value is not False:
             options[key] = value
-    for key in ("runs", "steps", "horizon", "tune_steps"):
-        if not isinstance(options[key], int) or options[key] < 1:
+    for key in ("runs", "steps", "horizon", "tune_steps", "sweep_runs"):
+        if isinstance(options[key], bool) or not isinstance(options[key], int) or options[key] < 1:
             raise SystemExit(f"jaxmpc demo: {key} must be a positive integer, got {options[key]!r}")
     if options["steps"] < 10:
         raise SystemExit("jaxmpc demo: steps must be at least 10 (the setpoint schedule needs them)")
+    if isinstance(options["seed"], bool) or not isinstance(options["seed"], int) or options["seed"] < 0:
+        raise SystemExit(f"jaxmpc demo: seed must be a non-negative integer, got {options['seed']!r}")
+    spread = options["spread"]
+    if isinstance(spread, bool) or not isinstance(spread, int | float) or not 0 <= spread < 1:
+        raise SystemExit(f"jaxmpc demo: spread must be a number in [0, 1), got {spread!r}")
+    if not isinstance(options["out"], str) or not options["out"]:
+        raise SystemExit(f"jaxmpc demo: out must be a folder name, got {options['out']!r}")
+    for key in ("float32", "save", "tune", "sweep"):
+        if not isinstance(options[key], bool):
+            raise SystemExit(f"jaxmpc demo: {key} must be true or false, got {options[key]!r}")
+    if options["sweep"] and options["tune"]:
+        raise SystemExit("jaxmpc demo: --sweep and --tune are separate jobs; give one")
     return options
 
 
@@ -304,6 +439,11 @@ def main(argv=None) -> None:
                            "tuned pair beside the demo's on the held-out runs")
     demo.add_argument("--tune-steps", type=int, dest="tune_steps",
                       help=f"L-BFGS steps of --tune (default {DEMO_DEFAULTS['tune_steps']})")
+    demo.add_argument("--sweep", action="store_true", default=None,
+                      help="run the sweep of operating conditions instead: where MPC pays off over the clipped "
+                           "LQG as the setpoint nears the level bound and as a disturbance step grows")
+    demo.add_argument("--sweep-runs", type=int, dest="sweep_runs",
+                      help=f"runs under each condition of --sweep (default {DEMO_DEFAULTS['sweep_runs']})")
     demo.add_argument("--config", type=pathlib.Path, help="JSON file with any of the options above")
     demo.add_argument("--no-cache", action="store_true", help="no persistent compilation cache")
     design = sub.add_parser("design", help="batched LQG design demo against scipy")
@@ -324,7 +464,7 @@ def main(argv=None) -> None:
     # No XLA_FLAGS: jaxmpc's programs carry their own compile options, which a JAX that
     # does not know one drops, where XLA stops the process at a flag it does not know.
     with cache_scope(args.no_cache), enable_x64(not options["float32"]):
-        run_main_job(options)
+        (run_sweep_job if options["sweep"] else run_main_job)(options)
 
 
 def cli() -> None:

@@ -113,8 +113,39 @@ def tuning_history(histories: dict, path) -> pathlib.Path:
         ax.plot(np.arange(len(history)), history, marker="o", label=name)
     ax.set_xlabel("L-BFGS step")
     ax.set_ylabel("objective (training runs)")
-    ax.set_yscale("log")
+    ax.ticklabel_format(axis="y", useOffset=False)
     ax.legend()
+    return _save(fig, plt, path)
+
+
+def sweep_figure(summaries: list, sweep, path) -> pathlib.Path:
+    """A sweep (:func:`~jaxmpc.sweep.sweep_summaries`) against its condition: above, each
+    controller's paired mean cost difference to the reference with its confidence band
+    (below zero: cheaper than the reference); below, the fractions of runs that broke
+    the y bounds and that diverged, per controller."""
+    plt = _pyplot()
+    first = summaries[0]
+    values = np.asarray(sweep.values)
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(6.5, 6), sharex=True)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for name, colour in zip(first.controllers, colours):
+        rows = [next((p for c, m, p in s.paired if c == name and m == "cost difference"), None) for s in summaries]
+        if rows[0] is not None:
+            mean = np.array([p.mean for p in rows])
+            top.fill_between(values, [p.mean_low for p in rows], [p.mean_high for p in rows], color=colour,
+                             alpha=0.25, label=f"{first.level:.0%} CI")
+            top.plot(values, mean, color=colour, marker="o", label=f"{name} − {first.reference}")
+        cells = [{(r[0], r[1]): r[2] for r in s.rows} for s in summaries]
+        bottom.plot(values, [c[(name, "y violated (fraction of runs)")] for c in cells], color=colour, marker="o",
+                    label=f"{name}: y bound broken")
+        bottom.plot(values, [c[(name, "diverged (fraction of runs)")] for c in cells], color=colour, marker="x",
+                    linestyle=":", label=f"{name}: diverged")
+    top.axhline(0.0, color="k", linewidth=1)
+    top.set_ylabel("paired cost difference")
+    top.legend(fontsize=8)
+    bottom.set_ylabel("fraction of runs")
+    bottom.set_xlabel(sweep.name)
+    bottom.legend(fontsize=8)
     return _save(fig, plt, path)
 
 

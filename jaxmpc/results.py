@@ -10,8 +10,11 @@ xarray and pandas are optional.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import zipfile
+import zlib
 from typing import NamedTuple
 
 import numpy as np
@@ -74,30 +77,45 @@ class StudyResults(NamedTuple):
 
     @classmethod
     def load(cls, path) -> StudyResults:
-        """Read results written by :meth:`save`."""
-        with np.load(path, allow_pickle=False) as data:
-            meta = json.loads(str(data["meta"]))
-            if meta.get("format") != FORMAT:
-                raise ValueError(f"{path} is not a saved StudyResults (format {meta.get('format')!r})")
-            names = meta["controllers"]
-            pair = lambda key: (data[f"{key}.low"], data[f"{key}.high"]) if f"{key}.low" in data else None  # noqa: E731
-            metrics = {name: Metrics(*(data[f"metrics.{i}.{field}"] for field in Metrics._fields))
-                       for i, name in enumerate(names)}
-            trajectories = meta["trajectories"]
-            return cls(metrics, {name: tuple(axes) for name, axes in zip(names, meta["axes"])},
-                       {name: data[f"z.{i}"] for i, name in enumerate(names)} if trajectories else None,
-                       {name: data[f"u.{i}"] for i, name in enumerate(names)} if trajectories else None,
-                       data["setpoints"], pair("u_bounds"), pair("y_bounds"), dict(zip(names, meta["seconds"])),
-                       pair("du_bounds"),
-                       {name: data[f"design_status.{i}"] for i, name in enumerate(names)
-                        if f"design_status.{i}" in data},
-                       None if meta["sizes"] is None else tuple(meta["sizes"]),
-                       data["seeds"] if "seeds" in data else None, meta.get("evaluation"))
+        """Read results written by :meth:`save`; a file that is not one (damaged, cut
+        short, another kind) raises ValueError naming it."""
+        unreadable = (zipfile.BadZipFile, EOFError, KeyError, ValueError, zlib.error)
+        try:
+            data = np.load(path, allow_pickle=False)
+            meta = json.loads(str(data["meta"])) if isinstance(data, np.lib.npyio.NpzFile) else None
+        except unreadable as err:
+            raise ValueError(f"{path} is not a readable StudyResults file ({type(err).__name__}: {err})") from err
+        with contextlib.closing(data) if hasattr(data, "close") else contextlib.nullcontext():
+            if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+                raise ValueError(f"{path} is not a saved StudyResults (format "
+                                 f"{meta.get('format') if isinstance(meta, dict) else None!r})")
+            try:
+                return cls._from_arrays(data, meta)
+            except unreadable as err:
+                raise ValueError(f"{path} is a damaged StudyResults file ({type(err).__name__}: {err})") from err
+
+    @classmethod
+    def _from_arrays(cls, data, meta) -> StudyResults:
+        """The results from an open ``.npz`` file's arrays and metadata."""
+        names = meta["controllers"]
+        pair = lambda key: (data[f"{key}.low"], data[f"{key}.high"]) if f"{key}.low" in data else None  # noqa: E731
+        metrics = {name: Metrics(*(data[f"metrics.{i}.{field}"] for field in Metrics._fields))
+                   for i, name in enumerate(names)}
+        trajectories = meta["trajectories"]
+        return cls(metrics, {name: tuple(axes) for name, axes in zip(names, meta["axes"])},
+                   {name: data[f"z.{i}"] for i, name in enumerate(names)} if trajectories else None,
+                   {name: data[f"u.{i}"] for i, name in enumerate(names)} if trajectories else None,
+                   data["setpoints"], pair("u_bounds"), pair("y_bounds"), dict(zip(names, meta["seconds"])),
+                   pair("du_bounds"),
+                   {name: data[f"design_status.{i}"] for i, name in enumerate(names)
+                    if f"design_status.{i}" in data},
+                   None if meta["sizes"] is None else tuple(meta["sizes"]),
+                   data["seeds"] if "seeds" in data else None, meta.get("evaluation"))
 
     def run_coordinates(self, name) -> dict:
         """Per run axis of controller ``name``, its coordinate: indices, the seed values
-        on the seed axis; for a zip study, the run axis and each study axis's index (the
-        seed) of every run."""
+        on the seed axis; for a zip study (and a sweep's runs), the run axis and each
+        study axis's index (the seed) of every run."""
         axes = self.axes[name]
         shape = self.metrics[name].cost.shape
         coords = {axis: np.arange(size) for axis, size in zip(axes, shape)}
@@ -107,6 +125,8 @@ class StudyResults(NamedTuple):
         if "run" in coords and self.sizes is not None:
             run = coords["run"]
             for axis, size in zip(AXES, self.sizes):
+                if axis in axes:  # a sweep's scenario axis is an axis of its own
+                    continue
                 index = run if size > 1 else np.zeros_like(run)
                 coords[axis] = ("run", np.asarray(seeds)[index] if axis == "seed" and seeds is not None else index)
         return coords

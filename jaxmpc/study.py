@@ -5,6 +5,10 @@ matched tuples (``combine="zip"``) of the axes
 
     plants (P) × initial states (X) × setpoint/disturbance scenarios (S) × noise seeds (K)
 
+or, with ``combine="sweep"``, on the matched tuples of plants, initial states and seeds
+(the runs) under every scenario (a :mod:`jaxmpc.sweep` of operating conditions: the
+same runs at each value, so values compare run by run too)
+
 and, per controller, over its tunings (T, a leading axis of its params). Each run is
 :func:`~jaxmpc.simulate.closed_loop` followed by
 :func:`~jaxmpc.simulate.closed_loop_metrics`; a chunk of runs is ``vmap`` of that,
@@ -39,16 +43,13 @@ from .disturbances import RandomDisturbance, draw_for_seed
 from .model import LinearModel, Noise, validate_model
 from .plants import NonlinearPlants
 from .qp import definite_setup
+from .qp.pipeline import METHODS
 from .results import AXES, StudyResults
-from .status import Status
+from .summary import DIVERGED_ERROR, USABLE, Summary, diverged_runs, summarize  # noqa: F401  (jm.study's names)
 from .simulate import closed_loop, closed_loop_metrics, covariance_sqrt
 from .state_space_mpc import StateSpaceMPCParams, state_space_mpc_init, state_space_mpc_step
 
-USABLE = (Status.SOLVED, Status.SOLVED_INACCURATE)  # design status codes whose design may be used
-# A run has diverged when its cost is not finite or its tracking error exceeded this many
-# times the setpoints' scale (their largest magnitude, at least 1).
-DIVERGED_ERROR = 100.0
-COMBINE = ("product", "zip")
+COMBINE = ("product", "zip", "sweep")
 
 
 class Controller(NamedTuple):
@@ -73,6 +74,9 @@ def lqg_controller(params, tunings: int = 0) -> Controller:
     return Controller(lqg_step, lqg_init, params, tunings, 0, params.Gamma_m is not None)
 
 
+QP_METHODS = ("auto", *METHODS)
+
+
 def mpc_controller(params, tunings: int = 0, qp_method: str = "auto", *, preview: bool = False) -> Controller:
     """The conventional MPC of :func:`~jaxmpc.mpc_design` or the state-space MPC of
     :func:`~jaxmpc.state_space_mpc_design` (params stacked over ``tunings`` designs if
@@ -85,6 +89,8 @@ def mpc_controller(params, tunings: int = 0, qp_method: str = "auto", *, preview
     the interior point and ADMM, in far less time. ``preview=True`` gives the
     conventional MPC the setpoints ahead over its horizon instead of r(k) alone
     (:func:`~jaxmpc.mpc_step`)."""
+    if qp_method not in QP_METHODS:
+        raise ValueError(f"qp_method must be one of {QP_METHODS}, got {qp_method!r}")
     if qp_method == "auto":
         qp_method = "dual" if definite_setup(params.qp) else "ipm"
     if isinstance(params, StateSpaceMPCParams):
@@ -135,6 +141,8 @@ def _validate_study(controllers, plants, noise, setpoints, x0, disturbances, see
     if setpoints.ndim != 3 or setpoints.shape[2] != r or 0 in setpoints.shape[:2]:
         raise ValueError(f"setpoints must have shape (steps, {r}) or (scenarios, steps, {r}) with "
                          f"steps >= 1, got {tuple(np.shape(setpoints))}")
+    if not np.all(np.isfinite(setpoints)):
+        raise ValueError("setpoints must be finite (NaN or inf found)")
     if disturbances is not None and linear.Gamma_d is None:
         raise ValueError("disturbances given but the plants have no Gamma_d")
     if isinstance(disturbances, RandomDisturbance):
@@ -148,10 +156,14 @@ def _validate_study(controllers, plants, noise, setpoints, x0, disturbances, see
         if disturbances.shape[:2] != setpoints.shape[:2] or disturbances.shape[2] != linear.Gamma_d.shape[-1]:
             raise ValueError(f"disturbances must have shape {setpoints.shape[:2] + (linear.Gamma_d.shape[-1],)}, "
                              f"got {disturbances.shape}")
+        if not np.all(np.isfinite(disturbances)):
+            raise ValueError("disturbances must be finite (NaN or inf found)")
     x0 = np.zeros((1, n), dtype) if x0 is None else _checks.host_array(x0, dtype)
     x0 = x0[None] if x0.ndim == 1 else x0
     if x0.ndim != 2 or x0.shape[1] != n or x0.shape[0] == 0:
         raise ValueError(f"x0 must have shape ({n},) or (count, {n}), got {tuple(x0.shape)}")
+    if not np.all(np.isfinite(x0)):
+        raise ValueError("x0 must be finite (NaN or inf found)")
     if isinstance(seeds, (int, np.integer)):
         if seeds < 1:
             raise ValueError(f"seeds must be a positive count or a list of ints, got {seeds}")
@@ -162,10 +174,12 @@ def _validate_study(controllers, plants, noise, setpoints, x0, disturbances, see
     if chunk_size is not None and (not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1):
         raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
     sizes = (count, x0.shape[0], setpoints.shape[0], seeds.size)
-    if combine == "zip":
-        lengths = {s for s in sizes if s > 1}
+    if combine != "product":
+        zipped = sizes if combine == "zip" else sizes[:2] + sizes[3:]
+        lengths = {s for s in zipped if s > 1}
         if len(lengths) > 1:
-            raise ValueError(f"combine='zip' needs axes of one length (or 1): "
+            kind = "axes" if combine == "zip" else "plant, x0 and seed axes"
+            raise ValueError(f"combine={combine!r} needs {kind} of one length (or 1): "
                              f"{dict(zip(AXES, sizes))}")
     for name, c in controllers.items():
         if c.measured and disturbances is None:
@@ -271,12 +285,27 @@ def _bounds(name, bounds, size, dtype):
                  for b in bounds)
 
 
+def study_runs(sizes, combine) -> int:
+    """The runs of a study of axis ``sizes`` (plant, x0, scenario, seed) combined so."""
+    if combine == "product":
+        return math.prod(sizes)
+    if combine == "zip":
+        return max(sizes)
+    return sizes[2] * max(sizes[:2] + sizes[3:])
+
+
 def _run_indices(flat, sizes, combine, tunings):
-    """Decode flat run numbers into (tuning, plant, x0, scenario, seed) indices."""
-    runs = math.prod(sizes) if combine == "product" else max(sizes)
+    """Decode flat run numbers into (tuning, plant, x0, scenario, seed) indices (a
+    sweep's runs scenario-major)."""
+    runs = study_runs(sizes, combine)
     tuning, run = flat // runs, flat % runs
     if combine == "zip":
         return (tuning, *[jnp.where(s > 1, run, 0) for s in sizes])
+    if combine == "sweep":
+        zipped = max(sizes[:2] + sizes[3:])
+        scenario, run = run // zipped, run % zipped
+        plant, x0, seed = (jnp.where(s > 1, run, 0) for s in sizes[:2] + sizes[3:])
+        return tuning, plant, x0, scenario, seed
     index = []
     for s in reversed(sizes):
         index.append(run % s)
@@ -333,8 +362,7 @@ def prepare_study(controllers: dict, plants, noise, setpoints, *, x0=None, distu
                          None if du_bounds is None else _bounds("du_bounds", du_bounds, m, dtype))
     # Shaped on the host; a run indexes them with traced numbers, so they go to the device.
     inputs = jax.tree_util.tree_map(lambda a: jax.device_put(a) if isinstance(a, np.ndarray) else a, inputs)
-    runs = math.prod(sizes) if combine == "product" else max(sizes)
-    return inputs, StudyShape(sizes, combine, runs, settle), evaluation
+    return inputs, StudyShape(sizes, combine, study_runs(sizes, combine), settle), evaluation
 
 
 def evaluation_weights(controllers: dict, W_e, W_du, r: int, m: int, dtype):
@@ -471,8 +499,8 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
         du_bounds=du_bounds)
     devices = list(jax.devices() if devices is None else devices)
     runs = shape.runs
-    study_axes = AXES if combine == "product" else ("run",)
-    run_axes = shape.sizes if combine == "product" else (runs,)
+    study_axes = {"product": AXES, "zip": ("run",), "sweep": ("scenario", "run")}[combine]
+    run_axes = {"product": shape.sizes, "zip": (runs,), "sweep": (shape.sizes[2], runs // shape.sizes[2])}[combine]
 
     metrics, axes, zs, us, seconds = {}, {}, {}, {}, {}
     for name, c in controllers.items():
@@ -564,97 +592,6 @@ def progress_bar(total, desc, progress, unit="chunk"):
     return tqdm(total=total, desc=desc, unit=unit)
 
 
-class Summary(NamedTuple):
-    """Rows ``(controller, measure, mean, p5, p50, p95)`` over the runs of a study.
-
-    ``table()`` formats the controllers side by side; ``records()`` gives dicts and
-    ``to_dataframe()`` a pandas DataFrame (pandas is optional).
-    """
-
-    rows: list
-    controllers: tuple
-    evaluation: str = ""
-
-    def records(self) -> list[dict]:
-        keys = ("controller", "measure", "mean", "p5", "p50", "p95")
-        return [dict(zip(keys, row)) for row in self.rows]
-
-    def to_dataframe(self):
-        import pandas as pd
-
-        return pd.DataFrame.from_records(self.records())
-
-    def table(self) -> str:
-        measures = list(dict.fromkeys(row[1] for row in self.rows))
-        cell = {(row[0], row[1]): row for row in self.rows}
-        width = max(len(m) for m in measures)
-        head = f"{'':<{width}}" + "".join(f"{c:>30}" for c in self.controllers)
-        lines = [head, f"{'':<{width}}" + f"{'mean [p5, p95]':>30}" * len(self.controllers)]
-        for measure in measures:
-            parts = []
-            for c in self.controllers:
-                _, _, mean, p5, _, p95 = cell[(c, measure)]
-                parts.append(f"{_fmt(mean)} [{_fmt(p5)}, {_fmt(p95)}]".rjust(30))
-            lines.append(f"{measure:<{width}}" + "".join(parts))
-        if self.evaluation:
-            lines.append(self.evaluation)
-        return "\n".join(lines)
-
-
-def _fmt(v) -> str:
-    return f"{v:.4g}" if abs(v) >= 1e-3 or v == 0 else f"{v:.2e}"
-
-
-def diverged_runs(results: StudyResults) -> dict:
-    """For each controller, whether each run diverged (flattened over its runs and
-    tunings, the order of :func:`summarize`): a cost that is not finite, or a tracking
-    error beyond ``DIVERGED_ERROR`` times the setpoints' scale (their largest magnitude,
-    at least 1)."""
-    scale = max(1.0, float(np.max(np.abs(results.setpoints), initial=0.0)))
-    return {name: ~np.isfinite(np.reshape(met.cost, -1)) | ~(np.reshape(met.peak_error, -1) <= DIVERGED_ERROR * scale)
-            for name, met in results.metrics.items()}
-
-
-def summarize(results: StudyResults) -> Summary:
-    """Mean and 5/50/95th percentiles over all runs (and tunings) of each controller:
-    cost, IAE and |offset| per output, the fraction of runs that violate the u, Δu (where
-    the study was given ``du_bounds``) and y bounds and the mean worst excess, QP
-    failures and fallbacks per run, and the fraction of the controller's designs whose
-    status is usable (SOLVED or SOLVED_INACCURATE). Runs that diverged (a cost that is not
-    finite, or a tracking error beyond ``DIVERGED_ERROR`` times the setpoints' scale) are
-    counted first and kept out of the other measures, so that they do not set the means
-    (NaN where every run diverged)."""
-    rows = []
-    for (name, met), diverged in zip(results.metrics.items(), diverged_runs(results).values()):
-        flat = jax.tree_util.tree_map(lambda a: np.reshape(a, (-1,) + a.shape[len(results.axes[name]):]),
-                                      met)
-        flat = jax.tree_util.tree_map(lambda a: a[~diverged], flat)
-        measures = [("diverged (fraction of runs)", diverged.astype(float)), ("cost", flat.cost)]
-        for i in range(flat.iae.shape[1]):
-            measures.append((f"IAE y{i + 1}", flat.iae[:, i]))
-        for i in range(flat.offset.shape[1]):
-            measures.append((f"|offset| y{i + 1}", np.abs(flat.offset[:, i])))
-        measures += [("u violated (fraction of runs)", (flat.u_violation_steps > 0).astype(float)),
-                     ("u worst excess", flat.u_violation)]
-        if results.du_bounds is not None:
-            measures += [("du violated (fraction of runs)", (flat.du_violation_steps > 0).astype(float)),
-                         ("du worst excess", flat.du_violation)]
-        measures += [("y violated (fraction of runs)", (flat.y_violation_steps > 0).astype(float)),
-                     ("y worst excess", flat.y_violation),
-                     ("QP failures per run", flat.qp_failures.astype(float)),
-                     ("fallbacks per run", flat.fallbacks.astype(float))]
-        status = (results.design_status or {}).get(name)
-        if status is not None:  # over the designs (tunings), not the runs
-            measures.append(("design usable (fraction)", np.isin(np.reshape(status, -1), USABLE).astype(float)))
-        for measure, values in measures:
-            if np.size(values) == 0:
-                rows.append((name, measure, *[float("nan")] * 4))
-                continue
-            p5, p50, p95 = np.percentile(values, [5, 50, 95])
-            rows.append((name, measure, float(np.mean(values)), float(p5), float(p50), float(p95)))
-    return Summary(rows, tuple(results.metrics), results.evaluation or "")
-
-
 OBSERVERS = ("applied", "commanded")
 
 
@@ -706,14 +643,18 @@ def saturated(controller: Controller, u_bounds, du_bounds=None, *, observer: str
             jax.eval_shape(lambda p: controller.init(one(p)), controller.params), "x_hat")):
         raise ValueError("observer='applied' needs a controller whose params have Gamma and whose state has "
                          "x_hat (lqg_controller, mpc_controller); pass observer='commanded' for others")
+    Gamma = getattr(design_params(controller.params), "Gamma", None)
+    if Gamma is not None:  # the controller's inputs
+        m = np.shape(Gamma)[-1]
+    else:
+        m = np.shape(u_bounds[0])[-1] if isinstance(u_bounds, tuple | list) and len(u_bounds) == 2 else 0
+    _checks.check_bounds("u_bounds", u_bounds, m)
     low, high = (_checks.host_array(b) for b in u_bounds)
-    m = low.shape[-1]
+    if du_bounds is not None:
+        _checks.check_bounds("du_bounds", du_bounds, m)
     du = (np.full(m, -np.inf, low.dtype), np.full(m, np.inf, low.dtype)) if du_bounds is None else \
         tuple(_checks.host_array(b, low.dtype) for b in du_bounds)
     actuator = Actuator(low, high, *du)
-    for name, b in zip(Actuator._fields, actuator):
-        if b.shape != (m,):
-            raise ValueError(f"saturated: {name} must have shape ({m},), got {b.shape}")
     if controller.tunings:
         actuator = jax.tree_util.tree_map(
             lambda b: (np if _checks.is_concrete(b) else jnp).broadcast_to(b, (controller.tunings,) + b.shape),

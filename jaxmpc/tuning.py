@@ -33,11 +33,20 @@ KINDS = ("positive", "unit", "pd", "real")
 
 
 class Knob(NamedTuple):
-    """One tuning knob: its ``kind`` (one of ``KINDS``) and its shape (``(n, n)`` for
-    ``"pd"``)."""
+    """One tuning knob: its ``kind`` (one of ``KINDS``), its shape (``(n, n)`` for
+    ``"pd"``), and optionally the range ``(low, high)`` it must stay in, so that tuning
+    keeps it where an engineer would set it (e.g. a variance within two decades of its
+    start): a bounded ``"positive"`` knob is exp(log low + (log high − log low) σ(θ)),
+    a bounded ``"unit"`` or ``"real"`` one low + (high − low) σ(θ), σ the sigmoid."""
 
     kind: str
     shape: tuple = ()
+    low: float | None = None
+    high: float | None = None
+
+    @property
+    def bounded(self) -> bool:
+        return self.low is not None
 
 
 def _check_knobs(spec: dict):
@@ -48,6 +57,24 @@ def _check_knobs(spec: dict):
             raise ValueError(f"spec[{name!r}] must be a Knob with kind in {KINDS}, got {knob!r}")
         if knob.kind == "pd" and (len(knob.shape) != 2 or knob.shape[0] != knob.shape[1]):
             raise ValueError(f"spec[{name!r}]: a 'pd' knob needs a square shape, got {knob.shape}")
+        if (knob.low is None) != (knob.high is None):
+            raise ValueError(f"spec[{name!r}]: give both low and high, or neither")
+        if knob.bounded:
+            floor = {"positive": 0.0, "unit": 0.0, "real": -np.inf}.get(knob.kind)
+            ceiling = 1.0 if knob.kind == "unit" else np.inf
+            if floor is None:
+                raise ValueError(f"spec[{name!r}]: a 'pd' knob takes no bounds")
+            if not (np.isfinite(knob.low) and np.isfinite(knob.high) and floor < knob.low < knob.high
+                    and knob.high <= ceiling and (knob.kind != "unit" or knob.high < 1.0)):
+                raise ValueError(f"spec[{name!r}]: bounds must be finite with {floor:g} < low < high"
+                                 f"{' < 1' if knob.kind == 'unit' else ''}, got ({knob.low}, {knob.high})")
+
+
+def _interval(knob: Knob):
+    """(a, b) of a bounded knob's affine map a + (b − a) σ(θ): logs for "positive"."""
+    if knob.kind == "positive":
+        return np.log(knob.low), np.log(knob.high)
+    return knob.low, knob.high
 
 
 def to_knobs(spec: dict, theta: dict) -> dict:
@@ -55,7 +82,11 @@ def to_knobs(spec: dict, theta: dict) -> dict:
     out = {}
     for name, knob in spec.items():
         t = theta[name]
-        if knob.kind == "positive":
+        if knob.bounded:
+            a, b = _interval(knob)
+            value = a + (b - a) * jax.nn.sigmoid(t)
+            out[name] = jnp.exp(value) if knob.kind == "positive" else value
+        elif knob.kind == "positive":
             out[name] = jnp.exp(t)
         elif knob.kind == "unit":
             out[name] = jax.nn.sigmoid(t)
@@ -78,7 +109,13 @@ def to_theta(spec: dict, knobs: dict) -> dict:
         value = jnp.asarray(value, value.dtype if jnp.issubdtype(value.dtype, jnp.floating) else float)
         if value.shape != tuple(knob.shape):
             raise ValueError(f"knobs[{name!r}] must have shape {tuple(knob.shape)}, got {value.shape}")
-        if knob.kind == "positive":
+        if knob.bounded:
+            if np.any((np.asarray(value) <= knob.low) | (np.asarray(value) >= knob.high)):
+                raise ValueError(f"knobs[{name!r}] must lie inside its bounds ({knob.low:g}, {knob.high:g})")
+            a, b = _interval(knob)
+            fraction = ((jnp.log(value) if knob.kind == "positive" else value) - a) / (b - a)
+            out[name] = jnp.log(fraction) - jnp.log1p(-fraction)
+        elif knob.kind == "positive":
             if np.any(np.asarray(value) <= 0):
                 raise ValueError(f"knobs[{name!r}] must be positive")
             out[name] = jnp.log(value)

@@ -5,7 +5,8 @@ import jaxmpc as jm
 
 MODULES = [jm.model, jm.riccati, jm.kalman, jm.observers, jm.prediction, jm.targets, jm.qp, jm.controllers,
            jm.design_review,
-           jm.results, jm.terminal, jm.disturbances, jm.state_space_mpc, jm.simulate, jm.study, jm.tuning,
+           jm.results, jm.terminal, jm.disturbances, jm.state_space_mpc, jm.simulate, jm.study, jm.summary, jm.sweep,
+           jm.tuning,
            jm.plants, jm.plots, jm.status]
 # Helpers whose modules are internal (_compile, _linalg, _internals): reached through the flat names only.
 FLAT_ONLY = {"jit", "compilation_cache", "spectral_radius", "FastPathWarning"}

@@ -435,7 +435,7 @@ def test_saturated_rejects_what_it_cannot_wrap():
     opaque = study.Controller(lambda p, s, y, r: (jnp.zeros(2), s, None), lambda p: jnp.zeros(1), jnp.zeros(1))
     with pytest.raises(ValueError, match="observer='commanded'"):
         study.saturated(opaque, U_B)
-    with pytest.raises(ValueError, match="du_low"):
+    with pytest.raises(ValueError, match="du_bounds: low must have 2 entries"):
         study.saturated(study.lqg_controller(_lqg(0.9)), U_B, (-np.ones(3), np.ones(3)))
 
 

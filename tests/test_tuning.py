@@ -149,6 +149,34 @@ def test_failed_runs_are_left_out_of_value_and_gradient():
         np.testing.assert_allclose(grad[k], (plus - minus) / (2 * h), rtol=1e-4, atol=1e-6)
 
 
+def test_bounded_knobs_stay_in_their_ranges_under_tuning():
+    """Knobs with (low, high): the maps round-trip, and tuning toward optima outside the
+    ranges (s → 100 past 10, α → 0.2 below 0.5, b → 5 past 1) ends inside, at the bound
+    nearest each optimum; bad bounds are refused."""
+    spec = {"s": Knob("positive", low=1e-3, high=10.0), "a": Knob("unit", low=0.5, high=0.99),
+            "b": Knob("real", low=-1.0, high=1.0)}
+    start = {"s": 0.01, "a": 0.9, "b": 0.0}
+    back = tuning.to_knobs(spec, tuning.to_theta(spec, start))
+    for name in spec:
+        np.testing.assert_allclose(back[name], start[name], rtol=1e-12, atol=1e-15)
+
+    def objective(theta):
+        k = tuning.to_knobs(spec, theta)
+        return (jnp.log(k["s"]) - jnp.log(100.0)) ** 2 + (k["a"] - 0.2) ** 2 + (k["b"] - 5.0) ** 2
+
+    result = tuning.tune(spec, objective, [start], steps=30, progress=False)
+    ends = {name: float(np.asarray(v)[0]) for name, v in result.knobs.items()}
+    assert 9.5 < ends["s"] < 10.0 and 0.5 < ends["a"] < 0.52 and 0.95 < ends["b"] < 1.0, ends
+    for knob, match in ((Knob("positive", low=0.0, high=1.0), "bounds must be finite"),
+                        (Knob("unit", low=0.5, high=1.0), "bounds must be finite"),
+                        (Knob("pd", (2, 2), low=0.1, high=1.0), "takes no bounds"),
+                        (Knob("real", low=1.0), "give both low and high")):
+        with pytest.raises(ValueError, match=match):
+            tuning.to_theta({"k": knob}, {"k": 0.5 if knob.kind != "pd" else np.eye(2)})
+    with pytest.raises(ValueError, match="must lie inside its bounds"):
+        tuning.to_theta(spec, dict(start, s=20.0))
+
+
 def test_lbfgs_reaches_the_rosenbrock_minimum_and_rejects_non_finite_steps():
     """tune's L-BFGS on the 4-D Rosenbrock function (minimum at x = 1) from two starts in
     one call, and on a function that is NaN off its start point: every step is given up
