@@ -1,6 +1,6 @@
 """Eager input validation (the status codes live in :mod:`jaxmpc.status`).
 
-Two tiers, as in DESIGN.md: shapes and dtypes are checked on every call (they are
+Two tiers: shapes and dtypes are checked on every call (they are
 static, so this works on tracers too); values (finiteness, symmetry) are checked
 only when the inputs are concrete, i.e. before tracing. Inside ``jit`` nothing
 raises: failures are reported through the integer codes of :class:`~jaxmpc.Status`.

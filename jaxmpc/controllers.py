@@ -670,7 +670,7 @@ class MPCGains(NamedTuple):
 
 
 def mpc_unconstrained_gains(params: MPCParams) -> MPCGains:
-    """Gains of eq. 187 from eqs. 183–186 (with U_f = −H⁻¹F, ERRATA eq. 185): the first
+    """Gains of eq. 187 from eqs. 183–186 (with U_f = −H⁻¹F, eq. 185 corrected: docs/corrections.md): the first
     move of −H⁻¹ F(k), F being linear in (x̂, e_f, u(k−1), R) — without a terminal cost,
     K = 2 Λ0ᵀ H⁻¹, G_r = K S_uᵀ W_E, G_x = G_r S_x, G_η = −G_r S_η, G_u = K Λᵀ W_U Λ0.
     Called eagerly, one compiled program."""

@@ -73,7 +73,7 @@ def solve_kalman_predictor(Phi, C, R1, R2, R12=None, *, max_iter=None, tol=None)
 
     for x̂(k+1|k) = Φ x̂(k|k−1) + Γ u(k) + L e(k), e(k) = y(k) − C x̂(k|k−1) (eqs. 44–45).
     ``status`` is ``NOT_STABILIZABLE`` when (Φ, C) is not detectable or (Φ, R1^½) has an
-    unreachable mode on the unit circle (Thm 3–4 with the ERRATA's (Φ, √R1)).
+    unreachable mode on the unit circle (Thm 3–4 with (Φ, √R1), corrected: docs/corrections.md).
     """
     A, B, Q, R, S = _validate_kalman(Phi, C, R1, R2, R12)
     max_iter, tol = iteration_settings(A.dtype, max_iter, tol)
@@ -106,7 +106,7 @@ _filter_from_predictor_jit = jit(_filter_from_predictor, level=0, one_problem=Tr
 
 
 def solve_kalman_filter(Phi, C, R1, R2, R12=None, *, max_iter=None, tol=None) -> KalmanFilterSolution:
-    """Steady-state current-state Kalman filter, eqs. 51–56 as corrected in ERRATA:
+    """Steady-state current-state Kalman filter, eqs. 51–56 as corrected (docs/corrections.md):
 
     P1 = P(k|k−1) of the predictor DARE,  Lc = P1 Cᵀ (C P1 Cᵀ + R2)⁻¹   (55, no Φ),
     P0 = (I − Lc C) P1   (56),  and with R12 = 0, P1 = Φ P0 Φᵀ + R1   (54),
@@ -146,7 +146,7 @@ _kalman_predictor_finite_jit = jit(_kalman_predictor_finite, level=0, one_proble
 
 
 def kalman_predictor_finite(Phi, C, R1, R2, P_init, N, R12=None):
-    """Time-varying Kalman predictor gains, eqs. 49–50 (corrected, ERRATA):
+    """Time-varying Kalman predictor gains, eqs. 49–50 (corrected, docs/corrections.md):
 
     L(k) = (Φ P(k|k−1) Cᵀ + R12)(C P(k|k−1) Cᵀ + R2)⁻¹,
     P(k+1|k) = Φ P(k|k−1) Φᵀ + R1 − L(k)(C P(k|k−1) Cᵀ + R2) L(k)ᵀ,

@@ -99,7 +99,7 @@ def noise_from_disturbance(Gamma_d, Qd, R2) -> Noise:
 def noise_from_innovations(L, Ve) -> Noise:
     """Noise of the innovations form (10–11): R1 = L Ve Lᵀ, R12 = L Ve, R2 = Ve.
 
-    Eqs. 14–16, with eq. 14 as corrected in ERRATA (printed: L Veᵀ L).
+    Eqs. 14–16, with eq. 14 corrected (printed: L Veᵀ L; docs/corrections.md).
     """
     L, Ve = jnp.asarray(L), jnp.asarray(Ve)
     return Noise(mm(mm(L, Ve), L.T), Ve, mm(L, Ve))

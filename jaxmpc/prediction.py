@@ -219,7 +219,7 @@ def mpc_hessian(pred: Prediction, weights: MPCWeights):
 
 def mpc_linear_term(pred: Prediction, weights: MPCWeights, x_hat, d, u_prev, R):
     """F(k) = −2 [S_uᵀ W_E (R − S_x x̂ − S_d d) + Λᵀ W_U Λ0 u(k−1)], eq. 184 (with S_η e_f,
-    ERRATA); the unconstrained optimum is U_f = −H⁻¹ F (eq. 185, corrected)."""
+    docs/corrections.md); the unconstrained optimum is U_f = −H⁻¹ F (eq. 185, corrected)."""
     free = R - mv(pred.S_x, x_hat) - mv(pred.S_d, d)
     return -2.0 * (mv(pred.S_u.T, mv(weights.W_E, free))
                    + mv(pred.Lambda.T, mv(weights.W_U, mv(pred.Lambda0, u_prev))))

@@ -349,7 +349,7 @@ def solve_lqr(Phi, Gamma, Wx, Wu, *, max_iter=None, tol=None) -> LQRSolution:
     """Infinite-horizon LQ regulator (eqs. 39–40) with diagnostics.
 
     G∞ = (Wu + Γᵀ S∞ Γ)⁻¹ Γᵀ S∞ Φ for u = −G∞ x, where S∞ solves the ARE (40).
-    Wx may be semi-definite provided (Φ, Wx^½) is detectable (ERRATA, Thm 2).
+    Wx may be semi-definite provided (Φ, Wx^½) is detectable (Thm 2, corrected: docs/corrections.md).
     """
     A, B, Q, R, S = validate_dare(Phi, Gamma, Wx, Wu, None, names=("Phi", "Gamma", "Wx", "Wu", "S"))
     max_iter, tol = iteration_settings(A.dtype, max_iter, tol)

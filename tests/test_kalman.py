@@ -42,7 +42,7 @@ def test_filter_is_corrected_eq55_and_satisfies_eq54(dtype):
     Phi, C, R1, R2, _ = _estimation_problem(rng, 4, 2)
     Lc, P1, P0 = jm.kalman_filter(*(M.astype(dtype) for M in (Phi, C, R1, R2)))
     P1_ref = sla.solve_discrete_are(Phi.T, C.T, R1, R2)
-    Lc_ref = P1_ref @ C.T @ np.linalg.inv(C @ P1_ref @ C.T + R2)  # no Φ (ERRATA, eq. 55)
+    Lc_ref = P1_ref @ C.T @ np.linalg.inv(C @ P1_ref @ C.T + R2)  # no Φ (eq. 55, corrected: docs/corrections.md)
     tol = TOL[dtype]["design"] * 10
     assert rel_err(P1, P1_ref) <= tol
     assert rel_err(Lc, Lc_ref) <= tol
