@@ -2,7 +2,7 @@
 
 Every function works on one problem (no batch axis) and is batched with ``jax.vmap``.
 The library never changes global JAX configuration: for float64, turn on JAX's
-64-bit mode yourself at start-up (the README shows how).
+64-bit mode yourself at start-up (the README and docs/index.md show how).
 """
 
 from importlib.metadata import PackageNotFoundError, version

@@ -185,7 +185,8 @@ def test_terminal_equality_holds_in_the_plan():
 
 
 def test_unreachable_terminal_equality_falls_back_on_the_clipped_unconstrained_move():
-    """The README's state-space MPC: with |Δu| ≤ 0.3 and |u| ≤ 1.5 the target cannot be
+    """The user guide's state-space MPC (docs/guide/more.md): with |Δu| ≤ 0.3 and
+    |u| ≤ 1.5 the target cannot be
     reached in p = 20 steps from rest, so the first QPs are infeasible. With no plan of a
     solved QP yet, u(k) is the first move of the unconstrained minimiser (NumPy: −H⁻¹F
     of eqs. 204–205), clipped to the Δu bounds, then the u bounds; the plant moves, the
