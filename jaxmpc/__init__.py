@@ -20,7 +20,7 @@ from .kalman import (KalmanFilterSolution, KalmanSolution, kalman_filter, kalman
                      kalman_predictor_finite, lqg_closed_loop, solve_kalman_filter,
                      solve_kalman_predictor, spectral_radius)
 from .model import (AugmentedModel, LinearModel, Noise, augment, c2d, disturbance_bias, disturbance_status,
-                    input_bias, noise_from_disturbance, noise_from_innovations, output_bias)
+                    from_system, to_system, input_bias, noise_from_disturbance, noise_from_innovations, output_bias)
 from .observers import ObserverSolution, Poles, solve_pole_placement
 from .prediction import (MPCWeights, Prediction, augmented_prediction, control_horizon_blocks,
                          innovation_bias_prediction, mpc_constraint_bounds, mpc_constraint_matrix,
@@ -60,7 +60,7 @@ __all__ = [
     "closed_loop_objective", "constrained_target", "constrained_target_design",
     "control_horizon_blocks", "covariance_sqrt", "dare", "disturbance_bias", "disturbance_status", "diverged_runs",
     "dlyap",
-    "disturbance_step_sweep", "draw_noise",
+    "disturbance_step_sweep", "draw_noise", "from_system",
     "compilation_cache",
     "innovation_bias_prediction", "innovation_bias_target", "input_bias", "jit", "kalman_filter",
     "kalman_predictor", "kalman_predictor_finite", "lqg_closed_loop", "lqg_controller",
@@ -74,5 +74,6 @@ __all__ = [
     "solve_qp",
     "spectral_radius", "stack_sweeps", "state_prediction", "state_space_mpc_design", "state_space_mpc_init",
     "state_space_mpc_step", "status_name", "steady_state_target", "summarize", "sweep_summaries", "target_design",
+    "to_system",
     "to_knobs", "to_theta", "tune",
 ]

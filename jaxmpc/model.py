@@ -55,10 +55,60 @@ class Noise(NamedTuple):
     R12: jax.Array | None = None
 
 
+def _is_system(obj) -> bool:
+    """Whether ``obj`` looks like a python-control or scipy.signal state-space system."""
+    return all(hasattr(obj, key) for key in ("A", "B", "C", "D")) and not isinstance(obj, LinearModel)
+
+
+def from_system(system, dt=None, Cr=None) -> LinearModel:
+    """A :class:`LinearModel` from a python-control ``StateSpace`` or a ``scipy.signal``
+    state-space system (``StateSpace``, ``dlti``), neither of them a dependency. A
+    discrete system (its ``dt`` a positive number or True) is taken as it is; a
+    continuous one (``dt`` 0 or None) is discretised by zero-order hold with the sample
+    time ``dt`` (:func:`c2d`). D must be zero: the models of the notes (eqs. 1–2) have no
+    direct feedthrough. ``Cr`` optionally names controlled outputs."""
+    if not _is_system(system):
+        raise ValueError(f"system must be a python-control or scipy.signal state-space system (with A, B, C, D), "
+                         f"got {type(system).__name__}")
+    A, B, C, D = (np.atleast_2d(np.asarray(getattr(system, key), dtype=float)) for key in ("A", "B", "C", "D"))
+    if D.size and np.any(D != 0):
+        raise ValueError("system has a direct feedthrough (D ≠ 0); jaxmpc's models have none (eqs. 1–2)")
+    own = getattr(system, "dt", None)
+    discrete = own is True or (own is not None and own is not False and float(own) > 0)
+    if discrete:
+        if dt is not None and own is not True and not np.isclose(float(dt), float(own)):
+            raise ValueError(f"dt={dt} disagrees with the discrete system's own sample time {own}")
+        return LinearModel(A, B, C, None, None if Cr is None else np.asarray(Cr, float))
+    if dt is None:
+        raise ValueError("system is continuous: give dt, the sample time of its zero-order-hold discretisation")
+    return c2d(A, B, C, dt, Cr=Cr)
+
+
+def to_system(model: LinearModel, dt=True, kind: str = "control"):
+    """The discrete state-space system of ``model`` (Φ, Γ, C, D = 0) with sample time
+    ``dt`` (True: unspecified), as a python-control ``StateSpace`` (``kind="control"``) or a
+    ``scipy.signal.StateSpace`` (``kind="scipy"``)."""
+    if not isinstance(model, LinearModel):
+        raise ValueError(f"model must be a LinearModel, got {type(model).__name__}")
+    Phi, Gamma, C = (np.asarray(M, dtype=float) for M in model[:3])
+    D = np.zeros((C.shape[0], Gamma.shape[1]))
+    if kind == "control":
+        import control
+
+        return control.ss(Phi, Gamma, C, D, dt)
+    if kind == "scipy":
+        import scipy.signal
+
+        return scipy.signal.StateSpace(Phi, Gamma, C, D, dt=dt)
+    raise ValueError(f"kind must be 'control' or 'scipy', got {kind!r}")
+
+
 def validate_model(model: LinearModel, name: str = "model") -> LinearModel:
     """Check shapes and finiteness of a :class:`LinearModel`; return it as JAX arrays."""
     if not isinstance(model, LinearModel):
-        raise ValueError(f"{name} must be a LinearModel, got {type(model).__name__}")
+        hint = (": convert it with jm.from_system(system, dt) (python-control and scipy.signal systems)"
+                if _is_system(model) else "")
+        raise ValueError(f"{name} must be a LinearModel, got {type(model).__name__}{hint}")
     dtype = _checks.common_dtype(*model)
     Phi, Gamma, C = _checks.state_space((f"{name}.Phi", f"{name}.Gamma", f"{name}.C"),
                                         model.Phi, model.Gamma, model.C, dtype)

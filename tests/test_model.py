@@ -141,3 +141,43 @@ def test_float64_warning_when_x64_is_off():
             "print(sum('64-bit mode' in str(x.message) for x in w))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "1"
+
+
+def test_models_from_and_to_python_control_and_scipy_systems():
+    """from_system: a continuous python-control system discretised as control.c2d does,
+    a discrete one (python-control, scipy.signal) taken as it is, and its step response
+    (NumPy loop of the model) equal to control.step_response; to_system back; a system
+    with feedthrough, a continuous one without dt and a foreign model in a design are
+    refused with the way to convert."""
+    import control
+    import scipy.signal
+
+    rng = np.random.default_rng(2)
+    A = rng.normal(size=(3, 3)) - 3 * np.eye(3)
+    B, C = rng.normal(size=(3, 2)), rng.normal(size=(1, 3))
+    continuous = control.ss(A, B, C, np.zeros((1, 2)))
+    model = jm.from_system(continuous, 0.1)
+    reference = control.c2d(continuous, 0.1)
+    for got, want in zip(model[:3], (reference.A, reference.B, reference.C)):
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+    discrete = jm.from_system(reference)
+    np.testing.assert_allclose(discrete.Phi, reference.A, rtol=0, atol=0)
+    steps = 30
+    T, response = control.step_response(reference, T=np.arange(steps) * 0.1, input=0)
+    x, ys = np.zeros(3), []
+    for _ in range(steps):
+        ys.append(np.asarray(discrete.C) @ x)
+        x = np.asarray(discrete.Phi) @ x + np.asarray(discrete.Gamma)[:, 0]
+    np.testing.assert_allclose(np.ravel(ys), np.ravel(response), rtol=1e-9, atol=1e-12)
+    sampled = jm.from_system(scipy.signal.StateSpace(reference.A, reference.B, reference.C, reference.D, dt=0.1))
+    np.testing.assert_allclose(sampled.Gamma, reference.B, rtol=0, atol=0)
+    back = jm.to_system(model, 0.1)
+    assert isinstance(back, control.StateSpace) and back.dt == 0.1
+    np.testing.assert_allclose(back.A, model.Phi, rtol=0, atol=0)
+    assert jm.to_system(model, 0.1, kind="scipy").dt == 0.1
+    with pytest.raises(ValueError, match="direct feedthrough"):
+        jm.from_system(control.ss(A, B, C, np.ones((1, 2))), 0.1)
+    with pytest.raises(ValueError, match="continuous: give dt"):
+        jm.from_system(continuous)
+    with pytest.raises(ValueError, match=r"convert it with jm.from_system"):
+        jm.lqg_design(reference, np.eye(3), np.eye(2), jm.Noise(np.eye(3), np.eye(1)))
