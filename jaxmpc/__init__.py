@@ -33,7 +33,8 @@ from .riccati import (LQRSolution, RiccatiSolution, dare, dlyap, lqr, lqr_finite
 from .simulate import Metrics, Trajectory, closed_loop, closed_loop_metrics, covariance_sqrt, draw_noise
 from .state_space_mpc import (StateSpaceMPCInfo, StateSpaceMPCParams, state_space_mpc_design,
                               state_space_mpc_init, state_space_mpc_step)
-from .study import Controller, StudyResults, lqg_controller, mpc_controller, run_study, saturated
+from .actuators import Controller, lqg_controller, mpc_controller, saturated
+from .study import StudyResults, run_study
 from .summary import PairedDifference, Summary, diverged_runs, paired_difference, summarize
 from .sweep import (Sweep, bound_distance_sweep, condition_sweep, disturbance_step_sweep, stack_sweeps,
                     sweep_summaries)

@@ -20,7 +20,8 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from ._compile import jit
-from .controllers import LQGParams, MPCParams, lqg_init, lqg_step, mpc_init, mpc_step
+from .lqg import LQGParams, lqg_init, lqg_step
+from .mpc import MPCParams, mpc_init, mpc_step
 from .model import LinearModel
 from .state_space_mpc import StateSpaceMPCParams, state_space_mpc_init, state_space_mpc_step
 from .status import Status

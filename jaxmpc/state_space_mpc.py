@@ -27,8 +27,8 @@ import numpy as np
 from . import _checks
 from ._linalg import spectral_radius
 from .status import Status
-from .controllers import (MPCState, design_observer, estimator_model, horizon_window, innovation, mpc_init,
-                          predicted_state, predictor_gain, solve_move_plan, window_rows)
+from .estimators import design_observer, estimator_model, innovation, predicted_state, predictor_gain
+from .mpc import MPCState, horizon_window, mpc_init, solve_move_plan, window_rows
 from .model import LinearModel, Noise
 from .prediction import (MPCWeights, Prediction, tile_over_horizon, mpc_constraint_matrix, mpc_hessian, mpc_linear_term,
                          mpc_weights, soften_output_bounds, soften_output_rows,

@@ -3,7 +3,7 @@ package's ``__all__`` names what it has."""
 
 import jaxmpc as jm
 
-MODULES = [jm.model, jm.riccati, jm.kalman, jm.observers, jm.prediction, jm.targets, jm.qp, jm.controllers,
+MODULES = [jm.actuators, jm.estimators, jm.lqg, jm.mpc, jm.model, jm.riccati, jm.kalman, jm.observers, jm.prediction, jm.targets, jm.qp, jm.controllers,
            jm.design_review,
            jm.results, jm.terminal, jm.disturbances, jm.state_space_mpc, jm.simulate, jm.study, jm.summary, jm.sweep,
            jm.tuning,
