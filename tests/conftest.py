@@ -5,10 +5,9 @@ import os
 
 from jaxmpc._compile import fast_compile_flags
 
-# The test problems are small, so the suite's time goes mostly to XLA compiling: with
-# LLVM at -O0 already set, the older kernel emitters (jaxmpc._compile) took the suite's
-# CPU time from 35 to 19 minutes. Set before JAX starts its backend; the benchmarks
-# keep the defaults.
+# The test problems are small, so the suite's time goes mostly to XLA compiling: LLVM at
+# -O0 and the older kernel emitters (jaxmpc._compile) compile such programs fastest.
+# Set before JAX starts its backend; the benchmarks keep the defaults.
 os.environ.setdefault("XLA_FLAGS", fast_compile_flags())
 os.environ.setdefault("JAXMPC_XLA_LEVEL", "0")  # jaxmpc's own programs too (studies compile at level 1)
 

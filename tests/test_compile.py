@@ -230,7 +230,7 @@ def test_compilation_cache_keeps_traced_programs_that_a_later_process_loads(tmp_
         np.testing.assert_array_equal(a, b)
         np.testing.assert_allclose(a, c, rtol=1e-10, atol=1e-14)
 
-    from jaxmpc import _batching, _programs, riccati, study
+    from jaxmpc import _batching, _programs, actuators, riccati
 
     leaves, tree = jax.tree_util.tree_flatten(((np.eye(3),) * 4, {}))
     key = lambda static, leaves=leaves: _programs._key(riccati._solve_dare, static, leaves, tree, {})  # noqa: E731
@@ -240,7 +240,7 @@ def test_compilation_cache_keeps_traced_programs_that_a_later_process_loads(tmp_
     assert key(({}, {"max_iter": 50, "tol": 1e-8}), [np.eye(3, dtype=np.float32)] * 4) != base
     monkeypatch.setattr(_batching, "COMPACT_PARTS", _batching.COMPACT_PARTS + 1)
     assert key(({}, {"max_iter": 50, "tol": 1e-8})) != base
-    assert _programs.describe(lambda x: x) is None and _programs.describe(jm.actuators._with_qp_method(jm.mpc_step, "dual"))
+    assert _programs.describe(lambda x: x) is None and _programs.describe(actuators._with_qp_method(jm.mpc_step, "dual"))
     scale = 2.0
     assert _programs.describe(lambda x: scale * x) is None
 

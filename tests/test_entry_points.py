@@ -1,7 +1,7 @@
 """Every one-problem entry point (``jit(..., one_problem=True)``, listed as made in
 ``jaxmpc._compile.one_problem_programs``): its NumPy evaluation (the ``eager`` fast path)
 equals its compiled program on random problems, in both dtypes, and the evaluation
-covers exactly the programs it covers today, so one that starts to compile instead (an
+covers exactly the programs listed here, so one that starts to compile instead (an
 operation without a NumPy rule, a JAX that writes one otherwise) is seen."""
 
 import jax
@@ -13,7 +13,7 @@ from jaxmpc import _compile, _internals
 from jaxmpc.plants import quadruple_tank
 from conftest import TOL, random_dare_problem
 
-# The one-problem programs that NumPy does not evaluate today, each for an operation
+# The one-problem programs that NumPy does not evaluate, each for an operation
 # without a rule; every other one-problem program has its first calls evaluated.
 COMPILED_ALWAYS = {
     "jaxmpc.simulate.covariance_sqrt": {"eigh"},  # LAPACK's eigenvectors' signs are its own

@@ -423,8 +423,8 @@ def test_working_set_sequence_matches_clarabel(dtype):
 def test_cold_batch_forms_no_member_by_row_by_variable_array():
     """A batch of cold solves from one closed-over set-up and qp_working_set (a
     constant working set) must not form a B × m × n array: XLA folds such a constant
-    with its evaluator, which took 26 s of the compile for 1,000 QPs of 60 variables and
-    400 rows when the dual method marked the working rows by an m × n comparison. The
+    with its evaluator, which dominates the compile of a large batch (the dual method
+    once marked the working rows by an m × n comparison). The
     lowered program is searched for the boolean array of that shape (trace and lowering
     only)."""
     rng = np.random.default_rng(0)
