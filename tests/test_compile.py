@@ -240,7 +240,8 @@ def test_compilation_cache_keeps_traced_programs_that_a_later_process_loads(tmp_
     assert key(({}, {"max_iter": 50, "tol": 1e-8}), [np.eye(3, dtype=np.float32)] * 4) != base
     monkeypatch.setattr(_batching, "COMPACT_PARTS", _batching.COMPACT_PARTS + 1)
     assert key(({}, {"max_iter": 50, "tol": 1e-8})) != base
-    assert _programs.describe(lambda x: x) is None and _programs.describe(actuators._with_qp_method(jm.mpc_step, "dual"))
+    assert _programs.describe(lambda x: x) is None
+    assert _programs.describe(actuators._with_qp_method(jm.mpc_step, "dual"))
     scale = 2.0
     assert _programs.describe(lambda x: scale * x) is None
 
