@@ -150,6 +150,14 @@ def sweep_study(runs: int, steps: int, seed: int, spread: float, horizon: int):
     return results, sweeps, [sweep.sweep_summaries(results, s) for s in sweeps]
 
 
+def write_csv(path: pathlib.Path, records: list[dict]) -> None:
+    """Rows of dicts (one set of keys) as a CSV file with a header."""
+    with open(path, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(records[0]))
+        writer.writeheader()
+        writer.writerows(records)
+
+
 def run_sweep_job(options: dict) -> dict:
     from jaxmpc import sweep
 
@@ -169,10 +177,7 @@ def run_sweep_job(options: dict) -> dict:
     records = [{"sweep": s.name, "value": float(v), **record}
                for s, rows in zip(sweeps, summaries) for v, summary in zip(s.values, rows)
                for record in summary.paired_records()]
-    with open(out / "sweep.csv", "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(records[0]))
-        writer.writeheader()
-        writer.writerows(records)
+    write_csv(out / "sweep.csv", records)
     figures = []
     try:
         from jaxmpc import plots
@@ -262,15 +267,9 @@ def run_main_job(options: dict) -> dict:
     per = ", ".join(f"{n} {s:.1f} s" for n, s in results.seconds.items())
     print(f"study time {seconds:.1f} s (compile included; {per})")
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / "summary.csv", "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(summary.records()[0]))
-        writer.writeheader()
-        writer.writerows(summary.records())
+    write_csv(out / "summary.csv", summary.records())
     if summary.paired:
-        with open(out / "paired.csv", "w", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=list(summary.paired_records()[0]))
-            writer.writeheader()
-            writer.writerows(summary.paired_records())
+        write_csv(out / "paired.csv", summary.paired_records())
     try:
         from jaxmpc import plots
 
