@@ -131,10 +131,27 @@ class StudyResults(NamedTuple):
                 coords[axis] = ("run", np.asarray(seeds)[index] if axis == "seed" and seeds is not None else index)
         return coords
 
-    def to_xarray(self) -> dict:
+    def paired_cost(self, name, reference) -> np.ndarray | None:
+        """Controller ``name``'s cost minus ``reference``'s, run by run (the same plants,
+        initial states, scenarios and seeds; a reference without tunings repeats over
+        ``name``'s), on ``name``'s run axes; None where the two do not pair."""
+        if reference not in self.metrics:
+            raise ValueError(f"reference must be one of the study's controllers {list(self.metrics)}, "
+                             f"got {reference!r}")
+        cost, base = np.asarray(self.metrics[name].cost), np.asarray(self.metrics[reference].cost)
+        if "tuning" in self.axes[reference] and cost.shape != base.shape:
+            return None
+        try:
+            return cost - np.broadcast_to(base, cost.shape)
+        except ValueError:
+            return None
+
+    def to_xarray(self, reference: str | None = None) -> dict:
         """One ``xarray.Dataset`` per controller: the metrics as variables over the run axes
         (and ``output`` for IAE, ISE and offset), the trajectories ``z`` and ``u`` over
-        ``time`` and ``output``/``input`` when kept, with :meth:`run_coordinates`."""
+        ``time`` and ``output``/``input`` when kept, with :meth:`run_coordinates`; with a
+        ``reference`` controller, also ``cost_difference``, the paired difference of
+        :meth:`paired_cost` (run-level data for :func:`~jaxmpc.summarize`'s paired rows)."""
         import xarray as xr
 
         datasets = {}
@@ -144,6 +161,9 @@ class StudyResults(NamedTuple):
             for field, value in met._asdict().items():
                 extra = ("output",) if field in PER_OUTPUT else ()
                 variables[field] = (axes + extra, np.asarray(value))
+            difference = None if reference is None else self.paired_cost(name, reference)
+            if difference is not None:
+                variables["cost_difference"] = (axes, difference)
             if self.z is not None:
                 variables["z"] = (axes + ("time", "output"), np.asarray(self.z[name]))
                 variables["u"] = (axes + ("time", "input"), np.asarray(self.u[name]))
@@ -155,10 +175,11 @@ class StudyResults(NamedTuple):
             datasets[name] = xr.Dataset(variables, coords=coords, attrs={"controller": name})
         return datasets
 
-    def to_dataframe(self):
+    def to_dataframe(self, reference: str | None = None):
         """A pandas DataFrame with one row per controller, tuning and run: the run's
         coordinates (:meth:`run_coordinates`) and its metrics (one column per output for
-        IAE, ISE and offset, e.g. ``iae_y1``)."""
+        IAE, ISE and offset, e.g. ``iae_y1``); with a ``reference`` controller, also
+        ``cost_difference`` (:meth:`paired_cost`; NaN where the runs do not pair)."""
         import pandas as pd
 
         frames = []
@@ -181,5 +202,8 @@ class StudyResults(NamedTuple):
                     columns.update({f"{field}_y{i + 1}": value[:, i] for i in range(value.shape[1])})
                 else:
                     columns[field] = value[:, 0]
+            if reference is not None:
+                difference = self.paired_cost(name, reference)
+                columns["cost_difference"] = np.full(count, np.nan) if difference is None else difference.reshape(-1)
             frames.append(pd.DataFrame(columns))
         return pd.concat(frames, ignore_index=True)

@@ -80,8 +80,14 @@ def test_a_swept_study_is_a_loop_of_single_studies_and_pairs_its_runs():
         assert cost.runs == 3 and summary.reference == "LQG"
     text = sweep.sweep_table(summaries, sweeps[1])
     assert "disturbance step size" in text and len(text.splitlines()) == 5
-    frame = res.to_dataframe()
+    frame = res.to_dataframe(reference="LQG")
     assert set(frame["scenario"]) == {0, 1, 2, 3} and list(frame["seed"][:3]) == [5, 6, 7]
+    mpc_rows = frame[frame["controller"] == "MPC"]
+    np.testing.assert_allclose(mpc_rows["cost_difference"], (res.metrics["MPC"].cost - res.metrics["LQG"].cost).ravel())
+    assert np.all(frame[frame["controller"] == "LQG"]["cost_difference"] == 0)
+    dataset = res.to_xarray(reference="LQG")["MPC"]
+    np.testing.assert_allclose(dataset.cost_difference.sel(scenario=3), res.metrics["MPC"].cost[3]
+                               - res.metrics["LQG"].cost[3])
 
 
 def test_summary_pairs_each_controller_with_the_reference(tmp_path):
