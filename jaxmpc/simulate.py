@@ -245,24 +245,36 @@ def _excess(v, bounds):
     return jnp.maximum(jnp.maximum(low - v, v - high), 0.0)
 
 
+def _violation(excess, bounds):
+    """The excesses counted as violations: above 10× the QP solver's default absolute
+    tolerance (1e-7 in float64, 1e-4 in float32) times the bound's size (at least 1), so
+    that a plan met to the solver's tolerance, or rounding at an active bound, is not
+    counted."""
+    low, high = bounds
+    size = jnp.maximum(jnp.maximum(jnp.where(jnp.isfinite(low), jnp.abs(low), 0.0),
+                                   jnp.where(jnp.isfinite(high), jnp.abs(high), 0.0)), 1.0)
+    tol = (1e-6 if excess.dtype == jnp.float64 else 1e-3) * size
+    return jnp.where(excess > tol, excess, 0.0)
+
+
 def closed_loop_metrics(traj: Trajectory, Cr, W_e, W_du, u_bounds, y_bounds, settle: int,
                         u0=None, du_bounds=None) -> Metrics:
     """:class:`Metrics` of one run. ``Cr`` maps plant states to controlled outputs,
     bounds are (low, high) pairs per sample (±inf for none; ``du_bounds`` on the moves,
     none by default), ``u0`` is the input before the run (zeros by default) for the
-    first Δu. Excesses below 0.1·√eps (rounding at an active bound) are not counted as
-    violations."""
+    first Δu. Excesses within the QP solver's tolerance of a bound (:func:`_violation`)
+    are not counted as violations; ``squared_excess`` keeps them all."""
     z = traj.x @ Cr.T
     e = z - traj.r
     u0 = jnp.zeros_like(traj.u[0]) if u0 is None else u0
     du = jnp.diff(traj.u, axis=0, prepend=u0[None])
     cost = jnp.sum(jnp.einsum("ki,ij,kj->k", e, W_e, e) + jnp.einsum("ki,ij,kj->k", du, W_du, du))
-    tol = jnp.sqrt(jnp.finfo(traj.u.dtype).eps) * 1e-1
     du_all = jnp.zeros_like(du) if du_bounds is None else _excess(du, du_bounds)
     u_all, y_all = _excess(traj.u, u_bounds), _excess(z, y_bounds)
     squared = jnp.sum(u_all**2) + jnp.sum(du_all**2) + jnp.sum(y_all**2)
-    u_exc, du_exc, y_exc = (jnp.max(a, axis=-1) for a in (u_all, du_all, y_all))
-    u_exc, du_exc, y_exc = (jnp.where(a > tol, a, 0.0) for a in (u_exc, du_exc, y_exc))
+    counted = [_violation(u_all, u_bounds), _violation(y_all, y_bounds)]
+    counted.insert(1, du_all if du_bounds is None else _violation(du_all, du_bounds))
+    u_exc, du_exc, y_exc = (jnp.max(a, axis=-1) for a in counted)
     status = getattr(traj.info, "qp_status", None)
     failures = (jnp.sum((status != 0) & (status != 1)) if status is not None else jnp.int32(0))
     fallback = getattr(traj.info, "fallback", None)

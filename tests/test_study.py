@@ -455,3 +455,19 @@ def test_summary_counts_diverged_runs_apart():
     assert rows["diverged (fraction of runs)"][2] == 0.5
     assert rows["cost"][2] == pytest.approx(float(np.asarray(res.metrics["idle"].cost).ravel()[0]))
     assert "diverged" in study.summarize(res).table()
+
+
+def test_violations_within_the_solvers_tolerance_are_not_counted():
+    """closed_loop_metrics counts an input above its bound only beyond 10× the QP's
+    default tolerance times the bound's size: 1.5 + 1e-8 is met to tolerance, 1.5 + 1e-4
+    is a violation; squared_excess keeps both."""
+    plant = plants.quadruple_tank()
+    for over, counted in ((1e-8, 0), (1e-4, 20)):
+        u = jnp.full(2, 1.5 + over)
+        traj = simulate.closed_loop(plant, lambda p, s, y, r: (u, s, None), None, jnp.zeros(()), jnp.zeros(4),
+                                    jnp.zeros((20, 2)))
+        bounds = (-1.5 * np.ones(2), 1.5 * np.ones(2))
+        metrics = simulate.closed_loop_metrics(traj, plant.C, jnp.eye(2), jnp.zeros((2, 2)), bounds,
+                                               (-np.inf * np.ones(2), np.inf * np.ones(2)), 5)
+        assert int(metrics.u_violation_steps) == counted
+        np.testing.assert_allclose(metrics.squared_excess, 40 * over**2, rtol=1e-6)
