@@ -31,7 +31,7 @@ plugins:
             show_source: false
             show_root_heading: false
             members_order: source
-            filters: ["!^_"]
+            filters: public
             heading_level: 3
 markdown_extensions:
   - tables

@@ -26,6 +26,8 @@ from .model import LinearModel
 from .state_space_mpc import StateSpaceMPCParams, state_space_mpc_init, state_space_mpc_step
 from .status import Status
 
+__all__ = ["DesignReview", "review", "settling_samples", "tuning_notes"]
+
 
 class DesignReview(NamedTuple):
     """What :func:`review` finds: the design ``status`` and its message, the spectral

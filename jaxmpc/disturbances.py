@@ -26,6 +26,8 @@ import numpy as np
 
 from . import _checks
 
+__all__ = ["draw_for_seed", "random_disturbance", "RandomDisturbance"]
+
 DISTURBANCE_STREAM = 1  # jax.random.fold_in(PRNGKey(seed), DISTURBANCE_STREAM) draws a run's d(k)
 
 

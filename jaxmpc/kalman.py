@@ -19,6 +19,9 @@ from ._compile import jit
 from ._linalg import mm, solve, symmetrize
 from .riccati import iteration_settings, solve_checked_dare, validate_dare, raise_if_failed
 
+__all__ = ["kalman_filter", "kalman_predictor", "kalman_predictor_finite", "KalmanFilterSolution", "KalmanSolution",
+           "lqg_closed_loop", "solve_kalman_filter", "solve_kalman_predictor", "spectral_radius"]
+
 
 class KalmanSolution(NamedTuple):
     """Result of :func:`solve_kalman_predictor`: gain L, covariance P = P(k|k−1) and

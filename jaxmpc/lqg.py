@@ -19,6 +19,8 @@ from .targets import TargetDesign, measured_bias_map, steady_state_target, targe
 from .estimators import (design_observer, estimator_model, innovation, measured_disturbance, predicted_state,
                          predictor_gain)
 
+__all__ = ["ESTIMATORS", "lqg_design", "lqg_init", "lqg_step", "LQGInfo", "LQGParams", "LQGState"]
+
 
 class LQGParams(NamedTuple):
     """LQ gain G (on the plant states), the estimator (its model Φ, Γ, C — augmented

@@ -14,6 +14,9 @@ from ._compile import jit
 from ._linalg import expm, mm
 from .status import Status
 
+__all__ = ["augment", "AugmentedModel", "c2d", "disturbance_bias", "disturbance_status", "from_system", "input_bias",
+           "LinearModel", "Noise", "noise_from_disturbance", "noise_from_innovations", "output_bias", "to_system"]
+
 
 class LinearModel(NamedTuple):
     """x(k+1) = Φ x(k) + Γ u(k) + Γd d(k),  y(k) = C x(k) + v(k)  (eqs. 1–2, 6–7).

@@ -27,6 +27,9 @@ from .terminal import TERMINALS, TerminalCost, terminal_cost_design, terminal_he
 from .estimators import (design_observer, estimator_model, innovation, measured_disturbance, predicted_state,
                          predictor_gain)
 
+__all__ = ["mpc_design", "mpc_init", "mpc_step", "mpc_unconstrained_gains", "mpc_unconstrained_step", "MPCGains",
+           "MPCInfo", "MPCParams", "MPCState", "OUTPUT_BOUNDS", "solve_move_plan"]
+
 
 class MPCParams(NamedTuple):
     """Conventional MPC (§4.2, eqs. 151–194) on innovation-bias or augmented-model predictions.

@@ -25,6 +25,8 @@ from ._compile import jit
 from ._linalg import mm, solve, spectral_radius
 from .status import Status
 
+__all__ = ["ObserverSolution", "Poles", "solve_pole_placement"]
+
 
 class Poles(NamedTuple):
     """The estimator poles of eq. 65: the n eigenvalues wanted for Φ − L C (real, or

@@ -15,6 +15,10 @@ import numpy as np
 from . import _checks
 from .model import LinearModel, Noise, c2d
 
+__all__ = ["cstr", "CSTR_STEADY_STATES", "NonlinearPlant", "NonlinearPlants", "PlantCase", "quadruple_tank",
+           "quadruple_tank_case", "quadruple_tank_family", "quadruple_tank_nonlinear",
+           "quadruple_tank_nonlinear_family", "random_plant"]
+
 # Johansson (2000), "The quadruple-tank process", IEEE Trans. Control Syst. Technol. 8(3).
 _TANK_AREA = np.array([28.0, 32.0, 28.0, 32.0])  # cm^2
 _OUTLET_AREA = np.array([0.071, 0.057, 0.071, 0.057])  # cm^2

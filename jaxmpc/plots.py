@@ -10,6 +10,9 @@ import numpy as np
 
 from .study import StudyResults
 
+__all__ = ["constraint_activity", "cost_histogram", "sweep_figure", "trajectory_bands", "tuning_history",
+           "write_figures"]
+
 
 def _pyplot():
     try:

@@ -25,6 +25,11 @@ from . import _checks
 from ._compile import jit
 from ._linalg import mm, mv
 
+__all__ = ["augmented_prediction", "control_horizon_blocks", "innovation_bias_prediction", "mpc_constraint_bounds",
+           "mpc_constraint_matrix", "mpc_hessian", "mpc_linear_term", "mpc_weights", "MPCWeights",
+           "output_prediction", "Prediction", "reference_trajectory", "soften_output_bounds", "soften_output_rows",
+           "soften_qp_vectors", "state_prediction", "tile_over_horizon"]
+
 
 class Prediction(NamedTuple):
     """Ŷ = S_x x̂ + S_u U_f + S_d d (eq. 172), ΔU = Λ U_f − Λ0 u(k−1) (eq. 180).

@@ -21,6 +21,8 @@ import numpy as np
 
 from .simulate import Metrics
 
+__all__ = ["StudyResults"]
+
 FORMAT = "jaxmpc.StudyResults/1"
 AXES = ("plant", "x0", "scenario", "seed")  # the study axes of a product, in order
 PER_OUTPUT = ("iae", "ise", "offset")  # the Metrics fields with an output axis

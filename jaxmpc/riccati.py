@@ -30,6 +30,8 @@ from .status import Status
 from ._compile import jit
 from ._linalg import default_tol, eps, fro, masked, mm, solve, spectral_radius, stein_doubling, symmetrize
 
+__all__ = ["dare", "dlyap", "lqr", "lqr_finite", "LQRSolution", "RiccatiSolution", "solve_dare", "solve_lqr"]
+
 
 class RiccatiSolution(NamedTuple):
     """Result of :func:`solve_dare`.

@@ -25,6 +25,8 @@ from ._internals import guarded
 from ._programs import describe
 from .model import LinearModel
 
+__all__ = ["closed_loop", "closed_loop_metrics", "covariance_sqrt", "draw_noise", "Metrics", "Trajectory"]
+
 
 class Trajectory(NamedTuple):
     """Per-step x(k), y(k), u(k), r(k) and the controller's ``info`` (stacked over time)."""

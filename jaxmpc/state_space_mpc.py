@@ -37,6 +37,9 @@ from .qp import QPSetup, qp_setup
 from .riccati import dlyap, solve_lqr
 from .targets import ConstrainedTarget, constrained_target, constrained_target_design, measured_bias_map
 
+__all__ = ["state_space_mpc_design", "state_space_mpc_init", "state_space_mpc_step", "StateSpaceMPCInfo",
+           "StateSpaceMPCParams"]
+
 
 class StateSpaceMPCParams(NamedTuple):
     """State-space MPC: the innovation-bias estimator (Φ, Γ, C, L, α), state

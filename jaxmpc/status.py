@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import enum
 
+__all__ = ["Status", "status_name"]
+
 
 class Status(enum.IntEnum):
     """Status codes of the solvers and designs; ``Status(code).message`` says what one

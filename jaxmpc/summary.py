@@ -18,6 +18,9 @@ import numpy as np
 from .results import StudyResults
 from .status import Status
 
+__all__ = ["DIVERGED_ERROR", "diverged_runs", "paired_difference", "PairedDifference", "summarize", "Summary",
+           "USABLE"]
+
 USABLE = (Status.SOLVED, Status.SOLVED_INACCURATE)  # design status codes whose design may be used
 # A run has diverged when its cost is not finite or its tracking error exceeded this many
 # times the setpoints' scale (their largest magnitude, at least 1).

@@ -20,6 +20,9 @@ import numpy as np
 from .results import StudyResults
 from .summary import Summary, summarize
 
+__all__ = ["bound_distance_sweep", "condition_sweep", "disturbance_step_sweep", "stack_sweeps", "step_schedule",
+           "Sweep", "sweep_summaries", "sweep_table"]
+
 
 class Sweep(NamedTuple):
     """A condition ``name`` over ``values`` (S of them) as a study's scenarios: their

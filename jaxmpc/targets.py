@@ -38,6 +38,9 @@ from ._compile import jit
 from ._linalg import mm
 from .qp import QPSetup, qp_setup, qp_solve
 
+__all__ = ["augmented_target", "constrained_target", "constrained_target_design", "ConstrainedTarget",
+           "innovation_bias_target", "measured_bias_map", "steady_state_target", "target_design", "TargetDesign"]
+
 
 class TargetDesign(NamedTuple):
     """The target equations factored once (module docstring).

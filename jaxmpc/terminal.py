@@ -41,6 +41,8 @@ from .riccati import dlyap, solve_lqr
 from .status import Status
 from .targets import TargetDesign, steady_state_target, target_design
 
+__all__ = ["terminal_cost_design", "terminal_hessian", "terminal_linear_term", "TerminalCost", "TERMINALS"]
+
 
 class TerminalCost(NamedTuple):
     """ξᵀ P ξ on ξ = [x̂(k+p|k) − x_s; u(k+p−1|k) − u_s] = M U_f + ξ0 (module docstring).

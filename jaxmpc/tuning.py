@@ -29,6 +29,8 @@ from jax.flatten_util import ravel_pytree
 from . import study as _study
 from ._compile import jit, stable
 
+__all__ = ["closed_loop_objective", "KINDS", "Knob", "to_knobs", "to_theta", "tune", "TuneResult"]
+
 KINDS = ("positive", "unit", "pd", "real")
 
 
