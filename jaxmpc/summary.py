@@ -171,6 +171,9 @@ def _runs(results: StudyResults, name: str, scenario: int | None):
     if scenario is not None:
         if "scenario" in axes:
             axis = axes.index("scenario")
+            count = np.shape(met.cost)[axis]
+            if not 0 <= scenario < count:
+                raise ValueError(f"scenario must lie in [0, {count}), got {scenario}")
             met = jax.tree_util.tree_map(lambda a: np.take(a, [scenario], axis=axis), met)
         else:  # a zip study: each run its own scenario where there are several
             count = results.sizes[2] if results.sizes is not None else 1

@@ -78,6 +78,8 @@ def test_a_swept_study_is_a_loop_of_single_studies_and_pairs_its_runs():
         want = res.metrics["MPC"].cost[2 + i] - res.metrics["LQG"].cost[2 + i]
         np.testing.assert_allclose(cost.mean, want.mean(), rtol=1e-12)
         assert cost.runs == 3 and summary.reference == "LQG"
+    with pytest.raises(ValueError, match=r"scenario must lie in \[0, 4\)"):
+        jm.summarize(res, scenario=4)
     text = sweep.sweep_table(summaries, sweeps[1])
     assert "disturbance step size" in text and len(text.splitlines()) == 5
     frame = res.to_dataframe(reference="LQG")
