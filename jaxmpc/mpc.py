@@ -19,8 +19,8 @@ from ._linalg import affine, mv
 from .model import AugmentedModel, LinearModel, Noise, disturbance_status
 from .prediction import (MPCWeights, Prediction, augmented_prediction, innovation_bias_prediction,
                          mpc_constraint_bounds, mpc_constraint_matrix, mpc_hessian, mpc_linear_term, mpc_weights,
-                         reference_trajectory, soften_output_bounds, soften_output_rows,
-                         output_prediction, soften_qp_vectors, state_prediction)
+                         output_prediction, reference_trajectory, soften_output_bounds, soften_output_rows,
+                         soften_qp_vectors, state_prediction, validate_horizons)
 from .qp import QPSetup, QPWorkingSet, qp_setup, qp_solve_working, qp_working_set
 from .targets import measured_bias_map
 from .terminal import TERMINALS, TerminalCost, terminal_cost_design, terminal_hessian, terminal_linear_term
@@ -202,6 +202,7 @@ def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int,
                              ("y_bounds", y_bounds, bounded)):
         _checks.check_bounds(name, pair, size)
     blocks = None if blocks is None else tuple(int(b) for b in blocks)
+    validate_horizons(p, q, blocks)  # before tracing: the design is traced with them
     return _mpc_design_jit(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bounds, gamma,
                            slack_weight, p=p, q=q, blocks=blocks, p1=p1, soft_outputs=bool(soft_outputs),
                            feedforward=bool(feedforward), output_bounds=output_bounds, terminal=terminal,

@@ -55,7 +55,9 @@ def control_horizon_blocks(p: int, q: int) -> tuple[int, ...]:
     return (1,) * (q - 1) + (p - q + 1,)
 
 
-def _validate_blocks(p, q, blocks):
+def validate_horizons(p, q, blocks) -> tuple[int, ...]:
+    """The input blocks of a prediction horizon ``p`` with a control horizon ``q`` or given
+    ``blocks`` (one of the two), checked: a ValueError names the argument at fault."""
     if blocks is None:
         return control_horizon_blocks(p, p if q is None else q)
     if q is not None:
@@ -136,7 +138,7 @@ def innovation_bias_prediction(Phi, Gamma, C, p, q=None, *, blocks=None, L=None)
     """
     Phi, Gamma, C, L = _validate_system(Phi, Gamma, C, L, "L")
     p = _checks.check_positive_int("p", p)
-    return _build_jit(Phi, Gamma, C, L, p=p, blocks=_validate_blocks(p, q, blocks),
+    return _build_jit(Phi, Gamma, C, L, p=p, blocks=validate_horizons(p, q, blocks),
                       disturbance="innovation")
 
 
@@ -149,7 +151,7 @@ def augmented_prediction(Phi_a, Gamma_a, C_a, L_a, p, q=None, *, blocks=None) ->
     """
     Phi_a, Gamma_a, C_a, L_a = _validate_system(Phi_a, Gamma_a, C_a, L_a, "L_a")
     p = _checks.check_positive_int("p", p)
-    return _build_jit(Phi_a, Gamma_a, C_a, L_a, p=p, blocks=_validate_blocks(p, q, blocks),
+    return _build_jit(Phi_a, Gamma_a, C_a, L_a, p=p, blocks=validate_horizons(p, q, blocks),
                       disturbance="augmented")
 
 
@@ -171,7 +173,7 @@ def state_prediction(Phi, Gamma, L, p, q=None, *, blocks=None, first_step_only=F
     if L.shape[0] != n:
         raise ValueError(f"L must have {n} rows (Phi is {n}x{n}), got shape {tuple(L.shape)}")
     p = _checks.check_positive_int("p", p)
-    return _build_jit(Phi, Gamma, C, L, p=p, blocks=_validate_blocks(p, q, blocks),
+    return _build_jit(Phi, Gamma, C, L, p=p, blocks=validate_horizons(p, q, blocks),
                       disturbance="augmented" if first_step_only else "state")
 
 

@@ -30,9 +30,9 @@ from .status import Status
 from .estimators import design_observer, estimator_model, innovation, predicted_state, predictor_gain
 from .mpc import MPCState, horizon_window, mpc_init, solve_move_plan, window_rows
 from .model import LinearModel, Noise
-from .prediction import (MPCWeights, Prediction, tile_over_horizon, mpc_constraint_matrix, mpc_hessian, mpc_linear_term,
-                         mpc_weights, soften_output_bounds, soften_output_rows,
-                         soften_qp_vectors, state_prediction)
+from .prediction import (MPCWeights, Prediction, mpc_constraint_matrix, mpc_hessian, mpc_linear_term, mpc_weights,
+                         soften_output_bounds, soften_output_rows, soften_qp_vectors, state_prediction,
+                         tile_over_horizon, validate_horizons)
 from .qp import QPSetup, qp_setup
 from .riccati import dlyap, solve_lqr
 from .targets import ConstrainedTarget, constrained_target, constrained_target_design, measured_bias_map
@@ -137,6 +137,7 @@ def state_space_mpc_design(model: LinearModel, noise: Noise, p: int, q: int | No
     predictor gain, as in :func:`~jaxmpc.lqg_design` (a given L, ``jm.Poles``, or
     ``"open_loop"``; ``noise`` may then be None).
     """
+    validate_horizons(p, q, blocks)
     kind, gain, _ = design_observer(observer, model, noise, alpha, "state_space_mpc_design")
     model, noise, _, _ = estimator_model(model, noise, alpha, "state_space_mpc_design", needs_noise=kind == "kalman")
     n, m, r = model.n, model.m, model.r

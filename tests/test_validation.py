@@ -101,3 +101,25 @@ def test_closed_loop_arguments(lqg_controller, argument, changes):
     args = {"x0": np.zeros(4), "setpoints": np.ones((10, 2)), **changes}
     with pytest.raises(ValueError, match=argument):
         jm.closed_loop(MODEL, c.step, c.params, c.init(c.params), args.pop("x0"), args.pop("setpoints"), **args)
+
+
+@pytest.mark.parametrize("design", ["mpc", "state_space_mpc"])
+def test_horizons_are_checked_before_tracing(design):
+    """q > p and bad blocks raise at the call, not from inside a traced design (no
+    exception was being handled when they were raised: no fast-path fallback ran)."""
+    case = plants.quadruple_tank_case()
+    noise = jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2))
+    bounds = (case.u_bounds, case.du_bounds)
+
+    def build(p, q, blocks=None):
+        if design == "mpc":
+            return jm.mpc_design(case.model, noise, p, q, np.eye(2), 0.1 * np.eye(2), None, 0.9, *bounds,
+                                 case.y_bounds, blocks=blocks)
+        return jm.state_space_mpc_design(case.model, noise, p, q, np.eye(4), 0.1 * np.eye(2), None, 0.9, *bounds,
+                                         blocks=blocks)
+
+    for args, match in (((5, 8), "control horizon q = 8 may not exceed the prediction horizon p = 5"),
+                        ((5, None, (2, 2)), "blocks must be positive integers summing to p = 5")):
+        with pytest.raises(ValueError, match=match) as caught:
+            build(*args)
+        assert caught.value.__context__ is None
