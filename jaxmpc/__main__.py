@@ -221,16 +221,13 @@ def at_bound(knob, value: float) -> bool:
 
 
 def held_out_gains(results) -> str:
-    """Each tuned design against its own untuned one on the held-out runs (paired, the
-    runs where neither diverged): what the tuning bought on runs it did not see."""
-    from jaxmpc.summary import diverged_runs, paired_difference
+    """Each tuned design against its own untuned one on the held-out runs (the paired
+    rows of :func:`~jaxmpc.summarize`): what the tuning bought on runs it did not see."""
+    from jaxmpc.summary import summarize
 
-    lost = diverged_runs(results)
     lines = ["tuned against untuned on the held-out runs (paired, eq. 151 cost; negative: tuning helped):"]
     for base, tuned in ((LQG_NAME, "LQG tuned"), ("MPC", "MPC tuned")):
-        keep = ~lost[base] & ~lost[tuned]
-        cost = {name: np.reshape(results.metrics[name].cost, -1)[keep] for name in (base, tuned)}
-        p = paired_difference(cost[tuned], cost[base])
+        p = summarize(results, reference=base).pair(tuned)
         lines.append(f"  {tuned} − {base}: mean {p.mean:.4g} [{p.mean_low:.4g}, {p.mean_high:.4g}], "
                      f"tuned cheaper in {p.better:.0%} of {p.runs} runs")
     return "\n".join(lines)

@@ -38,15 +38,16 @@ def estimator_model(model, noise, alpha, name, needs_noise=True):
 
 
 def design_observer(observer, model, noise, alpha, name, estimator="predictor"):
-    """(kind, value, estimator's model) of a design's ``observer``
+    """(kind, value, :func:`estimator_model`'s result) of a design's ``observer``
     (:func:`~jaxmpc.observers.observer_spec`), checked before tracing."""
     kalman = observer is None or (isinstance(observer, str) and observer == "kalman")
-    est = estimator_model(model, noise, alpha, name, needs_noise=kalman)[0]
+    estimator_parts = estimator_model(model, noise, alpha, name, needs_noise=kalman)
+    est = estimator_parts[0]
     kind, value = observer_spec(observer, est.n, est.r, est.Phi.dtype)
     if kind != "kalman" and estimator != "predictor":
         raise ValueError(f"{name}: observer={kind!r} gives a predictor gain L; estimator='filter' needs the "
                          "Kalman filter (observer='kalman')")
-    return kind, value, est
+    return kind, value, estimator_parts
 
 
 def predictor_gain(kind, value, model: LinearModel, noise: Noise | None):

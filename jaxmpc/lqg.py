@@ -98,7 +98,7 @@ def lqg_design(model: LinearModel | AugmentedModel, Wx, Wu, noise: Noise | None 
     """
     if estimator not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
-    kind, gain, est = design_observer(observer, model, noise, alpha, "lqg_design", estimator)
+    kind, gain, (est, *_) = design_observer(observer, model, noise, alpha, "lqg_design", estimator)
     if feedforward and est.Gamma_d is None:
         raise ValueError("feedforward=True needs a model with Gamma_d (the measured disturbances' input)")
     for name, weight in (("Wx", Wx), ("Wu", Wu)):

@@ -185,7 +185,7 @@ def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int,
         raise ValueError("feedforward=True needs a LinearModel with Gamma_d (the measured disturbances' input)")
     if output_bounds not in OUTPUT_BOUNDS:
         raise ValueError(f"output_bounds must be one of {OUTPUT_BOUNDS}, got {output_bounds!r}")
-    kind, gain, est = design_observer(observer, model, noise, alpha, "mpc_design")
+    kind, gain, (est, *_) = design_observer(observer, model, noise, alpha, "mpc_design")
     m = est.m
     r = est.r if est.Cr is None else est.Cr.shape[0]  # the tracked outputs
     bounded = r if output_bounds == "controlled" else est.r

@@ -132,17 +132,16 @@ def sweep_figure(summaries: list, sweep, path) -> pathlib.Path:
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(6.5, 6), sharex=True)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for name, colour in zip(first.controllers, colours):
-        rows = [next((p for c, m, p in s.paired if c == name and m == "cost difference"), None) for s in summaries]
+        rows = [s.pair(name) for s in summaries]
         if rows[0] is not None:
             mean = np.array([p.mean for p in rows])
             top.fill_between(values, [p.mean_low for p in rows], [p.mean_high for p in rows], color=colour,
                              alpha=0.25, label=f"{first.level:.0%} CI")
             top.plot(values, mean, color=colour, marker="o", label=f"{name} − {first.reference}")
-        cells = [{(r[0], r[1]): r[2] for r in s.rows} for s in summaries]
-        bottom.plot(values, [c[(name, "y violated (fraction of runs)")] for c in cells], color=colour, marker="o",
-                    label=f"{name}: y bound broken")
-        bottom.plot(values, [c[(name, "diverged (fraction of runs)")] for c in cells], color=colour, marker="x",
-                    linestyle=":", label=f"{name}: diverged")
+        bottom.plot(values, [s.mean(name, "y violated (fraction of runs)") for s in summaries], color=colour,
+                    marker="o", label=f"{name}: y bound broken")
+        bottom.plot(values, [s.mean(name, "diverged (fraction of runs)") for s in summaries], color=colour,
+                    marker="x", linestyle=":", label=f"{name}: diverged")
     top.axhline(0.0, color="k", linewidth=1)
     top.set_ylabel("paired cost difference")
     top.legend(fontsize=8)

@@ -20,6 +20,7 @@ from jax.custom_derivatives import SymbolicZero
 
 from . import _batching, _checks
 from ._batching import batched_like
+from .qp.api import default_tolerance
 from ._compile import jit
 from ._internals import guarded
 from ._programs import describe
@@ -248,14 +249,14 @@ def _excess(v, bounds):
 
 
 def _violation(excess, bounds):
-    """The excesses counted as violations: above 10× the QP solver's default absolute
-    tolerance (1e-7 in float64, 1e-4 in float32) times the bound's size (at least 1), so
-    that a plan met to the solver's tolerance, or rounding at an active bound, is not
-    counted."""
+    """The excesses counted as violations: above ten times the QP solver's default
+    tolerance (:func:`~jaxmpc.qp.api.default_tolerance`) times the bound's size (at least
+    1), so that a plan met to the solver's tolerance, or rounding at an active bound, is
+    not counted."""
     low, high = bounds
     size = jnp.maximum(jnp.maximum(jnp.where(jnp.isfinite(low), jnp.abs(low), 0.0),
                                    jnp.where(jnp.isfinite(high), jnp.abs(high), 0.0)), 1.0)
-    tol = (1e-6 if excess.dtype == jnp.float64 else 1e-3) * size
+    tol = 10.0 * default_tolerance(excess.dtype) * size
     return jnp.where(excess > tol, excess, 0.0)
 
 

@@ -27,7 +27,7 @@ import numpy as np
 from . import _checks
 from ._linalg import spectral_radius
 from .status import Status
-from .estimators import design_observer, estimator_model, innovation, predicted_state, predictor_gain
+from .estimators import design_observer, innovation, predicted_state, predictor_gain
 from .mpc import MPCState, horizon_window, mpc_init, solve_move_plan, window_rows
 from .model import LinearModel, Noise
 from .prediction import (MPCWeights, Prediction, mpc_constraint_matrix, mpc_hessian, mpc_linear_term, mpc_weights,
@@ -138,8 +138,7 @@ def state_space_mpc_design(model: LinearModel, noise: Noise, p: int, q: int | No
     ``"open_loop"``; ``noise`` may then be None).
     """
     validate_horizons(p, q, blocks)
-    kind, gain, _ = design_observer(observer, model, noise, alpha, "state_space_mpc_design")
-    model, noise, _, _ = estimator_model(model, noise, alpha, "state_space_mpc_design", needs_noise=kind == "kalman")
+    kind, gain, (model, noise, _, _) = design_observer(observer, model, noise, alpha, "state_space_mpc_design")
     n, m, r = model.n, model.m, model.r
     dtype = model.Phi.dtype
     L, observer_status = predictor_gain(kind, gain, model, noise)

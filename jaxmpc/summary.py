@@ -105,6 +105,14 @@ class Summary(NamedTuple):
     reference: str | None = None
     level: float = 0.95
 
+    def mean(self, controller: str, measure: str) -> float:
+        """The mean of ``measure`` over ``controller``'s runs (a row of :attr:`rows`)."""
+        return next(row[2] for row in self.rows if row[0] == controller and row[1] == measure)
+
+    def pair(self, controller: str, measure: str = "cost difference") -> PairedDifference | None:
+        """``controller``'s paired row ``measure`` against the reference, or None."""
+        return next((p for c, m, p in self.paired if c == controller and m == measure), None)
+
     def records(self) -> list[dict]:
         keys = ("controller", "measure", "mean", "p5", "p50", "p95")
         return [dict(zip(keys, row)) for row in self.rows]

@@ -144,10 +144,9 @@ def sweep_table(summaries: list[Summary], sweep: Sweep) -> str:
              f"{'diverged':>24}",
              f"{'':>50}" + "".join(short) * 2]
     for value, summary in zip(sweep.values, summaries):
-        cost = next(p for c, m, p in summary.paired if c == other and m == "cost difference")
-        cell = {(row[0], row[1]): row[2] for row in summary.rows}
-        violated = [cell[(c, "y violated (fraction of runs)")] for c in (first.reference, other)]
-        lost = [cell[(c, "diverged (fraction of runs)")] for c in (first.reference, other)]
+        cost = summary.pair(other)
+        violated = [summary.mean(c, "y violated (fraction of runs)") for c in (first.reference, other)]
+        lost = [summary.mean(c, "diverged (fraction of runs)") for c in (first.reference, other)]
         interval = f"{cost.mean:.4g} [{cost.mean_low:.4g}, {cost.mean_high:.4g}]"
         lines.append(f"{value:>10.4g}{interval:>34}{cost.better:>8.0%}{cost.worse:>8.0%}"
                      + "".join(f"{v:>12.1%}" for v in violated + lost))

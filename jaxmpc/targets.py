@@ -57,11 +57,16 @@ class TargetDesign(NamedTuple):
     status: jax.Array
 
 
-def _pinv_rank(M, tol):
-    """(M⁺ with singular values below ``tol`` · max(σ₁, 1) dropped, numerical rank)."""
-    U, s, Vh = jnp.linalg.svd(M, full_matrices=False)
+def _kept_inverse(s, tol):
+    """(1/σ for the singular values above ``tol`` · max(σ₁, 1), else 0; which are kept)."""
     keep = s > tol * jnp.maximum(s[0], 1.0)
-    inv_s = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)
+    return jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0), keep
+
+
+def _pinv_rank(M, tol):
+    """(M⁺ with the singular values of :func:`_kept_inverse` only, numerical rank)."""
+    U, s, Vh = jnp.linalg.svd(M, full_matrices=False)
+    inv_s, keep = _kept_inverse(s, tol)
     return mm(Vh.T * inv_s, U.T), jnp.sum(keep)
 
 
@@ -78,9 +83,8 @@ def target_design(Phi, Gamma, C) -> TargetDesign:
     dtype = Phi.dtype
     tol = jnp.sqrt(jnp.finfo(dtype).eps)
     N = jnp.concatenate([jnp.eye(n, dtype=dtype) - Phi, -Gamma], axis=1)
-    U, s, Vh = jnp.linalg.svd(N, full_matrices=True)
-    keep = s > tol * jnp.maximum(s[0], 1.0)
-    inv_s = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)
+    U, s, Vh = jnp.linalg.svd(N, full_matrices=True)  # full: the null-space basis too
+    inv_s, keep = _kept_inverse(s, tol)
     particular = mm(Vh[:n].T * inv_s, U.T)
     basis = Vh[n:].T
     E = jnp.concatenate([C, jnp.zeros((r, m), dtype)], axis=1)

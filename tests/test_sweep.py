@@ -74,7 +74,7 @@ def test_a_swept_study_is_a_loop_of_single_studies_and_pairs_its_runs():
                 np.testing.assert_allclose(np.asarray(a)[i], b, rtol=1e-10, atol=1e-12)
     summaries = sweep.sweep_summaries(res, sweeps[1])
     for i, summary in enumerate(summaries):
-        cost = next(p for c, m, p in summary.paired if m == "cost difference")
+        cost = summary.pair("MPC")
         want = res.metrics["MPC"].cost[2 + i] - res.metrics["LQG"].cost[2 + i]
         np.testing.assert_allclose(cost.mean, want.mean(), rtol=1e-12)
         assert cost.runs == 3 and summary.reference == "LQG"

@@ -58,6 +58,12 @@ def _warm_start(x0, y0, n, m, dtype):
     return x0, y0
 
 
+def default_tolerance(dtype) -> float:
+    """The solver's default absolute and relative tolerance in ``dtype``: 1e-7 in
+    float64, 1e-4 in float32."""
+    return 1e-7 if jnp.dtype(dtype) == jnp.float64 else 1e-4
+
+
 def qp_options(dtype, method, max_iter=None, check_every=25, eps_abs=None, eps_rel=None, eps_infeasible=None,
                adaptive_rho=True, polish=True) -> QPOptions:
     """The :class:`QPOptions` of a solve in ``dtype`` with a resolved ``method``: the
@@ -66,8 +72,8 @@ def qp_options(dtype, method, max_iter=None, check_every=25, eps_abs=None, eps_r
         raise ValueError(f"method must be one of {sorted(METHODS) + ['auto']}, got {method!r}")
     max_iter = METHODS[method] if max_iter is None else _checks.check_positive_int("max_iter", max_iter)
     f64 = jnp.dtype(dtype) == jnp.float64
-    eps_abs = (1e-7 if f64 else 1e-4) if eps_abs is None else float(eps_abs)
-    eps_rel = (1e-7 if f64 else 1e-4) if eps_rel is None else float(eps_rel)
+    eps_abs = default_tolerance(dtype) if eps_abs is None else float(eps_abs)
+    eps_rel = default_tolerance(dtype) if eps_rel is None else float(eps_rel)
     eps_infeasible = (1e-6 if f64 else 1e-4) if eps_infeasible is None else float(eps_infeasible)
     return QPOptions(method, max_iter, _checks.check_positive_int("check_every", check_every), eps_abs, eps_rel,
                      eps_infeasible, bool(adaptive_rho), bool(polish))
