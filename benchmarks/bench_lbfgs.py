@@ -38,7 +38,7 @@ design = demo.demo_designs(20)[1]
 family = plants.quadruple_tank_family(args.runs, 0.05, 1)
 objective = tuning.closed_loop_objective(
     spec, design, family, case.noise, demo.demo_setpoints(100), seeds=np.arange(args.runs) + 10**6, combine="zip",
-    W_e=np.eye(2), W_du=0.1 * np.eye(2), u_bounds=case.u_bounds, du_bounds=case.du_bounds, y_bounds=case.y_bounds,
+    w_e=np.eye(2), w_du=0.1 * np.eye(2), u_bounds=case.u_bounds, du_bounds=case.du_bounds, y_bounds=case.y_bounds,
     violation_weight=10.0, example_knobs=demo.DEMO_KNOBS)
 
 # jaxmpc's tune: its history holds the objective after each step.

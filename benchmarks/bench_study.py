@@ -71,7 +71,7 @@ def mpc_for(model, p=20, q=5, case=CASE, noise=DESIGN_NOISE):
 
 def lqg_for(model):
     C = np.asarray(model.C)
-    return jm.lqg_design(model, C.T @ C, 0.1 * np.eye(model.m), DESIGN_NOISE, 0.9)
+    return jm.lqg_design(model, DESIGN_NOISE, C.T @ C, 0.1 * np.eye(model.m), 0.9)
 
 
 def timed_study(controllers, plant, noise, runs, steps, chunk_size=None):

@@ -56,7 +56,7 @@ def main():
     setpoints = np.where(k >= args.steps // 2, np.array([-1.0, 0.5]), setpoints)
     objective = tuning.closed_loop_objective(
         SPEC, design, plants.quadruple_tank_family(args.plants, 0.05, seed=1), CASE.noise, setpoints,
-        seeds=args.seeds, W_du=0.1 * np.eye(2), u_bounds=CASE.u_bounds, y_bounds=CASE.y_bounds,
+        seeds=args.seeds, w_du=0.1 * np.eye(2), u_bounds=CASE.u_bounds, y_bounds=CASE.y_bounds,
         violation_weight=100.0)
     runs = args.plants * args.seeds
     theta0 = tuning.to_theta(SPEC, POOR_START)

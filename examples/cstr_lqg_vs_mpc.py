@@ -35,7 +35,7 @@ model = plants.cstr(dt=0.1, measured="temperature")
 Cr = np.asarray(model.Cr)
 design_noise = jm.Noise(np.diag([1e-6, 1e-2]), np.array([[1e-2]]))
 du_bounds, y_bounds = (np.array([-3.0]), np.array([3.0])), (np.array([-0.12]), np.array([0.12]))
-lqg = jm.lqg_design(model, Cr.T @ Cr, 1e-4 * np.eye(1), design_noise, 0.8)
+lqg = jm.lqg_design(model, design_noise, Cr.T @ Cr, 1e-4 * np.eye(1), 0.8)
 
 rng = np.random.default_rng(0)
 Phi, Gamma = np.asarray(model.Phi), np.asarray(model.Gamma)

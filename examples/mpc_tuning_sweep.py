@@ -38,7 +38,7 @@ for p in (10, 20, 40):
     stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[design(p, w) for w in weights])
     controllers[f"p={p}"] = jm.mpc_controller(stacked, tunings=len(weights))
 results = jm.run_study(controllers, plants.quadruple_tank_family(RUNS, 0.05, seed=1), case.noise,
-                       setpoints, seeds=RUNS, combine="zip", W_du=0.1 * np.eye(2),
+                       setpoints, seeds=RUNS, combine="zip", w_du=0.1 * np.eye(2),
                        u_bounds=case.u_bounds, y_bounds=case.y_bounds)
 print(f"{'tuning':<22}{'mean cost':>10}{'IAE y1':>9}{'IAE y2':>9}{'y violated':>12}")
 for name, met in results.metrics.items():

@@ -25,7 +25,7 @@ from jaxmpc import plants  # noqa: E402
 
 case = plants.quadruple_tank_case()
 C = np.asarray(case.model.C)
-lqg = jm.lqg_design(case.model, C.T @ C, 0.1 * np.eye(2), jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2)), 0.9)
+lqg = jm.lqg_design(case.model, jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2)), C.T @ C, 0.1 * np.eye(2), 0.9)
 args = ({"LQG": jm.lqg_controller(lqg)}, plants.quadruple_tank_family(2000, 0.05), case.noise,
         np.ones((100, 2)))
 for devices in (jax.devices()[:1], jax.devices()):

@@ -38,14 +38,14 @@ def noise(knobs):
 
 designs = {
     "lqg": lambda kn: jm.saturated(jm.lqg_controller(jm.lqg_design(
-        case.model, C.T @ C, kn["w"] * jnp.eye(2), noise(kn), kn["alpha"])), case.u_bounds),
+        case.model, noise(kn), C.T @ C, kn["w"] * jnp.eye(2), kn["alpha"])), case.u_bounds),
     "mpc": lambda kn: jm.mpc_controller(jm.mpc_design(
         case.model, noise(kn), 15, 3, jnp.eye(2), kn["w"] * jnp.eye(2), jnp.eye(2), kn["alpha"],
         case.u_bounds, case.du_bounds, case.y_bounds)),
 }
 out = pathlib.Path("tuning-output")
 out.mkdir(exist_ok=True)
-common = dict(W_du=0.1 * np.eye(2), u_bounds=case.u_bounds, y_bounds=case.y_bounds)
+common = dict(w_du=0.1 * np.eye(2), u_bounds=case.u_bounds, y_bounds=case.y_bounds)
 for name, design in designs.items():
     objective = jm.closed_loop_objective(spec, design, plants.quadruple_tank_family(12, 0.05, seed=1),
                                          case.noise, setpoints, seeds=2, violation_weight=100.0, **common)

@@ -54,8 +54,11 @@ TUNE_TRAINING_RUNS = 32  # training runs of --tune (plants and seeds apart from 
 
 
 def tuning_spec() -> dict:
-    """The knobs of --tune and the ranges they stay in: the weight w and σ² within two
-    decades either side of their start (DEMO_KNOBS), α within 0.5–0.99."""
+    """Return the knobs of --tune and the ranges they stay in.
+
+    The weight w and σ² within two decades either side of their start (DEMO_KNOBS), α within
+    0.5–0.99.
+    """
     from jaxmpc.tuning import Knob
 
     return {"w": Knob("positive", low=1e-3, high=10.0), "alpha": Knob("unit", low=0.5, high=0.99),
@@ -63,10 +66,13 @@ def tuning_spec() -> dict:
 
 
 def demo_designs(horizon: int):
-    """(lqg, mpc): the demo's two controllers as functions of their knobs (DEMO_KNOBS),
+    """Build the demo's two controllers as traceable functions of their knobs.
+
+    (lqg, mpc): the demo's two controllers as functions of their knobs (DEMO_KNOBS),
     traceable, so that --tune differentiates through them. The LQG sits behind an
     actuator that clips its moves and inputs to MPC's bounds, its estimator fed the
-    applied input (anti-windup): the same limits for both."""
+    applied input (anti-windup): the same limits for both.
+    """
     import jaxmpc as jm
     from jaxmpc import plants, study
 
@@ -77,7 +83,7 @@ def demo_designs(horizon: int):
     noise = lambda k: jm.Noise(k["sigma2"] * eye(4), 1e-3 * eye(2))  # noqa: E731
 
     def lqg(k):
-        params = jm.lqg_design(case.model, C.T @ C, k["w"] * eye(2), noise(k), k["alpha"])
+        params = jm.lqg_design(case.model, noise(k), C.T @ C, k["w"] * eye(2), k["alpha"])
         return study.saturated(study.lqg_controller(params), case.u_bounds, case.du_bounds)
 
     def mpc(k):
@@ -89,14 +95,18 @@ def demo_designs(horizon: int):
 
 
 def demo_setpoints(steps: int):
+    """Return the demo's setpoint schedule: two steps, at a tenth and at half of ``steps``."""
     k = np.arange(steps)[:, None]
     setpoints = np.where(k >= steps // 10, np.array([2.0, 1.6]), 0.0)
     return np.where(k >= steps // 2, np.array([-1.0, 0.5]), setpoints)
 
 
 def demo_study(runs: int, steps: int, seed: int, spread: float, horizon: int, trajectories=True, tuned=None):
-    """The main job's study: returns (results, summary). ``tuned`` ({"LQG": knobs,
-    "MPC": knobs}, from :func:`tune_demo`) adds the tuned pair beside the demo's."""
+    """Return the main job's study: returns (results, summary).
+
+    ``tuned`` ({"LQG": knobs, "MPC": knobs}, from :func:`tune_demo`) adds the tuned pair
+    beside the demo's.
+    """
     from jaxmpc import plants, study
 
     case = plants.quadruple_tank_case()
@@ -118,13 +128,15 @@ SWEEP_STEPS = (0.0, 0.25, 0.5, 0.75, 1.0)  # disturbance steps on the pumps' inf
 
 
 def sweep_study(runs: int, steps: int, seed: int, spread: float, horizon: int):
-    """The demo's sweep of operating conditions, one compiled study: ``runs`` plants and
-    seeds (zipped) under every value of two sweeps, the setpoint's distance to the level
-    bound (level 1 stepping to 2.5 − d V, level 2 to 1 V) and the size of a disturbance
-    step into the pumps' inflows half way (levels held at 1.5 V). Both controllers drive
-    a slower actuator (Δu within ±SWEEP_DU): the LQG behind the clipping actuator, and
-    MPC with the LQ terminal cost (``w_inf=None``) and those bounds in its QP. Returns
-    (results, sweeps, summaries per sweep)."""
+    """Return the demo's sweep of operating conditions, one compiled study.
+
+    ``runs`` plants and seeds (zipped) under every value of two sweeps, the setpoint's
+    distance to the level bound (level 1 stepping to 2.5 − d V, level 2 to 1 V) and the size
+    of a disturbance step into the pumps' inflows half way (levels held at 1.5 V). Both
+    controllers drive a slower actuator (Δu within ±SWEEP_DU): the LQG behind the clipping
+    actuator, and MPC with the LQ terminal cost (``w_inf=None``) and those bounds in its QP.
+    Returns (results, sweeps, summaries per sweep).
+    """
     import jaxmpc as jm
     from jaxmpc import plants, study, sweep
 
@@ -133,7 +145,7 @@ def sweep_study(runs: int, steps: int, seed: int, spread: float, horizon: int):
     eye = lambda n: np.eye(n, dtype=C.dtype)  # noqa: E731
     du_bounds = (-SWEEP_DU * np.ones(2), SWEEP_DU * np.ones(2))
     noise = jm.Noise(DEMO_KNOBS["sigma2"] * eye(4), 1e-3 * eye(2))
-    lqg = jm.lqg_design(case.model, C.T @ C, DEMO_KNOBS["w"] * eye(2), noise, DEMO_KNOBS["alpha"])
+    lqg = jm.lqg_design(case.model, noise, C.T @ C, DEMO_KNOBS["w"] * eye(2), DEMO_KNOBS["alpha"])
     mpc = jm.mpc_design(case.model, noise, horizon, min(5, horizon), eye(2), DEMO_KNOBS["w"] * eye(2), None,
                         DEMO_KNOBS["alpha"], case.u_bounds, du_bounds, case.y_bounds)
     controllers = {LQG_NAME: study.saturated(study.lqg_controller(lqg), case.u_bounds, du_bounds),
@@ -159,6 +171,7 @@ def write_csv(path: pathlib.Path, records: list[dict]) -> None:
 
 
 def run_sweep_job(options: dict) -> dict:
+    """Run ``demo --sweep``: the sweep study, its table, figures and CSV files."""
     from jaxmpc import sweep
 
     out = pathlib.Path(options["out"])
@@ -191,10 +204,13 @@ def run_sweep_job(options: dict) -> dict:
 
 
 def tune_demo(steps: int, seed: int, spread: float, horizon: int, tune_steps: int) -> dict:
-    """--tune: both designs' knobs tuned by L-BFGS on one objective (eq. 151 with MPC's
+    """Tune both demo designs' knobs by L-BFGS on one objective over the same training runs.
+
+    --tune: both designs' knobs tuned by L-BFGS on one objective (eq. 151 with MPC's
     weights, plus squared bound excess) over the same training runs, whose plants and
     seeds are apart from the held-out study's. Returns {"LQG": result, "MPC": result}
-    (:class:`~jaxmpc.TuneResult`)."""
+    (:class:`~jaxmpc.TuneResult`).
+    """
     from jaxmpc import plants, tuning
 
     case = plants.quadruple_tank_case()
@@ -205,7 +221,7 @@ def tune_demo(steps: int, seed: int, spread: float, horizon: int, tune_steps: in
     for name, design in zip(("LQG", "MPC"), demo_designs(horizon)):
         objective = tuning.closed_loop_objective(
             spec, design, family, case.noise, demo_setpoints(steps), seeds=seeds, combine="zip",
-            W_e=np.eye(2), W_du=0.1 * np.eye(2), u_bounds=case.u_bounds, du_bounds=case.du_bounds,
+            w_e=np.eye(2), w_du=0.1 * np.eye(2), u_bounds=case.u_bounds, du_bounds=case.du_bounds,
             y_bounds=case.y_bounds, violation_weight=10.0, example_knobs=DEMO_KNOBS)
         results[name] = tuning.tune(spec, objective, [DEMO_KNOBS], steps=tune_steps, progress=False)
     return results
@@ -221,8 +237,11 @@ def at_bound(knob, value: float) -> bool:
 
 
 def held_out_gains(results) -> str:
-    """Each tuned design against its own untuned one on the held-out runs (the paired
-    rows of :func:`~jaxmpc.summarize`): what the tuning bought on runs it did not see."""
+    """Pair each tuned design against its untuned one on the held-out runs.
+
+    Each tuned design against its own untuned one on the held-out runs (the paired
+    rows of :func:`~jaxmpc.summarize`): what the tuning bought on runs it did not see.
+    """
     from jaxmpc.summary import summarize
 
     lines = ["tuned against untuned on the held-out runs (paired, eq. 151 cost; negative: tuning helped):"]
@@ -234,6 +253,7 @@ def held_out_gains(results) -> str:
 
 
 def run_main_job(options: dict) -> dict:
+    """Run the main job: the default study (and ``--tune``), its table, figures and CSV files."""
     out = pathlib.Path(options["out"])
     tuned = histories = None
     if options["tune"]:
@@ -293,6 +313,7 @@ def _perturbed_plants(model, runs: int, spread: float, seed: int):
 
 
 def run_design_demo(runs: int, seed: int, out: pathlib.Path, spread: float) -> dict:
+    """Run ``design``: batched LQR designs against a loop over scipy's ``solve_discrete_are``."""
     import scipy.linalg as sla
 
     import jaxmpc as jm
@@ -407,9 +428,12 @@ def _demo_options(args) -> dict:
 
 
 def cache_scope(no_cache: bool = False):
-    """The command line's persistent compilation cache (every program, however quickly
+    """Open the command line's persistent compilation cache for the block.
+
+    The command line's persistent compilation cache (every program, however quickly
     it compiled) for the block, unless ``no_cache`` or JAXMPC_CACHE=0: a context that
-    yields the folder, or None."""
+    yields the folder, or None.
+    """
     if no_cache or os.environ.get("JAXMPC_CACHE", "1") == "0":
         return contextlib.nullcontext()
     from ._compile import compilation_cache
@@ -418,6 +442,7 @@ def cache_scope(no_cache: bool = False):
 
 
 def main(argv=None) -> None:
+    """Parse the command line and run its command."""
     parser = argparse.ArgumentParser(prog="jaxmpc", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser("demo", help="LQG vs MPC Monte Carlo study on the quadruple tank (main job)")
@@ -464,11 +489,14 @@ def main(argv=None) -> None:
 
 
 def cli() -> None:
-    """``python -m jaxmpc`` and the ``jaxmpc`` script: :func:`main`, then the process ends
-    without the interpreter's teardown (JAX's and every module's finalisation, a
-    noticeable part of a second run's wall time). By then the command has written and
-    closed every file (figures, CSV, results, the persistent cache's entries, which JAX
-    and jaxmpc write as they compile); an error still exits as Python does."""
+    """``python -m jaxmpc`` and the ``jaxmpc`` script.
+
+    :func:`main`, then the process ends without the interpreter's teardown (JAX's and every
+    module's finalisation, a noticeable part of a second run's wall time). By then the
+    command has written and closed every file (figures, CSV, results, the persistent cache's
+    entries, which JAX and jaxmpc write as they compile); an error still exits as Python
+    does.
+    """
     main()
     sys.stdout.flush()
     sys.stderr.flush()

@@ -13,7 +13,8 @@ members, one set-up at a time, so that each one's members share its matrices. Ea
 gives its ``vmap`` rule through :func:`custom_vmap`, which calls the rule at once on
 arguments that the ``vmap`` being traced batches (:func:`jaxmpc._internals.call_rule`,
 also the closed loop's), so a phase is traced once, batched, and not first for one
-member; where that fast path is off, ``jax.custom_batching.custom_vmap`` calls it."""
+member; where that fast path is off, ``jax.custom_batching.custom_vmap`` calls it.
+"""
 
 from __future__ import annotations
 
@@ -46,11 +47,13 @@ def broadcast(tree, batched, axis_size):
 
 
 def custom_vmap(fun, rule):
-    """``fun`` with the ``vmap`` rule ``rule`` (``jax.custom_batching.custom_vmap``); called
-    with arguments that the ``vmap`` being traced batches, the rule runs at once
-    (the ``vmap_rules`` fast path, :func:`jaxmpc._internals.call_rule`): the closed loop
-    under ``vmap`` reaches the solvers' phases with batched values, and each phase is
-    traced once, batched, not first for one member."""
+    """``fun`` with the ``vmap`` rule ``rule`` (``jax.custom_batching.custom_vmap``).
+
+    Called with arguments that the ``vmap`` being traced batches, the rule runs at once (the
+    ``vmap_rules`` fast path, :func:`jaxmpc._internals.call_rule`): the closed loop under
+    ``vmap`` reaches the solvers' phases with batched values, and each phase is traced once,
+    batched, not first for one member.
+    """
     plain = jax.custom_batching.custom_vmap(fun)
     plain.def_vmap(rule)
 
@@ -65,9 +68,11 @@ def custom_vmap(fun, rule):
 
 
 def _one_pass(done, phase, given, *operands):
-    """``phase(*operands)`` if not ``done``, else ``given``, as a loop of at most one
-    pass. The operands ride in the loop state through an optimization barrier with the
-    flag: otherwise XLA hoists a loop-invariant phase out of the loop and always runs it."""
+    """``phase(*operands)`` if not ``done``, else ``given``, as a loop of at most one pass.
+
+    The operands ride in the loop state through an optimization barrier with the flag:
+    otherwise XLA hoists a loop-invariant phase out of the loop and always runs it.
+    """
     def body(carry):
         _, _, ops = carry
         flag, ops = lax.optimization_barrier((carry[0], ops))
@@ -117,16 +122,20 @@ def unless(done, phase, given, *operands):
 
 
 def batched_like(tree, *inputs):
-    """``tree`` as it is, but batched under ``vmap`` wherever one of ``inputs`` is: each
-    leaf goes through a select with equal branches on a predicate of the inputs. A scan
+    """``tree`` as it is, but batched under ``vmap`` wherever one of ``inputs`` is.
+
+    Each leaf goes through a select with equal branches on a predicate of the inputs. A scan
     whose carry starts so is batched in one pass; otherwise ``vmap`` batches its body a
-    second time on finding that the carry varies, re-tracing every batching rule in it."""
+    second time on finding that the carry varies, re-tracing every batching rule in it.
+    """
     mark = sum(jnp.sum(a) for a in jax.tree_util.tree_leaves(inputs)) == 0
     return jax.tree_util.tree_map(lambda a: jnp.where(mark, a, a), tree)
 
 
 def steps_then_while(running, body, state, steps, taken):
-    """``state ← body(state)`` for at least ``steps`` steps (``taken(state)`` counts them)
+    """Run ``body`` a fixed number of steps, then while any member is running.
+
+    ``state ← body(state)`` for at least ``steps`` steps (``taken(state)`` counts them)
     and then while ``running(state)``. A member takes the fixed steps whether or not it
     is still running, so ``body`` must keep a stopped member's results as they are (by
     flags it carries).
@@ -135,7 +144,8 @@ def steps_then_while(running, body, state, steps, taken):
     fixed length for the whole batch (a ``while_loop`` under ``vmap`` would select every
     carried array at every step), then the members still running go on alone
     (:func:`unless`): the same steps, so a member's result equals its solo run.
-    ``running``, ``body`` and ``taken`` must not close over traced values."""
+    ``running``, ``body`` and ``taken`` must not close over traced values.
+    """
     def run(state):
         return lax.while_loop(lambda s: (taken(s) < steps) | running(s), body, state)
 
@@ -204,16 +214,18 @@ def iterate(running, step, state, *operands):
 
 
 def _over_members(kernel, members, operands, batched):
-    """``kernel(members, operands_at, in_axes)`` on a flat batch: ``members`` is a pytree
-    of arrays whose leading axis is the batch, ``operands`` the operands with
-    ``batched`` flags, ``operands_at(index)`` the operands of the members ``index``
-    (batched leaves gathered, axis 0 of ``in_axes``; the others whole).
+    """``kernel(members, operands_at, in_axes)`` on a flat batch.
+
+    ``members`` is a pytree of arrays whose leading axis is the batch, ``operands`` the
+    operands with ``batched`` flags, ``operands_at(index)`` the operands of the members
+    ``index`` (batched leaves gathered, axis 0 of ``in_axes``; the others whole).
 
     Its ``vmap`` rule merges the level above into the flat batch: P set-ups of N
     members each become P·N members, a leaf batched over the set-ups gathered by the
     member's set-up. So under nested ``vmap`` the kernel's loop runs once over all
     members, not once per set-up in lockstep with the others' (which, with a few hard
-    members in one set-up, made every set-up wait for them)."""
+    members in one set-up, made every set-up wait for them).
+    """
     leaves, tree = jax.tree_util.tree_flatten(operands)
     gathered = tuple(jax.tree_util.tree_leaves(batched))
     count = jax.tree_util.tree_leaves(members)[0].shape[0]
@@ -222,8 +234,10 @@ def _over_members(kernel, members, operands, batched):
 
 
 def _flat_batch(kernel, tree, gathered, members, leaves, rows):
-    """:func:`_over_members` with the gathered leaves' rows given: member i takes row
-    ``rows[j][i]`` of the j-th gathered leaf."""
+    """:func:`_over_members` with the gathered leaves' rows given.
+
+    Member i takes row ``rows[j][i]`` of the j-th gathered leaf.
+    """
     tree_map = jax.tree_util.tree_map
 
     def flat(members, leaves, rows):
@@ -259,7 +273,9 @@ def _flat_batch(kernel, tree, gathered, members, leaves, rows):
 
 
 def in_parts(phase, *operands):
-    """``phase(*operands)``; under ``vmap`` on CPU, a batch whose batched operands
+    """Run ``phase`` on a large CPU batch a part at a time.
+
+    ``phase(*operands)``; under ``vmap`` on CPU, a batch whose batched operands
     take more than ``PARTS_ABOVE`` bytes runs ``PART_BYTES`` of them at a time
     (``lax.map`` over equal parts, the last padded with copies of the last member).
 
@@ -304,7 +320,9 @@ def in_parts(phase, *operands):
 
 
 def per_setup(phase, setup, *operands):
-    """``phase(setup, *operands)``, where ``setup`` is data shared by many calls (a QP's
+    """Run ``phase`` with a set-up shared by many calls and operands that vary.
+
+    ``phase(setup, *operands)``, where ``setup`` is data shared by many calls (a QP's
     factored matrices) and the operands vary.
 
     Under ``vmap`` over the operands alone, ``setup`` is shared by the batch. Under a
@@ -331,8 +349,10 @@ def per_setup(phase, setup, *operands):
 
 
 def _shared_setup(phase, setup, *operands):
-    """``vmap`` of ``phase`` over the operands' leading axis with ``setup`` shared; its
-    own ``vmap`` rule is :func:`per_setup`'s outer level."""
+    """``vmap`` of ``phase`` over the operands' leading axis with ``setup`` shared.
+
+    Its own ``vmap`` rule is :func:`per_setup`'s outer level.
+    """
     def members(setup, *operands):
         return jax.vmap(phase, in_axes=(None,) + (0,) * len(operands))(setup, *operands)
 

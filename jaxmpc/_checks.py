@@ -8,6 +8,7 @@ raises: failures are reported through the integer codes of :class:`~jaxmpc.Statu
 
 from __future__ import annotations
 
+import functools
 import warnings
 
 import jax
@@ -38,7 +39,7 @@ def _warn_if_x64_disabled(x) -> None:
 
 
 def common_dtype(*arrays):
-    """The floating dtype that the inputs promote to (at least float32)."""
+    """Return the floating dtype that the inputs promote to (at least float32)."""
     present = [a for a in arrays if a is not None]
     for a in present:
         _warn_if_x64_disabled(a)
@@ -67,8 +68,11 @@ def as_array(name: str, x, dtype, ndim: int | None = None):
 
 
 def host_array(x, dtype=None):
-    """``x`` as a NumPy array (of ``dtype``) where concrete, so that shaping and indexing
-    it on the host compile nothing; a traced ``x`` as a JAX array."""
+    """Return ``x`` as a NumPy array where concrete, else as a JAX array.
+
+    ``x`` as a NumPy array (of ``dtype``) where concrete, so that shaping and indexing
+    it on the host compile nothing; a traced ``x`` as a JAX array.
+    """
     return np.asarray(x, dtype) if is_concrete(x) else jnp.asarray(x, dtype)
 
 
@@ -78,9 +82,11 @@ def transposed(M):
 
 
 def device_array(x, dtype):
-    """Concrete ``x`` as a JAX array of ``dtype``, converted on the host and transferred:
+    """Concrete ``x`` as a JAX array of ``dtype``, converted on the host and transferred.
+
     ``jnp.asarray`` of a NumPy array, and a dtype change on the device, compile a small
-    program for each new shape, which a first call pays for every argument."""
+    program for each new shape, which a first call pays for every argument.
+    """
     if isinstance(x, jax.Array) and x.dtype == dtype:
         return x
     return jax.device_put(np.asarray(x, dtype))
@@ -114,8 +120,11 @@ def check_symmetric(name: str, x, rtol: float | None = None) -> None:
 
 
 def check_psd(name: str, x) -> None:
-    """Raise if concrete symmetric ``x`` is not positive semi-definite (an eigenvalue
-    below −√eps·max|x|: a negative variance or weight)."""
+    """Raise if a concrete symmetric matrix is not positive semi-definite.
+
+    Raise if concrete symmetric ``x`` is not positive semi-definite (an eigenvalue
+    below −√eps·max|x|: a negative variance or weight).
+    """
     if not is_concrete(x) or np.size(x) == 0:
         return
     a = np.asarray(x, np.float64)
@@ -126,8 +135,11 @@ def check_psd(name: str, x) -> None:
 
 
 def check_pd(name: str, x, why: str) -> None:
-    """Raise if concrete symmetric ``x`` is not positive definite (its smallest eigenvalue
-    not above √eps·max|x|), saying ``why`` it must be."""
+    """Raise if a concrete symmetric matrix is not positive definite.
+
+    Raise if concrete symmetric ``x`` is not positive definite (its smallest eigenvalue
+    not above √eps·max|x|), saying ``why`` it must be.
+    """
     if not is_concrete(x):
         return
     a = np.asarray(x, np.float64)
@@ -138,7 +150,7 @@ def check_pd(name: str, x, why: str) -> None:
 
 
 def weight(name: str, x, size: int, dtype):
-    """A size×size weight or covariance: finite, symmetric and positive semi-definite."""
+    """Return a size×size weight or covariance: finite, symmetric and positive semi-definite."""
     x = as_array(name, x, dtype, ndim=2)
     check_shape(name, x, (size, size))
     check_symmetric(name, x)
@@ -147,8 +159,7 @@ def weight(name: str, x, size: int, dtype):
 
 
 def check_filter_constant(name: str, x, size: int) -> None:
-    """A filter constant (α of eq. 95, γ of eq. 163): a scalar or one per output, each
-    in [0, 1] where concrete."""
+    """Check a filter constant (α of eq. 95, γ of eq. 163): a scalar or one per output, each in [0, 1]."""
     shape = tuple(np.shape(x))
     if shape not in ((), (size,)):
         raise ValueError(f"{name} must be a scalar or have {size} entries (one per output), got shape {shape}")
@@ -159,9 +170,10 @@ def check_filter_constant(name: str, x, size: int) -> None:
 
 
 def check_bounds(name: str, pair, size: int, scalars: bool = False) -> None:
-    """A (low, high) pair of bound vectors of ``size`` entries (or scalars, where
-    ``scalars``): shapes always, and where concrete no NaN (±inf for none) and
-    low ≤ high."""
+    """Return a (low, high) pair of bound vectors of ``size`` entries (or scalars, where ``scalars``).
+
+    Shapes always, and where concrete no NaN (±inf for none) and low ≤ high.
+    """
     if not isinstance(pair, tuple | list) or len(pair) != 2:
         raise ValueError(f"{name} must be a (low, high) pair, got {pair!r}")
     for side, b in zip(("low", "high"), pair):
@@ -197,3 +209,24 @@ def state_space(names: tuple[str, str, str], Phi, Gamma, C, dtype):
     if C.shape[1] != n:
         raise ValueError(f"{nC} must have {n} columns ({nP} is {n}x{n}), got shape {tuple(C.shape)}")
     return Phi, Gamma, C
+
+
+def renamed_keywords(**renames: str):
+    """Keep old keyword spellings working for a release, with a ``DeprecationWarning``.
+
+    ``@renamed_keywords(W_e="w_e")`` maps a call's ``W_e=`` onto ``w_e=``; giving both is
+    a ``TypeError``, as for any argument given twice.
+    """
+    def decorate(func):
+        @functools.wraps(func)
+        def wrapper(*args, **kwargs):
+            for old, new in renames.items():
+                if old in kwargs:
+                    if new in kwargs:
+                        raise TypeError(f"{func.__name__}() got both {old!r} and its new name {new!r}")
+                    warnings.warn(f"{func.__name__}({old}=...) is deprecated; use {new}=...", DeprecationWarning,
+                                  stacklevel=2)
+                    kwargs[new] = kwargs.pop(old)
+            return func(*args, **kwargs)
+        return wrapper
+    return decorate

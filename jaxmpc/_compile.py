@@ -48,9 +48,12 @@ EAGER_SECONDS = 0.2
 
 
 def fast_compile_options(backend: str = "cpu", level: int = 0) -> dict:
-    """The XLA options of :func:`jit` for ``backend`` (none but on CPU) and LLVM
+    """Return the XLA options that :func:`jit` asks for on ``backend`` at LLVM ``level``.
+
+    The XLA options of :func:`jit` for ``backend`` (none but on CPU) and LLVM
     optimisation ``level``, as jaxmpc asks for them (:func:`program_options` gives those
-    that this XLA knows)."""
+    that this XLA knows).
+    """
     if backend != "cpu":
         return {}
     # Unoptimised kernels compile in one LLVM module, optimised ones in as many parts as
@@ -61,8 +64,11 @@ def fast_compile_options(backend: str = "cpu", level: int = 0) -> dict:
 
 
 def program_options(backend: str, level: int) -> dict:
-    """:func:`fast_compile_options` less those this XLA has rejected (the ``xla_options``
-    fast path, :func:`jaxmpc._internals.known_compile_options`); none where that is off."""
+    """Return the options of :func:`fast_compile_options` that this XLA accepts.
+
+    :func:`fast_compile_options` less those this XLA has rejected (the ``xla_options``
+    fast path, :func:`jaxmpc._internals.known_compile_options`); none where that is off.
+    """
     options = fast_compile_options(backend, level)
     if not options or not _internals.on("xla_options"):
         return {}
@@ -70,11 +76,14 @@ def program_options(backend: str, level: int) -> dict:
 
 
 def fast_compile_flags() -> str:
-    """:func:`fast_compile_options` at level 0 as XLA_FLAGS (read once, when JAX starts
+    """Return :func:`fast_compile_options` at level 0 as XLA_FLAGS.
+
+    :func:`fast_compile_options` at level 0 as XLA_FLAGS (read once, when JAX starts
     its backend), for a process on a tested JAX release that compiles many small
     programs of its own (the test suite). XLA stops the process at an XLA_FLAGS entry it
     does not know, and no probe can ask it before its backend starts, so the library
-    and its command line never set them."""
+    and its command line never set them.
+    """
     return " ".join(f"--{k}={str(v).lower()}" for k, v in fast_compile_options().items())
 
 
@@ -82,7 +91,9 @@ top_level = _internals.top_level
 
 
 class _FastCompiled:
-    """A jitted function that compiles with :func:`program_options` of the default
+    """A jitted function that compiles with this XLA's program options.
+
+    The options are :func:`program_options` of the default
     backend, chosen at the first call (so that creating one at import starts no backend).
     Called inside another transformation it is a plain ``jax.jit`` (the outermost jit
     compiles the whole program with its own options), or under ``vmap`` the function
@@ -90,7 +101,8 @@ class _FastCompiled:
     (:func:`jaxmpc._linalg.one_problem`). A top-level call tries the fast paths in turn
     (the batch split, the stored program, the NumPy evaluation), each of which may pass
     the call on or fail towards the next (:func:`jaxmpc._internals.guarded`), and the
-    compiled program last."""
+    compiled program last.
+    """
 
     def __init__(self, fun, level, one_problem, split_batch, jit_kwargs):
         functools.update_wrapper(self, fun, updated=())  # name and docs; not fun's __dict__
@@ -151,9 +163,11 @@ class _FastCompiled:
         return stored()
 
     def _with_options(self, use):
-        """``use(jitted)`` for the jitted function with this XLA's options; where its
-        compile fails on an option this XLA rejects, again without it
-        (:func:`jaxmpc._internals.drop_rejected_options`)."""
+        """``use(jitted)`` for the jitted function with this XLA's options.
+
+        Where its compile fails on an option this XLA rejects, again without it
+        (:func:`jaxmpc._internals.drop_rejected_options`).
+        """
         try:
             return use(self._jitted())
         except Exception:
@@ -163,11 +177,14 @@ class _FastCompiled:
             return use(self._jitted())
 
     def _split_call(self, args, kwargs):
-        """The call with its batch split into one part per core, the parts run at once
+        """Split the call's batch into one part per core, run on threads.
+
+        The call with its batch split into one part per core, the parts run at once
         on threads (:mod:`jaxmpc._split`); ``NotImplemented`` (the call goes whole) on
         one core, off CPU, on several devices or processes, for a batch of one, for jit
         options other than static arguments, or for arguments NumPy cannot copy as
-        they are (:func:`jaxmpc._split.plain`)."""
+        they are (:func:`jaxmpc._split.plain`).
+        """
         static_args, static_kwargs, _ = _programs.split_static(self._fun, self._jit_kwargs, args, kwargs)
         chosen = self._split_batch
         split = [i for i in range(len(args)) if i not in static_args and (chosen is True or i in chosen)]
@@ -203,14 +220,17 @@ class _FastCompiled:
         return _split.joined(_split.run_parts(run, dynamics), size)
 
     def _evaluated(self, args, kwargs):
-        """The call evaluated by NumPy from its traced program (:mod:`jaxmpc._eager`)
+        """Evaluate the call by NumPy from its traced program, without compiling it.
+
+        The call evaluated by NumPy from its traced program (:mod:`jaxmpc._eager`)
         without compiling it, while the evaluations of its argument signature (shapes
         and dtypes, static arguments) have taken less than ``EAGER_SECONDS`` in all;
         ``NotImplemented`` after that, or for a program with an operation that has no
         NumPy rule, or one whose evaluation runs past what is left of that budget:
         then it is compiled. The budget counts the NumPy evaluations alone (the trace
         serves the compile too). A design called once answers without XLA's compile;
-        one called in a loop is compiled after a few calls."""
+        one called in a loop is compiled after a few calls.
+        """
         static_args, static_kwargs, dynamic = _programs.split_static(self._fun, self._jit_kwargs, args, kwargs)
         leaves, tree = jax.tree_util.tree_flatten(dynamic)
         try:
@@ -241,8 +261,7 @@ one_problem_programs: list = []
 
 
 def _program_name(fun) -> str:
-    """``module.qualname`` of ``fun``, of a custom derivative's function, or of a partial's
-    function and arguments."""
+    """``module.qualname`` of ``fun``, of a custom derivative's function, or of a partial's function and arguments."""
     if isinstance(fun, functools.partial):
         return f"{_program_name(fun.func)}({', '.join(map(_program_name, fun.args))})"
     inner = getattr(fun, "fun", fun)
@@ -250,15 +269,16 @@ def _program_name(fun) -> str:
 
 
 def _leaf_signature(leaf):
-    """What a jit cache key reads of an argument leaf: shape, dtype (a Python number's
-    type) and weak type."""
+    """Return what a jit cache key reads of an argument leaf: shape, dtype (a Python number's type) and weak type."""
     dtype = getattr(leaf, "dtype", None)
     return np.shape(leaf), type(leaf).__name__ if dtype is None else str(dtype), getattr(leaf, "weak_type", False)
 
 
 def jit(fun=None, /, *, level: int | None = 1, one_problem: bool = False, split_batch: bool | tuple = False,
         **jit_kwargs):
-    """``jax.jit(fun, **jit_kwargs)`` compiled on CPU with :func:`fast_compile_options`
+    """Wrap ``jax.jit`` with per-program XLA options and jaxmpc's fast paths.
+
+    ``jax.jit(fun, **jit_kwargs)`` compiled on CPU with :func:`fast_compile_options`
     at LLVM optimisation ``level``: 1 (the default) shortens the compile of jaxmpc's
     closed loops at the same run speed; 0 shortens it again and runs them several times
     slower (a first answer, a short study, a test); ``None`` is plain
@@ -277,6 +297,26 @@ def jit(fun=None, /, *, level: int | None = 1, one_problem: bool = False, split_
     hand-off, the join) pays only for calls that run much longer than a dispatch (the
     cost is in benchmarks/RESULTS.md). Usable as a decorator, with or without arguments.
 
+    Parameters
+    ----------
+    fun : callable
+        The function to compile.
+    level : int or None
+        LLVM optimisation level (0, 1; None: plain ``jax.jit``).
+    one_problem : bool
+        ``fun`` solves one problem (the fast paths for first answers apply).
+    split_batch : bool or tuple
+        Split a batched call over the cores.
+    **jit_kwargs
+        ``jax.jit``'s options.
+
+    Returns
+    -------
+    callable
+        The compiled function.
+
+    Examples
+    --------
     >>> import jax.numpy as jnp
     >>> double = jit(lambda x: 2 * x)
     >>> int(double(jnp.int32(21)))
@@ -298,10 +338,12 @@ def jit(fun=None, /, *, level: int | None = 1, one_problem: bool = False, split_
 
 
 def stable(factory):
-    """``factory`` memoised, so that equal arguments give the same function object: jit's
-    cache keys a static function argument on its identity, and a fresh partial or lambda
-    per call would compile the program again. Each function made remembers the factory
-    and arguments that made it, which describe it to :mod:`jaxmpc._programs`."""
+    """Memoise ``factory``, so that equal arguments give the same function object.
+
+    Jit's cache keys a static function argument on its identity, and a fresh partial or
+    lambda per call would compile the program again. Each function made remembers the
+    factory and arguments that made it, which describe it to :mod:`jaxmpc._programs`.
+    """
     @functools.lru_cache(maxsize=None)
     @functools.wraps(factory)
     def made(*args, **kwargs):
@@ -325,8 +367,7 @@ def _for_one_problem(fun):
 
 
 def default_cache_dir() -> str:
-    """The per-user persistent cache folder: JAXMPC_CACHE_DIR, else
-    $XDG_CACHE_HOME/jaxmpc/xla (~/.cache/jaxmpc/xla)."""
+    """Return the per-user persistent cache folder: JAXMPC_CACHE_DIR, else $XDG_CACHE_HOME/jaxmpc/xla."""
     if os.environ.get("JAXMPC_CACHE_DIR"):
         return os.environ["JAXMPC_CACHE_DIR"]
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
@@ -335,7 +376,9 @@ def default_cache_dir() -> str:
 
 @contextlib.contextmanager
 def compilation_cache(path: str | os.PathLike | None = None, min_compile_seconds: float = 0.5):
-    """JAX's persistent compilation cache in ``path`` (default :func:`default_cache_dir`)
+    """Keep the programs compiled inside the ``with`` block in JAX's persistent cache.
+
+    JAX's persistent compilation cache in ``path`` (default :func:`default_cache_dir`)
     for the programs compiled inside the ``with`` block, so that a later process loads
     them instead of compiling them again; programs that compile in under
     ``min_compile_seconds`` are not stored. JAX's cache settings are set for the block
@@ -345,6 +388,20 @@ def compilation_cache(path: str | os.PathLike | None = None, min_compile_seconds
     (:mod:`jaxmpc._programs`), so a later process skips tracing and lowering them as
     well. Yields the folder.
 
+    Parameters
+    ----------
+    path : str or os.PathLike, optional
+        The cache folder (default :func:`default_cache_dir`).
+    min_compile_seconds : float
+        Programs that compile faster are not stored.
+
+    Returns
+    -------
+    contextmanager
+        A context manager that yields the folder.
+
+    Examples
+    --------
     >>> import jaxmpc as jm
     >>> with jm.compilation_cache():  # doctest: +SKIP
     ...     results = jm.run_study(...)

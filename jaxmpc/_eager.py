@@ -150,8 +150,10 @@ def _dot_general(eqn, x, y):
 
 
 def _per_matrix(fn, *arrays):
-    """``fn`` on each matrix of the ``arrays`` (leading axes shared), stacked; ``fn``'s
-    result has the shape of the last array's matrices."""
+    """``fn`` on each matrix of the ``arrays`` (leading axes shared), stacked.
+
+    ``fn``'s result has the shape of the last array's matrices.
+    """
     batch = arrays[0].shape[:-2]
     flat = [a.reshape((-1,) + a.shape[-2:]) for a in arrays]
     outs = [fn(*(a[i] for a in flat)) for i in range(flat[0].shape[0])]
@@ -159,8 +161,11 @@ def _per_matrix(fn, *arrays):
 
 
 def _cholesky(eqn, x):
-    """Lower factor (its upper triangle is not read: the caller takes ``tril``), NaN
-    where the matrix is not positive definite, as JAX's CPU lowering."""
+    """Return the lower Cholesky factor, NaN where the matrix is not positive definite.
+
+    Lower factor (its upper triangle is not read: the caller takes ``tril``), NaN
+    where the matrix is not positive definite, as JAX's CPU lowering.
+    """
     def one(a):
         try:
             return np.linalg.cholesky(a)
@@ -174,8 +179,11 @@ def _qr(eqn, x):
 
 
 def _triangular_solve(eqn, a, b):
-    """op(a) x = b (or x op(a) = b) by BLAS ``trsm``, which, like XLA, substitutes
-    through a zero pivot (inf / NaN) where LAPACK's solvers stop."""
+    """Solve a triangular system by BLAS ``trsm``, as XLA does.
+
+    op(a) x = b (or x op(a) = b) by BLAS ``trsm``, which, like XLA, substitutes
+    through a zero pivot (inf / NaN) where LAPACK's solvers stop.
+    """
     p = eqn.params
     trsm = scipy.linalg.get_blas_funcs("trsm", (a, b))
     return _per_matrix(lambda a, b: trsm(1.0, a, b, side=0 if p["left_side"] else 1, lower=p["lower"],
@@ -183,8 +191,11 @@ def _triangular_solve(eqn, a, b):
 
 
 def _per_matrix_outputs(fn, x, shapes):
-    """``fn`` on each matrix of ``x`` (leading axes batched), its outputs stacked, each
-    with the trailing ``shapes`` given (for an empty batch)."""
+    """Apply ``fn`` to each matrix of ``x`` and stack its outputs.
+
+    ``fn`` on each matrix of ``x`` (leading axes batched), its outputs stacked, each
+    with the trailing ``shapes`` given (for an empty batch).
+    """
     batch = x.shape[:-2]
     outs = [fn(a) for a in x.reshape((-1,) + x.shape[-2:])]
     return [np.stack(column).reshape(batch + shape) if outs else np.zeros(batch + shape, x.dtype)
@@ -208,8 +219,7 @@ def _lu(eqn, x):
 
 
 def _svd(eqn, x):
-    """(s, u, vᵀ), or (s,), by LAPACK's ``gesdd``, as JAX's CPU lowering; NaN where it
-    does not converge."""
+    """(s, u, vᵀ), or (s,), by LAPACK's ``gesdd``, as JAX's CPU lowering; NaN where it does not converge."""
     p = eqn.params
     m, n = x.shape[-2:]
     k = min(m, n)
@@ -229,8 +239,11 @@ def _svd(eqn, x):
 
 
 def _linear_solve(eqn, *x):
-    """``custom_linear_solve``: its ``solve`` jaxpr on its constants and the right-hand
-    side (the operands are the matvec, vecmat, solve and transpose-solve constants, then b)."""
+    """Evaluate ``custom_linear_solve`` through its ``solve`` jaxpr.
+
+    ``custom_linear_solve``: its ``solve`` jaxpr on its constants and the right-hand
+    side (the operands are the matvec, vecmat, solve and transpose-solve constants, then b).
+    """
     lengths = eqn.params["const_lengths"]
     start = lengths.matvec + lengths.vecmat
     b = x[start + lengths.solve + lengths.transpose_solve:]
@@ -238,9 +251,12 @@ def _linear_solve(eqn, *x):
 
 
 def _gather(eqn, x, index):
-    """Whole slices along one axis (``np.take``'s layout) or whole rows on the leading
+    """Evaluate the gathers of whole slices or whole rows.
+
+    Whole slices along one axis (``np.take``'s layout) or whole rows on the leading
     axes (the forms :func:`_gather_supported` admits); indices clamped, as CLIP and
-    PROMISE_IN_BOUNDS alike."""
+    PROMISE_IN_BOUNDS alike.
+    """
     axis = _gather_axis(eqn)
     if axis is not None:
         return np.take(x, np.clip(index[..., 0], 0, x.shape[axis] - 1), axis=axis)
@@ -250,8 +266,11 @@ def _gather(eqn, x, index):
 
 
 def _gather_axis(eqn):
-    """The axis of a gather of whole slices along one axis whose output is laid out as
-    ``np.take``'s (the index's batch axes where the axis was), else None."""
+    """Return the axis of a gather laid out as ``np.take``'s, else None.
+
+    The axis of a gather of whole slices along one axis whose output is laid out as
+    ``np.take``'s (the index's batch axes where the axis was), else None.
+    """
     p, (x, index) = eqn.params, (v.aval for v in eqn.invars)
     n = p["dimension_numbers"]
     if (n.operand_batching_dims or index.ndim == 0 or index.shape[-1] != 1 or len(n.collapsed_slice_dims) != 1
@@ -368,8 +387,10 @@ def _cond(eqn, index, *x):
 
 
 def _platform_index(eqn):
-    """The branch of ``lax.platform_dependent`` that CPU lowering takes (NumPy runs on the
-    CPU): the group naming "cpu", else the default (None)."""
+    """Return the branch of ``lax.platform_dependent`` that CPU lowering takes (NumPy runs on the CPU).
+
+    The group naming "cpu", else the default (None).
+    """
     groups = eqn.params["platforms"]
     return np.int32(next((i for i, names in enumerate(groups) if names is not None and "cpu" in names),
                          groups.index(None)))
@@ -460,9 +481,12 @@ _SUPPORTED_FORM = {
 
 
 def unsupported(jaxpr) -> set:
-    """The primitives of ``jaxpr`` (and of the jaxprs inside it) that have no rule, or not
+    """List the primitives of ``jaxpr`` that NumPy cannot evaluate.
+
+    The primitives of ``jaxpr`` (and of the jaxprs inside it) that have no rule, or not
     in a covered form, with the parameters that the rule reads, and real (not complex)
-    values."""
+    values.
+    """
     found = set()
     for eqn in jaxpr.eqns:
         name = eqn.primitive.name
@@ -506,11 +530,14 @@ def _run_closed(closed, args):
 
 
 def evaluate(closed, args, seconds: float = float("inf")):
-    """The outputs of the ``ClosedJaxpr`` ``closed`` on ``args`` (flat, in its input
+    """Evaluate the ``ClosedJaxpr`` ``closed`` on ``args`` by NumPy, or return None.
+
+    The outputs of the ``ClosedJaxpr`` ``closed`` on ``args`` (flat, in its input
     order), computed by NumPy, or None where :func:`supported` says it has an
     operation without a rule, or where its loops run past ``seconds`` (a solver's many
     iterations, which compiled code runs much faster). Floating-point exceptions give
-    inf and NaN silently, as in XLA."""
+    inf and NaN silently, as in XLA.
+    """
     if not supported(closed.jaxpr):
         return None
     args = [np.asarray(x, v.aval.dtype) for x, v in zip(args, closed.jaxpr.invars)]

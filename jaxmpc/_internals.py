@@ -1,5 +1,4 @@
-"""Every JAX internal that jaxmpc reads, each beside its probe, and the switches of the
-fast paths built on them.
+"""Every JAX internal that jaxmpc reads, each beside its probe, and the switches of the fast paths built on them.
 
 jaxmpc computes everything through public ``jax.jit``, ``jax.vmap`` and
 ``jax.custom_batching.custom_vmap``. Five fast paths make its answers come sooner, and
@@ -70,13 +69,17 @@ ENVIRONMENT = "JAXMPC_FAST_PATHS_OFF"
 
 
 class ArgumentError(ValueError):
-    """A ``ValueError`` about the caller's own arguments, raised inside a fast path:
-    :func:`guarded` lets it through (the plain route would not say what is wrong)."""
+    """A ``ValueError`` about the caller's own arguments, raised inside a fast path.
+
+    :func:`guarded` lets it through (the plain route would not say what is wrong).
+    """
 
 
 class FastPathWarning(RuntimeWarning):
-    """A fast path was switched off for the rest of the process (the message says which
-    and why); results are the same, computed through plain ``jax.jit``."""
+    """A fast path was switched off for the rest of the process (the message says which and why).
+
+    Results are the same, computed through plain ``jax.jit``.
+    """
 
 
 _off: dict = {}  # fast path -> why it is off (its probe failed, or it raised)
@@ -85,9 +88,12 @@ _probes: dict = {}
 
 
 def requested_off() -> set:
-    """The fast paths that ``JAXMPC_FAST_PATHS_OFF`` names (read at every call, so a
+    """Return the fast paths that ``JAXMPC_FAST_PATHS_OFF`` names.
+
+    The fast paths that ``JAXMPC_FAST_PATHS_OFF`` names (read at every call, so a
     test or a debugging session may set it at run time); a ``ValueError`` for a name
-    that is none of them."""
+    that is none of them.
+    """
     text = os.environ.get(ENVIRONMENT, "").strip()
     if not text:
         return set()
@@ -101,8 +107,11 @@ def requested_off() -> set:
 
 
 def on(name: str) -> bool:
-    """Whether fast path ``name`` runs: not switched off by the environment, its probe
-    (run at the first question) passed, and it has not raised."""
+    """Whether fast path ``name`` runs.
+
+    Not switched off by the environment, its probe (run at the first question) passed, and
+    it has not raised.
+    """
     if name in requested_off() or name in _off:
         return False
     if name not in _probed:
@@ -128,10 +137,13 @@ def switch_off(name: str, reason: str) -> None:
 
 
 def guarded(name: str, fast, plain):
-    """``fast()`` where fast path ``name`` is on and answers, else ``plain()`` (also where
+    """Call ``fast()`` where fast path ``name`` is on and answers, else ``plain()``.
+
+    ``fast()`` where fast path ``name`` is on and answers, else ``plain()`` (also where
     ``fast()`` gives ``NotImplemented``: the call does not qualify). Where ``fast()``
     raises, ``plain()`` answers; if it does, the fault was the fast path's, which is
-    switched off; if it raises too, that is the call's own error, which propagates."""
+    switched off; if it raises too, that is the call's own error, which propagates.
+    """
     if not on(name):
         return plain()
     try:
@@ -160,9 +172,12 @@ def _probe(name):
 # -- Trace state ------------------------------------------------------------------------
 
 def top_level(args) -> bool:
-    """Whether a call with ``args`` happens outside any JAX transformation (only there may
+    """Tell whether a call with ``args`` happens outside any JAX transformation.
+
+    Whether a call with ``args`` happens outside any JAX transformation (only there may
     a jit carry compiler options or a fast path take over the call): JAX's own test
-    where it has one, else whether no argument is a tracer."""
+    where it has one, else whether no argument is a tracer.
+    """
     clean = getattr(_core, "trace_state_clean", None)
     if clean is not None:
         try:
@@ -173,8 +188,7 @@ def top_level(args) -> bool:
 
 
 def enable_x64(enabled: bool = True):
-    """JAX's scoped 64-bit mode (``jax.enable_x64``; ``jax.experimental.enable_x64`` on
-    releases before it was public)."""
+    """Return JAX's scoped 64-bit mode (``jax.enable_x64``, or its ``jax.experimental`` form)."""
     scoped = getattr(jax, "enable_x64", None)
     if scoped is None:
         from jax import experimental
@@ -185,9 +199,11 @@ def enable_x64(enabled: bool = True):
 # -- vmap_rules: JAX's batch trace --------------------------------------------------------
 
 def vmap_trace(leaves):
-    """The ``vmap`` being traced (JAX's batch trace) when some of ``leaves`` are values it
-    batches, else None: also where the fast path is off, and for ``vmap`` over a named
-    or sharded axis (``spmd_axis_name``, explicit meshes), which the rules do not keep."""
+    """Return the ``vmap`` being traced (JAX's batch trace) when some of ``leaves`` are values it batches, else None.
+
+    Also where the fast path is off, and for ``vmap`` over a named or sharded axis
+    (``spmd_axis_name``, explicit meshes), which the rules do not keep.
+    """
     if not on("vmap_rules"):
         return None
     try:
@@ -207,10 +223,13 @@ def _batch_trace(leaves):
 
 
 def call_rule(trace, rule, args):
-    """``rule(axis_size, in_batched, *args)`` for ``args`` batched by ``trace``
+    """Run a ``vmap`` rule at the level above the batch trace and batch its results again.
+
+    ``rule(axis_size, in_batched, *args)`` for ``args`` batched by ``trace``
     (:func:`vmap_trace`), run at the level above it and its results batched by it again:
     what ``vmap`` does with a ``custom_vmap`` function, less the trace of the function
-    for one member that ``custom_vmap`` makes first (for its use outside ``vmap``)."""
+    for one member that ``custom_vmap`` makes first (for its use outside ``vmap``).
+    """
     leaves, tree = jax.tree_util.tree_flatten(args)
     values, dims = zip(*map(trace.to_batch_info, leaves)) if leaves else ((), ())
     with _core.set_current_trace(trace.parent_trace):
@@ -224,8 +243,11 @@ def call_rule(trace, rule, args):
 
 @_probe("vmap_rules")
 def _probe_vmap_rules():
-    """A rule called at once under ``vmap`` (abstractly, nothing compiled) sees the batch's
-    size and which argument it batches, and its output is batched as it says."""
+    """Check that a rule called at once under ``vmap`` sees the batch and is batched as it says.
+
+    A rule called at once under ``vmap`` (abstractly, nothing compiled) sees the batch's
+    size and which argument it batches, and its output is batched as it says.
+    """
     if _core is None or _batching is None:
         return "this JAX has no jax._src.core or jax._src.interpreters.batching"
     seen = []
@@ -248,8 +270,11 @@ def _probe_vmap_rules():
 # -- stored: trace-affecting settings and scoped cache settings ---------------------------
 
 def trace_settings():
-    """JAX's trace-affecting settings as they are now (its jit cache's trace context), a
-    tuple, or None where this JAX does not have it."""
+    """Return JAX's trace-affecting settings as they are now.
+
+    JAX's trace-affecting settings as they are now (its jit cache's trace context), a
+    tuple, or None where this JAX does not have it.
+    """
     context = getattr(_config, "trace_context", None)
     return None if context is None else tuple(context())
 
@@ -259,8 +284,11 @@ _CACHE_SETTINGS = ("compilation_cache_dir", "persistent_cache_min_compile_time_s
 
 
 def scoped_cache_settings(folder: str, min_compile_seconds: float):
-    """A context manager that sets JAX's persistent cache to ``folder`` for the block
-    alone (JAX's context-manager form of each setting), or None where this JAX has none."""
+    """Return a context manager that points JAX's persistent cache at ``folder``.
+
+    A context manager that sets JAX's persistent cache to ``folder`` for the block
+    alone (JAX's context-manager form of each setting), or None where this JAX has none.
+    """
     states = [getattr(_config, name, None) for name in _CACHE_SETTINGS]
     if not all(callable(state) for state in states):
         return None
@@ -279,11 +307,13 @@ def scoped_cache_settings(folder: str, min_compile_seconds: float):
 
 @functools.lru_cache(maxsize=None)
 def prepare_exported_calls() -> None:
-    """Let a deserialised program call LAPACK: jaxlib binds its LAPACK kernels at the
-    first lowering of a linear-algebra operation, and a process whose first such
-    program is a stored one called them unbound (a segmentation fault, JAX 0.7 to 0.9;
-    later releases bind them when they call an exported program). Lowering a one-by-one
-    Cholesky factor binds them; nothing is compiled."""
+    """Let a deserialised program call LAPACK.
+
+    Jaxlib binds its LAPACK kernels at the first lowering of a linear-algebra operation, and
+    a process whose first such program is a stored one called them unbound (a segmentation
+    fault, JAX 0.7 to 0.9; later releases bind them when they call an exported program).
+    Lowering a one-by-one Cholesky factor binds them; nothing is compiled.
+    """
     import jax.numpy as jnp
 
     jax.jit(jnp.linalg.cholesky).lower(np.eye(1, dtype=np.float32))
@@ -316,17 +346,22 @@ _known_options: dict = {}  # (backend, option names) -> the names this XLA accep
 
 
 def known_compile_options(backend: str, options: dict) -> dict:
-    """``options`` less those that :func:`drop_rejected_options` found this backend's XLA
-    to reject (all of them until a compile with them has failed)."""
+    """Return ``options`` less those that this backend's XLA rejected.
+
+    ``options`` less those that :func:`drop_rejected_options` found this backend's XLA
+    to reject (all of them until a compile with them has failed).
+    """
     known = _known_options.get((backend, tuple(sorted(options))))
     return dict(options) if known is None else {name: options[name] for name in known}
 
 
 def drop_rejected_options(backend: str, options: dict) -> bool:
-    """After a compile with ``options`` failed: find those this XLA rejects by compiling a
-    trivial program with each (once per backend and set of names), warn naming them and
-    leave them out of :func:`known_compile_options` from now on. Whether any was
-    rejected (if none, the failure was not the options')."""
+    """After a compile with ``options`` failed.
+
+    Find those this XLA rejects by compiling a trivial program with each (once per backend
+    and set of names), warn naming them and leave them out of :func:`known_compile_options`
+    from now on. Whether any was rejected (if none, the failure was not the options').
+    """
     key = (backend, tuple(sorted(options)))
     if key in _known_options:
         return False
@@ -369,8 +404,7 @@ def jaxpr_types():
 
 
 def sub_jaxprs(params: dict) -> list:
-    """The jaxprs held in an equation's parameters (a call's, a loop's bodies, a cond's
-    branches), each as a ``Jaxpr``."""
+    """Return the jaxprs held in an equation's parameters (a call's, a loop's bodies, a cond's branches)."""
     _, Jaxpr, ClosedJaxpr = jaxpr_types()
     found = []
     for value in params.values():
@@ -384,9 +418,12 @@ def sub_jaxprs(params: dict) -> list:
 
 @_probe("eager")
 def _probe_eager():
-    """A small program with a call, a loop, a scan, a branch, a custom derivative, a
+    """Check that NumPy evaluates a small traced program as JAX computes it.
+
+    A small program with a call, a loop, a scan, a branch, a custom derivative, a
     gather and a scatter, traced (nothing compiled) and evaluated by NumPy, gives what
-    NumPy computes directly."""
+    NumPy computes directly.
+    """
     from . import _eager
 
     jaxpr_types()

@@ -28,10 +28,13 @@ _ONE_PROBLEM = contextvars.ContextVar("jaxmpc_one_problem", default=False)
 
 @contextlib.contextmanager
 def one_problem():
-    """Trace what runs inside for one problem: :func:`mm` as one ``dot``, :func:`solve`
-    by LAPACK's QR, :func:`spd_inverse` by its Cholesky factor. Only for programs that
-    are not ``vmap``-ed over many members (there the batched forms are faster, and
-    LAPACK calls nested in loops under ``vmap`` can deadlock: :func:`spd_inverse`)."""
+    """Trace what runs inside for one problem.
+
+    :func:`mm` as one ``dot``, :func:`solve` by LAPACK's QR, :func:`spd_inverse` by its
+    Cholesky factor. Only for programs that are not ``vmap``-ed over many members (there the
+    batched forms are faster, and LAPACK calls nested in loops under ``vmap`` can deadlock:
+    :func:`spd_inverse`).
+    """
     token = _ONE_PROBLEM.set(True)
     try:
         yield
@@ -45,33 +48,39 @@ def tracing_one_problem() -> bool:
 
 
 def materialize(x):
-    """x, computed once. XLA's CPU fusion inlines elementwise producers into each
-    consumer and recomputes them per element, so a product of small matrices written
-    elementwise (:func:`mm`) and nested in another costs n times its flops. Writing a
-    row of x back into x, an in-place dynamic-update-slice, ends the fusion at no cost
-    (a reduction would do it with one)."""
+    """x, computed once.
+
+    XLA's CPU fusion inlines elementwise producers into each consumer and recomputes them
+    per element, so a product of small matrices written elementwise (:func:`mm`) and nested
+    in another costs n times its flops. Writing a row of x back into x, an in-place
+    dynamic-update-slice, ends the fusion at no cost (a reduction would do it with one).
+    """
     return x.at[0].set(x[0])
 
 
 def mv(M, v):
-    """M v at full precision (no TF32 on GPUs), written v Mᵀ. Under ``vmap`` over v
-    XLA then forms a batch × rows product, where M @ v gives rows × batch and
-    transposes it back to the batch-major layout of the other operands. With M
-    batched too it is a batched ``dot``, faster on CPU for the QP's per-member
-    mat-vecs than an elementwise product and row sums. (Products of two matrices are
-    another matter: :func:`mm`.) One ``dot_general`` contracting v's last axis with
-    M's columns, which traces no transpose of M."""
+    """M v at full precision (no TF32 on GPUs), written v Mᵀ.
+
+    Under ``vmap`` over v XLA then forms a batch × rows product, where M @ v gives rows ×
+    batch and transposes it back to the batch-major layout of the other operands. With M
+    batched too it is a batched ``dot``, faster on CPU for the QP's per-member mat-vecs than
+    an elementwise product and row sums. (Products of two matrices are another matter:
+    :func:`mm`.) One ``dot_general`` contracting v's last axis with M's columns, which
+    traces no transpose of M.
+    """
     dtype = jnp.result_type(M, v)
     return lax.dot_general(jnp.asarray(v, dtype), jnp.asarray(M, dtype), (((jnp.ndim(v) - 1,), (1,)), ((), ())),
                            precision=HIGHEST)
 
 
 def affine(fn, *args):
-    """``fn(*args)`` for ``fn`` affine in its array arguments, as one product:
-    fn(0) + J a, with a the arguments stacked and J = ∂fn/∂a (exact, fn being affine).
-    fn(0) and J depend only on what ``fn`` closes over, so under ``vmap`` over the
-    arguments they are formed once, and a batch of evaluations is one batch × |a| by
-    |a| × |fn| product (:func:`mv`) in place of fn's own chain of products."""
+    """``fn(*args)`` for ``fn`` affine in its array arguments, as one product.
+
+    fn(0) + J a, with a the arguments stacked and J = ∂fn/∂a (exact, fn being affine). fn(0)
+    and J depend only on what ``fn`` closes over, so under ``vmap`` over the arguments they
+    are formed once, and a batch of evaluations is one batch × |a| by |a| × |fn| product
+    (:func:`mv`) in place of fn's own chain of products.
+    """
     a, unravel_args = ravel_pytree(args)
     zero = jnp.zeros(a.shape, a.dtype)
     flat = lambda v: ravel_pytree(fn(*unravel_args(v)))[0]  # noqa: E731
@@ -148,10 +157,11 @@ def fro(x):
 
 
 def rows(a, index):
-    """``a[index]`` on the first axis, for indices (of any shape) known to be in range:
-    one gather, which clamps. Plain indexing also wraps negative indices, and under
-    ``vmap`` the operations for that, which are traced, lowered and compiled, outnumber
-    the gather."""
+    """``a[index]`` on the first axis, for indices (of any shape) known to be in range: one gather, which clamps.
+
+    Plain indexing also wraps negative indices, and under ``vmap`` the operations for that,
+    which are traced, lowered and compiled, outnumber the gather.
+    """
     index = jnp.asarray(index)
     numbers = lax.GatherDimensionNumbers(offset_dims=tuple(range(index.ndim, index.ndim + a.ndim - 1)),
                                          collapsed_slice_dims=(0,), start_index_map=(0,))
@@ -159,9 +169,12 @@ def rows(a, index):
 
 
 def put_rows(a, index, values, add=False):
-    """``a.at[index].set(values, mode="drop")`` on the first axis (``.add`` with
+    """Set rows of ``a`` at non-negative indices by one scatter, dropping those past the end.
+
+    ``a.at[index].set(values, mode="drop")`` on the first axis (``.add`` with
     ``add``), for non-negative indices (of any shape; rows past the end are dropped):
-    one scatter, without the negative-index wrap of ``.at``."""
+    one scatter, without the negative-index wrap of ``.at``.
+    """
     index = jnp.asarray(index)
     values = jnp.broadcast_to(jnp.asarray(values, a.dtype), index.shape + a.shape[1:])
     numbers = lax.ScatterDimensionNumbers(update_window_dims=tuple(range(index.ndim, index.ndim + a.ndim - 1)),
@@ -171,7 +184,7 @@ def put_rows(a, index, values, add=False):
 
 
 def inf_norm(v):
-    """max |v_i|, 0 for an empty v."""
+    """Max |v_i|, 0 for an empty v."""
     return jnp.max(jnp.abs(v), initial=0.0)
 
 
@@ -208,12 +221,15 @@ EXPM_MAX_SQUARINGS = 16  # as jax.scipy.linalg.expm: a larger 1-norm than θ13 �
 
 
 def expm(M):
-    """exp(M) by scaling and squaring with the [13/13] Padé approximant (Higham, 2005,
+    """Compute exp(M) by scaling and squaring with the [13/13] Padé approximant.
+
+    exp(M) by scaling and squaring with the [13/13] Padé approximant (Higham, 2005,
     Algorithm 2.3 at its largest degree): A = M / 2^s with ‖A‖₁ ≤ θ13, exp(A) ≈ (V − U)⁻¹(V + U),
     then s squarings. The lower degrees that scipy and JAX take for small norms only save
     products; one branch for every norm is a much shorter program to trace and compile.
     The squarings are a loop of fixed length (so reverse-mode differentiation works);
-    NaN where s would exceed ``EXPM_MAX_SQUARINGS``."""
+    NaN where s would exceed ``EXPM_MAX_SQUARINGS``.
+    """
     b = _PADE13
     norm = jnp.max(jnp.sum(jnp.abs(M), axis=0))
     s = jnp.maximum(jnp.ceil(jnp.log2(jnp.maximum(norm, jnp.finfo(M.dtype).tiny) / _THETA13)), 0.0)
@@ -300,8 +316,10 @@ def spd_inverse(K):
 
 
 def jacobi_spd_inverse(K):
-    """K⁻¹ for a symmetric positive-definite K as D (D K D)⁻¹ D, D = diag(K)^(−½): the
-    Jacobi scaling puts ones on the diagonal that :func:`spd_inverse` eliminates."""
+    """K⁻¹ for a symmetric positive-definite K as D (D K D)⁻¹ D, D = diag(K)^(−½).
+
+    The Jacobi scaling puts ones on the diagonal that :func:`spd_inverse` eliminates.
+    """
     d = 1.0 / jnp.sqrt(jnp.diagonal(K))
     return d[:, None] * spd_inverse(d[:, None] * K * d[None, :]) * d[None, :]
 

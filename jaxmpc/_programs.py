@@ -49,8 +49,11 @@ SIMPLE = (type(None), bool, int, float, complex, str, bytes)
 
 
 def describe(value):
-    """A description of a static argument or function that is the same in every process
-    exactly when the value is, or None where there is none (then nothing is stored)."""
+    """Describe a static argument or function the same way in every process.
+
+    A description of a static argument or function that is the same in every process
+    exactly when the value is, or None where there is none (then nothing is stored).
+    """
     if isinstance(value, enum.Enum):
         return (type(value).__module__, type(value).__qualname__, value.name)
     if isinstance(value, SIMPLE) or isinstance(value, (np.dtype, np.generic)):
@@ -85,8 +88,10 @@ def _source_digest() -> str:
 
 
 def _constants():
-    """jaxmpc's module-level constants (upper-case names) as they are now: a test or a
-    user may change one at run time, and the programs with it."""
+    """Jaxmpc's module-level constants (upper-case names) as they are now.
+
+    A test or a user may change one at run time, and the programs with it.
+    """
     found = []
     for name, module in sorted((n, m) for n, m in sys.modules.items() if n.startswith("jaxmpc") and m is not None):
         for attr, value in sorted(vars(module).items()):
@@ -97,13 +102,16 @@ def _constants():
 
 
 def _settings(context):
-    """JAX's trace-affecting settings (its jit cache's trace context); an entry with no
-    stable description (the axis environment, empty at top level) by its type."""
+    """JAX's trace-affecting settings (its jit cache's trace context).
+
+    An entry with no stable description (the axis environment, empty at top level) by its
+    type.
+    """
     return tuple(describe(v) or type(v).__qualname__ for v in context)
 
 
 def _key(fun, static, leaves, in_tree, options):
-    """The stored program's file name, or None where the call does not qualify."""
+    """Return the stored program's file name, or None where the call does not qualify."""
     settings = _internals.trace_settings()
     described = describe((fun, static))
     if described is None or settings is None or jax.process_count() != 1 or len(jax.devices()) != 1:
@@ -120,9 +128,12 @@ def _key(fun, static, leaves, in_tree, options):
 
 
 def split_static(fun, jit_kwargs: dict, args: tuple, kwargs: dict):
-    """(static positional arguments by position, static keyword arguments, the dynamic
+    """Split a call of ``jax.jit(fun, **jit_kwargs)`` into its static and dynamic arguments.
+
+    (static positional arguments by position, static keyword arguments, the dynamic
     (args, kwargs)) of a call of ``jax.jit(fun, **jit_kwargs)``: ``static_argnums``, and
-    ``static_argnames`` whether given by keyword or by position, as ``jax.jit`` reads them."""
+    ``static_argnames`` whether given by keyword or by position, as ``jax.jit`` reads them.
+    """
     names, nums = jit_kwargs.get("static_argnames", ()), jit_kwargs.get("static_argnums", ())
     names = (names,) if isinstance(names, str) else tuple(names)
     nums = {nums} if isinstance(nums, int) else set(nums)
@@ -140,10 +151,13 @@ def split_static(fun, jit_kwargs: dict, args: tuple, kwargs: dict):
 
 
 def stored_call(fun, jit_kwargs: dict, options: dict, args: tuple, kwargs: dict):
-    """``fun(*args, **kwargs)`` through its stored program (exported first if there is
+    """Call ``fun`` through its stored program, exporting it first if there is none.
+
+    ``fun(*args, **kwargs)`` through its stored program (exported first if there is
     none yet), or ``NotImplemented`` where the call does not qualify (no folder set, an
     undescribable function or static argument, several devices or processes, or a
-    program that ``jax.export`` cannot hold)."""
+    program that ``jax.export`` cannot hold).
+    """
     program = stored_program(fun, jit_kwargs, options, args, kwargs)
     if program is NotImplemented:
         return NotImplemented
@@ -152,8 +166,11 @@ def stored_call(fun, jit_kwargs: dict, options: dict, args: tuple, kwargs: dict)
 
 
 def stored_program(fun, jit_kwargs: dict, options: dict, args: tuple, kwargs: dict):
-    """(the jitted stored program, its output tree, the call's dynamic leaves it takes)
-    for :func:`stored_call`, or ``NotImplemented`` where the call does not qualify."""
+    """Return the stored program, its output tree and the leaves it takes.
+
+    (the jitted stored program, its output tree, the call's dynamic leaves it takes)
+    for :func:`stored_call`, or ``NotImplemented`` where the call does not qualify.
+    """
     folder = FOLDER.get()
     if folder is None or set(jit_kwargs) - {"static_argnames", "static_argnums"}:
         return NotImplemented
@@ -177,11 +194,14 @@ def stored_program(fun, jit_kwargs: dict, options: dict, args: tuple, kwargs: di
 
 
 def stored_shape(fun, args, evaluate):
-    """``evaluate()``, the abstract result of ``fun`` on ``args`` (a pytree of
+    """Return the abstract result of ``fun`` on ``args``, kept beside the stored programs.
+
+    ``evaluate()``, the abstract result of ``fun`` on ``args`` (a pytree of
     ``jax.ShapeDtypeStruct``, from ``jax.eval_shape``), kept beside the stored programs
     under the key a program of ``fun`` on ``args`` would have, so that a later process
     reads it instead of tracing ``fun`` (a study's check of its controllers). Outside
-    :func:`jaxmpc.compilation_cache`, or where the call does not qualify, it evaluates."""
+    :func:`jaxmpc.compilation_cache`, or where the call does not qualify, it evaluates.
+    """
     key = _internals.guarded("stored", lambda: _shape_key(fun, args), lambda: None)
     if key is None:
         return evaluate()
@@ -227,8 +247,11 @@ _FORMAT = 1
 
 
 def _write(path: str, header: dict, blob: bytes = b"") -> None:
-    """``header`` (with the format, JAX's version and the blob's digest) and ``blob`` at
-    ``path``, written whole or not at all (a folder that cannot be written stores nothing)."""
+    """Write ``header`` and ``blob`` at ``path``, whole or not at all.
+
+    ``header`` (with the format, JAX's version and the blob's digest) and ``blob`` at
+    ``path``, written whole or not at all (a folder that cannot be written stores nothing).
+    """
     header = dict(header, format=_FORMAT, jax=jax.__version__, sha256=hashlib.sha256(blob).hexdigest())
     text = json.dumps(header).encode()
     try:
@@ -241,9 +264,12 @@ def _write(path: str, header: dict, blob: bytes = b"") -> None:
 
 
 def _read(path: str, key: str):
-    """(header, blob) of the file at ``path`` where it is one that :func:`_write` wrote for
+    """Read the header and blob at ``path`` where :func:`_write` wrote them for ``key``.
+
+    (header, blob) of the file at ``path`` where it is one that :func:`_write` wrote for
     ``key`` with this format and JAX, whole and unaltered; None otherwise (no file, a
-    foreign or truncated one, another version)."""
+    foreign or truncated one, another version).
+    """
     try:
         with open(path, "rb") as file:
             data = file.read()
@@ -265,8 +291,11 @@ class _Leaf:
 
 
 def _tree_to_json(tree):
-    """A JSON description of the pytree structure ``tree``, or None where it holds a node
-    :func:`_tree_from_json` does not rebuild (then nothing is stored)."""
+    """Describe the pytree structure ``tree`` as JSON, or return None.
+
+    A JSON description of the pytree structure ``tree``, or None where it holds a node
+    :func:`_tree_from_json` does not rebuild (then nothing is stored).
+    """
     def walk(node):
         if isinstance(node, _Leaf):
             return "*"
@@ -289,8 +318,7 @@ def _tree_to_json(tree):
 
 
 def _tree_from_json(described):
-    """The pytree structure that :func:`_tree_to_json` described; a ``ValueError`` for a
-    description of anything else."""
+    """Rebuild the pytree structure that :func:`_tree_to_json` described; a ``ValueError`` for anything else."""
     def build(node):
         if node == "*":
             return _Leaf()
@@ -314,8 +342,11 @@ def _tree_from_json(described):
 
 
 def _jaxmpc_class(module: str, qualname: str):
-    """The named-tuple class ``module.qualname`` of one of jaxmpc's imported modules, or
-    None (nothing is imported: a stored file names classes, it cannot load code)."""
+    """Look up one of jaxmpc's named-tuple classes by module and name.
+
+    The named-tuple class ``module.qualname`` of one of jaxmpc's imported modules, or
+    None (nothing is imported: a stored file names classes, it cannot load code).
+    """
     if not isinstance(module, str) or not isinstance(qualname, str) or module.split(".")[0] != "jaxmpc":
         return None
     found = sys.modules.get(module)
@@ -329,10 +360,11 @@ def _callable(exported, options):
 
 
 def _load(path, options, key, leaves):
-    """The stored program at ``path`` for ``key``, taking ``leaves`` (its jitted call and
-    output tree); None where there is none or it is not one this process wrote for the
-    call (another JAX, a partial or foreign file); ``False`` where an earlier process
-    could not export it."""
+    """Return the stored program at ``path`` for ``key``, taking ``leaves`` (its jitted call and output tree).
+
+    None where there is none or it is not one this process wrote for the call (another JAX,
+    a partial or foreign file); ``False`` where an earlier process could not export it.
+    """
     if os.path.exists(path + ".unexportable"):
         return False
     stored = _read(path, key)
@@ -353,10 +385,12 @@ def _load(path, options, key, leaves):
 
 
 def _export(fun, static_args, static_kwargs, in_tree, leaves, path, options, key):
-    """Export the call, store it at ``path`` and return it; where ``jax.export`` cannot
-    hold the program, mark it so (later processes then compile it as usual) and return
-    None. A program whose serialisation or output tree cannot be stored still serves
-    this process."""
+    """Export the call, store it at ``path`` and return it.
+
+    Where ``jax.export`` cannot hold the program, mark it so (later processes then compile
+    it as usual) and return None. A program whose serialisation or output tree cannot be
+    stored still serves this process.
+    """
     out_tree = []
 
     def flat(*leaves):

@@ -30,8 +30,11 @@ _pool: list = []  # the thread pool, made at the first split call
 
 
 def cores() -> int:
-    """The CPU cores this process may run on: its affinity, capped by its cgroup's CPU
-    quota (a container's ``--cpus``, which the affinity does not show)."""
+    """Return the CPU cores this process may run on.
+
+    Its affinity, capped by its cgroup's CPU quota (a container's ``--cpus``, which the
+    affinity does not show).
+    """
     try:
         count = len(os.sched_getaffinity(0))
     except AttributeError:  # no affinity on this platform
@@ -42,8 +45,11 @@ def cores() -> int:
 
 @functools.lru_cache(maxsize=None)
 def cgroup_cpus(root: str = "/sys/fs/cgroup") -> int | None:
-    """The CPUs that the cgroup's quota allows, rounded up (cgroup v2's ``cpu.max``, else
-    v1's ``cpu.cfs_quota_us`` over ``cpu.cfs_period_us``), or None without a quota."""
+    """Return the CPUs that the cgroup's quota allows, or None without a quota.
+
+    The CPUs that the cgroup's quota allows, rounded up (cgroup v2's ``cpu.max``, else
+    v1's ``cpu.cfs_quota_us`` over ``cpu.cfs_period_us``), or None without a quota.
+    """
     folder = pathlib.Path(root)
     try:
         quota, period = (folder / "cpu.max").read_text().split()[:2]
@@ -58,9 +64,12 @@ def cgroup_cpus(root: str = "/sys/fs/cgroup") -> int | None:
 
 
 def batch_size(named_arguments) -> int | None:
-    """The common length of axis 0 of every array in ``named_arguments`` ((name, pytree)
+    """Return the common batch length of the named arguments' arrays.
+
+    The common length of axis 0 of every array in ``named_arguments`` ((name, pytree)
     pairs), or None where they hold no array; a ``ValueError`` naming the argument where
-    one has no batch axis or another length."""
+    one has no batch axis or another length.
+    """
     size = None
     for name, tree in named_arguments:
         for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
@@ -78,9 +87,11 @@ def batch_size(named_arguments) -> int | None:
 
 
 def plain(tree) -> bool:
-    """Whether every leaf of ``tree`` is an array that NumPy reads as JAX does: not a
-    weakly typed JAX array (whose type promotion a NumPy copy would change) and not a
-    typed PRNG key."""
+    """Whether every leaf of ``tree`` is an array that NumPy reads as JAX does.
+
+    Not a weakly typed JAX array (whose type promotion a NumPy copy would change) and not a
+    typed PRNG key.
+    """
     for leaf in jax.tree_util.tree_leaves(tree):
         if isinstance(leaf, jax.Array) and (jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.extended) or leaf.weak_type):
             return False
@@ -88,15 +99,17 @@ def plain(tree) -> bool:
 
 
 def part_indices(size: int, parts: int) -> list[np.ndarray]:
-    """The members of each of ``parts`` equal parts of a batch of ``size``; the last is
-    filled by wrapping around to the first members."""
+    """Return the members of each of ``parts`` equal parts of a batch.
+
+    The members of each of ``parts`` equal parts of a batch of ``size``; the last is
+    filled by wrapping around to the first members.
+    """
     per = -(-size // parts)
     return [np.arange(j * per, (j + 1) * per) % size for j in range(-(-size // per))]
 
 
 def take(tree, members: np.ndarray):
-    """``tree``'s arrays at ``members`` of axis 0, by NumPy (a ``jax.numpy`` slice would
-    compile a program per shape)."""
+    """Take ``tree``'s arrays at ``members`` of axis 0, by NumPy (a ``jax.numpy`` slice compiles per shape)."""
     return jax.tree_util.tree_map(lambda leaf: np.asarray(leaf)[members], tree)
 
 
@@ -108,8 +121,10 @@ def run_parts(call, parts: list) -> list:
 
 
 def joined(outputs: list, size: int):
-    """The parts' outputs joined along axis 0 and cut to the batch's ``size``, as
-    arrays on the default device; a ``ValueError`` where an output has no batch axis."""
+    """Return the parts' outputs joined along axis 0 and cut to the batch's ``size``, as arrays on the default device.
+
+    A ``ValueError`` where an output has no batch axis.
+    """
     per = -(-size // len(outputs))
 
     def join(*leaves):

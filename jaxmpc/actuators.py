@@ -1,8 +1,10 @@
-"""Controllers as a study runs them: the :class:`Controller` record (its ``step``,
-``init`` and ``params``, and how many tunings the params stack), its makers for
-jaxmpc's designs (:func:`lqg_controller`, :func:`mpc_controller`), and
-:func:`saturated`, the actuator that clips what any controller commands to the u and Δu
-bounds, as a physical one would."""
+"""Controllers as a study runs them.
+
+The :class:`Controller` record (its ``step``, ``init`` and ``params``, and how many tunings
+the params stack), its makers for jaxmpc's designs (:func:`lqg_controller`,
+:func:`mpc_controller`), and :func:`saturated`, the actuator that clips what any controller
+commands to the u and Δu bounds, as a physical one would.
+"""
 
 from __future__ import annotations
 
@@ -26,11 +28,29 @@ __all__ = ["Actuator", "Controller", "OBSERVERS", "QP_METHODS", "design_params",
 
 
 class Controller(NamedTuple):
-    """A controller for a study: ``step(params, state, y, r) -> (u, state, info)``,
-    ``init(params) -> state``, its ``params``, the number of tunings stacked on a
-    leading axis of ``params`` (0 for a single design), ``preview`` (P > 0: ``r`` is
-    the (P, r) array of the setpoints ahead, :func:`~jaxmpc.closed_loop`'s ``preview``)
-    and ``measured`` (the step takes the disturbances, ``d=d(k)``: feedforward)."""
+    """A controller for a study.
+
+    ``step(params, state, y, r) -> (u, state, info)``, ``init(params) -> state``, its
+    ``params``, the number of tunings stacked on a leading axis of ``params`` (0 for a
+    single design), ``preview`` (P > 0: ``r`` is the (P, r) array of the setpoints ahead,
+    :func:`~jaxmpc.closed_loop`'s ``preview``) and ``measured`` (the step takes the
+    disturbances, ``d=d(k)``: feedforward).
+
+    Attributes
+    ----------
+    step : callable
+        ``step(params, state, y, r) -> (u, state, info)``.
+    init : callable
+        ``init(params) -> state``.
+    params : pytree
+        The design(s).
+    tunings : int
+        Designs stacked on a leading axis (0: one design).
+    preview : int
+        Setpoints ahead the step takes (0: none).
+    measured : bool
+        Whether the step takes the disturbances.
+    """
 
     step: Callable
     init: Callable
@@ -41,9 +61,24 @@ class Controller(NamedTuple):
 
 
 def lqg_controller(params, tunings: int = 0) -> Controller:
-    """The innovation-bias LQG of :func:`~jaxmpc.lqg_design` (params stacked over
+    """Wrap an LQG design as a study's controller.
+
+    The innovation-bias LQG of :func:`~jaxmpc.lqg_design` (params stacked over
     ``tunings`` designs if nonzero, e.g. from ``jax.vmap(lqg_design)``); a design with
-    feedforward measures the study's disturbances."""
+    feedforward measures the study's disturbances.
+
+    Parameters
+    ----------
+    params : LQGParams
+        The design, or designs stacked on a leading axis.
+    tunings : int
+        The number of stacked designs (0: one).
+
+    Returns
+    -------
+    Controller
+        The study's controller.
+    """
     return Controller(lqg_step, lqg_init, params, tunings, 0, params.Gamma_m is not None)
 
 
@@ -51,7 +86,9 @@ QP_METHODS = ("auto", *METHODS)
 
 
 def mpc_controller(params, tunings: int = 0, qp_method: str = "auto", *, preview: bool = False) -> Controller:
-    """The conventional MPC of :func:`~jaxmpc.mpc_design` or the state-space MPC of
+    """Wrap a conventional or state-space MPC design as a study's controller.
+
+    The conventional MPC of :func:`~jaxmpc.mpc_design` or the state-space MPC of
     :func:`~jaxmpc.state_space_mpc_design` (params stacked over ``tunings`` designs if
     nonzero). ``qp_method`` is :func:`~jaxmpc.qp_solve`'s ``method``, decided here:
     "auto" is "dual" (the dual active-set method alone, a far smaller program) when
@@ -61,7 +98,24 @@ def mpc_controller(params, tunings: int = 0, qp_method: str = "auto", *, preview
     H ⪰ 2 Λᵀ W_Δu Λ with Λ invertible, eq. 183): the objective then compiles without
     the interior point and ADMM, in far less time. ``preview=True`` gives the
     conventional MPC the setpoints ahead over its horizon instead of r(k) alone
-    (:func:`~jaxmpc.mpc_step`)."""
+    (:func:`~jaxmpc.mpc_step`).
+
+    Parameters
+    ----------
+    params : MPCParams or StateSpaceMPCParams
+        The design, or designs stacked on a leading axis.
+    tunings : int
+        The number of stacked designs (0: one).
+    qp_method : str
+        :func:`~jaxmpc.qp_solve`'s ``method``.
+    preview : bool
+        Give the step the setpoints ahead.
+
+    Returns
+    -------
+    Controller
+        The study's controller.
+    """
     if qp_method not in QP_METHODS:
         raise ValueError(f"qp_method must be one of {QP_METHODS}, got {qp_method!r}")
     if qp_method == "auto":
@@ -78,22 +132,23 @@ def mpc_controller(params, tunings: int = 0, qp_method: str = "auto", *, preview
 
 @stable
 def _with_qp_method(step, qp_method):
-    """``step`` with its QP method fixed; one function per pair, so that the study's
-    compiled chunks are found again (the step is a static argument)."""
+    """``step`` with its QP method fixed.
+
+    One function per pair, so that the study's compiled chunks are found again (the step is
+    a static argument).
+    """
     return functools.partial(step, qp_method=qp_method)
 
 
 def design_params(params):
-    """A controller's design: its params, or the design inside a wrapped controller's
-    tuple (e.g. :func:`saturated`'s)."""
+    """Return a controller's design: its params, or the design inside a wrapped controller's tuple."""
     while isinstance(params, tuple) and not hasattr(params, "status") and params:
         params = params[0]
     return params
 
 
 def design_status(params):
-    """The design status codes of a controller's params (:func:`design_params`), or None
-    where there is none."""
+    """Return the design status codes of a controller's params (:func:`design_params`), or None where there is none."""
     status = getattr(design_params(params), "status", None)
     return None if status is None else np.asarray(status)
 
@@ -102,8 +157,10 @@ OBSERVERS = ("applied", "commanded")
 
 
 class Actuator(NamedTuple):
-    """The limits of :func:`saturated`'s actuator: input bounds and move bounds (the
-    moves' (−inf, inf) where none are given)."""
+    """The limits of :func:`saturated`'s actuator.
+
+    Input bounds and move bounds (the moves' (−inf, inf) where none are given).
+    """
 
     low: jax.Array
     high: jax.Array
@@ -112,9 +169,11 @@ class Actuator(NamedTuple):
 
 
 def _saturated_step(params, state, y, r, *, step, observer, **signals):
-    """u(k) = clip(u_c(k), u(k−1) + Δu_low, u(k−1) + Δu_high), then clipped to the input
-    bounds; with observer "applied" the controller's prediction x̂(k+1|k), formed with
-    its command u_c, is moved to the applied u: + Γ (u − u_c) (eq. 45 is linear in u)."""
+    """u(k) = clip(u_c(k), u(k−1) + Δu_low, u(k−1) + Δu_high), then clipped to the input bounds.
+
+    With observer "applied" the controller's prediction x̂(k+1|k), formed with its command
+    u_c, is moved to the applied u: + Γ (u − u_c) (eq. 45 is linear in u).
+    """
     inner, actuator = params
     inner_state, u_prev = state
     u_command, inner_state, info = step(inner, inner_state, y, r, **signals)
@@ -131,8 +190,9 @@ def _saturating(step, observer):
 
 
 def saturated(controller: Controller, u_bounds, du_bounds=None, *, observer: str = "applied") -> Controller:
-    """``controller`` behind an actuator that clips its inputs as a physical one would:
-    each move to ``du_bounds`` (if given) from the input applied before (zero before the
+    """Put ``controller`` behind an actuator that clips its inputs as a physical one would.
+
+    It clips each move to ``du_bounds`` (if given) from the input applied before (zero before the
     run, as the MPC's u(−1)), then the input to ``u_bounds``.
 
     ``observer="applied"`` (the default) feeds the applied input to the controller's
@@ -141,7 +201,24 @@ def saturated(controller: Controller, u_bounds, du_bounds=None, *, observer: str
     params carry Γ and whose state carries x̂ (the LQG and MPC of jaxmpc).
     ``observer="commanded"`` keeps the estimate on the commanded input, so an
     unconstrained design winds up (what a study of saturation without anti-windup
-    shows)."""
+    shows).
+
+    Parameters
+    ----------
+    controller : Controller
+        The controller to wrap.
+    u_bounds : tuple of array_like
+        (low, high) of the inputs.
+    du_bounds : tuple of array_like, optional
+        (low, high) of the moves.
+    observer : {"applied", "commanded"}
+        Which input the controller's estimator is fed.
+
+    Returns
+    -------
+    Controller
+        The wrapped controller.
+    """
     if observer not in OBSERVERS:
         raise ValueError(f"observer must be one of {OBSERVERS}, got {observer!r}")
     one = (lambda p: jax.tree_util.tree_map(lambda a: a[0], p)) if controller.tunings else (lambda p: p)
@@ -172,7 +249,7 @@ def saturated(controller: Controller, u_bounds, du_bounds=None, *, observer: str
 
 @stable
 def _init_inner(init):
-    """The wrapped controller's state, and the input applied before the run (zero)."""
+    """Return the wrapped controller's state, and the input applied before the run (zero)."""
     def init_with_input(params):
         inner, actuator = params
         return init(inner), jnp.zeros_like(actuator.low)

@@ -1,8 +1,9 @@
-"""A designed controller's review, as MATLAB's ``review`` gives one: is the nominal loop
-stable, is the estimator, how well conditioned is the QP, can the targets be formed, do
-the hard bounds hold at rest, what the design status means, and where the tuning leaves
-the ranges the notes suggest (§4.2.1: p close to the open-loop settling time, q between
-1 and 5, α and γ between 0.8 and 0.99), as notes to read rather than errors.
+"""A designed controller's review, as MATLAB's ``review`` gives one.
+
+Is the nominal loop stable, is the estimator, how well conditioned is the QP, can the
+targets be formed, do the hard bounds hold at rest, what the design status means, and where
+the tuning leaves the ranges the notes suggest (§4.2.1: p close to the open-loop settling
+time, q between 1 and 5, α and γ between 0.8 and 0.99), as notes to read rather than errors.
 
 The nominal closed loop is the controller's own step on its model, linearised at rest
 (x = 0, r = 0) by reverse-mode differentiation: for the LQG that is its (linear) law
@@ -30,13 +31,34 @@ __all__ = ["DesignReview", "review", "settling_samples", "tuning_notes"]
 
 
 class DesignReview(NamedTuple):
-    """What :func:`review` finds: the design ``status`` and its message, the spectral
-    radius of the nominal closed loop (plant, estimator and the law at rest; below 1 is
-    stable) and of the estimator, Φ − L C; the condition number of the QP Hessian (None
-    for the LQG); whether the steady-state targets are singular (None where the design
-    forms none); whether the hard bounds hold at rest, u = Δu = 0 and zero outputs or
-    states (None for the LQG); and ``notes``, the tuning guidance of §4.2.1 that the
-    design departs from (:func:`tuning_notes`)."""
+    """What :func:`review` finds.
+
+    The design ``status`` and its message, the spectral radius of the nominal closed loop
+    (plant, estimator and the law at rest; below 1 is stable) and of the estimator, Φ − L C;
+    the condition number of the QP Hessian (None for the LQG); whether the steady-state
+    targets are singular (None where the design forms none); whether the hard bounds hold at
+    rest, u = Δu = 0 and zero outputs or states (None for the LQG); and ``notes``, the
+    tuning guidance of §4.2.1 that the design departs from (:func:`tuning_notes`).
+
+    Attributes
+    ----------
+    status : int
+        The design status.
+    message : str
+        What the status means.
+    closed_loop_radius : float
+        Spectral radius of the nominal closed loop.
+    estimator_radius : float
+        ρ(Φ − L C).
+    hessian_condition : float or None
+        Condition number of the QP Hessian.
+    targets_singular : bool or None
+        Whether the steady-state targets are singular.
+    bounds_hold_at_rest : bool or None
+        Whether the hard bounds hold at rest.
+    notes : tuple of str
+        The tuning guidance of §4.2.1 that applies.
+    """
 
     status: int
     message: str
@@ -48,7 +70,7 @@ class DesignReview(NamedTuple):
     notes: tuple[str, ...] = ()
 
     def report(self) -> str:
-        """The review in words, one line a finding."""
+        """Return the review in words, one line a finding."""
         lines = [f"design status: {Status(self.status).name} ({self.message})",
                  f"nominal closed loop: spectral radius {self.closed_loop_radius:.4g} "
                  f"({'stable' if self.closed_loop_radius < 1 else 'NOT stable'})",
@@ -71,18 +93,21 @@ SUGGESTED_MOVES = (1, 5)  # q, §4.2.1
 
 
 def settling_samples(Phi) -> float:
-    """Samples until the slowest mode of a stable Φ has decayed to 2%, ln 0.02 / ln ρ(Φ);
-    inf where ρ(Φ) ≥ 1 (an integrating or unstable plant settles on its own never)."""
+    """Count the samples until the slowest mode of a stable Φ has decayed to 2%, ln 0.02 / ln ρ(Φ).
+
+    inf where ρ(Φ) ≥ 1 (an integrating or unstable plant settles on its own never).
+    """
     radius = _radius(Phi)
     return float(np.ceil(np.log(SETTLED) / np.log(radius))) if radius < 1.0 else float("inf")
 
 
 def tuning_notes(kind: str, params, plant: LinearModel) -> tuple[str, ...]:
-    """The notes' tuning guidance (§4.2.1) that a design departs from: the prediction
-    horizon p far from the open-loop settling time of ``plant`` (outside half to twice
-    it), a
-    control horizon q above 5, innovation-filter constants α (eq. 95) and reference-
-    filter constants γ (eq. 163, where used) outside 0.8–0.99."""
+    """Return the notes' tuning guidance (§4.2.1) that a design departs from.
+
+    The prediction horizon p far from the open-loop settling time of ``plant`` (outside half
+    to twice it), a control horizon q above 5, innovation-filter constants α (eq. 95) and
+    reference- filter constants γ (eq. 163, where used) outside 0.8–0.99.
+    """
     notes = []
     alpha = np.atleast_1d(np.asarray(params.alpha, np.float64))
     if kind == "lqg" and params.Gamma_beta.shape[1] + params.C_eta.shape[1] == 0 or kind != "lqg" and np.any(alpha):
@@ -118,8 +143,11 @@ def tuning_notes(kind: str, params, plant: LinearModel) -> tuple[str, ...]:
 
 
 def _setpoints(params) -> int:
-    """How many setpoints the design tracks: its controlled outputs (``Cz``, ``Cr`` or
-    the state-space MPC's targets) or its measured ones."""
+    """How many setpoints the design tracks.
+
+    Its controlled outputs (``Cz``, ``Cr`` or the state-space MPC's targets) or its measured
+    ones.
+    """
     for tracked in (getattr(params, "Cz", None), getattr(params, "Cr", None)):
         if tracked is not None:
             return tracked.shape[0]
@@ -128,9 +156,12 @@ def _setpoints(params) -> int:
 
 
 def _loop(step, init, params, plant: LinearModel):
-    """The loop map (x, controller state) ↦ next, at r = 0 (and a measured disturbance
+    """Return the closed loop's map from one state to the next, at r = 0.
+
+    The loop map (x, controller state) ↦ next, at r = 0 (and a measured disturbance
     d = 0 for a design with feedforward), as a function of the floating-point leaves of
-    the state (the integer working-set rows and flags stay)."""
+    the state (the integer working-set rows and flags stay).
+    """
     state = init(params)
     n, r = plant.Phi.shape[0], _setpoints(params)
     Gamma_m = getattr(params, "Gamma_m", None)
@@ -158,9 +189,11 @@ _STEPS = {"lqg": (lqg_step, lqg_init), "mpc": (mpc_step, mpc_init),
 
 
 def _loop_matrix(kind, params, plant):
-    """The nominal loop's matrix at rest. The design is a constant of the compiled
-    program, so an MPC's QP compiles its dual active-set method alone (as a closed loop
-    that closes over its design does)."""
+    """Return the nominal loop's matrix at rest.
+
+    The design is a constant of the compiled program, so an MPC's QP compiles its dual
+    active-set method alone (as a closed loop that closes over its design does).
+    """
     step, init = _STEPS[kind]
     advance, vector = _loop(step, init, params, plant)
     return jit(jax.jacrev(advance), level=0)(vector)
@@ -176,7 +209,9 @@ def _at_rest(pairs) -> bool:
 
 
 def review(params, plant: LinearModel | None = None) -> DesignReview:
-    """Review a design of :func:`~jaxmpc.lqg_design`, :func:`~jaxmpc.mpc_design` or
+    """Review a design: its closed-loop poles, margins and the notes' guidance.
+
+    Review a design of :func:`~jaxmpc.lqg_design`, :func:`~jaxmpc.mpc_design` or
     :func:`~jaxmpc.state_space_mpc_design` (one design, not a stacked batch).
 
     The nominal closed loop runs the controller on ``plant`` (default: the design's own
@@ -184,10 +219,24 @@ def review(params, plant: LinearModel | None = None) -> DesignReview:
     MPC on an augmented model pass the plant, as its integrating disturbance states are
     not the plant's).
 
+    Parameters
+    ----------
+    params : LQGParams, MPCParams or StateSpaceMPCParams
+        One design.
+    plant : LinearModel, optional
+        The plant of the nominal closed loop (default: the design's model).
+
+    Returns
+    -------
+    DesignReview
+        What the review finds.
+
+    Examples
+    --------
     >>> import numpy as np, jaxmpc as jm
     >>> from jaxmpc.plants import quadruple_tank
     >>> m = quadruple_tank()
-    >>> lqg = jm.lqg_design(m, np.eye(4), 0.1 * np.eye(2), jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2)), 0.9)
+    >>> lqg = jm.lqg_design(m, jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2)), np.eye(4), 0.1 * np.eye(2), 0.9)
     >>> print(jm.review(lqg).report().splitlines()[0])
     design status: SOLVED (solved to the tolerances)
     """

@@ -32,7 +32,19 @@ DISTURBANCE_STREAM = 1  # jax.random.fold_in(PRNGKey(seed), DISTURBANCE_STREAM) 
 
 
 class RandomDisturbance(NamedTuple):
-    """Per-channel statistics of the disturbance d(k) (module docstring); each (n_d,)."""
+    """Per-channel statistics of the disturbance d(k) (module docstring); each (n_d,).
+
+    Attributes
+    ----------
+    mean, std : (n_d,) array
+        Mean and standard deviation of the coloured noise.
+    pole : (n_d,) array
+        Its pole.
+    step_rate : (n_d,) array
+        Probability of a step per sample.
+    step_std : (n_d,) array
+        Standard deviation of a step.
+    """
 
     mean: jax.Array
     std: jax.Array
@@ -42,15 +54,32 @@ class RandomDisturbance(NamedTuple):
 
     @property
     def channels(self) -> int:
+        """The number of disturbance channels n_d."""
         return self.mean.shape[-1]
 
 
 def random_disturbance(channels: int, *, mean=0.0, std=0.0, pole=0.0, step_rate=0.0, step_std=0.0,
                        dtype=None) -> RandomDisturbance:
-    """:class:`RandomDisturbance` for ``channels`` disturbance inputs (the columns of the
-    plants' Γd); each statistic a scalar or one per channel: ``std`` ≥ 0 and ``pole`` in
-    [0, 1) for the coloured noise, ``step_rate`` in [0, 1] the probability of a step per
-    sample, ``step_std`` ≥ 0 its size."""
+    """:class:`RandomDisturbance` for ``channels`` disturbance inputs (the columns of the plants' Γd).
+
+    Each statistic a scalar or one per channel: ``std`` ≥ 0 and ``pole`` in [0, 1) for the
+    coloured noise, ``step_rate`` in [0, 1] the probability of a step per sample,
+    ``step_std`` ≥ 0 its size.
+
+    Parameters
+    ----------
+    channels : int
+        Number of disturbance inputs n_d.
+    mean, std, pole, step_rate, step_std : float or (n_d,) array_like
+        The statistics.
+    dtype : dtype, optional
+        Their dtype.
+
+    Returns
+    -------
+    RandomDisturbance
+        The statistics, each (n_d,).
+    """
     channels = _checks.check_positive_int("channels", channels)
     values = {}
     for name, value, low, high in (("mean", mean, -np.inf, np.inf), ("std", std, 0.0, np.inf),
@@ -85,5 +114,5 @@ def draw(disturbance: RandomDisturbance, key, steps: int):
 
 
 def draw_for_seed(disturbance: RandomDisturbance, seed, steps: int):
-    """The sequence a study's run with noise seed ``seed`` receives."""
+    """Return the sequence a study's run with noise seed ``seed`` receives."""
     return draw(disturbance, jax.random.fold_in(jax.random.PRNGKey(seed), DISTURBANCE_STREAM), steps)

@@ -1,7 +1,9 @@
-"""The estimator side shared by every controller (notes §3.4, eqs. 44–57, 95; §2.2,
-eqs. 10–16; eq. 65): the estimator's model for a plain or disturbance-augmented model,
-its predictor gain (Kalman, or an observer of :mod:`jaxmpc.observers`), the innovation
-and its filter, the predicted state, and measured disturbances fed forward."""
+"""The estimator side shared by every controller (notes §3.4, eqs. 44–57, 95; §2.2, eqs. 10–16; eq. 65).
+
+The estimator's model for a plain or disturbance-augmented model, its predictor gain
+(Kalman, or an observer of :mod:`jaxmpc.observers`), the innovation and its filter, the
+predicted state, and measured disturbances fed forward.
+"""
 
 from __future__ import annotations
 
@@ -21,7 +23,8 @@ def estimator_model(model, noise, alpha, name, needs_noise=True):
     An :class:`AugmentedModel` carries its noise, and its disturbance states replace the
     innovation bias, so ``noise`` and ``alpha`` must then be None. A LinearModel needs
     ``noise`` where the estimator is a Kalman gain (``needs_noise``); otherwise it may
-    be None."""
+    be None.
+    """
     if isinstance(model, AugmentedModel):
         if noise is not None or alpha is not None:
             raise ValueError(f"{name}: an AugmentedModel carries its noise and estimates its "
@@ -38,8 +41,11 @@ def estimator_model(model, noise, alpha, name, needs_noise=True):
 
 
 def design_observer(observer, model, noise, alpha, name, estimator="predictor"):
-    """(kind, value, :func:`estimator_model`'s result) of a design's ``observer``
-    (:func:`~jaxmpc.observers.observer_spec`), checked before tracing."""
+    """Check a design's ``observer`` before tracing and return its kind, value and model.
+
+    (kind, value, :func:`estimator_model`'s result) of a design's ``observer``
+    (:func:`~jaxmpc.observers.observer_spec`), checked before tracing.
+    """
     kalman = observer is None or (isinstance(observer, str) and observer == "kalman")
     estimator_parts = estimator_model(model, noise, alpha, name, needs_noise=kalman)
     est = estimator_parts[0]
@@ -51,8 +57,11 @@ def design_observer(observer, model, noise, alpha, name, estimator="predictor"):
 
 
 def predictor_gain(kind, value, model: LinearModel, noise: Noise | None):
-    """(L, status) of the estimator's predictor: the Kalman gain (eqs. 46–47) or the
-    observer of :func:`~jaxmpc.observers.estimator_gain`."""
+    """(L, status) of the estimator's predictor.
+
+    The Kalman gain (eqs. 46–47) or the observer of
+    :func:`~jaxmpc.observers.estimator_gain`.
+    """
     if kind == "kalman":
         kf = solve_kalman_predictor(model.Phi, model.C, noise.R1, noise.R2, noise.R12)
     else:
@@ -61,23 +70,28 @@ def predictor_gain(kind, value, model: LinearModel, noise: Noise | None):
 
 
 def innovation(params, state, y):
-    """The estimator's innovation e(k) = y(k) − C x̂(k|k−1) and its filtered value
+    """Return the innovation e(k) and its filtered value e_f(k) (eqs. 44, 95).
+
+    The estimator's innovation e(k) = y(k) − C x̂(k|k−1) and its filtered value
     e_f(k) = α e_f(k−1) + (1 − α) e(k)  (eqs. 44, 95), for every controller whose
-    params and state carry (C, α) and (x̂, e_f)."""
+    params and state carry (C, α) and (x̂, e_f).
+    """
     e = y - params.C @ state.x_hat
     return e, params.alpha * state.e_f + (1.0 - params.alpha) * e
 
 
 def predicted_state(params, state, u, e, d_m=None):
-    """x̂(k+1|k) = Φ x̂(k|k−1) + Γ u(k) + L e(k)  (eq. 45), + Γd d_m(k) for a measured
-    disturbance d_m (eq. 6)."""
+    """x̂(k+1|k) = Φ x̂(k|k−1) + Γ u(k) + L e(k)  (eq. 45), + Γd d_m(k) for a measured disturbance d_m (eq. 6)."""
     x_next = params.Phi @ state.x_hat + params.Gamma @ u + params.L @ e
     return x_next if d_m is None else x_next + params.Gamma_m @ d_m
 
 
 def measured_disturbance(params, d):
-    """``d`` checked against a design's feedforward (``params.Gamma_m``): None for a
-    design without, d(k) as an array of Γd's columns for one with (ValueError else)."""
+    """``d`` checked against a design's feedforward (``params.Gamma_m``).
+
+    None for a design without, d(k) as an array of Γd's columns for one with (ValueError
+    else).
+    """
     if (params.Gamma_m is None) != (d is None):
         raise ValueError("a design with feedforward=True takes the measured disturbance d=d(k); "
                          "one without takes none" if d is None else

@@ -1,10 +1,13 @@
-"""The offset-free LQG controller of §3.5 (eqs. 44–57, 86–119) as pure
-``init``/``step`` functions: the LQ gain, a Kalman predictor or filter (or another
-observer), and steady-state targets from the innovation bias or the states of a
-disturbance model."""
+"""The offset-free LQG controller of §3.5 (eqs. 44–57, 86–119) as pure ``init``/``step`` functions.
+
+The LQ gain, a Kalman predictor or filter (or another observer), and steady-state targets
+from the innovation bias or the states of a disturbance model.
+"""
 
 from __future__ import annotations
 
+import functools
+import warnings
 from typing import NamedTuple
 
 import jax
@@ -23,7 +26,9 @@ __all__ = ["ESTIMATORS", "lqg_design", "lqg_init", "lqg_step", "LQGInfo", "LQGPa
 
 
 class LQGParams(NamedTuple):
-    """LQ gain G (on the plant states), the estimator (its model Φ, Γ, C — augmented
+    """The designed offset-free LQG controller: its gains, estimator, targets and status.
+
+    LQ gain G (on the plant states), the estimator (its model Φ, Γ, C — augmented
     with the disturbance states when a disturbance model is used — its predictor gain L
     and, for the current-state filter, its gain Lc; zeros for the predictor), the
     innovation-filter constants α (eq. 95), the disturbance couplings Γβ and Cη of the
@@ -32,7 +37,31 @@ class LQGParams(NamedTuple):
     usable). ``Cr`` (on the plant states) and ``bias_map`` are set when the model's
     controlled outputs are not its measured ones (:class:`~jaxmpc.LinearModel`'s
     ``Cr``): the targets then place z = C_r x on r (:func:`~jaxmpc.targets.measured_bias_map`).
-    ``Gamma_m`` is Γd of measured disturbances fed forward (None without)."""
+    ``Gamma_m`` is Γd of measured disturbances fed forward (None without).
+
+    Attributes
+    ----------
+    Phi, Gamma, C : array
+        The estimator's model (augmented under a disturbance model).
+    G : (m, n) array
+        The LQ gain on the plant states.
+    L : array
+        The predictor gain.
+    alpha : (r,) array
+        The innovation-filter constants α.
+    targets : TargetDesign
+        The factored target system.
+    status : int array
+        The design status; 0 means usable.
+    Lc : array
+        The current-state filter gain (zeros for the predictor).
+    Gamma_beta, C_eta : array
+        The disturbance couplings Γβ and Cη of the targets.
+    Cr, bias_map : array or None
+        The controlled outputs and their measured-offset map.
+    Gamma_m : array or None
+        Γd of the measured disturbances fed forward.
+    """
 
     Phi: jax.Array
     Gamma: jax.Array
@@ -51,14 +80,33 @@ class LQGParams(NamedTuple):
 
 
 class LQGState(NamedTuple):
-    """x̂(k|k−1) (augmented with β̂, η̂ under a disturbance model), the filtered
-    innovation e_f(k−1)."""
+    """x̂(k|k−1) (augmented with β̂, η̂ under a disturbance model), the filtered innovation e_f(k−1).
+
+    Attributes
+    ----------
+    x_hat : array
+        x̂(k|k−1).
+    e_f : (r,) array
+        e_f(k−1).
+    """
 
     x_hat: jax.Array
     e_f: jax.Array
 
 
 class LQGInfo(NamedTuple):
+    """What one sample of LQG reports besides its move: the innovation e(k) and the target (x_s, u_s).
+
+    Attributes
+    ----------
+    e : (r,) array
+        The innovation e(k).
+    x_s : (n,) array
+        The state target.
+    u_s : (m,) array
+        The input target.
+    """
+
     e: jax.Array
     x_s: jax.Array
     u_s: jax.Array
@@ -67,11 +115,41 @@ class LQGInfo(NamedTuple):
 ESTIMATORS = ("predictor", "filter")
 
 
-def lqg_design(model: LinearModel | AugmentedModel, Wx, Wu, noise: Noise | None = None, alpha=None, *,
+def _accepts_old_order(design):
+    """Keep calls of lqg_design's earlier signature working for a release.
+
+    Keep the calls of lqg_design's earlier signature, (model, Wx, Wu, noise=None, alpha=None),
+    working for a release with a ``DeprecationWarning``: a second positional argument that
+    is neither a :class:`~jaxmpc.Noise` nor None is Wx, and ``Wx=``/``Wu=`` are w_x, w_u.
+    """
+    @functools.wraps(design)
+    def wrapper(model, *args, **kwargs):
+        old_order = bool(args) and args[0] is not None and not isinstance(args[0], Noise)
+        old_names = [name for name in ("Wx", "Wu") if name in kwargs]
+        if old_order or old_names:
+            warnings.warn("lqg_design(model, Wx, Wu, noise, alpha) is deprecated; use lqg_design(model, noise, "
+                          "w_x, w_u, alpha), the order of the MPC designs", DeprecationWarning, stacklevel=2)
+            if old_order:
+                given = dict(zip(("w_x", "w_u", "noise", "alpha"), args))
+                twice = sorted(set(given) & set(kwargs))
+                if twice:
+                    raise TypeError(f"lqg_design() got multiple values for {twice}")
+                kwargs.update(given)
+                args = ()
+            for name in old_names:
+                kwargs["w_" + name[1].lower()] = kwargs.pop(name)
+            if not args:
+                kwargs.setdefault("noise", None)
+        return design(model, *args, **kwargs)
+    return wrapper
+
+
+@_accepts_old_order
+def lqg_design(model: LinearModel | AugmentedModel, noise: Noise | None, w_x, w_u, alpha=None, *,
                estimator: str = "predictor", feedforward: bool = False, observer=None) -> LQGParams:
     """Design an offset-free LQG controller of §3.5 (eqs. 44–57, 86–119).
 
-    G from the LQ problem (Wx, Wu) on the plant states (eqs. 39–40) and the
+    G from the LQ problem (w_x, w_u: the notes' W_x, W_u) on the plant states (eqs. 39–40) and the
     steady-state Kalman gains of the estimator for ``noise`` — the predictor L
     (eqs. 46–47, ``estimator="predictor"``) or the current-state filter Lc (eqs. 51–56,
     corrected, ``estimator="filter"``). Offset-free action comes from either
@@ -95,27 +173,52 @@ def lqg_design(model: LinearModel | AugmentedModel, Wx, Wu, noise: Noise | None 
     (eq. 66, Φ stable); the status says where Φ − L C is not stable.
 
     Called eagerly, the design is one compiled program (its inputs are checked first).
+
+    Parameters
+    ----------
+    model : LinearModel or AugmentedModel
+        The controller's model.
+    noise : Noise or None
+        The covariances that the Kalman gain is designed for; None with an
+        :class:`~jaxmpc.AugmentedModel` (it carries its own) or a non-Kalman ``observer``.
+    w_x : (n, n) array_like
+        State weight of the LQ problem, symmetric positive semi-definite.
+    w_u : (m, m) array_like
+        Input weight of the LQ problem, symmetric positive definite.
+    alpha : float or (r,) array_like, optional
+        Innovation-filter constant(s) α of eq. 95; None (or 1) switches the filter off.
+    estimator : {"predictor", "filter"}
+        The Kalman predictor or the current-state filter.
+    feedforward : bool
+        Measure the model's disturbances d and feed them forward.
+    observer : str, array_like or Poles, optional
+        Replaces the Kalman gain ("kalman", "open_loop", an n×r gain L or ``jm.Poles``).
+
+    Returns
+    -------
+    LQGParams
+        The design, with its status.
     """
     if estimator not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
     kind, gain, (est, *_) = design_observer(observer, model, noise, alpha, "lqg_design", estimator)
     if feedforward and est.Gamma_d is None:
         raise ValueError("feedforward=True needs a model with Gamma_d (the measured disturbances' input)")
-    for name, weight in (("Wx", Wx), ("Wu", Wu)):
+    for name, weight in (("w_x", w_x), ("w_u", w_u)):
         weight = _checks.as_array(name, weight, None, ndim=2)
         _checks.check_symmetric(name, weight)
         _checks.check_psd(name, weight)
-    return _lqg_design_jit(model, Wx, Wu, noise, alpha, gain, estimator=estimator, feedforward=bool(feedforward),
+    return _lqg_design_jit(model, noise, w_x, w_u, alpha, gain, estimator=estimator, feedforward=bool(feedforward),
                            observer=kind)
 
 
-def _lqg_design(model, Wx, Wu, noise, alpha, gain=None, *, estimator, feedforward, observer="kalman") -> LQGParams:
+def _lqg_design(model, noise, w_x, w_u, alpha, gain=None, *, estimator, feedforward, observer="kalman") -> LQGParams:
     est, est_noise, Gamma_beta, C_eta = estimator_model(model, noise, alpha, "lqg_design",
                                                         needs_noise=observer == "kalman")
     dtype = est.Phi.dtype
     n = Gamma_beta.shape[0]
     Phi, Gamma, C = est.Phi[:n, :n], est.Gamma[:n], est.C[:, :n]
-    lq = solve_lqr(Phi, Gamma, Wx, Wu)
+    lq = solve_lqr(Phi, Gamma, w_x, w_u)
     if estimator == "filter":
         kf = solve_kalman_filter(est.Phi, est.C, est_noise.R1, est_noise.R2, est_noise.R12)
         L, Lc, observer_status = kf.L, kf.Lc, kf.status
@@ -137,14 +240,29 @@ _lqg_design_jit = jit(_lqg_design, level=0, one_problem=True, static_argnames=("
 
 
 def lqg_init(params: LQGParams, x_hat0=None) -> LQGState:
-    """Initial state: x̂(0|−1) (zeros by default; estimator-sized) and e_f = 0."""
+    """Return the initial state: x̂(0|−1) (zeros by default; estimator-sized) and e_f = 0.
+
+    Parameters
+    ----------
+    params : LQGParams
+        The design.
+    x_hat0 : array_like, optional
+        The initial estimate.
+
+    Returns
+    -------
+    LQGState
+        The controller's initial state.
+    """
     n, r = params.Phi.shape[0], params.C.shape[0]
     x_hat0 = jnp.zeros(n, params.Phi.dtype) if x_hat0 is None else jnp.asarray(x_hat0, params.Phi.dtype)
     return LQGState(x_hat0, jnp.zeros(r, params.Phi.dtype))
 
 
 def lqg_step(params: LQGParams, state: LQGState, y, r, *, d=None):
-    """One sample of the offset-free LQG law:
+    """Compute one sample of the offset-free LQG law.
+
+    The law is:
 
     e(k) = y(k) − C x̂(k|k−1)                                   (44, 110 corrected)
     e_f(k) = α e_f(k−1) + (1 − α) e(k)                          (95)
@@ -158,6 +276,28 @@ def lqg_step(params: LQGParams, state: LQGState, y, r, *, d=None):
     is their setpoint and the targets solve r = C_r x_s + M v_s (eqs. 71–77 with K_u on
     C_r; M of :func:`~jaxmpc.targets.measured_bias_map`). A design with ``feedforward``
     takes the measured disturbance ``d`` = d(k): Γd d joins w_s and eq. 45.
+
+    Parameters
+    ----------
+    params : LQGParams
+        The design.
+    state : LQGState
+        The controller's state.
+    y : (r,) array_like
+        The measurement y(k).
+    r : (r,) array_like
+        The setpoint.
+    d : (n_d,) array_like, optional
+        The measured disturbance d(k), for a design with feedforward.
+
+    Returns
+    -------
+    u : (m,) array
+        The input u(k).
+    state : LQGState
+        The next state.
+    info : LQGInfo
+        The innovation and the targets.
     """
     n, s = params.Gamma_beta.shape
     d = measured_disturbance(params, d)

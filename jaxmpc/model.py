@@ -1,5 +1,8 @@
-"""Linear models and noise descriptions (notes §2, eqs. 1–16), zero-order-hold
-discretisation, and the disturbance augmentation of §3.5.2 (eqs. 104–109)."""
+"""Linear models, noise descriptions, discretisation and disturbance augmentation.
+
+Linear models and noise descriptions (notes §2, eqs. 1–16), zero-order-hold
+discretisation, and the disturbance augmentation of §3.5.2 (eqs. 104–109).
+"""
 
 from __future__ import annotations
 
@@ -24,6 +27,19 @@ class LinearModel(NamedTuple):
     ``Cr`` is the matrix of controlled outputs y_r = Cr x (§2.1, Example 1); ``None``
     means the controlled outputs are the measured ones. ``Gamma_d`` is ``None`` when
     the model has no disturbance input.
+
+    Attributes
+    ----------
+    Phi : (n, n) array
+        State transition matrix Φ.
+    Gamma : (n, m) array
+        Input matrix Γ.
+    C : (r, n) array
+        Measurement matrix.
+    Gamma_d : (n, n_d) array or None
+        Disturbance input matrix Γd.
+    Cr : (r_c, n) array or None
+        Controlled outputs z = C_r x.
     """
 
     Phi: jax.Array
@@ -34,14 +50,17 @@ class LinearModel(NamedTuple):
 
     @property
     def n(self) -> int:
+        """The number of states."""
         return self.Phi.shape[-1]
 
     @property
     def m(self) -> int:
+        """The number of inputs."""
         return self.Gamma.shape[-1]
 
     @property
     def r(self) -> int:
+        """The number of measured outputs."""
         return self.C.shape[-2]
 
     @property
@@ -51,7 +70,17 @@ class LinearModel(NamedTuple):
 
 
 class Noise(NamedTuple):
-    """Covariances R1 = E[w wᵀ], R2 = E[v vᵀ], R12 = E[w vᵀ] (eqs. 3–5); R12 = None means 0."""
+    """Covariances R1 = E[w wᵀ], R2 = E[v vᵀ], R12 = E[w vᵀ] (eqs. 3–5); R12 = None means 0.
+
+    Attributes
+    ----------
+    R1 : (n, n) array
+        Process noise covariance.
+    R2 : (r, r) array
+        Measurement noise covariance.
+    R12 : (n, r) array or None
+        Cross covariance; None is zero.
+    """
 
     R1: jax.Array
     R2: jax.Array
@@ -64,12 +93,29 @@ def _is_system(obj) -> bool:
 
 
 def from_system(system, dt=None, Cr=None) -> LinearModel:
-    """A :class:`LinearModel` from a python-control ``StateSpace`` or a ``scipy.signal``
+    """Convert a python-control or ``scipy.signal`` state-space system to a :class:`LinearModel`.
+
+    A :class:`LinearModel` from a python-control ``StateSpace`` or a ``scipy.signal``
     state-space system (``StateSpace``, ``dlti``), neither of them a dependency. A
     discrete system (its ``dt`` a positive number or True) is taken as it is; a
     continuous one (``dt`` 0 or None) is discretised by zero-order hold with the sample
     time ``dt`` (:func:`c2d`). D must be zero: the models of the notes (eqs. 1–2) have no
-    direct feedthrough. ``Cr`` optionally names controlled outputs."""
+    direct feedthrough. ``Cr`` optionally names controlled outputs.
+
+    Parameters
+    ----------
+    system : control.StateSpace or scipy.signal.StateSpace or scipy.signal.dlti
+        The system, continuous or discrete, with D = 0.
+    dt : float, optional
+        Sample time for a continuous system (required there; ignored for a discrete one).
+    Cr : (r_c, n) array_like, optional
+        Controlled outputs.
+
+    Returns
+    -------
+    LinearModel
+        The discrete model.
+    """
     if not _is_system(system):
         raise ValueError(f"system must be a python-control or scipy.signal state-space system (with A, B, C, D), "
                          f"got {type(system).__name__}")
@@ -88,9 +134,26 @@ def from_system(system, dt=None, Cr=None) -> LinearModel:
 
 
 def to_system(model: LinearModel, dt=True, kind: str = "control"):
-    """The discrete state-space system of ``model`` (Φ, Γ, C, D = 0) with sample time
+    """Convert ``model`` to a python-control or ``scipy.signal`` discrete state-space system.
+
+    The discrete state-space system of ``model`` (Φ, Γ, C, D = 0) with sample time
     ``dt`` (True: unspecified), as a python-control ``StateSpace`` (``kind="control"``) or a
-    ``scipy.signal.StateSpace`` (``kind="scipy"``)."""
+    ``scipy.signal.StateSpace`` (``kind="scipy"``).
+
+    Parameters
+    ----------
+    model : LinearModel
+        The model to convert.
+    dt : float or True, optional
+        Sample time; True leaves it unspecified.
+    kind : {"control", "scipy"}
+        Which library's system to build (that library must be installed).
+
+    Returns
+    -------
+    control.StateSpace or scipy.signal.StateSpace
+        The discrete system (Φ, Γ, C, 0).
+    """
     if not isinstance(model, LinearModel):
         raise ValueError(f"model must be a LinearModel, got {type(model).__name__}")
     Phi, Gamma, C = (np.asarray(M, dtype=float) for M in model[:3])
@@ -129,8 +192,10 @@ def validate_model(model: LinearModel, name: str = "model") -> LinearModel:
 
 
 def validate_noise(noise: Noise, n: int, r: int, name: str = "noise", dtype=None) -> Noise:
-    """Check that R1 (n×n) and R2 (r×r) are symmetric and positive semi-definite and R12
-    is n×r; cast to ``dtype`` (default: the covariances' common dtype)."""
+    """Check that R1 (n×n) and R2 (r×r) are symmetric and positive semi-definite and R12 is n×r.
+
+    Cast to ``dtype`` (default: the covariances' common dtype).
+    """
     if not isinstance(noise, Noise):
         raise ValueError(f"{name} must be a Noise, got {type(noise).__name__}")
     dtype = _checks.common_dtype(*noise) if dtype is None else dtype
@@ -144,7 +209,22 @@ def validate_noise(noise: Noise, n: int, r: int, name: str = "noise", dtype=None
 
 
 def noise_from_disturbance(Gamma_d, Qd, R2) -> Noise:
-    """w = Γd d with Cov[d] = Qd: R1 = Γd Qd Γdᵀ, R12 = 0 (eqs. 8–9)."""
+    """W = Γd d with Cov[d] = Qd: R1 = Γd Qd Γdᵀ, R12 = 0 (eqs. 8–9).
+
+    Parameters
+    ----------
+    Gamma_d : (n, n_d) array_like
+        Disturbance input matrix.
+    Qd : (n_d, n_d) array_like
+        Covariance of the disturbance d.
+    R2 : (r, r) array_like
+        Measurement noise covariance.
+
+    Returns
+    -------
+    Noise
+        (Γd Qd Γdᵀ, R2, None).
+    """
     Gamma_d, Qd, R2 = (jnp.asarray(a) for a in (Gamma_d, Qd, R2))
     return Noise(mm(mm(Gamma_d, Qd), Gamma_d.T), R2, None)
 
@@ -153,6 +233,18 @@ def noise_from_innovations(L, Ve) -> Noise:
     """Noise of the innovations form (10–11): R1 = L Ve Lᵀ, R12 = L Ve, R2 = Ve.
 
     Eqs. 14–16, with eq. 14 corrected (printed: L Veᵀ L; docs/corrections.md).
+
+    Parameters
+    ----------
+    L : (n, r) array_like
+        Gain of the innovations form.
+    Ve : (r, r) array_like
+        Covariance of the innovations e.
+
+    Returns
+    -------
+    Noise
+        (L Ve Lᵀ, Ve, L Ve).
     """
     L, Ve = jnp.asarray(L), jnp.asarray(Ve)
     return Noise(mm(mm(L, Ve), L.T), Ve, mm(L, Ve))
@@ -160,8 +252,7 @@ def noise_from_innovations(L, Ve) -> Noise:
 
 @jit(level=0, one_problem=True)
 def _zoh(A, B, Bd, dt):
-    """(Φ, Γ, Γd) of expm([[A, B, Bd], [0, 0, 0]]·dt), Γd None where Bd is: one compiled
-    program for an eager call."""
+    """(Φ, Γ, Γd) of expm([[A, B, Bd], [0, 0, 0]]·dt), Γd None where Bd is: one compiled program for an eager call."""
     inputs = B if Bd is None else jnp.concatenate([B, Bd], axis=1)
     n, k, m = A.shape[0], inputs.shape[1], B.shape[1]
     block = jnp.zeros((n + k, n + k), A.dtype).at[:n, :n].set(A).at[:n, n:].set(inputs)
@@ -174,6 +265,22 @@ def c2d(A, B, C, dt, Bd=None, Cr=None) -> LinearModel:
 
     [[Φ, Γ, Γd], [0, I, 0], [0, 0, I]] = expm([[A, B, Bd], [0, 0, 0], [0, 0, 0]]·dt),
     the same result as ``scipy.signal.cont2discrete(..., method='zoh')``.
+
+    Parameters
+    ----------
+    A, B, C : array_like
+        Continuous-time matrices, (n, n), (n, m) and (r, n).
+    dt : float
+        Sample time, positive.
+    Bd : (n, n_d) array_like, optional
+        Continuous disturbance input.
+    Cr : (r_c, n) array_like, optional
+        Controlled outputs.
+
+    Returns
+    -------
+    LinearModel
+        The discrete model (Φ, Γ, C, Γd, C_r).
     """
     dtype = _checks.common_dtype(A, B, C, Bd, Cr)
     A, B, C = _checks.state_space(("A", "B", "C"), A, B, C, dtype)
@@ -197,6 +304,17 @@ class AugmentedModel(NamedTuple):
     Ca = [C, 0, Cη],  R1a = blkdiag(R1, Qβ, Qη),  R12a = [R12; 0],  R2a = R2.
     ``Gamma_beta`` (n×s) and ``C_eta`` (r×t) are kept for the targets of eqs. 114–115;
     s and t are read from their shapes.
+
+    Attributes
+    ----------
+    model : LinearModel
+        The augmented model (Φa, Γa, Ca of eqs. 108–109).
+    noise : Noise
+        The augmented covariances (R1a, R2a, R12a).
+    Gamma_beta : (n, s) array
+        How the input-side disturbances β enter the plant states.
+    C_eta : (r, t) array
+        How the output-side disturbances η enter the measurements.
     """
 
     model: LinearModel
@@ -217,12 +335,25 @@ class AugmentedModel(NamedTuple):
 
 
 def disturbance_status(model: AugmentedModel) -> jax.Array:
-    """``Status.SOLVED`` where the disturbance states are told apart from the plant's at
+    """Tell whether a disturbance model's states can be told apart from the plant's.
+
+    ``Status.SOLVED`` where the disturbance states are told apart from the plant's at
     steady state, rank [I − Φ, −Γβ, 0; C, 0, Cη] = n + s + t (which, with (Φ, C)
     detectable, makes the augmented model of eqs. 108–109 detectable), else
     ``Status.NOT_STABILIZABLE``. An output bias on an integrating plant fails it: no
     measurement separates the level from the bias, so a Kalman gain cannot estimate
-    both; an input bias there passes."""
+    both; an input bias there passes.
+
+    Parameters
+    ----------
+    model : AugmentedModel
+        A disturbance model.
+
+    Returns
+    -------
+    int array
+        ``Status.SOLVED`` or ``Status.NOT_STABILIZABLE``.
+    """
     n, s, t = model.sizes
     Phi, C = model.model.Phi[:n, :n], model.model.C[:, :n]
     dtype = Phi.dtype
@@ -235,11 +366,32 @@ def disturbance_status(model: AugmentedModel) -> jax.Array:
 
 
 def augment(model: LinearModel, noise: Noise, Gamma_beta, C_eta, Q_beta, Q_eta) -> AugmentedModel:
-    """Augment ``model`` with s input-side (β) and t output-side (η) random-walk
-    disturbances (eqs. 104–109). Pass a matrix with zero columns to omit either kind.
+    """Augment ``model`` with s input-side (β) and t output-side (η) random-walk disturbances (eqs. 104–109).
+
+    Pass a matrix with zero columns to omit either kind.
 
     The extra states must be observable, so s + t may not exceed the number of
     measured outputs r (notes, after eq. 107).
+
+    Parameters
+    ----------
+    model : LinearModel
+        The plant model.
+    noise : Noise
+        The plant's covariances.
+    Gamma_beta : (n, s) array_like
+        Input-side disturbance matrix Γβ.
+    C_eta : (r, t) array_like
+        Output-side disturbance matrix Cη.
+    Q_beta : (s, s) array_like
+        Covariance of the β random walk's increments.
+    Q_eta : (t, t) array_like
+        Covariance of the η random walk's increments.
+
+    Returns
+    -------
+    AugmentedModel
+        The model of eqs. 108–109.
     """
     model = validate_model(model)
     n, m, r = model.n, model.m, model.r
@@ -278,8 +430,11 @@ def augment(model: LinearModel, noise: Noise, Gamma_beta, C_eta, Q_beta, Q_eta) 
 
 
 def _variance_matrix(name, sigma2, size, dtype):
-    """σ² I (a scalar) or diag(σ²) (a vector of ``size``); concrete variances must be finite
-    and non-negative (traced ones, tuning knobs, are the caller's to keep so)."""
+    """σ² I (a scalar) or diag(σ²) (a vector of ``size``).
+
+    Concrete variances must be finite and non-negative (traced ones, tuning knobs, are the
+    caller's to keep so).
+    """
     if _checks.is_concrete(sigma2):
         values = np.asarray(sigma2, dtype=float)
         if not np.all(np.isfinite(values)) or np.any(values < 0):
@@ -304,7 +459,22 @@ def _select_columns(name, M, columns, r):
 
 
 def output_bias(model: LinearModel, noise: Noise, sigma2) -> AugmentedModel:
-    """Output-bias model: Γβ = 0, Cη = I, Qη = σ² I (§3.5.2)."""
+    """Output-bias model: Γβ = 0, Cη = I, Qη = σ² I (§3.5.2).
+
+    Parameters
+    ----------
+    model : LinearModel
+        The plant model.
+    noise : Noise
+        The plant's covariances.
+    sigma2 : float or (r,) array_like
+        Variance of the bias increments, one per output or shared.
+
+    Returns
+    -------
+    AugmentedModel
+        The output-bias model (t = r).
+    """
     model = validate_model(model)
     dtype, n, r = model.Phi.dtype, model.n, model.r
     return augment(model, noise, jnp.zeros((n, 0), dtype), jnp.eye(r, dtype=dtype),
@@ -312,14 +482,48 @@ def output_bias(model: LinearModel, noise: Noise, sigma2) -> AugmentedModel:
 
 
 def input_bias(model: LinearModel, noise: Noise, sigma2, columns=None) -> AugmentedModel:
-    """Input-bias model: Γβ = Γ (or chosen columns of it), Qβ = σ² I, Cη = 0 (§3.5.2)."""
+    """Input-bias model: Γβ = Γ (or chosen columns of it), Qβ = σ² I, Cη = 0 (§3.5.2).
+
+    Parameters
+    ----------
+    model : LinearModel
+        The plant model.
+    noise : Noise
+        The plant's covariances.
+    sigma2 : float or (s,) array_like
+        Variance of the bias increments.
+    columns : sequence of int, optional
+        The inputs that carry a bias (default: all).
+
+    Returns
+    -------
+    AugmentedModel
+        The input-bias model.
+    """
     model = validate_model(model)
     Gamma_beta = _select_columns("Gamma", model.Gamma, columns, model.r)
     return _state_bias(model, noise, sigma2, Gamma_beta)
 
 
 def disturbance_bias(model: LinearModel, noise: Noise, sigma2, columns=None) -> AugmentedModel:
-    """Disturbance-bias model: Γβ = Γd (or chosen columns of it), Qβ = σ² I (§3.5.2)."""
+    """Disturbance-bias model: Γβ = Γd (or chosen columns of it), Qβ = σ² I (§3.5.2).
+
+    Parameters
+    ----------
+    model : LinearModel
+        The plant model, with ``Gamma_d``.
+    noise : Noise
+        The plant's covariances.
+    sigma2 : float or (s,) array_like
+        Variance of the bias increments.
+    columns : sequence of int, optional
+        The disturbance channels that carry a bias (default: all).
+
+    Returns
+    -------
+    AugmentedModel
+        The disturbance-bias model.
+    """
     model = validate_model(model)
     if model.Gamma_d is None:
         raise ValueError("model.Gamma_d is required for the disturbance-bias model")

@@ -1,7 +1,9 @@
-"""Conventional MPC (§4.2, eqs. 151–194) as pure ``init``/``step`` functions: the
-predictions with the innovation bias or an augmented model, the condensed QP with its
-u, Δu and output rows, the terminal weights of :mod:`jaxmpc.terminal`, the warm-started
-move plan and its fallback, and the unconstrained gains of eq. 187."""
+"""Conventional MPC (§4.2, eqs. 151–194) as pure ``init``/``step`` functions.
+
+The predictions with the innovation bias or an augmented model, the condensed QP with its u,
+Δu and output rows, the terminal weights of :mod:`jaxmpc.terminal`, the warm-started move
+plan and its fallback, and the unconstrained gains of eq. 187.
+"""
 
 from __future__ import annotations
 
@@ -44,6 +46,33 @@ class MPCParams(NamedTuple):
     ``Cr``), ``prediction`` and the weights are those of z = Cz x̂ + z_offset e_f (Cz on
     the estimator's states), and ``bounds_prediction`` is that of the bounded outputs
     when they are the measured ones (None: the bounds are on ``prediction``'s outputs).
+
+    Attributes
+    ----------
+    Phi, Gamma, C, L : array
+        The estimator's model and predictor gain.
+    alpha, gamma : array
+        The innovation-filter and reference-filter constants.
+    prediction : Prediction
+        The prediction matrices.
+    weights : MPCWeights
+        The block weights W_E and W_U.
+    qp : QPSetup
+        The QP's set-up.
+    u_bounds, du_bounds, y_bounds : tuple
+        The stacked (low, high) bounds.
+    f_slack : array
+        The slack's linear weight (soft outputs).
+    status : int array
+        The design status; 0 means usable.
+    terminal : array or None
+        The computed terminal cost.
+    Gamma_m : array or None
+        Γd of the measured disturbances fed forward.
+    Cz, z_offset : array or None
+        The controlled outputs' map.
+    bounds_prediction : Prediction or None
+        The bounded outputs' prediction, where it is not ``prediction``.
     """
 
     Phi: jax.Array
@@ -89,14 +118,17 @@ class MPCParams(NamedTuple):
 
 
 def window_rows(rows: int, soft: bool, total: int) -> np.ndarray:
-    """The last rows of a prediction vector of ``total`` entries that carry bounds, read
-    off the number of QP ``rows`` they take (two per row and one slack row when soft)."""
+    """Return the last rows of a prediction vector that carry bounds.
+
+    The last rows of a prediction vector of ``total`` entries that carry bounds, read
+    off the number of QP ``rows`` they take (two per row and one slack row when soft).
+    """
     count = (rows - 1) // 2 if soft else rows
     return np.arange(total - count, total)
 
 
 def horizon_window(p: int, p1: int, size: int) -> np.ndarray:
-    """Indices of steps p1…p of a stacked prediction with ``size`` entries per step."""
+    """Return the indices of steps p1…p of a stacked prediction with ``size`` entries per step."""
     p1 = _checks.check_positive_int("p1", p1)
     if p1 > p:
         raise ValueError(f"p1 = {p1} may not exceed the prediction horizon p = {p}")
@@ -104,9 +136,27 @@ def horizon_window(p: int, p1: int, size: int) -> np.ndarray:
 
 
 class MPCState(NamedTuple):
-    """x̂(k|k−1), e_f(k−1), u(k−1), and the previous QP's move plan, duals and working set
+    """The conventional MPC's state between samples.
+
+    x̂(k|k−1), e_f(k−1), u(k−1), and the previous QP's move plan, duals and working set
     (:class:`~jaxmpc.QPWorkingSet`), which warm-start the next; ``planned``: whether a
-    QP has solved yet (the plan is then one it made)."""
+    QP has solved yet (the plan is then one it made).
+
+    Attributes
+    ----------
+    x_hat : array
+        x̂(k|k−1).
+    e_f : (r,) array
+        e_f(k−1).
+    u_prev : (m,) array
+        u(k−1).
+    plan, duals : array
+        The previous QP's solution and duals.
+    working : QPWorkingSet
+        The previous QP's working set.
+    planned : bool array
+        Whether a QP has solved yet.
+    """
 
     x_hat: jax.Array
     e_f: jax.Array
@@ -118,9 +168,25 @@ class MPCState(NamedTuple):
 
 
 class MPCInfo(NamedTuple):
-    """Innovation, QP status and iterations, whether the fallback was applied, the
+    """What one sample of conventional MPC reports besides its move.
+
+    Innovation, QP status and iterations, whether the fallback was applied, the
     output-constraint slack ε (0 with hard outputs), and whether the fallback had no plan
-    of a solved QP and applied the clipped unconstrained move (``unplanned``)."""
+    of a solved QP and applied the clipped unconstrained move (``unplanned``).
+
+    Attributes
+    ----------
+    e : (r,) array
+        The innovation e(k).
+    qp_status, qp_iterations : int array
+        The QP's status and iterations.
+    fallback : bool array
+        Whether the fallback move was applied.
+    slack : array
+        The output-constraint slack ε.
+    unplanned : bool array
+        Whether the fallback applied the clipped unconstrained move.
+    """
 
     e: jax.Array
     qp_status: jax.Array
@@ -134,23 +200,24 @@ def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int,
                w_inf, alpha, u_bounds, du_bounds, y_bounds, *, blocks=None, p1=1, gamma=0.0,
                soft_outputs=True, slack_weight=1e2, feedforward=False, output_bounds="controlled",
                terminal: str | None = None, observer=None) -> MPCParams:
-    """Design conventional MPC: Kalman predictor gain L (eqs. 46–47), predictions with
-    the innovation bias (eqs. 172–174), weights (178–179), the QP Hessian (183) and
-    constraint rows (194, corrected) with its set-up. Bounds are (low, high) pairs per
-    step (m, m and r entries; ±inf for none), repeated over the horizons. ``terminal``
-    names the terminal weight (:mod:`jaxmpc.terminal`): ``"output"``, the r×r weight
-    ``w_inf`` on the last predicted error (eq. 178; the default when ``w_inf`` is
-    given); ``"lq"``, the LQ cost-to-go on [x̂(k+p|k) − x_s; u(k+p−1|k) − u_s] computed
-    by the design (the default with ``w_inf=None``; needs w_du positive definite, not
-    Φ stable; with q = p the unconstrained MPC is the infinite-horizon LQ law); or
-    ``"lyapunov"``, the state weight of eq. 155, w∞ = Cᵀ w_e C + Φᵀ w∞ Φ (Φ stable).
-    The computed ones take ``w_inf=None``. Give the
-    control horizon ``q`` or, with ``q=None``, input ``blocks`` (eqs. 147–150, Remark 7:
-    u and Δu bounds then apply to the block moves). Output bounds hold over the window
-    j = ``p1``…p (eq. 159). ``gamma`` (a scalar or one per output, 0 ≤ γ < 1) filters
-    the setpoint trajectory (eq. 163). Zone control (Remark 8): give an output a zero
-    weight in ``w_e`` and ``w_inf`` and bounds in ``y_bounds``, and it is kept in its
-    zone instead of at a setpoint.
+    """Design conventional MPC.
+
+    Kalman predictor gain L (eqs. 46–47), predictions with the innovation bias (eqs.
+    172–174), weights (178–179), the QP Hessian (183) and constraint rows (194, corrected)
+    with its set-up. Bounds are (low, high) pairs per step (m, m and r entries; ±inf for
+    none), repeated over the horizons. ``terminal`` names the terminal weight
+    (:mod:`jaxmpc.terminal`): ``"output"``, the r×r weight ``w_inf`` on the last predicted
+    error (eq. 178; the default when ``w_inf`` is given); ``"lq"``, the LQ cost-to-go on
+    [x̂(k+p|k) − x_s; u(k+p−1|k) − u_s] computed by the design (the default with
+    ``w_inf=None``; needs w_du positive definite, not Φ stable; with q = p the unconstrained
+    MPC is the infinite-horizon LQ law); or ``"lyapunov"``, the state weight of eq. 155, w∞
+    = Cᵀ w_e C + Φᵀ w∞ Φ (Φ stable). The computed ones take ``w_inf=None``. Give the control
+    horizon ``q`` or, with ``q=None``, input ``blocks`` (eqs. 147–150, Remark 7: u and Δu
+    bounds then apply to the block moves). Output bounds hold over the window j = ``p1``…p
+    (eq. 159). ``gamma`` (a scalar or one per output, 0 ≤ γ < 1) filters the setpoint
+    trajectory (eq. 163). Zone control (Remark 8): give an output a zero weight in ``w_e``
+    and ``w_inf`` and bounds in ``y_bounds``, and it is kept in its zone instead of at a
+    setpoint.
 
     Output bounds are soft by default (:func:`~jaxmpc.prediction.soften_output_rows`,
     penalty ``slack_weight``), so noise or mismatch never makes the QP infeasible;
@@ -180,7 +247,53 @@ def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int,
     ``observer`` replaces the Kalman predictor gain, as in :func:`lqg_design` (a given
     L, ``jm.Poles``, or ``"open_loop"``; ``noise`` may then be None).
 
-    Called eagerly, the design is one compiled program (its inputs are checked first)."""
+    Called eagerly, the design is one compiled program (its inputs are checked first).
+
+    Parameters
+    ----------
+    model : LinearModel or AugmentedModel
+        The controller's model.
+    noise : Noise or None
+        The covariances of the Kalman gain; None with an
+        :class:`~jaxmpc.AugmentedModel` or a non-Kalman ``observer``.
+    p : int
+        Prediction horizon.
+    q : int or None
+        Control horizon (None: ``blocks`` decides).
+    w_e : (r, r) array_like
+        Error weight w_e, symmetric positive semi-definite.
+    w_du : (m, m) array_like
+        Move weight w_Δu, symmetric positive semi-definite.
+    w_inf : (r, r) array_like or None
+        Terminal weight on the last predicted error (``terminal="output"``).
+    alpha : float or (r,) array_like
+        Innovation-filter constant(s) α of eq. 95.
+    u_bounds, du_bounds, y_bounds : tuple of array_like
+        (low, high) per step for u, Δu and the outputs.
+    blocks : sequence of int, optional
+        Input blocking (moves held over the blocks' lengths).
+    p1 : int
+        First step of the output bounds' window.
+    gamma : float or (r,) array_like
+        Reference-filter constant(s) of eq. 163.
+    soft_outputs : bool
+        Soften the output bounds by a slack.
+    slack_weight : float
+        The slack's weight.
+    feedforward : bool
+        Measure the model's disturbances and feed them forward.
+    output_bounds : {"controlled", "measured"}
+        Which outputs ``y_bounds`` bound.
+    terminal : {"output", "lq", "lyapunov"}, optional
+        The terminal weight (module :mod:`jaxmpc.terminal`).
+    observer : str, array_like or Poles, optional
+        Replaces the Kalman gain.
+
+    Returns
+    -------
+    MPCParams
+        The design, with its status.
+    """
     if feedforward and (not isinstance(model, LinearModel) or model.Gamma_d is None):
         raise ValueError("feedforward=True needs a LinearModel with Gamma_d (the measured disturbances' input)")
     if output_bounds not in OUTPUT_BOUNDS:
@@ -213,9 +326,12 @@ OUTPUT_BOUNDS = ("controlled", "measured")
 
 
 def terminal_kind(terminal, w_inf) -> str:
-    """The terminal weight's name (:data:`~jaxmpc.terminal.TERMINALS`), checked against
+    """Return the terminal weight's name, checked against ``w_inf``.
+
+    The terminal weight's name (:data:`~jaxmpc.terminal.TERMINALS`), checked against
     ``w_inf``: given for "output" (its default), None for the computed "lq" (the
-    default without it) and "lyapunov"."""
+    default without it) and "lyapunov".
+    """
     if terminal is None:
         return "lq" if w_inf is None else "output"
     if terminal not in TERMINALS:
@@ -290,7 +406,7 @@ def _mpc_design(model, noise, w_e, w_du, w_inf, alpha, u_bounds, du_bounds, y_bo
 
 
 def move_hessian(pred: Prediction, weights: MPCWeights, terminal: TerminalCost | None):
-    """The QP Hessian in the moves: eq. 183, plus the terminal cost's 2 Mᵀ P M."""
+    """Return the QP Hessian in the moves: eq. 183, plus the terminal cost's 2 Mᵀ P M."""
     H = mpc_hessian(pred, weights)
     return H if terminal is None else H + terminal_hessian(terminal)
 
@@ -313,6 +429,22 @@ _mpc_design_jit = jit(_mpc_design, level=0, one_problem=True,
 
 
 def mpc_init(params: MPCParams, x_hat0=None, u_prev=None) -> MPCState:
+    """Return the initial state: x̂(0|−1) and u(−1) (zeros by default), e_f = 0 and an empty working set.
+
+    Parameters
+    ----------
+    params : MPCParams
+        The design.
+    x_hat0 : array_like, optional
+        The initial estimate.
+    u_prev : array_like, optional
+        The input before the first sample.
+
+    Returns
+    -------
+    MPCState
+        The controller's initial state.
+    """
     dtype = params.Phi.dtype
     n, m, r = params.Phi.shape[0], params.Gamma.shape[1], params.C.shape[0]
     n_u, n_rows = params.qp.A.shape[1], params.qp.A.shape[0]
@@ -325,7 +457,9 @@ def mpc_init(params: MPCParams, x_hat0=None, u_prev=None) -> MPCState:
 
 
 def mpc_step(params: MPCParams, state: MPCState, y, r, *, qp_method="auto", d=None):
-    """One sample of conventional MPC:
+    """Compute one sample of conventional MPC.
+
+    The law is:
 
     e(k) = y(k) − C x̂(k|k−1);  e_f(k) = α e_f(k−1) + (1 − α) e(k)        (44, 95)
     U_f = argmin ½ Uᵀ H U + F(k)ᵀ U  s.t. the rows of eq. 194            (182–194)
@@ -342,6 +476,30 @@ def mpc_step(params: MPCParams, state: MPCState, y, r, *, qp_method="auto", d=No
     the traced loop (closed over, as in the README) and has a positive-definite Hessian
     compiles the dual active-set method alone, a fraction of the program. A design with
     ``feedforward`` takes the measured disturbance ``d`` = d(k) (eqs. 6–7 with d known).
+
+    Parameters
+    ----------
+    params : MPCParams
+        The design.
+    state : MPCState
+        The controller's state.
+    y : (r,) array_like
+        The measurement y(k).
+    r : (r,) or (p, r) array_like
+        The setpoint, or the setpoints ahead.
+    qp_method : str
+        :func:`~jaxmpc.qp_solve`'s ``method``.
+    d : (n_d,) array_like, optional
+        The measured disturbance, for a design with feedforward.
+
+    Returns
+    -------
+    u : (m,) array
+        The input u(k).
+    state : MPCState
+        The next state.
+    info : MPCInfo
+        What the sample reports.
     """
     e, e_f = innovation(params, state, y)
     disturbance = _disturbance_signal(params, e_f, d)
@@ -352,24 +510,27 @@ def mpc_step(params: MPCParams, state: MPCState, y, r, *, qp_method="auto", d=No
 
 
 def tracked_output(params: MPCParams, x_hat, d, y):
-    """The tracked outputs now, for eq. 163's filter: y(k), or the estimate of the
-    controlled outputs Cz x̂(k|k−1) + z_offset e_f(k)."""
+    """Return the tracked outputs now, for eq. 163's filter.
+
+    y(k), or the estimate of the controlled outputs Cz x̂(k|k−1) + z_offset e_f(k).
+    """
     if params.Cz is None:
         return y
     return mv(params.Cz, x_hat) + mv(params.z_offset, d[:params.z_offset.shape[1]])
 
 
 def _disturbance_signal(params: MPCParams, e_f, d):
-    """The d(k) of the predictions: e_f(k), or [e_f(k); d_m(k)] with feedforward."""
+    """Return the d(k) of the predictions: e_f(k), or [e_f(k); d_m(k)] with feedforward."""
     d = measured_disturbance(params, d)
     return e_f if d is None else jnp.concatenate([e_f, d])
 
 
 def _qp_vectors(params: MPCParams, x_hat, e_f, u_prev, r, y):
-    """(F, lower, upper) of :func:`mpc_step`'s QP (eqs. 163, 184, 194), affine in the
-    signals: the step forms them as one product (:func:`~jaxmpc._linalg.affine`) in
-    place of seven products with the prediction matrices and the bounds'
-    concatenations."""
+    """(F, lower, upper) of :func:`mpc_step`'s QP (eqs. 163, 184, 194), affine in the signals.
+
+    The step forms them as one product (:func:`~jaxmpc._linalg.affine`) in place of seven
+    products with the prediction matrices and the bounds' concatenations.
+    """
     R = reference(params, r, tracked_output(params, x_hat, e_f, y))
     F = linear_term(params, x_hat, e_f, u_prev, R)
     rows = params.output_rows
@@ -381,8 +542,11 @@ def _qp_vectors(params: MPCParams, x_hat, e_f, u_prev, r, y):
 
 
 def reference(params: MPCParams, r, y):
-    """R(k) over the horizon: eq. 163 from the setpoint r(k) and the current tracked
-    output ``y``, or a (p, r) preview of the setpoints ahead stacked as it is."""
+    """R(k) over the horizon.
+
+    Eq. 163 from the setpoint r(k) and the current tracked output ``y``, or a (p, r) preview
+    of the setpoints ahead stacked as it is.
+    """
     outputs = params.tracked
     p = params.prediction.S_x.shape[0] // outputs
     if r.ndim == 2:
@@ -393,16 +557,40 @@ def reference(params: MPCParams, r, y):
 
 
 def solve_move_plan(params, state: MPCState, e, F, lower, upper, qp_method="auto"):
-    """Solve an MPC step's QP from the previous QP's working set, warm-started from the
-    previous plan shifted by one move, with the fallback of :func:`mpc_step`: (u, the
-    state with the new plan, duals and working set, :class:`MPCInfo`). ``qp_method`` is
+    """Solve an MPC step's QP from the previous working set, with the fallback of :func:`mpc_step`.
+
+    The solve is warm-started from the previous plan shifted by one move. It returns (u,
+    the state with the new plan, duals and working set, :class:`MPCInfo`). ``qp_method`` is
     :func:`~jaxmpc.qp_solve`'s ``method``.
 
     ``params`` needs ``qp``, ``prediction``, ``u_bounds``, ``du_bounds`` and ``Gamma``; a
     soft QP has one slack after the moves. The fallback move is the first of the shifted
     plan when a QP has solved before, else the first move of the unconstrained optimum
     −H⁻¹F (eq. 185, corrected); either is clipped to the Δu bounds from u(k−1), then to
-    the u bounds."""
+    the u bounds.
+
+    Parameters
+    ----------
+    params : MPCParams or StateSpaceMPCParams
+        The design.
+    state : MPCState
+        The controller's state.
+    e : (r,) array
+        The innovation e(k).
+    F, lower, upper : array
+        The step's QP vectors.
+    qp_method : str
+        :func:`~jaxmpc.qp_solve`'s ``method``.
+
+    Returns
+    -------
+    u : (m,) array
+        The input u(k).
+    state : MPCState
+        The state with the new plan.
+    info : MPCInfo
+        What the solve reports.
+    """
     m, n_u = params.Gamma.shape[1], params.prediction.S_u.shape[1]
     moves = state.plan[:n_u]
     shifted = jnp.concatenate([moves[m:], moves[-m:], state.plan[n_u:]])
@@ -421,16 +609,28 @@ def solve_move_plan(params, state: MPCState, e, F, lower, upper, qp_method="auto
 
 
 def _unconstrained_first_move(setup: QPSetup, F, m: int):
-    """The first move of the QP's unconstrained minimiser −H⁻¹F, from the set-up's scaled
+    """Return the first move of the QP's unconstrained minimiser −H⁻¹F.
+
+    The first move of the QP's unconstrained minimiser −H⁻¹F, from the set-up's scaled
     inverse (x = D x̃, x̃ = −H̃⁻¹ c D F; zero where H is not positive definite). The slack
-    of a soft QP does not couple to the moves in H, so the moves are those of −H_uu⁻¹F_u."""
+    of a soft QP does not couple to the moves in H, so the moves are those of −H_uu⁻¹F_u.
+    """
     return -setup.D[:m] * mv(setup.H_inv[:m], setup.cost_scale * setup.D * F)
 
 
 class MPCGains(NamedTuple):
-    """Unconstrained MPC as linear feedback, eq. 187:
+    """Unconstrained MPC as linear feedback, eq. 187.
+
     u(k) = G_u u(k−1) − G_x x̂(k|k−1) + G_η e_f(k) + G_r R(k) (+ G_m d_m(k), the measured
-    disturbances of a design with feedforward; None without)."""
+    disturbances of a design with feedforward; None without).
+
+    Attributes
+    ----------
+    G_u, G_x, G_eta, G_r : array
+        The gains on u(k−1), x̂(k|k−1), e_f(k) and R(k).
+    G_m : array or None
+        The gain on the measured disturbances.
+    """
 
     G_u: jax.Array
     G_x: jax.Array
@@ -440,10 +640,22 @@ class MPCGains(NamedTuple):
 
 
 def mpc_unconstrained_gains(params: MPCParams) -> MPCGains:
-    """Gains of eq. 187 from eqs. 183–186 (with U_f = −H⁻¹F, eq. 185 corrected: docs/corrections.md): the first
-    move of −H⁻¹ F(k), F being linear in (x̂, e_f, u(k−1), R) — without a terminal cost,
-    K = 2 Λ0ᵀ H⁻¹, G_r = K S_uᵀ W_E, G_x = G_r S_x, G_η = −G_r S_η, G_u = K Λᵀ W_U Λ0.
-    Called eagerly, one compiled program."""
+    """Gains of eq. 187 from eqs. 183–186 (with U_f = −H⁻¹F, eq. 185 corrected: docs/corrections.md).
+
+    The first move of −H⁻¹ F(k), F being linear in (x̂, e_f, u(k−1), R) — without a terminal
+    cost, K = 2 Λ0ᵀ H⁻¹, G_r = K S_uᵀ W_E, G_x = G_r S_x, G_η = −G_r S_η, G_u = K Λᵀ W_U Λ0.
+    Called eagerly, one compiled program.
+
+    Parameters
+    ----------
+    params : MPCParams
+        The design.
+
+    Returns
+    -------
+    MPCGains
+        The gains of eq. 187.
+    """
     return _gains_jit(params)
 
 
@@ -465,7 +677,28 @@ _gains_jit = jit(_unconstrained_gains, level=0, one_problem=True)
 
 
 def mpc_unconstrained_step(params: tuple[MPCParams, MPCGains], state: MPCState, y, r, *, d=None):
-    """:func:`mpc_step` without constraints: the closed-form law of eq. 187."""
+    """:func:`mpc_step` without constraints: the closed-form law of eq. 187.
+
+    Parameters
+    ----------
+    params : tuple of (MPCParams, MPCGains)
+        The design and its gains.
+    state : MPCState
+        The controller's state.
+    y, r : array_like
+        The measurement and the setpoint.
+    d : array_like, optional
+        The measured disturbance.
+
+    Returns
+    -------
+    u : (m,) array
+        The input u(k).
+    state : MPCState
+        The next state.
+    info : MPCInfo
+        What the sample reports (no QP).
+    """
     mpc, gains = params
     e, e_f = innovation(mpc, state, y)
     R = reference(mpc, r, tracked_output(mpc, state.x_hat, e_f, y))

@@ -1,4 +1,6 @@
-"""The estimators the notes allow besides the Kalman gains (§2.2, §3.4.2, Remark 5):
+"""The estimators the notes allow besides the Kalman gains (§2.2, §3.4.2, Remark 5).
+
+They are:
 
 * a given predictor gain L, e.g. the Kalman gain of an innovations model identified from
   data (eqs. 10–16: x(k+1) = Φ x(k) + Γ u(k) + L e(k), y(k) = C x(k) + e(k));
@@ -29,14 +31,32 @@ __all__ = ["ObserverSolution", "Poles", "solve_pole_placement"]
 
 
 class Poles(NamedTuple):
-    """The estimator poles of eq. 65: the n eigenvalues wanted for Φ − L C (real, or
-    complex in conjugate pairs), as ``observer=jm.Poles([...])``."""
+    """The estimator poles of eq. 65.
+
+    The n eigenvalues wanted for Φ − L C (real, or complex in conjugate pairs), as
+    ``observer=jm.Poles([...])``.
+
+    Attributes
+    ----------
+    values : sequence of complex
+        The n wanted eigenvalues.
+    """
 
     values: jax.Array
 
 
 class ObserverSolution(NamedTuple):
-    """A predictor gain L, its status, and ρ(Φ − L C)."""
+    """A predictor gain L, its status, and ρ(Φ − L C).
+
+    Attributes
+    ----------
+    L : (n, r) array
+        The predictor gain.
+    status : int array
+        A :class:`~jaxmpc.Status` code; ``SINGULAR`` where no gain places the poles.
+    closed_loop_radius : array
+        ρ(Φ − L C).
+    """
 
     L: jax.Array
     status: jax.Array
@@ -47,8 +67,10 @@ OBSERVERS = ("kalman", "open_loop")
 
 
 def observer_spec(observer, n: int, r: int, dtype) -> tuple[str, object]:
-    """(kind, value) of a design's ``observer`` argument, checked before tracing: kind is
-    "kalman", "open_loop", "poles" (value the poles) or "gain" (value L, n×r)."""
+    """(kind, value) of a design's ``observer`` argument, checked before tracing.
+
+    Kind is "kalman", "open_loop", "poles" (value the poles) or "gain" (value L, n×r).
+    """
     if observer is None:
         return "kalman", None
     if isinstance(observer, str):
@@ -63,8 +85,11 @@ def observer_spec(observer, n: int, r: int, dtype) -> tuple[str, object]:
 
 
 def _checked_poles(values, n: int, dtype):
-    """The poles as a (real parts, imaginary parts) pair of n-vectors in ``dtype``, closed
-    under conjugation where concrete (the traced programs take no complex numbers)."""
+    """Return the poles as real and imaginary parts, checked.
+
+    The poles as a (real parts, imaginary parts) pair of n-vectors in ``dtype``, closed
+    under conjugation where concrete (the traced programs take no complex numbers).
+    """
     if np.ndim(values) != 1 or np.shape(values)[0] != n:
         raise ValueError(f"poles must be a vector of {n} entries (one per estimator state), got shape "
                          f"{np.shape(values)}")
@@ -79,9 +104,11 @@ def _checked_poles(values, n: int, dtype):
 
 
 def estimator_gain(kind: str, value, Phi, C) -> ObserverSolution:
-    """The predictor gain of a non-Kalman ``kind`` (:func:`observer_spec`) for (Φ, C),
-    traceable. ``status`` is NOT_STABILIZABLE where Φ − L C is not stable (a given gain,
-    or L = 0 with Φ unstable) and SINGULAR where pole placement has no rank-one gain."""
+    """Return the predictor gain of a non-Kalman ``kind`` (:func:`observer_spec`) for (Φ, C), traceable.
+
+    ``status`` is NOT_STABILIZABLE where Φ − L C is not stable (a given gain, or L = 0 with
+    Φ unstable) and SINGULAR where pole placement has no rank-one gain.
+    """
     if kind == "poles":
         return _place(Phi, C, *value)
     L = jnp.zeros((Phi.shape[0], C.shape[0]), Phi.dtype) if kind == "open_loop" else value
@@ -91,11 +118,13 @@ def estimator_gain(kind: str, value, Phi, C) -> ObserverSolution:
 
 
 def _place(Phi, C, poles_real, poles_imag) -> ObserverSolution:
-    """Ackermann's formula on one output combination: c = wᵀ C, the sum of C's rows each
-    scaled to unit norm, ℓ = p(Φ) O⁻¹ eₙ with O = [c; c Φ; …; c Φⁿ⁻¹] and p the
-    polynomial with the poles as roots, L = ℓ wᵀ (then det(λI − Φ + L C) = p(λ)).
-    SINGULAR where (Φ, c) is not observable, e.g. two modes of one eigenvalue seen by
-    two outputs, which no rank-one gain can both move."""
+    """Ackermann's formula on one output combination.
+
+    C = wᵀ C, the sum of C's rows each scaled to unit norm, ℓ = p(Φ) O⁻¹ eₙ with O = [c; c
+    Φ; …; c Φⁿ⁻¹] and p the polynomial with the poles as roots, L = ℓ wᵀ (then det(λI − Φ +
+    L C) = p(λ)). SINGULAR where (Φ, c) is not observable, e.g. two modes of one eigenvalue
+    seen by two outputs, which no rank-one gain can both move.
+    """
     n, dtype = Phi.shape[0], Phi.dtype
     w = 1.0 / jnp.maximum(jnp.linalg.norm(C, axis=1), jnp.finfo(dtype).tiny)  # every output counted alike
     c = w @ C
@@ -126,12 +155,29 @@ _place_jit = jit(_place, level=0, one_problem=True)
 
 
 def solve_pole_placement(Phi, C, poles) -> ObserverSolution:
-    """The predictor gain L that puts the eigenvalues of Φ − L C at ``poles`` (eq. 65),
+    """Place the eigenvalues of Φ − L C at ``poles`` (eq. 65).
+
+    The predictor gain L that puts the eigenvalues of Φ − L C at ``poles`` (eq. 65),
     as an :class:`ObserverSolution`; for one output it is the unique gain, that of
     ``scipy.signal.place_poles(Φᵀ, Cᵀ, poles).gain_matrix.T``. For several outputs L
     has rank one (:func:`_place`); for a robust multi-output gain, compute one with
     ``scipy.signal.place_poles`` and give it as ``observer=L``. Pure: ``vmap`` it over
-    plants or pole sets."""
+    plants or pole sets.
+
+    Parameters
+    ----------
+    Phi : (n, n) array_like
+        State transition matrix Φ.
+    C : (r, n) array_like
+        Measurement matrix.
+    poles : Poles or sequence of complex
+        The n eigenvalues wanted for Φ − L C.
+
+    Returns
+    -------
+    ObserverSolution
+        L, its status and ρ(Φ − L C).
+    """
     dtype = _checks.common_dtype(Phi, C)
     Phi = _checks.as_array("Phi", Phi, dtype, ndim=2)
     n = _checks.check_square("Phi", Phi)

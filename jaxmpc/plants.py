@@ -1,6 +1,8 @@
-"""Reference plants for studies, examples and tests: the quadruple tank (Johansson
-2000) with its limits, a family of perturbed tanks and its nonlinear model, the CSTR of
-Example 1, and a seeded random-plant generator."""
+"""Reference plants for studies, examples and tests.
+
+The quadruple tank (Johansson 2000) with its limits, a family of perturbed tanks and its
+nonlinear model, the CSTR of Example 1, and a seeded random-plant generator.
+"""
 
 from __future__ import annotations
 
@@ -45,16 +47,18 @@ def quadruple_tank(setting: str = "minimum_phase", dt: float = 5.0) -> LinearMod
 
 
 def _tank(h0, k, gamma, outlet, dt) -> LinearModel:
-    """The tank discretised (:func:`_host_zoh`)."""
+    """Return the tank discretised (:func:`_host_zoh`)."""
     family = _host_zoh(*(M[None] for M in _tank_continuous(h0, k, gamma, outlet)), dt)
     return LinearModel(*(M[0] for M in family[:3]))
 
 
 def _host_zoh(A, B, C, dt) -> LinearModel:
-    """Stacked plants discretised by zero-order hold on the host: the exponential of
-    [[A, B], [0, 0]]·dt (:func:`~jaxmpc.c2d`'s, by scipy), as NumPy arrays in JAX's
-    default float dtype, so that a fresh process compiles no program for the embedded
-    plants and host-side arithmetic on them compiles nothing."""
+    """Stacked plants discretised by zero-order hold on the host.
+
+    The exponential of [[A, B], [0, 0]]·dt (:func:`~jaxmpc.c2d`'s, by scipy), as NumPy
+    arrays in JAX's default float dtype, so that a fresh process compiles no program for the
+    embedded plants and host-side arithmetic on them compiles nothing.
+    """
     import scipy.linalg
 
     n, m = B.shape[-2:]
@@ -66,7 +70,7 @@ def _host_zoh(A, B, C, dt) -> LinearModel:
 
 
 def _tank_continuous(h0, k, gamma, outlet):
-    """The linearised tank's continuous-time (A, B, C)."""
+    """Return the linearised tank's continuous-time (A, B, C)."""
     (k1, k2), (g1, g2) = k, gamma
     T = _TANK_AREA / outlet * np.sqrt(2.0 * h0 / _G)
     a1, a2, a3, a4 = _TANK_AREA
@@ -87,9 +91,11 @@ def _tank_continuous(h0, k, gamma, outlet):
 
 
 class NonlinearPlant(NamedTuple):
-    """A nonlinear plant for :func:`~jaxmpc.closed_loop` in deviation variables:
-    ``step(x, u, d) -> x(k+1)`` and ``output(x) -> y``, with the operating point
-    (``x_eq``, ``u_eq``) that the deviations are taken from."""
+    """A nonlinear plant for :func:`~jaxmpc.closed_loop` in deviation variables.
+
+    ``step(x, u, d) -> x(k+1)`` and ``output(x) -> y``, with the operating point (``x_eq``,
+    ``u_eq``) that the deviations are taken from.
+    """
 
     step: Callable
     output: Callable
@@ -100,15 +106,17 @@ class NonlinearPlant(NamedTuple):
 @partial(jax.tree_util.register_dataclass, data_fields=["params", "model"], meta_fields=["step", "output"])
 @dataclasses.dataclass(frozen=True)
 class NonlinearPlants:
-    """Nonlinear plants for a study (:func:`~jaxmpc.run_study`,
-    :func:`~jaxmpc.closed_loop_objective`), in deviation variables:
+    """Nonlinear plants for a study, in deviation variables.
+
+    For :func:`~jaxmpc.run_study` and :func:`~jaxmpc.closed_loop_objective`:
     ``step(params, x, u, d) -> x(k+1)`` (d None without disturbances) and
     ``output(params, x) -> y``, traceable JAX functions of one plant's ``params``;
     ``params`` a pytree of arrays whose leading axis runs over the plants (the study's
     plant axis: e.g. parameters drawn with uncertainty); ``model`` one
     :class:`~jaxmpc.LinearModel` for the state, input and output sizes and the dtype,
     the controlled outputs z = C_r x that the metrics measure, and Γd (its columns: the
-    disturbance channels; None for none). A pytree whose functions are static."""
+    disturbance channels; None for none). A pytree whose functions are static.
+    """
 
     step: Callable
     output: Callable
@@ -117,8 +125,11 @@ class NonlinearPlants:
 
 
 def _tank_rates(theta, h, volts, inflow):
-    """The tank levels' rates (Johansson 2000) for parameters ``theta`` (pump gains k,
-    valve splits gamma, outlet areas) and an inflow into the upper tanks."""
+    """Return the tank levels' rates (Johansson 2000).
+
+    The tank levels' rates (Johansson 2000) for parameters ``theta`` (pump gains k,
+    valve splits gamma, outlet areas) and an inflow into the upper tanks.
+    """
     (k1, k2), (g1, g2) = theta["k"], theta["gamma"]
     out = theta["outlet"] * jnp.sqrt(2 * _G * jnp.maximum(h, 0.0))
     pump = jnp.stack([g1 * k1 * volts[0], g2 * k2 * volts[1], (1 - g2) * k2 * volts[1], (1 - g1) * k1 * volts[0]])
@@ -127,8 +138,7 @@ def _tank_rates(theta, h, volts, inflow):
 
 
 def _tank_step(theta, x, u, d=None, *, h_eq, u_eq, dt, substeps):
-    """One sample of the nonlinear tank, ``substeps`` RK4 steps, in deviations from
-    (h_eq, u_eq)."""
+    """One sample of the nonlinear tank, ``substeps`` RK4 steps, in deviations from (h_eq, u_eq)."""
     h, volts = jnp.asarray(h_eq, x.dtype) + x, jnp.asarray(u_eq, x.dtype) + u
     inflow = jnp.zeros(2, x.dtype) if d is None else d
     tau = dt / substeps
@@ -146,8 +156,10 @@ def _tank_output(theta, x):
 
 
 def _tank_equilibrium(setting):
-    """The nominal operating point: pump voltages that hold the upper levels of
-    ``setting``, and the lower levels they give."""
+    """Return the nominal operating point.
+
+    Pump voltages that hold the upper levels of ``setting``, and the lower levels they give.
+    """
     p = _SETTINGS[setting]
     (k1, k2), (g1, g2) = p["k"], p["gamma"]
     a, h0 = _OUTLET_AREA, np.asarray(p["h0"])
@@ -160,8 +172,11 @@ def _tank_equilibrium(setting):
 
 
 def _tank_parameters(setting, count, spread, rng):
-    """Pump gains, valve splits (kept in (0.05, 0.95)) and outlet areas, drawn as
-    :func:`quadruple_tank_family` draws them (the same numbers for the same seed)."""
+    """Draw pump gains, valve splits and outlet areas as :func:`quadruple_tank_family` does.
+
+    Pump gains, valve splits (kept in (0.05, 0.95)) and outlet areas, drawn as
+    :func:`quadruple_tank_family` draws them (the same numbers for the same seed).
+    """
     p = _SETTINGS[setting]
     drawn = []
     for _ in range(count):
@@ -178,7 +193,9 @@ def _check_tank_options(setting, substeps):
 
 
 def quadruple_tank_nonlinear(setting: str = "minimum_phase", dt: float = 5.0, substeps: int = 10) -> NonlinearPlant:
-    """The nonlinear quadruple tank (Johansson 2000, Torricelli outflows a√(2gh)),
+    """Return the nonlinear quadruple tank (Johansson 2000), integrated by Runge–Kutta steps.
+
+    The nonlinear quadruple tank (Johansson 2000, Torricelli outflows a√(2gh)),
     integrated over each sample ``dt`` by ``substeps`` fourth-order Runge–Kutta steps:
 
     A1 ḣ1 = −a1√(2gh1) + a3√(2gh3) + γ1k1v1,   A2 ḣ2 = −a2√(2gh2) + a4√(2gh4) + γ2k2v2,
@@ -200,12 +217,15 @@ def quadruple_tank_nonlinear(setting: str = "minimum_phase", dt: float = 5.0, su
 
 def quadruple_tank_nonlinear_family(count: int, spread: float = 0.05, seed: int = 0, setting: str = "minimum_phase",
                                     dt: float = 5.0, substeps: int = 10) -> NonlinearPlants:
-    """``count`` nonlinear quadruple tanks (:func:`quadruple_tank_nonlinear`) whose pump
+    """Return ``count`` nonlinear quadruple tanks with drawn parameters.
+
+    ``count`` nonlinear quadruple tanks (:func:`quadruple_tank_nonlinear`) whose pump
     gains, valve splits and outlet areas are drawn as :func:`quadruple_tank_family`
     draws them (the same values for the same seed), for a study: deviations are taken
     from the nominal operating point for every plant, so a drawn plant drifts from it at
     the nominal inputs, as a mismatched plant does. ``model`` is the nominal
-    :func:`quadruple_tank` with Γd for the inflows d into the upper tanks."""
+    :func:`quadruple_tank` with Γd for the inflows d into the upper tanks.
+    """
     count = _checks.check_positive_int("count", count)
     if not 0 <= spread < 1:
         raise ValueError(f"spread must be in [0, 1), got {spread}")
@@ -224,9 +244,11 @@ def quadruple_tank_nonlinear_family(count: int, spread: float = 0.05, seed: int 
 
 
 class PlantCase(NamedTuple):
-    """A reference plant with the limits and noise levels its studies use: deviation
-    bounds (low, high) on u, Δu and y per sample, and the plant's process and
-    measurement noise covariances."""
+    """A reference plant with the limits and noise levels its studies use.
+
+    Deviation bounds (low, high) on u, Δu and y per sample, and the plant's process and
+    measurement noise covariances.
+    """
 
     model: LinearModel
     u_bounds: tuple
@@ -236,9 +258,12 @@ class PlantCase(NamedTuple):
 
 
 def quadruple_tank_case(setting: str = "minimum_phase", dt: float = 5.0) -> PlantCase:
-    """The quadruple tank with pump swings of ±1.5 V, rates ±0.3 V per sample, sensor
+    """Return the quadruple tank with its bounds and noise: the default study's plant.
+
+    The quadruple tank with pump swings of ±1.5 V, rates ±0.3 V per sample, sensor
     (level) deviations of ±2.5 V, level noise 0.01 cm² per sample and sensor noise
-    1e-4 V²."""
+    1e-4 V².
+    """
     model = quadruple_tank(setting, dt)
     two = np.ones(2)
     return PlantCase(model, (-1.5 * two, 1.5 * two), (-0.3 * two, 0.3 * two), (-2.5 * two, 2.5 * two),
@@ -247,9 +272,12 @@ def quadruple_tank_case(setting: str = "minimum_phase", dt: float = 5.0) -> Plan
 
 def quadruple_tank_family(count: int, spread: float = 0.05, seed: int = 0,
                           setting: str = "minimum_phase", dt: float = 5.0) -> LinearModel:
-    """``count`` quadruple tanks with the pump gains k, valve splits γ and outlet areas
+    """Return ``count`` quadruple tanks with drawn parameters, linearised and discretised.
+
+    ``count`` quadruple tanks with the pump gains k, valve splits γ and outlet areas
     drawn with relative standard deviation ``spread`` around ``setting`` (γ kept in
-    (0.05, 0.95)), stacked on a leading axis: the parametric uncertainty of a study."""
+    (0.05, 0.95)), stacked on a leading axis: the parametric uncertainty of a study.
+    """
     count = _checks.check_positive_int("count", count)
     if not 0 <= spread < 1:
         raise ValueError(f"spread must be in [0, 1), got {spread}")
@@ -265,7 +293,9 @@ CSTR_STEADY_STATES = ("middle", "low", "high")
 
 
 def cstr(dt: float = 0.1, measured: str = "temperature", steady_state: str = "middle") -> LinearModel:
-    """The CSTR of Example 1 (exothermic A → B, the Henson–Seborg parameters: V = 100 L,
+    """Return the CSTR of Example 1, linearised at a steady state and discretised.
+
+    The CSTR of Example 1 (exothermic A → B, the Henson–Seborg parameters: V = 100 L,
     q = 100 L/min, C_Af = 1 mol/L, T_f = 350 K, k0 = 7.2e10 /min, E/R = 8750 K,
     ΔH = −5e4 J/mol, ρ C_p = 239 J/(L K), UA = 5e4 J/(min K), T_c = 300 K), linearised
     at a steady state and discretised with ``dt`` minutes. The energy balance has three
@@ -307,9 +337,12 @@ def cstr(dt: float = 0.1, measured: str = "temperature", steady_state: str = "mi
 
 
 def random_plant(seed: int, n: int, m: int, r: int, radius: float = 0.95) -> LinearModel:
-    """A random stable discrete plant from ``seed``: Φ = T J T⁻¹ with J real poles and
+    """Return a random stable discrete plant from ``seed``.
+
+    A random stable discrete plant from ``seed``: Φ = T J T⁻¹ with J real poles and
     complex pairs drawn in the disc of ``radius``, T random; Γ and C standard normal
-    (controllable and observable with probability 1)."""
+    (controllable and observable with probability 1).
+    """
     for name, v in (("n", n), ("m", m), ("r", r)):
         _checks.check_positive_int(name, v)
     rng = np.random.default_rng(seed)

@@ -1,6 +1,8 @@
-"""Figures of a study (matplotlib is optional: ``pip install 'jaxmpc[plot]'``), written
-as PNG files: trajectory bands, cost histograms, constraint and QP activity, and the
-objective history of a tuning run."""
+"""Figures of a study (matplotlib is optional: ``pip install 'jaxmpc[plot]'``), written as PNG files.
+
+Trajectory bands, cost histograms, constraint and QP activity, and the objective history of
+a tuning run.
+"""
 
 from __future__ import annotations
 
@@ -30,9 +32,12 @@ def _runs(a, lead):
 
 
 def trajectory_bands(results: StudyResults, path) -> pathlib.Path:
-    """Median and 5–95% band of each controlled output and input over the runs, per
+    """Plot the median and 5–95% band of each output and input over the runs.
+
+    Median and 5–95% band of each controlled output and input over the runs, per
     controller, against the first scenario's setpoints and the bounds (needs a study
-    run with ``trajectories=True``)."""
+    run with ``trajectories=True``).
+    """
     if results.z is None:
         raise ValueError("results have no trajectories: run the study with trajectories=True")
     plt = _pyplot()
@@ -82,9 +87,12 @@ def cost_histogram(results: StudyResults, path) -> pathlib.Path:
 
 
 def constraint_activity(results: StudyResults, path) -> pathlib.Path:
-    """Per controller: fraction of runs that violate the u, Δu (where the study had
+    """Plot each controller's bound violations and QP failures.
+
+    Per controller: fraction of runs that violate the u, Δu (where the study had
     ``du_bounds``) and y bounds, and fraction of samples whose QP failed or used the
-    fallback plan."""
+    fallback plan.
+    """
     plt = _pyplot()
     names = list(results.metrics)
     steps = results.setpoints.shape[1]
@@ -108,8 +116,11 @@ def constraint_activity(results: StudyResults, path) -> pathlib.Path:
 
 
 def tuning_history(histories: dict, path) -> pathlib.Path:
-    """The objective over the L-BFGS steps of each tuned controller (``histories``: name
-    -> objective per step, e.g. one column of :attr:`~jaxmpc.TuneResult.history`)."""
+    """Plot the objective over the L-BFGS steps of each tuned controller.
+
+    The objective over the L-BFGS steps of each tuned controller (``histories``: name
+    -> objective per step, e.g. one column of :attr:`~jaxmpc.TuneResult.history`).
+    """
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5, 3.5))
     for name, history in histories.items():
@@ -122,10 +133,12 @@ def tuning_history(histories: dict, path) -> pathlib.Path:
 
 
 def sweep_figure(summaries: list, sweep, path) -> pathlib.Path:
-    """A sweep (:func:`~jaxmpc.sweep.sweep_summaries`) against its condition: above, each
-    controller's paired mean cost difference to the reference with its confidence band
-    (below zero: cheaper than the reference); below, the fractions of runs that broke
-    the y bounds and that diverged, per controller."""
+    """Return a sweep (:func:`~jaxmpc.sweep.sweep_summaries`) against its condition.
+
+    Above, each controller's paired mean cost difference to the reference with its
+    confidence band (below zero: cheaper than the reference); below, the fractions of runs
+    that broke the y bounds and that diverged, per controller.
+    """
     plt = _pyplot()
     first = summaries[0]
     values = np.asarray(sweep.values)
@@ -152,8 +165,11 @@ def sweep_figure(summaries: list, sweep, path) -> pathlib.Path:
 
 
 def write_figures(results: StudyResults, folder) -> list[pathlib.Path]:
-    """All figures of a study into ``folder``: ``bands.png`` (if trajectories were kept),
-    ``cost.png`` and ``constraints.png``."""
+    """Write all figures of a study into ``folder``.
+
+    All figures of a study into ``folder``: ``bands.png`` (if trajectories were kept),
+    ``cost.png`` and ``constraints.png``.
+    """
     folder = pathlib.Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     paths = [cost_histogram(results, folder / "cost.png"),

@@ -36,6 +36,15 @@ class Prediction(NamedTuple):
 
     Shapes: S_x (p·r, n), S_u (p·r, q·m), S_d (p·r, r), Lambda (q·m, q·m),
     Lambda0 (q·m, m), and ``expand`` (p·m, q·m) maps U_f to the p per-step inputs.
+
+    Attributes
+    ----------
+    S_x, S_u, S_d : array
+        The prediction matrices on x̂, U_f and d.
+    Lambda, Lambda0 : array
+        The move maps Λ and Λ0.
+    expand : array
+        The map from U_f to the p per-step inputs.
     """
 
     S_x: jax.Array
@@ -47,7 +56,20 @@ class Prediction(NamedTuple):
 
 
 def control_horizon_blocks(p: int, q: int) -> tuple[int, ...]:
-    """Blocks of a control horizon q over p steps: moves free for q−1 steps, then held (eq. 146)."""
+    """Blocks of a control horizon q over p steps: moves free for q−1 steps, then held (eq. 146).
+
+    Parameters
+    ----------
+    p : int
+        Prediction horizon.
+    q : int
+        Control horizon, 1 ≤ q ≤ p.
+
+    Returns
+    -------
+    tuple of int
+        The block lengths, summing to p.
+    """
     p = _checks.check_positive_int("p", p)
     q = _checks.check_positive_int("q", q)
     if q > p:
@@ -56,8 +78,11 @@ def control_horizon_blocks(p: int, q: int) -> tuple[int, ...]:
 
 
 def validate_horizons(p, q, blocks) -> tuple[int, ...]:
-    """The input blocks of a prediction horizon ``p`` with a control horizon ``q`` or given
-    ``blocks`` (one of the two), checked: a ValueError names the argument at fault."""
+    """Check the horizons and return the input blocks of a prediction horizon ``p``.
+
+    The input blocks of a prediction horizon ``p`` with a control horizon ``q`` or given
+    ``blocks`` (one of the two), checked: a ValueError names the argument at fault.
+    """
     if blocks is None:
         return control_horizon_blocks(p, p if q is None else q)
     if q is not None:
@@ -94,9 +119,12 @@ def _markov(Phi, Gamma, C, p):
 
 
 def _build(Phi, Gamma, C, first_step, p, blocks, disturbance):
-    """Prediction matrices; ``disturbance`` says how d enters: "innovation" (through
+    """Build the prediction matrices for the given disturbance formulation.
+
+    Prediction matrices; ``disturbance`` says how d enters: "innovation" (through
     L at every step plus the output offset I, eq. 173), "augmented" (through L_a at the
-    first step only, eqs. 142–145) or "state" (through L at every step, eq. 195)."""
+    first step only, eqs. 142–145) or "state" (through L at every step, eq. 195).
+    """
     r, m = C.shape[0], Gamma.shape[1]
     CPhi, CPhiG, powers = _markov(Phi, Gamma, C, p)
     S_x = CPhi.reshape(p * r, -1)
@@ -135,6 +163,24 @@ def innovation_bias_prediction(Phi, Gamma, C, p, q=None, *, blocks=None, L=None)
     so ``S_d`` is S_η of eq. 173. ``L = None`` is the open-loop observer of Remark 5
     (S_η = [I; …; I], eqs. 136–139). ``q`` is the control horizon (default p) or
     ``blocks`` the input-blocking lengths m_i (eqs. 147–150).
+
+    Parameters
+    ----------
+    Phi, Gamma, C : array_like
+        The model.
+    p : int
+        Prediction horizon.
+    q : int, optional
+        Control horizon (default p).
+    blocks : sequence of int, optional
+        Input-blocking lengths (instead of q).
+    L : (n, r) array_like, optional
+        Predictor gain (None: the open-loop observer).
+
+    Returns
+    -------
+    Prediction
+        S_x, S_u, S_η and the move maps.
     """
     Phi, Gamma, C, L = _validate_system(Phi, Gamma, C, L, "L")
     p = _checks.check_positive_int("p", p)
@@ -143,11 +189,31 @@ def innovation_bias_prediction(Phi, Gamma, C, p, q=None, *, blocks=None, L=None)
 
 
 def augmented_prediction(Phi_a, Gamma_a, C_a, L_a, p, q=None, *, blocks=None) -> Prediction:
-    """Predictions of the state-augmentation formulation, eqs. 142–145:
+    """Build the predictions of the state-augmentation formulation, eqs. 142–145.
+
+    They are:
 
     x̂a(k+1|k) = Φa x̂a(k|k−1) + Γua u(k|k) + La e_a(k), later steps without La, so
     ŷ(k+j|k) = Ca Φaʲ x̂a(k|k−1) + Σ Ca Φa^(j−1−i) Γua u(k+i|k) + Ca Φa^(j−1) La e_a(k).
     ``S_d`` multiplies e_a(k).
+
+    Parameters
+    ----------
+    Phi_a, Gamma_a, C_a : array_like
+        The augmented model.
+    L_a : array_like
+        Its predictor gain.
+    p : int
+        Prediction horizon.
+    q : int, optional
+        Control horizon (default p).
+    blocks : sequence of int, optional
+        Input-blocking lengths.
+
+    Returns
+    -------
+    Prediction
+        The output predictions.
     """
     Phi_a, Gamma_a, C_a, L_a = _validate_system(Phi_a, Gamma_a, C_a, L_a, "L_a")
     p = _checks.check_positive_int("p", p)
@@ -156,7 +222,9 @@ def augmented_prediction(Phi_a, Gamma_a, C_a, L_a, p, q=None, *, blocks=None) ->
 
 
 def state_prediction(Phi, Gamma, L, p, q=None, *, blocks=None, first_step_only=False) -> Prediction:
-    """State predictions of the state-space MPC, eqs. 195–196:
+    """Build the state predictions of the state-space MPC, eqs. 195–196.
+
+    They are:
 
     ẑ(k+j) = Φ ẑ(k+j−1) + Γ u(k+j−1|k) + L e_f(k),  ẑ(k) = x̂(k|k−1),
 
@@ -164,6 +232,26 @@ def state_prediction(Phi, Gamma, L, p, q=None, *, blocks=None, first_step_only=F
     with C = I; ``S_d`` = [(Φ^(j−1) + … + I) L]). ``L = None`` is the open-loop observer.
     With ``first_step_only``, L e(k) enters at the first step alone: the states of the
     augmented-model predictions (eqs. 142–145), ``S_d`` = [Φ^(j−1) L].
+
+    Parameters
+    ----------
+    Phi, Gamma : array_like
+        The model.
+    L : (n, r) array_like or None
+        Predictor gain.
+    p : int
+        Prediction horizon.
+    q : int, optional
+        Control horizon (default p).
+    blocks : sequence of int, optional
+        Input-blocking lengths.
+    first_step_only : bool
+        Let L e(k) enter at the first step alone.
+
+    Returns
+    -------
+    Prediction
+        The state predictions.
     """
     dtype = _checks.common_dtype(Phi, Gamma, L)
     Phi = _checks.as_array("Phi", Phi, dtype, ndim=2)
@@ -178,11 +266,14 @@ def state_prediction(Phi, Gamma, L, p, q=None, *, blocks=None, first_step_only=F
 
 
 def output_prediction(states: Prediction, C, offset=None) -> Prediction:
-    """Predictions of the outputs C x̂(k+j|k) (+ ``offset`` d at every step) from the
+    """Build the output predictions from the state predictions.
+
+    Predictions of the outputs C x̂(k+j|k) (+ ``offset`` d at every step) from the
     state predictions ``states`` (:func:`state_prediction`): blkdiag(C) S_x, blkdiag(C)
     S_u and blkdiag(C) S_d + [offset; …; offset]. The innovation-bias outputs are
     C x̂ + e_f (offset I, eq. 172); controlled outputs z = C_r x̂ carry the offset of the
-    measured outputs they are (:func:`~jaxmpc.targets.measured_bias_map`)."""
+    measured outputs they are (:func:`~jaxmpc.targets.measured_bias_map`).
+    """
     p = states.S_x.shape[0] // states.S_x.shape[1]
     blocks = jnp.kron(jnp.eye(p, dtype=C.dtype), C)
     S_d = mm(blocks, states.S_d)
@@ -192,50 +283,132 @@ def output_prediction(states: Prediction, C, offset=None) -> Prediction:
 
 
 class MPCWeights(NamedTuple):
-    """Block weights W_E = blkdiag(w_e, …, w_e, w∞) and W_U = blkdiag(w_Δu, …) (eqs. 178–179)."""
+    """Block weights W_E = blkdiag(w_e, …, w_e, w∞) and W_U = blkdiag(w_Δu, …) (eqs. 178–179).
+
+    Attributes
+    ----------
+    W_E : array
+        The block error weight.
+    W_U : array
+        The block move weight.
+    """
 
     W_E: jax.Array
     W_U: jax.Array
 
 
 def mpc_weights(w_e, w_du, w_inf, p: int, q: int) -> MPCWeights:
-    """W_E = blkdiag(w_e, …, w_e, w∞) over p output blocks (eq. 178; w∞ is an r×r weight on
-    the last predicted error) and W_U = blkdiag(w_Δu, …) over q move blocks (eq. 179)."""
+    """Build the block weights W_E and W_U of eqs. 178–179.
+
+    W_E = blkdiag(w_e, …, w_e, w∞) over p output blocks (eq. 178; w∞ is an r×r weight on
+    the last predicted error) and W_U = blkdiag(w_Δu, …) over q move blocks (eq. 179).
+
+    Parameters
+    ----------
+    w_e : (r, r) array_like
+        Error weight.
+    w_du : (m, m) array_like
+        Move weight.
+    w_inf : (r, r) array_like or None
+        Weight on the last predicted error (None: w_e).
+    p, q : int
+        Prediction horizon and number of move blocks.
+
+    Returns
+    -------
+    MPCWeights
+        W_E and W_U.
+    """
     w_e, w_du, w_inf = (jnp.asarray(w) for w in (w_e, w_du, w_inf))
     blocks_e = [w_e] * (p - 1) + [w_inf]
     return MPCWeights(jax.scipy.linalg.block_diag(*blocks_e), jax.scipy.linalg.block_diag(*[w_du] * q))
 
 
 def reference_trajectory(r, y, gamma, p: int):
-    """The filtered setpoint trajectory of eq. 163, stacked over j = 1…p:
+    """Return the filtered setpoint trajectory of eq. 163, stacked over j = 1…p.
+
+    It is:
 
     y_r(k+j|k) = y(k) + (I − Φ_r^j)(r(k) − y(k)) = r − Φ_r^j (r − y),  Φ_r = diag(γ),
 
     the closed form of x_r(k+j+1|k) = Φ_r x_r(k+j|k) + (I − Φ_r)(r − y), x_r(k|k) = 0.
     γ = 0 gives r at every step. Powers by cumulative product (a finite gradient at γ = 0).
+
+    Parameters
+    ----------
+    r : (r,) array_like
+        The setpoint.
+    y : (r,) array_like
+        The measurement y(k).
+    gamma : float or (r,) array_like
+        The filter constants γ.
+    p : int
+        Prediction horizon.
+
+    Returns
+    -------
+    (p·r,) array
+        The stacked trajectory.
     """
     powers = jnp.cumprod(jnp.broadcast_to(gamma, (p,) + jnp.shape(r)), axis=0)
     return (r[None, :] - powers * (r - y)[None, :]).reshape(-1)
 
 
 def mpc_hessian(pred: Prediction, weights: MPCWeights):
-    """H = 2 (S_uᵀ W_E S_u + Λᵀ W_U Λ), eq. 183."""
+    """H = 2 (S_uᵀ W_E S_u + Λᵀ W_U Λ), eq. 183.
+
+    Parameters
+    ----------
+    pred : Prediction
+        The predictions.
+    weights : MPCWeights
+        The block weights.
+
+    Returns
+    -------
+    array
+        The Hessian H.
+    """
     return 2.0 * (mm(mm(pred.S_u.T, weights.W_E), pred.S_u)
                   + mm(mm(pred.Lambda.T, weights.W_U), pred.Lambda))
 
 
 def mpc_linear_term(pred: Prediction, weights: MPCWeights, x_hat, d, u_prev, R):
-    """F(k) = −2 [S_uᵀ W_E (R − S_x x̂ − S_d d) + Λᵀ W_U Λ0 u(k−1)], eq. 184 (with S_η e_f,
-    docs/corrections.md); the unconstrained optimum is U_f = −H⁻¹ F (eq. 185, corrected)."""
+    """F(k) = −2 [S_uᵀ W_E (R − S_x x̂ − S_d d) + Λᵀ W_U Λ0 u(k−1)], eq. 184 (with S_η e_f, docs/corrections.md).
+
+    The unconstrained optimum is U_f = −H⁻¹ F (eq. 185, corrected).
+
+    Parameters
+    ----------
+    pred : Prediction
+        The predictions.
+    weights : MPCWeights
+        The block weights.
+    x_hat : array_like
+        x̂(k|k−1).
+    d : array_like
+        The disturbance term (e_f for the innovation bias).
+    u_prev : (m,) array_like
+        u(k−1).
+    R : array_like
+        The stacked reference trajectory.
+
+    Returns
+    -------
+    array
+        F(k).
+    """
     free = R - mv(pred.S_x, x_hat) - mv(pred.S_d, d)
     return -2.0 * (mv(pred.S_u.T, mv(weights.W_E, free))
                    + mv(pred.Lambda.T, mv(weights.W_U, mv(pred.Lambda0, u_prev))))
 
 
 def _output_rows(v, output_rows):
-    """``v[output_rows]`` (all of v for None). A NumPy array of consecutive rows (the
-    window p1…p) is taken as a slice, which under ``vmap`` on CPU costs less than a
-    gather."""
+    """``v[output_rows]`` (all of v for None).
+
+    A NumPy array of consecutive rows (the window p1…p) is taken as a slice, which under
+    ``vmap`` on CPU costs less than a gather.
+    """
     if output_rows is None:
         return v
     if isinstance(output_rows, np.ndarray) and output_rows.size and np.array_equal(
@@ -249,6 +422,18 @@ def mpc_constraint_matrix(pred: Prediction, output_rows=None):
 
     ``output_rows`` (an index array into the p·r predicted outputs, e.g. the window
     p1…p of eq. 159) selects the output rows; default all.
+
+    Parameters
+    ----------
+    pred : Prediction
+        The predictions.
+    output_rows : array_like of int, optional
+        The predicted outputs that carry bounds.
+
+    Returns
+    -------
+    array
+        The constraint rows A.
     """
     n_u = pred.S_u.shape[1]
     S_y = _output_rows(pred.S_u, output_rows)
@@ -256,7 +441,7 @@ def mpc_constraint_matrix(pred: Prediction, output_rows=None):
 
 
 def tile_over_horizon(name, v, total):
-    """A per-step bound vector tiled over the horizon (or an already stacked one)."""
+    """Return a per-step bound vector tiled over the horizon (or an already stacked one)."""
     if total % v.shape[-1]:
         raise ValueError(f"{name} has {v.shape[-1]} entries, which does not divide {total}")
     return jnp.tile(v, total // v.shape[-1])
@@ -264,12 +449,31 @@ def tile_over_horizon(name, v, total):
 
 def mpc_constraint_bounds(pred: Prediction, x_hat, d, u_prev, u_bounds, du_bounds, y_bounds,
                           output_rows=None):
-    """(lower, upper) of eq. 194 (corrected): U^L ≤ U ≤ U^H,
-    ΔU^L + Λ0 u(k−1) ≤ Λ U ≤ ΔU^H + Λ0 u(k−1),
-    Y^L − S_x x̂ − S_d d ≤ S_u U ≤ Y^H − S_x x̂ − S_d d  (Y^L, not Y^H, in the last block).
+    """(lower, upper) of eq. 194 (corrected).
+
+    U^L ≤ U ≤ U^H, ΔU^L + Λ0 u(k−1) ≤ Λ U ≤ ΔU^H + Λ0 u(k−1), Y^L − S_x x̂ − S_d d ≤ S_u U ≤
+    Y^H − S_x x̂ − S_d d  (Y^L, not Y^H, in the last block).
 
     Each bounds argument is a pair (low, high) of per-step vectors (m or r entries,
     repeated over the horizon) or of stacked vectors; ±inf means unbounded.
+
+    Parameters
+    ----------
+    pred : Prediction
+        The predictions.
+    x_hat, d : array_like
+        x̂(k|k−1) and the disturbance term.
+    u_prev : (m,) array_like
+        u(k−1).
+    u_bounds, du_bounds, y_bounds : tuple of array_like
+        (low, high) for u, Δu and the outputs.
+    output_rows : array_like of int, optional
+        The predicted outputs that carry bounds.
+
+    Returns
+    -------
+    lower, upper : array
+        The bounds of the rows of :func:`mpc_constraint_matrix`.
     """
     dtype = pred.S_u.dtype
     q_m, p_r = pred.S_u.shape[1], pred.S_x.shape[0]
@@ -309,9 +513,12 @@ def soften_output_rows(H, A, n_outputs: int, slack_weight):
 
 
 def soften_qp_vectors(F, lower, upper, f_slack, n_outputs: int):
-    """A step's (F, lower, upper) for the QP of :func:`soften_output_rows`: F with the
+    """Return a step's (F, lower, upper) for the softened QP.
+
+    A step's (F, lower, upper) for the QP of :func:`soften_output_rows`: F with the
     slack's entry and its linear weight ``f_slack`` (the design's), the bounds by
-    :func:`soften_output_bounds`."""
+    :func:`soften_output_bounds`.
+    """
     F = jnp.concatenate([F, jnp.zeros(1, F.dtype)]) + f_slack
     return (F, *soften_output_bounds(lower, upper, n_outputs))
 

@@ -29,7 +29,9 @@ PER_OUTPUT = ("iae", "ise", "offset")  # the Metrics fields with an output axis
 
 
 class StudyResults(NamedTuple):
-    """Per controller: :class:`~jaxmpc.simulate.Metrics` with leading run axes named by
+    """A study's metrics per controller, with the axes and bounds they were measured on.
+
+    Per controller: :class:`~jaxmpc.simulate.Metrics` with leading run axes named by
     ``axes[name]`` (``("tuning",)`` first when the controller has tunings, then the
     study axes for a product, or ``("run",)`` for a zip), and when asked for, the
     trajectories ``z`` (controlled outputs) and ``u`` with a time axis after the run
@@ -38,7 +40,31 @@ class StudyResults(NamedTuple):
     one (:func:`~jaxmpc.study.design_status`); ``sizes`` the sizes of the four study
     axes (plant, x0, scenario, seed), ``seeds`` the seed of each seed index, and
     ``evaluation`` the line that names the evaluation cost's weights and their source
-    (:func:`~jaxmpc.study.evaluation_weights`)."""
+    (:func:`~jaxmpc.study.evaluation_weights`).
+
+    Attributes
+    ----------
+    metrics : dict
+        :class:`~jaxmpc.simulate.Metrics` per controller.
+    axes : dict
+        The names of each controller's run axes.
+    z, u : dict or None
+        Trajectories, when kept.
+    setpoints : array
+        The setpoint schedules.
+    u_bounds, y_bounds, du_bounds : tuple
+        The bounds.
+    seconds : dict
+        Wall time per controller.
+    design_status : dict or None
+        Each controller's design status.
+    sizes : tuple or None
+        The sizes of the study axes.
+    seeds : array or None
+        The seed of each seed index.
+    evaluation : str or None
+        The evaluation cost's weights and their source.
+    """
 
     metrics: dict
     axes: dict
@@ -55,8 +81,10 @@ class StudyResults(NamedTuple):
     evaluation: str | None = None
 
     def save(self, path, trajectories: bool = True):
-        """Write the results to one ``.npz`` file at ``path`` (``trajectories=False``:
-        the metrics alone); :meth:`load` reads it back."""
+        """Write the results to one ``.npz`` file at ``path`` (``trajectories=False``: the metrics alone).
+
+        :meth:`load` reads it back.
+        """
         names = list(self.metrics)
         keep = trajectories and self.z is not None
         arrays = {"setpoints": self.setpoints}
@@ -79,8 +107,11 @@ class StudyResults(NamedTuple):
 
     @classmethod
     def load(cls, path) -> StudyResults:
-        """Read results written by :meth:`save`; a file that is not one (damaged, cut
-        short, another kind) raises ValueError naming it."""
+        """Read results written by :meth:`save`.
+
+        A file that is not one (damaged, cut short, another kind) raises ValueError
+        naming it.
+        """
         unreadable = (zipfile.BadZipFile, EOFError, KeyError, ValueError, zlib.error)
         try:
             data = np.load(path, allow_pickle=False)
@@ -98,7 +129,7 @@ class StudyResults(NamedTuple):
 
     @classmethod
     def _from_arrays(cls, data, meta) -> StudyResults:
-        """The results from an open ``.npz`` file's arrays and metadata."""
+        """Return the results from an open ``.npz`` file's arrays and metadata."""
         names = meta["controllers"]
         pair = lambda key: (data[f"{key}.low"], data[f"{key}.high"]) if f"{key}.low" in data else None  # noqa: E731
         metrics = {name: Metrics(*(data[f"metrics.{i}.{field}"] for field in Metrics._fields))
@@ -115,9 +146,11 @@ class StudyResults(NamedTuple):
                    data["seeds"] if "seeds" in data else None, meta.get("evaluation"))
 
     def run_coordinates(self, name) -> dict:
-        """Per run axis of controller ``name``, its coordinate: indices, the seed values
-        on the seed axis; for a zip study (and a sweep's runs), the run axis and each
-        study axis's index (the seed) of every run."""
+        """Per run axis of controller ``name``, its coordinate.
+
+        Indices, the seed values on the seed axis; for a zip study (and a sweep's runs), the
+        run axis and each study axis's index (the seed) of every run.
+        """
         axes = self.axes[name]
         shape = self.metrics[name].cost.shape
         coords = {axis: np.arange(size) for axis, size in zip(axes, shape)}
@@ -134,9 +167,12 @@ class StudyResults(NamedTuple):
         return coords
 
     def paired_cost(self, name, reference) -> np.ndarray | None:
-        """Controller ``name``'s cost minus ``reference``'s, run by run (the same plants,
+        """Return controller ``name``'s cost minus ``reference``'s, run by run.
+
+        Controller ``name``'s cost minus ``reference``'s, run by run (the same plants,
         initial states, scenarios and seeds; a reference without tunings repeats over
-        ``name``'s), on ``name``'s run axes; None where the two do not pair."""
+        ``name``'s), on ``name``'s run axes; None where the two do not pair.
+        """
         if reference not in self.metrics:
             raise ValueError(f"reference must be one of the study's controllers {list(self.metrics)}, "
                              f"got {reference!r}")
@@ -149,11 +185,14 @@ class StudyResults(NamedTuple):
             return None
 
     def to_xarray(self, reference: str | None = None) -> dict:
-        """One ``xarray.Dataset`` per controller: the metrics as variables over the run axes
-        (and ``output`` for IAE, ISE and offset), the trajectories ``z`` and ``u`` over
-        ``time`` and ``output``/``input`` when kept, with :meth:`run_coordinates`; with a
-        ``reference`` controller, also ``cost_difference``, the paired difference of
-        :meth:`paired_cost` (run-level data for :func:`~jaxmpc.summarize`'s paired rows)."""
+        """One ``xarray.Dataset`` per controller.
+
+        The metrics as variables over the run axes (and ``output`` for IAE, ISE and offset),
+        the trajectories ``z`` and ``u`` over ``time`` and ``output``/``input`` when kept,
+        with :meth:`run_coordinates`; with a ``reference`` controller, also
+        ``cost_difference``, the paired difference of :meth:`paired_cost` (run-level data
+        for :func:`~jaxmpc.summarize`'s paired rows).
+        """
         import xarray as xr
 
         datasets = {}
@@ -178,10 +217,12 @@ class StudyResults(NamedTuple):
         return datasets
 
     def to_dataframe(self, reference: str | None = None):
-        """A pandas DataFrame with one row per controller, tuning and run: the run's
-        coordinates (:meth:`run_coordinates`) and its metrics (one column per output for
-        IAE, ISE and offset, e.g. ``iae_y1``); with a ``reference`` controller, also
-        ``cost_difference`` (:meth:`paired_cost`; NaN where the runs do not pair)."""
+        """Return a pandas DataFrame with one row per controller, tuning and run.
+
+        The run's coordinates (:meth:`run_coordinates`) and its metrics (one column per
+        output for IAE, ISE and offset, e.g. ``iae_y1``); with a ``reference`` controller,
+        also ``cost_difference`` (:meth:`paired_cost`; NaN where the runs do not pair).
+        """
         import pandas as pd
 
         frames = []

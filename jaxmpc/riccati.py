@@ -39,6 +39,21 @@ class RiccatiSolution(NamedTuple):
     X: the solution; K = (R + Bᵀ X B)⁻¹(Bᵀ X A + Sᵀ), the gain of u = −K x;
     status: a :class:`~jaxmpc.Status` code; iterations: doubling steps taken;
     residual: ‖DARE residual‖_F / (‖X‖_F + ‖Q‖_F); closed_loop_radius: ρ(A − B K).
+
+    Attributes
+    ----------
+    X : (n, n) array
+        The stabilising solution.
+    K : (m, n) array
+        Gain of u = −K x.
+    status : int array
+        A :class:`~jaxmpc.Status` code; 0 means X is valid.
+    iterations : int array
+        Doubling steps taken.
+    residual : array
+        Relative residual of the DARE.
+    closed_loop_radius : array
+        ρ(A − B K).
     """
 
     X: jax.Array
@@ -50,7 +65,23 @@ class RiccatiSolution(NamedTuple):
 
 
 class LQRSolution(NamedTuple):
-    """Result of :func:`solve_lqr`: gain G and cost matrix S of eqs. 39–40, with diagnostics."""
+    """Result of :func:`solve_lqr`: gain G and cost matrix S of eqs. 39–40, with diagnostics.
+
+    Attributes
+    ----------
+    G : (m, n) array
+        The LQ gain G∞ of u = −G∞ x.
+    S : (n, n) array
+        The cost matrix S∞.
+    status : int array
+        A :class:`~jaxmpc.Status` code; 0 means usable.
+    iterations : int array
+        Doubling steps taken.
+    residual : array
+        Relative residual of eq. 40.
+    closed_loop_radius : array
+        ρ(Φ − Γ G∞).
+    """
 
     G: jax.Array
     S: jax.Array
@@ -69,8 +100,11 @@ STABILITY_SQUARINGS = 16  # squarings of the doubling's closed-loop power P in t
 
 
 class _Doubling(NamedTuple):
-    """What the doubling returns: X, the power S^(2^j) of the closed loop S that its
-    last step formed (j + 1 steps), the steps k to convergence, j and flags."""
+    """What the doubling returns.
+
+    X, the power S^(2^j) of the closed loop S that its last step formed (j + 1 steps), the
+    steps k to convergence, j and flags.
+    """
 
     X: jax.Array
     power: jax.Array
@@ -82,8 +116,11 @@ class _Doubling(NamedTuple):
 
 
 class _SDAState(NamedTuple):
-    """The doubling's loop state: steps to convergence k, steps taken j, the iterates
-    (A_k, G_k, H_k), flags, and the step's (I + G_k H_k)⁻¹ A_k (the closed loop's power)."""
+    """The doubling's loop state.
+
+    Steps to convergence k, steps taken j, the iterates (A_k, G_k, H_k), flags, and the
+    step's (I + G_k H_k)⁻¹ A_k (the closed loop's power).
+    """
 
     k: jax.Array
     j: jax.Array
@@ -142,15 +179,21 @@ def _sda(A, B, Q, R_inv_BS, S, max_iter, tol) -> _Doubling:
 
 
 def _doubling(A, B, Q, R, S, max_iter, tol) -> _Doubling:
-    """The doubling; under ``vmap`` a batch too large for the CPU's caches runs a part
-    at a time (:func:`jaxmpc._batching.in_parts`)."""
+    """Run the doubling, a part of a large batch at a time.
+
+    The doubling; under ``vmap`` a batch too large for the CPU's caches runs a part
+    at a time (:func:`jaxmpc._batching.in_parts`).
+    """
     return in_parts(partial(_regularised_sda, max_iter=max_iter, tol=tol), A, B, Q, R, S)
 
 
 def _regularised_sda(A, B, Q, R, S, max_iter, tol) -> _Doubling:
-    """:func:`_sda` on R + εI where R is singular (no weight on an input, or
+    """Run :func:`_sda` on R + εI where R is singular.
+
+    :func:`_sda` on R + εI where R is singular (no weight on an input, or
     noise-free measurements in the dual), ε = ε_mach^¾ (‖R‖ + ‖B‖² ‖Q‖): X moves by
-    O(ε) relative (R + Bᵀ X B is regular at the solution): 9e-12 from scipy on DAREX example 3."""
+    O(ε) relative (R + Bᵀ X B is regular at the solution): 9e-12 from scipy on DAREX example 3.
+    """
     dtype = A.dtype
     scale = fro(R) + fro(B) ** 2 * fro(Q) + jnp.finfo(dtype).tiny
     shifted = R + eps(dtype) ** 0.75 * scale * jnp.eye(R.shape[0], dtype=dtype)
@@ -239,12 +282,13 @@ def _diagnostics(A, B, Q, S, X, K, P, j):
 
 
 def _closed_loop_stability(A_cl, P, j):
-    """(ρ(A_cl) estimate, whether X is stabilising), read off the doubling's power
-    P = S^(2^j) of the closed loop: stabilising iff ρ(P) < 1 − √ε. Testing the power
-    keeps the test's margin on ρ(S) at about √ε / 2^j, so a slow but stable loop that
-    the doubling resolved in many steps (ρ = 1 − 1e-8, DAREX example 14) is not taken
-    for a unit-circle mode, which keeps ρ(P) = 1. ρ(S) = ρ(P)^(1/2^j); where P has
-    underflowed (fast loops), the estimate is that of A_cl itself.
+    """(ρ(A_cl) estimate, whether X is stabilising), read off the doubling's power P = S^(2^j) of the closed loop.
+
+    Stabilising iff ρ(P) < 1 − √ε. Testing the power keeps the test's margin on ρ(S) at
+    about √ε / 2^j, so a slow but stable loop that the doubling resolved in many steps (ρ =
+    1 − 1e-8, DAREX example 14) is not taken for a unit-circle mode, which keeps ρ(P) = 1.
+    ρ(S) = ρ(P)^(1/2^j); where P has underflowed (fast loops), the estimate is that of A_cl
+    itself.
 
     ``STABILITY_SQUARINGS`` = 16 squarings suffice: the estimate overshoots ρ(P) by
     c^(2^-16) (2.5e-4 relative for an eigenvector conditioning c = 1e7), while once
@@ -326,6 +370,30 @@ def solve_dare(A, B, Q, R, S=None, *, max_iter=None, tol=None) -> RiccatiSolutio
     float64, 1e-4 in float32; convergence is quadratic, so X is then accurate to
     rounding). Differentiable in all matrix arguments (implicit gradient).
 
+    Parameters
+    ----------
+    A : (n, n) array_like
+        State matrix.
+    B : (n, m) array_like
+        Input matrix.
+    Q : (n, n) array_like
+        State weight, symmetric positive semi-definite.
+    R : (m, m) array_like
+        Input weight, symmetric positive semi-definite.
+    S : (n, m) array_like, optional
+        Cross weight (default zero).
+    max_iter : int, optional
+        Most doubling steps (default 50).
+    tol : float, optional
+        Convergence tolerance (default from the dtype).
+
+    Returns
+    -------
+    RiccatiSolution
+        X, K, status and diagnostics.
+
+    Examples
+    --------
     >>> import numpy as np
     >>> sol = solve_dare(np.array([[1.1]]), np.array([[1.0]]), np.eye(1), np.eye(1))
     >>> int(sol.status), round(float(sol.X[0, 0]), 4)  # closed form (1.21 + √5.4641) / 2
@@ -341,6 +409,23 @@ def dare(A, B, Q, R, S=None, *, max_iter=None, tol=None) -> jax.Array:
 
     Called eagerly, a failed solve raises ``numpy.linalg.LinAlgError``; inside ``jit`` or
     ``vmap`` use :func:`solve_dare`, whose ``status`` says whether X is valid.
+
+    Parameters
+    ----------
+    A, B, Q, R, S : array_like
+        As for :func:`solve_dare`.
+    max_iter, tol : optional
+        As for :func:`solve_dare`.
+
+    Returns
+    -------
+    (n, n) array
+        The stabilising solution X.
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        Eagerly, where the solve failed.
     """
     sol = solve_dare(A, B, Q, R, S, max_iter=max_iter, tol=tol)
     raise_if_failed("dare", sol.status)
@@ -352,6 +437,24 @@ def solve_lqr(Phi, Gamma, Wx, Wu, *, max_iter=None, tol=None) -> LQRSolution:
 
     G∞ = (Wu + Γᵀ S∞ Γ)⁻¹ Γᵀ S∞ Φ for u = −G∞ x, where S∞ solves the ARE (40).
     Wx may be semi-definite provided (Φ, Wx^½) is detectable (Thm 2, corrected: docs/corrections.md).
+
+    Parameters
+    ----------
+    Phi : (n, n) array_like
+        State transition matrix Φ.
+    Gamma : (n, m) array_like
+        Input matrix Γ.
+    Wx : (n, n) array_like
+        State weight W_x, symmetric positive semi-definite.
+    Wu : (m, m) array_like
+        Input weight W_u, symmetric positive definite.
+    max_iter, tol : optional
+        As for :func:`solve_dare`.
+
+    Returns
+    -------
+    LQRSolution
+        G∞, S∞, status and diagnostics.
     """
     A, B, Q, R, S = validate_dare(Phi, Gamma, Wx, Wu, None, names=("Phi", "Gamma", "Wx", "Wu", "S"))
     max_iter, tol = iteration_settings(A.dtype, max_iter, tol)
@@ -364,6 +467,20 @@ def lqr(Phi, Gamma, Wx, Wu, *, max_iter=None, tol=None):
 
     Matches ``control.dlqr(Phi, Gamma, Wx, Wu)[:2]``. Eager failures raise
     ``LinAlgError``; inside ``jit`` use :func:`solve_lqr`.
+
+    Parameters
+    ----------
+    Phi, Gamma, Wx, Wu : array_like
+        As for :func:`solve_lqr`.
+    max_iter, tol : optional
+        As for :func:`solve_dare`.
+
+    Returns
+    -------
+    G : (m, n) array
+        The gain G∞.
+    S : (n, n) array
+        The cost matrix S∞.
     """
     sol = solve_lqr(Phi, Gamma, Wx, Wu, max_iter=max_iter, tol=tol)
     raise_if_failed("lqr", sol.status)
@@ -393,6 +510,22 @@ def lqr_finite(Phi, Gamma, Wx, Wu, WN, N):
 
     as one reverse ``lax.scan``. Returns G with shape (N, m, n) (G[k] = G(k), for
     u(k) = −G(k) x(k)) and S with shape (N + 1, n, n).
+
+    Parameters
+    ----------
+    Phi, Gamma, Wx, Wu : array_like
+        As for :func:`solve_lqr`.
+    WN : (n, n) array_like
+        Terminal weight W_N.
+    N : int
+        Horizon.
+
+    Returns
+    -------
+    G : (N, m, n) array
+        The gains G(0), …, G(N−1).
+    S : (N + 1, n, n) array
+        The cost matrices S(0), …, S(N).
     """
     Phi, Gamma, Wx, Wu, _ = validate_dare(Phi, Gamma, Wx, Wu, None,
                                           names=("Phi", "Gamma", "Wx", "Wu", "S"))
@@ -418,6 +551,18 @@ def dlyap(A, Q):
     Solved directly as (I − A ⊗ A) vec X = vec Q, so any A without eigenvalue pairs
     λᵢλⱼ = 1 works (sizes up to a few tens of states). The terminal weight of
     eqs. 155/206, X = Φᵀ X Φ + Q, is ``dlyap(Phi.T, Q)``.
+
+    Parameters
+    ----------
+    A : (n, n) array_like
+        The matrix A.
+    Q : (n, n) array_like
+        The right-hand side, symmetric.
+
+    Returns
+    -------
+    (n, n) array
+        The solution X.
     """
     dtype = _checks.common_dtype(A, Q)
     A = _checks.as_array("A", A, dtype, ndim=2)

@@ -19,6 +19,7 @@ from jax import lax
 from jax.custom_derivatives import SymbolicZero
 
 from . import _batching, _checks
+from ._checks import renamed_keywords
 from ._batching import batched_like
 from .qp.api import default_tolerance
 from ._compile import jit
@@ -30,7 +31,21 @@ __all__ = ["closed_loop", "closed_loop_metrics", "covariance_sqrt", "draw_noise"
 
 
 class Trajectory(NamedTuple):
-    """Per-step x(k), y(k), u(k), r(k) and the controller's ``info`` (stacked over time)."""
+    """Per-step x(k), y(k), u(k), r(k) and the controller's ``info`` (stacked over time).
+
+    Attributes
+    ----------
+    x : (steps, n) array
+        Plant states.
+    y : (steps, r) array
+        Measurements.
+    u : (steps, m) array
+        Inputs.
+    r : array
+        Setpoints.
+    info : pytree
+        The controller's info, stacked over time.
+    """
 
     x: jax.Array
     y: jax.Array
@@ -41,15 +56,46 @@ class Trajectory(NamedTuple):
 
 @jit(level=0, one_problem=True)
 def covariance_sqrt(R):
-    """A square root S with S Sᵀ = R for symmetric PSD R (eigen-decomposition, so
-    singular covariances work)."""
+    """Return a square root S with S Sᵀ = R for symmetric PSD R (eigen-decomposition, so singular covariances work).
+
+    Parameters
+    ----------
+    R : (n, n) array_like
+        A symmetric positive semi-definite matrix.
+
+    Returns
+    -------
+    (n, n) array
+        S with S Sᵀ = R.
+    """
     vals, vecs = jnp.linalg.eigh(0.5 * (R + R.T))
     return vecs * jnp.sqrt(jnp.clip(vals, 0.0, None))[None, :]
 
 
 def draw_noise(key, steps: int, R1, R2):
-    """Process and measurement noise sequences w (steps, n), v (steps, r) with
-    covariances R1 and R2 (square, symmetric, positive semi-definite)."""
+    """Draw process and measurement noise sequences w and v.
+
+    Process and measurement noise sequences w (steps, n), v (steps, r) with
+    covariances R1 and R2 (square, symmetric, positive semi-definite).
+
+    Parameters
+    ----------
+    key : jax.Array
+        A PRNG key.
+    steps : int
+        Number of samples.
+    R1 : (n, n) array_like
+        Process noise covariance.
+    R2 : (r, r) array_like
+        Measurement noise covariance.
+
+    Returns
+    -------
+    w : (steps, n) array
+        Process noise.
+    v : (steps, r) array
+        Measurement noise.
+    """
     dtype = _checks.common_dtype(R1, R2)
     R1, R2 = (_checks.weight(name, R, np.shape(R)[0] if np.ndim(R) else 0, dtype)
               for name, R in (("R1", R1), ("R2", R2)))
@@ -58,8 +104,10 @@ def draw_noise(key, steps: int, R1, R2):
 
 @partial(jit, level=0, static_argnames=("steps",))
 def _draw_noise(key, R1, R2, steps):
-    """:func:`draw_noise` after its checks, as one program: called eagerly, each
-    operation of the draw would otherwise compile a program of its own."""
+    """:func:`draw_noise` after its checks, as one program.
+
+    Called eagerly, each operation of the draw would otherwise compile a program of its own.
+    """
     kw, kv = jax.random.split(key)
     w = jax.random.normal(kw, (steps, R1.shape[0]), R1.dtype) @ covariance_sqrt(R1).T
     v = jax.random.normal(kv, (steps, R2.shape[0]), R2.dtype) @ covariance_sqrt(R2).T
@@ -78,7 +126,9 @@ def _signal(name, value, steps, size) -> int:
 def closed_loop(plant: LinearModel, step: Callable, params, state, x0, setpoints, *, w=None,
                 v=None, disturbances=None, plant_step: Callable | None = None,
                 plant_output: Callable | None = None, preview: int = 0, measured: bool = False) -> Trajectory:
-    """Run plant and controller for ``len(setpoints)`` samples:
+    """Run plant and controller in closed loop for ``len(setpoints)`` samples.
+
+    Each sample is:
 
     y(k) = C̃ x(k) + v(k);  u(k), state = step(params, state, y(k), r(k));
     x(k+1) = Φ̃ x(k) + Γ̃ u(k) + Γ̃d d(k) + w(k).
@@ -94,6 +144,36 @@ def closed_loop(plant: LinearModel, step: Callable, params, state, x0, setpoints
     it is called as ``step(params, state, y, r, d=d(k))`` (the feedforward of
     :func:`~jaxmpc.mpc_design`). Pure and traceable: ``vmap`` it over plants, initial
     states, parameters and noise.
+
+    Parameters
+    ----------
+    plant : LinearModel
+        The plant (Φ̃, Γ̃, C̃, Γ̃d).
+    step : callable
+        The controller's ``step(params, state, y, r)``.
+    params : pytree
+        The controller's design.
+    state : pytree
+        The controller's initial state.
+    x0 : (n,) array_like
+        The plant's initial state.
+    setpoints : (steps, r) array_like
+        The setpoint of each sample.
+    w, v : array_like, optional
+        Process and measurement noise sequences.
+    disturbances : (steps, n_d) array_like, optional
+        The disturbance sequence.
+    plant_step, plant_output : callable, optional
+        A nonlinear plant's step and output.
+    preview : int
+        Setpoints ahead the step takes.
+    measured : bool
+        Give the step the disturbance ``d=d(k)``.
+
+    Returns
+    -------
+    Trajectory
+        x, y, u, r and the controller's info per sample.
     """
     n, r = plant.Phi.shape[-1], plant.C.shape[0]
     steps = _signal("setpoints", setpoints, None, plant.controlled.shape[0])
@@ -151,13 +231,16 @@ def closed_loop(plant: LinearModel, step: Callable, params, state, x0, setpoints
 
 
 def _with_tangents(carry, sources):
-    """``carry`` as it is; differentiated with respect to anything in ``sources`` (the
+    """Give the carry's floating leaves tangents wherever the sources have them.
+
+    ``carry`` as it is; differentiated with respect to anything in ``sources`` (the
     plant, the controller's parameters, the inputs), each of its floating leaves carries
     a tangent from the start, zero where it has none (a given x0). JAX linearises a
     scan's body once per guess of which carried leaves have tangents, and a carry that
     starts without them gains them at the first step: the closed loop, with every solver
     in it, was then traced twice over for a gradient. (Integer leaves have none: the QP
-    solvers' custom VJPs give their integer outputs none either.)"""
+    solvers' custom VJPs give their integer outputs none either.)
+    """
     def inexact(a):  # an array of floats (any other leaf, a Python number or object, has no tangent)
         return jnp.issubdtype(getattr(a, "dtype", np.dtype(object)), jnp.inexact)
 
@@ -177,9 +260,12 @@ def _instantiate_tangents(values, sources):
 
 
 def _instantiate_tangents_jvp(primals, tangents):
-    """Each value's tangent, and where it has none a zero selected (by a constant
+    """Differentiate :func:`_instantiate_tangents`.
+
+    Each value's tangent, and where it has none a zero selected (by a constant
     predicate: linear, never NaN) from an entry of another value's or a source's
-    tangent, which the linearisation takes for a tangent like any other."""
+    tangent, which the linearisation takes for a tangent like any other.
+    """
     values_dot, sources_dot = tangents
     live = [t for t in values_dot + sources_dot if not isinstance(t, SymbolicZero) and np.size(t)]
     entry = jnp.ravel(live[0])[0] if live else jnp.zeros(())
@@ -192,12 +278,14 @@ _instantiate_tangents.defjvp(_instantiate_tangents_jvp, symbolic_zeros=True)
 
 
 def _scan_of_vmap(sample, axis_size, in_batched, fixed, carry, inputs):
-    """The closed loop's ``vmap`` rule (:func:`jaxmpc._internals.call_rule`): one scan over
-    time of ``sample`` vmapped over the runs, where ``vmap`` of the scan would trace
-    ``sample`` for one run and then batch it. Taken where the controller's and plant's
-    functions close over no traced value (:func:`jaxmpc._programs.describe` describes
-    them), since the rule runs above the ``vmap``, and the plant and parameters are
-    arrays, which the rule passes to ``vmap``."""
+    """Return the closed loop's ``vmap`` rule (:func:`jaxmpc._internals.call_rule`).
+
+    One scan over time of ``sample`` vmapped over the runs, where ``vmap`` of the scan would
+    trace ``sample`` for one run and then batch it. Taken where the controller's and plant's
+    functions close over no traced value (:func:`jaxmpc._programs.describe` describes them),
+    since the rule runs above the ``vmap``, and the plant and parameters are arrays, which
+    the rule passes to ``vmap``.
+    """
     fixed_batched, carry_batched, inputs_batched = in_batched
     carry = _batching.broadcast(carry, carry_batched, axis_size)
     # Time leads each input; the runs' axis follows where an input has one (an input
@@ -210,9 +298,11 @@ def _scan_of_vmap(sample, axis_size, in_batched, fixed, carry, inputs):
 
 
 class Metrics(NamedTuple):
-    """Per-run closed-loop measures (shapes for one run; r outputs, m inputs):
+    """Per-run closed-loop measures.
 
-    ``cost`` Σ_k e(k)ᵀ W_e e(k) + Δu(k)ᵀ W_Δu Δu(k) with e = z − r on the controlled
+    Shapes are for one run, with r outputs and m inputs:
+
+    ``cost`` Σ_k e(k)ᵀ w_e e(k) + Δu(k)ᵀ w_Δu Δu(k) with e = z − r on the controlled
     outputs z = C_r x (eqs. 19, 151); ``iae``/``ise`` (r,) Σ|e| and Σe²; ``offset`` (r,)
     the mean e over the settling window (the last ``settle`` steps); ``u_violation`` and
     ``y_violation`` the largest bound excess of u and of z (0 if none) and
@@ -223,6 +313,25 @@ class Metrics(NamedTuple):
     bound excesses (a smooth violation measure for tuning); ``du_violation`` and
     ``du_violation_steps`` as for u, on the moves Δu(k) = u(k) − u(k−1); ``peak_error``
     max_k ‖e(k)‖∞ (a run that has run away has a large one).
+
+    Attributes
+    ----------
+    cost : array
+        The evaluation cost.
+    iae, ise : (r,) array
+        Σ|e| and Σe².
+    offset : (r,) array
+        Mean error over the settling window.
+    u_violation, y_violation, du_violation : array
+        Largest bound excess.
+    u_violation_steps, y_violation_steps, du_violation_steps : array
+        Samples with an excess.
+    qp_failures, fallbacks, qp_iterations : array
+        QP activity.
+    squared_excess : array
+        Σ squared bound excess.
+    peak_error : array
+        Largest tracking error.
     """
 
     cost: jax.Array
@@ -249,10 +358,12 @@ def _excess(v, bounds):
 
 
 def _violation(excess, bounds):
-    """The excesses counted as violations: above ten times the QP solver's default
-    tolerance (:func:`~jaxmpc.qp.api.default_tolerance`) times the bound's size (at least
-    1), so that a plan met to the solver's tolerance, or rounding at an active bound, is
-    not counted."""
+    """Return the excesses counted as violations.
+
+    Above ten times the QP solver's default tolerance
+    (:func:`~jaxmpc.qp.api.default_tolerance`) times the bound's size (at least 1), so that
+    a plan met to the solver's tolerance, or rounding at an active bound, is not counted.
+    """
     low, high = bounds
     size = jnp.maximum(jnp.maximum(jnp.where(jnp.isfinite(low), jnp.abs(low), 0.0),
                                    jnp.where(jnp.isfinite(high), jnp.abs(high), 0.0)), 1.0)
@@ -260,18 +371,46 @@ def _violation(excess, bounds):
     return jnp.where(excess > tol, excess, 0.0)
 
 
-def closed_loop_metrics(traj: Trajectory, Cr, W_e, W_du, u_bounds, y_bounds, settle: int,
+@renamed_keywords(W_e="w_e", W_du="w_du")
+def closed_loop_metrics(traj: Trajectory, Cr, w_e, w_du, u_bounds, y_bounds, settle: int,
                         u0=None, du_bounds=None) -> Metrics:
-    """:class:`Metrics` of one run. ``Cr`` maps plant states to controlled outputs,
-    bounds are (low, high) pairs per sample (±inf for none; ``du_bounds`` on the moves,
-    none by default), ``u0`` is the input before the run (zeros by default) for the
-    first Δu. Excesses within the QP solver's tolerance of a bound (:func:`_violation`)
-    are not counted as violations; ``squared_excess`` keeps them all."""
+    """:class:`Metrics` of one run.
+
+    ``Cr`` maps plant states to controlled outputs, bounds are (low, high) pairs per sample
+    (±inf for none; ``du_bounds`` on the moves, none by default), ``u0`` is the input before
+    the run (zeros by default) for the first Δu. Excesses within the QP solver's tolerance
+    of a bound (:func:`_violation`) are not counted as violations; ``squared_excess`` keeps
+    them all.
+
+    Parameters
+    ----------
+    traj : Trajectory
+        One run.
+    Cr : (r, n) array_like
+        The controlled outputs.
+    w_e : (r, r) array_like
+        Error weight of the cost.
+    w_du : (m, m) array_like
+        Move weight of the cost.
+    u_bounds, y_bounds : tuple of array_like
+        (low, high) per sample.
+    settle : int
+        Length of the settling window.
+    u0 : (m,) array_like, optional
+        The input before the run.
+    du_bounds : tuple of array_like, optional
+        (low, high) of the moves.
+
+    Returns
+    -------
+    Metrics
+        The run's measures.
+    """
     z = traj.x @ Cr.T
     e = z - traj.r
     u0 = jnp.zeros_like(traj.u[0]) if u0 is None else u0
     du = jnp.diff(traj.u, axis=0, prepend=u0[None])
-    cost = jnp.sum(jnp.einsum("ki,ij,kj->k", e, W_e, e) + jnp.einsum("ki,ij,kj->k", du, W_du, du))
+    cost = jnp.sum(jnp.einsum("ki,ij,kj->k", e, w_e, e) + jnp.einsum("ki,ij,kj->k", du, w_du, du))
     du_all = jnp.zeros_like(du) if du_bounds is None else _excess(du, du_bounds)
     u_all, y_all = _excess(traj.u, u_bounds), _excess(z, y_bounds)
     squared = jnp.sum(u_all**2) + jnp.sum(du_all**2) + jnp.sum(y_all**2)

@@ -42,11 +42,37 @@ __all__ = ["state_space_mpc_design", "state_space_mpc_init", "state_space_mpc_st
 
 
 class StateSpaceMPCParams(NamedTuple):
-    """State-space MPC: the innovation-bias estimator (Φ, Γ, C, L, α), state
+    """The designed state-space MPC: estimator, predictions, weights and targets.
+
+    State-space MPC: the innovation-bias estimator (Φ, Γ, C, L, α), state
     predictions, the block weights (W_E over states with w∞ last, W_U on Δu) and the
     input-deviation weight ``W_u`` = blkdiag(w_u, …), the QP set-up, the stacked u and
     Δu bounds and the state bounds of the window rows, the target problem and the
-    design status."""
+    design status.
+
+    Attributes
+    ----------
+    Phi, Gamma, C, L : array
+        The estimator's model and predictor gain.
+    alpha : (r,) array
+        The innovation-filter constants.
+    prediction : Prediction
+        The state predictions.
+    weights : MPCWeights
+        W_E and W_U.
+    W_u : array
+        The input-deviation weight.
+    qp : QPSetup
+        The QP's set-up.
+    u_bounds, du_bounds, x_bounds : tuple
+        The stacked (low, high) bounds.
+    f_slack : array
+        The slack's linear weight.
+    target : ConstrainedTarget
+        The target problem.
+    status : int array
+        The design status; 0 means usable.
+    """
 
     Phi: jax.Array
     Gamma: jax.Array
@@ -86,8 +112,20 @@ class StateSpaceMPCParams(NamedTuple):
 
 
 class StateSpaceMPCInfo(NamedTuple):
-    """The conventional MPC's info (innovation, QP status and iterations, fallback,
-    slack, unplanned fallback) and the sample's targets with the target QP's status."""
+    """What one sample of state-space MPC reports besides its move.
+
+    The conventional MPC's info (innovation, QP status and iterations, fallback,
+    slack, unplanned fallback) and the sample's targets with the target QP's status.
+
+    Attributes
+    ----------
+    e, qp_status, qp_iterations, fallback, slack, unplanned
+        As in :class:`~jaxmpc.MPCInfo`.
+    x_s, u_s : array
+        The sample's targets.
+    target_status : int array
+        The target QP's status.
+    """
 
     e: jax.Array
     qp_status: jax.Array
@@ -101,12 +139,14 @@ class StateSpaceMPCInfo(NamedTuple):
 
 
 def _terminal_weight(Phi, Gamma, w_x, w_u):
-    """w∞ of eq. 206 (w∞ = w_x + Φᵀ w∞ Φ) for stable Φ; for unstable Φ the DARE
-    solution, the LQ cost-to-go (the terminal weight of constrained LQR, Scokaert and
-    Rawlings 1998; Muske and Rawlings 1993, whom the notes cite, instead zero the
-    unstable modes at k+p, as ``terminal_equality`` does for all of them). Stability by
-    :func:`~jaxmpc._linalg.spectral_radius` (no non-symmetric eigensolver, which JAX
-    has on CPU only)."""
+    """w∞ of eq. 206 (w∞ = w_x + Φᵀ w∞ Φ) for stable Φ.
+
+    For unstable Φ the DARE solution, the LQ cost-to-go (the terminal weight of constrained
+    LQR, Scokaert and Rawlings 1998; Muske and Rawlings 1993, whom the notes cite, instead
+    zero the unstable modes at k+p, as ``terminal_equality`` does for all of them).
+    Stability by :func:`~jaxmpc._linalg.spectral_radius` (no non-symmetric eigensolver,
+    which JAX has on CPU only).
+    """
     stable = spectral_radius(Phi) < 1.0
     lyap = dlyap(jnp.where(stable, Phi, 0.0).T, w_x)
     riccati = solve_lqr(Phi, Gamma, w_x, w_u).S
@@ -136,6 +176,50 @@ def state_space_mpc_design(model: LinearModel, noise: Noise, p: int, q: int | No
     z's; :func:`~jaxmpc.targets.measured_bias_map`). ``observer`` replaces the Kalman
     predictor gain, as in :func:`~jaxmpc.lqg_design` (a given L, ``jm.Poles``, or
     ``"open_loop"``; ``noise`` may then be None).
+
+    Parameters
+    ----------
+    model : LinearModel
+        The controller's model.
+    noise : Noise or None
+        The covariances of the Kalman gain (None with a non-Kalman ``observer``).
+    p : int
+        Prediction horizon.
+    q : int or None
+        Control horizon (None: ``blocks`` decides).
+    w_x : (n, n) array_like
+        State-deviation weight.
+    w_u : (m, m) array_like
+        Input-deviation weight.
+    w_inf : (n, n) array_like or None
+        Terminal weight (None: computed).
+    alpha : float or (r,) array_like
+        Innovation-filter constant(s) α.
+    u_bounds, du_bounds : tuple of array_like
+        (low, high) per step for u and Δu.
+    x_bounds : tuple of array_like, optional
+        (low, high) for the states.
+    blocks : sequence of int, optional
+        Input blocking.
+    p1 : int
+        First step of the state bounds' window.
+    w_du : (m, m) array_like, optional
+        Move weight.
+    terminal_equality : bool
+        Add ẑ(k+p) = z_s.
+    target_weight : array_like, optional
+        Weight of the target QP.
+    soft_states : bool
+        Soften the state bounds by a slack.
+    slack_weight : float
+        The slack's weight.
+    observer : str, array_like or Poles, optional
+        Replaces the Kalman gain.
+
+    Returns
+    -------
+    StateSpaceMPCParams
+        The design, with its status.
     """
     validate_horizons(p, q, blocks)
     kind, gain, (model, noise, _, _) = design_observer(observer, model, noise, alpha, "state_space_mpc_design")
@@ -189,16 +273,21 @@ def state_space_mpc_design(model: LinearModel, noise: Noise, p: int, q: int | No
 
 
 def _insert_terminal(v, terminal, pred: Prediction):
-    """Put the terminal rows (of A or of a bound vector) after the u and Δu rows; the
-    state rows, which soft bounds expect last, stay last."""
+    """Put the terminal rows (of A or of a bound vector) after the u and Δu rows.
+
+    The state rows, which soft bounds expect last, stay last.
+    """
     split = 2 * pred.S_u.shape[1]
     return jnp.concatenate([v[:split], terminal, v[split:]])
 
 
 def _bounds(pred: Prediction, u_bounds, du_bounds, x_bounds, rows, x_hat, e_f, u_prev, terminal):
-    """(lower, upper) of the QP rows: U^L ≤ U ≤ U^H, ΔU^L + Λ0 u(k−1) ≤ Λ U ≤ ΔU^H +
-    Λ0 u(k−1), S_u[last n] U = ``terminal`` (if not None), and the windowed state rows
-    x^L − S_x x̂ − S_d e_f ≤ S_u U ≤ x^H − S_x x̂ − S_d e_f (eqs. 207–210)."""
+    """(lower, upper) of the QP rows.
+
+    U^L ≤ U ≤ U^H, ΔU^L + Λ0 u(k−1) ≤ Λ U ≤ ΔU^H + Λ0 u(k−1), S_u[last n] U = ``terminal``
+    (if not None), and the windowed state rows x^L − S_x x̂ − S_d e_f ≤ S_u U ≤ x^H − S_x x̂
+    − S_d e_f (eqs. 207–210).
+    """
     shift = pred.Lambda0 @ u_prev
     free = (pred.S_x @ x_hat + pred.S_d @ e_f)[rows]
     lower = jnp.concatenate([u_bounds[0], du_bounds[0] + shift, x_bounds[0] - free])
@@ -209,12 +298,27 @@ def _bounds(pred: Prediction, u_bounds, du_bounds, x_bounds, rows, x_hat, e_f, u
 
 
 def state_space_mpc_init(params: StateSpaceMPCParams, x_hat0=None, u_prev=None) -> MPCState:
-    """Initial state, as :func:`~jaxmpc.mpc_init`."""
+    """Return the initial state, as :func:`~jaxmpc.mpc_init`.
+
+    Parameters
+    ----------
+    params : StateSpaceMPCParams
+        The design.
+    x_hat0, u_prev : array_like, optional
+        The initial estimate and input.
+
+    Returns
+    -------
+    MPCState
+        The controller's initial state.
+    """
     return mpc_init(params, x_hat0, u_prev)
 
 
 def state_space_mpc_step(params: StateSpaceMPCParams, state: MPCState, y, r, *, qp_method="auto"):
-    """One sample of the state-space MPC:
+    """Compute one sample of the state-space MPC.
+
+    The law is:
 
     e(k) = y(k) − C x̂(k|k−1);  e_f(k) = α e_f(k−1) + (1 − α) e(k)       (44, 95)
     (z_s, u_s) from the target QP                                       (197–203)
@@ -224,6 +328,26 @@ def state_space_mpc_step(params: StateSpaceMPCParams, state: MPCState, y, r, *, 
     u(k) = first move;  x̂(k+1|k) = Φ x̂ + Γ u(k) + L e(k)                 (45)
 
     with the warm start, fallback and ``qp_method`` of :func:`~jaxmpc.mpc_step`.
+
+    Parameters
+    ----------
+    params : StateSpaceMPCParams
+        The design.
+    state : MPCState
+        The controller's state.
+    y, r : array_like
+        The measurement y(k) and the setpoint.
+    qp_method : str
+        :func:`~jaxmpc.qp_solve`'s ``method``.
+
+    Returns
+    -------
+    u : (m,) array
+        The input u(k).
+    state : MPCState
+        The next state.
+    info : StateSpaceMPCInfo
+        What the sample reports.
     """
     n = params.Phi.shape[0]
     e, e_f = innovation(params, state, y)

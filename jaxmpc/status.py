@@ -1,5 +1,7 @@
-"""The integer status codes carried by every solution pytree (0 means success), each
-with a message that says what it means for the result."""
+"""The integer status codes carried by every solution pytree (0 means success).
+
+Each code has a message that says what it means for the result.
+"""
 
 from __future__ import annotations
 
@@ -9,8 +11,7 @@ __all__ = ["Status", "status_name"]
 
 
 class Status(enum.IntEnum):
-    """Status codes of the solvers and designs; ``Status(code).message`` says what one
-    means for the result."""
+    """Status codes of the solvers and designs; ``Status(code).message`` says what one means for the result."""
 
     SOLVED = 0
     SOLVED_INACCURATE = 1
@@ -23,6 +24,7 @@ class Status(enum.IntEnum):
 
     @property
     def message(self) -> str:
+        """What the status means for the result."""
         return _MESSAGES[self]
 
 
@@ -41,5 +43,16 @@ _MESSAGES = {
 
 
 def status_name(code) -> str:
-    """Name of a status code, e.g. ``status_name(0) == "SOLVED"``."""
+    """Name of a status code, e.g. ``status_name(0) == "SOLVED"``.
+
+    Parameters
+    ----------
+    code : int or array
+        A status code.
+
+    Returns
+    -------
+    str
+        Its name.
+    """
     return Status(int(code)).name

@@ -31,6 +31,7 @@ import time
 import jax
 import numpy as np
 
+from ._checks import renamed_keywords
 from ._compile import jit
 from ._linalg import rows
 from .actuators import (OBSERVERS, QP_METHODS, Actuator, Controller, design_params, design_status,  # noqa: F401
@@ -51,13 +52,14 @@ __all__ = ["Actuator", "Controller", "QUICK_RUN_STEPS", "StudyInputs", "StudyRes
 
 def run_chunk(flat, params, inputs: StudyInputs, *, step, init, shape: StudyShape, tunings, trajectories,
               mesh=None, preview=0, measured=False):
-    """The runs numbered ``flat`` (tuning-major) of one controller: (metrics,), and the
-    controlled outputs and inputs when ``trajectories``; ``vmap`` over the runs; the
-    controller sees ``preview`` setpoints ahead and, if ``measured``, the disturbances
-    (:func:`~jaxmpc.closed_loop`). With a
-    ``mesh`` (one axis, "runs"), each device maps over its own part of ``flat``
-    (``shard_map``): its solver loops then stop on its own runs' tests, with no
-    communication between devices or hosts inside the chunk."""
+    """Return the runs numbered ``flat`` (tuning-major) of one controller.
+
+    (metrics,), and the controlled outputs and inputs when ``trajectories``; ``vmap`` over
+    the runs; the controller sees ``preview`` setpoints ahead and, if ``measured``, the
+    disturbances (:func:`~jaxmpc.closed_loop`). With a ``mesh`` (one axis, "runs"), each
+    device maps over its own part of ``flat`` (``shard_map``): its solver loops then stop on
+    its own runs' tests, with no communication between devices or hosts inside the chunk.
+    """
     if mesh is not None:
         local = functools.partial(run_chunk, step=step, init=init, shape=shape, tunings=tunings,
                                   trajectories=trajectories, preview=preview, measured=measured)
@@ -88,7 +90,7 @@ def run_chunk(flat, params, inputs: StudyInputs, *, step, init, shape: StudyShap
         traj = closed_loop(plant, step, ctrl, init(ctrl), rows(inputs.x0, x), r, w=w, v=v, disturbances=d,
                            preview=preview, measured=measured, **dynamics)
         Cr = plant.controlled
-        metrics = closed_loop_metrics(traj, Cr, inputs.W_e, inputs.W_du, inputs.u_bounds, inputs.y_bounds,
+        metrics = closed_loop_metrics(traj, Cr, inputs.w_e, inputs.w_du, inputs.u_bounds, inputs.y_bounds,
                                       shape.settle, du_bounds=inputs.du_bounds)
         return (metrics, traj.x @ Cr.T, traj.u) if trajectories else (metrics,)
 
@@ -106,17 +108,17 @@ _chunk_jits = {level: jit(run_chunk, level=level, static_argnames=_CHUNK_STATIC,
 
 
 def _chunk_jit(run_steps: int):
-    """The compiled chunk for a controller whose runs take ``run_steps`` steps in all."""
+    """Return the compiled chunk for a controller whose runs take ``run_steps`` steps in all."""
     return _chunk_jits[0 if run_steps <= QUICK_RUN_STEPS else 1]
 
 
+@renamed_keywords(W_e="w_e", W_du="w_du")
 def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *, x0=None,
-              disturbances=None, seeds=1, combine: str = "product", W_e=None, W_du=None,
+              disturbances=None, seeds=1, combine: str = "product", w_e=None, w_du=None,
               u_bounds=None, y_bounds=None, settle: int | None = None,
               chunk_size: int | None = None, trajectories: bool = False, devices=None,
               progress: bool | None = None, du_bounds=None) -> StudyResults:
-    """Run every controller over the study axes (module docstring) and return
-    :class:`StudyResults`.
+    """Run every controller over the study axes (module docstring) and return :class:`StudyResults`.
 
     ``plants`` is a :class:`~jaxmpc.LinearModel` (stacked on a leading axis for several)
     or a list of them, or :class:`~jaxmpc.plants.NonlinearPlants` (a nonlinear step and
@@ -130,7 +132,7 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
     from its seed (:func:`~jaxmpc.disturbances.draw_for_seed`);
     ``x0`` (n,) or (X, n) plant initial states; ``seeds`` a count or a list of ints
     (run noise comes from ``jax.random.PRNGKey(seed)``). The evaluation cost is eq. 151
-    on the controlled outputs with ``W_e`` (r×r) and ``W_du`` (m×m); by default those
+    on the controlled outputs with ``w_e`` (r×r) and ``w_du`` (m×m); by default those
     of the first conventional MPC design among the controllers (the w_e and w_Δu given
     to it), else I and 0 (:func:`evaluation_weights`; the summary says which);
     ``u_bounds``/``y_bounds`` ((low, high) per sample) and ``du_bounds`` (on the moves
@@ -139,10 +141,48 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
     one compiled call at a time (default: all), with a progress bar (tqdm, if
     installed) when there are several chunks, unless ``progress=False``. ``devices``
     (default ``jax.devices()``) shard the run axis of each chunk.
+
+    Parameters
+    ----------
+    controllers : dict of str to Controller
+        The controllers, by name.
+    plants : LinearModel, list of LinearModel or NonlinearPlants
+        The plants.
+    noise : Noise
+        The plants' process and measurement covariances.
+    setpoints : (steps, r) or (S, steps, r) array_like
+        Setpoint schedules.
+    x0 : (n,) or (X, n) array_like, optional
+        Plant initial states.
+    disturbances : array_like or RandomDisturbance, optional
+        Disturbance sequences, or their statistics.
+    seeds : int or list of int
+        Noise seeds.
+    combine : {"product", "zip", "sweep"}
+        How the axes combine into runs.
+    w_e, w_du : array_like, optional
+        The evaluation cost's weights.
+    u_bounds, y_bounds, du_bounds : tuple of array_like, optional
+        The bounds whose violations are counted.
+    settle : int, optional
+        Length of the settling window.
+    chunk_size : int, optional
+        Runs per compiled call.
+    trajectories : bool
+        Keep the trajectories.
+    devices : sequence of jax.Device, optional
+        Devices to shard the runs over.
+    progress : bool, optional
+        Show a progress bar.
+
+    Returns
+    -------
+    StudyResults
+        The metrics per controller.
     """
     inputs, shape, evaluation = prepare_study(
         controllers, plants, noise, setpoints, x0=x0, disturbances=disturbances, seeds=seeds, combine=combine,
-        W_e=W_e, W_du=W_du, u_bounds=u_bounds, y_bounds=y_bounds, settle=settle, chunk_size=chunk_size,
+        w_e=w_e, w_du=w_du, u_bounds=u_bounds, y_bounds=y_bounds, settle=settle, chunk_size=chunk_size,
         du_bounds=du_bounds)
     devices = list(jax.devices() if devices is None else devices)
     runs = shape.runs
@@ -191,18 +231,22 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
 
 
 def run_numbers(flat: np.ndarray, sharding):
-    """The chunk's run numbers as the compiled chunk takes them: on one device, or split
-    over ``sharding``'s devices, each process placing only its own devices' part (the
-    same numbers on every process, so it needs no communication)."""
+    """Return the chunk's run numbers as the compiled chunk takes them.
+
+    On one device, or split over ``sharding``'s devices, each process placing only its own
+    devices' part (the same numbers on every process, so it needs no communication).
+    """
     if sharding is None:
         return jax.device_put(flat)
     return jax.make_array_from_callback(flat.shape, sharding, lambda index: flat[index])
 
 
 def gather(tree):
-    """A chunk's outputs as NumPy arrays on this process: an output spread over several
-    processes' devices (``jax.distributed``) is gathered, so that every process
-    receives every run's outputs."""
+    """Return a chunk's outputs as NumPy arrays on this process.
+
+    An output spread over several processes' devices (``jax.distributed``) is gathered, so
+    that every process receives every run's outputs.
+    """
     def one(a):
         if getattr(a, "is_fully_addressable", True):
             return np.asarray(a)
@@ -214,7 +258,7 @@ def gather(tree):
 
 
 def progress_bar(total, desc, progress, unit="chunk"):
-    """A tqdm bar over ``total`` units, or None (one unit, ``progress=False``, no tqdm)."""
+    """Return a tqdm bar over ``total`` units, or None (one unit, ``progress=False``, no tqdm)."""
     if total < 2 or progress is False:
         return None
     try:

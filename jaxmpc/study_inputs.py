@@ -1,8 +1,10 @@
-"""A study's arguments checked before any tracing (every controller traced abstractly
-against the plants), and shaped as its runs read them: :func:`prepare_study` gives the
+"""A study's arguments checked before any tracing and shaped as its runs read them.
+
+Every controller is traced abstractly against the plants. :func:`prepare_study` gives the
 :class:`StudyInputs` (arrays) and the :class:`StudyShape` (the static side) that
 :func:`~jaxmpc.study.run_study` and :func:`~jaxmpc.closed_loop_objective` share, and
-:func:`evaluation_weights` the weights of the evaluation cost."""
+:func:`evaluation_weights` the weights of the evaluation cost.
+"""
 
 from __future__ import annotations
 
@@ -106,14 +108,16 @@ def _validate_study(controllers, plants, noise, setpoints, x0, disturbances, see
 
 
 def _linear(plants):
-    """The linear model that gives a study's plant sizes (a nonlinear family's ``model``)."""
+    """Return the linear model that gives a study's plant sizes (a nonlinear family's ``model``)."""
     return plants.model if isinstance(plants, NonlinearPlants) else plants
 
 
 def _validate_plants(plants):
-    """(the plants as the runs read them, their count, the dtype): linear plants stacked
-    on a leading axis, or nonlinear plants with their params cast and their functions
-    traced abstractly against their model's sizes."""
+    """Return the plants as the runs read them, their count and the dtype.
+
+    Linear plants stacked on a leading axis, or nonlinear plants with their params cast and
+    their functions traced abstractly against their model's sizes.
+    """
     if isinstance(plants, NonlinearPlants):
         return _validate_nonlinear(plants)
     if isinstance(plants, (list, tuple)) and not isinstance(plants, LinearModel):
@@ -168,8 +172,7 @@ def _validate_nonlinear(plants: NonlinearPlants):
 
 
 def _check_controller(name, c: Controller, plants, setpoints, dtype):
-    """Trace one step abstractly (no compilation) to check the controller against the
-    plants' input and output sizes."""
+    """Trace one step abstractly (no compilation) to check the controller against the plants' input and output sizes."""
     m, r = plants.Gamma.shape[-1], plants.C.shape[-2]
     params = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(np.shape(a)[1:], jnp.result_type(a)),
                                     c.params) if c.tunings else c.params
@@ -194,7 +197,7 @@ def _check_controller(name, c: Controller, plants, setpoints, dtype):
 
 
 def _bounds(name, bounds, size, dtype):
-    """A study's (low, high) pair of ``size`` entries (scalars broadcast; ±inf where none)."""
+    """Return a study's (low, high) pair of ``size`` entries (scalars broadcast; ±inf where none)."""
     if bounds is None:
         return (np.full(size, -np.inf, dtype), np.full(size, np.inf, dtype))
     _checks.check_bounds(name, bounds, size, scalars=True)
@@ -203,7 +206,7 @@ def _bounds(name, bounds, size, dtype):
 
 
 def study_runs(sizes, combine) -> int:
-    """The runs of a study of axis ``sizes`` (plant, x0, scenario, seed) combined so."""
+    """Return the runs of a study of axis ``sizes`` (plant, x0, scenario, seed) combined so."""
     if combine == "product":
         return math.prod(sizes)
     if combine == "zip":
@@ -212,8 +215,7 @@ def study_runs(sizes, combine) -> int:
 
 
 def run_indices(flat, sizes, combine, tunings):
-    """Decode flat run numbers into (tuning, plant, x0, scenario, seed) indices (a
-    sweep's runs scenario-major)."""
+    """Decode flat run numbers into (tuning, plant, x0, scenario, seed) indices (a sweep's runs scenario-major)."""
     runs = study_runs(sizes, combine)
     tuning, run = flat // runs, flat % runs
     if combine == "zip":
@@ -231,9 +233,11 @@ def run_indices(flat, sizes, combine, tunings):
 
 
 class StudyInputs(NamedTuple):
-    """A study's checked inputs as its runs read them (:func:`prepare_study`): the plants
-    stacked on a leading axis, the noise covariances' square roots, the x0, setpoint and
-    disturbance axes, the seeds, and the evaluation weights and bounds."""
+    """A study's checked inputs as its runs read them (:func:`prepare_study`).
+
+    The plants stacked on a leading axis, the noise covariances' square roots, the x0,
+    setpoint and disturbance axes, the seeds, and the evaluation weights and bounds.
+    """
 
     plants: LinearModel | NonlinearPlants
     noise_sqrt: tuple
@@ -241,16 +245,19 @@ class StudyInputs(NamedTuple):
     setpoints: jax.Array
     disturbances: jax.Array | RandomDisturbance | None
     seeds: jax.Array
-    W_e: jax.Array
-    W_du: jax.Array
+    w_e: jax.Array
+    w_du: jax.Array
     u_bounds: tuple
     y_bounds: tuple
     du_bounds: tuple | None
 
 
 class StudyShape(NamedTuple):
-    """The static side of a study: the sizes of its axes, how they combine, the runs
-    they make, and the settling window of the offset."""
+    """The static side of a study.
+
+    The sizes of its axes, how they combine, the runs they make, and the settling window of
+    the offset.
+    """
 
     sizes: tuple
     combine: str
@@ -259,12 +266,15 @@ class StudyShape(NamedTuple):
 
 
 def prepare_study(controllers: dict, plants, noise, setpoints, *, x0=None, disturbances=None, seeds=1,
-                  combine="product", W_e=None, W_du=None, u_bounds=None, y_bounds=None, settle=None,
+                  combine="product", w_e=None, w_du=None, u_bounds=None, y_bounds=None, settle=None,
                   chunk_size=None, du_bounds=None) -> tuple[StudyInputs, StudyShape, str]:
-    """The arguments of :func:`run_study` checked before any tracing (each controller
+    """Check the arguments of :func:`run_study` before any tracing.
+
+    The arguments of :func:`run_study` checked before any tracing (each controller
     traced abstractly against the plants), as (:class:`StudyInputs`,
     :class:`StudyShape`, the line naming the evaluation weights of
-    :func:`evaluation_weights`); :func:`~jaxmpc.closed_loop_objective` shares it."""
+    :func:`evaluation_weights`); :func:`~jaxmpc.closed_loop_objective` shares it.
+    """
     plants, noise, setpoints, disturbances, x0, seeds, sizes, dtype = _validate_study(
         controllers, plants, noise, setpoints, x0, disturbances, seeds, combine, chunk_size)
     r, m = _linear(plants).C.shape[-2], _linear(plants).Gamma.shape[-1]
@@ -272,9 +282,9 @@ def prepare_study(controllers: dict, plants, noise, setpoints, *, x0=None, distu
     settle = max(1, steps // 10) if settle is None else _checks.check_positive_int("settle", settle)
     if settle > steps:
         raise ValueError(f"settle must be at most the number of steps ({steps}), got {settle}")
-    W_e, W_du, evaluation = evaluation_weights(controllers, W_e, W_du, r, m, dtype)
+    w_e, w_du, evaluation = evaluation_weights(controllers, w_e, w_du, r, m, dtype)
     inputs = StudyInputs(plants, (covariance_sqrt(noise.R1), covariance_sqrt(noise.R2)), x0, setpoints, disturbances,
-                         np.asarray(seeds, np.uint32), W_e, W_du, _bounds("u_bounds", u_bounds, m, dtype),
+                         np.asarray(seeds, np.uint32), w_e, w_du, _bounds("u_bounds", u_bounds, m, dtype),
                          _bounds("y_bounds", y_bounds, r, dtype),
                          None if du_bounds is None else _bounds("du_bounds", du_bounds, m, dtype))
     # Shaped on the host; a run indexes them with traced numbers, so they go to the device.
@@ -282,11 +292,13 @@ def prepare_study(controllers: dict, plants, noise, setpoints, *, x0=None, distu
     return inputs, StudyShape(sizes, combine, study_runs(sizes, combine), settle), evaluation
 
 
-def evaluation_weights(controllers: dict, W_e, W_du, r: int, m: int, dtype):
-    """The evaluation cost's weights (eq. 151) and a line that says where they came from.
+def evaluation_weights(controllers: dict, w_e, w_du, r: int, m: int, dtype):
+    """Return the evaluation cost's weights (eq. 151) and a line that says where they came from.
+
     Each one not given is that of the first conventional MPC among ``controllers`` whose
-    weights are the same in all its tunings (its w_e and w_Δu: the weights the user gave
-    its design), else I for W_e and 0 for W_du."""
+    weights are the same in all its tunings (its w_e and w_Δu: the weights the user gave its
+    design), else I for w_e and 0 for w_du.
+    """
     source = None
     for name, c in controllers.items():
         params = design_params(c.params)
@@ -300,7 +312,7 @@ def evaluation_weights(controllers: dict, W_e, W_du, r: int, m: int, dtype):
             break
     parts = []
     chosen = []
-    for label, given, size, fallback, index in (("W_e", W_e, r, np.eye(r), 1), ("W_du", W_du, m, np.zeros((m, m)), 2)):
+    for label, given, size, fallback, index in (("w_e", w_e, r, np.eye(r), 1), ("w_du", w_du, m, np.zeros((m, m)), 2)):
         if given is not None:
             value, where = _checks.weight(label, given, size, dtype), "given"
         elif source is not None:

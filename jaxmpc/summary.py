@@ -30,10 +30,25 @@ VIOLATIONS = (("u", "u_violation_steps"), ("du", "du_violation_steps"), ("y", "y
 
 
 class PairedDifference(NamedTuple):
-    """Statistics of the paired differences d = a − b over ``runs`` runs: the mean with
-    its t interval (``mean_low``, ``mean_high``), the median and the 95th percentile
-    with percentile-bootstrap intervals, and the fractions of runs with a < b
-    (``better``, for a cost or a violation) and a > b (``worse``)."""
+    """Statistics of the paired differences d = a − b over ``runs`` runs.
+
+    The mean with its t interval (``mean_low``, ``mean_high``), the median and the 95th
+    percentile with percentile-bootstrap intervals, and the fractions of runs with a < b
+    (``better``, for a cost or a violation) and a > b (``worse``).
+
+    Attributes
+    ----------
+    mean, mean_low, mean_high : float
+        The mean and its t interval.
+    median, median_low, median_high : float
+        The median and its bootstrap interval.
+    p95, p95_low, p95_high : float
+        The 95th percentile and its bootstrap interval.
+    better, worse : float
+        Fractions of runs with a < b and a > b.
+    runs : int
+        The number of paired runs.
+    """
 
     mean: float
     mean_low: float
@@ -50,11 +65,29 @@ class PairedDifference(NamedTuple):
 
 
 def paired_difference(a, b, *, level: float = 0.95, resamples: int = 1000, seed: int = 0) -> PairedDifference:
-    """:class:`PairedDifference` of d = a − b, a and b the same runs' values under two
-    controllers. The mean's interval is mean ± t_{n−1} s/√n at ``level``; the median's
-    and the 95th percentile's are the (1 ± level)/2 quantiles of their values over
-    ``resamples`` resamplings of the runs with replacement (seeded, so reproducible;
-    0 resamples: NaN intervals). Fewer than two runs give NaN intervals."""
+    """:class:`PairedDifference` of d = a − b, a and b the same runs' values under two controllers.
+
+    The mean's interval is mean ± t_{n−1} s/√n at ``level``; the median's and the 95th
+    percentile's are the (1 ± level)/2 quantiles of their values over ``resamples``
+    resamplings of the runs with replacement (seeded, so reproducible; 0 resamples: NaN
+    intervals). Fewer than two runs give NaN intervals.
+
+    Parameters
+    ----------
+    a, b : array_like
+        The same runs' values under two controllers.
+    level : float
+        The intervals' level.
+    resamples : int
+        Bootstrap resamples.
+    seed : int
+        The bootstrap's seed.
+
+    Returns
+    -------
+    PairedDifference
+        The statistics of a − b.
+    """
     import scipy.stats
 
     a, b = np.asarray(a, np.float64).reshape(-1), np.asarray(b, np.float64).reshape(-1)
@@ -89,13 +122,30 @@ def paired_difference(a, b, *, level: float = 0.95, resamples: int = 1000, seed:
 
 
 class Summary(NamedTuple):
-    """Rows ``(controller, measure, mean, p5, p50, p95)`` over the runs of a study, and
+    """A study's summary: statistics per controller and paired comparisons.
+
+    Rows ``(controller, measure, mean, p5, p50, p95)`` over the runs of a study, and
     the ``paired`` rows ``(controller, measure, PairedDifference)`` of each controller
     against ``reference`` (:func:`summarize`).
 
     ``table()`` formats the controllers side by side, then the paired comparisons;
     ``records()`` and ``paired_records()`` give dicts and ``to_dataframe()`` a pandas
     DataFrame of both (pandas is optional).
+
+    Attributes
+    ----------
+    rows : list of tuple
+        ``(controller, measure, mean, p5, p50, p95)``.
+    controllers : list of str
+        The controllers.
+    evaluation : str or None
+        The evaluation cost's weights.
+    paired : list of tuple
+        ``(controller, measure, PairedDifference)``.
+    reference : str or None
+        The reference controller.
+    level : float
+        The intervals' level.
     """
 
     rows: list
@@ -106,31 +156,32 @@ class Summary(NamedTuple):
     level: float = 0.95
 
     def mean(self, controller: str, measure: str) -> float:
-        """The mean of ``measure`` over ``controller``'s runs (a row of :attr:`rows`)."""
+        """Return the mean of ``measure`` over ``controller``'s runs (a row of :attr:`rows`)."""
         return next(row[2] for row in self.rows if row[0] == controller and row[1] == measure)
 
     def pair(self, controller: str, measure: str = "cost difference") -> PairedDifference | None:
-        """``controller``'s paired row ``measure`` against the reference, or None."""
+        """Return ``controller``'s paired row ``measure`` against the reference, or None."""
         return next((p for c, m, p in self.paired if c == controller and m == measure), None)
 
     def records(self) -> list[dict]:
+        """Return the rows as dicts keyed by controller, measure, mean, p5, p50 and p95."""
         keys = ("controller", "measure", "mean", "p5", "p50", "p95")
         return [dict(zip(keys, row)) for row in self.rows]
 
     def paired_records(self) -> list[dict]:
-        """One dict a paired row: controller, reference, measure and the fields of
-        :class:`PairedDifference`."""
+        """One dict a paired row: controller, reference, measure and the fields of :class:`PairedDifference`."""
         return [{"controller": c, "reference": self.reference, "measure": m, **p._asdict()}
                 for c, m, p in self.paired]
 
     def to_dataframe(self):
-        """The summary rows, then the paired rows (their columns beside; pandas)."""
+        """Return the summary rows, then the paired rows (their columns beside; pandas)."""
         import pandas as pd
 
         return pd.concat([pd.DataFrame.from_records(self.records()),
                           pd.DataFrame.from_records(self.paired_records())], ignore_index=True)
 
     def table(self) -> str:
+        """Format the summary as a text table, with the paired comparisons below it."""
         measures = list(dict.fromkeys(row[1] for row in self.rows))
         cell = {(row[0], row[1]): row for row in self.rows}
         width = max(len(m) for m in measures)
@@ -172,8 +223,11 @@ def _fmt(v) -> str:
 
 
 def _runs(results: StudyResults, name: str, scenario: int | None):
-    """Controller ``name``'s metrics with one leading axis over its tunings and runs
-    (tuning-major), restricted to scenario index ``scenario`` where given."""
+    """Return controller ``name``'s metrics with one leading run axis.
+
+    Controller ``name``'s metrics with one leading axis over its tunings and runs
+    (tuning-major), restricted to scenario index ``scenario`` where given.
+    """
     met, axes = results.metrics[name], results.axes[name]
     lead = len(axes)
     if scenario is not None:
@@ -196,10 +250,25 @@ def _scale(results: StudyResults) -> float:
 
 
 def diverged_runs(results: StudyResults, scenario: int | None = None) -> dict:
-    """For each controller, whether each run diverged (flattened over its tunings and
+    """Tell, for each controller, which runs diverged.
+
+    For each controller, whether each run diverged (flattened over its tunings and
     runs, the order of :func:`summarize`; scenario index ``scenario`` alone where
     given): a cost that is not finite, or a tracking error beyond ``DIVERGED_ERROR``
-    times the setpoints' scale (their largest magnitude, at least 1)."""
+    times the setpoints' scale (their largest magnitude, at least 1).
+
+    Parameters
+    ----------
+    results : StudyResults
+        A study.
+    scenario : int, optional
+        This scenario alone.
+
+    Returns
+    -------
+    dict of str to bool array
+        Whether each run diverged, per controller.
+    """
     scale = _scale(results)
     flats = {name: _runs(results, name, scenario) for name in results.metrics}
     return {name: ~np.isfinite(flat.cost) | ~(flat.peak_error <= DIVERGED_ERROR * scale)
@@ -208,14 +277,15 @@ def diverged_runs(results: StudyResults, scenario: int | None = None) -> dict:
 
 def summarize(results: StudyResults, reference: str | None = None, *, scenario: int | None = None,
               level: float = 0.95, resamples: int = 1000) -> Summary:
-    """Mean and 5/50/95th percentiles over all runs (and tunings) of each controller:
-    cost, IAE and |offset| per output, the fraction of runs that violate the u, Δu (where
-    the study was given ``du_bounds``) and y bounds and the mean worst excess, QP
-    failures and fallbacks per run, and the fraction of the controller's designs whose
-    status is usable (SOLVED or SOLVED_INACCURATE). Runs that diverged (a cost that is not
-    finite, or a tracking error beyond ``DIVERGED_ERROR`` times the setpoints' scale) are
-    counted first and kept out of the other measures, so that they do not set the means
-    (NaN where every run diverged).
+    """Mean and 5/50/95th percentiles over all runs (and tunings) of each controller.
+
+    The measures are the cost, IAE and |offset| per output, the fraction of runs that violate the u, Δu (where
+    the study was given ``du_bounds``) and y bounds and the mean worst excess, QP failures
+    and fallbacks per run, and the fraction of the controller's designs whose status is
+    usable (SOLVED or SOLVED_INACCURATE). Runs that diverged (a cost that is not finite, or
+    a tracking error beyond ``DIVERGED_ERROR`` times the setpoints' scale) are counted first
+    and kept out of the other measures, so that they do not set the means (NaN where every
+    run diverged).
 
     Then each other controller against ``reference`` (a controller's name; default the
     first), on the runs where neither diverged (:func:`paired_difference` at ``level``,
@@ -223,7 +293,26 @@ def summarize(results: StudyResults, reference: str | None = None, *, scenario: 
     violation rate of each bound where the two controllers' violations differ in some
     run. A controller with tunings pairs each tuning with a reference of none (or of as
     many). ``scenario`` restricts the summary to one scenario index (a sweep's value,
-    :func:`~jaxmpc.sweep.sweep_summaries`)."""
+    :func:`~jaxmpc.sweep.sweep_summaries`).
+
+    Parameters
+    ----------
+    results : StudyResults
+        A study.
+    reference : str, optional
+        The controller to pair the others against.
+    scenario : int, optional
+        Summarise this scenario alone.
+    level : float
+        The intervals' level.
+    resamples : int
+        Bootstrap resamples.
+
+    Returns
+    -------
+    Summary
+        The statistics and paired comparisons.
+    """
     names = tuple(results.metrics)
     reference = names[0] if reference is None else reference
     if reference not in results.metrics:
@@ -278,9 +367,11 @@ def summarize(results: StudyResults, reference: str | None = None, *, scenario: 
 
 
 def _paired_runs(mine, theirs, lost_mine, lost_theirs, reference_tuned: bool):
-    """(mine, theirs) on the same runs, neither diverged: a reference without tunings
-    repeats over the controller's tunings; None where the two do not pair (a tuned
-    reference of another count)."""
+    """(mine, theirs) on the same runs, neither diverged.
+
+    A reference without tunings repeats over the controller's tunings; None where the two do
+    not pair (a tuned reference of another count).
+    """
     size, ref_size = lost_mine.size, lost_theirs.size
     if size != ref_size and (reference_tuned or size % ref_size):
         return None

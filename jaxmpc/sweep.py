@@ -1,4 +1,4 @@
-"""Sweeps of operating conditions: where does constrained MPC pay off over LQG?
+"""Sweeps of operating conditions, to find where constrained MPC pays off over LQG.
 
 Whether bounds bind, and so whether MPC's constraint handling matters, depends on the
 operating conditions: how close the setpoint sits to an output bound, how large a
@@ -25,9 +25,24 @@ __all__ = ["bound_distance_sweep", "condition_sweep", "disturbance_step_sweep", 
 
 
 class Sweep(NamedTuple):
-    """A condition ``name`` over ``values`` (S of them) as a study's scenarios: their
-    ``setpoints`` (S, steps, r) and ``disturbances`` (S, steps, n_d), or None; ``first``
-    is the scenario index of the first value in the study (:func:`stack_sweeps`)."""
+    """A condition ``name`` over ``values`` (S of them) as a study's scenarios.
+
+    Their ``setpoints`` (S, steps, r) and ``disturbances`` (S, steps, n_d), or None;
+    ``first`` is the scenario index of the first value in the study (:func:`stack_sweeps`).
+
+    Attributes
+    ----------
+    name : str
+        The condition.
+    values : array
+        Its values.
+    setpoints : (S, steps, r) array
+        The setpoint schedules.
+    disturbances : (S, steps, n_d) array or None
+        The disturbance sequences.
+    first : int
+        The scenario index of the first value.
+    """
 
     name: str
     values: np.ndarray
@@ -37,9 +52,28 @@ class Sweep(NamedTuple):
 
 
 def condition_sweep(name: str, values, setpoints: Callable, disturbances: Callable | None = None) -> Sweep:
-    """A :class:`Sweep` of the condition ``name``: ``setpoints(value)`` gives the (steps, r)
+    """Build a :class:`Sweep` of the condition ``name`` from schedules of its value.
+
+    A :class:`Sweep` of the condition ``name``: ``setpoints(value)`` gives the (steps, r)
     setpoint schedule and ``disturbances(value)`` (optional) the (steps, n_d) disturbance
-    sequence of each value's scenario."""
+    sequence of each value's scenario.
+
+    Parameters
+    ----------
+    name : str
+        The condition.
+    values : sequence
+        Its values.
+    setpoints : callable
+        ``setpoints(value)`` → (steps, r).
+    disturbances : callable, optional
+        ``disturbances(value)`` → (steps, n_d).
+
+    Returns
+    -------
+    Sweep
+        The sweep.
+    """
     if not isinstance(name, str) or not name:
         raise ValueError(f"name must be a non-empty string, got {name!r}")
     values = np.asarray(values, np.float64)
@@ -61,17 +95,40 @@ def condition_sweep(name: str, values, setpoints: Callable, disturbances: Callab
 
 
 def step_schedule(steps: int, at: int, before, after) -> np.ndarray:
-    """(steps, len(before)) rows equal to ``before`` up to sample ``at``, ``after`` from it."""
+    """Return (steps, len(before)) rows equal to ``before`` up to sample ``at``, ``after`` from it."""
     before, after = np.broadcast_arrays(np.asarray(before, np.float64), np.asarray(after, np.float64))
     return np.where(np.arange(steps)[:, None] >= at, after, before)
 
 
 def bound_distance_sweep(distances, high, steps: int, *, output: int = 0, at: int | None = None,
                          others=None) -> Sweep:
-    """The setpoint of output ``output`` steps at sample ``at`` (default steps // 10) to
+    """Build a sweep of setpoint steps to distances below an output's upper bound.
+
+    The setpoint of output ``output`` steps at sample ``at`` (default steps // 10) to
     ``distances`` below its upper bound ``high`` (the r-vector of upper y bounds), the other
     outputs to ``others`` (default 0): the nearer the bound, the more MPC's predictions
-    matter."""
+    matter.
+
+    Parameters
+    ----------
+    distances : sequence of float
+        Distances below the bound.
+    high : (r,) array_like
+        The upper output bounds.
+    steps : int
+        Samples per run.
+    output : int
+        The output that steps.
+    at : int, optional
+        The sample of the step.
+    others : array_like, optional
+        The other outputs' setpoints.
+
+    Returns
+    -------
+    Sweep
+        The sweep.
+    """
     high = np.asarray(high, np.float64)
     at = steps // 10 if at is None else at
     base = np.zeros_like(high) if others is None else np.asarray(others, np.float64)
@@ -85,8 +142,27 @@ def bound_distance_sweep(distances, high, steps: int, *, output: int = 0, at: in
 
 
 def disturbance_step_sweep(sizes, direction, setpoints, *, at: int | None = None) -> Sweep:
-    """A disturbance step of each size along ``direction`` (an n_d-vector) at sample ``at``
-    (default half way), on the fixed (steps, r) ``setpoints`` schedule."""
+    """Build a sweep of disturbance steps of several sizes.
+
+    A disturbance step of each size along ``direction`` (an n_d-vector) at sample ``at``
+    (default half way), on the fixed (steps, r) ``setpoints`` schedule.
+
+    Parameters
+    ----------
+    sizes : sequence of float
+        The step sizes.
+    direction : (n_d,) array_like
+        The step's direction.
+    setpoints : (steps, r) array_like
+        The fixed setpoint schedule.
+    at : int, optional
+        The sample of the step.
+
+    Returns
+    -------
+    Sweep
+        The sweep.
+    """
     setpoints = np.asarray(setpoints, np.float64)
     direction = np.asarray(direction, np.float64)
     steps = setpoints.shape[0]
@@ -96,9 +172,25 @@ def disturbance_step_sweep(sizes, direction, setpoints, *, at: int | None = None
 
 
 def stack_sweeps(*sweeps: Sweep) -> tuple[tuple[Sweep, ...], np.ndarray, np.ndarray | None]:
-    """Several sweeps as one study's scenarios, end to end: (the sweeps with ``first`` set,
-    setpoints (ΣS, steps, r), disturbances (ΣS, steps, n_d), zeros for a sweep without,
-    or None where none has any)."""
+    """Several sweeps as one study's scenarios, end to end.
+
+    (the sweeps with ``first`` set, setpoints (ΣS, steps, r), disturbances (ΣS, steps, n_d),
+    zeros for a sweep without, or None where none has any).
+
+    Parameters
+    ----------
+    *sweeps : Sweep
+        The sweeps.
+
+    Returns
+    -------
+    sweeps : tuple of Sweep
+        The sweeps with ``first`` set.
+    setpoints : (ΣS, steps, r) array
+        All setpoint schedules.
+    disturbances : (ΣS, steps, n_d) array or None
+        All disturbance sequences.
+    """
     if not sweeps or not all(isinstance(s, Sweep) for s in sweeps):
         raise ValueError("stack_sweeps takes one or more Sweep")
     shapes = {s.setpoints.shape[1:] for s in sweeps}
@@ -119,9 +211,28 @@ def stack_sweeps(*sweeps: Sweep) -> tuple[tuple[Sweep, ...], np.ndarray, np.ndar
 
 
 def sweep_summaries(results: StudyResults, sweep: Sweep, reference: str | None = None, **options) -> list[Summary]:
-    """:func:`~jaxmpc.summarize` of each of the sweep's values (its scenario in
+    """Summarise each of the sweep's values, paired against ``reference``.
+
+    :func:`~jaxmpc.summarize` of each of the sweep's values (its scenario in
     ``results``), with the paired comparisons against ``reference``; ``options`` go to
-    summarize (``level``, ``resamples``)."""
+    summarize (``level``, ``resamples``).
+
+    Parameters
+    ----------
+    results : StudyResults
+        The study.
+    sweep : Sweep
+        The sweep.
+    reference : str, optional
+        The reference controller.
+    **options
+        :func:`~jaxmpc.summarize`'s ``level`` and ``resamples``.
+
+    Returns
+    -------
+    list of Summary
+        One per value.
+    """
     count = results.setpoints.shape[0]
     if sweep.first + sweep.values.size > count:
         raise ValueError(f"the sweep's scenarios {sweep.first}..{sweep.first + sweep.values.size - 1} are not all "
@@ -130,9 +241,12 @@ def sweep_summaries(results: StudyResults, sweep: Sweep, reference: str | None =
 
 
 def sweep_table(summaries: list[Summary], sweep: Sweep) -> str:
-    """One line a value: the paired mean cost difference with its interval, the runs each
+    """Format a sweep's summaries as a table, one line a value.
+
+    One line a value: the paired mean cost difference with its interval, the runs each
     controller did better in, and the violation and divergence rates of the reference and
-    the first other controller."""
+    the first other controller.
+    """
     first = summaries[0]
     other = next((c for c in first.controllers if c != first.reference), None)
     if other is None:

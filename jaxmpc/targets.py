@@ -1,5 +1,6 @@
-"""Steady-state targets for tracking and offset-free regulation (notes §3.5, eqs. 71–77,
-84–86, 100–103, 114–119; §4.3.1, eqs. 197–203).
+"""Steady-state targets for tracking and offset-free regulation.
+
+The notes' §3.5 (eqs. 71–77, 84–86, 100–103, 114–119) and §4.3.1 (eqs. 197–203).
 
 A target is a steady state of the model driven by constant offsets w_s (on the state)
 and v_s (on the output):
@@ -48,7 +49,21 @@ class TargetDesign(NamedTuple):
     ``solution`` maps [r − v_s; w_s] to [x_s; u_s] (an (n+m) × (r+n) matrix);
     ``particular`` is N⁺ ((n+m) × n), ``basis`` Z ((n+m) × m, orthonormal columns) and
     ``gain`` K = [C 0] Z (r × m), the steady-state gain in the coordinates t, which the
-    constrained targets use; ``status`` is SOLVED or SINGULAR."""
+    constrained targets use; ``status`` is SOLVED or SINGULAR.
+
+    Attributes
+    ----------
+    solution : array
+        The map from [r − v_s; w_s] to [x_s; u_s].
+    particular : array
+        N⁺.
+    basis : array
+        Z, the null-space basis of N.
+    gain : array
+        K = [C 0] Z.
+    status : int array
+        SOLVED or SINGULAR.
+    """
 
     solution: jax.Array
     particular: jax.Array
@@ -78,7 +93,18 @@ def target_design(Phi, Gamma, C) -> TargetDesign:
     one of least ‖u_s‖ is taken (least ‖t‖ if that still leaves a choice). ``status``
     is SINGULAR when a pole of Φ at 1 is not moved by any input or the outputs cannot
     all be placed (rank of K below min(m, r)); the maps are then the least-squares,
-    least-norm ones, finite but not a steady state."""
+    least-norm ones, finite but not a steady state.
+
+    Parameters
+    ----------
+    Phi, Gamma, C : array_like
+        The model (C: the controlled outputs).
+
+    Returns
+    -------
+    TargetDesign
+        The factored target equations.
+    """
     (n, m), r = Gamma.shape, C.shape[0]
     dtype = Phi.dtype
     tol = jnp.sqrt(jnp.finfo(dtype).eps)
@@ -105,20 +131,41 @@ def target_design(Phi, Gamma, C) -> TargetDesign:
 
 
 def steady_state_target(design: TargetDesign, Gamma, C, r, w_s, v_s):
-    """(x_s, u_s) for setpoint r under constant state and output offsets w_s, v_s: the
-    solution of (I − Φ) x_s − Γ u_s = w_s, C x_s = r − v_s factored by
-    :func:`target_design` (``Gamma`` gives n; the factors hold C)."""
+    """(x_s, u_s) for setpoint r under constant state and output offsets w_s, v_s.
+
+    The solution of (I − Φ) x_s − Γ u_s = w_s, C x_s = r − v_s factored by
+    :func:`target_design` (``Gamma`` gives n; the factors hold C).
+
+    Parameters
+    ----------
+    design : TargetDesign
+        The factored target equations.
+    Gamma, C : array_like
+        The model's Γ and C.
+    r : array_like
+        The setpoint.
+    w_s, v_s : array_like
+        The state and output offsets.
+
+    Returns
+    -------
+    x_s, u_s : array
+        The target.
+    """
     n = Gamma.shape[0]
     z = design.solution @ jnp.concatenate([r - v_s, w_s])
     return z[:n], z[n:]
 
 
 def measured_bias_map(C, Cr):
-    """M (r_c × r): M[i, j] = 1 where controlled output i is measured output j (row i of
+    """Return the map M from measured outputs to controlled outputs.
+
+    M (r_c × r): M[i, j] = 1 where controlled output i is measured output j (row i of
     C_r equals row j of C, to rounding), else 0. It carries the measured outputs' offsets
     (e_f, Cη η) over to the controlled outputs that are measured; a controlled output
     that is not measured (Example 1's concentration) has no offset of its own, and its
-    target follows from the state disturbance alone."""
+    target follows from the state disturbance alone.
+    """
     scale = jnp.maximum(jnp.max(jnp.abs(C)), jnp.max(jnp.abs(Cr)))
     tol = 8 * jnp.finfo(C.dtype).eps * jnp.maximum(scale, 1.0)
     same = jnp.all(jnp.abs(Cr[:, None, :] - C[None, :, :]) <= tol, axis=-1)
@@ -126,29 +173,90 @@ def measured_bias_map(C, Cr):
 
 
 def innovation_bias_target(design: TargetDesign, Gamma, C, L, r, e_f):
-    """Eqs. 100–103: the target under w_s = L e_f, v_s = e_f (for stable Φ,
-    u_s = K_u† (r − K_e e_f) with K_e = C (I − Φ)⁻¹ L + I)."""
+    """Return the innovation-bias target of eqs. 100–103.
+
+    Eqs. 100–103: the target under w_s = L e_f, v_s = e_f (for stable Φ,
+    u_s = K_u† (r − K_e e_f) with K_e = C (I − Φ)⁻¹ L + I).
+
+    Parameters
+    ----------
+    design : TargetDesign
+        The factored target equations.
+    Gamma, C, L : array_like
+        The model and predictor gain.
+    r : array_like
+        The setpoint.
+    e_f : array_like
+        The filtered innovation.
+
+    Returns
+    -------
+    x_s, u_s : array
+        The target.
+    """
     return steady_state_target(design, Gamma, C, r, L @ e_f, e_f)
 
 
 def augmented_target(design: TargetDesign, Gamma, C, Gamma_beta, C_eta, r, beta, eta):
-    """Eqs. 114–115 with the estimated disturbances β̂, η̂ of the augmented model: the
-    target under w_s = Γβ β̂, v_s = Cη η̂ (for stable Φ, u_s = K_u† [r − K_β β̂ − Cη η̂],
-    K_β = C (I − Φ)⁻¹ Γβ, x_s = (I − Φ)⁻¹ (Γ u_s + Γβ β̂)). Output bias (Γβ = 0,
-    Cη = I) gives eqs. 116–117, input bias (Γβ = Γ, Cη = 0) eqs. 118–119."""
+    """Eqs. 114–115 with the estimated disturbances β̂, η̂ of the augmented model.
+
+    The target under w_s = Γβ β̂, v_s = Cη η̂ (for stable Φ, u_s = K_u† [r − K_β β̂ − Cη
+    η̂], K_β = C (I − Φ)⁻¹ Γβ, x_s = (I − Φ)⁻¹ (Γ u_s + Γβ β̂)). Output bias (Γβ = 0, Cη =
+    I) gives eqs. 116–117, input bias (Γβ = Γ, Cη = 0) eqs. 118–119.
+
+    Parameters
+    ----------
+    design : TargetDesign
+        The factored target equations (plant states).
+    Gamma, C : array_like
+        The plant model.
+    Gamma_beta, C_eta : array_like
+        The disturbance couplings.
+    r : array_like
+        The setpoint.
+    beta, eta : array_like
+        The estimated disturbances.
+
+    Returns
+    -------
+    x_s, u_s : array
+        The target.
+    """
     return steady_state_target(design, Gamma, C, r, Gamma_beta @ beta, C_eta @ eta)
 
 
 class ConstrainedTarget(NamedTuple):
-    """The target QP of eqs. 197–203 in the coordinates t of the steady states,
-    z_s = [x_s; u_s] = N⁺ L e_f + Z t (:class:`TargetDesign`), set up once. Its outputs
+    """The target QP of eqs. 197–203, set up once.
+
+    It is posed in the coordinates t of the steady states,
+    z_s = [x_s; u_s] = N⁺ L e_f + Z t (:class:`TargetDesign`). Its outputs
     are y_s = K t + K_e e_f, K_e = [C 0] N⁺ L + ``offset``, and its input
     u_s = Z_u t + U_e e_f, U_e the input rows of N⁺ L. ``f_map`` and ``f_input`` map
     b = r − K_e e_f and U_e e_f to the QP's linear term; ``u_bounds`` are the input
     bounds; ``free_map`` and ``free_offset`` give the unconstrained target's t from b
     and e_f, and ``input_pinv`` is Z_u⁺, for the fallback of :func:`constrained_target`.
     With m ≤ r the QP is the bounded least squares of eqs. 197–199; with m > r its
-    first r rows are the equalities K t = b of eqs. 201–202."""
+    first r rows are the equalities K t = b of eqs. 201–202.
+
+    Attributes
+    ----------
+    design : TargetDesign
+        The factored target equations.
+    L, K_e : array
+        The predictor gain and the offset map of the outputs.
+    f_map, f_input : array
+        Maps to the QP's linear term.
+    u_bounds : tuple
+        The input bounds.
+    qp : QPSetup
+        The target QP's set-up.
+    U_e : array
+        The input rows of N⁺ L.
+    free_map, free_offset : array
+        The unconstrained target's t.
+    input_pinv : array
+        Z_u⁺.
+    """
 
     design: TargetDesign
     L: jax.Array
@@ -164,8 +272,10 @@ class ConstrainedTarget(NamedTuple):
 
 
 def constrained_target_design(Phi, Gamma, C, L, u_bounds, weight, offset=None) -> ConstrainedTarget:
-    """Set up the constrained target problem of §4.3.1 for the innovation-bias model
-    (eqs. 197–203), with y_s the steady outputs under e_f:
+    """Set up the constrained target problem of §4.3.1 (eqs. 197–203).
+
+    The problem is posed for the innovation-bias model, with y_s the steady outputs
+    under e_f:
 
     * m ≤ r (eqs. 197–199): min (r − y_s)ᵀ W (r − y_s) s.t. u^L ≤ u_s ≤ u^H,
       W = ``weight`` (r×r, the w_e of eq. 197);
@@ -177,6 +287,22 @@ def constrained_target_design(Phi, Gamma, C, L, u_bounds, weight, offset=None) -
     ``u_bounds`` is a (low, high) pair of m-vectors. For controlled outputs z = C_r x
     that are not the measured ones, pass C_r as ``C`` and :func:`measured_bias_map`'s M
     as ``offset`` (the measured outputs' offsets that z carries; identity by default).
+
+    Parameters
+    ----------
+    Phi, Gamma, C, L : array_like
+        The model and predictor gain.
+    u_bounds : tuple of array_like
+        (low, high) of the inputs.
+    weight : array_like
+        The target QP's weight (r×r for m ≤ r, m×m for m > r).
+    offset : array_like, optional
+        The outputs' offset map (default I).
+
+    Returns
+    -------
+    ConstrainedTarget
+        The target problem, set up once.
     """
     dtype = _checks.common_dtype(Phi, Gamma, C, L)
     Phi, Gamma, C = _checks.state_space(("Phi", "Gamma", "C"), Phi, Gamma, C, dtype)
@@ -229,11 +355,31 @@ def _constrained_target_design(Phi, Gamma, C, L, low, high, weight, offset):
 
 
 def constrained_target(target: ConstrainedTarget, Gamma, r, e_f):
-    """(x_s, u_s, status) of eqs. 197–203 for setpoint r and filtered innovation e_f:
-    t from the target QP and z_s = N⁺ L e_f + Z t (eq. 197/201). If the QP fails (e.g.
-    the setpoint is unreachable within the bounds when m > r), u_s is the unconstrained
-    target of eq. 102 clipped to the bounds, x_s its steady state (for stable Φ), and
-    ``status`` says why."""
+    """(x_s, u_s, status) of eqs. 197–203 for setpoint r and filtered innovation e_f.
+
+    t from the target QP and z_s = N⁺ L e_f + Z t (eq. 197/201). If the QP fails (e.g. the
+    setpoint is unreachable within the bounds when m > r), u_s is the unconstrained target
+    of eq. 102 clipped to the bounds, x_s its steady state (for stable Φ), and ``status``
+    says why.
+
+    Parameters
+    ----------
+    target : ConstrainedTarget
+        The target problem.
+    Gamma : array_like
+        The model's Γ.
+    r : array_like
+        The setpoint.
+    e_f : array_like
+        The filtered innovation.
+
+    Returns
+    -------
+    x_s, u_s : array
+        The target.
+    status : int array
+        The target QP's status.
+    """
     n = Gamma.shape[0]
     design = target.design
     b = r - target.K_e @ e_f

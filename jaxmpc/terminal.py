@@ -52,7 +52,8 @@ class TerminalCost(NamedTuple):
     the rest the disturbance states of an augmented model, constant after k+1);
     ``targets`` factors the target of the plant (Φ, Γ, C). ``status`` is the worst of
     the DARE's (or, for eq. 155, NOT_STABILIZABLE where Φ is not stable) and the
-    target's."""
+    target's.
+    """
 
     P: jax.Array
     M: jax.Array
@@ -66,10 +67,13 @@ TERMINALS = ("output", "lyapunov", "lq")
 
 
 def terminal_cost_design(Phi, Gamma, C, w_e, w_du, state_pred: Prediction, expand, kind: str = "lq") -> TerminalCost:
-    """The terminal cost ``kind`` ("lq" or "lyapunov", module docstring) for the plant
+    """Design the terminal cost ``kind`` for the plant.
+
+    The terminal cost ``kind`` ("lq" or "lyapunov", module docstring) for the plant
     (Φ, Γ, C) (the first n states of the estimator), from ``state_pred``, the
     predictions of the estimator's state (C = I) over the horizon, and ``expand``, the
-    map from U_f to the per-step inputs."""
+    map from U_f to the per-step inputs.
+    """
     n, m = Gamma.shape
     dtype = Phi.dtype
     Q_x = mm(mm(C.T, w_e), C)
@@ -91,17 +95,20 @@ def terminal_cost_design(Phi, Gamma, C, w_e, w_du, state_pred: Prediction, expan
 
 
 def terminal_hessian(terminal: TerminalCost):
-    """The terminal cost's part of the QP Hessian, 2 Mᵀ P M."""
+    """Return the terminal cost's part of the QP Hessian, 2 Mᵀ P M."""
     return 2.0 * mm(mm(terminal.M.T, terminal.P), terminal.M)
 
 
 def terminal_linear_term(terminal: TerminalCost, Phi, Gamma, C, L, x_hat, d, r_last, offset):
-    """The terminal cost's part of F(k), 2 Mᵀ P ξ0, with ξ0 = [z[:n] − x_s; −u_s] and the
+    """Return the terminal cost's part of F(k).
+
+    The terminal cost's part of F(k), 2 Mᵀ P ξ0, with ξ0 = [z[:n] − x_s; −u_s] and the
     target (x_s, u_s) of ``r_last`` = y_r(k+p|k) under the disturbances the estimator
     predicts: w_s = L e_f (+ Γd d_m, measured), v_s = ``offset`` e_f with the innovation
     bias (eqs. 100–103; offset I, or the map of the controlled outputs that are measured),
     or the couplings of the disturbance states z[n:] of an augmented model (eqs.
-    114–115). ``C`` gives the tracked outputs (C_r for controlled ones)."""
+    114–115). ``C`` gives the tracked outputs (C_r for controlled ones).
+    """
     n = terminal.targets.particular.shape[1]
     z = mv(terminal.T_x, x_hat) + mv(terminal.T_d, d)
     if Phi.shape[0] > n:

@@ -1,5 +1,7 @@
-"""Differentiable tuning (notes §4.2.1): exact gradients of a Monte-Carlo-averaged
-closed-loop cost with respect to controller and estimator knobs, and ``tune``.
+"""Differentiable tuning (notes §4.2.1).
+
+Exact gradients of a Monte-Carlo-averaged closed-loop cost with respect to controller and
+estimator knobs, and ``tune``.
 
 The knobs (weights, variances, α, γ) are reached from unconstrained parameters θ by
 :class:`Knob` maps: ``"positive"`` (exp, for diagonal weights and variances),
@@ -27,6 +29,7 @@ from jax import lax
 from jax.flatten_util import ravel_pytree
 
 from . import study as _study
+from ._checks import renamed_keywords
 from ._compile import jit, stable
 
 __all__ = ["closed_loop_objective", "KINDS", "Knob", "to_knobs", "to_theta", "tune", "TuneResult"]
@@ -35,11 +38,23 @@ KINDS = ("positive", "unit", "pd", "real")
 
 
 class Knob(NamedTuple):
-    """One tuning knob: its ``kind`` (one of ``KINDS``), its shape (``(n, n)`` for
-    ``"pd"``), and optionally the range ``(low, high)`` it must stay in, so that tuning
+    """One tuning knob: its kind, shape and range.
+
+    Its ``kind`` is one of ``KINDS``, its shape ``(n, n)`` for
+    ``"pd"``; the optional range ``(low, high)`` it must stay in makes tuning
     keeps it where an engineer would set it (e.g. a variance within two decades of its
     start): a bounded ``"positive"`` knob is exp(log low + (log high − log low) σ(θ)),
-    a bounded ``"unit"`` or ``"real"`` one low + (high − low) σ(θ), σ the sigmoid."""
+    a bounded ``"unit"`` or ``"real"`` one low + (high − low) σ(θ), σ the sigmoid.
+
+    Attributes
+    ----------
+    kind : str
+        One of ``KINDS``.
+    shape : tuple
+        The knob's shape.
+    low, high : float or None
+        The range it stays in.
+    """
 
     kind: str
     shape: tuple = ()
@@ -48,6 +63,7 @@ class Knob(NamedTuple):
 
     @property
     def bounded(self) -> bool:
+        """Whether the knob has a range (low, high) to stay in."""
         return self.low is not None
 
 
@@ -73,14 +89,27 @@ def _check_knobs(spec: dict):
 
 
 def _interval(knob: Knob):
-    """(a, b) of a bounded knob's affine map a + (b − a) σ(θ): logs for "positive"."""
+    """Return (a, b) of a bounded knob's affine map a + (b − a) σ(θ): logs for "positive"."""
     if knob.kind == "positive":
         return np.log(knob.low), np.log(knob.high)
     return knob.low, knob.high
 
 
 def to_knobs(spec: dict, theta: dict) -> dict:
-    """Knob values from unconstrained parameters θ (a dict like ``spec``)."""
+    """Knob values from unconstrained parameters θ (a dict like ``spec``).
+
+    Parameters
+    ----------
+    spec : dict of str to Knob
+        The knobs.
+    theta : dict
+        Unconstrained parameters.
+
+    Returns
+    -------
+    dict
+        The knob values.
+    """
     out = {}
     for name, knob in spec.items():
         t = theta[name]
@@ -101,7 +130,20 @@ def to_knobs(spec: dict, theta: dict) -> dict:
 
 
 def to_theta(spec: dict, knobs: dict) -> dict:
-    """The inverse map: θ for given knob values (starting values for :func:`tune`)."""
+    """Return the inverse map: θ for given knob values (starting values for :func:`tune`).
+
+    Parameters
+    ----------
+    spec : dict of str to Knob
+        The knobs.
+    knobs : dict
+        Knob values.
+
+    Returns
+    -------
+    dict
+        θ.
+    """
     _check_knobs(spec)
     out = {}
     for name, knob in spec.items():
@@ -140,14 +182,17 @@ def _remat(step):
     return jax.checkpoint(step)
 
 
+@renamed_keywords(W_e="w_e", W_du="w_du")
 def closed_loop_objective(spec: dict, design: Callable, plants, noise, setpoints, *, seeds=1,
-                          x0=None, disturbances=None, combine="product", W_e=None, W_du=None,
+                          x0=None, disturbances=None, combine="product", w_e=None, w_du=None,
                           u_bounds=None, y_bounds=None, violation_weight=0.0, settle=None, du_bounds=None,
                           checkpoint=False, example_knobs=None, devices=None) -> Callable:
-    """θ ↦ J(θ) = mean over the runs of [cost + ``violation_weight`` · Σ_k (bound
+    """Build the closed-loop tuning objective θ ↦ J(θ) and its gradient.
+
+    θ ↦ J(θ) = mean over the runs of [cost + ``violation_weight`` · Σ_k (bound
     excess)²], the runs being those of :func:`~jaxmpc.run_study` with the same
     arguments. ``design(knobs)`` returns a :class:`~jaxmpc.Controller` (no tunings).
-    The evaluation weights ``W_e`` and ``W_du`` of eq. 151 not given are those of the
+    The evaluation weights ``w_e`` and ``w_du`` of eq. 151 not given are those of the
     design at ``example_knobs`` when it is a conventional MPC (fixed while θ moves),
     else I and 0.
     ``checkpoint=True`` recomputes each sample in the backward pass (memory ∝ steps
@@ -157,6 +202,28 @@ def closed_loop_objective(spec: dict, design: Callable, plants, noise, setpoints
     use ``jax.value_and_grad`` on it, ideally inside :func:`jaxmpc.jit`, which compiles
     the value and its gradient as one program. The runs are split over ``devices``
     (default ``jax.devices()``: all hosts' under ``jax.distributed``), as in a study.
+
+    Parameters
+    ----------
+    spec : dict of str to Knob
+        The knobs.
+    design : callable
+        ``design(knobs)`` → :class:`~jaxmpc.Controller`.
+    plants, noise, setpoints
+        As for :func:`~jaxmpc.run_study`.
+    seeds, x0, disturbances, combine, w_e, w_du, u_bounds, y_bounds, settle, du_bounds, devices
+        As for :func:`~jaxmpc.run_study`.
+    violation_weight : float
+        Weight of the squared bound excess.
+    checkpoint : bool
+        Recompute the loop in the backward pass (less memory).
+    example_knobs : dict, optional
+        Knobs at which to read the design's weights.
+
+    Returns
+    -------
+    callable
+        θ ↦ (J(θ), ∇J(θ)).
     """
     _check_knobs(spec)
     if example_knobs is None:
@@ -168,8 +235,8 @@ def closed_loop_objective(spec: dict, design: Callable, plants, noise, setpoints
     if violation_weight < 0:
         raise ValueError(f"violation_weight must be non-negative, got {violation_weight}")
     inputs, shape, _ = _study.prepare_study({"design": example}, plants, noise, setpoints, x0=x0,
-                                         disturbances=disturbances, seeds=seeds, combine=combine, W_e=W_e,
-                                         W_du=W_du, u_bounds=u_bounds, y_bounds=y_bounds, settle=settle,
+                                         disturbances=disturbances, seeds=seeds, combine=combine, w_e=w_e,
+                                         w_du=w_du, u_bounds=u_bounds, y_bounds=y_bounds, settle=settle,
                                          du_bounds=du_bounds)
     devices = list(jax.devices() if devices is None else devices)
     count = -(-shape.runs // len(devices)) * len(devices)  # padded to whole devices; the padding wraps
@@ -192,10 +259,28 @@ def closed_loop_objective(spec: dict, design: Callable, plants, noise, setpoints
 
 
 class TuneResult(NamedTuple):
-    """Per start: the final θ and knobs, the objective history (steps + 1, starts),
+    """The result of :func:`tune`, per start.
+
+    Per start: the final θ and knobs, the objective history (steps + 1, starts),
     how many steps were rejected (non-finite objective or gradient), the number of
     objective-and-gradient evaluations (line-search trials included), the index of the
-    best start, and the evaluations used up to each entry of ``history``."""
+    best start, and the evaluations used up to each entry of ``history``.
+
+    Attributes
+    ----------
+    theta, knobs : dict
+        The final θ and knobs per start.
+    history : (steps + 1, starts) array
+        The objective.
+    rejected : array
+        Rejected steps per start.
+    evaluations : array
+        Objective-and-gradient evaluations.
+    best : int
+        The best start.
+    evaluation_history : array
+        Evaluations up to each entry of ``history``.
+    """
 
     theta: dict
     knobs: dict
@@ -212,9 +297,11 @@ ARMIJO = 1e-4  # sufficient decrease: f(x + t d) <= f(x) + ARMIJO t ∇fᵀd
 
 
 class _LBFGS(NamedTuple):
-    """One start's L-BFGS state: the point, its value and gradient, the search direction
-    and trial step, the curvature pairs (a ring of MEMORY, ``stored`` of them, the newest
-    at ``newest``), and counters."""
+    """One start's L-BFGS state.
+
+    The point, its value and gradient, the search direction and trial step, the curvature
+    pairs (a ring of MEMORY, ``stored`` of them, the newest at ``newest``), and counters.
+    """
 
     x: jax.Array
     value: jax.Array
@@ -255,11 +342,13 @@ def _two_loop(state: _LBFGS, g):
 
 
 def _trial(value_and_grad, s: _LBFGS, active):
-    """One evaluation of an L-BFGS step (the first: the start's own), for a start that
-    is ``active`` (else unchanged): (state, whether it is still active). A trial that is
-    not finite or does not decrease enough halves the step; after BACKTRACKS halvings
-    the step is given up (the point kept, the pairs dropped, the next direction the
-    steepest descent) and, where the last trial was not finite, counted as rejected."""
+    """One evaluation of an L-BFGS step (the first: the start's own), for a start that is ``active`` (else unchanged).
+
+    (state, whether it is still active). A trial that is not finite or does not decrease
+    enough halves the step; after BACKTRACKS halvings the step is given up (the point kept,
+    the pairs dropped, the next direction the steepest descent) and, where the last trial
+    was not finite, counted as rejected.
+    """
     def trial(s: _LBFGS):
         z = jnp.where(s.started, s.x + s.step * s.direction, s.x)
         f, g = value_and_grad(z)
@@ -291,18 +380,24 @@ def _trial(value_and_grad, s: _LBFGS, active):
 
 
 def _tune_level(objective, steps: int) -> int:
-    """The LLVM level of tune's program: 0 (a shorter compile, a slower run) where the
-    objective's runs (its ``run_steps``, set by :func:`closed_loop_objective`) times the
-    L-BFGS steps are at most ``study.QUICK_RUN_STEPS`` run-steps, as for a study; else 1."""
+    """Return the LLVM level of tune's program.
+
+    0 (a shorter compile, a slower run) where the objective's runs (its ``run_steps``, set
+    by :func:`closed_loop_objective`) times the L-BFGS steps are at most
+    ``study.QUICK_RUN_STEPS`` run-steps, as for a study; else 1.
+    """
     run_steps = getattr(objective, "run_steps", None)
     return 0 if run_steps is not None and run_steps * steps <= _study.QUICK_RUN_STEPS else 1
 
 
 def _trial_program(objective, tree, leaves, level):
-    """tune's compiled trial (:func:`_trial` over the starts) for ``objective`` on knob
+    """Return tune's compiled trial for ``objective``, kept per objective.
+
+    Tune's compiled trial (:func:`_trial` over the starts) for ``objective`` on knob
     sets of the pytree ``tree`` with ``leaves`` ((shape, dtype) each), kept per objective
     (:func:`_kept_trial_program`), so that tuning it again (other starts, more steps)
-    compiles nothing; an objective that cannot be a key gets a fresh one."""
+    compiles nothing; an objective that cannot be a key gets a fresh one.
+    """
     try:
         return _kept_trial_program(objective, tree, leaves, level)
     except TypeError:  # an unhashable objective
@@ -317,8 +412,11 @@ def _kept_trial_program(objective, tree, leaves, level):
 
 
 def _unravel(tree, leaves, z):
-    """The knobs θ (pytree ``tree``, ``leaves`` (shape, dtype) each) from their flat
-    vector ``z``, in ``ravel_pytree``'s order (leaf by leaf)."""
+    """Rebuild the knobs θ from their flat vector ``z``.
+
+    The knobs θ (pytree ``tree``, ``leaves`` (shape, dtype) each) from their flat
+    vector ``z``, in ``ravel_pytree``'s order (leaf by leaf).
+    """
     ends = np.cumsum([int(np.prod(shape)) for shape, _ in leaves])
     parts = jnp.split(z, ends[:-1])
     return tree.unflatten([p.reshape(shape).astype(dtype) for p, (shape, dtype) in zip(parts, leaves)])
@@ -326,7 +424,9 @@ def _unravel(tree, leaves, z):
 
 def tune(spec: dict, objective: Callable, starts: list[dict], *, steps: int = 20,
          progress: bool | None = None) -> TuneResult:
-    """Minimise ``objective`` (from :func:`closed_loop_objective`) from each knob set in
+    """Minimise ``objective`` from each start with L-BFGS.
+
+    Minimise ``objective`` (from :func:`closed_loop_objective`) from each knob set in
     ``starts`` with L-BFGS (two-loop recursion over the last MEMORY pairs, a
     backtracking Armijo line search), all starts vmapped in one compiled program (on a
     CPU, split across its cores: :func:`jaxmpc.jit`'s ``split_batch``), one
@@ -337,6 +437,24 @@ def tune(spec: dict, objective: Callable, starts: list[dict], *, steps: int = 20
     :func:`jaxmpc.jit`, at level 0 for an objective whose runs times ``steps`` are few
     (:func:`_tune_level`), and kept for the objective: tuning it again from as many
     starts compiles nothing.
+
+    Parameters
+    ----------
+    spec : dict of str to Knob
+        The knobs.
+    objective : callable
+        From :func:`closed_loop_objective`.
+    starts : list of dict
+        Knob values to start from.
+    steps : int
+        L-BFGS steps.
+    progress : bool, optional
+        Show a progress bar.
+
+    Returns
+    -------
+    TuneResult
+        The result per start.
     """
     if not starts:
         raise ValueError("starts must hold at least one dict of knob values")

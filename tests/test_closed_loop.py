@@ -19,7 +19,7 @@ from conftest import TOL
 def _design(model, alpha):
     C = np.asarray(model.C)
     noise = jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2))
-    return controllers.lqg_design(model, C.T @ C, 0.1 * np.eye(2), noise, alpha)
+    return controllers.lqg_design(model, noise, C.T @ C, 0.1 * np.eye(2), alpha)
 
 
 def test_targets_solve_the_steady_state_equations(dtype):
@@ -136,7 +136,7 @@ def test_lqg_tracks_controlled_outputs_that_are_not_measured():
     Cr = np.asarray(model.Cr)
     Phi, Gamma = np.asarray(model.Phi), np.asarray(model.Gamma)
     noise = jm.Noise(1e-3 * np.eye(2), 1e-2 * np.eye(1))
-    lqg = controllers.lqg_design(model, Cr.T @ Cr, 0.1 * np.eye(1), noise, 0.8)
+    lqg = controllers.lqg_design(model, noise, Cr.T @ Cr, 0.1 * np.eye(1), 0.8)
     steps = 400  # the stable pole of the reactor, 0.955, is left slow
     setpoints = np.where(np.arange(steps)[:, None] >= 5, -0.05, 0.0)
     traj = simulate.closed_loop(model, controllers.lqg_step, lqg, controllers.lqg_init(lqg), jnp.zeros(2),
@@ -149,7 +149,7 @@ def test_lqg_tracks_controlled_outputs_that_are_not_measured():
     plant = measured._replace(Phi=measured.Phi * 1.02, Gamma=measured.Gamma * 0.9)
     runs = [simulate.closed_loop(plant, controllers.lqg_step, p, controllers.lqg_init(p), jnp.zeros(2),
                                  jnp.asarray(setpoints)).u
-            for p in (controllers.lqg_design(m, Cr.T @ Cr, 0.1 * np.eye(1), noise, 0.8)
+            for p in (controllers.lqg_design(m, noise, Cr.T @ Cr, 0.1 * np.eye(1), 0.8)
                       for m in (measured, measured._replace(Cr=None)))]
     np.testing.assert_allclose(runs[0], runs[1], rtol=1e-12, atol=1e-14)
 
@@ -162,7 +162,7 @@ def test_lqg_feedforward_of_a_measured_disturbance_matches_a_numpy_loop():
     Gamma_d = 0.7 * np.asarray(model.Gamma)[:, ::-1]
     plant = model._replace(Gamma_d=jnp.asarray(Gamma_d))
     C, Phi, Gamma = (np.asarray(M) for M in (model.C, model.Phi, model.Gamma))
-    lqg = controllers.lqg_design(plant, C.T @ C, 0.1 * np.eye(2), jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2)), 0.9,
+    lqg = controllers.lqg_design(plant, jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2)), C.T @ C, 0.1 * np.eye(2), 0.9,
                                  feedforward=True)
     steps = 40
     d = np.where(np.arange(steps)[:, None] >= 10, np.array([0.3, -0.2]), 0.0)
@@ -358,8 +358,8 @@ def _offset_run(step, params, init, steps=500):
 @pytest.mark.parametrize("scheme", ["output", "input", "disturbance"])
 def test_state_augmentation_lqg_is_offset_free(scheme, estimator):
     aug = _disturbance_model(scheme)
-    params = controllers.lqg_design(aug, np.asarray(aug.model.C[:, :4]).T @ np.asarray(aug.model.C[:, :4]),
-                                    0.1 * np.eye(2), estimator=estimator)
+    C = np.asarray(aug.model.C[:, :4])
+    params = controllers.lqg_design(aug, None, C.T @ C, 0.1 * np.eye(2), estimator=estimator)
     assert int(params.status) == jm.Status.SOLVED
     traj = _offset_run(controllers.lqg_step, params, controllers.lqg_init(params))
     assert np.max(np.abs(np.asarray(traj.y[-1] - traj.r[-1]))) <= 1e-6 * 0.5
@@ -369,7 +369,7 @@ def test_state_augmentation_lqg_is_offset_free(scheme, estimator):
 def test_filter_form_lqg_is_offset_free_with_the_innovation_bias():
     model = quadruple_tank()
     C = np.asarray(model.C)
-    params = controllers.lqg_design(model, C.T @ C, 0.1 * np.eye(2), jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2)),
+    params = controllers.lqg_design(model, jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2)), C.T @ C, 0.1 * np.eye(2),
                                     0.9, estimator="filter")
     Lc, _, _ = jm.kalman_filter(model.Phi, model.C, 0.01 * np.eye(4), 1e-3 * np.eye(2))
     np.testing.assert_allclose(params.Lc, Lc, rtol=1e-10)
@@ -381,7 +381,7 @@ def test_filter_form_lqg_matches_a_numpy_loop_of_eqs_53_and_86():
     model = quadruple_tank()
     C = np.asarray(model.C)
     noise = jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2))
-    params = controllers.lqg_design(model, C.T @ C, 0.1 * np.eye(2), noise, 0.8, estimator="filter")
+    params = controllers.lqg_design(model, noise, C.T @ C, 0.1 * np.eye(2), 0.8, estimator="filter")
     steps = 40
     w, v = simulate.draw_noise(jax.random.PRNGKey(3), steps, 1e-3 * jnp.eye(4), 1e-4 * jnp.eye(2))
     setpoints = jnp.tile(jnp.array([0.4, 0.2]), (steps, 1))
@@ -411,9 +411,9 @@ def test_filter_form_lqg_matches_a_numpy_loop_of_eqs_53_and_86():
 def test_an_augmented_model_takes_no_separate_noise_or_alpha():
     aug = _disturbance_model("output")
     with pytest.raises(ValueError, match="noise=None and alpha=None"):
-        controllers.lqg_design(aug, np.eye(4), np.eye(2), aug.noise)
+        controllers.lqg_design(aug, aug.noise, np.eye(4), np.eye(2))
     with pytest.raises(ValueError, match="estimator"):
-        controllers.lqg_design(aug, np.eye(4), np.eye(2), estimator="smoother")
+        controllers.lqg_design(aug, None, np.eye(4), np.eye(2), estimator="smoother")
 
 
 @pytest.mark.parametrize("scheme, w_inf", [("output", np.eye(2)), ("input", np.eye(2)), ("disturbance", np.eye(2)),

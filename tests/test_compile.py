@@ -278,8 +278,8 @@ def test_a_study_checks_its_controllers_once_inside_compilation_cache(tmp_path):
     case = plants.quadruple_tank_case()
     model = case.model
     three_outputs = jm.LinearModel(model.Phi, model.Gamma, np.vstack([model.C, model.C[:1]]))
-    wrong = jm.lqg_design(three_outputs, np.eye(4), np.eye(2), jm.Noise(np.eye(4), np.eye(3)))
-    right = jm.lqg_design(model, np.eye(4), np.eye(2), jm.Noise(np.eye(4), np.eye(2)))
+    wrong = jm.lqg_design(three_outputs, jm.Noise(np.eye(4), np.eye(3)), np.eye(4), np.eye(2))
+    right = jm.lqg_design(model, jm.Noise(np.eye(4), np.eye(2)), np.eye(4), np.eye(2))
     family, setpoints = plants.quadruple_tank_family(2, 0.0), np.zeros((5, 2))
     with jm.compilation_cache(tmp_path):
         for _ in range(2):  # a failed check stores nothing

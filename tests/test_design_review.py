@@ -20,7 +20,7 @@ def radius(M):
 
 
 def test_lqg_review_is_the_separation_principle():
-    params = jm.lqg_design(MODEL, C.T @ C, 0.1 * np.eye(2), NOISE, 0.9)
+    params = jm.lqg_design(MODEL, NOISE, C.T @ C, 0.1 * np.eye(2), 0.9)
     found = jm.review(params)
     Phi, Gamma, G, L = (np.asarray(M) for M in (MODEL.Phi, MODEL.Gamma, params.G, params.L))
     # Plant, estimate error and the innovation filter: eig(Φ − ΓG) ∪ eig(Φ − LC) ∪ {α}.
@@ -39,7 +39,7 @@ def test_lqg_review_of_a_design_on_controlled_outputs_with_feedforward():
     model = plants.cstr(measured="temperature")
     model = model._replace(Gamma_d=model.Gamma)
     Cr = np.asarray(model.Cr)
-    params = jm.lqg_design(model, Cr.T @ Cr, 1e-3 * np.eye(1), jm.Noise(1e-3 * np.eye(2), 1e-2 * np.eye(1)), 0.7,
+    params = jm.lqg_design(model, jm.Noise(1e-3 * np.eye(2), 1e-2 * np.eye(1)), Cr.T @ Cr, 1e-3 * np.eye(1), 0.7,
                            feedforward=True)
     found = jm.review(params)
     Phi, Gamma, G, L, Cm = (np.asarray(M) for M in (model.Phi, model.Gamma, params.G, params.L, model.C))
@@ -77,10 +77,10 @@ def test_mpc_review_is_the_unconstrained_law_of_eq_187():
 
 def test_review_flags_singular_targets_bounds_off_rest_and_bad_calls():
     integrating = jm.LinearModel(np.diag([1.0, 0.5]), np.array([[1.0], [0.5]]), np.array([[1.0, 0.0]]))
-    lqg = jm.lqg_design(integrating, np.eye(2), np.eye(1), jm.Noise(np.eye(2), np.eye(1)), 0.9)
+    lqg = jm.lqg_design(integrating, jm.Noise(np.eye(2), np.eye(1)), np.eye(2), np.eye(1), 0.9)
     assert jm.review(lqg).targets_singular is False  # an integrator that the input moves has targets
     stuck = integrating._replace(Gamma=np.array([[0.0], [1.0]]))  # one that no input moves has none
-    found = jm.review(jm.lqg_design(stuck, np.eye(2), np.eye(1), jm.Noise(np.eye(2), np.eye(1)), 0.9))
+    found = jm.review(jm.lqg_design(stuck, jm.Noise(np.eye(2), np.eye(1)), np.eye(2), np.eye(1), 0.9))
     assert found.targets_singular is True and found.status == jm.Status.SINGULAR
     assert "SINGULAR" in found.report()
     off = jm.state_space_mpc_design(MODEL, NOISE, 4, 1, C.T @ C, 0.1 * np.eye(2), None, 0.9,
@@ -91,7 +91,7 @@ def test_review_flags_singular_targets_bounds_off_rest_and_bad_calls():
 
 
 def test_study_carries_design_status_into_its_summary():
-    lqg = jm.lqg_design(MODEL, C.T @ C, 0.1 * np.eye(2), NOISE, 0.9)
+    lqg = jm.lqg_design(MODEL, NOISE, C.T @ C, 0.1 * np.eye(2), 0.9)
     res = study.run_study({"lqg": study.saturated(study.lqg_controller(lqg), CASE.u_bounds)}, MODEL, CASE.noise,
                           np.ones((10, 2)))
     assert int(res.design_status["lqg"]) == jm.Status.SOLVED
@@ -117,7 +117,7 @@ def test_review_notes_tuning_outside_the_notes_ranges():
     for word, note in zip(("alpha", "gamma", "q = 8", f"{settle} samples"), notes):
         assert word in note, (word, note)
     assert "note: q = 8" in jm.review(outside).report()
-    plain = jm.lqg_design(MODEL, C.T @ C, 0.1 * np.eye(2), NOISE)
+    plain = jm.lqg_design(MODEL, NOISE, C.T @ C, 0.1 * np.eye(2))
     assert any("switches the innovation bias off" in note for note in jm.review(plain).notes)
     reactor = plants.cstr()
     free = (np.full(1, -np.inf), np.full(1, np.inf))

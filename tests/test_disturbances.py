@@ -45,7 +45,7 @@ def test_study_with_random_disturbances_equals_a_loop_of_single_runs():
     plant = model._replace(Gamma_d=model.Gamma)
     C = np.asarray(model.C)
     noise = jm.Noise(1e-3 * np.eye(4), 1e-4 * np.eye(2))
-    lqg = jm.lqg_design(model, C.T @ C, 0.1 * np.eye(2), jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2)), 0.8)
+    lqg = jm.lqg_design(model, jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2)), C.T @ C, 0.1 * np.eye(2), 0.8)
     dist = disturbances.random_disturbance(2, std=0.05, pole=0.95, step_rate=0.05, step_std=0.1)
     steps, seeds = 25, [3, 5]
     setpoints = np.where(np.arange(steps)[:, None] >= 5, np.array([0.5, -0.3]), 0.0)

@@ -63,7 +63,7 @@ def _calls(dtype):
             np.diag(np.array([1, -1, 1, 1], dtype)), f, lower[:4], upper[:4])),
         ("constrained_target_design", lambda: jm.constrained_target_design(
             model.Phi, model.Gamma, model.C, np.zeros((4, 2), dtype), bounds, np.eye(2, dtype=dtype))),
-        ("lqg_design", lambda: jm.lqg_design(model, model.C.T @ model.C, 0.1 * np.eye(2, dtype=dtype), noise, 0.9)),
+        ("lqg_design", lambda: jm.lqg_design(model, noise, model.C.T @ model.C, 0.1 * np.eye(2, dtype=dtype), 0.9)),
         ("mpc_design and mpc_unconstrained_gains", lambda: jm.mpc_unconstrained_gains(mpc())),
         ("covariance_sqrt", lambda: jm.covariance_sqrt(R1)),
         ("solve_pole_placement", lambda: jm.solve_pole_placement(A, C, np.array([0.1, 0.2 + 0.1j, 0.2 - 0.1j]))),

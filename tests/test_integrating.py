@@ -51,7 +51,7 @@ def test_innovation_bias_lqg_on_an_integrating_plant_matches_a_numpy_loop(name):
     model = _model(name)
     Phi, Gamma, C = PLANTS[name]
     alpha = 0.8
-    params = jm.lqg_design(model, C.T @ C, 0.1 * np.eye(1), NOISE, alpha)
+    params = jm.lqg_design(model, NOISE, C.T @ C, 0.1 * np.eye(1), alpha)
     assert int(params.status) == jm.Status.SOLVED
     traj = _run(model, jm.lqg_step, params, jm.lqg_init(params))
     G, L = np.asarray(params.G), np.asarray(params.L)
@@ -73,8 +73,9 @@ def test_innovation_bias_lqg_on_an_integrating_plant_matches_a_numpy_loop(name):
 def test_lqg_with_an_input_bias_rejects_an_input_step(name, estimator):
     model = _model(name)
     C = PLANTS[name][2]
-    for design in (jm.lqg_design(model, C.T @ C, 0.1 * np.eye(1), NOISE, 0.8, estimator=estimator),
-                   jm.lqg_design(jm.input_bias(model, NOISE, 1e-3), C.T @ C, 0.1 * np.eye(1), estimator=estimator)):
+    weights = (C.T @ C, 0.1 * np.eye(1))
+    for design in (jm.lqg_design(model, NOISE, *weights, 0.8, estimator=estimator),
+                   jm.lqg_design(jm.input_bias(model, NOISE, 1e-3), None, *weights, estimator=estimator)):
         assert int(design.status) == jm.Status.SOLVED
         _assert_offset_free(_run(model, jm.lqg_step, design, jm.lqg_init(design)))
 
@@ -84,7 +85,7 @@ def test_an_output_bias_on_an_integrating_plant_is_flagged(name):
     """The level and an output bias are indistinguishable at steady state (the augmented
     model is not detectable): the design says so instead of leaving an offset unnoticed."""
     model, C = _model(name), PLANTS[name][2]
-    lqg = jm.lqg_design(jm.output_bias(model, NOISE, 1e-3), C.T @ C, 0.1 * np.eye(1))
+    lqg = jm.lqg_design(jm.output_bias(model, NOISE, 1e-3), None, C.T @ C, 0.1 * np.eye(1))
     assert int(lqg.status) == jm.Status.NOT_STABILIZABLE
     mpc = jm.mpc_design(jm.output_bias(model, NOISE, 1e-3), None, 10, 2, np.eye(1), 0.1 * np.eye(1), np.eye(1),
                         None, BOUNDS, BOUNDS, BOUNDS)

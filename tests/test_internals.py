@@ -111,7 +111,7 @@ def test_stored_programs_raising_compile_the_same_study(dtype, tmp_path, monkeyp
     context it reads) gives the same closed-loop costs as the call without the cache."""
     case = plants.quadruple_tank_case()
     C = np.asarray(case.model.C)
-    lqg = jm.lqg_design(case.model, C.T @ C, 0.1 * np.eye(2), case.noise, 0.9)
+    lqg = jm.lqg_design(case.model, case.noise, C.T @ C, 0.1 * np.eye(2), 0.9)
     setpoints = np.ones((6, 2), dtype)
     run = lambda: jm.run_study({"LQG": jm.lqg_controller(lqg)}, plants.quadruple_tank_family(2, 0.05),  # noqa: E731
                                case.noise, setpoints, seeds=2).metrics["LQG"].cost
@@ -173,7 +173,7 @@ def test_vmap_rules_raising_inside_a_closed_loop_take_the_plain_scan(dtype, monk
     the plain scan of vmap: the same trajectories."""
     case = plants.quadruple_tank_case()
     C = np.asarray(case.model.C)
-    lqg = jm.lqg_design(case.model, C.T @ C, 0.1 * np.eye(2), case.noise, 0.9)
+    lqg = jm.lqg_design(case.model, case.noise, C.T @ C, 0.1 * np.eye(2), 0.9)
     params = jax.tree_util.tree_map(lambda a: np.asarray(a, dtype), lqg)
     model = jm.LinearModel(*(np.asarray(M, dtype) for M in (case.model.Phi, case.model.Gamma, case.model.C)))
     x0 = np.stack([np.zeros(4), 0.1 * np.ones(4)]).astype(dtype)

@@ -180,4 +180,4 @@ def test_models_from_and_to_python_control_and_scipy_systems():
     with pytest.raises(ValueError, match="continuous: give dt"):
         jm.from_system(continuous)
     with pytest.raises(ValueError, match=r"convert it with jm.from_system"):
-        jm.lqg_design(reference, np.eye(3), np.eye(2), jm.Noise(np.eye(3), np.eye(1)))
+        jm.lqg_design(reference, jm.Noise(np.eye(3), np.eye(1)), np.eye(3), np.eye(2))

@@ -86,7 +86,7 @@ def test_lqg_with_a_given_gain_pole_placement_or_the_open_loop_observer_matches_
     setpoint = np.array([0.5, -0.3])
     poles = np.array([0.5, 0.55, 0.6, 0.65])
     for observer, L in ((L_id, L_id), (jm.Poles(poles), None), ("open_loop", np.zeros((4, 2)))):
-        params = jm.lqg_design(model, Wx, Wu, None, alpha, observer=observer)
+        params = jm.lqg_design(model, None, Wx, Wu, alpha, observer=observer)
         assert int(params.status) == jm.Status.SOLVED
         if L is None:  # placed: its poles, and the loop with that L
             np.testing.assert_allclose(np.sort(np.linalg.eigvals(Phi - np.asarray(params.L) @ C).real), poles,
@@ -118,13 +118,13 @@ def test_observers_in_the_mpc_designs_and_their_checks():
                         case.y_bounds, observer=-10.0 * np.ones((4, 2)))
     assert int(bad.status) == jm.Status.NOT_STABILIZABLE
     reactor = plants.cstr()
-    lost = jm.lqg_design(reactor, np.eye(2), np.eye(1), None, 0.9, observer="open_loop")
+    lost = jm.lqg_design(reactor, None, np.eye(2), np.eye(1), 0.9, observer="open_loop")
     assert int(lost.status) == jm.Status.NOT_STABILIZABLE
     for observer, match in (("luenberger", "observer must be one of"), (np.ones((3, 2)), "observer must have shape"),
                             (jm.Poles(np.array([0.1, 0.2])), "vector of 4 entries")):
         with pytest.raises(ValueError, match=match):
-            jm.lqg_design(model, C.T @ C, np.eye(2), None, 0.9, observer=observer)
+            jm.lqg_design(model, None, C.T @ C, np.eye(2), 0.9, observer=observer)
     with pytest.raises(ValueError, match="estimator='filter' needs the Kalman filter"):
-        jm.lqg_design(model, C.T @ C, np.eye(2), None, 0.9, observer=L, estimator="filter")
+        jm.lqg_design(model, None, C.T @ C, np.eye(2), 0.9, observer=L, estimator="filter")
     with pytest.raises(ValueError, match="noise is required with a LinearModel and a Kalman observer"):
-        jm.lqg_design(model, C.T @ C, np.eye(2), None, 0.9)
+        jm.lqg_design(model, None, C.T @ C, np.eye(2), 0.9)

@@ -120,7 +120,7 @@ def test_a_study_in_parts_equals_the_study_whole(monkeypatch):
     trajectories of the whole chunk."""
     case = plants.quadruple_tank_case()
     C = np.asarray(case.model.C)
-    lqg = jm.lqg_design(case.model, C.T @ C, 0.1 * np.eye(2), case.noise, 0.9)
+    lqg = jm.lqg_design(case.model, case.noise, C.T @ C, 0.1 * np.eye(2), 0.9)
     controllers = {"lqg": jm.saturated(jm.lqg_controller(lqg), case.u_bounds, case.du_bounds)}
 
     def run(cores):

@@ -28,7 +28,7 @@ Y_B = (-1.5 * np.ones(2), 1.5 * np.ones(2))
 def _lqg(alpha, model=None):
     model = plants.quadruple_tank() if model is None else model
     C = np.asarray(model.C)
-    return jm.lqg_design(model, C.T @ C, 0.1 * np.eye(2), jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2)), alpha)
+    return jm.lqg_design(model, jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2)), C.T @ C, 0.1 * np.eye(2), alpha)
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +40,7 @@ def setting():
     x0 = np.array([[0.0, 0.0, 0.0, 0.0], [0.2, -0.1, 0.05, 0.0]])
     k = np.arange(STEPS)[:, None]
     setpoints = np.where(k >= 5, np.array([1.2, -0.8]), 0.0)
-    kwargs = dict(x0=x0, seeds=[4, 11], W_du=0.1 * np.eye(2), u_bounds=U_B, y_bounds=Y_B, settle=5)
+    kwargs = dict(x0=x0, seeds=[4, 11], w_du=0.1 * np.eye(2), u_bounds=U_B, y_bounds=Y_B, settle=5)
     return controllers, family, setpoints, kwargs
 
 
@@ -56,7 +56,7 @@ def test_study_equals_a_python_loop_of_single_runs(setting, product_results):
     assert res.axes["plain"] == ("plant", "x0", "scenario", "seed")
     assert res.axes["tuned"] == ("tuning", "plant", "x0", "scenario", "seed")
     assert res.metrics["tuned"].cost.shape == (2, 2, 2, 1, 2)
-    W_e, W_du = jnp.eye(2), jnp.asarray(kwargs["W_du"])
+    w_e, w_du = jnp.eye(2), jnp.asarray(kwargs["w_du"])
     bounds = lambda b: tuple(jnp.asarray(v) for v in b)  # noqa: E731
     for t in range(2):
         for p in range(2):
@@ -71,7 +71,7 @@ def test_study_equals_a_python_loop_of_single_runs(setting, product_results):
                         traj = simulate.closed_loop(plant, c.step, params, c.init(params),
                                                     jnp.asarray(kwargs["x0"][x]), jnp.asarray(setpoints),
                                                     w=w, v=v)
-                        ref = simulate.closed_loop_metrics(traj, plant.C, W_e, W_du, bounds(U_B),
+                        ref = simulate.closed_loop_metrics(traj, plant.C, w_e, w_du, bounds(U_B),
                                                            bounds(Y_B), 5)
                         index = ((t,) if c.tunings else ()) + (p, x, 0, k)
                         got = jax.tree_util.tree_map(lambda a: a[index], res.metrics[name])

@@ -42,7 +42,7 @@ def test_paired_intervals_cover_a_known_difference_at_their_nominal_rate():
 def _controllers(du=0.15):
     C = np.asarray(CASE.model.C)
     du_bounds = (-du * np.ones(2), du * np.ones(2))
-    lqg = jm.lqg_design(CASE.model, C.T @ C, 0.1 * np.eye(2), NOISE, 0.9)
+    lqg = jm.lqg_design(CASE.model, NOISE, C.T @ C, 0.1 * np.eye(2), 0.9)
     mpc = jm.mpc_design(CASE.model, NOISE, 8, 2, np.eye(2), 0.1 * np.eye(2), None, 0.9, CASE.u_bounds, du_bounds,
                         CASE.y_bounds)
     return {"LQG": study.saturated(study.lqg_controller(lqg), CASE.u_bounds, du_bounds),

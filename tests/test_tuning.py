@@ -23,7 +23,7 @@ SETPOINTS = np.where(np.arange(STEPS)[:, None] >= 3, np.array([2.2, 1.8]), 0.0)
 
 def lqg(k):
     noise = jm.Noise(k["q"] * jnp.eye(4), 1e-3 * jnp.eye(2))
-    return jm.lqg_controller(jm.lqg_design(MODEL, C.T @ C, k["wu"] * jnp.eye(2), noise, k["alpha"]))
+    return jm.lqg_controller(jm.lqg_design(MODEL, noise, C.T @ C, k["wu"] * jnp.eye(2), k["alpha"]))
 
 
 def mpc(k, soft=True, qp_method="auto"):
@@ -35,7 +35,7 @@ def mpc(k, soft=True, qp_method="auto"):
 
 
 def objective(design, family=None, **kw):
-    args = dict(seeds=2, W_du=0.1 * np.eye(2), u_bounds=CASE.u_bounds, y_bounds=CASE.y_bounds,
+    args = dict(seeds=2, w_du=0.1 * np.eye(2), u_bounds=CASE.u_bounds, y_bounds=CASE.y_bounds,
                 violation_weight=10.0)
     args.update(kw)
     family = plants.quadruple_tank_family(2, 0.05) if family is None else family
@@ -96,16 +96,16 @@ def test_mpc_tuning_problem_has_active_input_and_output_constraints():
     du = np.diff(u, axis=-2, prepend=0.0)
     cost = np.sum(e**2, axis=(-2, -1)) + 0.1 * np.sum(du**2, axis=(-2, -1))
     np.testing.assert_allclose(res.metrics["mpc"].cost, cost, rtol=1e-10)
-    assert "W_e = diag(1, 1) (mpc's design), W_du = diag(0.1, 0.1) (mpc's design)" in jm.summarize(res).table()
+    assert "w_e = diag(1, 1) (mpc's design), w_du = diag(0.1, 0.1) (mpc's design)" in jm.summarize(res).table()
     # Given weights win; tunings with different weights are no source, nor is an LQG.
-    _, W_du, line = jm.study.evaluation_weights({"mpc": controller}, None, 0.5 * np.eye(2), 2, 2, np.float64)
-    np.testing.assert_array_equal(W_du, 0.5 * np.eye(2))
-    assert line.endswith("W_du = diag(0.5, 0.5) (given)")
+    _, w_du, line = jm.study.evaluation_weights({"mpc": controller}, None, 0.5 * np.eye(2), 2, 2, np.float64)
+    np.testing.assert_array_equal(w_du, 0.5 * np.eye(2))
+    assert line.endswith("w_du = diag(0.5, 0.5) (given)")
     other = mpc({"wu": 0.2, "alpha": 0.8, "q": 0.01}, soft=False)
     tunings = jax.tree_util.tree_map(lambda *a: jnp.stack(a), controller.params, other.params)
     controllers = {"lqg": lqg({"wu": 0.1, "alpha": 0.8, "q": 0.01}), "tuned": jm.mpc_controller(tunings, tunings=2)}
-    W_e, W_du, line = jm.study.evaluation_weights(controllers, None, None, 2, 2, np.float64)
-    np.testing.assert_array_equal(W_du, np.zeros((2, 2)))
+    w_e, w_du, line = jm.study.evaluation_weights(controllers, None, None, 2, 2, np.float64)
+    np.testing.assert_array_equal(w_du, np.zeros((2, 2)))
     assert "(default)" in line and "design" not in line
 
 
@@ -138,7 +138,7 @@ def test_failed_runs_are_left_out_of_value_and_gradient():
     value, grad = value_and_grad(theta)
     assert np.isfinite(value) and all(np.isfinite(g) for g in grad.values())
     res = jm.run_study({"mpc": hard(tuning.to_knobs(SPEC, theta))}, family, CASE.noise, SETPOINTS, seeds=[0, 1, 2],
-                       combine="zip", x0=x0, W_du=0.1 * np.eye(2), u_bounds=CASE.u_bounds, y_bounds=CASE.y_bounds)
+                       combine="zip", x0=x0, w_du=0.1 * np.eye(2), u_bounds=CASE.u_bounds, y_bounds=CASE.y_bounds)
     met = res.metrics["mpc"]
     valid = met.fallbacks == 0
     assert not valid[2] and valid[0]

@@ -28,7 +28,7 @@ def state_space_mpc(**changes):
 
 
 def lqg(**changes):
-    args = dict(model=MODEL, Wx=np.eye(4), Wu=0.1 * np.eye(2), noise=NOISE, alpha=0.9)
+    args = dict(model=MODEL, noise=NOISE, w_x=np.eye(4), w_u=0.1 * np.eye(2), alpha=0.9)
     return jm.lqg_design(**{**args, **changes})
 
 
@@ -53,8 +53,8 @@ DESIGN_CASES = {
     "gamma": lambda: mpc(gamma=np.full(3, 0.5)),
     "noise.R1": lambda: mpc(noise=jm.Noise(-0.01 * np.eye(4), 1e-3 * np.eye(2))),
     "noise.R2": lambda: lqg(noise=jm.Noise(0.01 * np.eye(4), np.eye(3))),
-    "Wu": lambda: lqg(Wu=np.array([[1.0, 2.0], [0.0, 1.0]])),
-    "Wx": lambda: lqg(Wx=np.full((4, 4), np.nan)),
+    "w_u of lqg_design": lambda: lqg(w_u=np.array([[1.0, 2.0], [0.0, 1.0]])),
+    "w_x of lqg_design": lambda: lqg(w_x=np.full((4, 4), np.nan)),
     "p must": lambda: mpc(p=0),
     "w_x": lambda: state_space_mpc(w_x=np.eye(3)),
     "w_u": lambda: state_space_mpc(w_u=ASYMMETRIC),
@@ -83,7 +83,7 @@ SIMULATION_CASES = {
     "setpoints": dict(setpoints=np.ones((10, 3))),
     "u_bounds": dict(u_bounds=(-np.ones(3), np.ones(3))),
     "du_bounds": dict(du_bounds=(np.ones(2), -np.ones(2))),
-    "W_e": dict(W_e=ASYMMETRIC),
+    "w_e": dict(w_e=ASYMMETRIC),
     "x0": dict(x0=np.zeros((0, 4))),
 }
 
@@ -123,3 +123,28 @@ def test_horizons_are_checked_before_tracing(design):
         with pytest.raises(ValueError, match=match) as caught:
             build(*args)
         assert caught.value.__context__ is None
+
+
+def test_old_weight_spellings_and_lqg_order_still_work_with_a_deprecation_warning(lqg_controller):
+    """lqg_design(model, Wx, Wu, noise, alpha) and Wx=/Wu=/W_e=/W_du= keep working for a
+    release: each warns and gives what the new spelling gives."""
+    new = lqg()
+    w_x, w_u = np.eye(4), 0.1 * np.eye(2)
+    old_calls = (lambda: jm.lqg_design(MODEL, w_x, w_u, NOISE, 0.9),
+                 lambda: jm.lqg_design(MODEL, w_x, w_u, noise=NOISE, alpha=0.9),
+                 lambda: jm.lqg_design(MODEL, Wx=w_x, Wu=w_u, noise=NOISE, alpha=0.9),
+                 lambda: jm.lqg_design(MODEL, NOISE, Wx=w_x, Wu=w_u, alpha=0.9))
+    for call in old_calls:
+        with pytest.warns(DeprecationWarning, match=r"lqg_design\(model, noise, w_x, w_u, alpha\)"):
+            old = call()
+        for a, b in zip(jax.tree_util.tree_leaves(old), jax.tree_util.tree_leaves(new)):
+            np.testing.assert_array_equal(a, b)
+    with pytest.raises(TypeError, match="multiple values"):
+        jm.lqg_design(MODEL, w_x, w_u, NOISE, w_x=w_x)
+
+    w_e = np.diag([1.0, 2.0])
+    with pytest.warns(DeprecationWarning, match=r"run_study\(W_e=...\) is deprecated; use w_e="):
+        old = run_study(lqg_controller, W_e=w_e)
+    np.testing.assert_array_equal(old.metrics["lqg"].cost, run_study(lqg_controller, w_e=w_e).metrics["lqg"].cost)
+    with pytest.raises(TypeError, match="got both 'W_du' and its new name 'w_du'"):
+        run_study(lqg_controller, W_du=w_e, w_du=w_e)

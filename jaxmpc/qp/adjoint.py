@@ -1,6 +1,8 @@
-"""Implicit differentiation of the QP solutions on the active set at the solution
-(never through the iterations), as custom VJPs of the solver entry points; members that
-did not solve get zero cotangents."""
+"""Implicit differentiation of the QP solutions on the active set at the solution.
+
+Never through the iterations: custom VJPs of the solver entry points. Members that
+did not solve get zero cotangents.
+"""
 
 from __future__ import annotations
 
@@ -47,9 +49,11 @@ def _kkt_vjp(H, A, lower, upper, sol: QPSolution, x_bar):
 
 
 def _implicit(solve_fn, save, cotangents):
-    """``solve_fn(*arrays, options)`` (``options`` static and last) with a VJP from its
-    solution alone: the forward pass keeps ``save(*arrays, out)`` and the backward pass
-    returns ``cotangents(*saved, out_bar)``, one per array (never through the iterations)."""
+    """``solve_fn(*arrays, options)`` (``options`` static and last) with a VJP from its solution alone.
+
+    The forward pass keeps ``save(*arrays, out)`` and the backward pass returns
+    ``cotangents(*saved, out_bar)``, one per array (never through the iterations).
+    """
     options_at = len(inspect.signature(solve_fn).parameters) - 1
     solve_diff = jax.custom_vjp(solve_fn, nondiff_argnums=(options_at,))
 
@@ -62,10 +66,12 @@ def _implicit(solve_fn, save, cotangents):
 
 
 def _integer_outputs_constant(solve_diff, *args):
-    """``solve_diff(*args)`` with its integer outputs (statuses, counts, working rows)
-    cut from differentiation: a custom VJP gives every output a tangent, an integer's a
-    zero one, and an integer carried through a scan that gains one after a step makes
-    JAX linearise the scan's body again (:func:`jaxmpc.simulate._with_tangents`)."""
+    """``solve_diff(*args)`` with its integer outputs (statuses, counts, working rows) cut from differentiation.
+
+    A custom VJP gives every output a tangent, an integer's a zero one, and an integer
+    carried through a scan that gains one after a step makes JAX linearise the scan's body
+    again (:func:`jaxmpc.simulate._with_tangents`).
+    """
     return jax.tree_util.tree_map(lambda a: a if jnp.issubdtype(a.dtype, jnp.inexact) else jax.lax.stop_gradient(a),
                                   solve_diff(*args))
 
@@ -87,8 +93,7 @@ def _set_up_solve(setup, f, lower, upper, x0, y0, working, options):
 
 
 def _set_up_cotangents(setup, lower, upper, sol, out_bar):
-    """Through the set-up's scaled H and A back to the unscaled ones; the working set's
-    cotangents are dropped."""
+    """Through the set-up's scaled H and A back to the unscaled ones; the working set's cotangents are dropped."""
     (H, A), pull = jax.vjp(_unscaled, setup.H, setup.A, setup.D, setup.E, setup.cost_scale)
     H_bar, f_bar, A_bar, l_bar, u_bar = _masked_kkt_vjp(H, A, lower, upper, sol, out_bar[0].x)
     derived = ("rho", "sigma", "K_inv", "H_inv", "AH", "row_norm")  # no gradient: built from H and A

@@ -1,5 +1,7 @@
-"""The operator-splitting ADMM of OSQP (Stellato et al., 2020) on the scaled QP
-(``method="admm"``, and the rescue behind the interior point)."""
+"""The operator-splitting ADMM of OSQP (Stellato et al., 2020) on the scaled QP.
+
+It is ``method="admm"``, and the rescue behind the interior point.
+"""
 
 from __future__ import annotations
 
@@ -42,12 +44,14 @@ def _admm_step(s: QPSetup, f, lower, upper, st: _State) -> _State:
 
 
 def _solve_rho(s: QPSetup, ls, us):
-    """The step sizes and KKT inverse of a solve on bounds (ls, us): the set-up's, except
-    on rows that the set-up took as free (made without bounds, or with infinite ones)
-    and that this solve bounds. Those get the default step size (times the equality
-    scale on equality rows), and K is factored afresh: at the free rows' minimum step
-    size the iteration would barely move their multipliers. A concrete set-up without
-    free rows is used as it is."""
+    """Return the step sizes and KKT inverse of a solve on bounds (ls, us).
+
+    The set-up's, except on rows that the set-up took as free (made without bounds, or with
+    infinite ones) and that this solve bounds. Those get the default step size (times the
+    equality scale on equality rows), and K is factored afresh: at the free rows' minimum
+    step size the iteration would barely move their multipliers. A concrete set-up without
+    free rows is used as it is.
+    """
     if is_concrete(s.rho) and not np.any(np.asarray(s.rho) == RHO_MIN):
         return s.rho, s.K_inv
     retyped = (s.rho == RHO_MIN) & (jnp.isfinite(ls) | jnp.isfinite(us))
@@ -64,13 +68,16 @@ class _Loop(NamedTuple):
 
 def admm(setup: QPSetup, f, lower, upper, x0, y0, *, max_iter, check_every, eps_abs, eps_rel,
           eps_infeasible, adaptive_rho, polish, queued=False):
-    """OSQP's iteration from (x0, y0), its residuals and certificates checked every
+    """Run OSQP's iteration from (x0, y0).
+
+    OSQP's iteration from (x0, y0), its residuals and certificates checked every
     ``check_every`` steps, up to ``max_iter``. With ``queued`` the checks are the steps
     of a work queue (:func:`~jaxmpc._batching.iterate`): under ``vmap`` a batch then pays
     for the iterations its members take, not for its slowest member's times the batch
     (ADMM's counts vary by orders of magnitude), at the cost of a second copy of the
     loop in the program. The rescue behind the interior point, which runs on the few
-    members left over, does without."""
+    members left over, does without.
+    """
     crossed = jnp.any(lower > upper)
     finite_in, (fs, ls, us, xs, ys) = scaled_inputs(setup, f, lower, upper, x0, y0,
                                                      jnp.all(jnp.isfinite(setup.K_inv)))

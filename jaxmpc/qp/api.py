@@ -1,5 +1,7 @@
-"""The QP solver's public functions: argument checks before tracing, the choice of
-method, and the compiled entry points."""
+"""The QP solver's public functions.
+
+Argument checks before tracing, the choice of method, and the compiled entry points.
+"""
 
 from __future__ import annotations
 
@@ -59,15 +61,17 @@ def _warm_start(x0, y0, n, m, dtype):
 
 
 def default_tolerance(dtype) -> float:
-    """The solver's default absolute and relative tolerance in ``dtype``: 1e-7 in
-    float64, 1e-4 in float32."""
+    """Return the solver's default absolute and relative tolerance in ``dtype``: 1e-7 in float64, 1e-4 in float32."""
     return 1e-7 if jnp.dtype(dtype) == jnp.float64 else 1e-4
 
 
 def qp_options(dtype, method, max_iter=None, check_every=25, eps_abs=None, eps_rel=None, eps_infeasible=None,
                adaptive_rho=True, polish=True) -> QPOptions:
-    """The :class:`QPOptions` of a solve in ``dtype`` with a resolved ``method``: the
-    options checked, and the defaults filled in (:func:`qp_solve`)."""
+    """Return the checked :class:`QPOptions` of a solve in ``dtype``, defaults filled in.
+
+    The :class:`QPOptions` of a solve in ``dtype`` with a resolved ``method``: the
+    options checked, and the defaults filled in (:func:`qp_solve`).
+    """
     if method not in METHODS:
         raise ValueError(f"method must be one of {sorted(METHODS) + ['auto']}, got {method!r}")
     max_iter = METHODS[method] if max_iter is None else _checks.check_positive_int("max_iter", max_iter)
@@ -88,6 +92,24 @@ def qp_setup(H, A, lower=None, upper=None, *, rho=RHO, sigma=SIGMA, scaling_iter
     ``lower``/``upper`` only set the row types (equality rows, free rows) for the step
     sizes; later solves may use any bounds (ADMM gives a row taken as free here the
     default step size in a solve that bounds it).
+
+    Parameters
+    ----------
+    H : (n, n) array_like
+        Hessian.
+    A : (m, n) array_like
+        Constraint rows.
+    lower, upper : (m,) array_like, optional
+        Bounds that set the row types.
+    rho, sigma : float
+        ADMM's step sizes.
+    scaling_iters : int
+        Ruiz scaling iterations.
+
+    Returns
+    -------
+    QPSetup
+        The factor-once data.
     """
     H, f, A, lower, upper = _validate_qp(H, jnp.zeros(jnp.shape(H)[0], jnp.result_type(H)), A, lower, upper)
     if A.shape[0] == 0:
@@ -96,29 +118,33 @@ def qp_setup(H, A, lower=None, upper=None, *, rho=RHO, sigma=SIGMA, scaling_iter
 
 
 def definite_setup(setup: QPSetup, eager: bool = False) -> bool:
-    """Whether ``setup`` is concrete (not traced), its H positive definite (for every
+    """Tell whether ``setup`` is concrete with a positive-definite H.
+
+    Whether ``setup`` is concrete (not traced), its H positive definite (for every
     set-up of a stacked batch) and, unless the call is ``eager`` (its unsolved members
     then go to "ipm" afterwards), in float64: then ``method="auto"`` solves with the dual
     active-set method alone. (In float32 its rank-one updates drift enough that some
     random dense QPs end off their tolerance, which the interior point behind it solves;
-    benchmarks/RESULTS.md.)"""
+    benchmarks/RESULTS.md.)
+    """
     H_inv = setup.H_inv
     return (_checks.is_concrete(H_inv) and (eager or H_inv.dtype == np.float64)
             and bool(np.all(np.asarray(H_inv)[..., 0, 0] > 0)))
 
 
 def _auto_method(method, definite: bool) -> str:
-    """``method``, with "auto" read as "dual" for a positive-definite H known before
-    tracing and "ipm" otherwise."""
+    """Resolve ``method``: "auto" is "dual" for a positive-definite H known before tracing, else "ipm"."""
     if method != "auto":
         return method
     return "dual" if definite else "ipm"
 
 
 def _needs_ipm(status, method: str, requested: str) -> bool:
-    """Whether an eager call that "auto" gave to the dual active-set method is left
-    unsolved without a certificate: it is then solved again by the "ipm" pipeline
-    (compiled only then), whose dual phase is the same, so the answer is that of "ipm"."""
+    """Whether an eager call that "auto" gave to the dual active-set method is left unsolved without a certificate.
+
+    It is then solved again by the "ipm" pipeline (compiled only then), whose dual phase is
+    the same, so the answer is that of "ipm".
+    """
     return (requested == "auto" and method == "dual" and _compile.top_level(status)
             and int(np.max(np.asarray(status))) == Status.MAX_ITERATIONS)
 
@@ -159,6 +185,32 @@ def qp_solve(setup: QPSetup, f, lower, upper, x0=None, y0=None, *, method="auto"
     relative, on the ∞-norm residuals of OSQP §3.4. Differentiable (implicitly, as
     :func:`solve_qp`) in f, lower, upper and the set-up, whose H and A carry the
     gradient back to what built them (e.g. MPC weights through the Hessian).
+
+    Parameters
+    ----------
+    setup : QPSetup
+        From :func:`qp_setup`.
+    f : (n,) array_like
+        Linear term.
+    lower, upper : (m,) array_like
+        Row bounds.
+    x0, y0 : array_like, optional
+        Warm start.
+    method : {"auto", "dual", "ipm", "admm"}
+        The method.
+    max_iter : int, optional
+        Most iterations.
+    check_every : int
+        ADMM's steps between checks.
+    eps_abs, eps_rel, eps_infeasible : float, optional
+        Tolerances.
+    adaptive_rho, polish : bool
+        ADMM's step-size adaptation and polish.
+
+    Returns
+    -------
+    QPSolution
+        The solution with its status.
     """
     options = dict(max_iter=max_iter, check_every=check_every, eps_abs=eps_abs, eps_rel=eps_rel,
                    eps_infeasible=eps_infeasible, adaptive_rho=adaptive_rho, polish=polish)
@@ -170,23 +222,58 @@ def qp_solve(setup: QPSetup, f, lower, upper, x0=None, y0=None, *, method="auto"
 
 
 def qp_working_set(setup: QPSetup) -> QPWorkingSet:
-    """The empty :class:`QPWorkingSet` of ``setup``: :func:`qp_solve_working` starts
-    from it at the unconstrained minimum (the cold start)."""
+    """Return the empty :class:`QPWorkingSet` of ``setup`` (the cold start).
+
+    The empty :class:`QPWorkingSet` of ``setup``: :func:`qp_solve_working` starts
+    from it at the unconstrained minimum (the cold start).
+
+    Parameters
+    ----------
+    setup : QPSetup
+        From :func:`qp_setup`.
+
+    Returns
+    -------
+    QPWorkingSet
+        The empty working set.
+    """
     return empty_working_set(setup.H.shape[0], setup.H.dtype)
 
 
 def qp_solve_working(setup: QPSetup, f, lower, upper, working: QPWorkingSet, x0=None, y0=None,
                      **options) -> tuple[QPSolution, QPWorkingSet]:
-    """:func:`qp_solve` started from the working set of an earlier solve of ``setup``:
-    (solution, its working set). For a sequence of QPs that share a set-up and whose
-    active sets mostly persist (a closed loop): the dual active-set phase then starts at
-    the working set's point with its G⁻¹ as it is, where :func:`qp_solve` guesses the
-    set from (x0, y0) and computes G⁻¹ afresh. Start a sequence from
-    :func:`qp_working_set`. (x0, y0) only warm-start the later phases, for members the
-    dual phase leaves unsolved; their working set is then empty. ``options`` are
-    :func:`qp_solve`'s. The solution is differentiable as :func:`qp_solve`'s; the
+    """:func:`qp_solve` started from the working set of an earlier solve of ``setup``: (solution, its working set).
+
+    For a sequence of QPs that share a set-up and whose active sets mostly persist (a closed
+    loop): the dual active-set phase then starts at the working set's point with its G⁻¹ as
+    it is, where :func:`qp_solve` guesses the set from (x0, y0) and computes G⁻¹ afresh.
+    Start a sequence from :func:`qp_working_set`. (x0, y0) only warm-start the later phases,
+    for members the dual phase leaves unsolved; their working set is then empty. ``options``
+    are :func:`qp_solve`'s. The solution is differentiable as :func:`qp_solve`'s; the
     working sets carry no gradient (they change the path, not the solution).
 
+    Parameters
+    ----------
+    setup : QPSetup
+        From :func:`qp_setup`.
+    f, lower, upper : array_like
+        The QP's vectors.
+    working : QPWorkingSet
+        The working set to start from.
+    x0, y0 : array_like, optional
+        Warm start of the later phases.
+    **options
+        :func:`qp_solve`'s options.
+
+    Returns
+    -------
+    solution : QPSolution
+        The solution.
+    working : QPWorkingSet
+        Its working set.
+
+    Examples
+    --------
     >>> import numpy as np
     >>> setup = qp_setup(np.eye(2), np.eye(2))
     >>> sol, ws = qp_solve_working(setup, np.array([-1.0, -1.0]), np.full(2, -np.inf), np.array([0.5, 2.0]),
@@ -225,9 +312,12 @@ _solve_qp_diff_jit = jit(solve_qp_diff, level=0, one_problem=True, static_argnum
 
 
 def _concrete_definite(H, eager: bool) -> bool:
-    """Whether H is concrete (not traced) and positive definite (a Cholesky factor
+    """Tell whether H is concrete and positive definite.
+
+    Whether H is concrete (not traced) and positive definite (a Cholesky factor
     exists), and in float64 unless the call is ``eager``, as :func:`definite_setup`
-    asks of a set-up."""
+    asks of a set-up.
+    """
     if not _checks.is_concrete(H) or not (eager or H.dtype == np.float64):
         return False
     try:
@@ -255,6 +345,30 @@ def solve_qp(H, f, A, lower=None, upper=None, x0=None, y0=None, *, method="auto"
     compiling (:func:`jaxmpc.jit`'s ``one_problem``); inside ``jit``, ``vmap`` or
     ``grad`` the QP is solved as given.
 
+    Parameters
+    ----------
+    H : (n, n) array_like
+        Hessian, symmetric positive semi-definite.
+    f : (n,) array_like
+        Linear term.
+    A : (m, n) array_like
+        Constraint rows.
+    lower, upper : (m,) array_like, optional
+        Row bounds (None: unbounded).
+    x0, y0 : array_like, optional
+        Warm start.
+    method : {"auto", "dual", "ipm", "admm"}
+        The method (see :func:`qp_solve`).
+    max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish : optional
+        As for :func:`qp_solve`.
+
+    Returns
+    -------
+    QPSolution
+        The solution with its status.
+
+    Examples
+    --------
     >>> import numpy as np
     >>> sol = solve_qp(np.eye(2), np.array([-1.0, -1.0]), np.eye(2), upper=np.array([0.5, 2.0]))
     >>> np.round(np.asarray(sol.x), 6).tolist(), int(sol.status)
@@ -281,7 +395,7 @@ def solve_qp(H, f, A, lower=None, upper=None, x0=None, y0=None, *, method="auto"
 def solve_box_qp(H, f, lower=None, upper=None, x0=None, y0=None, *, method="ipm", max_iter=None,
                  check_every=25, eps_abs=None, eps_rel=None, eps_infeasible=None, adaptive_rho=True,
                  polish=True) -> QPSolution:
-    """min ½ xᵀHx + fᵀx s.t. lower ≤ x ≤ upper (bounds may be ±inf; lower = upper fixes x_i).
+    """Min ½ xᵀHx + fᵀx s.t. lower ≤ x ≤ upper (bounds may be ±inf; lower = upper fixes x_i).
 
     The fast path for box constraints (input bounds of an MPC in the inputs): a
     primal–dual active-set method, one SPD solve per step, that ends when its guess of
@@ -293,6 +407,26 @@ def solve_box_qp(H, f, lower=None, upper=None, x0=None, y0=None, *, method="ipm"
     Differentiable in H, f, lower and upper (implicitly, on the active set). An eager
     call pads n as :func:`solve_qp` does.
 
+    Parameters
+    ----------
+    H : (n, n) array_like
+        Hessian, symmetric positive semi-definite.
+    f : (n,) array_like
+        Linear term.
+    lower, upper : (n,) array_like, optional
+        Bounds on x (None: unbounded).
+    x0, y0 : array_like, optional
+        Warm start.
+    method, max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish : optional
+        As for :func:`solve_qp`, for the members the active-set method leaves.
+
+    Returns
+    -------
+    QPSolution
+        The solution with its status.
+
+    Examples
+    --------
     >>> import numpy as np
     >>> sol = solve_box_qp(np.array([[2.0, 1.0], [1.0, 2.0]]), np.array([-4.0, 1.0]), -np.ones(2), np.ones(2))
     >>> np.round(np.asarray(sol.x), 6).tolist(), int(sol.status)  # x₀ = 1 active, x₁ = −(1 + 1)/2
@@ -316,11 +450,14 @@ PAD_STEP = 16  # above 64 variables or rows, eager solves pad to a multiple of t
 
 
 def padded_size(k: int) -> int:
-    """The size an eager one-problem solve pads k variables or rows up to, so that
+    """Return the size an eager one-problem solve pads k variables or rows up to.
+
+    The size an eager one-problem solve pads k variables or rows up to, so that
     problems of nearby sizes share one compiled program: up to 64 the next of 1, 2, 3,
     4, 6, 8, 12, 16, 24, 32, 48, 64 (powers of two and their 3/2 multiples: less than
     half as many again), above it the next multiple of ``PAD_STEP`` (a large problem's
-    dense steps, not its compile, are then what padding would lengthen)."""
+    dense steps, not its compile, are then what padding would lengthen).
+    """
     if k <= 4:
         return k
     if k > 64:
@@ -335,12 +472,14 @@ def _eager(data) -> bool:
 
 
 def _padded(solve, H, f, A, lower, upper, x0, y0):
-    """``options -> solve(H, f, [A,] lower, upper, x0, y0, options)``. On a top-level
-    call with concrete data (an eager one-problem solve, whose compile dominates its
-    time) the problem is padded to :func:`padded_size` variables and rows: each added
-    variable has H = 1, f = 0 and no row (so it is 0 at the solution), each added row is
-    zero and free (±inf bounds), and the solution is cut back. Elsewhere (traced, under
-    ``grad``, ``vmap`` or ``jit``) it is solved as given. ``A`` None: a box QP."""
+    """``options -> solve(H, f, [A,] lower, upper, x0, y0, options)``.
+
+    On a top-level call with concrete data (an eager one-problem solve, whose compile
+    dominates its time) the problem is padded to :func:`padded_size` variables and rows:
+    each added variable has H = 1, f = 0 and no row (so it is 0 at the solution), each added
+    row is zero and free (±inf bounds), and the solution is cut back. Elsewhere (traced,
+    under ``grad``, ``vmap`` or ``jit``) it is solved as given. ``A`` None: a box QP.
+    """
     data = (H, f, A, lower, upper, x0, y0)
     n, m = H.shape[0], lower.shape[0]
     size = (padded_size(n), padded_size(m) if A is not None else padded_size(n))

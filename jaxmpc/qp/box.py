@@ -1,5 +1,8 @@
-"""Box-constrained QPs (lower ≤ x ≤ upper): a primal–dual active-set method, with the
-general solver (A = I) behind it for the members it leaves unsolved."""
+"""Box-constrained QPs (lower ≤ x ≤ upper).
+
+A primal–dual active-set method, with the general solver (A = I) behind it for the members
+it leaves unsolved.
+"""
 
 from __future__ import annotations
 
@@ -22,9 +25,11 @@ BOX_BATCH_STEPS = 3  # steps a whole batch takes; members still changing then go
 
 
 def _box_equality_qp(H, f, lower, upper, at_lower, at_upper):
-    """(x, y) with x fixed at the bounds marked and H x + f + y = 0, y = 0 on the rest:
-    the free block solves H_FF x_F = −f_F − H_FA x_A (Jacobi-scaled inverse, one
-    refinement step)."""
+    """(x, y) with x fixed at the bounds marked and H x + f + y = 0, y = 0 on the rest.
+
+    the free block solves H_FF x_F = −f_F − H_FA x_A (Jacobi-scaled inverse, one refinement
+    step).
+    """
     fixed = at_lower | at_upper
     x_fixed = jnp.where(at_upper, upper, jnp.where(at_lower, lower, 0.0))
     free = ~fixed
@@ -56,8 +61,11 @@ class _Box(NamedTuple):
 
 
 class _BoxLoop(NamedTuple):
-    """The active-set steps' state: steps taken, the point and multipliers, the guessed
-    active bounds, and whether the last step left the guess unchanged."""
+    """The active-set steps' state.
+
+    Steps taken, the point and multipliers, the guessed active bounds, and whether the last
+    step left the guess unchanged.
+    """
 
     k: jax.Array
     x: jax.Array
@@ -85,7 +93,9 @@ def _box_steps(box: _Box, c: _BoxLoop, *, limit, eps_abs, eps_rel) -> _BoxLoop:
 
 
 def _box_active_set(H, f, lower, upper, x0, y0, *, eps_abs, eps_rel):
-    """Primal–dual active-set method for lower ≤ x ≤ upper (Hintermüller, Ito and
+    """Solve lower ≤ x ≤ upper by the primal–dual active-set method.
+
+    Primal–dual active-set method for lower ≤ x ≤ upper (Hintermüller, Ito and
     Kunisch, 2003; a semismooth Newton method on the KKT conditions).
 
     A step fixes the bounds guessed active, solves for the rest (one SPD system) and
@@ -127,14 +137,17 @@ def _box_active_set(H, f, lower, upper, x0, y0, *, eps_abs, eps_rel):
 
 
 def solve_box_active_set(H, f, lower, upper, x0, y0, options: QPOptions) -> QPSolution:
-    """The active-set method alone; a member it leaves unsolved has status MAX_ITERATIONS
-    (an eager call then solves the problem again with :func:`solve_box`, compiling the
-    general solver only where it is needed)."""
+    """Return the active-set method alone.
+
+    A member it leaves unsolved has status MAX_ITERATIONS (an eager call then solves the
+    problem again with :func:`solve_box`, compiling the general solver only where it is
+    needed).
+    """
     return _box_active_set(H, f, lower, upper, x0, y0, eps_abs=options.eps_abs, eps_rel=options.eps_rel)[0]
 
 
 def solve_box(H, f, lower, upper, x0, y0, options: QPOptions):
-    """The active-set method, then the general solver (A = I) for members it leaves unsolved."""
+    """Return the active-set method, then the general solver (A = I) for members it leaves unsolved."""
     sol, solved = _box_active_set(H, f, lower, upper, x0, y0, eps_abs=options.eps_abs, eps_rel=options.eps_rel)
 
     def general(H, f, lower, upper, x0, y0):

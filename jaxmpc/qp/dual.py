@@ -1,6 +1,8 @@
-"""The dual active-set method of Goldfarb and Idnani (1983), in the explicit form of
-DAQP (Arnström, Bemporad and Axehill, 2022), for positive-definite H: ``method="dual"``
-and the first phase of ``method="ipm"``."""
+"""The dual active-set method of Goldfarb and Idnani (1983) in the explicit form of DAQP.
+
+DAQP is Arnström, Bemporad and Axehill (2022). The method is for positive-definite H:
+``method="dual"`` and the first phase of ``method="ipm"``.
+"""
 
 from __future__ import annotations
 
@@ -30,11 +32,14 @@ class _Phase(IntEnum):
 
 
 class _Dual(NamedTuple):
-    """State of the dual active-set method: the point x and A x, the working set in n
-    slots (the row of each, its side σ = ±1 or 0 for an empty slot, whether it is an
-    inequality row (l < u, the rows that may leave), its multiplier λ ≥ 0),
-    G⁻¹ = (N H⁻¹ Nᵀ)⁻¹ of the working rows N (the identity on empty slots), and the row
-    being added (−1: first drop a row with λ < 0) with its side and multiplier."""
+    """State of the dual active-set method.
+
+    The point x and A x, the working set in n slots (the row of each, its side σ = ±1 or 0
+    for an empty slot, whether it is an inequality row (l < u, the rows that may leave), its
+    multiplier λ ≥ 0), G⁻¹ = (N H⁻¹ Nᵀ)⁻¹ of the working rows N (the identity on empty
+    slots), and the row being added (−1: first drop a row with λ < 0) with its side and
+    multiplier.
+    """
 
     k: jax.Array
     x: jax.Array
@@ -53,11 +58,13 @@ class _Dual(NamedTuple):
 
 
 def _slot_update(G_inv, slot, add, r, zz):
-    """G⁻¹ after the working row in the one-hot ``slot`` s changes. A row entering
-    (``add``; r = G⁻¹ N H⁻¹ n_p, zz = n_pᵀz) borders it: G⁻¹ + (r − e_s)(r − e_s)ᵀ/zz −
-    e_s e_sᵀ; a row leaving takes the Schur complement: G⁻¹ − c cᵀ/c_s + e_s e_sᵀ with
-    c = G⁻¹ e_s (row s of the symmetric G⁻¹). Empty slots keep the identity; no slot
-    set leaves G⁻¹ as it is."""
+    """G⁻¹ after the working row in the one-hot ``slot`` s changes.
+
+    A row entering (``add``; r = G⁻¹ N H⁻¹ n_p, zz = n_pᵀz) borders it: G⁻¹ + (r − e_s)(r −
+    e_s)ᵀ/zz − e_s e_sᵀ; a row leaving takes the Schur complement: G⁻¹ − c cᵀ/c_s + e_s e_sᵀ
+    with c = G⁻¹ e_s (row s of the symmetric G⁻¹). Empty slots keep the identity; no slot
+    set leaves G⁻¹ as it is.
+    """
     e = slot.astype(G_inv.dtype)
     index = jnp.argmax(slot)
     c = rows(G_inv, index)
@@ -68,9 +75,10 @@ def _slot_update(G_inv, slot, add, r, zz):
 
 
 class _DualData(NamedTuple):
-    """The scaled QP as the dual active-set steps use it (AH = A H⁻¹, ``row_norm`` the
-    rows' H⁻¹ norms ‖a_i‖_{H⁻¹}): only what they read, so the work queue gathers no
-    more of a batched set-up than that."""
+    """The scaled QP as the dual active-set steps use it (AH = A H⁻¹, ``row_norm`` the rows' H⁻¹ norms ‖a_i‖_{H⁻¹}).
+
+    Only what they read, so the work queue gathers no more of a batched set-up than that.
+    """
 
     A: jax.Array
     AH: jax.Array
@@ -86,15 +94,17 @@ def _dual_running(d: _Dual, limit) -> jax.Array:
 
 
 def _most_violated(Ax, q: _DualData, eps_abs, eps_rel, working):
-    """(p, side, violated, size) at the scaled row values Ax: the row off the
-    ``working`` rows (an m-mask) whose violation of its bound over its H⁻¹ norm is
-    largest, the bound's side (±1), whether it is violated beyond the entry threshold
-    (in unscaled terms, relative to the largest unscaled row value ``size`` =
-    ‖E⁻¹ A x‖∞). Rows enter until the violations are well inside the tolerance (the
-    rows off the working set keep what is left), but not down to rounding, where steps
-    would cycle. A working row is never a candidate: where rounding has moved it off
-    its bound (an equality row after many updates in float32), adding it again would
-    be a dependent step that stops the method; its gap is tested instead."""
+    """(p, side, violated, size) at the scaled row values Ax.
+
+    The row off the ``working`` rows (an m-mask) whose violation of its bound over its H⁻¹
+    norm is largest, the bound's side (±1), whether it is violated beyond the entry
+    threshold (in unscaled terms, relative to the largest unscaled row value ``size`` = ‖E⁻¹
+    A x‖∞). Rows enter until the violations are well inside the tolerance (the rows off the
+    working set keep what is left), but not down to rounding, where steps would cycle. A
+    working row is never a candidate: where rounding has moved it off its bound (an equality
+    row after many updates in float32), adding it again would be a dependent step that stops
+    the method; its gap is tested instead.
+    """
     eps = jnp.finfo(Ax.dtype).eps
     over = jnp.where(working, -jnp.inf, jnp.maximum(Ax - q.upper, q.lower - Ax))  # −inf: both sides open
     size = inf_norm(Ax / q.E)
@@ -106,36 +116,40 @@ def _most_violated(Ax, q: _DualData, eps_abs, eps_rel, working):
 
 
 def _first_max(v):
-    """The index of the first largest entry of ``v`` (0 when all are −inf), as two plain
-    reductions, which on CPU run faster than ``argmax``'s (value, index) reduction."""
+    """Return the index of the first largest entry of ``v`` (0 when all are −inf).
+
+    The index of the first largest entry of ``v`` (0 when all are −inf), as two plain
+    reductions, which on CPU run faster than ``argmax``'s (value, index) reduction.
+    """
     index = jnp.min(jnp.where(v >= jnp.max(v), jnp.arange(v.shape[0], dtype=v.dtype), v.shape[0]))
     return jnp.minimum(index, v.shape[0] - 1).astype(jnp.int32)
 
 
 def _slot_bounds(slot_side, slot_lower, slot_upper):
-    """b = σ_i × (the bound of side σ_i of row i) per slot, from the slots' rows' bounds;
-    zero on empty slots."""
+    """B = σ_i × (the bound of side σ_i of row i) per slot, from the slots' rows' bounds; zero on empty slots."""
     return jnp.where(slot_side > 0, slot_upper, jnp.where(slot_side < 0, -slot_lower, 0.0))
 
 
 def _bound_gap(slot_side, slot_Ax, b, slot_E):
-    """‖E⁻¹(σ N x − b)‖∞ over the slots, from their rows' values of A x, bounds b
-    (:func:`_slot_bounds`) and scales E: how far the working rows lie from their
-    bounds, in unscaled terms (zero on empty slots)."""
+    """‖E⁻¹(σ N x − b)‖∞ over the slots, from their rows' values of A x, bounds b (:func:`_slot_bounds`) and scales E.
+
+    How far the working rows lie from their bounds, in unscaled terms (zero on empty slots).
+    """
     return inf_norm((slot_side * slot_Ax - b) / slot_E)
 
 
 def _negative(d: _Dual) -> jax.Array:
-    """Slots whose inequality row has λ < 0 beyond rounding (a start that is not dual
-    feasible)."""
+    """Slots whose inequality row has λ < 0 beyond rounding (a start that is not dual feasible)."""
     tol = 100 * jnp.finfo(d.lam.dtype).eps * (1.0 + inf_norm(d.lam))
     return d.slot_inequality & (d.lam < -tol)
 
 
 def _next_row(d: _Dual, q: _DualData, eps_abs, eps_rel) -> _Dual:
-    """After a row has entered (or at the start): the next step restores dual
-    feasibility (row −1) while some λ < 0, else adds the most violated row; with
-    neither, a running member is optimal."""
+    """After a row has entered (or at the start).
+
+    The next step restores dual feasibility (row −1) while some λ < 0, else adds the most
+    violated row; with neither, a running member is optimal.
+    """
     m = d.Ax.shape[0]
     working = put_rows(jnp.zeros(m, bool), jnp.where(d.slot_side != 0, d.slot_row, m), True)  # empty slots dropped
     p, p_side, violated, size = _most_violated(d.Ax, q, eps_abs, eps_rel, working)
@@ -147,7 +161,9 @@ def _next_row(d: _Dual, q: _DualData, eps_abs, eps_rel) -> _Dual:
 
 
 def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
-    """One dual active-set step on the row chosen by :func:`_next_row`: drop the
+    """Take one dual active-set step on the row chosen by :func:`_next_row`.
+
+    One dual active-set step on the row chosen by :func:`_next_row`: drop the
     inequality row with the most negative multiplier (row −1), or move towards adding
     the row, which either enters (then the next row is chosen) or makes a row with a
     multiplier reaching zero leave first. A member that is stuck keeps its state.
@@ -156,7 +172,8 @@ def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
     z = H⁻¹ n_p − (N H⁻¹)ᵀ r (:func:`dual_active_set`). Dropping slot j: r = G⁻¹ e_j,
     z = −(N H⁻¹)ᵀ r and t = λ_j / r_j, which zeroes λ_j and lands on the equality-QP
     point of the other rows (by the Schur complement of G on slot j). N H⁻¹ is the
-    rows of A H⁻¹ at the slots times their sides (zero on empty slots)."""
+    rows of A H⁻¹ at the slots times their sides (zero on empty slots).
+    """
     n = d.x.shape[0]
     dtype = d.x.dtype
     eps = jnp.finfo(dtype).eps
@@ -206,9 +223,11 @@ def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
 
 
 def _guessed_working_set(s: QPSetup, q: _DualData, xs, ys) -> QPWorkingSet:
-    """The working set guessed at the warm start (x̃0, ỹ0): rows with a multiplier, or
-    if none, rows on whose bound A x̃0 lies; empty if they are more than n. G⁻¹ is
-    computed afresh."""
+    """Return the working set guessed at the warm start (x̃0, ỹ0).
+
+    Rows with a multiplier, or if none, rows on whose bound A x̃0 lies; empty if they are
+    more than n. G⁻¹ is computed afresh.
+    """
     n = s.A.shape[1]
     dtype = s.H.dtype
     eps = jnp.finfo(dtype).eps
@@ -227,16 +246,18 @@ def _guessed_working_set(s: QPSetup, q: _DualData, xs, ys) -> QPWorkingSet:
 
 
 def _dual_start(s: QPSetup, q: _DualData, fs, working: QPWorkingSet, usable, *, eps_abs, eps_rel) -> _Dual:
-    """The start at the equality-QP point of a working set: multipliers
-    λ = −G⁻¹(b + N H⁻¹ f̃), with b the slots' bounds (zero on empty slots, so λ is too),
-    and x = −H⁻¹(f̃ + Nᵀλ). A working set whose G⁻¹ is not finite or does not hold its
-    rows on their bounds (dependent rows, an ill-conditioned G), or that has no row
-    (its G⁻¹ is not read), is replaced by the empty one, whose point is the
-    unconstrained minimum x = −H⁻¹f (the cold start). Rows with λ < 0 are dropped by
-    the first steps; a start with none and no violated row is optimal
-    (:func:`_next_row`). The products with the working rows are taken as A H⁻¹ f̃ and
-    H⁻¹Aᵀ y (the multipliers scattered onto their rows): products with the set-up's
-    matrices, which a batch shares, in place of gathering N H⁻¹ per member."""
+    """Return the start at the equality-QP point of a working set.
+
+    Multipliers λ = −G⁻¹(b + N H⁻¹ f̃), with b the slots' bounds (zero on empty slots, so λ
+    is too), and x = −H⁻¹(f̃ + Nᵀλ). A working set whose G⁻¹ is not finite or does not hold
+    its rows on their bounds (dependent rows, an ill-conditioned G), or that has no row (its
+    G⁻¹ is not read), is replaced by the empty one, whose point is the unconstrained minimum
+    x = −H⁻¹f (the cold start). Rows with λ < 0 are dropped by the first steps; a start with
+    none and no violated row is optimal (:func:`_next_row`). The products with the working
+    rows are taken as A H⁻¹ f̃ and H⁻¹Aᵀ y (the multipliers scattered onto their rows):
+    products with the set-up's matrices, which a batch shares, in place of gathering N H⁻¹
+    per member.
+    """
     n, m = s.A.shape[1], s.A.shape[0]
     dtype = s.H.dtype
     eps = jnp.finfo(dtype).eps
@@ -263,25 +284,30 @@ def _dual_start(s: QPSetup, q: _DualData, fs, working: QPWorkingSet, usable, *, 
 
 
 def _dual_phase_residuals(s: QPSetup, q: _DualData, fs, d: _Dual, y):
-    """:func:`residuals` at the dual phase's last point: (r_prim, r_dual, prim_scale,
-    dual_scale). r_prim = ‖E⁻¹(A x − z)‖∞ with z on the bounds of the working rows (as
-    in the polish, it then also measures their complementarity) and the nearest point
-    of [l, u] elsewhere, taken as the larger of the rows' distances outside [l, u] (one
-    pass over the rows) and ``bound_gap``; the z returned puts only rows with a
-    multiplier on their bounds, so r_prim is at least its residual. The primal scale is
-    ‖E⁻¹ A x‖∞ of the last row choice (at the last point, for an optimal member),
-    without OSQP's ‖E⁻¹ z‖∞: the tolerance is then no looser."""
+    """:func:`residuals` at the dual phase's last point.
+
+    (r_prim, r_dual, prim_scale, dual_scale). r_prim = ‖E⁻¹(A x − z)‖∞ with z on the bounds
+    of the working rows (as in the polish, it then also measures their complementarity) and
+    the nearest point of [l, u] elsewhere, taken as the larger of the rows' distances
+    outside [l, u] (one pass over the rows) and ``bound_gap``; the z returned puts only rows
+    with a multiplier on their bounds, so r_prim is at least its residual. The primal scale
+    is ‖E⁻¹ A x‖∞ of the last row choice (at the last point, for an optimal member), without
+    OSQP's ‖E⁻¹ z‖∞: the tolerance is then no looser.
+    """
     outside = jnp.max(jnp.maximum(d.Ax - q.upper, q.lower - d.Ax) / q.E)
     r_dual, dual_scale = dual_residual(s, fs, d.x, y)
     return jnp.maximum(outside, d.bound_gap), r_dual, d.Ax_size, dual_scale
 
 
 def _dual_ray_certifies(s: QPSetup, q: _DualData, d: _Dual, eps) -> jax.Array:
-    """Whether a member that stopped stuck on adding row p (no multiplier blocks the
+    """Tell whether a member stuck on adding a row is primal infeasible.
+
+    Whether a member that stopped stuck on adding row p (no multiplier blocks the
     step, and n_p depends on the working rows) is primal infeasible: the dual ray of
     that step, δy = σ_p e_p − Σ σ_i r_i e_(row i) with r = G⁻¹ N H⁻¹ n_p (the
     multipliers' rates as λ_p grows), passes OSQP's certificate test (§3.3, as
-    :func:`primal_infeasible`). Goldfarb and Idnani's infeasibility test, checked."""
+    :func:`primal_infeasible`). Goldfarb and Idnani's infeasibility test, checked.
+    """
     def certifies(s, q, row, row_side, slot_row, slot_side, G_inv):
         row = jnp.maximum(row, 0)
         n_p = row_side * rows(q.A, row)
@@ -297,16 +323,21 @@ def _dual_ray_certifies(s: QPSetup, q: _DualData, d: _Dual, eps) -> jax.Array:
 
 
 def _entry_within_tolerance(dtype, eps_abs, eps_rel) -> bool:
-    """Whether :func:`_most_violated`'s entry threshold, max(10⁻³(ε_abs + ε_rel s),
+    """Tell whether the entry threshold is within the primal tolerance for every scale.
+
+    Whether :func:`_most_violated`'s entry threshold, max(10⁻³(ε_abs + ε_rel s),
     100 ε (1 + s)), is within the primal tolerance ε_abs + ε_rel s for every scale s,
     with a factor 2 to spare: true when both tolerances are at least 200 ε (the
-    defaults are, in float64 and float32)."""
+    defaults are, in float64 and float32).
+    """
     return min(eps_abs, eps_rel) >= 200 * float(jnp.finfo(dtype).eps)
 
 
 def dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_abs, eps_rel, max_steps=None,
                      eps_infeasible=None):
-    """Dual active-set method of Goldfarb and Idnani (1983) for positive-definite H, in
+    """Solve a positive-definite QP by the dual active-set method, on the scaled QP.
+
+    Dual active-set method of Goldfarb and Idnani (1983) for positive-definite H, in
     the explicit form of DAQP (Arnström, Bemporad and Axehill, 2022), on the scaled QP.
 
     From a dual-feasible start (:func:`_dual_start`) it adds the most violated row p

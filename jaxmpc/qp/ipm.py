@@ -1,5 +1,4 @@
-"""Mehrotra's predictor–corrector interior point on the scaled QP (the second phase of
-``method="ipm"``)."""
+"""Mehrotra's predictor–corrector interior point on the scaled QP (the second phase of ``method="ipm"``)."""
 
 from __future__ import annotations
 
@@ -44,8 +43,11 @@ class _Direction(NamedTuple):
 
 
 class _IPMLoop(NamedTuple):
-    """:func:`ipm`'s loop state: steps taken, the iterate, its status, the best iterate
-    so far and its merit, and the steps since the best improved."""
+    """:func:`ipm`'s loop state.
+
+    Steps taken, the iterate, its status, the best iterate so far and its merit, and the
+    steps since the best improved.
+    """
 
     k: jax.Array
     state: _IPMState
@@ -56,12 +58,13 @@ class _IPMLoop(NamedTuple):
 
 
 def ipm(setup: QPSetup, f, lower, upper, x0, *, max_iter, eps_abs, eps_rel, eps_infeasible):
-    """Mehrotra predictor–corrector interior point on the scaled QP (see the module
-    docstring): rows with a finite upper (lower) bound get a slack s_u (s_l) and a
-    multiplier λ_u (λ_l) ≥ 0; equality rows a free multiplier ν through the
-    regularised KKT row A_i Δx − δ Δν_i = −(A_i x − b_i). Each step solves one n×n
-    system (H + δI + Aᵀ diag(w) A) Δx = rhs, w = λ_u/s_u + λ_l/s_l (+ 1/δ on equality
-    rows), twice (predictor and corrector)."""
+    """Mehrotra predictor–corrector interior point on the scaled QP (see the module docstring).
+
+    Rows with a finite upper (lower) bound get a slack s_u (s_l) and a multiplier λ_u (λ_l)
+    ≥ 0; equality rows a free multiplier ν through the regularised KKT row A_i Δx − δ Δν_i =
+    −(A_i x − b_i). Each step solves one n×n system (H + δI + Aᵀ diag(w) A) Δx = rhs, w =
+    λ_u/s_u + λ_l/s_l (+ 1/δ on equality rows), twice (predictor and corrector).
+    """
     dtype = setup.H.dtype
     crossed = jnp.any(lower > upper)
     finite_in, (fs, ls, us, x, _) = scaled_inputs(setup, f, lower, upper, x0, jnp.zeros_like(lower),

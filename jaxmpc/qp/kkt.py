@@ -1,6 +1,8 @@
-"""What the QP methods share: OSQP's residuals and infeasibility certificates (§3.3,
-§3.4), the equality-constrained QP on an active set and the active-set polish, and the
-unscaled solution."""
+"""What the QP methods share.
+
+OSQP's residuals and infeasibility certificates (§3.3, §3.4), the equality-constrained QP on
+an active set and the active-set polish, and the unscaled solution.
+"""
 
 from __future__ import annotations
 
@@ -18,8 +20,7 @@ EQ_QP_ITERS = 10
 
 
 def residuals(s: QPSetup, f, x, z, y):
-    """Unscaled ∞-norm residuals and their tolerance scales (OSQP §3.4):
-    (r_prim, r_dual, prim_scale, dual_scale)."""
+    """Unscaled ∞-norm residuals and their tolerance scales (OSQP §3.4): (r_prim, r_dual, prim_scale, dual_scale)."""
     Ax, E_inv = mv(s.A, x), 1.0 / s.E
     r_prim = inf_norm(E_inv * (Ax - z))
     prim_scale = jnp.maximum(inf_norm(E_inv * Ax), inf_norm(E_inv * z))
@@ -28,9 +29,10 @@ def residuals(s: QPSetup, f, x, z, y):
 
 
 def dual_residual(s: QPSetup, f, x, y):
-    """The unscaled ‖H x + f + Aᵀy‖∞ and its tolerance scale, the largest of ‖H x‖∞,
-    ‖Aᵀy‖∞ and ‖f‖∞ (OSQP §3.4). The four norms are one reduction, cheaper under
-    ``vmap`` than four."""
+    """Return the unscaled ‖H x + f + Aᵀy‖∞ and its tolerance scale, the largest of ‖H x‖∞, ‖Aᵀy‖∞ and ‖f‖∞ (OSQP §3.4).
+
+    The four norms are one reduction, cheaper under ``vmap`` than four.
+    """
     Hx, ATy, D_inv = mv(s.H, x), mv(s.A.T, y), 1.0 / s.D
     norms = jnp.max(jnp.abs(D_inv * jnp.stack([Hx + f + ATy, Hx, ATy, f])), axis=-1) / s.cost_scale
     return norms[0], jnp.max(norms[1:])
@@ -56,8 +58,10 @@ def dual_infeasible(s, f, lower, upper, dx, eps):
 
 
 def equality_qp(H, g, A, b, active, x0, y0=None, iters=EQ_QP_ITERS):
-    """min ½xᵀHx + gᵀx s.t. A_i x = b_i on ``active`` rows, by the proximal method of
-    multipliers in correction form: with K = H + δI + Aᵀ M A/δ (M the active mask),
+    """Min ½xᵀHx + gᵀx s.t.
+
+    A_i x = b_i on ``active`` rows, by the proximal method of multipliers in correction
+    form: with K = H + δI + Aᵀ M A/δ (M the active mask),
 
         x ← x − K⁻¹ (H x + g + Aᵀ (y + M (A x − b)/δ)),   y ← y + M (A x − b)/δ.
 
@@ -95,8 +99,10 @@ def _active_sets(Ax, y, lower, upper):
 
 
 def polish_active_set(s, f, lower, upper, x, z, y, rounds, iters=EQ_QP_ITERS):
-    """Solve the equality QP on the guessed active set (``iters`` steps), re-guess and
-    repeat ``rounds`` times; returns (x, z, y) with y projected on its sign cone."""
+    """Solve the equality QP on the guessed active set (``iters`` steps), re-guess and repeat ``rounds`` times.
+
+    Returns (x, z, y) with y projected on its sign cone.
+    """
     def round_(_, carry):
         x, y, _, (lower_active, upper_active) = carry
         b = jnp.where(lower_active, lower, jnp.where(upper_active, upper, 0.0))
@@ -118,9 +124,12 @@ def polish_active_set(s, f, lower, upper, x, z, y, rounds, iters=EQ_QP_ITERS):
 
 
 def accept_polish(s, f, lower, upper, x, z, y, eps_abs, eps_rel, iters=EQ_QP_ITERS, allowed=True):
-    """(x, z, y) polished (:func:`polish_active_set`, ``POLISH_ROUNDS`` rounds of
+    """Accept the polished point where it is finite and meets the tolerances.
+
+    (x, z, y) polished (:func:`polish_active_set`, ``POLISH_ROUNDS`` rounds of
     ``iters`` steps) where the polished point is finite and meets the tolerances (and
-    ``allowed``), else as given; and whether the polish was kept."""
+    ``allowed``), else as given; and whether the polish was kept.
+    """
     xp, zp, yp = polish_active_set(s, f, lower, upper, x, z, y, POLISH_ROUNDS, iters)
     r_prim, r_dual, p_scale, d_scale = residuals(s, f, xp, zp, yp)
     kept = (allowed & jnp.all(jnp.isfinite(xp)) & jnp.all(jnp.isfinite(yp))
@@ -130,8 +139,11 @@ def accept_polish(s, f, lower, upper, x, z, y, eps_abs, eps_rel, iters=EQ_QP_ITE
 
 
 def finish(s: QPSetup, fs, x, z, y, status, iterations, eps_abs, eps_rel) -> QPSolution:
-    """Unscale (x, y, z); an UNDECIDED status becomes SOLVED_INACCURATE when the
-    residuals are within ten times the tolerances, else MAX_ITERATIONS."""
+    """Unscale (x, y, z) and settle an undecided status.
+
+    An UNDECIDED status becomes SOLVED_INACCURATE when the
+    residuals are within ten times the tolerances, else MAX_ITERATIONS.
+    """
     r_prim, r_dual, p_scale, d_scale = residuals(s, fs, x, z, y)
     near = (r_prim <= 10 * (eps_abs + eps_rel * p_scale)) & (r_dual <= 10 * (eps_abs + eps_rel * d_scale))
     status = jnp.where(status >= 0, status, jnp.where(near, Status.SOLVED_INACCURATE, Status.MAX_ITERATIONS))
@@ -139,7 +151,7 @@ def finish(s: QPSetup, fs, x, z, y, status, iterations, eps_abs, eps_rel) -> QPS
 
 
 def solution(s: QPSetup, x, z, y, status, iterations, r_prim, r_dual) -> QPSolution:
-    """The unscaled solution; zeros where the status is NON_FINITE."""
+    """Return the unscaled solution; zeros where the status is NON_FINITE."""
     ok = status != Status.NON_FINITE
     x_out, y_out, z_out = masked(ok, (s.D * x, s.E * y / s.cost_scale, z / s.E))
     return QPSolution(x_out, y_out, jnp.where(jnp.isfinite(z_out), z_out, 0.0),

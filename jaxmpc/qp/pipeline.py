@@ -1,6 +1,8 @@
-"""The phases of a solve by method: the dual active-set method alone ("dual"), then the
-interior point for the members it leaves and ADMM for those the interior point leaves
-("ipm"), or ADMM alone ("admm")."""
+"""The phases of a solve by method.
+
+The dual active-set method alone ("dual"), then the interior point for the members it leaves
+and ADMM for those the interior point leaves ("ipm"), or ADMM alone ("admm").
+"""
 
 from __future__ import annotations
 
@@ -19,9 +21,12 @@ METHODS = {"ipm": 50, "dual": None, "admm": 4000}  # method: default iteration c
 
 
 def solve(setup, f, lower, upper, x0, y0, working, options: QPOptions):
-    """(solution, working set): the solution of ``options.method`` and the dual phase's
-    working set (:class:`QPWorkingSet`, empty where that phase did not solve the QP;
-    ``working`` None starts it from the set guessed at (x0, y0))."""
+    """(solution, working set).
+
+    The solution of ``options.method`` and the dual phase's working set
+    (:class:`QPWorkingSet`, empty where that phase did not solve the QP; ``working`` None
+    starts it from the set guessed at (x0, y0)).
+    """
     o = options
     tolerances = dict(eps_abs=o.eps_abs, eps_rel=o.eps_rel, eps_infeasible=o.eps_infeasible)
     admm_phase = partial(admm, check_every=o.check_every, adaptive_rho=o.adaptive_rho, polish=o.polish,

@@ -1,6 +1,9 @@
-"""The set-up of a QP (:class:`~jaxmpc.qp.types.QPSetup`): modified Ruiz equilibration
-of the KKT matrix and cost scaling (OSQP §5.1), ADMM step sizes and factor, and the
-inverse products of the dual active-set phase; and the scaling of a solve's vectors."""
+"""The set-up of a QP (:class:`~jaxmpc.qp.types.QPSetup`).
+
+Modified Ruiz equilibration of the KKT matrix and cost scaling (OSQP §5.1), ADMM step sizes
+and factor, and the inverse products of the dual active-set phase; and the scaling of a
+solve's vectors.
+"""
 
 from __future__ import annotations
 
@@ -18,8 +21,11 @@ RHO, SIGMA, SCALING_ITERS = 0.1, 1e-6, 10  # set-up defaults (qp_setup and the o
 
 
 def row_rho(rho, lower, upper):
-    """ADMM's step size per row: the minimum on free rows, ``RHO_EQ_SCALE`` times ``rho``
-    on equality rows, ``rho`` elsewhere (OSQP §5.2)."""
+    """ADMM's step size per row.
+
+    The minimum on free rows, ``RHO_EQ_SCALE`` times ``rho`` on equality rows, ``rho``
+    elsewhere (OSQP §5.2).
+    """
     free = jnp.isinf(lower) & jnp.isinf(upper)
     equality = lower == upper
     return jnp.where(free, RHO_MIN, jnp.where(equality, RHO_EQ_SCALE * rho, rho))
@@ -34,12 +40,15 @@ def _scaled_gram(A, w):
 
 @jax.custom_jvp
 def weighted_gram(A, w):
-    """Aᵀ diag(w) A. Under ``vmap`` with A shared by the batch (one plant, many states)
+    """Compute Aᵀ diag(w) A.
+
+    Aᵀ diag(w) A. Under ``vmap`` with A shared by the batch (one plant, many states)
     and small (m·n² ≤ ``KHATRI_RAO_MAX``), it is the product of the weights with the
     rows' outer products [a_k a_kᵀ] (m × n²): one matrix–matrix product over the batch
     in place of per-member products. With A batched too (many plants) the outer
     products would be per member, and the per-member product of A's scaled rows with A
-    is faster."""
+    is faster.
+    """
     return _gram_by_batching(A, w)
 
 
@@ -64,12 +73,13 @@ _gram_by_batching = custom_vmap(_scaled_gram, _gram_by_batching_rule)
 
 
 def kkt_inverse(H, A, rho, sigma):
+    """Return (H + σI + Aᵀ diag(ρ) A)⁻¹, the inverse of ADMM's reduced KKT matrix."""
     n = H.shape[0]
     return spd_inverse(H + sigma * jnp.eye(n, dtype=H.dtype) + weighted_gram(A, rho))
 
 
 def _ruiz(H, A, iters):
-    """Modified Ruiz equilibration of [[H, Aᵀ], [A, 0]] (OSQP §5.1)."""
+    """Equilibrate [[H, Aᵀ], [A, 0]] by the modified Ruiz method (OSQP §5.1)."""
     n, m = H.shape[0], A.shape[0]
     dtype = H.dtype
     tiny = 1e-4
@@ -90,8 +100,10 @@ def _ruiz(H, A, iters):
 
 
 def _dual_data(H, A):
-    """(H⁻¹, A H⁻¹, ‖a_i‖_{H⁻¹}) for the dual active-set phase; H⁻¹ = 0 unless H is
-    positive definite (its inverse finite and H H⁻¹ = I to √eps)."""
+    """(H⁻¹, A H⁻¹, ‖a_i‖_{H⁻¹}) for the dual active-set phase.
+
+    H⁻¹ = 0 unless H is positive definite (its inverse finite and H H⁻¹ = I to √eps).
+    """
     dtype = H.dtype
     H_inv = spd_inverse(H)
     eye = jnp.eye(H.shape[0], dtype=dtype)
@@ -103,6 +115,7 @@ def _dual_data(H, A):
 
 
 def build_setup(H, A, lower, upper, rho=RHO, sigma=SIGMA, scaling_iters=SCALING_ITERS):
+    """Scale the QP (Ruiz) and factor it once, for the solves that share H and A."""
     H = 0.5 * (H + H.T)
     D, E, c, Hs, As = _ruiz(H, A, scaling_iters)
     rho_vec = row_rho(jnp.asarray(rho, H.dtype), lower, upper)
@@ -112,14 +125,17 @@ def build_setup(H, A, lower, upper, rho=RHO, sigma=SIGMA, scaling_iters=SCALING_
 
 
 def scaled(s: QPSetup, f, lower, upper, x0, y0):
-    """The scaled vectors f̃ = c D f, l̃ = E l, ũ = E u, x̃ = D⁻¹ x0, ỹ = c E⁻¹ y0."""
+    """Return the scaled vectors f̃ = c D f, l̃ = E l, ũ = E u, x̃ = D⁻¹ x0, ỹ = c E⁻¹ y0."""
     return s.cost_scale * s.D * f, s.E * lower, s.E * upper, x0 / s.D, s.cost_scale * y0 / s.E
 
 
 def scaled_inputs(s: QPSetup, f, lower, upper, x0, y0, usable):
-    """Whether the inputs are usable (``usable``, the caller's own test, and finite f,
+    """Check the inputs and return the scaled vectors.
+
+    Whether the inputs are usable (``usable``, the caller's own test, and finite f,
     x0, y0 and NaN-free bounds), and the scaled vectors (:func:`scaled`; zeros and
-    open bounds where the inputs are not usable)."""
+    open bounds where the inputs are not usable).
+    """
     ok = (usable & jnp.all(jnp.isfinite(f)) & ~jnp.any(jnp.isnan(lower)) & ~jnp.any(jnp.isnan(upper))
           & jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(y0)))
     fills = (0.0, -jnp.inf, jnp.inf, 0.0, 0.0)

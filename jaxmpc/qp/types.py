@@ -1,5 +1,4 @@
-"""The QP solver's data: the set-up shared by many solves, the solution, and the dual
-active-set phase's working set."""
+"""The QP solver's data: the set-up shared by many solves, the solution, and the dual active-set phase's working set."""
 
 from __future__ import annotations
 
@@ -17,6 +16,21 @@ class QPSetup(NamedTuple):
     ``K_inv`` the inverse of H + σI + Aᵀ diag(ρ) A. For the dual active-set phase:
     ``H_inv`` = H⁻¹ (zero when H is not positive definite, which skips the phase),
     ``AH`` = A H⁻¹ and ``row_norm`` the rows' H⁻¹ norms ‖a_i‖_{H⁻¹}.
+
+    Attributes
+    ----------
+    H, A : array
+        The scaled matrices.
+    D, E : array
+        The Ruiz scalings.
+    cost_scale : array
+        The cost scaling c.
+    rho, sigma : array
+        ADMM's step sizes.
+    K_inv : array
+        ADMM's factor.
+    H_inv, AH, row_norm : array
+        The dual active-set phase's data.
     """
 
     H: jax.Array
@@ -33,11 +47,29 @@ class QPSetup(NamedTuple):
 
 
 class QPSolution(NamedTuple):
-    """x, the constraint duals y (y < 0 at an active lower bound, > 0 at an upper), the
+    """A QP's solution, duals, status, iterations and residuals.
+
+    x, the constraint duals y (y < 0 at an active lower bound, > 0 at an upper), the
     constraint values z = A x projected on the bounds, ``status`` (a
     :class:`~jaxmpc.Status`), iterations (the dual active-set steps, plus the
     interior-point steps and ADMM iterations where those phases ran; ADMM iterations
-    for ``method="admm"``), and ∞-norm primal/dual residuals."""
+    for ``method="admm"``), and ∞-norm primal/dual residuals.
+
+    Attributes
+    ----------
+    x : (n,) array
+        The solution.
+    y : (m,) array
+        The constraint duals.
+    z : (m,) array
+        The constraint values A x, projected on the bounds.
+    status : int array
+        A :class:`~jaxmpc.Status` code.
+    iterations : int array
+        The iterations taken.
+    primal_residual, dual_residual : array
+        ∞-norm residuals.
+    """
 
     x: jax.Array
     y: jax.Array
@@ -50,9 +82,11 @@ class QPSolution(NamedTuple):
 
 
 class QPOptions(NamedTuple):
-    """A solve's options with the defaults of its dtype filled in (``method`` resolved,
-    never "auto"): hashable, so the compiled entry points take it as one static
-    argument. Built by :func:`jaxmpc.qp.api.qp_options`."""
+    """A solve's options with the defaults of its dtype filled in (``method`` resolved, never "auto").
+
+    Hashable, so the compiled entry points take it as one static argument. Built by
+    :func:`jaxmpc.qp.api.qp_options`.
+    """
 
     method: str
     max_iter: int
@@ -65,11 +99,23 @@ class QPOptions(NamedTuple):
 
 
 class QPWorkingSet(NamedTuple):
-    """The dual active-set phase's working set at a solution, to start the next solve of
-    the same set-up from (:func:`qp_solve_working`): the row in each of the n slots,
+    """The dual active-set phase's working set at a solution.
+
+    The next solve of the same set-up starts from it (:func:`qp_solve_working`). It holds
+    the row in each of the n slots,
     its side (+1 upper bound, −1 lower, 0 an empty slot) and G⁻¹ = (N H⁻¹ Nᵀ)⁻¹ of the
     working rows N of the scaled problem (the identity on empty slots). Empty (every
-    side 0, when G⁻¹ is not read) when the dual phase did not solve the QP."""
+    side 0, when G⁻¹ is not read) when the dual phase did not solve the QP.
+
+    Attributes
+    ----------
+    row : (n,) int array
+        The row in each slot.
+    side : (n,) array
+        +1 upper bound, −1 lower, 0 an empty slot.
+    G_inv : (n, n) array
+        (N H⁻¹ Nᵀ)⁻¹ of the working rows.
+    """
 
     row: jax.Array
     side: jax.Array
@@ -77,5 +123,6 @@ class QPWorkingSet(NamedTuple):
 
 
 def empty_working_set(n, dtype) -> QPWorkingSet:
+    """Return the working set with no active rows (the cold start), for n variables."""
     return QPWorkingSet(jnp.zeros(n, jnp.int32), jnp.zeros(n, dtype), jnp.eye(n, dtype=dtype))
 
