@@ -17,7 +17,7 @@ over the measured iterations, against a large matrix product on this machine.
 one device, one process on two (forced host) devices, and two processes of one device
 each under ``jax.distributed`` (a coordinator on 127.0.0.1), and reports compile and run
 time and, for the two processes, the time to gather one chunk's metrics to every
-process (``study.gather``).
+process (``study._gather``).
 """
 
 import argparse
@@ -128,9 +128,9 @@ def worker():
         sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("runs"))
         metrics = np.zeros((args.runs, len(res.metrics["MPC"])))
         spread = jax.make_array_from_callback(metrics.shape, sharding, lambda index: metrics[index])
-        study.gather(spread)
+        study._gather(spread)
         t0 = time.perf_counter()
-        study.gather(spread)
+        study._gather(spread)
         gather_s = time.perf_counter() - t0
     if jax.process_index() == 0:
         print(json.dumps({"devices": len(jax.devices()), "processes": jax.process_count(), "compile_s": compile_s,

@@ -7,15 +7,10 @@ differentiated. The LQG lives in :mod:`jaxmpc.lqg`, conventional MPC in
 module gathers their names.
 """
 
-from .estimators import design_observer, estimator_model, innovation, measured_disturbance, predicted_state, \
-    predictor_gain
 from .lqg import ESTIMATORS, LQGInfo, LQGParams, LQGState, lqg_design, lqg_init, lqg_step
-from .mpc import (OUTPUT_BOUNDS, MPCGains, MPCInfo, MPCParams, MPCState, horizon_window, linear_term, move_hessian,
-                  mpc_design, mpc_init, mpc_step, mpc_unconstrained_gains, mpc_unconstrained_step, reference,
-                  solve_move_plan, terminal_kind, tracked_output, window_rows)
+from .mpc import (OUTPUT_BOUNDS, MPCGains, MPCInfo, MPCParams, MPCState, mpc_design, mpc_init, mpc_step,
+                  mpc_unconstrained_gains, mpc_unconstrained_step, solve_move_plan)
 
 __all__ = ["ESTIMATORS", "LQGInfo", "LQGParams", "LQGState", "MPCGains", "MPCInfo", "MPCParams", "MPCState",
-           "OUTPUT_BOUNDS", "design_observer", "estimator_model", "horizon_window", "innovation", "linear_term",
-           "lqg_design", "lqg_init", "lqg_step", "measured_disturbance", "move_hessian", "mpc_design", "mpc_init",
-           "mpc_step", "mpc_unconstrained_gains", "mpc_unconstrained_step", "predicted_state", "predictor_gain",
-           "reference", "solve_move_plan", "terminal_kind", "tracked_output", "window_rows"]
+           "OUTPUT_BOUNDS", "lqg_design", "lqg_init", "lqg_step", "mpc_design", "mpc_init", "mpc_step",
+           "mpc_unconstrained_gains", "mpc_unconstrained_step", "solve_move_plan"]

@@ -40,7 +40,7 @@ class StudyResults(NamedTuple):
     one (:func:`~jaxmpc.study.design_status`); ``sizes`` the sizes of the four study
     axes (plant, x0, scenario, seed), ``seeds`` the seed of each seed index, and
     ``evaluation`` the line that names the evaluation cost's weights and their source
-    (:func:`~jaxmpc.study.evaluation_weights`).
+    (:func:`~jaxmpc.study_inputs.evaluation_weights`).
 
     Attributes
     ----------

@@ -45,12 +45,11 @@ from .study_inputs import (COMBINE, StudyInputs, StudyShape, evaluation_weights,
                            run_indices, study_runs)
 from .summary import DIVERGED_ERROR, USABLE, Summary, diverged_runs, summarize  # noqa: F401  (jm.study's names)
 
-__all__ = ["Actuator", "Controller", "QUICK_RUN_STEPS", "StudyInputs", "StudyResults", "StudyShape", "Summary",
-           "design_status", "diverged_runs", "evaluation_weights", "gather", "lqg_controller", "mpc_controller",
-           "prepare_study", "progress_bar", "run_chunk", "run_study", "saturated", "summarize"]
+__all__ = ["Actuator", "Controller", "QUICK_RUN_STEPS", "StudyResults", "Summary", "design_status", "diverged_runs",
+           "lqg_controller", "mpc_controller", "run_study", "saturated", "summarize"]
 
 
-def run_chunk(flat, params, inputs: StudyInputs, *, step, init, shape: StudyShape, tunings, trajectories,
+def _run_chunk(flat, params, inputs: StudyInputs, *, step, init, shape: StudyShape, tunings, trajectories,
               mesh=None, preview=0, measured=False):
     """Return the runs numbered ``flat`` (tuning-major) of one controller.
 
@@ -61,7 +60,7 @@ def run_chunk(flat, params, inputs: StudyInputs, *, step, init, shape: StudyShap
     its own runs' tests, with no communication between devices or hosts inside the chunk.
     """
     if mesh is not None:
-        local = functools.partial(run_chunk, step=step, init=init, shape=shape, tunings=tunings,
+        local = functools.partial(_run_chunk, step=step, init=init, shape=shape, tunings=tunings,
                                   trajectories=trajectories, preview=preview, measured=measured)
         spec = jax.sharding.PartitionSpec
         return jax.shard_map(local, mesh=mesh, in_specs=(spec("runs"), spec(), spec()),
@@ -104,7 +103,7 @@ def run_chunk(flat, params, inputs: StudyInputs, *, step, init, shape: StudyShap
 # On one CPU device a chunk's runs are split across the cores (jaxmpc.jit's split_batch).
 QUICK_RUN_STEPS = 50_000
 _CHUNK_STATIC = ("step", "init", "shape", "tunings", "trajectories", "mesh", "preview", "measured")
-_chunk_jits = {level: jit(run_chunk, level=level, static_argnames=_CHUNK_STATIC, split_batch=(0,)) for level in (0, 1)}
+_chunk_jits = {level: jit(_run_chunk, level=level, static_argnames=_CHUNK_STATIC, split_batch=(0,)) for level in (0, 1)}
 
 
 def _chunk_jit(run_steps: int):
@@ -200,15 +199,15 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
         if len(devices) > 1:
             mesh = jax.sharding.Mesh(np.array(devices), ("runs",))
             sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("runs"))
-        bar = progress_bar(chunks, f"study {name}", progress if jax.process_index() == 0 else False)
+        bar = _progress_bar(chunks, f"study {name}", progress if jax.process_index() == 0 else False)
         outputs = []
         t0 = time.perf_counter()
         for j in range(chunks):
             flat = (np.arange(j * size, (j + 1) * size) % total).astype(np.int32)  # the last chunk wraps (padding)
-            out = chunk_jit(run_numbers(flat, sharding), c.params, inputs, step=c.step, init=c.init, shape=shape,
+            out = chunk_jit(_run_numbers(flat, sharding), c.params, inputs, step=c.step, init=c.init, shape=shape,
                             tunings=c.tunings, trajectories=trajectories, mesh=mesh, preview=c.preview,
                             measured=c.measured)
-            outputs.append(gather(out))
+            outputs.append(_gather(out))
             if bar is not None:
                 bar.update(1)
         if bar is not None:
@@ -230,7 +229,7 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
                         np.asarray(inputs.seeds), evaluation)
 
 
-def run_numbers(flat: np.ndarray, sharding):
+def _run_numbers(flat: np.ndarray, sharding):
     """Return the chunk's run numbers as the compiled chunk takes them.
 
     On one device, or split over ``sharding``'s devices, each process placing only its own
@@ -241,7 +240,7 @@ def run_numbers(flat: np.ndarray, sharding):
     return jax.make_array_from_callback(flat.shape, sharding, lambda index: flat[index])
 
 
-def gather(tree):
+def _gather(tree):
     """Return a chunk's outputs as NumPy arrays on this process.
 
     An output spread over several processes' devices (``jax.distributed``) is gathered, so
@@ -257,7 +256,7 @@ def gather(tree):
     return jax.tree_util.tree_map(one, tree)
 
 
-def progress_bar(total, desc, progress, unit="chunk"):
+def _progress_bar(total, desc, progress, unit="chunk"):
     """Return a tqdm bar over ``total`` units, or None (one unit, ``progress=False``, no tqdm)."""
     if total < 2 or progress is False:
         return None

@@ -29,6 +29,7 @@ from jax import lax
 from jax.flatten_util import ravel_pytree
 
 from . import study as _study
+from . import study_inputs as _study_inputs
 from ._checks import renamed_keywords
 from ._compile import jit, stable
 
@@ -234,7 +235,7 @@ def closed_loop_objective(spec: dict, design: Callable, plants, noise, setpoints
         raise ValueError("design must return a Controller without tunings")
     if violation_weight < 0:
         raise ValueError(f"violation_weight must be non-negative, got {violation_weight}")
-    inputs, shape, _ = _study.prepare_study({"design": example}, plants, noise, setpoints, x0=x0,
+    inputs, shape, _ = _study_inputs.prepare_study({"design": example}, plants, noise, setpoints, x0=x0,
                                          disturbances=disturbances, seeds=seeds, combine=combine, w_e=w_e,
                                          w_du=w_du, u_bounds=u_bounds, y_bounds=y_bounds, settle=settle,
                                          du_bounds=du_bounds)
@@ -247,7 +248,7 @@ def closed_loop_objective(spec: dict, design: Callable, plants, noise, setpoints
     def objective(theta):
         c = design(to_knobs(spec, theta))
         step = _remat(c.step) if checkpoint else c.step
-        metrics, = _study.run_chunk(flat, c.params, inputs, step=step, init=c.init, shape=shape, tunings=0,
+        metrics, = _study._run_chunk(flat, c.params, inputs, step=step, init=c.init, shape=shape, tunings=0,
                                     trajectories=False, mesh=mesh, preview=c.preview, measured=c.measured)
         value = metrics.cost + violation_weight * metrics.squared_excess
         valid = (metrics.fallbacks == 0) & jnp.isfinite(value) & ~padding
@@ -480,7 +481,7 @@ def tune(spec: dict, objective: Callable, starts: list[dict], *, steps: int = 20
 
     state = advance(state)
     history, evaluations = [np.asarray(state.value)], [np.asarray(state.evaluations)]
-    bar = _study.progress_bar(steps, "tune", progress, unit="step")
+    bar = _study._progress_bar(steps, "tune", progress, unit="step")
     for _ in range(steps):
         state = advance(state)
         history.append(np.asarray(state.value))

@@ -98,13 +98,13 @@ def test_mpc_tuning_problem_has_active_input_and_output_constraints():
     np.testing.assert_allclose(res.metrics["mpc"].cost, cost, rtol=1e-10)
     assert "w_e = diag(1, 1) (mpc's design), w_du = diag(0.1, 0.1) (mpc's design)" in jm.summarize(res).table()
     # Given weights win; tunings with different weights are no source, nor is an LQG.
-    _, w_du, line = jm.study.evaluation_weights({"mpc": controller}, None, 0.5 * np.eye(2), 2, 2, np.float64)
+    _, w_du, line = jm.study_inputs.evaluation_weights({"mpc": controller}, None, 0.5 * np.eye(2), 2, 2, np.float64)
     np.testing.assert_array_equal(w_du, 0.5 * np.eye(2))
     assert line.endswith("w_du = diag(0.5, 0.5) (given)")
     other = mpc({"wu": 0.2, "alpha": 0.8, "q": 0.01}, soft=False)
     tunings = jax.tree_util.tree_map(lambda *a: jnp.stack(a), controller.params, other.params)
     controllers = {"lqg": lqg({"wu": 0.1, "alpha": 0.8, "q": 0.01}), "tuned": jm.mpc_controller(tunings, tunings=2)}
-    w_e, w_du, line = jm.study.evaluation_weights(controllers, None, None, 2, 2, np.float64)
+    w_e, w_du, line = jm.study_inputs.evaluation_weights(controllers, None, None, 2, 2, np.float64)
     np.testing.assert_array_equal(w_du, np.zeros((2, 2)))
     assert "(default)" in line and "design" not in line
 
