@@ -2,6 +2,9 @@ site_name: jaxmpc
 site_description: Linear MPC and LQG in JAX, batched, jitted and differentiable
 docs_dir: docs
 strict: true
+exclude_docs: hooks.py
+hooks:
+  - docs/hooks.py
 theme:
   name: material
 nav:
