@@ -101,7 +101,13 @@ def demo_setpoints(steps: int):
     return np.where(k >= steps // 2, np.array([-1.0, 0.5]), setpoints)
 
 
-def demo_study(runs: int, steps: int, seed: int, spread: float, horizon: int, trajectories=True, tuned=None):
+# The demo's band figure reads the trajectories of at most this many runs, spread evenly
+# over all of them, so that a large --runs keeps its memory to the metrics.
+DEMO_TRAJECTORIES = 2_000
+
+
+def demo_study(runs: int, steps: int, seed: int, spread: float, horizon: int, trajectories=DEMO_TRAJECTORIES,
+               tuned=None):
     """Return the main job's study: returns (results, summary).
 
     ``tuned`` ({"LQG": knobs, "MPC": knobs}, from :func:`tune_demo`) adds the tuned pair

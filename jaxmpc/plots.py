@@ -45,7 +45,8 @@ def trajectory_bands(results: StudyResults, path) -> pathlib.Path:
     r, m = results.z[names[0]].shape[-1], results.u[names[0]].shape[-1]
     fig, axes = plt.subplots(r + m, 1, figsize=(8, 2.2 * (r + m)), sharex=True, squeeze=False)
     for name, colour in zip(names, plt.rcParams["axes.prop_cycle"].by_key()["color"]):
-        lead = len(results.axes[name])
+        sampled = results.trajectory_runs and name in results.trajectory_runs
+        lead = 1 if sampled else len(results.axes[name])
         for j, (series, label) in enumerate([(results.z[name], "z"), (results.u[name], "u")]):
             runs = _runs(series, lead)
             p5, p50, p95 = np.percentile(runs, [5, 50, 95], axis=0)

@@ -64,6 +64,10 @@ class StudyResults(NamedTuple):
         The seed of each seed index.
     evaluation : str or None
         The evaluation cost's weights and their source.
+    trajectory_runs : dict or None
+        Per controller whose trajectories are a sample (``run_study(trajectories=k)``),
+        the flat run numbers (tuning-major) they belong to; its ``z`` and ``u`` are then
+        (k, steps, ·). None where every kept trajectory is there.
     """
 
     metrics: dict
@@ -79,6 +83,7 @@ class StudyResults(NamedTuple):
     sizes: tuple | None = None
     seeds: np.ndarray | None = None
     evaluation: str | None = None
+    trajectory_runs: dict | None = None
 
     def save(self, path, trajectories: bool = True):
         """Write the results to one ``.npz`` file at ``path`` (``trajectories=False``: the metrics alone).
@@ -98,6 +103,8 @@ class StudyResults(NamedTuple):
                 arrays[f"metrics.{i}.{field}"] = value
             if keep:
                 arrays[f"z.{i}"], arrays[f"u.{i}"] = self.z[name], self.u[name]
+                if self.trajectory_runs and name in self.trajectory_runs:
+                    arrays[f"trajectory_runs.{i}"] = self.trajectory_runs[name]
             if self.design_status and name in self.design_status:
                 arrays[f"design_status.{i}"] = self.design_status[name]
         meta = {"format": FORMAT, "controllers": names, "axes": [list(self.axes[n]) for n in names],
@@ -143,7 +150,9 @@ class StudyResults(NamedTuple):
                    {name: data[f"design_status.{i}"] for i, name in enumerate(names)
                     if f"design_status.{i}" in data},
                    None if meta["sizes"] is None else tuple(meta["sizes"]),
-                   data["seeds"] if "seeds" in data else None, meta.get("evaluation"))
+                   data["seeds"] if "seeds" in data else None, meta.get("evaluation"),
+                   {name: data[f"trajectory_runs.{i}"] for i, name in enumerate(names)
+                    if f"trajectory_runs.{i}" in data} or None)
 
     def run_coordinates(self, name) -> dict:
         """Per run axis of controller ``name``, its coordinate.
@@ -206,12 +215,15 @@ class StudyResults(NamedTuple):
             if difference is not None:
                 variables["cost_difference"] = (axes, difference)
             if self.z is not None:
-                variables["z"] = (axes + ("time", "output"), np.asarray(self.z[name]))
-                variables["u"] = (axes + ("time", "input"), np.asarray(self.u[name]))
+                lead = ("sampled_run",) if self.trajectory_runs and name in self.trajectory_runs else axes
+                variables["z"] = (lead + ("time", "output"), np.asarray(self.z[name]))
+                variables["u"] = (lead + ("time", "input"), np.asarray(self.u[name]))
             coords = self.run_coordinates(name)
             coords["output"] = np.arange(np.shape(met.iae)[-1])
             if self.z is not None:
-                coords["time"] = np.arange(np.shape(self.z[name])[len(axes)])
+                coords["time"] = np.arange(np.shape(self.z[name])[-2])
+                if self.trajectory_runs and name in self.trajectory_runs:
+                    coords["sampled_run"] = np.asarray(self.trajectory_runs[name])
                 coords["input"] = np.arange(np.shape(self.u[name])[-1])
             datasets[name] = xr.Dataset(variables, coords=coords, attrs={"controller": name})
         return datasets

@@ -45,8 +45,8 @@ from .study_inputs import (COMBINE, StudyInputs, StudyShape, evaluation_weights,
                            run_indices, study_runs)
 from .summary import DIVERGED_ERROR, USABLE, Summary, diverged_runs, summarize  # noqa: F401  (jm.study's names)
 
-__all__ = ["Actuator", "Controller", "QUICK_RUN_STEPS", "StudyResults", "Summary", "design_status", "diverged_runs",
-           "lqg_controller", "mpc_controller", "run_study", "saturated", "summarize"]
+__all__ = ["Actuator", "CHUNK_RUN_STEPS", "Controller", "QUICK_RUN_STEPS", "StudyResults", "Summary", "design_status",
+           "diverged_runs", "lqg_controller", "mpc_controller", "run_study", "saturated", "summarize"]
 
 
 def _run_chunk(flat, params, inputs: StudyInputs, *, step, init, shape: StudyShape, tunings, trajectories,
@@ -102,6 +102,10 @@ def _run_chunk(flat, params, inputs: StudyInputs, *, step, init, shape: StudySha
 # the slower run even for the costliest step (soft-output MPC; benchmarks/RESULTS.md).
 # On one CPU device a chunk's runs are split across the cores (jaxmpc.jit's split_batch).
 QUICK_RUN_STEPS = 50_000
+# A study runs at most this many run-steps (runs times samples) per compiled call unless
+# given a chunk_size: a chunk's working memory (its runs' trajectories, noise and solver
+# state inside the scan) then stays bounded however many runs the study has.
+CHUNK_RUN_STEPS = 1_000_000
 _CHUNK_STATIC = ("step", "init", "shape", "tunings", "trajectories", "mesh", "preview", "measured")
 _chunk_jits = {level: jit(_run_chunk, level=level, static_argnames=_CHUNK_STATIC, split_batch=(0,)) for level in (0, 1)}
 
@@ -115,7 +119,7 @@ def _chunk_jit(run_steps: int):
 def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *, x0=None,
               disturbances=None, seeds=1, combine: str = "product", w_e=None, w_du=None,
               u_bounds=None, y_bounds=None, settle: int | None = None,
-              chunk_size: int | None = None, trajectories: bool = False, devices=None,
+              chunk_size: int | None = None, trajectories: bool | int = False, devices=None,
               progress: bool | None = None, du_bounds=None) -> StudyResults:
     """Run every controller over the study axes (module docstring) and return :class:`StudyResults`.
 
@@ -137,9 +141,13 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
     ``u_bounds``/``y_bounds`` ((low, high) per sample) and ``du_bounds`` (on the moves
     Δu, none by default) are the limits whose violations are counted; ``settle``
     (default: the last tenth) the window of the offset. ``chunk_size`` runs go through
-    one compiled call at a time (default: all), with a progress bar (tqdm, if
+    one compiled call at a time (default: as many as take ``CHUNK_RUN_STEPS`` run-steps,
+    so that memory stays flat in the number of runs), with a progress bar (tqdm, if
     installed) when there are several chunks, unless ``progress=False``. ``devices``
-    (default ``jax.devices()``) shard the run axis of each chunk.
+    (default ``jax.devices()``) shard the run axis of each chunk. ``trajectories=True``
+    keeps every run's controlled outputs and inputs; an int k keeps those of k runs
+    spread evenly over all of them (``StudyResults.trajectory_runs`` says which), enough
+    for the bands of :func:`~jaxmpc.plots.trajectory_bands` without the memory of all.
 
     Parameters
     ----------
@@ -167,8 +175,8 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
         Length of the settling window.
     chunk_size : int, optional
         Runs per compiled call.
-    trajectories : bool
-        Keep the trajectories.
+    trajectories : bool or int
+        Keep the trajectories: all, none, or those of that many runs spread evenly.
     devices : sequence of jax.Device, optional
         Devices to shard the runs over.
     progress : bool, optional
@@ -179,6 +187,10 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
     StudyResults
         The metrics per controller.
     """
+    if isinstance(trajectories, (bool, np.bool_)) or trajectories is None:
+        trajectories = bool(trajectories)
+    elif not isinstance(trajectories, (int, np.integer)) or trajectories < 0:
+        raise ValueError(f"trajectories must be a bool or a non-negative int, got {trajectories!r}")
     inputs, shape, evaluation = prepare_study(
         controllers, plants, noise, setpoints, x0=x0, disturbances=disturbances, seeds=seeds, combine=combine,
         w_e=w_e, w_du=w_du, u_bounds=u_bounds, y_bounds=y_bounds, settle=settle, chunk_size=chunk_size,
@@ -188,26 +200,33 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
     study_axes = {"product": AXES, "zip": ("run",), "sweep": ("scenario", "run")}[combine]
     run_axes = {"product": shape.sizes, "zip": (runs,), "sweep": (shape.sizes[2], runs // shape.sizes[2])}[combine]
 
-    metrics, axes, zs, us, seconds = {}, {}, {}, {}, {}
+    steps = inputs.setpoints.shape[1]
+    metrics, axes, zs, us, kept, seconds = {}, {}, {}, {}, {}, {}
     for name, c in controllers.items():
         total = max(c.tunings, 1) * runs
-        size = min(chunk_size or total, total)
+        sample = _trajectory_sample(trajectories, total)
+        size = min(chunk_size or max(1, CHUNK_RUN_STEPS // steps), total)
         size = -(-size // len(devices)) * len(devices)
         chunks = -(-total // size)
-        chunk_jit = _chunk_jit(total * inputs.setpoints.shape[1])
+        chunk_jit = _chunk_jit(total * steps)
         mesh = sharding = None
         if len(devices) > 1:
             mesh = jax.sharding.Mesh(np.array(devices), ("runs",))
             sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("runs"))
         bar = _progress_bar(chunks, f"study {name}", progress if jax.process_index() == 0 else False)
-        outputs = []
+        outputs, sampled = [], []
         t0 = time.perf_counter()
         for j in range(chunks):
-            flat = (np.arange(j * size, (j + 1) * size) % total).astype(np.int32)  # the last chunk wraps (padding)
-            out = chunk_jit(_run_numbers(flat, sharding), c.params, inputs, step=c.step, init=c.init, shape=shape,
-                            tunings=c.tunings, trajectories=trajectories, mesh=mesh, preview=c.preview,
-                            measured=c.measured)
-            outputs.append(_gather(out))
+            numbers = np.arange(j * size, (j + 1) * size)
+            flat = (numbers % total).astype(np.int32)  # the last chunk wraps (padding)
+            out = _gather(chunk_jit(_run_numbers(flat, sharding), c.params, inputs, step=c.step, init=c.init,
+                                    shape=shape, tunings=c.tunings, trajectories=sample is not None, mesh=mesh,
+                                    preview=c.preview, measured=c.measured))
+            if sample is not None and len(sample) < total:  # keep the sampled runs' trajectories alone
+                chosen = np.isin(numbers, sample)
+                sampled.append(tuple(a[chosen] for a in out[1:]))
+                out = out[:1]
+            outputs.append(out)
             if bar is not None:
                 bar.update(1)
         if bar is not None:
@@ -218,7 +237,10 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
             lambda *a: np.concatenate(a)[:total].reshape(lead + a[0].shape[1:]), *outputs)
         metrics[name] = joined[0]
         axes[name] = (("tuning",) if c.tunings else ()) + study_axes
-        if trajectories:
+        if sample is not None and len(sample) < total:
+            zs[name], us[name] = (np.concatenate(a) for a in zip(*sampled))
+            kept[name] = sample
+        elif sample is not None:
             zs[name], us[name] = joined[1], joined[2]
     statuses = {name: design_status(c.params) for name, c in controllers.items()}
     return StudyResults(metrics, axes, zs if trajectories else None, us if trajectories else None,
@@ -226,7 +248,19 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
                         tuple(map(np.asarray, inputs.y_bounds)), seconds,
                         None if inputs.du_bounds is None else tuple(map(np.asarray, inputs.du_bounds)),
                         {name: s for name, s in statuses.items() if s is not None}, shape.sizes,
-                        np.asarray(inputs.seeds), evaluation)
+                        np.asarray(inputs.seeds), evaluation, kept or None)
+
+
+def _trajectory_sample(trajectories: bool | int, total: int) -> np.ndarray | None:
+    """Return the flat run numbers whose trajectories a study keeps (None: none).
+
+    ``True`` keeps all ``total``; an int k < total keeps k spread evenly over them.
+    """
+    if trajectories is False or trajectories == 0:
+        return None
+    if trajectories is True or trajectories >= total:
+        return np.arange(total)
+    return np.unique(np.linspace(0, total - 1, trajectories).round().astype(np.int64))
 
 
 def _run_numbers(flat: np.ndarray, sharding):

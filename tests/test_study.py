@@ -115,6 +115,32 @@ def test_chunked_and_zipped_studies_equal_the_full_product(setting, product_resu
         assert ds.cost.sel(run=i) == zipped.metrics["plain"].cost[i]
 
 
+def test_chunks_sized_by_run_steps_and_sampled_trajectories(setting, product_results, monkeypatch, tmp_path):
+    """Chunks of CHUNK_RUN_STEPS run-steps by default and trajectories=k give the full
+    study's metrics and summary, and the trajectories of k runs spread evenly over all
+    (the flat run order, tuning-major), which survive the npz round trip."""
+    controllers, family, setpoints, kwargs = setting
+    monkeypatch.setattr(study, "CHUNK_RUN_STEPS", 3 * STEPS)  # chunks of 3 runs
+    sampled = study.run_study(controllers, family, NOISE, setpoints, trajectories=3, progress=False, **kwargs)
+    for name in controllers:
+        for a, b in zip(sampled.metrics[name], product_results.metrics[name]):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
+        total = product_results.metrics[name].cost.size
+        runs = sampled.trajectory_runs[name]
+        np.testing.assert_array_equal(runs, np.round(np.linspace(0, total - 1, 3)))
+        full = product_results.z[name].reshape((total,) + product_results.z[name].shape[-2:])
+        np.testing.assert_allclose(sampled.z[name], full[runs], rtol=1e-12, atol=1e-14)
+    for a, b in zip(jm.summarize(sampled).rows, jm.summarize(product_results).rows):
+        assert a[:2] == b[:2]
+        np.testing.assert_allclose(a[2:], b[2:], rtol=1e-9, atol=1e-12)
+    sampled.save(tmp_path / "sampled.npz")
+    loaded = jm.StudyResults.load(tmp_path / "sampled.npz")
+    np.testing.assert_array_equal(loaded.trajectory_runs["tuned"], sampled.trajectory_runs["tuned"])
+    assert loaded.to_xarray()["tuned"].z.dims == ("sampled_run", "time", "output")
+    with pytest.raises(ValueError, match="trajectories must be a bool or a non-negative int"):
+        study.run_study(controllers, family, NOISE, setpoints, trajectories=-1, **kwargs)
+
+
 def test_results_round_trip_through_npz_and_label_their_axes(product_results, tmp_path):
     res = product_results
     res.save(tmp_path / "study.npz")
