@@ -3,6 +3,7 @@ OSQP-in-a-Python-loop closed loop, and how the cost grows with p and n.
 
     python benchmarks/bench_study.py [--sizes 100,1000,10000] [--steps 100] [--float32]
     python benchmarks/bench_study.py --million      # 1,000,000 LQG runs x 200 steps, chunked
+    python benchmarks/bench_study.py --million-mpc  # the demo's study (LQG and MPC) at 1,000,000 runs
     python benchmarks/bench_study.py --multihost [--runs 2000]   # 2 processes vs 1 (jax.distributed)
 
 Quadruple tank (n = 4, m = 2, r = 2), MPC p = 20, q = 5 with soft output bounds and hard
@@ -36,6 +37,7 @@ parser.add_argument("--sizes", default="100,1000,10000")
 parser.add_argument("--steps", type=int, default=100)
 parser.add_argument("--float32", action="store_true")
 parser.add_argument("--million", action="store_true")
+parser.add_argument("--million-mpc", action="store_true")
 parser.add_argument("--multihost", action="store_true")
 parser.add_argument("--runs", type=int, default=2000)
 parser.add_argument("--worker", nargs=3, metavar=("PROCESS", "PROCESSES", "PORT"), help=argparse.SUPPRESS)
@@ -161,6 +163,33 @@ def multihost():
               f"{line['gather_s'] * 1e3:>11.2f}{line['mean_cost']:>11.4f}")
 
 
+def million_mpc(runs=1_000_000, steps=100, small=2_000):
+    """The demo's study (clipped LQG and soft-output MPC, 5% spread) at ``runs`` runs in
+    its default chunks: wall time with compile, peak memory; then at ``small`` runs, the
+    summary of chunks of 100 runs against one unchunked call."""
+    from jaxmpc.__main__ import LQG_NAME, demo_study
+
+    options = dict(steps=steps, seed=0, spread=0.05, horizon=20)
+    t0 = time.perf_counter()
+    res, summary = demo_study(runs, **options)
+    wall = time.perf_counter() - t0
+    mpc = res.metrics["MPC"]
+    print(f"{runs:,} runs x {steps} steps, LQG and MPC, chunks of {study.CHUNK_RUN_STEPS // steps:,} runs: "
+          f"{wall:.1f} s with compile (LQG {res.seconds[LQG_NAME]:.1f} s, MPC {res.seconds['MPC']:.1f} s, "
+          f"{res.seconds['MPC'] / (runs * steps) * 1e6:.2f} us/run-step), peak memory {peak_gb():.2f} GB, "
+          f"MPC mean cost {float(np.mean(mpc.cost)):.4f}")
+    whole, _ = demo_study(small, **options)
+    saved = study.CHUNK_RUN_STEPS
+    study.CHUNK_RUN_STEPS = 100 * steps
+    try:
+        chunked, _ = demo_study(small, **options)
+    finally:
+        study.CHUNK_RUN_STEPS = saved
+    worst = max(float(np.max(np.abs(np.subtract(a[2:], b[2:]))))
+                for a, b in zip(jm.summarize(chunked).rows, jm.summarize(whole).rows))
+    print(f"{small:,} runs in chunks of 100 against one call: largest summary difference {worst:.2e}")
+
+
 def main():
     if args.worker:
         return worker()
@@ -168,6 +197,8 @@ def main():
         return multihost()
     dtype = jnp.float32 if args.float32 else jnp.float64
     model, noise = CASE.model, CASE.noise
+    if args.million_mpc:
+        return million_mpc()
     if args.million:
         ctrl = {"LQG": study.lqg_controller(lqg_for(model))}
         compile_s, run_s, res = timed_study(ctrl, model, noise, 1_000_000, 200, chunk_size=50_000)

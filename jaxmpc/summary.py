@@ -202,17 +202,18 @@ class Summary(NamedTuple):
     def _paired_table(self) -> list[str]:
         ci = f"{self.level:.0%} CI"
         labels = [f"{c}: {m}" for c, m, _ in self.paired]
+        # Cells of 36: "a [b, c]" with numbers of up to 10 characters, and a space before.
         width = max(len(label) for label in labels)
         lines = [f"paired with {self.reference} (controller − reference, run by run, on the runs where neither "
                  "diverged):",
-                 f"{'':<{width}}{f'mean [{ci}]':>30}{f'median [{ci}]':>30}{f'p95 [{ci}]':>30}{'better':>8}"
+                 f"{'':<{width}}{f'mean [{ci}]':>36}{f'median [{ci}]':>36}{f'p95 [{ci}]':>36}{'better':>8}"
                  f"{'worse':>8}"]
         for label, (_, measure, p) in zip(labels, self.paired):
             spread = ("", "") if "violated" in measure else (
                 f"{_fmt(p.median)} [{_fmt(p.median_low)}, {_fmt(p.median_high)}]",
                 f"{_fmt(p.p95)} [{_fmt(p.p95_low)}, {_fmt(p.p95_high)}]")
-            lines.append(f"{label:<{width}}" + f"{_fmt(p.mean)} [{_fmt(p.mean_low)}, {_fmt(p.mean_high)}]".rjust(30)
-                         + spread[0].rjust(30) + spread[1].rjust(30) + f"{p.better:>8.0%}{p.worse:>8.0%}")
+            lines.append(f"{label:<{width}}" + f"{_fmt(p.mean)} [{_fmt(p.mean_low)}, {_fmt(p.mean_high)}]".rjust(36)
+                         + spread[0].rjust(36) + spread[1].rjust(36) + f"{p.better:>8.0%}{p.worse:>8.0%}")
         return lines
 
 
