@@ -310,6 +310,10 @@ def main():
     rows.append(("jaxmpc auto, warm start", run_s / batch, gap_of(np.asarray(sol.x)),
                  f"compile {compile_s:.1f} s, {int(np.sum(np.asarray(sol.iterations) == 0))}/{batch} "
                  f"solved at the warm start (zero dual active-set steps)"))
+    warm_split = jm.jit(jax.vmap(lambda f, lo, up, x0, y0: jm.qp_solve(setup, f, lo, up, x0, y0)), split_batch=True)
+    compile_s, run_s = time_compiled(warm_split, F, L, U, X0, Y0, repeats=3)
+    rows.append((f"jaxmpc warm, {_split.cores()} cores", run_s / batch,
+                 gap_of(np.asarray(warm_split(F, L, U, X0, Y0).x)), f"compile {compile_s:.1f} s"))
     # The controllers' case (mpc_step): each QP started from the working set that its
     # run's previous solve left, the first of a run from the empty set.
     runs = batch // args.steps
@@ -326,6 +330,11 @@ def main():
     rows.append(("jaxmpc, previous working set", run_s / batch, gap_of(np.asarray(sol.x)),
                  f"compile {compile_s:.1f} s, {int(np.sum(np.asarray(sol.iterations) == 0))}/{batch} "
                  f"solved at the start, qp_solve_working (as mpc_step)"))
+    carried_split = jm.jit(jax.vmap(lambda f, lo, up, ws: jm.qp_solve_working(setup, f, lo, up, ws)[0]),
+                           split_batch=True)
+    compile_s, run_s = time_compiled(carried_split, F, L, U, W, repeats=3)
+    rows.append((f"jaxmpc working set, {_split.cores()} cores", run_s / batch,
+                 gap_of(np.asarray(carried_split(F, L, U, W).x)), f"compile {compile_s:.1f} s"))
     rows += osqp
     for label, solve, note in [] if args.skip_peers else jax_peers(H, A, args.peer_tol):
         compile_s, run_s = time_compiled(solve, F, L, U, repeats=3)

@@ -56,6 +56,8 @@ def _calls(dtype):
         ("spectral_radius", lambda: jm.spectral_radius(A)),
         ("state_prediction", lambda: jm.state_prediction(A, B, np.zeros((3, 0), dtype), 4, 2)),
         ("qp_setup and qp_solve", lambda: jm.qp_solve(jm.qp_setup(H, Aq, lower, upper), f, lower, upper)),
+        ("qp_solve warm-started", lambda: jm.qp_solve(jm.qp_setup(H, Aq, lower, upper), f, lower, upper,
+                                                      np.full(f.shape, 0.1, dtype), np.zeros(lower.shape, dtype))),
         ("qp_solve_working", lambda: _solve_working(H, f, Aq, lower, upper)),
         ("solve_qp", lambda: jm.solve_qp(H, f, Aq, lower, upper)),
         ("solve_box_qp", lambda: jm.solve_box_qp(H, f, lower[:4], upper[:4])),

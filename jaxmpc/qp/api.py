@@ -179,7 +179,8 @@ def qp_solve(setup: QPSetup, f, lower, upper, x0=None, y0=None, *, method="auto"
     (an eager call, or a closed loop whose design is a constant of the traced program)
     and H is positive definite, else ``"ipm"``; an eager call that the dual method
     leaves unsolved is solved again by ``"ipm"``. All use (x0, y0), the active-set
-    methods to guess the active set. ``max_iter`` defaults to 50 (ipm), 4n dual steps
+    methods to guess the active set (neither given: the cold start from the empty working
+    set, the unconstrained minimum, with no guess to factor). ``max_iter`` defaults to 50 (ipm), 4n dual steps
     (dual) or 4,000 (admm); ``check_every``, ``adaptive_rho`` and ``polish`` tune
     ADMM. Tolerances default to 1e-7 (float64) and 1e-4 (float32), absolute and
     relative, on the ∞-norm residuals of OSQP §3.4. Differentiable (implicitly, as
@@ -215,7 +216,12 @@ def qp_solve(setup: QPSetup, f, lower, upper, x0=None, y0=None, *, method="auto"
     options = dict(max_iter=max_iter, check_every=check_every, eps_abs=eps_abs, eps_rel=eps_rel,
                    eps_infeasible=eps_infeasible, adaptive_rho=adaptive_rho, polish=polish)
     vectors, opts = _solve_inputs(setup, f, lower, upper, x0, y0, method, **options)
-    sol = _qp_solve_jit(setup, *vectors, opts)
+    if x0 is None and y0 is None:
+        # A cold start is the empty working set, the unconstrained minimum: no working set
+        # to guess and factor from a zero start (most of a cold solve's fixed cost).
+        sol = _qp_solve_working_jit(setup, *vectors, empty_working_set(setup.H.shape[0], setup.H.dtype), opts)[0]
+    else:
+        sol = _qp_solve_jit(setup, *vectors, opts)
     if _needs_ipm(sol.status, opts.method, method):
         return qp_solve(setup, f, lower, upper, x0, y0, method="ipm", **options)
     return sol
@@ -300,11 +306,12 @@ def qp_solve_working(setup: QPSetup, f, lower, upper, working: QPWorkingSet, x0=
 
 
 
-def _qp_solve_cold(setup, f, lower, upper, x0, y0, options):
+def _qp_solve_guessed(setup, f, lower, upper, x0, y0, options):
+    """Solve from the working set guessed at the warm start (x0, y0)."""
     return qp_solve_diff(setup, f, lower, upper, x0, y0, None, options)[0]
 
 
-_qp_solve_jit = jit(_qp_solve_cold, level=0, one_problem=True, static_argnums=(6,))
+_qp_solve_jit = jit(_qp_solve_guessed, level=0, one_problem=True, static_argnums=(6,))
 _qp_solve_working_jit = jit(qp_solve_diff, level=0, one_problem=True, static_argnums=(7,))
 
 
