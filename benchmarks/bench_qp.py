@@ -4,6 +4,7 @@
                                   [--plants 20]
     python benchmarks/bench_qp.py --scaling [--steps 200]
     python benchmarks/bench_qp.py --box [--runs 5] [--steps 200]
+    python benchmarks/bench_qp.py --sweep [--steps 250]
 
 Problems: condensed MPC QPs from closed-loop runs (``_mpc_problems``: quadruple tank,
 p = 20, q = 5, u, Δu and y rows: 10 variables, 60 two-sided rows), one shared (H, A)
@@ -28,6 +29,10 @@ plant's matrices, as a vmap over the QPs without a nesting makes it); and
 against OSQP set up once per plant (its set-up not timed, warm start on).
 ``--scaling``: time per QP as q·m grows from 10 to 100, and the achieved GFLOP/s.
 ``--box``: the same loop with input bounds alone, a box on U, for ``solve_box_qp``.
+``--sweep``: the ratio of DAQP's loop to jaxmpc's batch across sizes (6 to 40 variables,
+32 to 200 rows), cold and from the previous working set, with one set-up shared by the
+batch and with a set-up per QP (``solve_qp`` on each QP's own copy of H and A, as
+DAQP's loop factors H at every call), on one core and split across the cores.
 Compile time is reported apart.
 """
 
@@ -204,23 +209,58 @@ def scaling(steps, sample=16):
     for (H, A, F, L, U), (osqp_per, X) in cases:
         setup = jm.qp_setup(H, A, L[0], U[0])
         solve = jax.jit(jax.vmap(lambda f, lo, up, x0, y0: jm.qp_solve(setup, f, lo, up, x0, y0)))
-        zeros_x, zeros_y = np.zeros((len(F), H.shape[0])), np.zeros((len(F), A.shape[0]))
-        _, cold_s = time_compiled(solve, F, L, U, zeros_x, zeros_y, repeats=3)
-        cold = solve(F, L, U, zeros_x, zeros_y)
+        cold_solve = jax.jit(jax.vmap(lambda f, lo, up: jm.qp_solve(setup, f, lo, up)))  # from the empty set
+        _, cold_s = time_compiled(cold_solve, F, L, U, repeats=3)
+        cold = cold_solve(F, L, U)
         first = np.arange(len(F)) % steps == 0
         X0, Y0 = (np.where(first[:, None], 0.0, np.roll(np.asarray(v), 1, axis=0)) for v in (cold.x, cold.y))
         _, warm_s = time_compiled(solve, F, L, U, X0, Y0, repeats=3)
         value = lambda X: 0.5 * np.einsum("bi,ij,bj->b", X, H, X) + np.einsum("bi,bi->b", F, X)  # noqa: E731
         gap = np.max((value(np.asarray(cold.x)) - value(X)) / np.maximum(1, np.abs(value(X))))
         picked = np.linspace(0, len(F) - 1, sample).astype(int)
-        one = lambda f, lo, up, x0, y0: jm.qp_solve(setup, f, lo, up, x0, y0)  # noqa: E731
-        flops = [np.mean(count_flops(one, [tuple(v[i] for v in (F, L, U, X0s, Y0s)) for i in picked]))
-                 for X0s, Y0s in ((zeros_x, zeros_y), (X0, Y0))]
+        one = lambda f, lo, up, x0=None, y0=None: jm.qp_solve(setup, f, lo, up, x0, y0)  # noqa: E731
+        flops = [np.mean(count_flops(one, [tuple(v[i] for v in arrays) for i in picked]))
+                 for arrays in ((F, L, U), (F, L, U, X0, Y0))]
         print(f"  q·m = {H.shape[0]:>3}, {A.shape[0]:>3} rows: {cold_s / len(F) * 1e6:8.1f} "
               f"{warm_s / len(F) * 1e6:8.1f} {osqp_per * 1e6:8.1f}   {flops[0] / 1e3:7.1f} {flops[1] / 1e3:7.1f} kFLOP"
               f" {flops[0] / (cold_s / len(F)) / 1e9:5.2f} {flops[1] / (warm_s / len(F)) / 1e9:5.2f} GFLOP/s"
               f"   objective - OSQP's: {gap:.1e} relative at most, "
               f"{int(np.sum(np.asarray(cold.status) == 0))}/{len(F)} solved")
+
+
+def sweep(steps, runs=2):
+    """Ratio of DAQP's loop to jaxmpc's batch as the QP grows (module docstring)."""
+    cases = []
+    for q, p in ((3, 10), (5, 20), (10, 30), (20, 60)):  # every DAQP loop before any batched run
+        H, A, F, L, U = closed_loop_qps(runs, steps, p=p, q=q)
+        first = np.arange(len(F)) % steps == 0
+        cases.append(((H, A, F, L, U), daqp_loop(H, A, F, L, U)[0], daqp_loop(H, A, F, L, U, first)[0]))
+    print(f"DAQP loop / jaxmpc batch ({runs * steps} closed-loop QPs a size, float64; above 1: the batch is faster)")
+    print(f"{'variables':>9}{'rows':>6}{'DAQP cold':>11}{'warm':>7}   shared set-up: cold, working set, "
+          f"{_split.cores()} cores: cold, working set   set-up per QP: cold, {_split.cores()} cores")
+    for (H, A, F, L, U), daqp_cold, daqp_warm in cases:
+        setup = jm.qp_setup(H, A, L[0], U[0])
+        runs_of = [v.reshape((runs, steps) + v.shape[1:]) for v in (F, L, U)]
+        carried = jax.jit(jax.vmap(lambda f, lo, up, ws: jm.qp_solve_working(setup, f, lo, up, ws)))
+        ws, incoming = jax.vmap(lambda _: jm.qp_working_set(setup))(np.arange(runs)), []
+        for k in range(steps):
+            incoming.append(ws)
+            ws = carried(*(v[:, k] for v in runs_of), ws)[1]
+        W = jax.tree_util.tree_map(lambda *v: np.stack(v, axis=1).reshape((len(F),) + v[0].shape[1:]), *incoming)
+        cold = jax.vmap(lambda f, lo, up: jm.qp_solve(setup, f, lo, up))
+        working = jax.vmap(lambda f, lo, up, w: jm.qp_solve_working(setup, f, lo, up, w)[0])
+        own = jax.vmap(lambda H, f, A, lo, up: jm.solve_qp(H, f, A, lo, up))
+        Hs, As = np.broadcast_to(H, (len(F),) + H.shape), np.broadcast_to(A, (len(F),) + A.shape)
+        times = [time_compiled(jax.jit(cold), F, L, U)[1], time_compiled(jax.jit(working), F, L, U, W)[1],
+                 time_compiled(jm.jit(cold, split_batch=True), F, L, U)[1],
+                 time_compiled(jm.jit(working, split_batch=True), F, L, U, W)[1],
+                 time_compiled(jax.jit(own), Hs, F, As, L, U)[1],
+                 time_compiled(jm.jit(own, split_batch=True), Hs, F, As, L, U)[1]]
+        per = [t / len(F) for t in times]
+        ratios = [daqp_cold / per[0], daqp_warm / per[1], daqp_cold / per[2], daqp_warm / per[3],
+                  daqp_cold / per[4], daqp_cold / per[5]]
+        print(f"{H.shape[0]:>9}{A.shape[0]:>6}{daqp_cold * 1e6:>9.1f}us{daqp_warm * 1e6:>5.1f}us   "
+              + "   ".join(f"{r:5.2f}x" for r in ratios[:4]) + "   " + "   ".join(f"{r:5.2f}x" for r in ratios[4:]))
 
 
 def box(runs, steps):
@@ -268,11 +308,14 @@ def main():
     parser.add_argument("--plants", type=int, default=20, help="plants in the many-plants batch (0: skip)")
     parser.add_argument("--scaling", action="store_true", help="only the q·m scaling")
     parser.add_argument("--box", action="store_true", help="only the box QPs (input bounds alone)")
+    parser.add_argument("--sweep", action="store_true", help="only the size sweep against DAQP")
     args = parser.parse_args()
     if args.scaling:
         return scaling(args.steps)
     if args.box:
         return box(args.runs, args.steps)
+    if args.sweep:
+        return sweep(args.steps if args.steps != 200 else 250)
     H, A, F, L, U = closed_loop_qps(args.runs, args.steps)
     batch = len(F)
     objective = lambda X: 0.5 * np.einsum("bi,ij,bj->b", X, H, X) + np.einsum("bi,bi->b", F, X)  # noqa: E731

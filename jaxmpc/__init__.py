@@ -15,6 +15,7 @@ from ._internals import FastPathWarning
 from .controllers import (LQGInfo, LQGParams, LQGState, MPCGains, MPCInfo, MPCParams, MPCState,
                           lqg_design, lqg_init, lqg_step, mpc_design, mpc_init, mpc_step,
                           mpc_unconstrained_gains, mpc_unconstrained_step, solve_move_plan)
+from . import move_plan, mpc_unconstrained  # noqa: F401  (after .controllers: mpc imports them last)
 from .disturbances import RandomDisturbance, random_disturbance
 from .kalman import (KalmanFilterSolution, KalmanSolution, kalman_filter, kalman_predictor,
                      kalman_predictor_finite, lqg_closed_loop, solve_kalman_filter,

@@ -1,8 +1,9 @@
 """Conventional MPC (§4.2, eqs. 151–194) as pure ``init``/``step`` functions.
 
 The predictions with the innovation bias or an augmented model, the condensed QP with its u,
-Δu and output rows, the terminal weights of :mod:`jaxmpc.terminal`, the warm-started move
-plan and its fallback, and the unconstrained gains of eq. 187.
+Δu and output rows and the terminal weights of :mod:`jaxmpc.terminal`. The warm-started
+move plan and its fallback are :mod:`jaxmpc.move_plan`'s, the unconstrained gains of eq.
+187 :mod:`jaxmpc.mpc_unconstrained`'s; their names are here too.
 """
 
 from __future__ import annotations
@@ -23,7 +24,8 @@ from .prediction import (MPCWeights, Prediction, augmented_prediction, innovatio
                          mpc_constraint_bounds, mpc_constraint_matrix, mpc_hessian, mpc_linear_term, mpc_weights,
                          output_prediction, reference_trajectory, soften_output_bounds, soften_output_rows,
                          soften_qp_vectors, state_prediction, validate_horizons)
-from .qp import QPSetup, QPWorkingSet, qp_setup, qp_solve_working, qp_working_set
+from .move_plan import MPCInfo, MPCState, solve_move_plan
+from .qp import QPSetup, qp_setup, qp_working_set
 from .targets import measured_bias_map
 from .terminal import TERMINALS, TerminalCost, terminal_cost_design, terminal_hessian, terminal_linear_term
 from .estimators import (design_observer, estimator_model, innovation, measured_disturbance, predicted_state,
@@ -133,67 +135,6 @@ def horizon_window(p: int, p1: int, size: int) -> np.ndarray:
     if p1 > p:
         raise ValueError(f"p1 = {p1} may not exceed the prediction horizon p = {p}")
     return np.arange((p1 - 1) * size, p * size)
-
-
-class MPCState(NamedTuple):
-    """The conventional MPC's state between samples.
-
-    x̂(k|k−1), e_f(k−1), u(k−1), and the previous QP's move plan, duals and working set
-    (:class:`~jaxmpc.QPWorkingSet`), which warm-start the next; ``planned``: whether a
-    QP has solved yet (the plan is then one it made).
-
-    Attributes
-    ----------
-    x_hat : array
-        x̂(k|k−1).
-    e_f : (r,) array
-        e_f(k−1).
-    u_prev : (m,) array
-        u(k−1).
-    plan, duals : array
-        The previous QP's solution and duals.
-    working : QPWorkingSet
-        The previous QP's working set.
-    planned : bool array
-        Whether a QP has solved yet.
-    """
-
-    x_hat: jax.Array
-    e_f: jax.Array
-    u_prev: jax.Array
-    plan: jax.Array
-    duals: jax.Array
-    working: QPWorkingSet
-    planned: jax.Array
-
-
-class MPCInfo(NamedTuple):
-    """What one sample of conventional MPC reports besides its move.
-
-    Innovation, QP status and iterations, whether the fallback was applied, the
-    output-constraint slack ε (0 with hard outputs), and whether the fallback had no plan
-    of a solved QP and applied the clipped unconstrained move (``unplanned``).
-
-    Attributes
-    ----------
-    e : (r,) array
-        The innovation e(k).
-    qp_status, qp_iterations : int array
-        The QP's status and iterations.
-    fallback : bool array
-        Whether the fallback move was applied.
-    slack : array
-        The output-constraint slack ε.
-    unplanned : bool array
-        Whether the fallback applied the clipped unconstrained move.
-    """
-
-    e: jax.Array
-    qp_status: jax.Array
-    qp_iterations: jax.Array
-    fallback: jax.Array
-    slack: jax.Array
-    unplanned: jax.Array
 
 
 def mpc_design(model: LinearModel | AugmentedModel, noise: Noise | None, p: int, q: int | None, w_e, w_du,
@@ -556,157 +497,5 @@ def reference(params: MPCParams, r, y):
     return reference_trajectory(r, y, params.gamma, p)
 
 
-def solve_move_plan(params, state: MPCState, e, F, lower, upper, qp_method="auto"):
-    """Solve an MPC step's QP from the previous working set, with the fallback of :func:`mpc_step`.
-
-    The solve is warm-started from the previous plan shifted by one move. It returns (u,
-    the state with the new plan, duals and working set, :class:`MPCInfo`). ``qp_method`` is
-    :func:`~jaxmpc.qp_solve`'s ``method``.
-
-    ``params`` needs ``qp``, ``prediction``, ``u_bounds``, ``du_bounds`` and ``Gamma``; a
-    soft QP has one slack after the moves. The fallback move is the first of the shifted
-    plan when a QP has solved before, else the first move of the unconstrained optimum
-    −H⁻¹F (eq. 185, corrected); either is clipped to the Δu bounds from u(k−1), then to
-    the u bounds.
-
-    Parameters
-    ----------
-    params : MPCParams or StateSpaceMPCParams
-        The design.
-    state : MPCState
-        The controller's state.
-    e : (r,) array
-        The innovation e(k).
-    F, lower, upper : array
-        The step's QP vectors.
-    qp_method : str
-        :func:`~jaxmpc.qp_solve`'s ``method``.
-
-    Returns
-    -------
-    u : (m,) array
-        The input u(k).
-    state : MPCState
-        The state with the new plan.
-    info : MPCInfo
-        What the solve reports.
-    """
-    m, n_u = params.Gamma.shape[1], params.prediction.S_u.shape[1]
-    moves = state.plan[:n_u]
-    shifted = jnp.concatenate([moves[m:], moves[-m:], state.plan[n_u:]])
-    sol, working = qp_solve_working(params.qp, F, lower, upper, state.working, x0=shifted, y0=state.duals,
-                                    method=qp_method)
-    ok = (sol.status == Status.SOLVED) | (sol.status == Status.SOLVED_INACCURATE)
-    plan = jnp.where(ok, sol.x, shifted)
-    (u_low, u_high), (du_low, du_high) = params.u_bounds, params.du_bounds
-    fallback = jnp.where(state.planned, shifted[:m], _unconstrained_first_move(params.qp, F, m))
-    fallback = jnp.clip(fallback, state.u_prev + du_low[:m], state.u_prev + du_high[:m])
-    u = jnp.where(ok, plan[:m], jnp.clip(fallback, u_low[:m], u_high[:m]))
-    duals = jnp.where(ok, sol.y, jnp.zeros_like(sol.y))
-    slack = plan[n_u] if plan.shape[0] > n_u else jnp.zeros((), plan.dtype)
-    info = MPCInfo(e, sol.status, sol.iterations, ~ok, slack, ~ok & ~state.planned)
-    return u, state._replace(plan=plan, duals=duals, working=working, planned=state.planned | ok), info
-
-
-def _unconstrained_first_move(setup: QPSetup, F, m: int):
-    """Return the first move of the QP's unconstrained minimiser −H⁻¹F.
-
-    The first move of the QP's unconstrained minimiser −H⁻¹F, from the set-up's scaled
-    inverse (x = D x̃, x̃ = −H̃⁻¹ c D F; zero where H is not positive definite). The slack
-    of a soft QP does not couple to the moves in H, so the moves are those of −H_uu⁻¹F_u.
-    """
-    return -setup.D[:m] * mv(setup.H_inv[:m], setup.cost_scale * setup.D * F)
-
-
-class MPCGains(NamedTuple):
-    """Unconstrained MPC as linear feedback, eq. 187.
-
-    u(k) = G_u u(k−1) − G_x x̂(k|k−1) + G_η e_f(k) + G_r R(k) (+ G_m d_m(k), the measured
-    disturbances of a design with feedforward; None without).
-
-    Attributes
-    ----------
-    G_u, G_x, G_eta, G_r : array
-        The gains on u(k−1), x̂(k|k−1), e_f(k) and R(k).
-    G_m : array or None
-        The gain on the measured disturbances.
-    """
-
-    G_u: jax.Array
-    G_x: jax.Array
-    G_eta: jax.Array
-    G_r: jax.Array
-    G_m: jax.Array | None = None
-
-
-def mpc_unconstrained_gains(params: MPCParams) -> MPCGains:
-    """Gains of eq. 187 from eqs. 183–186 (with U_f = −H⁻¹F, eq. 185 corrected: docs/corrections.md).
-
-    The first move of −H⁻¹ F(k), F being linear in (x̂, e_f, u(k−1), R) — without a terminal
-    cost, K = 2 Λ0ᵀ H⁻¹, G_r = K S_uᵀ W_E, G_x = G_r S_x, G_η = −G_r S_η, G_u = K Λᵀ W_U Λ0.
-    Called eagerly, one compiled program.
-
-    Parameters
-    ----------
-    params : MPCParams
-        The design.
-
-    Returns
-    -------
-    MPCGains
-        The gains of eq. 187.
-    """
-    return _gains_jit(params)
-
-
-def _unconstrained_gains(params: MPCParams) -> MPCGains:
-    pred = params.prediction
-    H = move_hessian(pred, params.weights, params.terminal)
-    m, r, n = pred.Lambda0.shape[1], params.C.shape[0], params.Phi.shape[0]
-    first_rows = jnp.linalg.solve(H, jnp.eye(H.shape[0], dtype=H.dtype))[:m]
-    dtype = H.dtype
-    signals = (jnp.zeros(n, dtype), jnp.zeros(pred.S_d.shape[1], dtype), jnp.zeros(m, dtype),
-               jnp.zeros(pred.S_x.shape[0], dtype))
-    J_x, J_d, J_u, J_R = jax.jacfwd(partial(linear_term, params), argnums=(0, 1, 2, 3))(*signals)
-    G_d = -first_rows @ J_d
-    return MPCGains(-first_rows @ J_u, first_rows @ J_x, G_d[:, :r], -first_rows @ J_R,
-                    None if params.Gamma_m is None else G_d[:, r:])
-
-
-_gains_jit = jit(_unconstrained_gains, level=0, one_problem=True)
-
-
-def mpc_unconstrained_step(params: tuple[MPCParams, MPCGains], state: MPCState, y, r, *, d=None):
-    """:func:`mpc_step` without constraints: the closed-form law of eq. 187.
-
-    Parameters
-    ----------
-    params : tuple of (MPCParams, MPCGains)
-        The design and its gains.
-    state : MPCState
-        The controller's state.
-    y, r : array_like
-        The measurement and the setpoint.
-    d : array_like, optional
-        The measured disturbance.
-
-    Returns
-    -------
-    u : (m,) array
-        The input u(k).
-    state : MPCState
-        The next state.
-    info : MPCInfo
-        What the sample reports (no QP).
-    """
-    mpc, gains = params
-    e, e_f = innovation(mpc, state, y)
-    R = reference(mpc, r, tracked_output(mpc, state.x_hat, e_f, y))
-    u = gains.G_u @ state.u_prev - gains.G_x @ state.x_hat + gains.G_eta @ e_f + gains.G_r @ R
-    d = measured_disturbance(mpc, d)
-    if d is not None:
-        u = u + gains.G_m @ d
-    x_hat = predicted_state(mpc, state, u, e, d)
-    info = MPCInfo(e, jnp.int32(Status.SOLVED), jnp.int32(0), jnp.array(False), jnp.zeros((), u.dtype),
-                   jnp.array(False))
-    return u, state._replace(x_hat=x_hat, e_f=e_f, u_prev=u), info
+# The unconstrained law builds on this module's design; its names are this module's too.
+from .mpc_unconstrained import MPCGains, mpc_unconstrained_gains, mpc_unconstrained_step  # noqa: E402

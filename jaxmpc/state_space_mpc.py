@@ -28,7 +28,8 @@ from . import _checks
 from ._linalg import spectral_radius
 from .status import Status
 from .estimators import design_observer, innovation, predicted_state, predictor_gain
-from .mpc import MPCState, horizon_window, mpc_init, solve_move_plan, window_rows
+from .move_plan import MPCState, solve_move_plan
+from .mpc import horizon_window, mpc_init, window_rows
 from .model import LinearModel, Noise
 from .prediction import (MPCWeights, Prediction, mpc_constraint_matrix, mpc_hessian, mpc_linear_term, mpc_weights,
                          soften_output_bounds, soften_output_rows, soften_qp_vectors, state_prediction,

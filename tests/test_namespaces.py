@@ -3,10 +3,10 @@ package's ``__all__`` names what it has."""
 
 import jaxmpc as jm
 
-MODULES = [jm.actuators, jm.estimators, jm.lqg, jm.mpc, jm.model, jm.riccati, jm.kalman, jm.observers, jm.prediction,
-           jm.targets, jm.qp, jm.controllers, jm.design_review, jm.results, jm.terminal, jm.disturbances,
-           jm.state_space_mpc, jm.simulate, jm.study, jm.summary, jm.sweep, jm.tuning, jm.plants, jm.plots,
-           jm.status]
+MODULES = [jm.actuators, jm.estimators, jm.lqg, jm.mpc, jm.move_plan, jm.mpc_unconstrained, jm.model, jm.riccati,
+           jm.kalman, jm.observers, jm.prediction, jm.targets, jm.qp, jm.controllers, jm.design_review, jm.results,
+           jm.terminal, jm.disturbances, jm.state_space_mpc, jm.simulate, jm.study, jm.summary, jm.sweep, jm.tuning,
+           jm.plants, jm.plots, jm.status]
 # Helpers whose modules are internal (_compile, _linalg, _internals): reached through the flat names only.
 FLAT_ONLY = {"jit", "compilation_cache", "spectral_radius", "FastPathWarning"}
 

@@ -245,10 +245,10 @@ def test_second_study_call_does_not_recompile(setting, jax_events):
     controllers, family, setpoints, kwargs = setting
     run = lambda: study.run_study(controllers, family, NOISE, setpoints, **kwargs)  # noqa: E731
     run()
-    assert ("/jax/core/compile/jaxpr_trace_duration", "run_chunk") in jax_events
+    assert ("/jax/core/compile/jaxpr_trace_duration", "_run_chunk") in jax_events
     jax_events.clear()
     again = run()
-    assert compiles(jax_events) == 0 and all(fun != "run_chunk" for _, fun in jax_events)
+    assert compiles(jax_events) == 0 and all(fun != "_run_chunk" for _, fun in jax_events)
     assert np.all(np.isfinite(again.metrics["plain"].cost))
 
 
