@@ -53,7 +53,6 @@ class _Dual(NamedTuple):
     row_side: jax.Array
     row_lam: jax.Array
     Ax_size: jax.Array  # ‖E⁻¹ A x‖∞ at the last row choice
-    bound_gap: jax.Array  # ‖E⁻¹(σ N x − b)‖∞, the working rows' distances from their bounds, at the last point
     status: jax.Array  # a _Phase
 
 
@@ -130,12 +129,13 @@ def _slot_bounds(slot_side, slot_lower, slot_upper):
     return jnp.where(slot_side > 0, slot_upper, jnp.where(slot_side < 0, -slot_lower, 0.0))
 
 
-def _bound_gap(slot_side, slot_Ax, b, slot_E):
-    """‖E⁻¹(σ N x − b)‖∞ over the slots, from their rows' values of A x, bounds b (:func:`_slot_bounds`) and scales E.
+def _bound_gap(d: _Dual, q: _DualData):
+    """‖E⁻¹(σ N x − b)‖∞ over the slots: how far the working rows lie from their bounds, unscaled.
 
-    How far the working rows lie from their bounds, in unscaled terms (zero on empty slots).
+    Zero on empty slots. Read once, at the dual phase's last point (not carried through its steps).
     """
-    return inf_norm((slot_side * slot_Ax - b) / slot_E)
+    b = _slot_bounds(d.slot_side, rows(q.lower, d.slot_row), rows(q.upper, d.slot_row))
+    return inf_norm((d.slot_side * rows(d.Ax, d.slot_row) - b) / rows(q.E, d.slot_row))
 
 
 def _negative(d: _Dual) -> jax.Array:
@@ -211,11 +211,8 @@ def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
     slot_inequality = jnp.where(at, add & (l_p < u_p), d.slot_inequality)
     lam = jnp.where(at, jnp.where(add, d.row_lam + t, 0.0), d.lam - t * r)
     x = d.x - t * z
-    Ax = mv(q.A, x)
-    b = _slot_bounds(slot_side, rows(q.lower, slot_row), rows(q.upper, slot_row))
-    d = d._replace(k=d.k + go, x=x, Ax=Ax, G_inv=G_inv, slot_row=slot_row, slot_side=slot_side,
+    d = d._replace(k=d.k + go, x=x, Ax=mv(q.A, x), G_inv=G_inv, slot_row=slot_row, slot_side=slot_side,
                    slot_inequality=slot_inequality, lam=lam, row_side=side, row_lam=d.row_lam + t,
-                   bound_gap=_bound_gap(slot_side, rows(Ax, slot_row), b, rows(q.E, slot_row)),
                    status=jnp.where(stuck, _Phase.STUCK, d.status).astype(jnp.int32))
     chosen = _next_row(d, q, eps_abs, eps_rel)
     moved = go & (add | restore)
@@ -272,18 +269,17 @@ def _dual_start(s: QPSetup, q: _DualData, fs, working: QPWorkingSet, usable, *, 
     slot_Ax = rows(Ax, slot_row)
     on_bound = inf_norm(slot_side * slot_Ax - b) <= jnp.sqrt(eps) * (1.0 + inf_norm(b))
     valid = jnp.all(jnp.isfinite(lam)) & on_bound & jnp.any(slot_side != 0)
-    gap = jnp.where(valid, _bound_gap(slot_side, slot_Ax, b, rows(q.E, slot_row)), 0.0)
     empty = empty_working_set(n, dtype)
     slot_side, G_inv = jnp.where(valid, slot_side, empty.side), jnp.where(valid, G_inv, empty.G_inv)
     lam, x, Ax = jnp.where(valid, lam, 0.0), jnp.where(valid, x, x_free), jnp.where(valid, Ax, -AHf)
     zero = jnp.zeros((), dtype)
     inequality = (slot_side != 0) & (l_slots < u_slots)
     d = _Dual(jnp.int32(0), x, Ax, G_inv, slot_row, slot_side, inequality, lam, jnp.int32(-1), jnp.ones((), dtype),
-              zero, zero, gap, jnp.where(usable, _Phase.RUNNING, _Phase.STUCK).astype(jnp.int32))
+              zero, zero, jnp.where(usable, _Phase.RUNNING, _Phase.STUCK).astype(jnp.int32))
     return _next_row(d, q, eps_abs, eps_rel)
 
 
-def _dual_phase_residuals(s: QPSetup, q: _DualData, fs, d: _Dual, y):
+def _dual_phase_residuals(s: QPSetup, q: _DualData, fs, d: _Dual, y, bound_gap):
     """:func:`residuals` at the dual phase's last point.
 
     (r_prim, r_dual, prim_scale, dual_scale). r_prim = ‖E⁻¹(A x − z)‖∞ with z on the bounds
@@ -296,7 +292,7 @@ def _dual_phase_residuals(s: QPSetup, q: _DualData, fs, d: _Dual, y):
     """
     outside = jnp.max(jnp.maximum(d.Ax - q.upper, q.lower - d.Ax) / q.E)
     r_dual, dual_scale = dual_residual(s, fs, d.x, y)
-    return jnp.maximum(outside, d.bound_gap), r_dual, d.Ax_size, dual_scale
+    return jnp.maximum(outside, bound_gap), r_dual, d.Ax_size, dual_scale
 
 
 def _dual_ray_certifies(s: QPSetup, q: _DualData, d: _Dual, eps) -> jax.Array:
@@ -377,12 +373,13 @@ def dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_ab
     d = iterate(partial(_dual_running, limit=limit), partial(_dual_step, **accuracy), d, q)
     d = d._replace(lam=jnp.where(d.slot_inequality, jnp.maximum(d.lam, 0.0), d.lam))
     y = put_rows(jnp.zeros(m, dtype), d.slot_row, jnp.where(d.slot_side != 0, d.slot_side * d.lam, 0.0), add=True)
-    r_prim, r_dual, p_scale, d_scale = _dual_phase_residuals(s, q, fs, d, y)
+    bound_gap = _bound_gap(d, q)
+    r_prim, r_dual, p_scale, d_scale = _dual_phase_residuals(s, q, fs, d, y, bound_gap)
     primal = eps_abs + eps_rel * p_scale
     # An optimal member's rows are within the entry threshold outside their bounds:
     # where that is within the tolerance, only the working rows' gaps are tested, and
     # the rows' pass of r_prim runs only where r_prim is read.
-    feasible = d.bound_gap <= primal if _entry_within_tolerance(dtype, eps_abs, eps_rel) else r_prim <= primal
+    feasible = bound_gap <= primal if _entry_within_tolerance(dtype, eps_abs, eps_rel) else r_prim <= primal
     # z on the bound of the rows with a multiplier (a row sits in one slot at most,
     # except an equality row, whose two bounds are one).
     z = jnp.where(y > 0, us, jnp.where(y < 0, ls, jnp.clip(d.Ax, ls, us)))
