@@ -116,11 +116,10 @@ ESTIMATORS = ("predictor", "filter")
 
 
 def _accepts_old_order(design):
-    """Keep calls of lqg_design's earlier signature working for a release.
+    """Keep calls of lqg_design's earlier signature, (model, Wx, Wu, noise=None, alpha=None), working for a release.
 
-    Keep the calls of lqg_design's earlier signature, (model, Wx, Wu, noise=None, alpha=None),
-    working for a release with a ``DeprecationWarning``: a second positional argument that
-    is neither a :class:`~jaxmpc.Noise` nor None is Wx, and ``Wx=``/``Wu=`` are w_x, w_u.
+    Each warns (``DeprecationWarning``): a second positional argument that is neither a
+    :class:`~jaxmpc.Noise` nor None is Wx, and ``Wx=``/``Wu=`` are w_x, w_u.
     """
     @functools.wraps(design)
     def wrapper(model, *args, **kwargs):
@@ -129,15 +128,16 @@ def _accepts_old_order(design):
         if old_order or old_names:
             warnings.warn("lqg_design(model, Wx, Wu, noise, alpha) is deprecated; use lqg_design(model, noise, "
                           "w_x, w_u, alpha), the order of the MPC designs", DeprecationWarning, stacklevel=2)
+            given = {"w_" + name[1].lower(): kwargs.pop(name) for name in old_names}
+            positional = {}
             if old_order:
-                given = dict(zip(("w_x", "w_u", "noise", "alpha"), args))
-                twice = sorted(set(given) & set(kwargs))
-                if twice:
-                    raise TypeError(f"lqg_design() got multiple values for {twice}")
-                kwargs.update(given)
-                args = ()
-            for name in old_names:
-                kwargs["w_" + name[1].lower()] = kwargs.pop(name)
+                if len(args) > 4:
+                    raise TypeError(f"lqg_design() takes at most 5 positional arguments, got {len(args) + 1}")
+                positional, args = dict(zip(("w_x", "w_u", "noise", "alpha"), args)), ()
+            twice = sorted(set(positional) & (set(given) | set(kwargs)) | set(given) & set(kwargs))
+            if twice:
+                raise TypeError(f"lqg_design() got multiple values for {twice}")
+            kwargs.update(given, **positional)
             if not args:
                 kwargs.setdefault("noise", None)
         return design(model, *args, **kwargs)
