@@ -107,7 +107,8 @@ def from_system(system, dt=None, Cr=None) -> LinearModel:
     system : control.StateSpace or scipy.signal.StateSpace or scipy.signal.dlti
         The system, continuous or discrete, with D = 0.
     dt : float, optional
-        Sample time for a continuous system (required there; ignored for a discrete one).
+        Sample time for a continuous system (required there); for a discrete one it must
+        agree with the system's own.
     Cr : (r_c, n) array_like, optional
         Controlled outputs.
 
