@@ -217,8 +217,8 @@ def qp_solve(setup: QPSetup, f, lower, upper, x0=None, y0=None, *, method="auto"
                    eps_infeasible=eps_infeasible, adaptive_rho=adaptive_rho, polish=polish)
     vectors, opts = _solve_inputs(setup, f, lower, upper, x0, y0, method, **options)
     if x0 is None and y0 is None:
-        # A cold start is the empty working set, the unconstrained minimum: no working set
-        # to guess and factor from a zero start (most of a cold solve's fixed cost).
+        # A cold start is the empty working set, the unconstrained minimum: a zero start
+        # holds nothing to guess a working set from, so none is formed and factored.
         sol = _qp_solve_working_jit(setup, *vectors, empty_working_set(setup.H.shape[0], setup.H.dtype), opts)[0]
     else:
         sol = _qp_solve_jit(setup, *vectors, opts)
