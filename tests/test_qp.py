@@ -260,6 +260,37 @@ def test_setup_solve_split_and_warm_start():
     np.testing.assert_allclose(warm.x, again.x, rtol=1e-7, atol=1e-8)
 
 
+def test_zero_starts_are_cold_starts_at_every_entry_point():
+    """A zero or absent warm start holds no active set to guess, so every entry point
+    starts from the empty working set. Here H = I, f = 1: the minimum x = -1 leaves row 0
+    (x_0 <= 0) inactive and violates row 1 (x_1 >= -0.5), so the cold start adds row 1 in
+    one step to x = (-1, -0.5, -1, -1). A guess at x = 0 would put row 0, whose bound 0
+    holds there, in the working set and take a second step to drop it."""
+    H, f = np.eye(4), np.ones(4)
+    A = np.eye(4)[:2]
+    lower, upper = np.array([-np.inf, -0.5]), np.array([0.0, np.inf])
+    expected = np.array([-1.0, -0.5, -1.0, -1.0])
+    setup = qp.qp_setup(H, A, lower, upper)
+    zeros = (np.zeros(4), np.zeros(2))
+    batch = lambda v: np.broadcast_to(v, (3,) + np.shape(v))  # noqa: E731
+    solves = {
+        "solve_qp": qp.solve_qp(H, f, A, lower, upper),
+        "solve_qp, zero start": qp.solve_qp(H, f, A, lower, upper, *zeros),
+        "qp_solve": qp.qp_solve(setup, f, lower, upper),
+        "qp_solve, zero start": qp.qp_solve(setup, f, lower, upper, *zeros),
+        "qp_solve_working, empty set": qp.qp_solve_working(setup, f, lower, upper, qp.qp_working_set(setup))[0],
+        "vmap(solve_qp)": jax.vmap(qp.solve_qp)(*map(batch, (H, f, A, lower, upper))),
+        "vmap(qp_solve)": jax.vmap(lambda f, lo, up: qp.qp_solve(setup, f, lo, up))(*map(batch, (f, lower, upper))),
+    }
+    for name, sol in solves.items():
+        assert np.all(np.asarray(sol.status) == jm.Status.SOLVED), name
+        assert np.all(np.asarray(sol.iterations) == 1), name
+        np.testing.assert_allclose(sol.x, np.broadcast_to(expected, np.shape(sol.x)), atol=1e-9, err_msg=name)
+    guessed = qp.qp_solve(setup, f, lower, upper, np.array([1e-3, 0.0, 0.0, 0.0]), np.array([1e-3, 0.0]))
+    assert int(guessed.iterations) == 2  # row 0 guessed (y0 > 0), dropped, then row 1 added
+    np.testing.assert_allclose(guessed.x, expected, atol=1e-9)
+
+
 def test_setups_with_many_qps_each_equal_solo_solves_and_gradients():
     """vmap over set-ups of vmap over each one's QPs (the set-ups then run in sequence):
     the solutions and the gradient in f equal solve_qp's one QP at a time; an

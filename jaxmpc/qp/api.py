@@ -179,7 +179,7 @@ def qp_solve(setup: QPSetup, f, lower, upper, x0=None, y0=None, *, method="auto"
     (an eager call, or a closed loop whose design is a constant of the traced program)
     and H is positive definite, else ``"ipm"``; an eager call that the dual method
     leaves unsolved is solved again by ``"ipm"``. All use (x0, y0), the active-set
-    methods to guess the active set (neither given: the cold start from the empty working
+    methods to guess the active set (both zero or not given: the cold start from the empty working
     set, the unconstrained minimum, with no guess to factor). ``max_iter`` defaults to 50 (ipm), 4n dual steps
     (dual) or 4,000 (admm); ``check_every``, ``adaptive_rho`` and ``polish`` tune
     ADMM. Tolerances default to 1e-7 (float64) and 1e-4 (float32), absolute and
@@ -216,12 +216,7 @@ def qp_solve(setup: QPSetup, f, lower, upper, x0=None, y0=None, *, method="auto"
     options = dict(max_iter=max_iter, check_every=check_every, eps_abs=eps_abs, eps_rel=eps_rel,
                    eps_infeasible=eps_infeasible, adaptive_rho=adaptive_rho, polish=polish)
     vectors, opts = _solve_inputs(setup, f, lower, upper, x0, y0, method, **options)
-    if x0 is None and y0 is None:
-        # A cold start is the empty working set, the unconstrained minimum: a zero start
-        # holds nothing to guess a working set from, so none is formed and factored.
-        sol = _qp_solve_working_jit(setup, *vectors, empty_working_set(setup.H.shape[0], setup.H.dtype), opts)[0]
-    else:
-        sol = _qp_solve_jit(setup, *vectors, opts)
+    sol = _qp_solve_jit(setup, *vectors, opts)
     if _needs_ipm(sol.status, opts.method, method):
         return qp_solve(setup, f, lower, upper, x0, y0, method="ipm", **options)
     return sol

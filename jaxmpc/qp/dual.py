@@ -345,7 +345,8 @@ def dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_ab
     the Schur complement when one leaves), so a step costs a few n×n mat-vecs. Every
     iterate is dual feasible and the first primal-feasible one is optimal. The start is
     ``working`` (a :class:`QPWorkingSet` of an earlier solve) or the working set
-    guessed from (x0, y0) (:func:`_guessed_working_set`). A start with the right active
+    guessed from (x0, y0) (:func:`_guessed_working_set`; the empty one where both are
+    zero, the cold start). A start with the right active
     set is optimal in zero steps; from cold the steps number about the active rows. The
     members that are not optimal at the start step in a work queue
     (:func:`~jaxmpc._batching.iterate`), up to ``DUAL_STEPS`` × n steps. The last
@@ -367,7 +368,10 @@ def dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_ab
     accuracy = dict(eps_abs=eps_abs, eps_rel=eps_rel)
     if working is None:
         finite_in &= jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(y0))
-        working = _guessed_working_set(s, q, xs, ys)
+        # A zero start holds nothing to guess from: such a member starts from the empty
+        # working set (the cold start), and only the others form and factor a guess.
+        cold = ~(jnp.any(x0 != 0) | jnp.any(y0 != 0))
+        working = unless(cold, _guessed_working_set, empty_working_set(n, dtype), s, q, xs, ys)
     d = _dual_start(s, q, fs, working, finite_in & (s.H_inv[0, 0] > 0), **accuracy)
     limit = DUAL_STEPS * n if max_steps is None else max_steps
     d = iterate(partial(_dual_running, limit=limit), partial(_dual_step, **accuracy), d, q)
