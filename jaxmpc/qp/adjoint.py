@@ -103,7 +103,7 @@ def _set_up_cotangents(setup, lower, upper, sol, out_bar):
 
 
 def _one_shot_solve(H, f, A, lower, upper, x0, y0, options):
-    return solve(build_setup(H, A, lower, upper), f, lower, upper, x0, y0, None, options)[0]
+    return solve(build_setup(H, A, lower, upper, factor=False), f, lower, upper, x0, y0, None, options)[0]
 
 
 def _one_shot_cotangents(H, A, lower, upper, sol, out_bar):

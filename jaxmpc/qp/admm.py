@@ -43,19 +43,22 @@ def _admm_step(s: QPSetup, f, lower, upper, st: _State) -> _State:
     return _State(x_new, z_new, y_new, x_new - st.x, y_new - st.y, st.rho, st.K_inv)
 
 
-def _solve_rho(s: QPSetup, ls, us):
-    """Return the step sizes and KKT inverse of a solve on bounds (ls, us).
+def _solve_rho(s: QPSetup, lower, upper):
+    """Return the step sizes and KKT inverse of a solve on bounds (lower, upper).
 
     The set-up's, except on rows that the set-up took as free (made without bounds, or with
     infinite ones) and that this solve bounds. Those get the default step size (times the
     equality scale on equality rows), and K is factored afresh: at the free rows' minimum
     step size the iteration would barely move their multipliers. A concrete set-up without
-    free rows is used as it is.
+    free rows is used as it is; a set-up without a factor (``K_inv`` None) is factored here.
     """
-    if is_concrete(s.rho) and not np.any(np.asarray(s.rho) == RHO_MIN):
+    factored = s.K_inv is not None
+    if factored and is_concrete(s.rho) and not np.any(np.asarray(s.rho) == RHO_MIN):
         return s.rho, s.K_inv
-    retyped = (s.rho == RHO_MIN) & (jnp.isfinite(ls) | jnp.isfinite(us))
-    rho = jnp.where(retyped, row_rho(jnp.asarray(RHO, s.rho.dtype), ls, us), s.rho)
+    retyped = (s.rho == RHO_MIN) & (jnp.isfinite(lower) | jnp.isfinite(upper))
+    rho = jnp.where(retyped, row_rho(jnp.asarray(RHO, s.rho.dtype), lower, upper), s.rho)
+    if not factored:
+        return rho, kkt_inverse(s.H, s.A, rho, s.sigma)
     K_inv = lax.cond(jnp.any(retyped), lambda: kkt_inverse(s.H, s.A, rho, s.sigma), lambda: s.K_inv)
     return rho, K_inv
 
@@ -79,11 +82,10 @@ def admm(setup: QPSetup, f, lower, upper, x0, y0, *, max_iter, check_every, eps_
     members left over, does without.
     """
     crossed = jnp.any(lower > upper)
-    finite_in, (fs, ls, us, xs, ys) = scaled_inputs(setup, f, lower, upper, x0, y0,
-                                                     jnp.all(jnp.isfinite(setup.K_inv)))
+    base_rho, K_inv = _solve_rho(setup, lower, upper)  # the row types: the same bounds scaled or not
+    finite_in, (fs, ls, us, xs, ys) = scaled_inputs(setup, f, lower, upper, x0, y0, jnp.all(jnp.isfinite(K_inv)))
     zs = jnp.clip(setup.A @ xs, ls, us)
     zero_x, zero_y = jnp.zeros_like(xs), jnp.zeros_like(ys)
-    base_rho, K_inv = _solve_rho(setup, ls, us)
     state = _State(xs, zs, ys, zero_x, zero_y, base_rho, K_inv)
 
     def check(s: QPSetup, fs, ls, us, base_rho, st: _State):

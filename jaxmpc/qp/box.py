@@ -152,7 +152,7 @@ def solve_box(H, f, lower, upper, x0, y0, options: QPOptions):
 
     def general(H, f, lower, upper, x0, y0):
         eye = jnp.eye(H.shape[0], dtype=H.dtype)
-        sol = solve(build_setup(H, eye, lower, upper), f, lower, upper, x0, y0, None, options)[0]
+        sol = solve(build_setup(H, eye, lower, upper, factor=False), f, lower, upper, x0, y0, None, options)[0]
         # A solution within the tolerance of its bounds is put on them.
         solved = (sol.status == Status.SOLVED) | (sol.status == Status.SOLVED_INACCURATE)
         return sol._replace(x=jnp.where(solved, jnp.clip(sol.x, lower, upper), sol.x))

@@ -114,13 +114,19 @@ def _dual_data(H, A):
     return H_inv, AH, jnp.sqrt(jnp.maximum(jnp.sum(A * AH, axis=1), jnp.finfo(dtype).tiny))
 
 
-def build_setup(H, A, lower, upper, rho=RHO, sigma=SIGMA, scaling_iters=SCALING_ITERS):
-    """Scale the QP (Ruiz) and factor it once, for the solves that share H and A."""
+def build_setup(H, A, lower, upper, rho=RHO, sigma=SIGMA, scaling_iters=SCALING_ITERS, factor=True):
+    """Scale the QP (Ruiz) and factor it once, for the solves that share H and A.
+
+    ``factor`` False leaves ADMM's factor to ADMM (``K_inv`` None), which then forms it
+    for the members it runs on: a set-up made for one solve (:func:`~jaxmpc.solve_qp`)
+    forms it only where the dual active-set method and the interior point leave the QP.
+    """
     H = 0.5 * (H + H.T)
     D, E, c, Hs, As = _ruiz(H, A, scaling_iters)
     rho_vec = row_rho(jnp.asarray(rho, H.dtype), lower, upper)
     sigma = jnp.asarray(sigma, H.dtype)
-    return QPSetup(Hs, As, D, E, c, rho_vec, sigma, kkt_inverse(Hs, As, rho_vec, sigma), *_dual_data(Hs, As))
+    K_inv = kkt_inverse(Hs, As, rho_vec, sigma) if factor else None
+    return QPSetup(Hs, As, D, E, c, rho_vec, sigma, K_inv, *_dual_data(Hs, As))
 
 
 

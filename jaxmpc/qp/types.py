@@ -13,7 +13,8 @@ class QPSetup(NamedTuple):
 
     H and A are the scaled matrices c·D H D and E A D; ``D`` (n,) and ``E`` (m,) the
     Ruiz scalings, ``cost_scale`` c; ``rho`` (m,) and ``sigma`` the ADMM step sizes;
-    ``K_inv`` the inverse of H + σI + Aᵀ diag(ρ) A. For the dual active-set phase:
+    ``K_inv`` the inverse of H + σI + Aᵀ diag(ρ) A (None in a set-up made for one solve,
+    whose ADMM forms it). For the dual active-set phase:
     ``H_inv`` = H⁻¹ (zero when H is not positive definite, which skips the phase),
     ``AH`` = A H⁻¹ and ``row_norm`` the rows' H⁻¹ norms ‖a_i‖_{H⁻¹}.
 
@@ -27,7 +28,7 @@ class QPSetup(NamedTuple):
         The cost scaling c.
     rho, sigma : array
         ADMM's step sizes.
-    K_inv : array
+    K_inv : array or None
         ADMM's factor.
     H_inv, AH, row_norm : array
         The dual active-set phase's data.
