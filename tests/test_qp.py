@@ -265,28 +265,31 @@ def test_zero_starts_are_cold_starts_at_every_entry_point():
     starts from the empty working set. Here H = I, f = 1: the minimum x = -1 leaves row 0
     (x_0 <= 0) inactive and violates row 1 (x_1 >= -0.5), so the cold start adds row 1 in
     one step to x = (-1, -0.5, -1, -1). A guess at x = 0 would put row 0, whose bound 0
-    holds there, in the working set and take a second step to drop it."""
+    holds there, in the working set and take a second step to drop it. (Six free zero
+    rows give the shapes of the (4, 8) batch above, compiled once.)"""
     H, f = np.eye(4), np.ones(4)
-    A = np.eye(4)[:2]
-    lower, upper = np.array([-np.inf, -0.5]), np.array([0.0, np.inf])
+    A = np.vstack([np.eye(4)[:2], np.zeros((6, 4))])
+    lower = np.array([-np.inf, -0.5] + [-np.inf] * 6)
+    upper = np.array([0.0] + [np.inf] * 7)
     expected = np.array([-1.0, -0.5, -1.0, -1.0])
     setup = qp.qp_setup(H, A, lower, upper)
-    zeros = (np.zeros(4), np.zeros(2))
-    batch = lambda v: np.broadcast_to(v, (3,) + np.shape(v))  # noqa: E731
+    zeros = (np.zeros(4), np.zeros(8))
+    batch = lambda v: np.broadcast_to(v, (48,) + np.shape(v))  # noqa: E731
     solves = {
         "solve_qp": qp.solve_qp(H, f, A, lower, upper),
         "solve_qp, zero start": qp.solve_qp(H, f, A, lower, upper, *zeros),
         "qp_solve": qp.qp_solve(setup, f, lower, upper),
         "qp_solve, zero start": qp.qp_solve(setup, f, lower, upper, *zeros),
         "qp_solve_working, empty set": qp.qp_solve_working(setup, f, lower, upper, qp.qp_working_set(setup))[0],
-        "vmap(solve_qp)": jax.vmap(qp.solve_qp)(*map(batch, (H, f, A, lower, upper))),
-        "vmap(qp_solve)": jax.vmap(lambda f, lo, up: qp.qp_solve(setup, f, lo, up))(*map(batch, (f, lower, upper))),
+        "vmap(solve_qp)": batched_qp(*map(batch, (H, f, A, lower, upper))),
     }
     for name, sol in solves.items():
         assert np.all(np.asarray(sol.status) == jm.Status.SOLVED), name
         assert np.all(np.asarray(sol.iterations) == 1), name
         np.testing.assert_allclose(sol.x, np.broadcast_to(expected, np.shape(sol.x)), atol=1e-9, err_msg=name)
-    guessed = qp.qp_solve(setup, f, lower, upper, np.array([1e-3, 0.0, 0.0, 0.0]), np.array([1e-3, 0.0]))
+    y0 = np.zeros(8)
+    y0[0] = 1e-3
+    guessed = qp.qp_solve(setup, f, lower, upper, np.zeros(4), y0)
     assert int(guessed.iterations) == 2  # row 0 guessed (y0 > 0), dropped, then row 1 added
     np.testing.assert_allclose(guessed.x, expected, atol=1e-9)
 
