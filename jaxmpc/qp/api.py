@@ -358,7 +358,7 @@ def solve_qp(H, f, A, lower=None, upper=None, x0=None, y0=None, *, method="auto"
     lower, upper : (m,) array_like, optional
         Row bounds (None: unbounded).
     x0, y0 : array_like, optional
-        Warm start.
+        Warm start (both zero or not given: the cold start, as in :func:`qp_solve`).
     method : {"auto", "dual", "ipm", "admm"}
         The method (see :func:`qp_solve`).
     max_iter, check_every, eps_abs, eps_rel, eps_infeasible, adaptive_rho, polish : optional
