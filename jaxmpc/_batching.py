@@ -186,7 +186,10 @@ def iterate(running, step, state, *operands):
         pending = jax.vmap(running)(state)
         waiting = jnp.sum(pending)
         order = jnp.nonzero(pending, size=count, fill_value=count)[0]
-        take = lambda index: tree_map(lambda v: _linalg.rows(v, index), state)  # noqa: E731
+        # Lanes are filled from the output, not from ``state``: a member's row there is its
+        # start until it is written back, after its last step, and with ``state`` dead once
+        # the loop begins XLA updates the output in place instead of copying every leaf.
+        take = lambda out, index: tree_map(lambda v: _linalg.rows(v, index), out)  # noqa: E731
 
         def body(carry):
             out, index, lane_state, served = carry
@@ -198,12 +201,12 @@ def iterate(running, step, state, *operands):
             refill = jnp.where(place < waiting, order[jnp.minimum(place, count - 1)], count)
             index = jnp.where(stopped, refill, index)
             lane_state = tree_map(lambda new, v: jnp.where(stopped.reshape((-1,) + (1,) * (v.ndim - 1)), new, v),
-                                  take(index), lane_state)
+                                  take(out, index), lane_state)
             return out, index, lane_state, served + jnp.sum(stopped)
 
         index = order[:lanes]
         return lax.while_loop(lambda c: jnp.any(c[1] < count), body,
-                              (state, index, take(index), jnp.minimum(waiting, lanes)))[0]
+                              (state, index, take(state, index), jnp.minimum(waiting, lanes)))[0]
 
     def run_batch(axis_size, in_batched, state, *operands):
         state = broadcast(state, in_batched[0], axis_size)
