@@ -346,8 +346,8 @@ def dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_ab
     iterate is dual feasible and the first primal-feasible one is optimal. The start is
     ``working`` (a :class:`QPWorkingSet` of an earlier solve) or the working set
     guessed from (x0, y0) (:func:`_guessed_working_set`; the empty one where both are
-    zero, the cold start). A start with the right active
-    set is optimal in zero steps; from cold the steps number about the active rows. The
+    zero, the cold start). A start with the right active set is optimal in zero steps;
+    from cold the steps number about the active rows. The
     members that are not optimal at the start step in a work queue
     (:func:`~jaxmpc._batching.iterate`), up to ``DUAL_STEPS`` × n steps. The last
     point is accepted as it is when its residuals meet the tolerances (iterative
