@@ -70,6 +70,19 @@ def test_mpc_with_the_terminal_cost_stabilises_the_unstable_cstr_under_bounds():
     B_xi = np.vstack([Gamma, np.eye(1)])
     P = scipy.linalg.solve_discrete_are(A_xi, B_xi, scipy.linalg.block_diag(w_e * Cr.T @ Cr, np.zeros((1, 1))),
                                         w_du * np.eye(1))
+    # One cvxpy problem, its data as parameters (x̂, L e_f, r, the target, u(k−1)), solved each step.
+    x_hat_p, Le_p, r_p, s_p, u_prev_p = (cp.Parameter(k) for k in (2, 2, 1, 3, 1))
+    U = cp.Variable(q)
+    cost, state = 0, x_hat_p
+    for j in range(p):
+        state = Phi @ state + Gamma[:, 0] * U[min(j, q - 1)] + Le_p
+        if j < p - 1:
+            cost += w_e * cp.sum_squares(Cr @ state - r_p)
+    moves = cp.hstack([U[0] - u_prev_p[0], U[1:] - U[:-1]])
+    w, V = np.linalg.eigh(P)  # the terminal cost as ‖F v‖² with Fᵀ F = P, which keeps the problem DPP
+    F = np.sqrt(np.clip(w, 0.0, None))[:, None] * V.T
+    cost += w_du * cp.sum_squares(moves) + cp.sum_squares(F @ cp.hstack([state - s_p[:2], U[q - 1] - s_p[2]]))
+    problem = cp.Problem(cp.Minimize(cost), [cp.abs(U) <= u_max, cp.abs(moves) <= du_max])
     x, x_hat, e_f, u_prev, us = np.zeros(2), np.zeros(2), np.zeros(1), np.zeros(1), []
     for k in range(steps):
         e = C @ x - C @ x_hat
@@ -77,15 +90,8 @@ def test_mpc_with_the_terminal_cost_stabilises_the_unstable_cstr_under_bounds():
         r = setpoints[k]
         s = np.linalg.solve(np.block([[np.eye(2) - Phi, -Gamma], [Cr, np.zeros((1, 1))]]),
                             np.concatenate([L @ e_f, r]))
-        U = cp.Variable(q)
-        cost, state = 0, x_hat
-        for j in range(p):
-            state = Phi @ state + Gamma[:, 0] * U[min(j, q - 1)] + L @ e_f
-            if j < p - 1:
-                cost += w_e * cp.sum_squares(Cr @ state - r)
-        moves = cp.hstack([U[0] - u_prev[0], U[1:] - U[:-1]])
-        cost += w_du * cp.sum_squares(moves) + cp.quad_form(cp.hstack([state - s[:2], U[q - 1] - s[2]]), P)
-        cp.Problem(cp.Minimize(cost), [cp.abs(U) <= u_max, cp.abs(moves) <= du_max]).solve(solver=cp.CLARABEL)
+        x_hat_p.value, Le_p.value, r_p.value, s_p.value, u_prev_p.value = x_hat, L @ e_f, r, s, u_prev
+        problem.solve(solver=cp.CLARABEL)
         u = np.array([U.value[0]])
         us.append(u)
         x_hat, x, u_prev = Phi @ x_hat + Gamma @ u + L @ e, Phi @ x + Gamma @ u, u
