@@ -38,3 +38,22 @@ def time_loop(fn, items, repeats=3):
             fn(*x)
         per_item.append((time.perf_counter() - t0) / len(items))
     return float(np.median(per_item))
+
+
+def paired_ratios(peer, fn, args, items, repeats=9, pause=0.2):
+    """Ratios of a peer's time to a jitted ``fn``'s, one pair per repeat, taken in turn.
+
+    Each pair: a pause, ``peer()`` (its seconds per item, e.g. a Python loop over DAQP),
+    then ``fn(*args)`` timed over ``items`` items. Both halves of a ratio see the same phase
+    of the machine's load, which drifts by tens of per cent within minutes; the pause lets
+    XLA's CPU threads, which spin for a while after a batched run, settle before the
+    peer's loop is timed. ``fn`` must be compiled already.
+    """
+    ratios = []
+    for _ in range(repeats):
+        time.sleep(pause)
+        peer_s = peer()
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        ratios.append(peer_s / ((time.perf_counter() - t0) / items))
+    return ratios

@@ -11,7 +11,8 @@ unconstrained closed-form law (eq. 187) in the same loop gives the floor, and th
 default soft-output controller is timed too; the three jaxmpc loops run in turn,
 ``REPEATS`` times each, so that their ratios compare runs under the same machine load.
 Printed: median time per run-step, ratios, compile time apart, and the mean
-closed-loop cost of each.
+closed-loop cost of each; then DAQP's loop against the hard-output loop in ``PAIRS``
+pairs timed in turn (the median and range of their ratios).
 """
 
 import argparse
@@ -27,10 +28,11 @@ import jaxmpc as jm  # noqa: E402
 from jaxmpc import controllers, simulate  # noqa: E402
 from jaxmpc.plants import quadruple_tank  # noqa: E402
 from _python_loops import DU_B, P, Q, U_B, Y_B, python_loop  # noqa: E402
-from _util import time_interleaved  # noqa: E402
+from _util import paired_ratios, time_interleaved  # noqa: E402
 
 NOISE = jm.Noise(0.01 * np.eye(4), 1e-3 * np.eye(2))
 REPEATS = 5  # timed runs of each jaxmpc loop, taken in turn (medians)
+PAIRS = 5  # DAQP loop / hard-output loop pairs timed in turn
 
 
 def scenario(runs, steps, seed=0):
@@ -104,6 +106,10 @@ def main():
     print(f"{'loop':<24}{'us/run-step':>13}{'DAQP / this':>13}{'OSQP / this':>13}{'mean cost':>12}")
     for label, t, c, note in rows:
         print(f"{label:<24}{t * 1e6:>13.2f}{daqp_t / t:>12.1f}x{osqp_t / t:>12.1f}x{c:>12.5f}  {note}")
+    ratios = paired_ratios(lambda: python_loop(params, setpoints, w, v, "daqp", repeats=1)[0], fns[0],
+                           (setpoints, w, v), n, repeats=PAIRS)
+    print(f"DAQP loop / jaxmpc hard outputs, paired in turn ({PAIRS} pairs): median {np.median(ratios):.1f}x "
+          f"(range {min(ratios):.1f}-{max(ratios):.1f})")
     print(f"hard-output step / unconstrained step: {rows[0][1] / rows[1][1]:.0f}x; "
           f"cost gap jaxmpc (hard) vs DAQP: {abs(rows[0][2] - peers[0][2]) / peers[0][2]:.1e}, "
           f"vs OSQP: {abs(rows[0][2] - peers[1][2]) / peers[1][2]:.1e} relative")

@@ -33,7 +33,9 @@ against OSQP set up once per plant (its set-up not timed, warm start on).
 32 to 200 rows), cold and from the previous working set, with one set-up shared by the
 batch and with a set-up per QP (``solve_qp`` on each QP's own copy of H and A, as
 DAQP's loop factors H at every call), on one core and split across the cores.
-Compile time is reported apart.
+Compile time is reported apart. After the table, the goals' ratios again: DAQP's loop
+against the cold batch, the warm-started batch and the previous-working-set batch, in
+``PAIRS`` pairs timed in turn (the median and range of their ratios).
 """
 
 import argparse
@@ -54,7 +56,9 @@ from jaxmpc import _split  # noqa: E402
 from jaxmpc.plants import quadruple_tank_family  # noqa: E402
 from _flops import count_flops  # noqa: E402
 from _mpc_problems import closed_loop_qps  # noqa: E402
-from _util import time_compiled  # noqa: E402
+from _util import paired_ratios, time_compiled  # noqa: E402
+
+PAIRS = 9  # DAQP loop / batch pairs timed in turn for the goals' ratios
 
 
 def osqp_loop(H, A, F, L, U, eps, polish=False, repeats=3):
@@ -327,10 +331,11 @@ def main():
     osqp = daqp_rows(H, A, F, L, U, gap_of, first) + osqp_rows(H, A, F, L, U, gap_of)
     plants = many_plants(args.plants, args.steps) if args.plants else None
     setup = jm.qp_setup(H, A, L[0], U[0])
-    rows = []
+    rows, solves = [], []
     for label, options in [("jaxmpc auto (default)", {}), ("jaxmpc ipm", dict(method="ipm")),
                            ("jaxmpc admm", dict(method="admm"))]:
         solve = jax.jit(jax.vmap(lambda f, lo, up: jm.qp_solve(setup, f, lo, up, **options)))
+        solves.append(solve)
         compile_s, run_s = time_compiled(solve, F, L, U, repeats=3)
         sol = solve(F, L, U)
         rows.append((label, run_s / batch, gap_of(np.asarray(sol.x)),
@@ -390,6 +395,16 @@ def main():
     print(f"{'solver':<26}{'QPs/s':>10}{'us/QP':>9}{'vs jaxmpc':>11}{'max obj gap':>13}")
     for name, per, gap, note in rows:
         print(f"{name:<26}{1 / per:>10.0f}{per * 1e6:>9.1f}{per / base:>10.2f}x{gap:>13.1e}  {note}")
+    # The goals' ratios again, DAQP's loop and the batch timed in turn, pair by pair.
+    daqp_pass = lambda starts: lambda: daqp_loop(H, A, F, L, U, starts, repeats=1)[0]  # noqa: E731
+    pairs = [("auto, cold", daqp_pass(None), solves[0], (F, L, U)),
+             ("auto, warm start (x0, y0)", daqp_pass(first), warm, (F, L, U, X0, Y0)),
+             ("previous working set", daqp_pass(first), carried, (F, L, U, W))]
+    print(f"DAQP's loop (cold, or warm against the warm starts) / jaxmpc, paired in turn "
+          f"({PAIRS} pairs: median, range):")
+    for label, peer, fn, fn_args in pairs:
+        ratios = paired_ratios(peer, fn, fn_args, batch, repeats=PAIRS)
+        print(f"  {label:<28}{np.median(ratios):6.2f}x  ({min(ratios):.2f}-{max(ratios):.2f})")
 
 
 if __name__ == "__main__":
