@@ -382,26 +382,33 @@ def test_dual_active_set_measures_the_rows_at_tolerances_near_rounding():
 def test_warm_active_set_from_good_and_bad_starts():
     """Warm starts from the previous solutions finish at the start of the dual
     active-set phase (zero steps); garbage starts (more guessed rows than variables)
-    start cold and take steps. Every member matches Clarabel and the cold solve of its
-    (strictly convex) problem."""
+    start cold and take steps. In the same batch a zero start and a start inside every
+    bound (no row to guess) take the cold solve's steps to its solution. Every member
+    matches Clarabel and the cold solve of its (strictly convex) problem."""
     rng = np.random.default_rng(11)
     problems = [random_qp(rng, 10, 30) for _ in range(8)]
-    H, f, A, lower, upper = (np.stack(p) for p in zip(*problems))
+    H, f, A, lower, upper = (np.stack(p + p[:2]) for p in zip(*problems))  # members 8, 9: problems 0, 1 again
     solve = jax.jit(jax.vmap(qp.solve_qp))  # zero starts are the cold solve: one compile
     cold_start = (np.zeros(f.shape), np.zeros(lower.shape))
     first = solve(H, f, A, lower, upper, *cold_start)
-    f2 = f + 1e-3 * rng.normal(size=f.shape)
+    f2 = f[:8] + 1e-3 * rng.normal(size=(8, 10))
+    f2 = np.concatenate([f2, f2[:2]])
     x0, y0 = np.array(first.x), np.array(first.y)
-    x0[1::2], y0[1::2] = 5.0 * rng.normal(size=x0[1::2].shape), rng.normal(size=y0[1::2].shape)
+    x0[1:8:2], y0[1:8:2] = 5.0 * rng.normal(size=(4, 10)), rng.normal(size=(4, 30))
+    x0[8], y0[8] = 0.0, 0.0
+    x0[9], y0[9] = 1e-9, 0.0
     warm = solve(H, f2, A, lower, upper, x0, y0)
     assert np.all(np.asarray(warm.status) == jm.Status.SOLVED)
-    assert np.sum(np.asarray(warm.iterations)[::2] == 0) >= 3
-    assert np.all(np.asarray(warm.iterations)[1::2] > 0)
-    for i in range(8):
+    assert np.sum(np.asarray(warm.iterations)[:8:2] == 0) >= 3
+    assert np.all(np.asarray(warm.iterations)[1:8:2] > 0)
+    for i in range(10):
         x = np.asarray(warm.x[i])
         ref = clarabel(H[i], f2[i], A[i], lower[i], upper[i])
         assert abs(0.5 * x @ H[i] @ x + f2[i] @ x - ref) <= 1e-6 * max(1.0, abs(ref)), i
-    np.testing.assert_allclose(warm.x, solve(H, f2, A, lower, upper, *cold_start).x, rtol=1e-6, atol=1e-7)
+    cold = solve(H, f2, A, lower, upper, *cold_start)
+    np.testing.assert_allclose(warm.x, cold.x, rtol=1e-6, atol=1e-7)
+    np.testing.assert_array_equal(np.asarray(warm.iterations)[8:], np.asarray(cold.iterations)[8:])
+    assert np.all(np.asarray(cold.iterations)[8:] > 0)
 
 
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])

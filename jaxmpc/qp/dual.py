@@ -219,15 +219,14 @@ def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
     return jax.tree_util.tree_map(lambda a, b: jnp.where(moved, a, b), chosen, d)
 
 
-def _guessed_working_set(s: QPSetup, q: _DualData, xs, ys) -> QPWorkingSet:
-    """Return the working set guessed at the warm start (x̃0, ỹ0).
+def _guessed_slots(s: QPSetup, q: _DualData, xs, ys):
+    """Return the slots (rows, sides) of the working set guessed at the warm start (x̃0, ỹ0).
 
-    Rows with a multiplier, or if none, rows on whose bound A x̃0 lies; empty if they are
-    more than n. G⁻¹ is computed afresh.
+    Rows with a multiplier, or if none, rows on whose bound A x̃0 lies, in the first
+    slots; no row if they are more than n.
     """
     n = s.A.shape[1]
-    dtype = s.H.dtype
-    eps = jnp.finfo(dtype).eps
+    eps = jnp.finfo(s.H.dtype).eps
     Ax = s.A @ xs
     near = jnp.sqrt(eps) * (1.0 + jnp.abs(Ax))
     side = jnp.where(ys != 0, jnp.sign(ys),
@@ -236,9 +235,17 @@ def _guessed_working_set(s: QPSetup, q: _DualData, xs, ys) -> QPWorkingSet:
     count = jnp.sum(side != 0)
     slot_row = jnp.nonzero(side != 0, size=n, fill_value=0)[0].astype(jnp.int32)
     slot_side = jnp.where((jnp.arange(n) < count) & (count <= n), rows(side, slot_row), 0.0)
-    N = slot_side[:, None] * rows(s.A, slot_row)
-    NH = slot_side[:, None] * rows(q.AH, slot_row)
-    G = mm(N, NH.T) + jnp.diag((slot_side == 0).astype(dtype))
+    return slot_row, slot_side
+
+
+def _factored(A, AH, slot_row, slot_side) -> QPWorkingSet:
+    """Return the working set of the given slots with G⁻¹ computed afresh.
+
+    G = N H⁻¹ Nᵀ from the scaled A and A H⁻¹, with ones on the diagonal of the empty slots.
+    """
+    N = slot_side[:, None] * rows(A, slot_row)
+    NH = slot_side[:, None] * rows(AH, slot_row)
+    G = mm(N, NH.T) + jnp.diag((slot_side == 0).astype(slot_side.dtype))
     return QPWorkingSet(slot_row, slot_side, spd_inverse(G))
 
 
@@ -345,8 +352,8 @@ def dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_ab
     the Schur complement when one leaves), so a step costs a few n×n mat-vecs. Every
     iterate is dual feasible and the first primal-feasible one is optimal. The start is
     ``working`` (a :class:`QPWorkingSet` of an earlier solve) or the working set
-    guessed from (x0, y0) (:func:`_guessed_working_set`; the empty one where both are
-    zero, the cold start). A start with the right active set is optimal in zero steps;
+    guessed from (x0, y0) (:func:`_guessed_slots`; the empty one where both are
+    zero or the guess holds no row, the cold start). A start with the right active set is optimal in zero steps;
     from cold the steps number about the active rows. The
     members that are not optimal at the start step in a work queue
     (:func:`~jaxmpc._batching.iterate`), up to ``DUAL_STEPS`` × n steps. The last
@@ -368,10 +375,13 @@ def dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_ab
     accuracy = dict(eps_abs=eps_abs, eps_rel=eps_rel)
     if working is None:
         finite_in &= jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(y0))
-        # A zero start holds nothing to guess from: such a member starts from the empty
-        # working set (the cold start), and only the others form and factor a guess.
+        # A zero start holds nothing to guess from, and a guess may hold no row: such a
+        # member starts from the empty working set (the cold start). Only the others
+        # guess, and only guesses with rows form and factor their G.
+        empty = empty_working_set(n, dtype)
         cold = ~(jnp.any(x0 != 0) | jnp.any(y0 != 0))
-        working = unless(cold, _guessed_working_set, empty_working_set(n, dtype), s, q, xs, ys)
+        slot_row, slot_side = unless(cold, _guessed_slots, (empty.row, empty.side), s, q, xs, ys)
+        working = unless(~jnp.any(slot_side != 0), _factored, empty, s.A, s.AH, slot_row, slot_side)
     d = _dual_start(s, q, fs, working, finite_in & (s.H_inv[0, 0] > 0), **accuracy)
     limit = DUAL_STEPS * n if max_steps is None else max_steps
     d = iterate(partial(_dual_running, limit=limit), partial(_dual_step, **accuracy), d, q)
