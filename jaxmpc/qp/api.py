@@ -179,13 +179,14 @@ def qp_solve(setup: QPSetup, f, lower, upper, x0=None, y0=None, *, method="auto"
     (an eager call, or a closed loop whose design is a constant of the traced program)
     and H is positive definite, else ``"ipm"``; an eager call that the dual method
     leaves unsolved is solved again by ``"ipm"``. All use (x0, y0), the active-set
-    methods to guess the active set (both zero or not given: the cold start from the
-    empty working set, the unconstrained minimum, with no guess to factor). ``max_iter``
-    defaults to 50 (ipm), 4n dual steps (dual) or 4,000 (admm); ``check_every``,
-    ``adaptive_rho`` and ``polish`` tune ADMM. Tolerances default to 1e-7 (float64) and
-    1e-4 (float32), absolute and relative, on the ∞-norm residuals of OSQP §3.4. Differentiable (implicitly, as
-    :func:`solve_qp`) in f, lower, upper and the set-up, whose H and A carry the
-    gradient back to what built them (e.g. MPC weights through the Hessian).
+    methods to guess the active set (both zero or not given, or a guess with no row: the
+    cold start from the empty working set, the unconstrained minimum, with nothing to
+    factor). ``max_iter`` defaults to 50 (ipm), 4n dual steps (dual) or 4,000 (admm);
+    ``check_every``, ``adaptive_rho`` and ``polish`` tune ADMM. Tolerances default to
+    1e-7 (float64) and 1e-4 (float32), absolute and relative, on the ∞-norm residuals of
+    OSQP §3.4. Differentiable (implicitly, as :func:`solve_qp`) in f, lower, upper and
+    the set-up, whose H and A carry the gradient back to what built them (e.g. MPC
+    weights through the Hessian).
 
     Parameters
     ----------
