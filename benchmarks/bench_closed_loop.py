@@ -8,14 +8,18 @@ user would write: DAQP (dual active set in C) warm-started from the previous
 multipliers, and one OSQP set-up with its vectors updated each step, warm start (eps 1e-6).
 jaxmpc runs all runs at once as ``vmap`` of one ``lax.scan`` (float64), and the
 unconstrained closed-form law (eq. 187) in the same loop gives the floor, and the
-default soft-output controller is timed too; the three jaxmpc loops run in turn,
-``REPEATS`` times each, so that their ratios compare runs under the same machine load.
-Printed: median time per run-step, ratios, compile time apart, and the mean
-closed-loop cost of each; then DAQP's loop against the hard-output loop in ``PAIRS``
-pairs timed in turn (the median and range of their ratios).
+default soft-output controller is timed too. Each is compiled by ``jax.jit``; the hard
+and unconstrained loops also by ``jaxmpc.jit`` with ``split_batch``, as ``run_study``
+compiles a study's chunks: the runs split into one part per core, run at once. The
+jaxmpc loops run in turn, ``REPEATS`` times each, so that their ratios compare runs
+under the same machine load. Printed: median time per run-step, ratios, compile time
+apart, and the mean closed-loop cost of each; then DAQP's loop against each hard-output
+loop in ``PAIRS`` pairs timed in turn (the median and range of their ratios), and the
+hard step over the unconstrained one under each compilation.
 """
 
 import argparse
+import functools
 
 import jax
 
@@ -89,10 +93,13 @@ def main():
         peers.append((f"{solver.upper()} Python loop", per, cost(Y, U, setpoints), f"{note}, {statuses}"))
     rows = []
     n = args.runs * args.steps
-    loops = [("jaxmpc hard outputs", controllers.mpc_step, params, params),
-             ("jaxmpc unconstrained", controllers.mpc_unconstrained_step, (params, gains), params),
-             ("jaxmpc soft outputs", controllers.mpc_step, soft_params, soft_params)]
-    fns = [batched(step, ctrl, init) for _, step, ctrl, init in loops]
+    split = functools.partial(jm.jit, split_batch=True)  # run_study's compilation of a chunk
+    loops = [("jaxmpc hard outputs", controllers.mpc_step, params, params, jax.jit),
+             ("jaxmpc unconstrained", controllers.mpc_unconstrained_step, (params, gains), params, jax.jit),
+             ("jaxmpc soft outputs", controllers.mpc_step, soft_params, soft_params, jax.jit),
+             ("hard, split by core", controllers.mpc_step, params, params, split),
+             ("unconstrained, split", controllers.mpc_unconstrained_step, (params, gains), params, split)]
+    fns = [batched(step, ctrl, init, jit) for _, step, ctrl, init, jit in loops]
     times = time_interleaved(fns, setpoints, w, v, repeats=REPEATS)
     for (label, *_), fn, (compile_s, run_s) in zip(loops, fns, times):
         traj = fn(setpoints, w, v)
@@ -106,11 +113,13 @@ def main():
     print(f"{'loop':<24}{'us/run-step':>13}{'DAQP / this':>13}{'OSQP / this':>13}{'mean cost':>12}")
     for label, t, c, note in rows:
         print(f"{label:<24}{t * 1e6:>13.2f}{daqp_t / t:>12.1f}x{osqp_t / t:>12.1f}x{c:>12.5f}  {note}")
-    ratios = paired_ratios(lambda: python_loop(params, setpoints, w, v, "daqp", repeats=1)[0], fns[0],
-                           (setpoints, w, v), n, repeats=PAIRS)
-    print(f"DAQP loop / jaxmpc hard outputs, paired in turn ({PAIRS} pairs): median {np.median(ratios):.1f}x "
-          f"(range {min(ratios):.1f}-{max(ratios):.1f})")
-    print(f"hard-output step / unconstrained step: {rows[0][1] / rows[1][1]:.0f}x; "
+    daqp_pass = lambda: python_loop(params, setpoints, w, v, "daqp", repeats=1)[0]  # noqa: E731
+    for label, fn in (("jaxmpc hard outputs", fns[0]), ("hard, split by core", fns[3])):
+        ratios = paired_ratios(daqp_pass, fn, (setpoints, w, v), n, repeats=PAIRS)
+        print(f"DAQP loop / {label}, paired in turn ({PAIRS} pairs): median {np.median(ratios):.1f}x "
+              f"(range {min(ratios):.1f}-{max(ratios):.1f})")
+    print(f"hard-output step / unconstrained step: {rows[0][1] / rows[1][1]:.1f}x (jax.jit), "
+          f"{rows[3][1] / rows[4][1]:.1f}x (split by core); "
           f"cost gap jaxmpc (hard) vs DAQP: {abs(rows[0][2] - peers[0][2]) / peers[0][2]:.1e}, "
           f"vs OSQP: {abs(rows[0][2] - peers[1][2]) / peers[1][2]:.1e} relative")
 
