@@ -10,7 +10,9 @@ jaxmpc runs all runs at once as ``vmap`` of one ``lax.scan`` (float64), and the
 unconstrained closed-form law (eq. 187) in the same loop gives the floor, and the
 default soft-output controller is timed too. Each is compiled by ``jax.jit``; the hard
 and unconstrained loops also by ``jaxmpc.jit`` with ``split_batch``, as ``run_study``
-compiles a study's chunks: the runs split into one part per core, run at once. The
+compiles a study's chunks: the runs split into one part per core, run at once. "No bound
+active" is the split hard loop with every bound 100 times wider: it forms and solves
+its QPs but never takes a dual step, so it times the QP step's fixed path. The
 jaxmpc loops run in turn, ``REPEATS`` times each, so that their ratios compare runs
 under the same machine load. Printed: median time per run-step, ratios, compile time
 apart, and the mean closed-loop cost of each; then DAQP's loop against each hard-output
@@ -55,10 +57,11 @@ def cost(y, u, r):
     return np.mean(np.sum((y - r) ** 2, axis=(-1, -2)) + 0.1 * np.sum(np.diff(u, axis=-2) ** 2, axis=(-1, -2)))
 
 
-def design(soft):
-    """The benchmark's MPC, with hard or soft output bounds."""
+def design(soft, widen=1.0):
+    """The benchmark's MPC, with hard or soft output bounds, all bounds ``widen`` times as wide."""
+    u_b, du_b, y_b = ((widen * low, widen * high) for low, high in (U_B, DU_B, Y_B))
     return controllers.mpc_design(quadruple_tank(), NOISE, P, Q, np.eye(2), 0.1 * np.eye(2), np.eye(2), 0.9,
-                                  U_B, DU_B, Y_B, soft_outputs=soft)
+                                  u_b, du_b, y_b, soft_outputs=soft)
 
 
 def batched(step, ctrl_params, init_params, jit=jax.jit):
@@ -83,6 +86,7 @@ def main():
     args = parser.parse_args()
     setpoints, w, v = scenario(args.runs, args.steps)
     params, soft_params = design(False), design(True)
+    wide = design(False, widen=100.0)  # the QPs of the hard loop's fixed path alone: no dual step
     gains = controllers.mpc_unconstrained_gains(params)
 
     # The Python loops first: XLA's CPU threads keep spinning for a while after a batched
@@ -98,7 +102,8 @@ def main():
              ("jaxmpc unconstrained", controllers.mpc_unconstrained_step, (params, gains), params, jax.jit),
              ("jaxmpc soft outputs", controllers.mpc_step, soft_params, soft_params, jax.jit),
              ("hard, split by core", controllers.mpc_step, params, params, split),
-             ("unconstrained, split", controllers.mpc_unconstrained_step, (params, gains), params, split)]
+             ("unconstrained, split", controllers.mpc_unconstrained_step, (params, gains), params, split),
+             ("hard, no bound active", controllers.mpc_step, wide, wide, split)]
     fns = [batched(step, ctrl, init, jit) for _, step, ctrl, init, jit in loops]
     times = time_interleaved(fns, setpoints, w, v, repeats=REPEATS)
     for (label, *_), fn, (compile_s, run_s) in zip(loops, fns, times):
