@@ -16,8 +16,9 @@ its QPs but never takes a dual step, so it times the QP step's fixed path. The
 jaxmpc loops run in turn, ``REPEATS`` times each, so that their ratios compare runs
 under the same machine load. Printed: median time per run-step, ratios, compile time
 apart, and the mean closed-loop cost of each; then DAQP's loop against each hard-output
-loop in ``PAIRS`` pairs timed in turn (the median and range of their ratios), and the
-hard step over the unconstrained one under each compilation.
+loop in ``PAIRS`` pairs timed in turn (the median and range of their ratios), the hard
+loop's dual steps per QP, and the hard step over the unconstrained one under each
+compilation.
 """
 
 import argparse
@@ -108,6 +109,8 @@ def main():
     times = time_interleaved(fns, setpoints, w, v, repeats=REPEATS)
     for (label, *_), fn, (compile_s, run_s) in zip(loops, fns, times):
         traj = fn(setpoints, w, v)
+        if fn is fns[0]:
+            steps = np.asarray(traj.info.qp_iterations)  # the hard loop's dual steps per QP
         fallbacks = int(np.sum(np.asarray(traj.info.fallback)))
         rows.append((label, run_s / n, cost(np.asarray(traj.y), np.asarray(traj.u), setpoints),
                      f"compile {compile_s:.1f} s, fallbacks {fallbacks}"))
@@ -123,6 +126,8 @@ def main():
         ratios = paired_ratios(daqp_pass, fn, (setpoints, w, v), n, repeats=PAIRS)
         print(f"DAQP loop / {label}, paired in turn ({PAIRS} pairs): median {np.median(ratios):.1f}x "
               f"(range {min(ratios):.1f}-{max(ratios):.1f})")
+    print(f"dual steps per QP of the hard loop: none in {np.mean(steps == 0):.0%}, mean {steps.mean():.2f}, "
+          f"largest {steps.max()}")
     print(f"hard-output step / unconstrained step: {rows[0][1] / rows[1][1]:.1f}x (jax.jit), "
           f"{rows[3][1] / rows[4][1]:.1f}x (split by core); "
           f"cost gap jaxmpc (hard) vs DAQP: {abs(rows[0][2] - peers[0][2]) / peers[0][2]:.1e}, "
