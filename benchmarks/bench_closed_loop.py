@@ -1,6 +1,6 @@
 """Constrained MPC closed loop: DAQP and OSQP in a Python loop against the jaxmpc batched loop.
 
-    python benchmarks/bench_closed_loop.py [--runs 100] [--steps 100]
+    python benchmarks/bench_closed_loop.py [--runs 100] [--steps 100] [--peer-runs K]
 
 Quadruple tank, n = 4, m = 2, r = 2, p = 20, q = 5, bounds on u, Δu and y, Kalman
 predictor, process and measurement noise, setpoint changes. The Python loops are what a
@@ -12,13 +12,15 @@ default soft-output controller is timed too. Each is compiled by ``jax.jit``; th
 and unconstrained loops also by ``jaxmpc.jit`` with ``split_batch``, as ``run_study``
 compiles a study's chunks: the runs split into one part per core, run at once. "No bound
 active" is the split hard loop with every bound 100 times wider: it forms and solves
-its QPs but never takes a dual step, so it times the QP step's fixed path. The
-jaxmpc loops run in turn, ``REPEATS`` times each, so that their ratios compare runs
-under the same machine load. Printed: median time per run-step, ratios, compile time
-apart, and the mean closed-loop cost of each; then DAQP's loop against each hard-output
-loop in ``PAIRS`` pairs timed in turn (the median and range of their ratios), the hard
-loop's dual steps per QP, and the hard step over the unconstrained one under each
-compilation.
+its QPs but never takes a dual step, so it times the QP step's fixed path. The jaxmpc
+loops run in turn, ``REPEATS`` times each, so that their ratios compare runs under the
+same machine load. ``--peer-runs K`` runs the Python loops over the first K runs alone:
+their time per run-step does not depend on the batch, which may then be as large as a
+study's chunk (10,000 runs of 100 steps). Printed: median time per run-step, ratios,
+compile time apart, and the mean closed-loop cost of each (over the Python loops'
+runs); then DAQP's loop against each hard-output loop in ``PAIRS`` pairs timed in turn
+(the median and range of their ratios), the hard loop's dual steps per QP, and the hard
+step over the unconstrained one under each compilation.
 """
 
 import argparse
@@ -84,8 +86,12 @@ def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--runs", type=int, default=100)
     parser.add_argument("--steps", type=int, default=100)
+    parser.add_argument("--peer-runs", type=int, default=None,
+                        help="run the Python loops over the first K runs alone (default: all)")
     args = parser.parse_args()
     setpoints, w, v = scenario(args.runs, args.steps)
+    peer_runs = min(args.peer_runs or args.runs, args.runs)
+    peer_args = (setpoints[:peer_runs], w[:peer_runs], v[:peer_runs])
     params, soft_params = design(False), design(True)
     wide = design(False, widen=100.0)  # the QPs of the hard loop's fixed path alone: no dual step
     gains = controllers.mpc_unconstrained_gains(params)
@@ -94,8 +100,8 @@ def main():
     # run and slow a loop timed right after it.
     peers = []
     for solver, note in (("daqp", "warm start (multipliers)"), ("osqp", "eps 1e-6, warm start")):
-        per, Y, U, statuses = python_loop(params, setpoints, w, v, solver)
-        peers.append((f"{solver.upper()} Python loop", per, cost(Y, U, setpoints), f"{note}, {statuses}"))
+        per, Y, U, statuses = python_loop(params, *peer_args, solver)
+        peers.append((f"{solver.upper()} Python loop", per, cost(Y, U, peer_args[0]), f"{note}, {statuses}"))
     rows = []
     n = args.runs * args.steps
     split = functools.partial(jm.jit, split_batch=True)  # run_study's compilation of a chunk
@@ -112,16 +118,17 @@ def main():
         if fn is fns[0]:
             steps = np.asarray(traj.info.qp_iterations)  # the hard loop's dual steps per QP
         fallbacks = int(np.sum(np.asarray(traj.info.fallback)))
-        rows.append((label, run_s / n, cost(np.asarray(traj.y), np.asarray(traj.u), setpoints),
+        rows.append((label, run_s / n, cost(*(np.asarray(a)[:peer_runs] for a in (traj.y, traj.u, setpoints))),
                      f"compile {compile_s:.1f} s, fallbacks {fallbacks}"))
     rows += peers
     daqp_t, osqp_t = peers[0][1], peers[1][1]
     print("DAQP, OSQP and 'hard outputs' solve the same QPs; 'soft outputs' (the jaxmpc default) adds a slack")
-    print(f"{args.runs} runs x {args.steps} steps, float64")
+    print(f"{args.runs} runs x {args.steps} steps, float64; the Python loops and the mean costs over the first "
+          f"{peer_runs} runs")
     print(f"{'loop':<24}{'us/run-step':>13}{'DAQP / this':>13}{'OSQP / this':>13}{'mean cost':>12}")
     for label, t, c, note in rows:
         print(f"{label:<24}{t * 1e6:>13.2f}{daqp_t / t:>12.1f}x{osqp_t / t:>12.1f}x{c:>12.5f}  {note}")
-    daqp_pass = lambda: python_loop(params, setpoints, w, v, "daqp", repeats=1)[0]  # noqa: E731
+    daqp_pass = lambda: python_loop(params, *peer_args, "daqp", repeats=1)[0]  # noqa: E731
     for label, fn in (("jaxmpc hard outputs", fns[0]), ("hard, split by core", fns[3])):
         ratios = paired_ratios(daqp_pass, fn, (setpoints, w, v), n, repeats=PAIRS)
         print(f"DAQP loop / {label}, paired in turn ({PAIRS} pairs): median {np.median(ratios):.1f}x "
