@@ -174,7 +174,8 @@ def million_mpc(runs=1_000_000, steps=100, small=2_000):
     res, summary = demo_study(runs, **options)
     wall = time.perf_counter() - t0
     mpc = res.metrics["MPC"]
-    print(f"{runs:,} runs x {steps} steps, LQG and MPC, chunks of {study.CHUNK_RUN_STEPS // steps:,} runs: "
+    chunk = study.chunk_runs(runs, steps, jax.devices())
+    print(f"{runs:,} runs x {steps} steps, LQG and MPC, chunks of {chunk:,} runs: "
           f"{wall:.1f} s with compile (LQG {res.seconds[LQG_NAME]:.1f} s, MPC {res.seconds['MPC']:.1f} s, "
           f"{res.seconds['MPC'] / (runs * steps) * 1e6:.2f} us/run-step), peak memory {peak_gb():.2f} GB, "
           f"MPC mean cost {float(np.mean(mpc.cost)):.4f}")

@@ -31,6 +31,7 @@ import time
 import jax
 import numpy as np
 
+from . import _split
 from ._checks import renamed_keywords
 from ._compile import jit
 from ._linalg import rows
@@ -45,8 +46,9 @@ from .study_inputs import (COMBINE, StudyInputs, StudyShape, evaluation_weights,
                            run_indices, study_runs)
 from .summary import DIVERGED_ERROR, USABLE, Summary, diverged_runs, summarize  # noqa: F401  (jm.study's names)
 
-__all__ = ["Actuator", "CHUNK_RUN_STEPS", "Controller", "QUICK_RUN_STEPS", "StudyResults", "Summary", "design_status",
-           "diverged_runs", "lqg_controller", "mpc_controller", "run_study", "saturated", "summarize"]
+__all__ = ["Actuator", "CHUNK_RUNS_PER_CORE", "CHUNK_RUN_STEPS", "Controller", "QUICK_RUN_STEPS", "StudyResults",
+           "Summary", "chunk_runs", "design_status", "diverged_runs", "lqg_controller", "mpc_controller", "run_study",
+           "saturated", "summarize"]
 
 
 def _run_chunk(flat, params, inputs: StudyInputs, *, step, init, shape: StudyShape, tunings, trajectories,
@@ -106,8 +108,29 @@ QUICK_RUN_STEPS = 50_000
 # given a chunk_size: a chunk's working memory (its runs' trajectories, noise and solver
 # state inside the scan) then stays bounded however many runs the study has.
 CHUNK_RUN_STEPS = 1_000_000
+# On CPU a chunk also holds at most this many runs a core (a part of the split, or a
+# device's share): each operation of a larger part streams its runs' solver state from
+# memory, where a part of this size stays near the core's caches (benchmarks/RESULTS.md).
+CHUNK_RUNS_PER_CORE = 1_000
 _CHUNK_STATIC = ("step", "init", "shape", "tunings", "trajectories", "mesh", "preview", "measured")
 _chunk_jits = {level: jit(_run_chunk, level=level, static_argnames=_CHUNK_STATIC, split_batch=(0,)) for level in (0, 1)}
+
+
+def chunk_runs(total: int, steps: int, devices) -> int:
+    """Return the runs in each of a study's chunks when no ``chunk_size`` is given.
+
+    At most ``CHUNK_RUN_STEPS`` run-steps, and on CPU at most ``CHUNK_RUNS_PER_CORE`` runs
+    a core (the cores that the split uses on one device, or the devices); the chunks are
+    then made equal, a multiple of the devices, so that the last one pads as few runs as
+    it can.
+    """
+    devices = list(devices)
+    cap = max(1, CHUNK_RUN_STEPS // steps)
+    if devices[0].platform == "cpu":
+        cap = min(cap, CHUNK_RUNS_PER_CORE * (len(devices) if len(devices) > 1 else _split.cores()))
+    chunks = -(-total // cap)
+    size = -(-total // chunks)
+    return -(-size // len(devices)) * len(devices)
 
 
 def _chunk_jit(run_steps: int):
@@ -141,9 +164,10 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
     ``u_bounds``/``y_bounds`` ((low, high) per sample) and ``du_bounds`` (on the moves
     Δu, none by default) are the limits whose violations are counted; ``settle``
     (default: the last tenth) the window of the offset. ``chunk_size`` runs go through
-    one compiled call at a time (default: as many as take ``CHUNK_RUN_STEPS`` run-steps,
-    so that memory stays flat in the number of runs), with a progress bar (tqdm, if
-    installed) when there are several chunks, unless ``progress=False``. ``devices``
+    one compiled call at a time (default: :func:`chunk_runs`, at most ``CHUNK_RUN_STEPS``
+    run-steps, so that memory stays flat in the number of runs, and on CPU at most
+    ``CHUNK_RUNS_PER_CORE`` runs a core), with a progress bar (tqdm, if installed) when
+    there are several chunks, unless ``progress=False``. ``devices``
     (default ``jax.devices()``) shard the run axis of each chunk. ``trajectories=True``
     keeps every run's controlled outputs and inputs; an int k keeps those of k runs
     spread evenly over all of them (``StudyResults.trajectory_runs`` says which), enough
@@ -205,8 +229,10 @@ def run_study(controllers: dict, plants: LinearModel, noise: Noise, setpoints, *
     for name, c in controllers.items():
         total = max(c.tunings, 1) * runs
         sample = _trajectory_sample(trajectories, total)
-        size = min(chunk_size or max(1, CHUNK_RUN_STEPS // steps), total)
-        size = -(-size // len(devices)) * len(devices)
+        if chunk_size:
+            size = -(-min(chunk_size, total) // len(devices)) * len(devices)
+        else:
+            size = chunk_runs(total, steps, devices)
         chunks = -(-total // size)
         chunk_jit = _chunk_jit(total * steps)
         mesh = sharding = None

@@ -115,6 +115,25 @@ def test_chunked_and_zipped_studies_equal_the_full_product(setting, product_resu
         assert ds.cost.sel(run=i) == zipped.metrics["plain"].cost[i]
 
 
+@pytest.mark.parametrize("platform, count", [("cpu", 1), ("cpu", 4), ("gpu", 1), ("gpu", 3)])
+def test_default_chunks_are_equal_within_both_caps(platform, count, monkeypatch):
+    """chunk_runs against a brute-force search: the fewest chunks within the run-step cap
+    (and on CPU the runs-a-core cap), then the smallest equal chunk, a multiple of the
+    devices, that covers the runs."""
+    from types import SimpleNamespace
+
+    monkeypatch.setattr(study._split, "cores", lambda: 2)
+    devices = [SimpleNamespace(platform=platform)] * count
+    for total, steps in [(1, 100), (999, 100), (2_500, 100), (10_000, 100), (1_000_000, 100), (7, 10**6),
+                         (123_457, 40)]:
+        cap = max(1, study.CHUNK_RUN_STEPS // steps)
+        if platform == "cpu":
+            cap = min(cap, study.CHUNK_RUNS_PER_CORE * (count if count > 1 else 2))
+        chunks = next(c for c in range(1, total + 1) if c * cap >= total)
+        size = next(s for s in range(count, total + count + 1, count) if s * chunks >= total)
+        assert study.chunk_runs(total, steps, devices) == size, (total, steps)
+
+
 def test_chunks_sized_by_run_steps_and_sampled_trajectories(setting, product_results, monkeypatch, tmp_path):
     """Chunks of CHUNK_RUN_STEPS run-steps by default and trajectories=k give the full
     study's metrics and summary, and the trajectories of k runs spread evenly over all
