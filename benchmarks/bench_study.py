@@ -5,6 +5,7 @@ OSQP-in-a-Python-loop closed loop, and how the cost grows with p and n.
     python benchmarks/bench_study.py --million      # 1,000,000 LQG runs x 200 steps, chunked
     python benchmarks/bench_study.py --million-mpc  # the demo's study (LQG and MPC) at 1,000,000 runs
     python benchmarks/bench_study.py --multihost [--runs 2000]   # 2 processes vs 1 (jax.distributed)
+    python benchmarks/bench_study.py --chunks [--runs 10000]     # the demo's MPC study by chunk size
 
 Quadruple tank (n = 4, m = 2, r = 2), MPC p = 20, q = 5 with soft output bounds and hard
 u, Δu bounds (the main job's controller), Kalman predictor, noise, setpoint steps; and
@@ -13,6 +14,12 @@ compilation, the second is timed (compile = first − second). Peak memory is th
 high-water mark (ru_maxrss). The achieved floating-point rate counts the interior-point
 work per QP (forming and inverting the n_u × n_u system, two solves and the mat-vecs)
 over the measured iterations, against a large matrix product on this machine.
+
+``--chunks`` runs the demo's soft-output MPC study (5 % spread, 100 steps) at ``--runs``
+runs in chunks of several sizes (the default, ``study.chunk_runs``, and sizes that
+divide the runs), ``CHUNK_ROUNDS`` rounds in turn after one that compiles, and reports
+the median seconds of each and the largest difference of its run costs from the first
+size's.
 
 ``--multihost`` runs the MPC study of ``--runs`` runs in fresh processes: one process on
 one device, one process on two (forced host) devices, and two processes of one device
@@ -39,6 +46,7 @@ parser.add_argument("--float32", action="store_true")
 parser.add_argument("--million", action="store_true")
 parser.add_argument("--million-mpc", action="store_true")
 parser.add_argument("--multihost", action="store_true")
+parser.add_argument("--chunks", action="store_true")
 parser.add_argument("--runs", type=int, default=2000)
 parser.add_argument("--worker", nargs=3, metavar=("PROCESS", "PROCESSES", "PORT"), help=argparse.SUPPRESS)
 args = parser.parse_args()
@@ -163,6 +171,34 @@ def multihost():
               f"{line['gather_s'] * 1e3:>11.2f}{line['mean_cost']:>11.4f}")
 
 
+CHUNK_ROUNDS = 4
+
+
+def chunk_sizes(runs, steps, rounds=CHUNK_ROUNDS):
+    """The demo's MPC study at ``runs`` runs by chunk size, timed in rounds in turn."""
+    from jaxmpc.__main__ import DEMO_KNOBS, demo_designs, demo_setpoints
+
+    mpc = demo_designs(20)[1](DEMO_KNOBS)
+    family = plants.quadruple_tank_family(runs, 0.05, 0)
+    options = dict(seeds=np.arange(runs), combine="zip", u_bounds=CASE.u_bounds, du_bounds=CASE.du_bounds,
+                   y_bounds=CASE.y_bounds, progress=False)
+    default = study.chunk_runs(runs, steps, jax.devices())
+    sizes = [default] + [s for s in (1_000, 2_500, 5_000, 10_000) if s != default and s <= runs and runs % s == 0]
+    seconds, costs = {s: [] for s in sizes}, {}
+    for r in range(rounds + 1):  # round 0 compiles each size
+        for size in sizes:
+            res = study.run_study({"MPC": mpc}, family, CASE.noise, demo_setpoints(steps), chunk_size=size, **options)
+            if r:
+                seconds[size].append(res.seconds["MPC"])
+            costs[size] = np.asarray(res.metrics["MPC"].cost)
+    print(f"demo's MPC study, {runs:,} runs x {steps} steps, {rounds} rounds in turn (the default chunk: {default:,})")
+    print(f"{'chunk':>8}{'median s':>10}{'us/run-step':>13}{'cost diff':>11}  rounds")
+    for size in sizes:
+        med = float(np.median(seconds[size]))
+        print(f"{size:>8,}{med:>10.3f}{med / (runs * steps) * 1e6:>13.2f}"
+              f"{np.max(np.abs(costs[size] - costs[sizes[0]])):>11.1e}  {', '.join(f'{t:.2f}' for t in seconds[size])}")
+
+
 def million_mpc(runs=1_000_000, steps=100, small=2_000):
     """The demo's study (clipped LQG and soft-output MPC, 5% spread) at ``runs`` runs in
     its default chunks: wall time with compile, peak memory; then at ``small`` runs, the
@@ -200,6 +236,8 @@ def main():
     model, noise = CASE.model, CASE.noise
     if args.million_mpc:
         return million_mpc()
+    if args.chunks:
+        return chunk_sizes(args.runs, args.steps)
     if args.million:
         ctrl = {"LQG": study.lqg_controller(lqg_for(model))}
         compile_s, run_s, res = timed_study(ctrl, model, noise, 1_000_000, 200, chunk_size=50_000)
