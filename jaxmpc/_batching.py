@@ -158,7 +158,7 @@ def steps_then_while(running, body, state, steps, taken):
     return custom_vmap(run, run_batch)(state)
 
 
-def iterate(running, step, state, *operands):
+def iterate(running, step, state, *operands, priority=None):
     """``state ← step(state, *operands)`` while ``running(state)``.
 
     On one problem this is a ``while_loop``. Under ``vmap`` it is a work queue: the
@@ -172,20 +172,26 @@ def iterate(running, step, state, *operands):
     members of all levels (:func:`_over_members`). On CPU the batch then pays for the
     steps its members take (plus one member's tail), where a loop over the whole batch,
     or over fixed parts of it (:func:`unless`), pays for its slowest member's steps times
-    the batch. ``step`` may see a finished member's state in an idle lane (its result is
-    dropped) and must not close over traced values: pass them in ``operands``.
+    the batch. ``priority`` (a number per member, larger for members expected to take
+    more steps) orders a queue of at least ``QUEUE_PARTS`` × ``MIN_LANES`` members
+    (:func:`_queue_order`). ``step`` may see a finished member's state in an idle lane
+    (its result is dropped) and must not close over traced values: pass them in
+    ``operands``.
     """
     tree_map = jax.tree_util.tree_map
 
-    def run(state, *operands):
+    def run(state, priority, *operands):
         return lax.while_loop(running, lambda s: step(s, *operands), state)
 
-    def queue(state, operands_at, in_axes):
+    def queue(members, operands_at, in_axes):
+        state, priority = members
         count = jax.tree_util.tree_leaves(state)[0].shape[0]
         lanes = max(-(-count // QUEUE_PARTS), min(count, MIN_LANES)) if jax.default_backend() == "cpu" else count
         pending = jax.vmap(running)(state)
         waiting = jnp.sum(pending)
-        order = jnp.nonzero(pending, size=count, fill_value=count)[0]
+        # Below QUEUE_PARTS × MIN_LANES members each of the MIN_LANES lanes serves fewer
+        # than QUEUE_PARTS, and ordering them costs more than it saves (RESULTS.md).
+        order = _queue_order(pending, priority if count >= QUEUE_PARTS * MIN_LANES else None)
         # Lanes are filled from the output, not from ``state``: a member's row there is its
         # start until it is written back, after its last step, and with ``state`` dead once
         # the loop begins XLA updates the output in place instead of copying every leaf.
@@ -208,12 +214,34 @@ def iterate(running, step, state, *operands):
         return lax.while_loop(lambda c: jnp.any(c[1] < count), body,
                               (state, index, take(state, index), jnp.minimum(waiting, lanes)))[0]
 
-    def run_batch(axis_size, in_batched, state, *operands):
-        state = broadcast(state, in_batched[0], axis_size)
-        out = _over_members(queue, state, operands, tuple(in_batched[1:]))
+    def run_batch(axis_size, in_batched, state, priority, *operands):
+        state, priority = broadcast((state, priority), tuple(in_batched[:2]), axis_size)
+        out = _over_members(queue, (state, priority), operands, tuple(in_batched[2:]))
         return out, tree_map(lambda _: True, out)
 
-    return custom_vmap(run, run_batch)(state, *operands)
+    return custom_vmap(run, run_batch)(state, priority, *operands)
+
+
+def _queue_order(pending, priority):
+    """Return the pending members' indices in queue order, then the batch size (none).
+
+    In index order; with a ``priority``, the pending members whose priority is above
+    the pending members' mean come first. Each lane takes the next member as its own
+    stops, so the queue ends with the last member taken plus its steps: taking the
+    longest members first (the longest-processing-time rule of scheduling) keeps them
+    off that tail, and two groups by a rough estimate of the steps (the rows violated at
+    the start, for the dual active-set method) capture most of what sorting by it would
+    (which costs more than it saves) (benchmarks/RESULTS.md). Each member's place is its
+    rank in its group (a cumulative sum), scattered.
+    """
+    count = pending.shape[0]
+    if priority is None:
+        return jnp.nonzero(pending, size=count, fill_value=count)[0]
+    weight = priority.astype(jnp.float32)
+    ahead = pending & (weight > jnp.sum(jnp.where(pending, weight, 0.0)) / jnp.maximum(jnp.sum(pending), 1))
+    rank = jnp.cumsum(jnp.stack([ahead, pending & ~ahead], axis=1).astype(jnp.int32), axis=0)
+    place = jnp.where(ahead, rank[:, 0], jnp.where(pending, rank[-1, 0] + rank[:, 1], count + 1)) - 1
+    return _linalg.put_rows(jnp.full(count, count, jnp.int32), place, jnp.arange(count, dtype=jnp.int32))
 
 
 def _over_members(kernel, members, operands, batched):

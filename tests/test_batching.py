@@ -48,6 +48,41 @@ def test_iterate_under_vmap_equals_one_at_a_time_loops(shared):
     np.testing.assert_array_equal(np.stack([k, x], axis=1), EXPECTED)
 
 
+@pytest.mark.parametrize("nested_levels", [False, True], ids=["flat", "nested"])
+def test_iterate_with_a_priority_equals_one_at_a_time_loops(nested_levels):
+    """A priority (here the start value, a rough guess of the steps) changes the order in
+    which the lanes take the members of a queue long enough to order (300 members), not
+    what each member reaches."""
+    starts = np.arange(1, 301, dtype=np.int32)
+    limits = np.where(starts % 7 == 0, 30, 200).astype(np.int32)
+    assert starts.size >= _batching.QUEUE_PARTS * _batching.MIN_LANES
+    expected = np.array([collatz(int(x), int(limit)) for x, limit in zip(starts, limits)])
+    solve = jax.vmap(lambda x, limit: iterate(running, step, (jnp.int32(0), x, limit), np.int32(3), priority=x))
+    if nested_levels:  # one queue for the 3 × 100 members
+        k, value, _ = jax.jit(jax.vmap(solve))(starts.reshape(3, 100), limits.reshape(3, 100))
+    else:
+        k, value, _ = jax.jit(solve)(starts, limits)
+    np.testing.assert_array_equal(np.stack([k, value], axis=-1).reshape(-1, 2), expected)
+
+
+def test_queue_order_takes_the_members_above_the_mean_priority_first():
+    """The queue's order against NumPy: the pending members whose priority is above the
+    pending members' mean, then the other pending members, each in index order, then the
+    batch size; without a priority, the pending members in index order."""
+    rng = np.random.default_rng(5)
+    for count in (1, 7, 50, 301):
+        for _ in range(4):
+            pending = rng.random(count) < rng.uniform(0.0, 1.0)
+            priority = rng.integers(0, 12, count).astype(np.int32)
+            ahead = pending & (priority > (priority[pending].mean() if pending.any() else 0.0))
+            expected = np.concatenate([np.flatnonzero(ahead), np.flatnonzero(pending & ~ahead)])
+            order = jax.jit(_batching._queue_order)(pending, priority)
+            np.testing.assert_array_equal(order, np.pad(expected, (0, count - expected.size), constant_values=count))
+            plain = jax.jit(lambda p: _batching._queue_order(p, None))(pending)
+            np.testing.assert_array_equal(plain, np.pad(np.flatnonzero(pending), (0, count - pending.sum()),
+                                                        constant_values=count))
+
+
 def test_iterate_on_one_problem_is_its_while_loop():
     k, x, _ = jax.jit(lambda x: iterate(running, step, (jnp.int32(0), x, jnp.int32(200)), 3))(np.int32(27))
     assert (int(k), int(x)) == collatz(27, 200) == (111, 1)

@@ -93,7 +93,7 @@ def _dual_running(d: _Dual, limit) -> jax.Array:
 
 
 def _most_violated(Ax, q: _DualData, eps_abs, eps_rel, working):
-    """(p, side, violated, size) at the scaled row values Ax.
+    """(p, side, violated, size, count) at the scaled row values Ax.
 
     The row off the ``working`` rows (an m-mask) whose violation of its bound over its H⁻¹
     norm is largest, the bound's side (±1), whether it is violated beyond the entry
@@ -102,7 +102,7 @@ def _most_violated(Ax, q: _DualData, eps_abs, eps_rel, working):
     working set keep what is left), but not down to rounding, where steps would cycle. A
     working row is never a candidate: where rounding has moved it off its bound (an equality
     row after many updates in float32), adding it again would be a dependent step that stops
-    the method; its gap is tested instead.
+    the method; its gap is tested instead. ``count`` is the number of violated rows.
     """
     eps = jnp.finfo(Ax.dtype).eps
     over = jnp.where(working, -jnp.inf, jnp.maximum(Ax - q.upper, q.lower - Ax))  # −inf: both sides open
@@ -111,7 +111,7 @@ def _most_violated(Ax, q: _DualData, eps_abs, eps_rel, working):
     p = _first_max(jnp.where(violated, over / q.row_norm, -jnp.inf))
     Ax_p = rows(Ax, p)
     side = jnp.where(Ax_p - rows(q.upper, p) >= rows(q.lower, p) - Ax_p, 1.0, -1.0).astype(Ax.dtype)
-    return p, side, rows(violated, p), size
+    return p, side, rows(violated, p), size, jnp.sum(violated)
 
 
 def _first_max(v):
@@ -144,20 +144,20 @@ def _negative(d: _Dual) -> jax.Array:
     return d.slot_inequality & (d.lam < -tol)
 
 
-def _next_row(d: _Dual, q: _DualData, eps_abs, eps_rel) -> _Dual:
-    """After a row has entered (or at the start).
+def _next_row(d: _Dual, q: _DualData, eps_abs, eps_rel):
+    """After a row has entered (or at the start): (the state, the number of violated rows).
 
     The next step restores dual feasibility (row −1) while some λ < 0, else adds the most
     violated row; with neither, a running member is optimal.
     """
     m = d.Ax.shape[0]
     working = put_rows(jnp.zeros(m, bool), jnp.where(d.slot_side != 0, d.slot_row, m), True)  # empty slots dropped
-    p, p_side, violated, size = _most_violated(d.Ax, q, eps_abs, eps_rel, working)
+    p, p_side, violated, size, count = _most_violated(d.Ax, q, eps_abs, eps_rel, working)
     negative = jnp.any(_negative(d))
     optimal = (d.status == _Phase.RUNNING) & ~negative & ~violated
     return d._replace(row=jnp.where(negative, -1, p).astype(jnp.int32), row_side=p_side,
                       row_lam=jnp.zeros_like(d.row_lam), Ax_size=size,
-                      status=jnp.where(optimal, _Phase.OPTIMAL, d.status).astype(jnp.int32))
+                      status=jnp.where(optimal, _Phase.OPTIMAL, d.status).astype(jnp.int32)), count
 
 
 def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
@@ -214,7 +214,7 @@ def _dual_step(d: _Dual, q: _DualData, *, eps_abs, eps_rel) -> _Dual:
     d = d._replace(k=d.k + go, x=x, Ax=mv(q.A, x), G_inv=G_inv, slot_row=slot_row, slot_side=slot_side,
                    slot_inequality=slot_inequality, lam=lam, row_side=side, row_lam=d.row_lam + t,
                    status=jnp.where(stuck, _Phase.STUCK, d.status).astype(jnp.int32))
-    chosen = _next_row(d, q, eps_abs, eps_rel)
+    chosen, _ = _next_row(d, q, eps_abs, eps_rel)
     moved = go & (add | restore)
     return jax.tree_util.tree_map(lambda a, b: jnp.where(moved, a, b), chosen, d)
 
@@ -263,8 +263,8 @@ def _guessed_working_set(s: QPSetup, q: _DualData, xs, ys, cold) -> QPWorkingSet
     return unless(~jnp.any(slot_side != 0), _factored, empty, s.A, s.AH, slot_row, slot_side)
 
 
-def _dual_start(s: QPSetup, q: _DualData, fs, working: QPWorkingSet, usable, *, eps_abs, eps_rel) -> _Dual:
-    """Return the start at the equality-QP point of a working set.
+def _dual_start(s: QPSetup, q: _DualData, fs, working: QPWorkingSet, usable, *, eps_abs, eps_rel):
+    """Return the start at the equality-QP point of a working set, and the number of rows it violates.
 
     Multipliers λ = −G⁻¹(b + N H⁻¹ f̃), with b the slots' bounds (zero on empty slots, so λ
     is too), and x = −H⁻¹(f̃ + Nᵀλ). A working set whose G⁻¹ is not finite or does not hold
@@ -272,19 +272,20 @@ def _dual_start(s: QPSetup, q: _DualData, fs, working: QPWorkingSet, usable, *, 
     G⁻¹ is not read), is replaced by the empty one, whose point is the unconstrained minimum
     x = −H⁻¹f (the cold start). Rows with λ < 0 are dropped by the first steps; a start with
     none and no violated row is optimal (:func:`_next_row`). The products with the working
-    rows are taken as A H⁻¹ f̃ and H⁻¹Aᵀ y (the multipliers scattered onto their rows):
-    products with the set-up's matrices, which a batch shares, in place of gathering N H⁻¹
-    per member.
+    rows are taken as A x_free = −A H⁻¹ f̃ and H⁻¹Aᵀ y (the multipliers scattered onto their
+    rows): products with the set-up's matrices, which a batch shares, in place of gathering
+    N H⁻¹ per member; their signs go on those matrices (−H⁻¹, −A H⁻¹), not on each member's
+    product.
     """
     n, m = s.A.shape[1], s.A.shape[0]
     dtype = s.H.dtype
     eps = jnp.finfo(dtype).eps
     slot_row, slot_side, G_inv = working
-    AHf = mv(q.AH, fs)
+    Ax_free = mv(-q.AH, fs)
     l_slots, u_slots = rows(q.lower, slot_row), rows(q.upper, slot_row)
     b = _slot_bounds(slot_side, l_slots, u_slots)
-    lam = -mv(G_inv, b + slot_side * rows(AHf, slot_row))
-    x_free = -mv(s.H_inv, fs)
+    lam = mv(G_inv, slot_side * rows(Ax_free, slot_row) - b)
+    x_free = mv(-s.H_inv, fs)
     x = x_free - mv(q.AH.T, put_rows(jnp.zeros(m, dtype), slot_row, slot_side * lam, add=True))
     Ax = mv(q.A, x)
     slot_Ax = rows(Ax, slot_row)
@@ -292,7 +293,7 @@ def _dual_start(s: QPSetup, q: _DualData, fs, working: QPWorkingSet, usable, *, 
     valid = jnp.all(jnp.isfinite(lam)) & on_bound & jnp.any(slot_side != 0)
     empty = empty_working_set(n, dtype)
     slot_side, G_inv = jnp.where(valid, slot_side, empty.side), jnp.where(valid, G_inv, empty.G_inv)
-    lam, x, Ax = jnp.where(valid, lam, 0.0), jnp.where(valid, x, x_free), jnp.where(valid, Ax, -AHf)
+    lam, x, Ax = jnp.where(valid, lam, 0.0), jnp.where(valid, x, x_free), jnp.where(valid, Ax, Ax_free)
     zero = jnp.zeros((), dtype)
     inequality = (slot_side != 0) & (l_slots < u_slots)
     d = _Dual(jnp.int32(0), x, Ax, G_inv, slot_row, slot_side, inequality, lam, jnp.int32(-1), jnp.ones((), dtype),
@@ -370,12 +371,13 @@ def dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_ab
     zero, where the guess holds no row, or with ``guess`` False). A start with the right
     active set is optimal in zero steps; from cold the steps number about the active rows.
     The members that are not optimal at the start step in a work queue
-    (:func:`~jaxmpc._batching.iterate`), up to ``DUAL_STEPS`` × n steps. The last point is
-    accepted as it is when its residuals meet the tolerances (iterative refinement on the
-    working set's KKT system would rescue a few QPs that the interior point solves anyway,
-    at a cost to every solve). Returns (solution, solved, working set); a semi-definite H, a
-    dependent violated row that no multiplier can make room for (an infeasible problem) or
-    the step cap leave a member unsolved, with the empty working set.
+    (:func:`~jaxmpc._batching.iterate`; those violating the most rows first), up to
+    ``DUAL_STEPS`` × n steps. The last point is accepted as it is when its residuals meet
+    the tolerances (iterative refinement on the working set's KKT system would rescue a
+    few QPs that the interior point solves anyway, at a cost to every solve). Returns
+    (solution, solved, working set); a semi-definite H, a dependent violated row that no
+    multiplier can make room for (an infeasible problem) or the step cap leave a member
+    unsolved, with the empty working set.
     """
     n, m = s.A.shape[1], s.A.shape[0]
     dtype = s.H.dtype
@@ -391,9 +393,11 @@ def dual_active_set(s: QPSetup, f, lower, upper, x0, y0, working=None, *, eps_ab
         working = _guessed_working_set(s, q, xs, ys, cold=~(jnp.any(x0 != 0) | jnp.any(y0 != 0)))
     elif working is None:
         working = empty_working_set(n, dtype)
-    d = _dual_start(s, q, fs, working, finite_in & (s.H_inv[0, 0] > 0), **accuracy)
+    d, violated = _dual_start(s, q, fs, working, finite_in & (s.H_inv[0, 0] > 0), **accuracy)
     limit = DUAL_STEPS * n if max_steps is None else max_steps
-    d = iterate(partial(_dual_running, limit=limit), partial(_dual_step, **accuracy), d, q)
+    # The rows violated at the start foretell the steps (about one a row that enters):
+    # the queue takes the members that violate many first.
+    d = iterate(partial(_dual_running, limit=limit), partial(_dual_step, **accuracy), d, q, priority=violated)
     d = d._replace(lam=jnp.where(d.slot_inequality, jnp.maximum(d.lam, 0.0), d.lam))
     y = put_rows(jnp.zeros(m, dtype), d.slot_row, jnp.where(d.slot_side != 0, d.slot_side * d.lam, 0.0), add=True)
     bound_gap = _bound_gap(d, q)
