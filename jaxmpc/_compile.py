@@ -199,9 +199,9 @@ class _FastCompiled:
                 or not _split.plain([args[i] for i in split] + [kwargs[k] for k in names])):
             return NotImplemented
         calls = []
-        for members in _split.part_indices(size, parts):
-            part_args = [_split.take(a, members) if i in split else a for i, a in enumerate(args)]
-            part_kwargs = {k: _split.take(v, members) if k in names else v for k, v in kwargs.items()}
+        for start, stop in _split.part_bounds(size, parts):
+            part_args = [_split.take(a, start, stop) if i in split else a for i, a in enumerate(args)]
+            part_kwargs = {k: _split.take(v, start, stop) if k in names else v for k, v in kwargs.items()}
             calls.append((tuple(part_args), part_kwargs))
         # Placed here, under this thread's settings (enable_x64 is thread-local), not the workers'.
         dynamics = jax.device_put([_programs.split_static(self._fun, self._jit_kwargs, *call)[2] for call in calls])

@@ -98,19 +98,29 @@ def plain(tree) -> bool:
     return True
 
 
-def part_indices(size: int, parts: int) -> list[np.ndarray]:
-    """Return the members of each of ``parts`` equal parts of a batch.
+def part_bounds(size: int, parts: int) -> list[tuple[int, int]]:
+    """Return (start, stop) of each of ``parts`` equal parts of a batch of ``size``.
 
-    The members of each of ``parts`` equal parts of a batch of ``size``; the last is
-    filled by wrapping around to the first members.
+    The last part's stop may lie past the batch's end: it is filled by wrapping around to
+    the first members.
     """
     per = -(-size // parts)
-    return [np.arange(j * per, (j + 1) * per) % size for j in range(-(-size // per))]
+    return [(start, start + per) for start in range(0, size, per)]
 
 
-def take(tree, members: np.ndarray):
-    """Take ``tree``'s arrays at ``members`` of axis 0, by NumPy (a ``jax.numpy`` slice compiles per shape)."""
-    return jax.tree_util.tree_map(lambda leaf: np.asarray(leaf)[members], tree)
+def take(tree, start: int, stop: int):
+    """Take members ``start`` to ``stop`` of ``tree``'s arrays on axis 0, past the end wrapping around to the first.
+
+    By NumPy (a ``jax.numpy`` slice compiles per shape): a view where the part lies inside
+    the batch, a copy for a wrapped last part.
+    """
+    def part(leaf):
+        leaf = np.asarray(leaf)
+        if stop <= leaf.shape[0]:
+            return leaf[start:stop]
+        return np.concatenate([leaf[start:], leaf[:stop - leaf.shape[0]]])
+
+    return jax.tree_util.tree_map(part, tree)
 
 
 def run_parts(call, parts: list) -> list:
