@@ -174,7 +174,8 @@ def iterate(running, step, state, *operands, priority=None):
     or over fixed parts of it (:func:`unless`), pays for its slowest member's steps times
     the batch. ``priority`` (a number per member, larger for members expected to take
     more steps) orders a queue of at least ``QUEUE_PARTS`` × ``MIN_LANES`` members
-    (:func:`_queue_order`). ``step`` may see a finished member's state in an idle lane
+    (:func:`_queue_order`); a smaller queue with no member running is skipped, its set-up
+    too. ``step`` may see a finished member's state in an idle lane
     (its result is dropped) and must not close over traced values: pass them in
     ``operands``.
     """
@@ -189,30 +190,40 @@ def iterate(running, step, state, *operands, priority=None):
         lanes = max(-(-count // QUEUE_PARTS), min(count, MIN_LANES)) if jax.default_backend() == "cpu" else count
         pending = jax.vmap(running)(state)
         waiting = jnp.sum(pending)
-        # Below QUEUE_PARTS × MIN_LANES members each of the MIN_LANES lanes serves fewer
-        # than QUEUE_PARTS, and ordering them costs more than it saves (RESULTS.md).
-        order = _queue_order(pending, priority if count >= QUEUE_PARTS * MIN_LANES else None)
-        # Lanes are filled from the output, not from ``state``: a member's row there is its
-        # start until it is written back, after its last step, and with ``state`` dead once
-        # the loop begins XLA updates the output in place instead of copying every leaf.
-        take = lambda out, index: tree_map(lambda v: _linalg.rows(v, index), out)  # noqa: E731
 
-        def body(carry):
-            out, index, lane_state, served = carry
-            lane_state = jax.vmap(step, in_axes=(0,) + in_axes)(lane_state, *operands_at(index))
-            stopped = (index < count) & ~jax.vmap(running)(lane_state)
-            written = jnp.where(stopped, index, count)  # the rows of the members that stopped (others dropped)
-            out = tree_map(lambda o, v: _linalg.put_rows(o, written, v), out, lane_state)
-            place = served + jnp.cumsum(stopped) - 1
-            refill = jnp.where(place < waiting, order[jnp.minimum(place, count - 1)], count)
-            index = jnp.where(stopped, refill, index)
-            lane_state = tree_map(lambda new, v: jnp.where(stopped.reshape((-1,) + (1,) * (v.ndim - 1)), new, v),
-                                  take(out, index), lane_state)
-            return out, index, lane_state, served + jnp.sum(stopped)
+        # A queue of fewer than QUEUE_PARTS × MIN_LANES members is small: each of its
+        # MIN_LANES lanes serves fewer than QUEUE_PARTS members, ordering them costs more
+        # than it saves, and often none is running (a closed loop's part, at a sample
+        # where no bound binds). A large one nearly always runs, and a conditional around
+        # it cost 1-2 % (RESULTS.md).
+        small = count < QUEUE_PARTS * MIN_LANES
 
-        index = order[:lanes]
-        return lax.while_loop(lambda c: jnp.any(c[1] < count), body,
-                              (state, index, take(state, index), jnp.minimum(waiting, lanes)))[0]
+        def serve(state):
+            order = _queue_order(pending, None if small else priority)
+            # Lanes are filled from the output, not from ``state``: a member's row there is its
+            # start until it is written back, after its last step, and with ``state`` dead once
+            # the loop begins XLA updates the output in place instead of copying every leaf.
+            take = lambda out, index: tree_map(lambda v: _linalg.rows(v, index), out)  # noqa: E731
+
+            def body(carry):
+                out, index, lane_state, served = carry
+                lane_state = jax.vmap(step, in_axes=(0,) + in_axes)(lane_state, *operands_at(index))
+                stopped = (index < count) & ~jax.vmap(running)(lane_state)
+                written = jnp.where(stopped, index, count)  # the rows of the members that stopped (others dropped)
+                out = tree_map(lambda o, v: _linalg.put_rows(o, written, v), out, lane_state)
+                place = served + jnp.cumsum(stopped) - 1
+                refill = jnp.where(place < waiting, order[jnp.minimum(place, count - 1)], count)
+                index = jnp.where(stopped, refill, index)
+                lane_state = tree_map(lambda new, v: jnp.where(stopped.reshape((-1,) + (1,) * (v.ndim - 1)), new, v),
+                                      take(out, index), lane_state)
+                return out, index, lane_state, served + jnp.sum(stopped)
+
+            index = order[:lanes]
+            return lax.while_loop(lambda c: jnp.any(c[1] < count), body,
+                                  (state, index, take(state, index), jnp.minimum(waiting, lanes)))[0]
+
+        # A small queue with no member running skips its set-up as well as its loop.
+        return lax.cond(waiting > 0, serve, lambda state: state, state) if small else serve(state)
 
     def run_batch(axis_size, in_batched, state, priority, *operands):
         state, priority = broadcast((state, priority), tuple(in_batched[:2]), axis_size)

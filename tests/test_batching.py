@@ -65,6 +65,24 @@ def test_iterate_with_a_priority_equals_one_at_a_time_loops(nested_levels):
     np.testing.assert_array_equal(np.stack([k, value], axis=-1).reshape(-1, 2), expected)
 
 
+def test_a_small_queue_with_no_member_running_is_skipped():
+    """A queue below QUEUE_PARTS × MIN_LANES members sits in a conditional on any member
+    running; a large one does not. With every member stopped at the start (x = 1), the
+    state comes back as it went in; with some running, as the Python loops give."""
+    solve = jax.jit(jax.vmap(lambda x, limit: iterate(running, step, (jnp.int32(0), x, limit), np.int32(3))))
+    small, large = STARTS.size, _batching.QUEUE_PARTS * _batching.MIN_LANES
+    assert small < large
+    assert "cond" in _primitives(jax.make_jaxpr(solve)(STARTS, LIMITS).jaxpr)
+    ones, limits = np.ones(large, np.int32), np.full(large, 200, np.int32)
+    assert "cond" not in _primitives(jax.make_jaxpr(solve)(ones, limits).jaxpr)
+    for size in (small, large):
+        k, value, _ = solve(ones[:size], limits[:size])
+        np.testing.assert_array_equal(k, 0)
+        np.testing.assert_array_equal(value, 1)
+    k, value, _ = solve(STARTS, LIMITS)
+    np.testing.assert_array_equal(np.stack([k, value], axis=1), EXPECTED)
+
+
 def test_queue_order_takes_the_members_above_the_mean_priority_first():
     """The queue's order against NumPy: the pending members whose priority is above the
     pending members' mean, then the other pending members, each in index order, then the
@@ -121,17 +139,26 @@ def nested_expected(start, skipped):
                        for i in range(7)] for s in range(2)] for c in range(3)])
 
 
+def _nested(jaxpr):
+    """``jaxpr`` and every jaxpr it holds (loop bodies, a conditional's branches)."""
+    yield jaxpr
+    for eqn in jaxpr.eqns:
+        for param in eqn.params.values():
+            for inner in param if isinstance(param, tuple) else (param,):
+                inner = getattr(inner, "jaxpr", None)
+                if inner is not None:
+                    yield from _nested(getattr(inner, "jaxpr", inner))
+
+
 def loop_shapes(jaxpr):
     """The shapes of the values carried by every while loop in ``jaxpr``."""
-    shapes = set()
-    for eqn in jaxpr.eqns:
-        if eqn.primitive.name == "while":
-            shapes |= {v.aval.shape for v in eqn.outvars}
-        for param in eqn.params.values():
-            inner = getattr(param, "jaxpr", None)
-            if inner is not None:
-                shapes |= loop_shapes(getattr(inner, "jaxpr", inner))
-    return shapes
+    return {v.aval.shape for j in _nested(jaxpr) for eqn in j.eqns if eqn.primitive.name == "while"
+            for v in eqn.outvars}
+
+
+def _primitives(jaxpr):
+    """The names of the primitives in ``jaxpr`` and in every jaxpr it holds."""
+    return {eqn.primitive.name for j in _nested(jaxpr) for eqn in j.eqns}
 
 
 def test_unless_under_nested_vmap_equals_one_at_a_time_loops():
