@@ -8,6 +8,7 @@ Every controller is traced abstractly against the plants. :func:`prepare_study` 
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -171,6 +172,24 @@ def _validate_nonlinear(plants: NonlinearPlants):
     return plants, counts.pop(), dtype
 
 
+def _first_input_of(step, init, params, y, ref, signals):
+    return step(params, init(params), y, ref, **signals)[0]
+
+
+# Jitted with the step and init static, so that a second check of the same controller on
+# the same shapes finds its trace (a trace of the MPC step takes tens of milliseconds).
+_first_input = jax.jit(_first_input_of, static_argnums=(0, 1))
+
+
+def _first_input_shape(step, init, *args):
+    """Return the shape of the controller's first input, traced once per (step, init) and argument shapes."""
+    try:
+        hash((step, init))
+    except TypeError:  # an unhashable step (a callable object without __hash__): traced afresh
+        return jax.eval_shape(functools.partial(_first_input_of, step, init), *args)
+    return _first_input.eval_shape(step, init, *args)
+
+
 def _check_controller(name, c: Controller, plants, setpoints, dtype):
     """Trace one step abstractly (no compilation) to check the controller against the plants' input and output sizes."""
     m, r = plants.Gamma.shape[-1], plants.C.shape[-2]
@@ -188,7 +207,7 @@ def _check_controller(name, c: Controller, plants, setpoints, dtype):
         signals = {"d": d} if c.measured else {}
         u = _programs.stored_shape(  # a later process in compilation_cache reads the shape, not the trace
             (c.step, c.init), (params, y, ref, signals),
-            lambda: jax.eval_shape(lambda p, y, s, kw: c.step(p, c.init(p), y, s, **kw)[0], params, y, ref, signals))
+            lambda: _first_input_shape(c.step, c.init, params, y, ref, signals))
     except (TypeError, ValueError, IndexError) as err:
         raise ValueError(f"controllers[{name!r}] does not fit the plants ({m} inputs, {r} outputs): "
                          f"{err}") from None

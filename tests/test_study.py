@@ -516,3 +516,30 @@ def test_violations_within_the_solvers_tolerance_are_not_counted():
                                                (-np.inf * np.ones(2), np.inf * np.ones(2)), 5)
         assert int(metrics.u_violation_steps) == counted
         np.testing.assert_allclose(metrics.squared_excess, 40 * over**2, rtol=1e-6)
+
+
+def test_a_second_study_of_the_same_controller_traces_nothing():
+    """The controller's check before a study (an abstract trace of one step) and the
+    study's chunk find the first call's traces: a second call with new setpoints of the
+    same shapes traces the step no more, and gives the metrics of a fresh process's
+    first call (the same runs again)."""
+    traced = []
+
+    def step(params, state, y, r):
+        traced.append(1)
+        return -0.1 * (y - r), state, None
+
+    idle = study.Controller(step, lambda params: jnp.zeros(()), jnp.zeros(()))
+    noise = jm.Noise(1e-4 * np.eye(4), 1e-4 * np.eye(2))
+
+    def run(level):
+        return study.run_study({"p": idle}, [plants.quadruple_tank()], noise, np.full((30, 2), level), seeds=2)
+
+    first = run(0.5)
+    count = len(traced)
+    assert count >= 1
+    second = run(-0.5)
+    assert len(traced) == count
+    again = run(0.5)
+    np.testing.assert_array_equal(np.asarray(again.metrics["p"].cost), np.asarray(first.metrics["p"].cost))
+    assert not np.array_equal(np.asarray(second.metrics["p"].cost), np.asarray(first.metrics["p"].cost))
