@@ -175,9 +175,8 @@ def iterate(running, step, state, *operands, priority=None):
     the batch. ``priority`` (a number per member, larger for members expected to take
     more steps) orders a queue of at least ``QUEUE_PARTS`` × ``MIN_LANES`` members
     (:func:`_queue_order`); a smaller queue with no member running is skipped, its set-up
-    too. ``step`` may see a finished member's state in an idle lane
-    (its result is dropped) and must not close over traced values: pass them in
-    ``operands``.
+    too. ``step`` may see a finished member's state in an idle lane (its result is
+    dropped) and must not close over traced values: pass them in ``operands``.
     """
     tree_map = jax.tree_util.tree_map
 
@@ -240,9 +239,9 @@ def _queue_order(pending, priority):
     the pending members' mean come first. Each lane takes the next member as its own
     stops, so the queue ends with the last member taken plus its steps: taking the
     longest members first (the longest-processing-time rule of scheduling) keeps them
-    off that tail, and two groups by a rough estimate of the steps (the rows violated at
-    the start, for the dual active-set method) capture most of what sorting by it would
-    (which costs more than it saves) (benchmarks/RESULTS.md). Each member's place is its
+    off that tail. Two groups by a rough estimate of the steps (the rows violated at the
+    start, for the dual active-set method) capture most of what sorting by it would, and
+    a sort costs more than it saves (benchmarks/RESULTS.md). Each member's place is its
     rank in its group (a cumulative sum), scattered.
     """
     count = pending.shape[0]

@@ -274,18 +274,18 @@ def _dual_start(s: QPSetup, q: _DualData, fs, working: QPWorkingSet, usable, *, 
     none and no violated row is optimal (:func:`_next_row`). The products with the working
     rows are taken as A x_free = −A H⁻¹ f̃ and H⁻¹Aᵀ y (the multipliers scattered onto their
     rows): products with the set-up's matrices, which a batch shares, in place of gathering
-    N H⁻¹ per member; their signs go on those matrices (−H⁻¹, −A H⁻¹), not on each member's
-    product.
+    N H⁻¹ per member; both take the sign of −f̃, which is smaller than either product.
     """
     n, m = s.A.shape[1], s.A.shape[0]
     dtype = s.H.dtype
     eps = jnp.finfo(dtype).eps
     slot_row, slot_side, G_inv = working
-    Ax_free = mv(-q.AH, fs)
+    f_neg = -fs
+    Ax_free = mv(q.AH, f_neg)
     l_slots, u_slots = rows(q.lower, slot_row), rows(q.upper, slot_row)
     b = _slot_bounds(slot_side, l_slots, u_slots)
     lam = mv(G_inv, slot_side * rows(Ax_free, slot_row) - b)
-    x_free = mv(-s.H_inv, fs)
+    x_free = mv(s.H_inv, f_neg)
     x = x_free - mv(q.AH.T, put_rows(jnp.zeros(m, dtype), slot_row, slot_side * lam, add=True))
     Ax = mv(q.A, x)
     slot_Ax = rows(Ax, slot_row)
