@@ -193,8 +193,8 @@ def iterate(running, step, state, *operands, priority=None):
         # A queue of fewer than QUEUE_PARTS × MIN_LANES members is small: each of its
         # MIN_LANES lanes serves fewer than QUEUE_PARTS members, ordering them costs more
         # than it saves, and often none is running (a closed loop's part, at a sample
-        # where no bound binds). A large one nearly always runs, and a conditional around
-        # it cost 1-2 % (RESULTS.md).
+        # where no bound binds). A large one nearly always runs, and there a conditional
+        # around it costs more than it saves (RESULTS.md).
         small = count < QUEUE_PARTS * MIN_LANES
 
         def serve(state):

@@ -177,7 +177,7 @@ def _first_input_of(step, init, params, y, ref, signals):
 
 
 # Jitted with the step and init static, so that a second check of the same controller on
-# the same shapes finds its trace (a trace of the MPC step takes tens of milliseconds).
+# the same shapes finds its trace instead of tracing the step again at every study.
 _first_input = jax.jit(_first_input_of, static_argnums=(0, 1))
 
 

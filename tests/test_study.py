@@ -521,8 +521,8 @@ def test_violations_within_the_solvers_tolerance_are_not_counted():
 def test_a_second_study_of_the_same_controller_traces_nothing():
     """The controller's check before a study (an abstract trace of one step) and the
     study's chunk find the first call's traces: a second call with new setpoints of the
-    same shapes traces the step no more, and gives the metrics of a fresh process's
-    first call (the same runs again)."""
+    same shapes traces the step no more and gives other metrics, and a third with the
+    first call's setpoints gives the first call's metrics."""
     traced = []
 
     def step(params, state, y, r):
