@@ -79,21 +79,27 @@ def kkt_inverse(H, A, rho, sigma):
 
 
 def _ruiz(H, A, iters):
-    """Equilibrate [[H, Aᵀ], [A, 0]] by the modified Ruiz method (OSQP §5.1)."""
+    """Equilibrate [[H, Aᵀ], [A, 0]] by the modified Ruiz method (OSQP §5.1).
+
+    Each pass scales the columns by d = 1/√(column maxima) and the rows of A by e = 1/√(row
+    maxima) of the scaled matrices D H D and E A D. Their maxima are read off |H| and |A|
+    weighted by the scalings so far (max_i |D_i H_ij D_j| = D_j max_i D_i |H_ij|), so a pass
+    reads H and A without writing a scaled copy; the scaled matrices are formed once, at
+    the end.
+    """
     n, m = H.shape[0], A.shape[0]
     dtype = H.dtype
     tiny = 1e-4
+    H_abs, A_abs = jnp.abs(H), jnp.abs(A)
 
     def body(_, carry):
-        D, E, Hs, As = carry
-        col = jnp.maximum(jnp.max(jnp.abs(Hs), axis=0), jnp.max(jnp.abs(As), axis=0, initial=0.0))
-        row = jnp.max(jnp.abs(As), axis=1, initial=0.0)
-        d = 1.0 / jnp.sqrt(jnp.clip(col, tiny, 1e4))
-        e = 1.0 / jnp.sqrt(jnp.clip(row, tiny, 1e4))
-        return D * d, E * e, d[:, None] * Hs * d[None, :], e[:, None] * As * d[None, :]
+        D, E = carry
+        col = D * jnp.maximum(jnp.max(D[:, None] * H_abs, axis=0), jnp.max(E[:, None] * A_abs, axis=0, initial=0.0))
+        row = E * jnp.max(A_abs * D[None, :], axis=1, initial=0.0)
+        return D / jnp.sqrt(jnp.clip(col, tiny, 1e4)), E / jnp.sqrt(jnp.clip(row, tiny, 1e4))
 
-    init = (jnp.ones(n, dtype), jnp.ones(m, dtype), H, A)
-    D, E, Hs, As = lax.fori_loop(0, iters, body, init)
+    D, E = lax.fori_loop(0, iters, body, (jnp.ones(n, dtype), jnp.ones(m, dtype)))
+    Hs, As = D[:, None] * H * D[None, :], E[:, None] * A * D[None, :]
     mean_col = jnp.mean(jnp.max(jnp.abs(Hs), axis=0))
     c = 1.0 / jnp.clip(mean_col, tiny, 1e4)
     return D, E, c, c * Hs, As
