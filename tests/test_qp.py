@@ -370,6 +370,33 @@ def test_dual_active_set_alone_solves_the_definite_qps():
         assert abs(float(sol.dual_residual[i]) - np.max(np.abs(H[i] @ x + f[i] + A[i].T @ y))) <= rounding, i
 
 
+def test_one_shot_dual_phase_reads_a_short_scaling_and_the_interior_point_the_full_one():
+    """solve_qp's dual phase reads a set-up of DUAL_SCALING_ITERS Ruiz passes: its
+    definite members equal the dual phase run alone on that set-up (and Clarabel, by
+    test_random_qps_match_clarabel). The members it leaves (a semi-definite H) go to the
+    interior point on the full set-up: bitwise what the pipeline gives from the set-up
+    of SCALING_ITERS passes, as before the short one existed."""
+    rng = np.random.default_rng(11)
+    problems = [random_qp(rng, 8, 20, singular=i % 2 == 1) for i in range(8)]
+    H, f, A, lower, upper = (np.stack(p) for p in zip(*problems))
+    sol = batched_qp(H, f, A, lower, upper)
+    assert np.all(np.asarray(sol.status) == jm.Status.SOLVED)
+
+    def alone(H, f, A, lower, upper, passes, method):
+        setup = qp_scaling.build_setup(H, A, lower, upper, scaling_iters=passes, factor=False)
+        zeros = jnp.zeros_like(f), jnp.zeros_like(lower)
+        return qp_pipeline.solve(setup, f, lower, upper, *zeros, None, qp.api.qp_options(jnp.float64, method,
+                                                                                          guess=False))[0]
+
+    dual = jax.jit(jax.vmap(partial(alone, passes=qp_scaling.DUAL_SCALING_ITERS, method="dual")))(H, f, A, lower, upper)
+    full = jax.jit(jax.vmap(partial(alone, passes=qp_scaling.SCALING_ITERS, method="ipm")))(H, f, A, lower, upper)
+    definite = np.arange(8) % 2 == 0
+    np.testing.assert_array_equal(np.asarray(sol.x)[definite], np.asarray(dual.x)[definite])
+    np.testing.assert_array_equal(np.asarray(sol.x)[~definite], np.asarray(full.x)[~definite])
+    np.testing.assert_array_equal(np.asarray(sol.iterations)[~definite], np.asarray(full.iterations)[~definite])
+    assert not np.array_equal(np.asarray(sol.x)[definite], np.asarray(full.x)[definite])  # two set-ups, not one
+
+
 def test_dual_active_set_measures_the_rows_at_tolerances_near_rounding():
     """A row that the unconstrained minimum x = (1, 0) violates by 3e-14, below the dual
     phase's entry threshold (100 ε (1 + ‖A x‖∞) = 4.4e-14), is left out of the working

@@ -18,7 +18,7 @@ from .._linalg import masked
 from .box import solve_box
 from .kkt import equality_qp
 from .pipeline import solve
-from .scaling import build_setup
+from .scaling import DUAL_SCALING_ITERS, build_setup
 from .types import QPSolution
 
 
@@ -103,7 +103,16 @@ def _set_up_cotangents(setup, lower, upper, sol, out_bar):
 
 
 def _one_shot_solve(H, f, A, lower, upper, x0, y0, options):
-    return solve(build_setup(H, A, lower, upper, factor=False), f, lower, upper, x0, y0, None, options)[0]
+    """Solve one QP with its own set-up.
+
+    Its dual phase works on a set-up of ``DUAL_SCALING_ITERS`` Ruiz passes, and only the
+    members that it leaves to the interior point or ADMM get the full one
+    (:func:`~jaxmpc.qp.pipeline.solve`).
+    """
+    if options.method == "admm":
+        return solve(build_setup(H, A, lower, upper, factor=False), f, lower, upper, x0, y0, None, options)[0]
+    dual_setup = build_setup(H, A, lower, upper, scaling_iters=DUAL_SCALING_ITERS, factor=False)
+    return solve(dual_setup, f, lower, upper, x0, y0, None, options, raw=(H, A))[0]
 
 
 def _one_shot_cotangents(H, A, lower, upper, sol, out_bar):

@@ -18,6 +18,11 @@ from .types import QPSetup
 RHO_EQ_SCALE = 1e3
 RHO_MIN, RHO_MAX = 1e-6, 1e6
 RHO, SIGMA, SCALING_ITERS = 0.1, 1e-6, 10  # set-up defaults (qp_setup and the one-shot solvers)
+# Ruiz passes of the set-up that a one-shot solve's dual active-set phase reads: the
+# first passes take out the orders of magnitude, which is what that method's numerics
+# need; the later ones even out the norms for ADMM and the interior point, which form
+# the full set-up for the members they run on (benchmarks/RESULTS.md).
+DUAL_SCALING_ITERS = 2
 
 
 def row_rho(rho, lower, upper):
@@ -83,19 +88,20 @@ def _ruiz(H, A, iters):
 
     Each pass scales the columns by d = 1/√(column maxima) and the rows of A by e = 1/√(row
     maxima) of the scaled matrices D H D and E A D. Their maxima are read off |H| and |A|
-    weighted by the scalings so far (max_i |D_i H_ij D_j| = D_j max_i D_i |H_ij|), so a pass
+    weighted by the scalings so far (max_i |D_i H_ij D_j| = D_j max_i |D_i H_ij|), so a pass
     reads H and A without writing a scaled copy; the scaled matrices are formed once, at
-    the end.
+    the end. The absolute values are taken of the weighted entries: |A| itself, the same in
+    every pass, would be hoisted out of the loop and written out.
     """
     n, m = H.shape[0], A.shape[0]
     dtype = H.dtype
     tiny = 1e-4
-    H_abs, A_abs = jnp.abs(H), jnp.abs(A)
 
     def body(_, carry):
         D, E = carry
-        col = D * jnp.maximum(jnp.max(D[:, None] * H_abs, axis=0), jnp.max(E[:, None] * A_abs, axis=0, initial=0.0))
-        row = E * jnp.max(A_abs * D[None, :], axis=1, initial=0.0)
+        col = D * jnp.maximum(jnp.max(jnp.abs(D[:, None] * H), axis=0),
+                              jnp.max(jnp.abs(E[:, None] * A), axis=0, initial=0.0))
+        row = E * jnp.max(jnp.abs(A * D[None, :]), axis=1, initial=0.0)
         return D / jnp.sqrt(jnp.clip(col, tiny, 1e4)), E / jnp.sqrt(jnp.clip(row, tiny, 1e4))
 
     D, E = lax.fori_loop(0, iters, body, (jnp.ones(n, dtype), jnp.ones(m, dtype)))
