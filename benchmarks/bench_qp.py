@@ -32,7 +32,8 @@ against OSQP set up once per plant (its set-up not timed, warm start on).
 ``--sweep``: the ratio of DAQP's loop to jaxmpc's batch across sizes (6 to 40 variables,
 32 to 200 rows), cold and from the previous working set, with one set-up shared by the
 batch and with a set-up per QP (``solve_qp`` on each QP's own copy of H and A, as
-DAQP's loop factors H at every call), on one core and split across the cores.
+DAQP's loop factors H at every call), on one core and split across the cores, each
+ratio the median of pairs timed in turn.
 Compile time is reported apart. After the table, the goals' ratios again: DAQP's loop
 against the cold batch, the warm-started batch and the previous-working-set batch, in
 ``PAIRS`` pairs timed in turn (the median and range of their ratios).
@@ -232,17 +233,21 @@ def scaling(steps, sample=16):
               f"{int(np.sum(np.asarray(cold.status) == 0))}/{len(F)} solved")
 
 
-def sweep(steps, runs=2):
-    """Ratio of DAQP's loop to jaxmpc's batch as the QP grows (module docstring)."""
+def sweep(steps, runs=2, pairs=5):
+    """Ratio of DAQP's loop to jaxmpc's batch as the QP grows (module docstring): each ratio
+    the median of ``pairs`` pairs timed in turn (``paired_ratios``), cold DAQP against the
+    cold batches and DAQP warm-started from the previous multipliers against the
+    working-set batches."""
     cases = []
     for q, p in ((3, 10), (5, 20), (10, 30), (20, 60)):  # every DAQP loop before any batched run
         H, A, F, L, U = closed_loop_qps(runs, steps, p=p, q=q)
         first = np.arange(len(F)) % steps == 0
-        cases.append(((H, A, F, L, U), daqp_loop(H, A, F, L, U)[0], daqp_loop(H, A, F, L, U, first)[0]))
-    print(f"DAQP loop / jaxmpc batch ({runs * steps} closed-loop QPs a size, float64; above 1: the batch is faster)")
+        cases.append(((H, A, F, L, U), first, daqp_loop(H, A, F, L, U)[0], daqp_loop(H, A, F, L, U, first)[0]))
+    print(f"DAQP loop / jaxmpc batch ({runs * steps} closed-loop QPs a size, float64; medians of {pairs} pairs "
+          "timed in turn; above 1: the batch is faster)")
     print(f"{'variables':>9}{'rows':>6}{'DAQP cold':>11}{'warm':>7}   shared set-up: cold, working set, "
           f"{_split.cores()} cores: cold, working set   set-up per QP: cold, {_split.cores()} cores")
-    for (H, A, F, L, U), daqp_cold, daqp_warm in cases:
+    for (H, A, F, L, U), first, daqp_cold, daqp_warm in cases:
         setup = jm.qp_setup(H, A, L[0], U[0])
         runs_of = [v.reshape((runs, steps) + v.shape[1:]) for v in (F, L, U)]
         carried = jax.jit(jax.vmap(lambda f, lo, up, ws: jm.qp_solve_working(setup, f, lo, up, ws)))
@@ -255,14 +260,15 @@ def sweep(steps, runs=2):
         working = jax.vmap(lambda f, lo, up, w: jm.qp_solve_working(setup, f, lo, up, w)[0])
         own = jax.vmap(lambda H, f, A, lo, up: jm.solve_qp(H, f, A, lo, up))
         Hs, As = np.broadcast_to(H, (len(F),) + H.shape), np.broadcast_to(A, (len(F),) + A.shape)
-        times = [time_compiled(jax.jit(cold), F, L, U)[1], time_compiled(jax.jit(working), F, L, U, W)[1],
-                 time_compiled(jm.jit(cold, split_batch=True), F, L, U)[1],
-                 time_compiled(jm.jit(working, split_batch=True), F, L, U, W)[1],
-                 time_compiled(jax.jit(own), Hs, F, As, L, U)[1],
-                 time_compiled(jm.jit(own, split_batch=True), Hs, F, As, L, U)[1]]
-        per = [t / len(F) for t in times]
-        ratios = [daqp_cold / per[0], daqp_warm / per[1], daqp_cold / per[2], daqp_warm / per[3],
-                  daqp_cold / per[4], daqp_cold / per[5]]
+        columns = [(jax.jit(cold), (F, L, U), None), (jax.jit(working), (F, L, U, W), first),
+                   (jm.jit(cold, split_batch=True), (F, L, U), None),
+                   (jm.jit(working, split_batch=True), (F, L, U, W), first),
+                   (jax.jit(own), (Hs, F, As, L, U), None), (jm.jit(own, split_batch=True), (Hs, F, As, L, U), None)]
+        ratios = []
+        for fn, args, starts in columns:
+            time_compiled(fn, *args)  # compiled before its pairs
+            peer = lambda starts=starts: daqp_loop(H, A, F, L, U, starts, repeats=1)[0]  # noqa: E731
+            ratios.append(np.median(paired_ratios(peer, fn, args, len(F), repeats=pairs)))
         print(f"{H.shape[0]:>9}{A.shape[0]:>6}{daqp_cold * 1e6:>9.1f}us{daqp_warm * 1e6:>5.1f}us   "
               + "   ".join(f"{r:5.2f}x" for r in ratios[:4]) + "   " + "   ".join(f"{r:5.2f}x" for r in ratios[4:]))
 

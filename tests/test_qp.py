@@ -372,10 +372,10 @@ def test_dual_active_set_alone_solves_the_definite_qps():
 
 def test_one_shot_dual_phase_reads_a_short_scaling_and_the_interior_point_the_full_one():
     """solve_qp's dual phase reads a set-up of DUAL_SCALING_ITERS Ruiz passes: its
-    definite members equal the dual phase run alone on that set-up (and Clarabel, by
-    test_random_qps_match_clarabel). The members it leaves (a semi-definite H) go to the
-    interior point on the full set-up: bitwise what the pipeline gives from the set-up
-    of SCALING_ITERS passes, as before the short one existed."""
+    definite members equal the dual phase run alone on that set-up. The members it
+    leaves (a semi-definite H) go to the interior point on the full set-up: bitwise what
+    the pipeline gives from the set-up of SCALING_ITERS passes, as before the short one
+    existed. Every member matches Clarabel."""
     rng = np.random.default_rng(11)
     problems = [random_qp(rng, 8, 20, singular=i % 2 == 1) for i in range(8)]
     H, f, A, lower, upper = (np.stack(p) for p in zip(*problems))
@@ -395,6 +395,10 @@ def test_one_shot_dual_phase_reads_a_short_scaling_and_the_interior_point_the_fu
     np.testing.assert_array_equal(np.asarray(sol.x)[~definite], np.asarray(full.x)[~definite])
     np.testing.assert_array_equal(np.asarray(sol.iterations)[~definite], np.asarray(full.iterations)[~definite])
     assert not np.array_equal(np.asarray(sol.x)[definite], np.asarray(full.x)[definite])  # two set-ups, not one
+    for i, (H_i, f_i, A_i, lower_i, upper_i) in enumerate(problems):
+        x = np.asarray(sol.x[i])
+        ref = clarabel(H_i, f_i, A_i, lower_i, upper_i)
+        assert abs(0.5 * x @ H_i @ x + f_i @ x - ref) <= 1e-6 * max(1.0, abs(ref)), i
 
 
 def test_dual_active_set_measures_the_rows_at_tolerances_near_rounding():
