@@ -51,7 +51,11 @@ def solve(setup, f, lower, upper, x0, y0, working, options: QPOptions, raw=None)
         return sol, working
     warm, warm_solved, working = dual_active_set(setup, f, lower, upper, x0, y0, working, **accuracy)
     later = setup if raw is None else raw  # the later phases' set-up, or what they form it from
-    on_later = partial(partial, _equilibrated, raw=raw is not None)  # phase -> phase on the later set-up
+
+    def on_later(phase):
+        # With raw, each later phase forms the full set-up for its own members: ADMM,
+        # after the interior point, forms it again for the few that it takes.
+        return partial(_equilibrated, phase, raw=raw is not None)
     sol = unless(warm_solved, on_later(partial(ipm, max_iter=o.max_iter, **tolerances)), warm, later, f, lower, upper,
                  x0)
     sol = sol._replace(iterations=jnp.where(warm_solved, warm.iterations, warm.iterations + sol.iterations))
