@@ -313,12 +313,13 @@ def _flat_batch(kernel, tree, gathered, members, leaves, rows):
     return custom_vmap(flat, run_batch)(members, leaves, rows)
 
 
-def in_parts(phase, *operands):
+def in_parts(phase, *operands, above: int | None = None):
     """Run ``phase`` on a large CPU batch a part at a time.
 
     ``phase(*operands)``; under ``vmap`` on CPU, a batch whose batched operands
-    take more than ``PARTS_ABOVE`` bytes runs ``PART_BYTES`` of them at a time
-    (``lax.map`` over equal parts, the last padded with copies of the last member).
+    take more than ``above`` bytes (default ``PARTS_ABOVE``) runs ``PART_BYTES`` of
+    them at a time (``lax.map`` over equal parts, the last padded with copies of the
+    last member).
 
     A vmapped phase runs each operation over the whole batch before the next, so a
     batch larger than the caches streams from memory at every step; a part at a time
@@ -337,7 +338,7 @@ def in_parts(phase, *operands):
             out = phase(*operands)
             return out, tree_map(lambda _: False, out)
         whole = sum(v.size * v.dtype.itemsize for v, b in zip(leaves, flags) if b)
-        if jax.default_backend() != "cpu" or whole <= PARTS_ABOVE:
+        if jax.default_backend() != "cpu" or whole <= (PARTS_ABOVE if above is None else above):
             out = jax.vmap(phase, in_axes=in_axes)(*operands)
             return out, tree_map(lambda _: True, out)
         parts = -(-whole // PART_BYTES)

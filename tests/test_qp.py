@@ -13,7 +13,7 @@ import scipy.sparse as sp
 
 import jaxmpc as jm
 from jaxmpc import _batching, qp
-from jaxmpc.qp import dual as qp_dual, pipeline as qp_pipeline, scaling as qp_scaling
+from jaxmpc.qp import adjoint as qp_adjoint, dual as qp_dual, pipeline as qp_pipeline, scaling as qp_scaling
 
 from conftest import TOL, central_fd
 
@@ -397,6 +397,41 @@ def test_one_shot_dual_phase_reads_a_short_scaling_and_the_interior_point_the_fu
     assert not np.array_equal(np.asarray(sol.x)[definite], np.asarray(full.x)[definite])  # two set-ups, not one
     for i, (H_i, f_i, A_i, lower_i, upper_i) in enumerate(problems):
         x = np.asarray(sol.x[i])
+        ref = clarabel(H_i, f_i, A_i, lower_i, upper_i)
+        assert abs(0.5 * x @ H_i @ x + f_i @ x - ref) <= 1e-6 * max(1.0, abs(ref)), i
+
+
+def test_one_shot_batch_in_parts_equals_the_batch_whole(monkeypatch):
+    """Above ONE_SHOT_PARTS_ABOVE bytes of batched operands, a vmap of solve_qp runs a
+    part at a time (in_parts, the last part padded): each member's solution, status and
+    gradient are the whole batch's, and its objective matches Clarabel's. The gradient
+    is taken through a vmap over NumPy problems closed over by the loss (batched by the
+    vmap, constants to the gradient), and matches central differences."""
+    rng = np.random.default_rng(12)
+    problems = [random_qp(rng, 6, 14, singular=i % 3 == 2) for i in range(7)]
+    H, f, A, lower, upper = (np.stack(p) for p in zip(*problems))
+
+    def gradient_and_solve():
+        solve = jax.vmap(lambda H, f, A, l, u: qp.solve_qp(H, f, A, l, u))
+        loss = lambda f: jnp.sum(solve(H, f, A, lower, upper).x ** 2)  # noqa: E731
+        grad = jax.jit(jax.grad(loss))(f)
+        scans = str(jax.make_jaxpr(solve)(H, f, A, lower, upper)).count("scan[")
+        return grad, jax.jit(solve)(H, f, A, lower, upper), scans, jax.jit(loss)
+
+    whole_grad, whole, whole_scans, loss = gradient_and_solve()
+    direction = rng.normal(size=f.shape)
+    fd = central_fd(loss, (f,), 0, direction)
+    assert abs(float(np.sum(whole_grad * direction)) - fd) <= 1e-5 * max(1.0, abs(fd))
+    monkeypatch.setattr(qp_adjoint, "ONE_SHOT_PARTS_ABOVE", 0)
+    monkeypatch.setattr(_batching, "PART_BYTES", 2000)  # 5 parts of 2 members, 3 padded
+    parts_grad, parts, parts_scans, _ = gradient_and_solve()
+    assert parts_scans == whole_scans + 1  # the parts' lax.map
+    np.testing.assert_array_equal(np.asarray(parts.status), np.asarray(whole.status))
+    assert np.all(np.asarray(parts.status) == jm.Status.SOLVED)
+    np.testing.assert_allclose(parts.x, whole.x, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(parts_grad, whole_grad, rtol=1e-10, atol=1e-10)
+    for i, (H_i, f_i, A_i, lower_i, upper_i) in enumerate(problems):
+        x = np.asarray(parts.x[i])
         ref = clarabel(H_i, f_i, A_i, lower_i, upper_i)
         assert abs(0.5 * x @ H_i @ x + f_i @ x - ref) <= 1e-6 * max(1.0, abs(ref)), i
 

@@ -12,7 +12,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
-from .._batching import per_setup
+from .._batching import in_parts, per_setup
 from ..status import Status
 from .._linalg import masked
 from .box import solve_box
@@ -20,6 +20,11 @@ from .kkt import equality_qp
 from .pipeline import solve
 from .scaling import DUAL_SCALING_ITERS, build_setup
 from .types import QPSolution
+
+# A batch of one-shot solves runs in parts above these bytes of batched operands: below,
+# parts cost their queues' tails and gain nothing; above, the set-ups' matrices no longer
+# fit a server CPU's last-level cache and parts gain (benchmarks/RESULTS.md).
+ONE_SHOT_PARTS_ABOVE = 32 * 2**20
 
 
 def _kkt_vjp(H, A, lower, upper, sol: QPSolution, x_bar):
@@ -58,7 +63,7 @@ def _implicit(solve_fn, save, cotangents):
     solve_diff = jax.custom_vjp(solve_fn, nondiff_argnums=(options_at,))
 
     def forward(*args):
-        out = solve_diff(*args)
+        out = solve_fn(*args)
         return out, save(*args[:options_at], out)
 
     solve_diff.defvjp(forward, lambda options, saved, out_bar: cotangents(*saved, out_bar))
@@ -72,6 +77,10 @@ def _integer_outputs_constant(solve_diff, *args):
     carried through a scan that gains one after a step makes JAX linearise the scan's body
     again (:func:`jaxmpc.simulate._with_tangents`).
     """
+    # Under jit, vmap hands on an array that the caller closes over as a batched NumPy
+    # value, which JAX 0.10's custom VJP under jit rejects ("non-canonical constant"):
+    # device_put, an identity inside jit, stages it.
+    args = jax.tree_util.tree_map(lambda a: jax.device_put(a) if isinstance(a, jax.core.Tracer) else a, args)
     return jax.tree_util.tree_map(lambda a: a if jnp.issubdtype(a.dtype, jnp.inexact) else jax.lax.stop_gradient(a),
                                   solve_diff(*args))
 
@@ -107,8 +116,14 @@ def _one_shot_solve(H, f, A, lower, upper, x0, y0, options):
 
     Its dual phase works on a set-up of ``DUAL_SCALING_ITERS`` Ruiz passes, and only the
     members that it leaves to the interior point or ADMM get the full one
-    (:func:`~jaxmpc.qp.pipeline.solve`).
+    (:func:`~jaxmpc.qp.pipeline.solve`). Under ``vmap`` over set-ups too large for the
+    CPU's caches, a part of the batch at a time (:func:`~jaxmpc._batching.in_parts`), so
+    that each part's matrices stay in cache from its set-up to its last step.
     """
+    return in_parts(partial(_one_shot, options=options), H, f, A, lower, upper, x0, y0, above=ONE_SHOT_PARTS_ABOVE)
+
+
+def _one_shot(H, f, A, lower, upper, x0, y0, options):
     if options.method == "admm":
         return solve(build_setup(H, A, lower, upper, factor=False), f, lower, upper, x0, y0, None, options)[0]
     dual_setup = build_setup(H, A, lower, upper, scaling_iters=DUAL_SCALING_ITERS, factor=False)
