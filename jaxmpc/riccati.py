@@ -139,10 +139,11 @@ def _sda(A, B, Q, R_inv_BS, S, max_iter, tol) -> _Doubling:
     H_(k+1) = H_k + A_kᵀ H_k (I + G_k H_k)⁻¹ A_k from A_0 = A − B R⁻¹ Sᵀ,
     G_0 = B R⁻¹ Bᵀ, H_0 = Q − S R⁻¹ Sᵀ; H_k → X and A_k = (I + G_k X) S^(2^k), so
     the step's (I + G_k H_k)⁻¹ A_k tends to S^(2^k). ``R_inv_BS`` is R⁻¹[Bᵀ Sᵀ].
-    Every member takes ``BATCH_STEPS`` steps (most converge in 4–6); one that has
-    converged or blown up keeps its H and step count, while A_k and G_k go on. The
-    members not converged then continue (:func:`jaxmpc._batching.steps_then_while`:
-    under ``vmap`` a loop of fixed length for the batch, then alone).
+    Every member takes ``BATCH_STEPS`` steps (the doubling converges quadratically);
+    one that has converged or blown up keeps its H and step count, while A_k and G_k go
+    on. The members not converged then continue
+    (:func:`jaxmpc._batching.steps_then_while`: under ``vmap`` a loop of fixed length
+    for the batch, then alone).
     """
     n = A.shape[0]
     R_inv_BT, R_inv_ST = R_inv_BS[:, :n], R_inv_BS[:, n:]
