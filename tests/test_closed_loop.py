@@ -622,9 +622,7 @@ def test_gradient_of_a_vmapped_mpc_loop_traces_the_qp_forward_once():
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(dual, "_dual_step", lambda *a, **k: traced.append(1) or step(*a, **k))
         jax.make_jaxpr(jax.value_and_grad(cost))(1.0)
-    # JAX 0.7's linearisation of a scan traces the body's custom-VJP forward pass twice
-    # (a JAX behaviour, not jaxmpc's: later releases trace it once).
-    assert len(traced) == (3 if tuple(map(int, jax.__version__.split(".")[:2])) < (0, 8) else 2)
+    assert len(traced) == 2
 
 
 def test_vmapped_closed_loop_scans_shared_inputs_once():
