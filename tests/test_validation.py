@@ -127,7 +127,9 @@ def test_horizons_are_checked_before_tracing(design):
 
 def test_old_weight_spellings_and_lqg_order_still_work_with_a_deprecation_warning(lqg_controller):
     """lqg_design(model, Wx, Wu, noise, alpha) and Wx=/Wu=/W_e=/W_du= keep working for a
-    release: each warns and gives what the new spelling gives."""
+    release: each warns and gives what the new spelling gives (to rounding: a design's
+    first calls are evaluated by NumPy until their time budget is spent, later ones run
+    compiled, and which call is which depends on the machine's load)."""
     new = lqg()
     w_x, w_u = np.eye(4), 0.1 * np.eye(2)
     old_calls = (lambda: jm.lqg_design(MODEL, w_x, w_u, NOISE, 0.9),
@@ -138,7 +140,7 @@ def test_old_weight_spellings_and_lqg_order_still_work_with_a_deprecation_warnin
         with pytest.warns(DeprecationWarning, match=r"lqg_design\(model, noise, w_x, w_u, alpha\)"):
             old = call()
         for a, b in zip(jax.tree_util.tree_leaves(old), jax.tree_util.tree_leaves(new)):
-            np.testing.assert_array_equal(a, b)
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
     with pytest.raises(TypeError, match="multiple values"):
         jm.lqg_design(MODEL, w_x, w_u, NOISE, w_x=w_x)
 
