@@ -191,10 +191,9 @@ def first_true(mask, size: int):
     and small sums, which XLA fuses: the mask as 32-bit words, and for slot j and word k
     the (j − c_k)-th set bit of word k (c_k the set bits of the words before k), found by a
     binary search on bit counts. ``nonzero`` takes two cumulative sums and a scatter,
-    which under ``vmap`` on CPU cost several times as much for a few slots out of a mask
-    of rows (a working set). The work is ``size`` × the words, so where that exceeds twice
-    the mask's length (about 64 slots and more) ``nonzero`` is taken instead
-    (benchmarks/RESULTS.md).
+    which under ``vmap`` on CPU cost more for a few slots out of a mask of rows (a
+    working set; benchmarks/RESULTS.md). The work is ``size`` × the words, so where that
+    exceeds twice the mask's length (about 64 slots and more) ``nonzero`` is taken instead.
     """
     m = mask.shape[0]
     words = -(-m // 32)
